@@ -1,0 +1,102 @@
+"""Compiled kernels of the full-face rebuild (see ``facebank.rebuild`` for the data layout).
+
+The kernels trust their inputs: ``facebank.rebuild.Rebuilder`` validates shapes and dtypes once.
+Each kernel exists twice, serial and ``prange`` over vertex chunks, because launching two threads costs
+more than a sparse frame takes; the caller picks one per call.
+"""
+
+from __future__ import annotations
+
+import types
+
+import numba as nb
+import numpy as np
+from numba import prange
+
+__all__ = ["frame_serial", "frame_parallel", "batch_serial", "batch_parallel"]
+
+
+def _frame(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, data, out):
+    # ws (N,) float32: weight * scale per shape; neutral/out flat (3V,) float32
+    n = ws.shape[0]
+    n_chunks = (n_vertices + chunk - 1) // chunk
+    active = np.empty(n, np.int64)
+    na = 0
+    for i in range(n):
+        if ws[i] != 0.0:
+            active[na] = i
+            na += 1
+    for c in prange(n_chunks):
+        lo = 3 * c * chunk
+        hi = min(3 * (c + 1) * chunk, 3 * n_vertices)
+        for k in range(lo, hi):
+            out[k] = 0.0
+        for a in range(na):
+            i = active[a]
+            w = ws[i]
+            for r in range(cs_ptr[c * n + i], cs_ptr[c * n + i + 1]):
+                s = run_start[r]
+                o = run_off[r]
+                m = run_len[r]
+                ov = out[s:s + m]
+                dv = data[o:o + m]
+                # explicit float32: int16 * float32 must not widen to float64, or the loop stays scalar
+                for k in range(m):
+                    ov[k] += w * np.float32(dv[k])
+        # deltas are summed first and the neutral added last: fewer roundings at position magnitude
+        for k in range(lo, hi):
+            out[k] += neutral[k]
+
+
+def _batch(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, data, out, block):
+    # ws (T, N) float32; out (T, 3V) float32. Work item = (vertex chunk, block of frames): the chunk's
+    # compact deltas are read from L1 once per block of frames instead of once per frame.
+    t_frames, n = ws.shape
+    n_chunks = (n_vertices + chunk - 1) // chunk
+    n_blocks = (t_frames + block - 1) // block
+    for item in prange(n_chunks * n_blocks):
+        c = item % n_chunks
+        b = item // n_chunks
+        t0 = b * block
+        t1 = min(t0 + block, t_frames)
+        lo = 3 * c * chunk
+        hi = min(3 * (c + 1) * chunk, 3 * n_vertices)
+        for t in range(t0, t1):
+            for k in range(lo, hi):
+                out[t, k] = 0.0
+        for i in range(n):
+            p0 = cs_ptr[c * n + i]
+            p1 = cs_ptr[c * n + i + 1]
+            if p0 == p1:
+                continue
+            for t in range(t0, t1):
+                w = ws[t, i]
+                if w == 0.0:
+                    continue
+                ot = out[t]
+                for r in range(p0, p1):
+                    s = run_start[r]
+                    o = run_off[r]
+                    m = run_len[r]
+                    ov = ot[s:s + m]
+                    dv = data[o:o + m]
+                    for k in range(m):
+                        ov[k] += w * np.float32(dv[k])
+        for t in range(t0, t1):
+            for k in range(lo, hi):
+                out[t, k] += neutral[k]
+
+
+def _named(f, name):
+    # numba's on-disk cache is keyed by the function's qualified name, not by parallel=...: the serial
+    # and the parallel build of one body need distinct names or one would load the other's machine code.
+    g = types.FunctionType(f.__code__.replace(co_name=name, co_qualname=name), f.__globals__, name)
+    g.__qualname__ = name
+    return g
+
+
+_opts = dict(nogil=True, cache=True, boundscheck=False)
+frame_serial = nb.njit(**_opts)(_named(_frame, "frame_serial"))
+frame_parallel = nb.njit(parallel=True, **_opts)(_named(_frame, "frame_parallel"))
+batch_serial = nb.njit(**_opts)(_named(_batch, "batch_serial"))
+batch_parallel = nb.njit(parallel=True, **_opts)(_named(_batch, "batch_parallel"))

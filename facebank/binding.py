@@ -1,0 +1,190 @@
+"""Marker binding: which point of the neutral model each tracked marker stands for.
+
+A ``MarkerMap`` is what the user writes (TOML, see ``formats.maptoml``): per marker a vertex, or a
+triangle with barycentric coordinates, an importance weight and a per-axis gain. ``MarkerMap.bind``
+checks it against a bank and gives a ``Binding``: arrays the solver reads, K markers in map order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .bank import Bank
+from .errors import FacebankError
+
+__all__ = ["MarkerEntry", "MarkerMap", "Binding"]
+
+
+@dataclass(frozen=True)
+class MarkerEntry:
+    """One marker of a map.
+
+    Attributes
+    ----------
+    name : str
+        Marker label as the take spells it.
+    vertex : int or None
+        Bound vertex index (exclusive with ``triangle``).
+    triangle : tuple of 3 int, or None
+        Vertex indices of the bound triangle.
+    face : int or None
+        Alternatively, an index into the mesh polygons; resolved to a triangle on bind.
+    barycentric : tuple of 3 float, or None
+        Barycentric coordinates on ``triangle`` (or the face's first triangle), summing to 1.
+    weight : float
+        Importance w of the marker: its rows of the objective are multiplied by w.
+    gain : tuple of 3 float
+        Per-axis scale applied to the marker's displacement before the solve.
+    """
+
+    name: str
+    vertex: int | None = None
+    triangle: tuple[int, int, int] | None = None
+    face: int | None = None
+    barycentric: tuple[float, float, float] | None = None
+    weight: float = 1.0
+    gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class MarkerMap:
+    """The user's marker map: entries in order, the model's units and where it came from."""
+
+    markers: tuple[MarkerEntry, ...]
+    units: str = "cm"
+    source: str = "<memory>"
+    extra: dict = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(m.name for m in self.markers)
+
+    def bind(self, bank: Bank, names: tuple[str, ...] | list[str] | None = None) -> "Binding":
+        """Check the map against ``bank`` and build the arrays of the solve.
+
+        Parameters
+        ----------
+        bank : Bank
+        names : sequence of str, optional
+            Keep only these markers (for instance those the take carries), in map order.
+        """
+        keep = set(self.names if names is None else names)
+        v = bank.n_vertices
+        tri = []
+        bary = []
+        out_names = []
+        weights = []
+        gains = []
+        seen: set[str] = set()
+        for m in self.markers:
+            where = f"{self.source}: markers.{m.name}"
+            if m.name in seen:
+                raise FacebankError(f"{where}: marker name appears twice")
+            seen.add(m.name)
+            if m.name not in keep:
+                continue
+            if m.vertex is not None:
+                if not 0 <= m.vertex < v:
+                    raise FacebankError(f"{where}: vertex {m.vertex} is out of range 0..{v - 1}")
+                t, b = (m.vertex, m.vertex, m.vertex), (1.0, 0.0, 0.0)
+            else:
+                if m.face is not None:
+                    nf = len(bank.face_sizes)
+                    if not 0 <= m.face < nf:
+                        raise FacebankError(f"{where}: face {m.face} is out of range 0..{nf - 1}")
+                    t = tuple(int(x) for x in bank.triangles[np.searchsorted(bank.tri_face, m.face)])
+                else:
+                    t = m.triangle  # type: ignore[assignment]
+                    if t is None or any(not 0 <= x < v for x in t):
+                        raise FacebankError(f"{where}: triangle {t} has a vertex out of range 0..{v - 1}")
+                b = m.barycentric if m.barycentric is not None else (1 / 3, 1 / 3, 1 / 3)
+                if abs(sum(b) - 1.0) > 1e-6 or min(b) < -1e-9:
+                    raise FacebankError(
+                        f"{where}: barycentric {list(b)} must be non-negative and sum to 1 (sums to {sum(b):.6g})")
+            if not (np.isfinite(m.weight) and m.weight >= 0):
+                raise FacebankError(f"{where}: weight must be a finite number >= 0, got {m.weight}")
+            if len(m.gain) != 3 or not np.all(np.isfinite(m.gain)):
+                raise FacebankError(f"{where}: gain must be 3 finite numbers, got {list(m.gain)}")
+            tri.append(t)
+            bary.append(b)
+            out_names.append(m.name)
+            weights.append(m.weight)
+            gains.append(m.gain)
+        return Binding(
+            names=tuple(out_names),
+            triangles=np.asarray(tri, dtype=np.int32).reshape(-1, 3),
+            barycentric=np.asarray(bary, dtype=np.float64).reshape(-1, 3),
+            weights=np.asarray(weights, dtype=np.float64),
+            gains=np.asarray(gains, dtype=np.float64).reshape(-1, 3),
+            source=self.source,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Binding:
+    """A marker map checked against a bank: K bound model points.
+
+    Attributes
+    ----------
+    names : tuple of str, length K
+    triangles : ndarray of shape (K, 3), int32
+        Vertex indices of each bound point (a vertex binding repeats the vertex).
+    barycentric : ndarray of shape (K, 3), float64
+        Barycentric coordinates on ``triangles``.
+    weights : ndarray of shape (K,), float64
+        Marker importance w_k (multiplies the marker's residual rows).
+    gains : ndarray of shape (K, 3), float64
+        Per-axis gain on the marker's displacement.
+    """
+
+    names: tuple[str, ...]
+    triangles: np.ndarray
+    barycentric: np.ndarray
+    weights: np.ndarray
+    gains: np.ndarray
+    source: str = "<memory>"
+
+    @property
+    def n_markers(self) -> int:
+        return len(self.names)
+
+    @classmethod
+    def from_vertices(cls, vertices, names=None, weights=None) -> "Binding":
+        """A binding of K markers to K vertices (handy for synthetic tests)."""
+        vertices = np.asarray(vertices, dtype=np.int32)
+        k = len(vertices)
+        return cls(
+            names=tuple(names) if names is not None else tuple(f"m{i}" for i in range(k)),
+            triangles=np.repeat(vertices[:, None], 3, axis=1),
+            barycentric=np.tile([1.0, 0.0, 0.0], (k, 1)),
+            weights=np.ones(k) if weights is None else np.asarray(weights, dtype=np.float64),
+            gains=np.ones((k, 3)),
+        )
+
+    def points(self, positions: np.ndarray) -> np.ndarray:
+        """Sample bound points from per-vertex data.
+
+        positions : ndarray of shape (..., V, 3) -> ndarray of shape (..., K, 3), float64
+        """
+        p = np.asarray(positions, dtype=np.float64)[..., self.triangles, :]  # (..., K, 3, 3)
+        return np.einsum("...kcd,kc->...kd", p, self.barycentric)
+
+    def design(self, bank: Bank, dims: int = 3) -> np.ndarray:
+        """The bank's deltas at the bound points: A of shape (K*D, N), float64.
+
+        Row k*D + d is marker k, axis d (x, y, z; D = 2 keeps x and y).
+        """
+        a = self.points(bank.deltas)[:, :, :dims]  # (N, K, D)
+        return np.ascontiguousarray(a.reshape(bank.n_expressions, -1).T)
+
+    def row_weights(self, dims: int = 3) -> np.ndarray:
+        """Per-row weights of W, shape (K*D,), marker-major."""
+        return np.repeat(self.weights, dims)
+
+    def subset(self, names) -> "Binding":
+        """Only the named markers, in the given order."""
+        idx = [self.names.index(n) for n in names]
+        return Binding(tuple(self.names[i] for i in idx), self.triangles[idx], self.barycentric[idx],
+                       self.weights[idx], self.gains[idx], self.source)

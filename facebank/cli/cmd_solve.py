@@ -1,0 +1,87 @@
+"""``facebank solve BANK TAKE --map MAP.toml -o OUTDIR``: retarget a recorded take onto a bank."""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+from pathlib import Path
+
+from ..errors import FacebankError
+from ._common import add_bank_arguments, load_inputs, parse_frames
+
+
+def register(sub) -> None:
+    p = sub.add_parser("solve", help="retarget a recorded take (TRC, C3D, CSV, recorded session) onto a bank",
+                       description="Solve the expression weights of every frame of TAKE on BANK and write them.")
+    add_bank_arguments(p)
+    p.add_argument("take", metavar="TAKE", help="take file: .trc, .c3d, .csv or a recorded .fbrec session")
+    p.add_argument("-o", "--out", default="facebank-out", metavar="OUTDIR", help="output folder (default facebank-out)")
+    p.add_argument("--neutral-frame", type=int, default=0, metavar="N", help="frame of TAKE holding the neutral face")
+    p.add_argument("--neutral-take", metavar="FILE", help="a separate take whose first frame is the neutral face")
+    p.add_argument("--stabilise", metavar="M1,M2,...", help="stable markers for head stabilisation "
+                   "(default: the map's [stabilise] markers)")
+    p.add_argument("--lowpass", type=float, metavar="HZ", help="zero-phase low-pass of the markers before solving")
+    p.add_argument("--smooth", type=float, default=0.0, metavar="MU", help="temporal smoothness mu (default 0)")
+    p.add_argument("--method", choices=["auto", "normal", "lsq"], default="auto", help="solver path")
+    p.add_argument("--obj", action="store_true", help="also write a rebuilt OBJ for every frame")
+    p.add_argument("--obj-frames", metavar="LIST", help="write rebuilt OBJs for these frames only, e.g. 0,10,20 or 0:100:5")
+    p.add_argument("--glb", action="store_true", help="also write the animated character as GLB")
+    p.add_argument("--arkit", action="store_true", help="write ARKit-52 names in the weights files")
+    p.add_argument("--report", action="store_true", help="also write plots and a summary of the solve")
+    p.add_argument("--units", help="units of a CSV take that does not declare them")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..formats import read_take
+    from ..formats.weights import write_weights_csv
+    from ..retarget import retarget
+
+    bank, mmap, _character = load_inputs(args)
+    if mmap is None:
+        raise FacebankError("solve: a marker map is needed: pass --map MAP.toml or a character file")
+    opts = {"units": args.units} if args.units and args.take.lower().endswith(".csv") else {}
+    take = read_take(args.take, **opts)
+    neutral = read_take(args.neutral_take) if args.neutral_take else args.neutral_frame
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = retarget(bank, mmap, take, neutral=neutral,
+                       stabilise=args.stabilise.split(",") if args.stabilise else None,
+                       lowpass_hz=args.lowpass, smoothness=args.smooth, method=args.method,
+                       progress=take.n_frames >= 2000)
+    for w in caught:
+        print(f"warning: {w.message}")
+    status = res.solve.status
+    ok = int((status == 0).sum())
+    print(f"solved {take.n_frames} frames x {len(res.names)} expressions with {res.binding.n_markers} markers "
+          f"({res.solve.path} path): {ok} optimal, {take.n_frames - ok} with a status (see the CSV)")
+    paths: dict[str, Path] = {}
+    names = res.names
+    if args.arkit:
+        from ..names import to_arkit
+
+        names = tuple(to_arkit(n) or n for n in names)
+    paths["weights"] = write_weights_csv(out / "weights.csv", names, res.times, res.weights)
+    frames = list(range(take.n_frames)) if args.obj else parse_frames(args.obj_frames, take.n_frames)
+    if frames:
+        from ..export import write_obj_sequence
+
+        files = write_obj_sequence(out / "obj", bank, res.weights, frames=frames)
+        paths["obj"] = files[0].parent
+    if args.glb:
+        from ..formats.gltf import write_gltf
+
+        paths["glb"] = write_gltf(out / "character.glb", bank, weights=res.weights, times=res.times,
+                                  head_pose=res.head_pose, units=mmap.units)
+    if args.report:
+        from ..report import write_report
+
+        rep = write_report(out / "report", names=res.names, times=res.times, weights=res.weights,
+                           residual_per_marker=res.marker_residuals(bank), marker_names=res.binding.names,
+                           units=mmap.units)
+        paths.update({f"report {k}": v for k, v in rep.items()})
+    for label, p in paths.items():
+        print(f"{label}: {p}")
+    return 0

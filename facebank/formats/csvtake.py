@@ -1,0 +1,103 @@
+"""The facebank CSV take layout: one row a frame, three (or two) columns a marker.
+
+```
+# units=mm rate=60
+frame,time,Chin_x,Chin_y,Chin_z,Brow_L_x,Brow_L_y,Brow_L_z
+0,0.0,1.2,3.4,5.6,...
+```
+The first line (a comment) declares the units and, optionally, the rate (else taken from the times).
+Columns end in ``_x``, ``_y`` (and ``_z`` for 3D). Empty or ``nan`` cells are gaps.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FacebankError
+from ..take import UNITS, Take
+
+__all__ = ["read_csv_take", "write_csv_take"]
+
+_UNITS_LINE = re.compile(r"^#.*?units\s*=\s*(\w+)(?:.*?rate\s*=\s*([0-9.eE+-]+))?")
+
+
+def read_csv_take(path: str | os.PathLike, *, units: str | None = None, rate: float | None = None) -> Take:
+    """Read the facebank CSV take layout (see module docstring)."""
+    path = Path(path)
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as exc:
+        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    lines = text.splitlines()
+    meta_units, meta_rate = None, None
+    while lines and lines[0].startswith("#"):
+        m = _UNITS_LINE.match(lines[0])
+        if m:
+            meta_units, meta_rate = m.group(1), (float(m.group(2)) if m.group(2) else None)
+        lines = lines[1:]
+    units = units or meta_units
+    if units is None:
+        raise FacebankError(f"{path}: units unknown; start the file with '# units=mm rate=60' or pass units")
+    if units not in UNITS and units != "px":
+        raise FacebankError(f"{path}: units {units!r} is not one of {', '.join(UNITS)}, px")
+    rows = list(csv.reader(io.StringIO("\n".join(lines))))
+    if len(rows) < 2:
+        raise FacebankError(f"{path}: expected a header row and at least one frame")
+    header = [h.strip() for h in rows[0]]
+    if header[:2] != ["frame", "time"]:
+        raise FacebankError(f"{path}: header must start with 'frame,time', got {','.join(header[:2])!r}")
+    cols = header[2:]
+    dims = 3 if any(c.endswith("_z") for c in cols) else 2
+    if len(cols) % dims or not cols:
+        raise FacebankError(f"{path}: {len(cols)} marker columns is not a multiple of {dims}")
+    names = []
+    for i in range(0, len(cols), dims):
+        stem = cols[i][:-2]
+        want = [f"{stem}_{a}" for a in "xyz"[:dims]]
+        if cols[i:i + dims] != want:
+            raise FacebankError(f"{path}: header columns {cols[i:i + dims]} should be {want}")
+        names.append(stem)
+    ncol = len(header)
+    data = np.empty((len(rows) - 1, ncol - 1))
+    for r, row in enumerate(rows[1:]):
+        lineno = r + 2 + (len(text.splitlines()) - len(lines))
+        if len(row) != ncol:
+            raise FacebankError(f"{path}: line {lineno} has {len(row)} columns, the header has {ncol}")
+        for j, cell in enumerate(row[1:]):
+            c = cell.strip()
+            try:
+                data[r, j] = float(c) if c else np.nan
+            except ValueError:
+                raise FacebankError(f"{path}: line {lineno}, column {header[j + 1]!r}: {c!r} is not a number") from None
+    times = data[:, 0]
+    if rate is None:
+        rate = meta_rate
+    if rate is None:
+        dt = np.diff(times)
+        if len(dt) == 0 or not np.all(dt > 0):
+            raise FacebankError(f"{path}: cannot infer the rate from the time column; declare rate= in the first line")
+        rate = 1.0 / float(np.median(dt))
+    pos = data[:, 1:].reshape(len(data), len(names), dims)
+    pos[np.isnan(pos).any(axis=2)] = np.nan
+    return Take(names=tuple(names), positions=pos, rate=rate, units=units, times=times, source=str(path))
+
+
+def write_csv_take(path: str | os.PathLike, take: Take) -> Path:
+    """Write a take in the facebank CSV layout."""
+    path = Path(path)
+    axes = "xyz"[: take.dims]
+    header = ["frame", "time"] + [f"{n}_{a}" for n in take.names for a in axes]
+    flat = take.positions.reshape(take.n_frames, -1).astype(np.float64)
+    cells = np.char.mod("%.6g", flat)
+    cells[np.isnan(flat)] = ""
+    out = [f"# units={take.units} rate={take.rate:g}", ",".join(header)]
+    for i in range(take.n_frames):
+        out.append(f"{i},{take.times[i]:.6f}," + ",".join(cells[i]))
+    path.write_text("\n".join(out) + "\n")
+    return path

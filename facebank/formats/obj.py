@@ -1,0 +1,261 @@
+"""Wavefront OBJ: read meshes, write meshes, and load a folder of OBJs as an expression bank.
+
+The reader is vectorised (line filtering in Python, number parsing in NumPy) because a bank such as
+ICT-FaceKit is 58 files and 148 MB of text; ``load_bank`` also keeps a binary cache keyed by the
+source files' names, sizes and modification times, so a second load reads one ``.npz``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..bank import Bank
+from ..errors import FacebankError
+
+__all__ = ["ObjMesh", "read_obj", "write_obj", "load_bank", "default_cache_dir"]
+
+_CACHE_VERSION = 1
+_SLASH_TAIL = re.compile(rb"/\S*")
+
+
+@dataclass(frozen=True, eq=False)
+class ObjMesh:
+    """A polygon mesh read from OBJ.
+
+    vertices : (V, 3) float64 positions; face_sizes : (F,) int32; face_vertices : (sum sizes,) int32
+    (0-based); uvs : (V, 2) float32 per-vertex texture coordinates (first corner wins) or None.
+    """
+
+    vertices: np.ndarray
+    face_sizes: np.ndarray
+    face_vertices: np.ndarray
+    uvs: np.ndarray | None = None
+
+
+def _numbers(lines: list[bytes], prefix: bytes, width: int, path: Path, what: str) -> np.ndarray:
+    """Parse ``prefix x y z ...`` lines into an (L, width) float64 array."""
+    if not lines:
+        return np.zeros((0, width))
+    blob = b"\n".join(lines).replace(prefix, b" ")
+    vals = np.fromstring(blob, sep=" ")  # C-speed parsing; stops at the first bad token
+    n = len(lines)
+    if vals.size % n == 0 and vals.size // n >= width:
+        arr = vals.reshape(n, -1)[:, :width]
+    else:  # a short or non-numeric line: find it for the message
+        for i, line in enumerate(lines):
+            parts = line.split()[1:]
+            try:
+                row = [float(p) for p in parts]
+            except ValueError:
+                row = []
+            if len(row) < width:
+                raise FacebankError(
+                    f"{path}: {what} {i + 1} ({line[:60].decode(errors='replace')!r}) "
+                    f"should have {width} numbers")
+        raise FacebankError(f"{path}: {what} lines have inconsistent lengths")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        i = int(np.nonzero(bad)[0][0])
+        raise FacebankError(f"{path}: {what} {i + 1} is not finite ({lines[i].decode(errors='replace')!r})")
+    return arr
+
+
+def _faces(flines: list[bytes], n_vertices: int, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Face lines -> sizes, 0-based vertex indices and (if present) 0-based texture indices."""
+    if not flines:
+        raise FacebankError(f"{path}: no faces ('f' lines); a bank needs the mesh topology")
+    sizes = np.fromiter((len(l.split()) - 1 for l in flines), dtype=np.int32, count=len(flines))
+    if sizes.min() < 3:
+        i = int(np.argmin(sizes))
+        raise FacebankError(f"{path}: face {i + 1} has {sizes[i]} corners, expected at least 3")
+    blob = b"\n".join(flines)
+    first = flines[0].split()[1]
+    vblob = _SLASH_TAIL.sub(b"", blob).replace(b"f", b" ")
+    try:
+        fv = np.array(vblob.split(), dtype=np.int64)
+    except ValueError:
+        raise FacebankError(f"{path}: a face has a non-integer vertex index") from None
+    fv = np.where(fv < 0, fv + n_vertices, fv - 1)  # OBJ is 1-based; negative = relative
+    if fv.size != sizes.sum():
+        raise FacebankError(f"{path}: face lines could not be parsed")
+    if fv.min() < 0 or fv.max() >= n_vertices:
+        bad = int(np.nonzero((fv < 0) | (fv >= n_vertices))[0][0])
+        face = int(np.searchsorted(np.cumsum(sizes), bad, side="right"))
+        raise FacebankError(f"{path}: face {face + 1} refers to a vertex outside 1..{n_vertices}")
+    ft = None
+    if first.count(b"/") >= 1 and first.split(b"/")[1]:
+        toks = blob.replace(b"f ", b" ").split()
+        try:
+            ft = np.array([t.split(b"/")[1] for t in toks], dtype=np.int64) - 1
+        except (ValueError, IndexError):
+            ft = None
+    return sizes, fv.astype(np.int32), ft
+
+
+def _split(data: bytes) -> tuple[list[bytes], list[bytes], list[bytes]]:
+    lines = data.replace(b"\r", b"").split(b"\n")
+    v = [l for l in lines if l[:2] == b"v "]
+    f = [l for l in lines if l[:2] == b"f "]
+    vt = [l for l in lines if l[:3] == b"vt "]
+    return v, f, vt
+
+
+def read_obj(path: str | os.PathLike, *, need_faces: bool = True) -> ObjMesh:
+    """Read an OBJ mesh (positions, polygons, per-vertex UVs when present).
+
+    Raises FacebankError naming the file and the line kind on malformed input.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    vlines, flines, vtlines = _split(data)
+    if not vlines:
+        raise FacebankError(f"{path}: no vertices ('v' lines); is this an OBJ file?")
+    verts = _numbers(vlines, b"v ", 3, path, "vertex")
+    if not need_faces and not flines:
+        return ObjMesh(verts, np.zeros(0, np.int32), np.zeros(0, np.int32))
+    sizes, fv, ft = _faces(flines, len(verts), path)
+    uvs = None
+    if vtlines and ft is not None and ft.size == fv.size:
+        vt = _numbers(vtlines, b"vt ", 2, path, "texture coordinate")
+        if ft.min() >= 0 and ft.max() < len(vt):
+            uvs = np.zeros((len(verts), 2), np.float32)
+            uvs[fv[::-1]] = vt[ft[::-1]]  # reversed so the first corner of each vertex wins
+    return ObjMesh(verts, sizes, fv, uvs)
+
+
+def write_obj(path: str | os.PathLike, positions: np.ndarray, face_sizes: np.ndarray,
+              face_vertices: np.ndarray, *, precision: int = 6) -> Path:
+    """Write positions (V, 3) and CSR polygons as an OBJ file; returns the path."""
+    path = Path(path)
+    pos = np.asarray(positions, dtype=np.float64)
+    fmt = f"%.{precision}f"
+    buf = []
+    vals = np.char.mod(fmt, pos)  # vectorised formatting
+    buf.append("\n".join("v " + " ".join(r) for r in vals.tolist()))
+    idx = (np.asarray(face_vertices, dtype=np.int64) + 1).astype(str)
+    ends = np.cumsum(face_sizes)
+    starts = ends - np.asarray(face_sizes)
+    lst = idx.tolist()
+    buf.append("\n".join("f " + " ".join(lst[s:e]) for s, e in zip(starts.tolist(), ends.tolist())))
+    path.write_text("# written by facebank\n" + "\n".join(buf) + "\n")
+    return path
+
+
+def default_cache_dir() -> Path:
+    """``$FACEBANK_CACHE``, else ``~/.cache/facebank``."""
+    env = os.environ.get("FACEBANK_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "facebank"
+
+
+def _bank_files(folder: Path, neutral: str) -> tuple[Path, list[Path]]:
+    if not folder.is_dir():
+        raise FacebankError(f"{folder}: not a folder of OBJ files")
+    objs = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".obj" and p.is_file())
+    if not objs:
+        raise FacebankError(f"{folder}: no .obj files found")
+    neutral_path = next((p for p in objs if p.stem == neutral), None)
+    if neutral_path is None:
+        stems = ", ".join(p.stem for p in objs[:6])
+        raise FacebankError(
+            f"{folder}: no neutral mesh {neutral}.obj (choose it with --neutral NAME; found {stems}...)")
+    return neutral_path, [p for p in objs if p is not neutral_path]
+
+
+def _cache_key(folder: Path, files: list[Path], neutral: str) -> str:
+    h = hashlib.sha1(f"{_CACHE_VERSION}|{folder.resolve()}|{neutral}".encode())
+    for p in files:
+        st = p.stat()
+        h.update(f"|{p.name}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:20]
+
+
+def load_bank(folder: str | os.PathLike, *, neutral: str = "neutral",
+              cache_dir: str | os.PathLike | None = None, use_cache: bool = True) -> Bank:
+    """Load a folder of OBJ files as a bank: one expression per file, named after the file.
+
+    Parameters
+    ----------
+    folder : path
+        Folder holding ``<neutral>.obj`` and one OBJ per expression, all with the neutral's topology.
+    neutral : str
+        Stem of the neutral mesh (``generic_neutral_mesh`` for ICT-FaceKit).
+    cache_dir : path, optional
+        Where the binary cache lives (default ``default_cache_dir()``); it is rebuilt whenever a source
+        file's name, size or modification time changes.
+
+    Raises FacebankError naming the file and the first mismatch when an expression's topology differs.
+    """
+    folder = Path(folder)
+    neutral_path, expr_paths = _bank_files(folder, neutral)
+    all_files = [neutral_path, *expr_paths]
+    cache_file = None
+    if use_cache:
+        cache_file = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        cache_file = cache_file / f"bank-{_cache_key(folder, all_files, neutral)}.npz"
+        if cache_file.exists():
+            try:
+                with np.load(cache_file, allow_pickle=False) as z:
+                    return Bank(names=tuple(z["names"].tolist()), neutral=z["neutral"], deltas=z["deltas"],
+                                face_sizes=z["face_sizes"], face_vertices=z["face_vertices"],
+                                uvs=z["uvs"] if z["uvs"].size else None, source=str(folder))
+            except (OSError, KeyError, ValueError):
+                pass  # a damaged cache is rebuilt below
+    bank = _load_bank_text(folder, neutral_path, expr_paths)
+    if cache_file is not None:
+        try:
+            cache_file.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cache_file.with_suffix(".tmp.npz")
+            np.savez(tmp, names=np.array(bank.names), neutral=bank.neutral, deltas=bank.deltas,
+                     face_sizes=bank.face_sizes, face_vertices=bank.face_vertices,
+                     uvs=bank.uvs if bank.uvs is not None else np.zeros((0, 2), np.float32))
+            os.replace(tmp, cache_file)
+        except OSError:
+            pass  # a read-only cache location only costs speed
+    return bank
+
+
+def _load_bank_text(folder: Path, neutral_path: Path, expr_paths: list[Path]) -> Bank:
+    base = read_obj(neutral_path)
+    v = len(base.vertices)
+    neutral_faces = None
+    deltas = np.empty((len(expr_paths), v, 3), np.float32)
+    for i, p in enumerate(expr_paths):
+        try:
+            data = p.read_bytes()
+        except OSError as exc:
+            raise FacebankError(f"{p}: cannot read ({exc.strerror})") from None
+        vlines, flines, _ = _split(data)
+        verts = _numbers(vlines, b"v ", 3, p, "vertex")
+        if len(verts) != v:
+            raise FacebankError(f"{p}: {len(verts)} vertices, the neutral {neutral_path.name} has {v}")
+        if neutral_faces is None:
+            neutral_faces = b"\n".join(_split(neutral_path.read_bytes())[1])
+        if flines and b"\n".join(flines) != neutral_faces:
+            _check_same_faces(p, flines, v, base, neutral_path)
+        deltas[i] = verts - base.vertices
+    return Bank(names=tuple(p.stem for p in expr_paths), neutral=base.vertices, deltas=deltas,
+                face_sizes=base.face_sizes, face_vertices=base.face_vertices, uvs=base.uvs,
+                source=str(folder))
+
+
+def _check_same_faces(p: Path, flines: list[bytes], v: int, base: ObjMesh, neutral_path: Path) -> None:
+    sizes, fv, _ = _faces(flines, v, p)
+    if len(sizes) != len(base.face_sizes):
+        raise FacebankError(f"{p}: {len(sizes)} faces, the neutral {neutral_path.name} has {len(base.face_sizes)}")
+    if not np.array_equal(sizes, base.face_sizes) or not np.array_equal(fv, base.face_vertices):
+        ends = np.cumsum(sizes)
+        diff = np.nonzero(fv != base.face_vertices)[0] if np.array_equal(sizes, base.face_sizes) else \
+            np.nonzero(sizes != base.face_sizes)[0]
+        first = int(diff[0])
+        face = int(np.searchsorted(ends, first, side="right")) if np.array_equal(sizes, base.face_sizes) else first
+        raise FacebankError(f"{p}: face {face + 1} differs from the neutral {neutral_path.name} "
+                            f"(expected the same topology)")

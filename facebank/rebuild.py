@@ -1,0 +1,358 @@
+"""Full-face rebuild: expression weights back to vertex positions, E = E0 + sum_i w_i xi_i.
+
+The last step of a frame's path (markers -> solve -> rebuild -> export). ``Rebuilder`` compacts the bank's
+deltas once (zeros and negligible deltas skipped, the rest stored as int16 with a per-shape scale) and then
+rebuilds a frame from only the shapes whose weight is non-zero; ``rebuild`` is the exact dense reference.
+
+Numeric policy: deltas and positions are stored and returned as float32 in the bank's model units; the
+reference and ``Rebuilder.vertices`` accumulate in float64; the compact path accumulates in float32.
+
+Layout of the compact deltas (what the kernels in ``_rebuild_kernels`` read): the V vertices are cut into
+chunks of ``chunk`` vertices; each shape's kept vertices form runs of consecutive vertices, split at chunk
+boundaries; the runs are ordered by (chunk, shape), so runs of shape i in chunk c are
+``runs[cs_ptr[c*N + i] : cs_ptr[c*N + i + 1]]``. A run is ``run_len`` components (xyzxyz..., 3 per vertex)
+starting at flat component ``run_start`` of the (3V,) frame and at ``run_off`` in ``data``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .bank import Bank
+from .errors import FacebankError
+
+__all__ = ["Rebuilder", "rebuild", "DEFAULT_TOLERANCE"]
+
+#: Default bound on the rebuilt-position error, model units: 1e-3 is 0.01 mm on a centimetre model.
+DEFAULT_TOLERANCE = 1e-3
+
+_INT16_MAX = 32767
+# Gaps of at most this many dropped vertices inside a run are stored anyway: a run costs more to start
+# than a few vertices cost to add, and storing a quantised value never adds error (see _select).
+_MAX_GAP = 8
+_CHUNK = 256      # vertices per work item; 256 * 3 * 4 B = 3 KB of output, a block of frames stays in L1/L2
+_BLOCK = 8        # frames per batch work item
+# Below this many stored components touched, a frame runs on one thread: starting the pool costs more.
+_PARALLEL_MIN_WORK = 150_000
+
+
+def rebuild(bank: Bank, weights) -> np.ndarray:
+    """Exact dense reference rebuild, accumulated in float64.
+
+    Parameters
+    ----------
+    bank : Bank
+    weights : array_like of shape (N,) or (T, N)
+        Expression weights.
+
+    Returns
+    -------
+    positions : ndarray of shape (V, 3) or (T, V, 3), float32
+        E0 + sum_i w_i xi_i, model units.
+    """
+    w = _check_weights(weights, bank.n_expressions, allow_batch=True)
+    n, v = bank.n_expressions, bank.n_vertices
+    d = bank.deltas.reshape(n, 3 * v).astype(np.float64)
+    e = w @ d + bank.neutral.reshape(-1).astype(np.float64)
+    return e.reshape(w.shape[:-1] + (v, 3)).astype(np.float32)
+
+
+class Rebuilder:
+    """Prepared full-face rebuild E = E0 + sum_i w_i xi_i.
+
+    Parameters
+    ----------
+    bank : Bank
+        Neutral (V, 3) and deltas (N, V, 3), float32, model units.
+    tolerance : float, optional
+        Bound on the error of every rebuilt position component, model units, for any weights with
+        ``|w_i| <= max(1, |lo_i|, |hi_i|)`` (the bank's bounds). Default ``DEFAULT_TOLERANCE`` = 1e-3, which
+        is 0.01 mm for a centimetre model. The bound covers the int16 rounding of the stored deltas plus the
+        deltas left out, summed over all shapes at each vertex (a worst case, not a per-shape figure).
+        ``0`` keeps every non-zero delta as float32: the only error left is float32 accumulation.
+        Float32 accumulation adds about 1e-7 relative to the positions on top of the bound.
+    threads : int, optional
+        Most threads a call may use (numba). Default: numba's setting. Frames that touch little data run
+        on one thread whatever this says.
+
+    Attributes
+    ----------
+    max_error : float
+        The bound actually reached, model units: max over vertices and components of
+        ``sum_i max(1, |lo_i|, |hi_i|) * |stored xi_i - xi_i|``; always ``<= tolerance``.
+    shape_error : ndarray of shape (N,), float64
+        Max per-component error of each stored delta xi_i, model units.
+    storage : {"int16", "float32"}
+        How the kept deltas are stored; float32 when int16 rounding alone would exceed ``tolerance``.
+    density : float
+        Fraction of the N x V (shape, vertex) deltas stored.
+    nbytes : int
+        Bytes of the compact deltas and their run tables.
+    """
+
+    def __init__(self, bank: Bank, *, tolerance: float | None = None, threads: int | None = None):
+        if not isinstance(bank, Bank):
+            raise FacebankError(f"Rebuilder: expected a Bank, got {type(bank).__name__}")
+        tol = DEFAULT_TOLERANCE if tolerance is None else float(tolerance)
+        if not np.isfinite(tol) or tol < 0:
+            raise FacebankError(f"Rebuilder: tolerance must be a finite number >= 0, got {tolerance!r}")
+        if threads is not None and (int(threads) != threads or threads < 1):
+            raise FacebankError(f"Rebuilder: threads must be a positive integer, got {threads!r}")
+        self.bank = bank
+        self.tolerance = tol
+        self.threads = None if threads is None else int(threads)
+        self.n_expressions = n = bank.n_expressions
+        self.n_vertices = v = bank.n_vertices
+        self.chunk = _CHUNK
+        self._neutral = np.ascontiguousarray(bank.neutral.reshape(3 * v))
+        wmax = np.maximum(1.0, np.maximum(np.abs(bank.lo), np.abs(bank.hi)))
+        keep, stored, scale, storage = _select(bank.deltas, wmax, tol)
+        self.storage = storage
+        self.scale = scale
+        (self._cs_ptr, self._run_start, self._run_len, self._run_off, self._data,
+         self._shape_comps, keep) = _pack(keep, stored, _CHUNK)
+        self.density = float(keep.mean()) if keep.size else 0.0
+        err, self.shape_error = _errors(bank.deltas, stored, scale, keep, wmax)
+        self.max_error = float(err.max()) if err.size else 0.0
+        assert self.max_error <= tol * (1 + 1e-9) + 1e-300, (self.max_error, tol)
+        self.nbytes = int(sum(a.nbytes for a in (self._cs_ptr, self._run_start, self._run_len,
+                                                 self._run_off, self._data)))
+
+    # -- public -------------------------------------------------------------------------------------
+    def frame(self, weights, *, out: np.ndarray | None = None) -> np.ndarray:
+        """Positions of one frame.
+
+        Parameters
+        ----------
+        weights : array_like of shape (N,)
+            Expression weights; shapes with weight 0 are not read.
+        out : ndarray of shape (V, 3), float32, C-contiguous, optional
+            Written in place and returned.
+
+        Returns
+        -------
+        positions : ndarray of shape (V, 3), float32, model units
+        """
+        from . import _rebuild_kernels as K
+
+        w = _check_weights(weights, self.n_expressions, allow_batch=False)
+        out = self._check_out(out, (self.n_vertices, 3))
+        ws = (w * self.scale).astype(np.float32)
+        work = int(self._shape_comps[w != 0].sum())
+        kern = K.frame_parallel if (work >= _PARALLEL_MIN_WORK and self.threads != 1) else K.frame_serial
+        self._run(kern, ws, out.reshape(-1))
+        return out
+
+    def batch(self, weights, *, out: np.ndarray | None = None) -> np.ndarray:
+        """Positions of T frames.
+
+        Parameters
+        ----------
+        weights : array_like of shape (T, N)
+        out : ndarray of shape (T, V, 3), float32, C-contiguous, optional
+
+        Returns
+        -------
+        positions : ndarray of shape (T, V, 3), float32, model units
+        """
+        from . import _rebuild_kernels as K
+
+        w = _check_weights(weights, self.n_expressions, allow_batch=True)
+        if w.ndim != 2:
+            raise FacebankError(f"Rebuilder.batch: weights must have shape (T, {self.n_expressions}), "
+                                f"got {w.shape}")
+        t = w.shape[0]
+        out = self._check_out(out, (t, self.n_vertices, 3))
+        ws = np.ascontiguousarray((w * self.scale).astype(np.float32))
+        kern = K.batch_serial if self.threads == 1 else K.batch_parallel
+        self._run(kern, ws, out.reshape(t, -1), _BLOCK)
+        return out
+
+    def vertices(self, weights, idx) -> np.ndarray:
+        """Exact positions of a vertex subset, accumulated in float64 from the bank's own deltas.
+
+        For rigid attachments (eyes, teeth, props) that need a few vertices without the full rebuild.
+
+        Parameters
+        ----------
+        weights : array_like of shape (N,) or (T, N)
+        idx : array_like of int, shape (K,)
+            Vertex indices, 0 <= idx < V.
+
+        Returns
+        -------
+        positions : ndarray of shape (K, 3) or (T, K, 3), float32, model units
+        """
+        w = _check_weights(weights, self.n_expressions, allow_batch=True)
+        ix = np.asarray(idx)
+        if ix.ndim != 1 or not (ix.size == 0 or np.issubdtype(ix.dtype, np.integer)):
+            raise FacebankError(f"Rebuilder.vertices: idx must be a 1-D integer array, "
+                                f"got shape {ix.shape} dtype {ix.dtype}")
+        if ix.size and (ix.min() < 0 or ix.max() >= self.n_vertices):
+            bad = int(ix[(ix < 0) | (ix >= self.n_vertices)][0])
+            raise FacebankError(f"Rebuilder.vertices: vertex {bad} is outside 0..{self.n_vertices - 1}")
+        ix = ix.astype(np.intp)
+        d = self.bank.deltas[:, ix].astype(np.float64)                  # (N, K, 3)
+        e = np.tensordot(w, d, axes=(-1, 0)) + self.bank.neutral[ix].astype(np.float64)
+        return e.astype(np.float32)
+
+    def __repr__(self) -> str:
+        return (f"Rebuilder(V={self.n_vertices}, N={self.n_expressions}, storage={self.storage}, "
+                f"density={self.density:.3f}, max_error={self.max_error:.3g}, nbytes={self.nbytes})")
+
+    # -- private ------------------------------------------------------------------------------------
+    def _run(self, kern, ws, out_flat, *extra):
+        args = (ws, self._neutral, self.chunk, self.n_vertices, self._cs_ptr, self._run_start,
+                self._run_len, self._run_off, self._data, out_flat) + extra
+        if self.threads is None:
+            kern(*args)
+            return
+        import numba
+
+        prev = numba.get_num_threads()
+        numba.set_num_threads(min(self.threads, numba.config.NUMBA_NUM_THREADS))
+        try:
+            kern(*args)
+        finally:
+            numba.set_num_threads(prev)
+
+    @staticmethod
+    def _check_out(out, shape):
+        if out is None:
+            return np.empty(shape, np.float32)
+        if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float32 \
+                or not out.flags.c_contiguous or not out.flags.writeable:
+            got = (f"shape {out.shape} dtype {out.dtype}" if isinstance(out, np.ndarray)
+                   else type(out).__name__)
+            raise FacebankError(f"Rebuilder: out must be a writeable C-contiguous float32 array of shape "
+                                f"{shape}, got {got}")
+        return out
+
+
+def _check_weights(weights, n: int, *, allow_batch: bool) -> np.ndarray:
+    try:
+        w = np.asarray(weights, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FacebankError(f"weights must be numeric, got {type(weights).__name__}") from None
+    if w.ndim == 0 or w.ndim > (2 if allow_batch else 1) or w.shape[-1] != n:
+        want = f"({n},) or (T, {n})" if allow_batch else f"({n},)"
+        raise FacebankError(f"weights must have shape {want}, got {w.shape}")
+    if not np.isfinite(w).all():
+        bad = np.argwhere(~np.isfinite(w))[0]
+        raise FacebankError(f"weights: non-finite value at index {tuple(int(b) for b in bad)}")
+    return w
+
+
+def _select(deltas: np.ndarray, wmax: np.ndarray, tol: float, block: int = 4096):
+    """Choose which (shape, vertex) deltas to store and how.
+
+    Returns keep (N, V) bool, stored (N, V, 3) int16 or float32 (the values the kernels will multiply by
+    ``scale``), scale (N,) float64 and the storage name.
+
+    Per vertex, deltas are dropped smallest first while sum_i wmax_i |stored_i - xi_i| stays <= tol in all
+    three components. Rounding x to the nearest multiple of s never errs by more than |x| (below s/2 it
+    rounds to 0), so storing a delta is never worse than dropping it: gaps filled later stay in the bound.
+    """
+    n, v, _ = deltas.shape
+    maxabs = np.abs(deltas).max(axis=(1, 2)) if v else np.zeros(n)
+    scale = np.where(maxabs > 0, maxabs / _INT16_MAX, 1.0)
+    for storage in ("int16", "float32"):
+        if storage == "float32" or tol == 0.0:
+            storage = "float32"
+            scale = np.ones(n)
+        keep = np.zeros((n, v), bool)
+        stored = np.zeros((n, v, 3), np.int16 if storage == "int16" else np.float32)
+        ok = True
+        for b0 in range(0, v, block):
+            d = deltas[:, b0:b0 + block].astype(np.float64)                 # (N, B, 3)
+            if storage == "int16":
+                q = np.rint(d / scale[:, None, None])
+                e_keep = np.abs(q * scale[:, None, None] - d) * wmax[:, None, None]
+            else:
+                q = d
+                e_keep = np.zeros_like(d)
+            e_drop = np.abs(d) * wmax[:, None, None]
+            mag = np.abs(d).max(-1)                                          # (N, B)
+            nz = mag > 0
+            base = e_keep.sum(0)                                             # (B, 3): everything kept
+            if (base > tol).any():
+                ok = False
+                break
+            order = np.argsort(np.where(nz, mag, -1.0), axis=0, kind="stable")
+            change = np.take_along_axis(e_drop - e_keep, order[:, :, None], axis=0)
+            total = base[None] + np.cumsum(change, axis=0)                   # dropping the first k+1
+            fits = (total <= tol).all(-1)
+            last = np.where(fits, np.arange(n)[:, None], -1).max(0) if n else np.full(d.shape[1], -1)
+            rank = np.empty_like(order)
+            np.put_along_axis(rank, order, np.arange(n)[:, None], axis=0)
+            kb = (rank > last[None]) & nz
+            keep[:, b0:b0 + block] = kb
+            stored[:, b0:b0 + block] = q.astype(stored.dtype)
+        if ok:
+            return keep, stored, scale, storage
+    raise AssertionError("float32 storage always fits")  # pragma: no cover
+
+
+def _pack(keep: np.ndarray, stored: np.ndarray, chunk: int):
+    """Runs of kept vertices (gaps <= _MAX_GAP bridged), split at chunk boundaries, ordered (chunk, shape)."""
+    n, v = keep.shape
+    n_chunks = max(1, -(-v // chunk))
+    shapes, starts, lens = [], [], []
+    for i in range(n):
+        k = keep[i]
+        if not k.any():
+            continue
+        edges = np.diff(np.concatenate([[0], k.view(np.int8), [0]]))
+        a = np.flatnonzero(edges == 1)
+        b = np.flatnonzero(edges == -1)
+        if len(a) > 1:
+            bridge = (a[1:] - b[:-1]) <= _MAX_GAP
+            a = a[np.concatenate([[True], ~bridge])]
+            b = b[np.concatenate([~bridge, [True]])]
+        # split at chunk boundaries
+        cuts = [np.arange((x // chunk + 1) * chunk, y, chunk) for x, y in zip(a, b)]
+        sa = np.concatenate([np.concatenate([[x], c]) for x, c in zip(a, cuts)])
+        sb = np.concatenate([np.concatenate([c, [y]]) for y, c in zip(b, cuts)])
+        shapes.append(np.full(len(sa), i))
+        starts.append(sa)
+        lens.append(sb - sa)
+    if shapes:
+        shape = np.concatenate(shapes)
+        start = np.concatenate(starts)
+        length = np.concatenate(lens)
+    else:
+        shape = start = length = np.zeros(0, np.int64)
+    chunk_of = start // chunk
+    order = np.lexsort((start, shape, chunk_of))
+    shape, start, length, chunk_of = shape[order], start[order], length[order], chunk_of[order]
+    counts = np.bincount(chunk_of * n + shape, minlength=n_chunks * n)
+    cs_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    run_len = (3 * length).astype(np.int32)
+    run_off = np.cumsum(run_len, dtype=np.int64) - run_len
+    run_start = (3 * start).astype(np.int32)
+    # component indices into stored.reshape(-1) for every stored value, run after run
+    total = int(run_len.sum())
+    within = np.arange(total) - np.repeat(run_off, run_len)
+    src = np.repeat(shape.astype(np.int64) * 3 * v + run_start, run_len) + within
+    data = np.ascontiguousarray(stored.reshape(-1)[src])
+    shape_comps = np.bincount(shape, weights=run_len, minlength=n).astype(np.int64)
+    final = np.zeros((n, v), bool)
+    vert = np.repeat(shape.astype(np.int64) * v + start, length) + (
+        np.arange(int(length.sum())) - np.repeat(np.cumsum(length) - length, length))
+    final.reshape(-1)[vert] = True
+    return cs_ptr, run_start, run_len, run_off, data, shape_comps, final
+
+
+def _errors(deltas, stored, scale, keep, wmax, block: int = 4096):
+    """Worst-case rebuilt error per vertex component (V, 3) and max error per stored shape (N,)."""
+    n, v, _ = deltas.shape
+    err = np.zeros((v, 3))
+    shape_err = np.zeros(n)
+    for b0 in range(0, v, block):
+        d = deltas[:, b0:b0 + block].astype(np.float64)
+        e = np.abs(np.where(keep[:, b0:b0 + block, None],
+                            stored[:, b0:b0 + block] * scale[:, None, None], 0.0) - d)
+        if d.size:
+            shape_err = np.maximum(shape_err, e.max(axis=(1, 2)))
+        err[b0:b0 + block] = (e * wmax[:, None, None]).sum(0)
+    return err, shape_err
