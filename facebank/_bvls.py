@@ -358,6 +358,8 @@ def frame(e, out, S, SI, fw, iw):
     for j in range(nf):
         out[fixed[j]] = fvals[j]
 
+    if n == 0:
+        return OPTIMAL, 0, const  # every weight is fixed or unidentifiable: nothing to solve
     if nvalid == 0:
         # nothing observed: hold the rest values; warm start and w_prev are kept for the next frame
         q = const

@@ -16,6 +16,18 @@ from numba import prange
 __all__ = ["frame_serial", "frame_parallel", "batch_serial", "batch_parallel"]
 
 
+@nb.njit(inline="always", boundscheck=False)
+def _axpy(w, data, o, out, s, m):
+    """out[s:s+m] += w * data[o:o+m]."""
+    # Views, not out[s + k]: an index LLVM cannot prove non-negative gets numba's wraparound select on
+    # every element and the loop is no longer vectorised. np.float32(): int16 * float32 must not widen
+    # to float64. (A fixed 16-wide inner loop measured 2.5x slower: LLVM left it scalar.)
+    ov = out[s:s + m]
+    dv = data[o:o + m]
+    for k in range(m):
+        ov[k] += w * np.float32(dv[k])
+
+
 def _frame(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, data, out):
     # ws (N,) float32: weight * scale per shape; neutral/out flat (3V,) float32
     n = ws.shape[0]
@@ -29,8 +41,10 @@ def _frame(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, 
     for c in prange(n_chunks):
         lo = 3 * c * chunk
         hi = min(3 * (c + 1) * chunk, 3 * n_vertices)
-        for k in range(lo, hi):
-            out[k] = 0.0
+        oc = out[lo:hi]
+        nc = neutral[lo:hi]
+        for k in range(hi - lo):
+            oc[k] = 0.0
         for a in range(na):
             i = active[a]
             w = ws[i]
@@ -38,14 +52,10 @@ def _frame(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, 
                 s = run_start[r]
                 o = run_off[r]
                 m = run_len[r]
-                ov = out[s:s + m]
-                dv = data[o:o + m]
-                # explicit float32: int16 * float32 must not widen to float64, or the loop stays scalar
-                for k in range(m):
-                    ov[k] += w * np.float32(dv[k])
+                _axpy(w, data, o, out, s, m)
         # deltas are summed first and the neutral added last: fewer roundings at position magnitude
-        for k in range(lo, hi):
-            out[k] += neutral[k]
+        for k in range(hi - lo):
+            oc[k] += nc[k]
 
 
 def _batch(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, data, out, block):
@@ -61,9 +71,11 @@ def _batch(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, 
         t1 = min(t0 + block, t_frames)
         lo = 3 * c * chunk
         hi = min(3 * (c + 1) * chunk, 3 * n_vertices)
+        nc = neutral[lo:hi]
         for t in range(t0, t1):
-            for k in range(lo, hi):
-                out[t, k] = 0.0
+            oc = out[t, lo:hi]
+            for k in range(hi - lo):
+                oc[k] = 0.0
         for i in range(n):
             p0 = cs_ptr[c * n + i]
             p1 = cs_ptr[c * n + i + 1]
@@ -75,16 +87,11 @@ def _batch(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, 
                     continue
                 ot = out[t]
                 for r in range(p0, p1):
-                    s = run_start[r]
-                    o = run_off[r]
-                    m = run_len[r]
-                    ov = ot[s:s + m]
-                    dv = data[o:o + m]
-                    for k in range(m):
-                        ov[k] += w * np.float32(dv[k])
+                    _axpy(w, data, run_off[r], ot, run_start[r], run_len[r])
         for t in range(t0, t1):
-            for k in range(lo, hi):
-                out[t, k] += neutral[k]
+            oc = out[t, lo:hi]
+            for k in range(hi - lo):
+                oc[k] += nc[k]
 
 
 def _named(f, name):

@@ -29,6 +29,10 @@ _A, _B, _C = 7.8, 11.5, 9.8
 _HINGE = (-1.5, 0.5)
 _LIP_LINE = np.arctan2(-6.6 - _HINGE[0], 9.3 - _HINGE[1])
 _JAW_OPEN_RAD = 0.16
+# The fields below are sketched small; at weight 1 a shape is the extreme pose, so all but the jaw
+# opening and the blink (whose travel is set by the anatomy) are scaled up by this much.
+_SCALE = 1.3
+_UNSCALED = ("jawOpen", "eyeBlink_L", "eyeBlink_R")
 
 #: The demo's expressions, in bank order (ARKit names).
 DEMO_EXPRESSIONS: tuple[str, ...] = (
@@ -166,7 +170,8 @@ def _jaw_mask(p: np.ndarray) -> np.ndarray:
     """How much each vertex follows the mandible: below the lip line seen from the hinge, front half."""
     ang = np.arctan2(p[:, 1] - _HINGE[0], p[:, 2] - _HINGE[1])
     below = 1.0 / (1.0 + np.exp(-(_LIP_LINE - ang) / 0.025))
-    return below * _smoothstep((ang + 2.1) / 0.4)
+    # The mandible ends at the hinge: the neck behind it stays.
+    return below * _smoothstep((ang + 2.1) / 0.4) * _smoothstep((p[:, 2] - _HINGE[1] + 1.5) / 2.0)
 
 
 def _expressions(p: np.ndarray) -> dict[str, np.ndarray]:
@@ -177,7 +182,7 @@ def _expressions(p: np.ndarray) -> dict[str, np.ndarray]:
     base_normal /= np.linalg.norm(base_normal, axis=1, keepdims=True)
     out: dict[str, np.ndarray] = {}
 
-    def field(*parts):
+    def move(*parts):  # sum of blob-weighted constant displacements, on the face only
         d = np.zeros_like(p)
         for weight, vec in parts:
             d += (weight * front)[:, None] * np.asarray(vec, dtype=np.float64)
@@ -194,9 +199,9 @@ def _expressions(p: np.ndarray) -> dict[str, np.ndarray]:
     for name, side in (("jawLeft", 1.0), ("jawRight", -1.0)):
         out[name] = jaw * np.array([0.7 * side, -0.1, 0.15])
     mouth = _blob(x, y, 0.0, -6.6, 1.6, 0.9)
-    out["mouthPucker"] = field((mouth, (0.0, 0.0, 0.7))) + (mouth * front * -0.3 * x / 1.6)[:, None] * [1, 0, 0]
+    out["mouthPucker"] = move((mouth, (0.0, 0.0, 0.7))) + (mouth * front * -0.3 * x / 1.6)[:, None] * [1, 0, 0]
     upper, lower = _blob(x, y, 0.0, -6.15, 1.5, 0.5), _blob(x, y, 0.0, -7.05, 1.5, 0.5)
-    out["mouthFunnel"] = (field((upper, (0.0, 0.3, 0.45)), (lower, (0.0, -0.3, 0.45)))
+    out["mouthFunnel"] = (move((upper, (0.0, 0.3, 0.45)), (lower, (0.0, -0.3, 0.45)))
                           + ((upper + lower) * front * -0.1 * x / 1.5)[:, None] * [1, 0, 0])
 
     per_side: dict[str, list[np.ndarray]] = {}
@@ -208,31 +213,35 @@ def _expressions(p: np.ndarray) -> dict[str, np.ndarray]:
 
         corner = blob(2.55, -6.6, 0.9, 0.7)
         sides = {
-            "mouthSmile": field((corner, (0.35 * sgn, 0.55, -0.25)),
+            "mouthSmile": move((corner, (0.35 * sgn, 0.55, -0.25)),
                                 (blob(3.8, -3.8, 1.3, 1.1), (0.1 * sgn, 0.35, 0.2)),
                                 (blob(3.2, 0.3, 0.8, 0.3), (0.0, 0.1, 0.0))),
-            "mouthFrown": field((corner, (0.1 * sgn, -0.5, -0.05)),
-                                (blob(1.8, -8.3, 1.2, 1.0), (0.0, -0.15, 0.1))),
-            "mouthStretch": field((blob(2.55, -6.6, 1.1, 0.8), (0.55 * sgn, -0.25, -0.2)),
+            # Depressor anguli: the corner drops and the skin below it bunches (the chin bulges).
+            "mouthFrown": move((corner, (0.1 * sgn, -0.65, -0.05)),
+                                (blob(2.4, -8.0, 1.0, 0.9), (0.0, -0.2, 0.2))),
+            "mouthStretch": move((blob(2.55, -6.6, 1.1, 0.8), (0.55 * sgn, -0.25, -0.2)),
                                   (blob(3.5, -8.5, 1.5, 1.2), (0.15 * sgn, -0.2, 0.0))),
-            "mouthUpperUp": field((blob(1.2, -6.1, 0.8, 0.45), (0.0, 0.45, 0.15)),
+            "mouthUpperUp": move((blob(1.2, -6.1, 0.8, 0.45), (0.0, 0.5, 0.2)),
                                   (blob(2.0, -5.0, 0.8, 0.8), (0.05 * sgn, 0.15, 0.05))),
-            "mouthLowerDown": field((blob(1.2, -7.1, 0.8, 0.5), (0.0, -0.45, 0.12))),
+            "mouthLowerDown": move((blob(1.2, -7.1, 0.8, 0.5), (0.0, -0.5, 0.15)),
+                                    (blob(1.5, -8.6, 0.9, 0.8), (0.0, -0.15, 0.0))),
             # The upper lid slides down over the eyeball to meet the lower lid, which rises a little.
-            "eyeBlink": field((blob(3.2, 1.35, 0.95, 0.45), (0.0, -0.85, 0.2)),
+            "eyeBlink": move((blob(3.2, 1.35, 0.95, 0.45), (0.0, -0.85, 0.2)),
                               (blob(3.2, 0.4, 0.9, 0.3), (0.0, 0.15, 0.0))),
             # Widening retracts the upper lid up and back under the brow fold.
-            "eyeWide": field((blob(3.2, 1.6, 1.0, 0.55), (0.0, 0.35, -0.25)),
-                             (blob(3.2, 0.4, 0.9, 0.3), (0.0, -0.12, -0.05))),
-            "browInnerUp": field((blob(1.5, 2.7, 0.9, 0.9), (0.05 * sgn, 0.65, 0.05)),
+            "eyeWide": move((blob(3.2, 1.6, 1.1, 0.55), (0.0, 0.4, -0.3)),
+                             (blob(3.2, 0.4, 0.9, 0.3), (0.0, -0.15, -0.05))),
+            "browInnerUp": move((blob(1.5, 2.7, 0.9, 0.9), (0.05 * sgn, 0.65, 0.05)),
                                  (blob(1.2, 4.2, 1.2, 1.2), (0.0, 0.2, 0.0))),
             # The corrugator pulls the brow down and in, towards the nose.
-            "browDown": field((blob(2.6, 2.6, 1.6, 0.8), (-0.3 * sgn, -0.5, 0.1)),
+            "browDown": move((blob(2.6, 2.6, 1.6, 0.8), (-0.3 * sgn, -0.5, 0.1)),
                               (blob(0.8, 1.6, 0.6, 0.6), (-0.05 * sgn, -0.1, 0.05))),
-            "browOuterUp": field((blob(4.6, 2.7, 1.1, 0.9), (0.05 * sgn, 0.6, 0.0))),
-            "cheekSquint": field((blob(3.8, -1.2, 1.2, 0.9), (0.0, 0.3, 0.1)),
-                                 (blob(3.2, 0.35, 0.9, 0.3), (0.0, 0.15, 0.0))),
-            "noseSneer": field((blob(1.3, -4.1, 0.6, 0.6), (0.05 * sgn, 0.35, 0.05)),
+            "browOuterUp": move((blob(4.6, 2.7, 1.1, 0.9), (0.05 * sgn, 0.6, 0.0))),
+            # Orbicularis oculi: the cheek rises into the lower lid and the outer eye corner bunches in.
+            "cheekSquint": move((blob(3.8, -1.2, 1.2, 0.9), (0.0, 0.3, 0.1)),
+                                 (blob(3.2, 0.35, 0.9, 0.3), (0.0, 0.2, 0.0)),
+                                 (blob(4.5, 0.7, 0.6, 0.6), (-0.2 * sgn, 0.1, 0.0))),
+            "noseSneer": move((blob(1.3, -4.1, 0.6, 0.6), (0.05 * sgn, 0.35, 0.05)),
                                (blob(1.0, -2.2, 0.6, 0.9), (0.0, 0.2, 0.05)),
                                (blob(1.3, -5.9, 0.7, 0.4), (0.0, 0.15, 0.05))),
         }
@@ -244,7 +253,7 @@ def _expressions(p: np.ndarray) -> dict[str, np.ndarray]:
         out[key + "_L"], out[key + "_R"] = left, right
     # Shifting the mouth sideways stretches the lips over the teeth: they flatten back.
     for name, side in (("mouthLeft", 1.0), ("mouthRight", -1.0)):
-        out[name] = field((_blob(x, y, 0.0, -6.6, 2.2, 1.0), (0.5 * side, 0.0, -0.2)))
+        out[name] = move((_blob(x, y, 0.0, -6.6, 2.2, 1.0), (0.5 * side, 0.0, -0.2)))
     return out
 
 
@@ -264,7 +273,7 @@ def demo_bank(*, resolution: tuple[int, int] = (96, 80)) -> Bank:
     dirs, sizes, fverts, uvs = _sphere(cols, rows)
     neutral = _head(dirs)
     fields = _expressions(neutral)
-    deltas = np.stack([fields[n] for n in DEMO_EXPRESSIONS])
+    deltas = np.stack([fields[n] * (1.0 if n in _UNSCALED else _SCALE) for n in DEMO_EXPRESSIONS])
     return Bank(names=DEMO_EXPRESSIONS, neutral=neutral, deltas=deltas, face_sizes=sizes,
                 face_vertices=fverts, uvs=uvs, source=f"<demo head {cols}x{rows}>")
 
@@ -281,7 +290,9 @@ _MARKERS = (
     ("Brow_L_Mid", 3.2, 2.95, 1.0, False),
     ("Brow_L_Outer", 4.7, 2.65, 1.0, False),
     ("Eyelid_L_Upper", 3.2, 1.4, 1.0, True),
+    ("Eyelid_L_Upper_Outer", 3.9, 1.3, 1.0, True),
     ("Eyelid_L_Lower", 3.2, 0.35, 1.0, True),
+    ("Eye_L_Outer", 4.5, 0.8, 1.0, False),
     ("Cheek_L_Upper", 4.3, -1.3, 1.0, False),
     ("Cheek_L", 3.8, -5.0, 1.0, False),
     ("Nose_Tip", 0.0, -3.5, 1.0, False),
@@ -292,13 +303,16 @@ _MARKERS = (
     ("Mouth_L", 2.6, -6.6, 1.0, True),
     ("Lip_L_Lower", 1.3, -7.0, 1.0, True),
     ("Lip_Lower", 0.0, -7.05, 1.0, True),
+    ("Mouth_L_Lower", 2.7, -7.8, 1.0, False),
     ("Chin", 0.0, -9.5, 1.0, False),
+    ("Chin_L", 1.8, -8.9, 1.0, False),
     ("Jaw_L", 4.3, -8.2, 1.0, False),
 )
 
 
-def _surface_point(bank: Bank, x: float, y: float, on_triangle: bool) -> MarkerEntry | tuple:
-    """Where the face surface seen from the front (+z) passes (x, y): a vertex, or triangle + barycentric."""
+def _surface_point(bank: Bank, x: float, y: float, on_triangle: bool):
+    """Where the face seen from the front (+z) passes (x, y): the nearest vertex index, or a
+    (triangle, barycentric) pair for the front-facing triangle that holds the point."""
     p = bank.neutral.astype(np.float64)
     if not on_triangle:
         d = np.where(p[:, 2] > 0.0, (p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2, np.inf)
@@ -320,8 +334,14 @@ def _surface_point(bank: Bank, x: float, y: float, on_triangle: bool) -> MarkerE
     return tuple(int(v) for v in tri[f]), tuple(float(v) for v in b)
 
 
+def _right(name: str) -> str:
+    """The right-side twin of a left marker name: "Brow_L_Inner" -> "Brow_R_Inner", "Mouth_L" -> "Mouth_R"."""
+    parts = name.split("_")
+    return "_".join("R" if p == "L" else p for p in parts)
+
+
 def demo_map(bank: Bank) -> MarkerMap:
-    """A facial mocap marker set of K = 36 markers on the demo head, units "cm".
+    """A facial mocap marker set of K = 44 markers on the demo head, units "cm".
 
     Forehead, temples and nose bridge are the stable markers (weight 0.5); brows, eyelids, cheeks, nose,
     lips, mouth corners, chin and jaw carry the expressions (weight 1). Eyelids and lips are bound to a
@@ -329,7 +349,7 @@ def demo_map(bank: Bank) -> MarkerMap:
     """
     entries = []
     for name, x, y, weight, on_tri in _MARKERS:
-        for label, sx in ((name, x), (name.replace("_L", "_R"), -x)) if x > 0 else ((name, x),):
+        for label, sx in ((name, x), (_right(name), -x)) if x > 0 else ((name, x),):
             where = _surface_point(bank, sx, y, on_tri)
             if on_tri:
                 entries.append(MarkerEntry(label, triangle=where[0], barycentric=where[1], weight=weight))
@@ -380,7 +400,7 @@ def demo_script(names, frames: int, rate: float = 60.0, seed: int = 0) -> np.nda
     """Scripted weight curves for a performance, seeded.
 
     Gestures (smile, surprise, anger, wink = blink + half smile, jaw sideways, pucker, speech...) follow
-    one another with attack / hold / release envelopes and some overlap, with random left/right
+    one another on two overlapping tracks with attack / hold / release envelopes, with random left/right
     asymmetry; blinks come now and then; speech is jaw chatter at 3.5-5.5 syllables/s with lip visemes.
     Any name no gesture uses (for instance from another ARKit-style bank) gets a solo gesture of its own.
     The first 0.5 s are neutral (row 0 is exactly zero), so frame 0 can serve as the take's neutral.
@@ -441,21 +461,24 @@ def demo_script(names, frames: int, rate: float = 60.0, seed: int = 0) -> np.nda
                     _envelope(t, vstart, 0.08, 0.06, 0.12))
         return length
 
-    cursor = 0.5 + rng.uniform(0.0, 0.3)
-    while cursor < duration:
+    # Two tracks of gestures run side by side (a face does a brow raise while it talks), each gesture
+    # starting while the track's previous one releases; each pass takes the gestures in a new order.
+    cursors = [0.5 + rng.uniform(0.0, 0.3), 0.8 + rng.uniform(0.0, 0.6)]
+    while min(cursors) < duration:
         for g in [gestures[i] for i in rng.permutation(len(gestures))]:
+            k = int(np.argmin(cursors))
+            cursor = cursors[k]
             if cursor >= duration:
                 break
             if g is _SPEECH:
-                cursor += speech(cursor) * rng.uniform(0.8, 1.0)
+                cursors[k] += speech(cursor) * rng.uniform(0.8, 1.0)
                 continue
-            attack, hold, release = rng.uniform(0.15, 0.4), rng.uniform(0.25, 0.9), rng.uniform(0.2, 0.5)
+            attack, hold, release = rng.uniform(0.15, 0.35), rng.uniform(0.2, 0.7), rng.uniform(0.2, 0.45)
             env = _envelope(t, cursor, attack, hold, release)
             scale = rng.uniform(0.6, 1.0)
             for n, amp in g.items():
                 add(n, amp * scale * rng.uniform(0.8, 1.0), env)
-            # The next gesture starts while this one releases.
-            cursor += attack + hold + release * rng.uniform(0.2, 0.9)
+            cursors[k] += attack + hold + release * rng.uniform(0.2, 0.8)
     # Blinks: both eyes, now and then (about every 3 s), fast close and slower open.
     start = 0.5 + rng.exponential(1.5)
     while start < duration:

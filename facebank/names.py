@@ -30,7 +30,7 @@ import numpy as np
 from .errors import FacebankError
 
 __all__ = ["arkit_names", "to_arkit", "from_arkit", "canonical", "alias_matrix", "map_weights",
-           "unmapped"]
+           "unmapped", "conform_weights"]
 
 # Apple's order (ARFaceAnchor.BlendShapeLocation as listed by ARKit and Unreal's EARFaceBlendShape,
 # the order Live Link Face streams).
@@ -197,3 +197,20 @@ def map_weights(src_names: Sequence[str], weights: np.ndarray, dst_names: Sequen
     dtype = w.dtype if np.issubdtype(w.dtype, np.floating) else np.float64
     m = alias_matrix(src_names, dst_names).astype(dtype)
     return w.astype(dtype, copy=False) @ m.T
+
+
+def conform_weights(src_names: Sequence[str], weights: np.ndarray, dst_names: Sequence[str]
+                    ) -> tuple[np.ndarray, tuple[str, ...], tuple[str, ...]]:
+    """Weights named ``src_names`` (a file, a stream) onto a bank's ``dst_names``.
+
+    Returns ``(weights (..., Nd), dropped, undriven)``: the mapped weights, the source names no bank
+    expression reads, and the bank expressions no source name drives (held at 0). Identical name lists
+    pass through without a matrix product.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    if tuple(src_names) == tuple(dst_names):
+        return w, (), ()
+    m = alias_matrix(src_names, dst_names)
+    dropped = tuple(s for j, s in enumerate(src_names) if not m[:, j].any())
+    undriven = tuple(d for i, d in enumerate(dst_names) if not m[i].any())
+    return map_weights(src_names, w, dst_names), dropped, undriven

@@ -7,11 +7,12 @@ rebuilds a frame from only the shapes whose weight is non-zero; ``rebuild`` is t
 Numeric policy: deltas and positions are stored and returned as float32 in the bank's model units; the
 reference and ``Rebuilder.vertices`` accumulate in float64; the compact path accumulates in float32.
 
-Layout of the compact deltas (what the kernels in ``_rebuild_kernels`` read): the V vertices are cut into
-chunks of ``chunk`` vertices; each shape's kept vertices form runs of consecutive vertices, split at chunk
-boundaries; the runs are ordered by (chunk, shape), so runs of shape i in chunk c are
-``runs[cs_ptr[c*N + i] : cs_ptr[c*N + i + 1]]``. A run is ``run_len`` components (xyzxyz..., 3 per vertex)
-starting at flat component ``run_start`` of the (3V,) frame and at ``run_off`` in ``data``.
+Layout of the compact deltas (what the kernels in ``_rebuild_kernels`` read): the flat (3V,) frame
+(xyzxyz...) is cut into tiles of 16 components and into chunks of ``chunk`` vertices; each shape's stored
+tiles form runs of consecutive tiles, split at chunk boundaries and ordered by (chunk, shape), so the runs
+of shape i in chunk c are ``runs[cs_ptr[c*N + i] : cs_ptr[c*N + i + 1]]``. A run is ``run_len`` components
+(a multiple of 16 except at the end of the frame) from component ``run_start`` of the frame and from
+``run_off`` in ``data``; ``data * scale[i]`` are the deltas.
 """
 
 from __future__ import annotations
@@ -27,10 +28,11 @@ __all__ = ["Rebuilder", "rebuild", "DEFAULT_TOLERANCE"]
 DEFAULT_TOLERANCE = 1e-3
 
 _INT16_MAX = 32767
-# Gaps of at most this many dropped vertices inside a run are stored anyway: a run costs more to start
-# than a few vertices cost to add, and storing a quantised value never adds error (see _select).
-_MAX_GAP = 8
-_CHUNK = 256      # vertices per work item; 256 * 3 * 4 B = 3 KB of output, a block of frames stays in L1/L2
+_TILE = 16        # components per tile: one 64-byte line of float32 output, one AVX-512 operation
+# Gaps of at most this many tiles inside a run are stored anyway: a run costs more to start than a few
+# tiles cost to add, and storing a rounded delta never adds error (see _select).
+_MAX_GAP = 2
+_CHUNK = 1024     # vertices per work item (a multiple of 16): 12 KB of output, stays in L1
 _BLOCK = 8        # frames per batch work item
 # Below this many stored components touched, a frame runs on one thread: starting the pool costs more.
 _PARALLEL_MIN_WORK = 150_000
@@ -294,12 +296,25 @@ def _select(deltas: np.ndarray, wmax: np.ndarray, tol: float, block: int = 4096)
 
 
 def _pack(keep: np.ndarray, stored: np.ndarray, chunk: int):
-    """Runs of kept vertices (gaps <= _MAX_GAP bridged), split at chunk boundaries, ordered (chunk, shape)."""
+    """Runs of kept tiles, ordered (chunk, shape), and the stored values they cover.
+
+    A tile is _TILE consecutive components of the flat (3V,) frame; a tile of shape i is stored when it holds
+    a component of a kept vertex. Runs of stored tiles (gaps of at most _MAX_GAP tiles bridged) are split at
+    chunk boundaries. Fixed-width tiles let the kernels' inner loop be one vector operation without a
+    scalar tail; the extra components they store are rounded true deltas, which never add error.
+    Returns the run tables, the data, the components per shape and the final (N, V) stored mask.
+    """
     n, v = keep.shape
+    ncomp = 3 * v
+    n_tiles = -(-ncomp // _TILE)
+    tiles_per_chunk = chunk * 3 // _TILE
     n_chunks = max(1, -(-v // chunk))
+    k3 = np.zeros((n, n_tiles * _TILE), bool)
+    k3[:, :ncomp] = np.repeat(keep, 3, axis=1)
+    tile_on = k3.reshape(n, n_tiles, _TILE).any(-1)                    # (N, n_tiles)
     shapes, starts, lens = [], [], []
     for i in range(n):
-        k = keep[i]
+        k = tile_on[i]
         if not k.any():
             continue
         edges = np.diff(np.concatenate([[0], k.view(np.int8), [0]]))
@@ -309,8 +324,8 @@ def _pack(keep: np.ndarray, stored: np.ndarray, chunk: int):
             bridge = (a[1:] - b[:-1]) <= _MAX_GAP
             a = a[np.concatenate([[True], ~bridge])]
             b = b[np.concatenate([~bridge, [True]])]
-        # split at chunk boundaries
-        cuts = [np.arange((x // chunk + 1) * chunk, y, chunk) for x, y in zip(a, b)]
+        cuts = [np.arange((x // tiles_per_chunk + 1) * tiles_per_chunk, y, tiles_per_chunk)
+                for x, y in zip(a, b)]
         sa = np.concatenate([np.concatenate([[x], c]) for x, c in zip(a, cuts)])
         sb = np.concatenate([np.concatenate([c, [y]]) for y, c in zip(b, cuts)])
         shapes.append(np.full(len(sa), i))
@@ -322,24 +337,24 @@ def _pack(keep: np.ndarray, stored: np.ndarray, chunk: int):
         length = np.concatenate(lens)
     else:
         shape = start = length = np.zeros(0, np.int64)
-    chunk_of = start // chunk
+    chunk_of = start // tiles_per_chunk
     order = np.lexsort((start, shape, chunk_of))
     shape, start, length, chunk_of = shape[order], start[order], length[order], chunk_of[order]
     counts = np.bincount(chunk_of * n + shape, minlength=n_chunks * n)
     cs_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    run_len = (3 * length).astype(np.int32)
+    c0 = start * _TILE
+    c1 = np.minimum((start + length) * _TILE, ncomp)                    # the last tile may be short
+    run_start = c0.astype(np.int32)
+    run_len = (c1 - c0).astype(np.int32)
     run_off = np.cumsum(run_len, dtype=np.int64) - run_len
-    run_start = (3 * start).astype(np.int32)
-    # component indices into stored.reshape(-1) for every stored value, run after run
     total = int(run_len.sum())
     within = np.arange(total) - np.repeat(run_off, run_len)
-    src = np.repeat(shape.astype(np.int64) * 3 * v + run_start, run_len) + within
+    comp = np.repeat(c0, run_len) + within                             # component index in the frame
+    src = np.repeat(shape.astype(np.int64) * ncomp, run_len) + comp
     data = np.ascontiguousarray(stored.reshape(-1)[src])
     shape_comps = np.bincount(shape, weights=run_len, minlength=n).astype(np.int64)
     final = np.zeros((n, v), bool)
-    vert = np.repeat(shape.astype(np.int64) * v + start, length) + (
-        np.arange(int(length.sum())) - np.repeat(np.cumsum(length) - length, length))
-    final.reshape(-1)[vert] = True
+    final.reshape(-1)[np.repeat(shape.astype(np.int64) * v, run_len) + comp // 3] = True
     return cs_ptr, run_start, run_len, run_off, data, shape_comps, final
 
 

@@ -353,20 +353,22 @@ class Solver:
         n = len(self._idc)
         fw = self._fw
         wprev = fw[n:2 * n].copy()
-        ok = ~np.isnan(e)
         r = self._rw * (e - self._c)
-        const = float(np.sum(r[ok] ** 2))
+        other = ~np.isnan(r)
+        other[self._rows] = False
+        const = float(np.sum(r[other] ** 2))  # rows that no solved expression touches
         erow = e[self._rows]
         valid = ~np.isnan(erow)
         out = np.empty(self._N)
         out[self._fixed] = self._fvals
+        if n == 0:
+            return _result(out, 0, "lsq", 0, float(np.nansum(r ** 2)), self._unid)
         if not valid.any():
             out[self._idc] = self._rest_r
             obj = const + self._mu2 * float(np.sum((self._rest_r - wprev) ** 2))
             return _result(out, 2, "rest", 0, obj, self._unid)
         Av = self._Aw[valid]
-        bv = (self._rw * (e - self._c))[self._rows][valid]
-        const -= float(bv @ bv)
+        bv = r[self._rows][valid]
         x = self._rest_r.copy()
         # columns this frame's rows cannot see are held at rest (the optimum is not unique in them)
         seen = np.abs(Av).sum(axis=0) > 0 if self._mu2 == 0 else np.ones(n, bool)

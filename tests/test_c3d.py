@@ -103,16 +103,32 @@ def test_long_take_beyond_16_bit_count(tmp_path):
 
 
 def test_long_take_through_trial_fields(tmp_path):
-    """A declared 32-bit TRIAL:ACTUAL_END_FIELD wins over the saturated 16-bit count."""
+    """The 32-bit TRIAL:ACTUAL_END_FIELD wins over the saturated 16-bit count, even with a ragged tail."""
+    t = 70_000
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["LABELS"]["value"] = ["a"]
+    c["parameters"]["POINT"]["RATE"]["value"] = [100.0]
+    pts = np.ones((4, 1, t))
+    pts[0, 0] = np.arange(t)
+    c["data"]["points"] = pts
+    c.add_parameter("TRIAL", "ACTUAL_START_FIELD", [1, 0])
+    c.add_parameter("TRIAL", "ACTUAL_END_FIELD", [t & 0xFFFF, t >> 16])
+    path = tmp_path / "trial.c3d"
+    c.write(str(path))
+    with open(path, "ab") as fh:
+        fh.write(b"\x01\x02\x03")
+    got = read_c3d(path)
+    assert got.n_frames == t
+    np.testing.assert_array_equal(got.positions[:, 0, 0], np.arange(t, dtype=np.float32))
+
+
+def test_saturated_count_with_ragged_tail_is_refused(tmp_path):
     t = 70_000
     pos = np.ones((t, 1, 3), np.float32)
-    path = write_c3d(tmp_path / "trial.c3d", Take(names=("a",), positions=pos, rate=100.0))
-    raw = bytearray(path.read_bytes())
-    # ezc3d writes no TRIAL group: declare one through LONG_FRAMES-free patching of POINT:FRAMES is not
-    # possible, so check the refusal path instead: the saturated count with a ragged tail.
-    raw += b"\x01\x02\x03"
-    path.write_bytes(bytes(raw))
-    with pytest.raises(FacebankError, match=r"trial\.c3d.*POINT:FRAMES.*cannot tell"):
+    path = write_c3d(tmp_path / "ragged.c3d", Take(names=("a",), positions=pos, rate=100.0))
+    with open(path, "ab") as fh:
+        fh.write(b"\x01\x02\x03")
+    with pytest.raises(FacebankError, match=r"ragged\.c3d: POINT:FRAMES: .*saturated.*cannot tell"):
         read_c3d(path)
 
 

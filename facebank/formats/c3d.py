@@ -201,12 +201,12 @@ class _Reader:
         if p is None or isinstance(p.value, tuple):
             return None
         v = np.asarray(p.value)
-        if p.type == 4:
-            return int(v[0]) if len(v) else None
-        if len(v) >= 2:
+        if len(v) >= 2:  # ezc3d stores the two words as floats, others as int16
             w = v[:2].astype(np.int64) & 0xFFFF
             return int(w[0] + (w[1] << 16))
-        return int(np.uint16(v[0])) if len(v) else None
+        if len(v) == 1:
+            return int(v[0]) if p.type == 4 else int(np.uint16(np.int16(v[0])))
+        return None
 
 
 def _s8(x: int) -> int:

@@ -64,10 +64,10 @@ class _Blob:
         self.doc.accessors.append(acc)
         return len(self.doc.accessors) - 1
 
-    def sparse_vec3(self, arr: np.ndarray, name: str | None = None) -> int:
+    def sparse_vec3(self, arr: np.ndarray, name: str | None = None, moving: np.ndarray | None = None) -> int:
         """A VEC3 float accessor of ``arr`` (V, 3) stored as its non-zero rows on implicit zeros."""
         v = arr.shape[0]
-        rows = np.flatnonzero(np.any(arr != 0, axis=1))
+        rows = np.flatnonzero(np.any(arr != 0, axis=1) if moving is None else moving)
         if len(rows) == 0:
             rows = np.zeros(1, np.int64)  # sparse count must be >= 1: one explicit zero
         itype = np.uint16 if v < 65535 else np.uint32
@@ -97,9 +97,8 @@ def _vertex_normals(pos: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (V, 3), float32; (0, 0, 1) where a vertex touches no face."""
     p = pos.astype(np.float64)
     fn = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
-    n = np.zeros_like(p)
-    for c in range(3):
-        np.add.at(n, tris[:, c], fn)
+    idx = tris.T.reshape(-1)  # bincount is ~10x faster than np.add.at here
+    n = np.stack([np.bincount(idx, np.tile(fn[:, k], 3), minlength=len(p)) for k in range(3)], axis=1)
     length = np.linalg.norm(n, axis=1)
     bad = length < 1e-20
     n[bad] = (0.0, 0.0, 1.0)
@@ -181,11 +180,12 @@ def _mesh(doc: g.GLTF2, blob: _Blob, bank: Bank, name: str, scale: float, *, nor
     deltas = bank.deltas
     for i, tname in enumerate(bank.names):
         d = (deltas[i].astype(np.float64) * scale).astype(np.float32) if scale != 1.0 else deltas[i]
-        nnz = int(np.count_nonzero(np.any(d != 0, axis=1)))
+        moving = np.any(d != 0, axis=1)
+        nnz = int(np.count_nonzero(moving))
         # sparse pays when the index (2-4 bytes) + value (12) of the moving rows beat 12 bytes a vertex
         use_sparse = sparse if sparse is not None else nnz * (12 + itype().itemsize) < 12 * v
         t = g.Attributes()
-        t.POSITION = (blob.sparse_vec3(d, name=tname) if use_sparse
+        t.POSITION = (blob.sparse_vec3(d, name=tname, moving=moving) if use_sparse
                       else blob.accessor(d, "VEC3", target=_ARRAY, minmax=True, name=tname))
         if normals and target_normals:
             dn = _vertex_normals(pos + d, tris) - base_n
@@ -310,7 +310,9 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
         doc.nodes[0].children = children
     doc.scenes.append(g.Scene(name=name, nodes=[0]))
 
-    if animated:
+    has_channel = ((w is not None and n > 0) or pose is not None
+                   or any(aw is not None and ab.n_expressions for (_, ab, _), aw in zip(accs, acc_w)))
+    if animated and has_channel:
         anim = g.Animation(name=f"{name}_take", samplers=[], channels=[])
         t_acc = blob.accessor(tt.astype(np.float32), "SCALAR", minmax=True, name="times")
 
@@ -329,13 +331,7 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
         for node, ((_, ab, _), aw) in enumerate(zip(accs, acc_w), start=1):
             if aw is not None and ab.n_expressions:
                 channel(node, "weights", aw.reshape(-1), "SCALAR")
-        if anim.channels:
-            doc.animations.append(anim)
-        else:
-            blob.parts.pop()  # the times accessor alone would be unused
-            doc.accessors.pop()
-            doc.bufferViews.pop()
-            blob.size = sum(len(p) for p in blob.parts)
+        doc.animations.append(anim)
 
     data = blob.bytes()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -497,9 +493,10 @@ def read_bank_gltf(path: str | os.PathLike, *, units: str = "cm", mesh: int | st
             neutral.append(pos)
             d = np.zeros((n, count, 3), np.float32)
             for ti, t in enumerate(p.targets or []):
-                if t.POSITION is None:
+                ta = t.get("POSITION") if isinstance(t, dict) else t.POSITION  # pygltflib reads dicts
+                if ta is None:
                     raise FacebankError(f"{where}.primitives[{pi}].targets[{ti}]: no POSITION")
-                d[ti] = _read_accessor(doc, bufs, path, t.POSITION)
+                d[ti] = _read_accessor(doc, bufs, path, ta)
             deltas.append(d)
             uv = None
             if p.attributes.TEXCOORD_0 is not None:

@@ -1,4 +1,16 @@
-"""Expression weights on disk: CSV ``frame,time,<expression names>``, one row a frame."""
+"""Expression weights on disk: CSV ``frame,time,<expression names>``, one row a frame, and JSON.
+
+JSON layout (``write_weights_json``)::
+
+    {"format": "facebank.weights", "version": 1,
+     "names": ["eyeBlink_L", ...],          # N expression names
+     "times": [0.0, 0.0167, ...],           # T times in seconds
+     "weights": [[0.0, 0.12, ...], ...]}    # T rows of N weights
+
+Writers take ``arkit=True`` to rename the columns through ``facebank.names``: the file then holds the
+52 ARKit names in Apple's order (``eyeBlink_L`` -> ``eyeBlinkLeft``; ``browInnerUp`` = mean of
+``browInnerUp_L/_R``; ARKit shapes the bank lacks are 0; shapes ARKit lacks are dropped).
+"""
 
 from __future__ import annotations
 
@@ -10,13 +22,25 @@ import numpy as np
 
 from ..errors import FacebankError
 
-__all__ = ["write_weights_csv", "read_weights_csv"]
+__all__ = ["write_weights_csv", "read_weights_csv", "write_weights_json", "read_weights_json",
+           "read_weights", "arkit_weights"]
+
+
+def arkit_weights(names: Sequence[str], weights: np.ndarray) -> tuple[tuple[str, ...], np.ndarray]:
+    """Weights (T, N) named ``names`` renamed to the 52 ARKit names: (names (52,), weights (T, 52))."""
+    from ..names import arkit_names, map_weights
+
+    return arkit_names(), map_weights(list(names), np.asarray(weights, dtype=np.float64), arkit_names())
 
 
 def write_weights_csv(path: str | os.PathLike, names: Sequence[str], times: np.ndarray,
-                      weights: np.ndarray, *, precision: int = 6) -> Path:
-    """Write weights (T, N) with their times (T,) as CSV; returns the path."""
+                      weights: np.ndarray, *, precision: int = 6, arkit: bool = False) -> Path:
+    """Write weights (T, N) with their times (T,) as CSV; returns the path.
+
+    ``arkit=True`` writes the 52 ARKit names instead (see the module docstring)."""
     path = Path(path)
+    if arkit:
+        names, weights = arkit_weights(names, weights)
     w = np.asarray(weights, dtype=np.float64)
     t = np.asarray(times, dtype=np.float64)
     if w.ndim != 2 or w.shape[1] != len(names) or len(t) != len(w):
@@ -56,3 +80,72 @@ def read_weights_csv(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarr
         raise FacebankError(f"{path}: no frames after the header")
     data = np.asarray(rows)
     return names, data[:, 0], data[:, 1:]
+
+
+def write_weights_json(path: str | os.PathLike, names: Sequence[str], times: np.ndarray,
+                       weights: np.ndarray, *, precision: int = 6, arkit: bool = False,
+                       meta: dict | None = None) -> Path:
+    """Write weights (T, N) with their times (T,) as JSON (layout in the module docstring).
+
+    ``meta`` (a JSON-able dict: source take, rate, solver) is stored under ``"meta"``; ``arkit=True``
+    writes the 52 ARKit names."""
+    import json
+
+    path = Path(path)
+    if arkit:
+        names, weights = arkit_weights(names, weights)
+    w = np.asarray(weights, dtype=np.float64)
+    t = np.asarray(times, dtype=np.float64).reshape(-1)
+    if w.ndim != 2 or w.shape[1] != len(names) or len(t) != len(w):
+        raise FacebankError(f"{path}: weights {w.shape} do not match {len(names)} names and {len(t)} times")
+    if not np.isfinite(w).all():
+        raise FacebankError(f"{path}: weights contain NaN or infinite values")
+    doc = {"format": "facebank.weights", "version": 1, "names": list(map(str, names)),
+           "times": np.round(t, 6).tolist(), "weights": np.round(w, precision).tolist()}
+    if meta:
+        doc["meta"] = meta
+    path.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
+    return path
+
+
+def read_weights_json(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+    """Read a weights JSON: returns (names, times (T,), weights (T, N))."""
+    import json
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except OSError as exc:
+        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise FacebankError(f"{path}: not JSON (line {exc.lineno}: {exc.msg})") from None
+    if not isinstance(doc, dict) or doc.get("format") != "facebank.weights":
+        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise FacebankError(f"{path}: format must be 'facebank.weights', got {got!r}")
+    for key in ("names", "times", "weights"):
+        if not isinstance(doc.get(key), list):
+            raise FacebankError(f"{path}: field {key!r} must be a list, got {type(doc.get(key)).__name__}")
+    names = tuple(str(n) for n in doc["names"])
+    try:
+        t = np.asarray(doc["times"], dtype=np.float64).reshape(-1)
+        w = np.asarray(doc["weights"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FacebankError(f"{path}: 'times' and 'weights' must hold numbers, one row of "
+                            f"{len(names)} per frame") from None
+    if len(t) == 0:
+        raise FacebankError(f"{path}: no frames ('times' is empty)")
+    if w.shape != (len(t), len(names)):
+        raise FacebankError(f"{path}: 'weights' has shape {w.shape}, expected ({len(t)}, {len(names)}) "
+                            f"for {len(t)} times and {len(names)} names")
+    return names, t, w
+
+
+def read_weights(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+    """Read a weights file chosen by extension (.csv or .json): (names, times (T,), weights (T, N))."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext == ".csv":
+        return read_weights_csv(path)
+    if ext == ".json":
+        return read_weights_json(path)
+    raise FacebankError(f"{path}: unknown weights format {ext!r}, expected .csv or .json")

@@ -1,0 +1,276 @@
+"""Marker-placement advisor: where to glue K markers so the solve is best conditioned.
+
+Given a bank, a budget of K markers and regions where markers may not go, it picks vertices greedily
+by an optimal-design criterion on the information matrix of the solve, M = Σ_k A_kᵀ A_k + ε I (A_k the
+D x N block of the bank's deltas at vertex k; ε a small ridge, 1e-6 of the mean column energy, so
+the first picks are defined):
+
+* ``"D"`` (default): maximise log det M. Adding vertex v changes it by log det(I_D + A_v M⁻¹ A_vᵀ), so
+  one pass scores every candidate with a D x D determinant (the rank-D determinant lemma) and M⁻¹ is
+  updated by Woodbury; a step costs O(C D N²) for C candidates.
+* ``"E"``: maximise the smallest eigenvalue of M (the worst-determined direction). The D-criterion's
+  best few dozen candidates are shortlisted each step and the exact smallest eigenvalue decides.
+
+Candidates are the vertices that move (peak displacement over the bank above ``move_tol`` of the
+largest), minus forbidden ones, optionally thinned to a minimum spacing between chosen markers.
+``evaluate`` compares two maps on the condition number and on synthetic recovery error. Pure
+computation; float64 throughout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import numpy as np
+
+from .bank import Bank
+from .binding import Binding, MarkerEntry, MarkerMap
+from .errors import FacebankError
+
+__all__ = ["Advice", "advise", "candidate_vertices", "Evaluation", "evaluate"]
+
+Criterion = Literal["D", "E"]
+
+
+@dataclass(frozen=True, eq=False)
+class Advice:
+    """The advisor's pick.
+
+    Attributes
+    ----------
+    vertices : ndarray of shape (K,), int32
+        Chosen vertices in the order they were picked.
+    criterion : str
+    scores : ndarray of shape (K,), float64
+        The criterion after each pick (log det M for D, λ_min(M) for E).
+    condition : float
+        Condition number of the design A at the chosen vertices over the expressions considered
+        (ridge excluded).
+    n_candidates : int
+    ignored : tuple of str
+        Expressions left out of the criterion because they barely move any candidate vertex (peak
+        below ``move_tol`` of the bank's largest displacement): no placement can see them, and chasing
+        their faint traces would waste markers. ICT-FaceKit's PupilDilate_L/R move only the eyeballs.
+    """
+
+    vertices: np.ndarray
+    criterion: str
+    scores: np.ndarray
+    condition: float
+    n_candidates: int
+    ignored: tuple[str, ...] = ()
+
+    def marker_map(self, *, units: str = "cm", prefix: str = "M", source: str = "<advisor>") -> MarkerMap:
+        """The choice as a marker map: markers ``M00``, ``M01``, ... bound to the chosen vertices."""
+        width = max(2, len(str(len(self.vertices) - 1)))
+        entries = tuple(MarkerEntry(name=f"{prefix}{i:0{width}d}", vertex=int(v))
+                        for i, v in enumerate(self.vertices))
+        return MarkerMap(markers=entries, units=units, source=source)
+
+
+def candidate_vertices(bank: Bank, *, move_tol: float = 0.01, allowed: Sequence[int] | np.ndarray | None = None,
+                       forbidden: Sequence[int] | np.ndarray | None = None,
+                       forbidden_spheres: Sequence[tuple[Sequence[float], float]] = ()) -> np.ndarray:
+    """Vertices a marker may go on: those that move, minus forbidden ones.
+
+    Parameters
+    ----------
+    move_tol : float
+        A vertex moves when its largest displacement over the bank exceeds this fraction of the bank's
+        largest displacement.
+    allowed : ndarray of int, optional
+        Restrict to these vertices (the skin, say: ICT-FaceKit's face region is 0..9408).
+    forbidden : ndarray of int, optional
+        Vertices where no marker may go (eyelids of a performer who blinks markers off, the lips' inside).
+    forbidden_spheres : sequence of (centre (3,), radius)
+        Balls, model units, where no marker may go.
+    """
+    peak = np.sqrt((bank.deltas.astype(np.float64) ** 2).sum(axis=2)).max(axis=0)  # (V,)
+    ok = peak > move_tol * peak.max() if peak.max() > 0 else np.zeros(bank.n_vertices, bool)
+    if allowed is not None:
+        mask = np.zeros(bank.n_vertices, bool)
+        mask[_check_vertices(allowed, bank.n_vertices, "allowed")] = True
+        ok &= mask
+    if forbidden is not None and len(forbidden):
+        ok[_check_vertices(forbidden, bank.n_vertices, "forbidden")] = False
+    for c, r in forbidden_spheres:
+        ok &= np.linalg.norm(bank.neutral - np.asarray(c, dtype=np.float64), axis=1) > r
+    return np.nonzero(ok)[0].astype(np.int32)
+
+
+def _check_vertices(idx, v: int, what: str) -> np.ndarray:
+    idx = np.asarray(idx, dtype=np.int64).ravel()
+    if len(idx) and (idx.min() < 0 or idx.max() >= v):
+        bad = idx[(idx < 0) | (idx >= v)][0]
+        raise FacebankError(f"advise: {what} vertex {bad} is out of range 0..{v - 1}")
+    return idx
+
+
+def advise(bank: Bank, k: int, *, criterion: Criterion = "D", dims: int = 3,
+           candidates: np.ndarray | None = None, min_spacing: float = 0.0,
+           fixed: Sequence[int] = (), shortlist: int = 48, move_tol: float = 0.01) -> Advice:
+    """Choose k marker vertices greedily.
+
+    Parameters
+    ----------
+    bank : Bank
+    k : int
+        Markers to place (including ``fixed``).
+    criterion : {"D", "E"}
+    dims : int
+        2 or 3 axes per marker, as in the solve.
+    candidates : ndarray of int, optional
+        Vertices to choose from; default ``candidate_vertices(bank)``.
+    min_spacing : float
+        No two chosen markers closer than this on the neutral, model units (physical markers need room).
+    fixed : sequence of int
+        Vertices that already carry markers (kept, counted in k).
+    shortlist : int
+        For "E": how many of the D-criterion's best candidates get an exact eigenvalue each step.
+    move_tol : float
+        Expressions whose peak displacement over the candidates is below this fraction of the bank's
+        largest are ignored by the criterion (``Advice.ignored``).
+    """
+    if criterion not in ("D", "E"):
+        raise FacebankError(f"advise: unknown criterion {criterion!r}, expected D or E")
+    if dims not in (2, 3):
+        raise FacebankError(f"advise: dims must be 2 or 3, got {dims}")
+    if not isinstance(k, (int, np.integer)) or k < 1:
+        raise FacebankError(f"advise: k must be a positive integer, got {k!r}")
+    cand = candidate_vertices(bank) if candidates is None else np.asarray(candidates, dtype=np.int64)
+    cand = _check_vertices(cand, bank.n_vertices, "candidate")
+    fixed = list(_check_vertices(list(fixed), bank.n_vertices, "fixed"))
+    if k < len(fixed):
+        raise FacebankError(f"advise: k = {k} is smaller than the {len(fixed)} fixed markers")
+    if k - len(fixed) > len(cand):
+        raise FacebankError(f"advise: k = {k} markers but only {len(cand)} candidate vertices")
+    peak_all = float(np.sqrt((bank.deltas.astype(np.float64) ** 2).sum(axis=2)).max())
+    peak = np.sqrt((bank.deltas[:, cand].astype(np.float64) ** 2).sum(axis=2)).max(axis=1)  # (N,)
+    cols = np.nonzero(peak > move_tol * peak_all)[0]
+    if len(cols) == 0:
+        raise FacebankError("advise: no expression moves any candidate vertex")
+    ignored = tuple(bank.names[i] for i in range(bank.n_expressions) if i not in set(cols.tolist()))
+    n = len(cols)
+    # blocks A_v: (C, D, N)
+    blocks = np.ascontiguousarray(np.transpose(bank.deltas[cols][:, cand, :dims], (1, 2, 0)), dtype=np.float64)
+    energy = (blocks ** 2).sum(axis=(0, 1))  # per-expression column energy over all candidates
+    eps = 1e-6 * max(float(energy.mean()) / max(len(cand), 1) * k, 1e-30)
+    minv = np.eye(n) / eps
+    mat = np.eye(n) * eps
+    pos = bank.neutral.astype(np.float64)
+    alive = np.ones(len(cand), bool)
+    chosen: list[int] = []
+    scores: list[float] = []
+    logdet = n * np.log(eps)
+
+    def take(v: int, blk: np.ndarray) -> None:
+        nonlocal minv, mat, logdet
+        # Woodbury: (M + BᵀB)⁻¹ = M⁻¹ - M⁻¹Bᵀ (I + B M⁻¹ Bᵀ)⁻¹ B M⁻¹
+        mb = minv @ blk.T
+        s = np.eye(blk.shape[0]) + blk @ mb
+        logdet += float(np.linalg.slogdet(s)[1])
+        minv = minv - mb @ np.linalg.solve(s, mb.T)
+        minv = (minv + minv.T) / 2
+        mat = mat + blk.T @ blk
+        chosen.append(int(v))
+        if min_spacing > 0:
+            alive[np.linalg.norm(pos[cand] - pos[v], axis=1) < min_spacing] = False
+        alive[cand == v] = False
+
+    for v in fixed:
+        take(v, bank.deltas[cols, v, :dims].T.astype(np.float64))
+        scores.append(logdet if criterion == "D" else float(np.linalg.eigvalsh(mat)[0]))
+    while len(chosen) < k:
+        idx = np.nonzero(alive)[0]
+        if len(idx) == 0:
+            raise FacebankError(f"advise: ran out of candidates after {len(chosen)} markers "
+                                f"(min_spacing {min_spacing} leaves no room for {k})")
+        b = blocks[idx]  # (C', D, N)
+        z = np.einsum("cdn,nm->cdm", b, minv)
+        s = np.einsum("cdm,cem->cde", z, b) + np.eye(dims)
+        gain = np.linalg.slogdet(s)[1]
+        if criterion == "D":
+            best = idx[int(np.argmax(gain))]
+        else:
+            top = idx[np.argsort(-gain)[:shortlist]]
+            lam = [np.linalg.eigvalsh(mat + blocks[c].T @ blocks[c])[0] for c in top]
+            best = top[int(np.argmax(lam))]
+        take(int(cand[best]), blocks[best])
+        scores.append(logdet if criterion == "D" else float(np.linalg.eigvalsh(mat)[0]))
+    a = _design(bank, np.array(chosen), dims)[:, cols]
+    sv = np.linalg.svd(a, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if len(a) >= n and sv[-1] > 0 else float("inf")
+    return Advice(vertices=np.array(chosen, dtype=np.int32), criterion=criterion, scores=np.array(scores),
+                  condition=cond, n_candidates=len(cand), ignored=ignored)
+
+
+def _design(bank: Bank, vertices: np.ndarray, dims: int) -> np.ndarray:
+    a = bank.deltas[:, vertices, :dims].astype(np.float64)  # (N, K, D)
+    return a.reshape(bank.n_expressions, -1).T
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """How well a marker layout recovers weights (``evaluate``).
+
+    Attributes
+    ----------
+    name : str
+    n_markers : int
+    rank : int
+    condition : float
+        Condition number of W A (inf when rank-deficient).
+    weight_rmse : float
+        RMS error of recovered weights over all expressions and frames.
+    weight_max : float
+        Largest absolute weight error.
+    vertex_rmse : float
+        RMS vertex error of the rebuilt full mesh, model units.
+    """
+
+    name: str
+    n_markers: int
+    rank: int
+    condition: float
+    weight_rmse: float
+    weight_max: float
+    vertex_rmse: float
+
+
+def evaluate(bank: Bank, binding: Binding, *, frames: int = 200, noise: float = 0.01, active: float = 0.3,
+             dims: int = 3, seed: int = 0, name: str = "") -> Evaluation:
+    """Synthetic recovery test of a marker layout.
+
+    ``frames`` random weight vectors (each expression active with probability ``active``, weight uniform
+    in its bounds clipped to [0, 1]) drive the markers; Gaussian noise of ``noise`` model units is added to
+    every coordinate; ``facebank.solve.Solver`` recovers the weights.
+    """
+    from .solve import Solver
+
+    rng = np.random.default_rng(seed)
+    n = bank.n_expressions
+    lo, hi = np.clip(bank.lo, 0, 1), np.clip(bank.hi, 0, 1)
+    w = rng.uniform(lo, hi, size=(frames, n)) * (rng.random((frames, n)) < active)
+    w = np.clip(w, bank.lo, bank.hi)
+    a = binding.design(bank, dims)
+    e = w @ a.T + rng.normal(0.0, noise, size=(frames, a.shape[0]))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        solver = Solver.from_binding(bank, binding, dims=dims)
+    got = solver.solve_take(e).weights
+    err = got - w
+    aw = a * binding.row_weights(dims)[:, None]
+    sv = np.linalg.svd(aw, compute_uv=False)
+    tol = max(aw.shape) * np.finfo(float).eps * sv[0]
+    rank = int((sv > tol).sum())
+    cond = float(sv[0] / sv[-1]) if rank == n else float("inf")
+    # full-mesh vertex error: ||Σ err_i ξ_i|| per vertex, through the Gram matrix of the deltas
+    flat = bank.deltas.reshape(n, -1).astype(np.float64)
+    gram = flat @ flat.T
+    vrmse = float(np.sqrt(np.einsum("tn,nm,tm->", err, gram, err) / (frames * bank.n_vertices)))
+    return Evaluation(name=name or binding.source, n_markers=binding.n_markers, rank=rank, condition=cond,
+                      weight_rmse=float(np.sqrt(np.mean(err ** 2))), weight_max=float(np.abs(err).max()),
+                      vertex_rmse=vrmse)

@@ -1,0 +1,61 @@
+"""``facebank export WEIGHTS --bank BANK -o OUT --glb``: re-export (edited) weights without re-solving."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import FacebankError
+from ._common import parse_frames
+
+
+def register(sub) -> None:
+    p = sub.add_parser("export", help="write GLB/glTF, OBJ, CSV or JSON from a weights file, without solving",
+                       description="Read a weights file (.csv 'frame,time,<names>' or .json; ARKit names are "
+                                   "mapped onto the bank's through the alias table) and export it.")
+    p.add_argument("weights", metavar="WEIGHTS", help="weights file (.csv or .json) written by solve or edited")
+    p.add_argument("--bank", required=True, metavar="BANK", help="folder of OBJ expressions or a .glb/.gltf")
+    p.add_argument("--neutral", default="neutral", metavar="NAME",
+                   help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
+    p.add_argument("-o", "--out", default="facebank-out/export", metavar="OUTDIR", help="output folder")
+    p.add_argument("--glb", action="store_true", help="the animated character as GLB (the default)")
+    p.add_argument("--gltf", action="store_true", help="the animated character as .gltf + .bin")
+    p.add_argument("--obj", action="store_true", help="a rebuilt OBJ per frame (see --obj-frames)")
+    p.add_argument("--obj-frames", metavar="LIST", help="OBJ frames only, e.g. 0,10,20 or 0:100:5 (implies --obj)")
+    p.add_argument("--json", action="store_true", help="the weights as JSON")
+    p.add_argument("--csv", action="store_true", help="the weights as CSV (with --arkit: renamed)")
+    p.add_argument("--arkit", action="store_true", help="ARKit-52 names in the written weights files")
+    p.add_argument("--units", default="cm", help="units of the bank, for glTF's metres (default cm)")
+    p.add_argument("--name", default="face", help="node name and file stem of the glTF (default face)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..export import export_take
+    from ..formats.weights import read_weights
+    from ..names import conform_weights
+    from ._common import load_bank_any
+
+    names, times, weights = read_weights(args.weights)
+    bank = load_bank_any(args.bank, args.neutral)
+    w, dropped, undriven = conform_weights(names, weights, bank.names)
+    if len(undriven) == bank.n_expressions:
+        raise FacebankError(f"{args.weights}: none of its {len(names)} columns ({', '.join(names[:4])}...) "
+                            f"name an expression of {args.bank} ({', '.join(bank.names[:4])}...)")
+    if dropped:
+        print(f"warning: {len(dropped)} columns match no expression of the bank and are ignored: "
+              f"{', '.join(dropped)}")
+    if undriven:
+        print(f"warning: {len(undriven)} expressions have no column and stay at 0: {', '.join(undriven)}")
+    formats = [f for f in ("csv", "json", "glb", "gltf") if getattr(args, f)]
+    frames = parse_frames(args.obj_frames, len(w)) if args.obj_frames else None
+    if args.obj or frames:
+        formats.append("obj")
+    if not formats:
+        formats = ["glb"]
+    paths = export_take(Path(args.out), bank, w, times, formats=formats, arkit=args.arkit, obj_frames=frames,
+                        name=args.name, units=args.units, progress=True)
+    print(f"exported {len(w)} frames x {bank.n_expressions} expressions from {args.weights}")
+    for label, p in paths.items():
+        print(f"{label}: {p}")
+    return 0

@@ -1,0 +1,83 @@
+"""``facebank report WEIGHTS [--take TAKE [--bank BANK --map MAP]] -o OUT``: plots and a summary."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import warnings
+from pathlib import Path
+
+from ..errors import FacebankError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("report", help="plots and a summary of a weights file (and of its take's fit)",
+                       description="Weight curves, jitter and top shapes from WEIGHTS; with --take, missing "
+                                   "markers and markers before/after --lowpass; with --take, --bank and --map, "
+                                   "the per-marker residual of these weights (e.g. after hand edits).")
+    p.add_argument("weights", metavar="WEIGHTS", help="weights file (.csv or .json)")
+    p.add_argument("--take", metavar="TAKE", help="the take the weights were solved from (.trc, .c3d, .csv)")
+    p.add_argument("--bank", metavar="BANK", help="folder of OBJ expressions or a .glb/.gltf (for residuals)")
+    p.add_argument("--neutral", default="neutral", metavar="NAME", help="stem of the neutral OBJ in BANK")
+    p.add_argument("--map", metavar="MAP.toml", help="marker map (for residuals)")
+    p.add_argument("--neutral-frame", type=int, default=0, metavar="N", help="frame of TAKE holding the neutral face")
+    p.add_argument("--stabilise", metavar="M1,M2,...", help="stable markers (default: the map's)")
+    p.add_argument("--lowpass", type=float, metavar="HZ", help="low-pass used in the solve (for the filter plot)")
+    p.add_argument("--truth", metavar="WEIGHTS", help="known weights to compare with (synthetic takes)")
+    p.add_argument("-o", "--out", default="facebank-out/report", metavar="OUTDIR", help="output folder")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..formats.weights import read_weights
+    from ..report import write_report
+
+    names, times, weights = read_weights(args.weights)
+    kw: dict = {"residual_per_marker": None, "marker_names": (), "units": "mm"}
+    if args.truth:
+        tn, _, tw = read_weights(args.truth)
+        from ..names import conform_weights
+
+        kw["true_weights"], _, _ = conform_weights(tn, tw, names)
+        if kw["true_weights"].shape != weights.shape:
+            raise FacebankError(f"{args.truth}: {len(tw)} frames, {args.weights} has {len(weights)}")
+    if (args.bank or args.map) and not (args.bank and args.map and args.take):
+        raise FacebankError("report: residuals need all of --take, --bank and --map")
+    if args.take:
+        from ..formats import read_take
+
+        take = read_take(args.take)
+        if take.n_frames != len(weights):
+            raise FacebankError(f"{args.take}: {take.n_frames} frames, but {args.weights} has {len(weights)}")
+        kw["raw_take"] = take
+        kw["marker_names"] = take.names
+        if args.lowpass:
+            from ..filter import lowpass
+
+            kw["filtered_take"] = lowpass(take, args.lowpass)
+        if args.bank:
+            from ..formats.maptoml import read_map
+            from ..names import conform_weights
+            from ..retarget import retarget
+            from ._common import load_bank_any
+
+            bank = load_bank_any(args.bank, args.neutral)
+            mmap = read_map(args.map)
+            w, _, _ = conform_weights(names, weights, bank.names)
+            # the same pipeline as the solve, so the residual is measured on the same displacements
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = retarget(bank, mmap, take, neutral=args.neutral_frame, lowpass_hz=args.lowpass,
+                               stabilise=args.stabilise.split(",") if args.stabilise else None)
+            res = dataclasses.replace(res, weights=w)
+            kw.update(residual_per_marker=res.marker_residuals(bank), marker_names=res.binding.names,
+                      units=mmap.units)
+            names = bank.names
+            weights = w
+            if "true_weights" in kw:
+                kw["true_weights"], _, _ = conform_weights(tn, tw, names)
+    paths = write_report(Path(args.out), names=names, times=times, weights=weights, **kw)
+    print(Path(paths["summary_txt"]).read_text(), end="")
+    for label, p in paths.items():
+        print(f"{label}: {p}")
+    return 0

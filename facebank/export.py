@@ -1,0 +1,152 @@
+"""Exports of a solved take: weights (CSV, JSON), the animated character (GLB/glTF) and OBJ sequences.
+
+The last stage of the offline path: ``retarget`` gives weights (T, N), times and a head pose; this module
+writes them in the formats an animator opens (Blender, Unreal, three.js, Maya via OBJ sequences). It only
+wires the writers in ``facebank.formats`` together; it validates its arguments once, here.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+
+from .bank import Bank
+from .errors import FacebankError
+
+__all__ = ["write_obj_sequence", "export_take", "FORMATS"]
+
+Format = Literal["csv", "json", "glb", "gltf", "obj"]
+#: The formats ``export_take`` writes.
+FORMATS: tuple[str, ...] = ("csv", "json", "glb", "gltf", "obj")
+
+
+def _weights(bank: Bank, weights, where: str = "weights") -> np.ndarray:
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim == 1:
+        w = w[None]
+    if w.ndim != 2 or w.shape[1] != bank.n_expressions:
+        raise FacebankError(f"{where}: expected shape (T, {bank.n_expressions}) for the bank's "
+                            f"{bank.n_expressions} expressions, got {np.shape(weights)}")
+    if not np.isfinite(w).all():
+        raise FacebankError(f"{where}: contains NaN or infinite values")
+    return w
+
+
+def _frames(frames, t: int, where: str = "frames") -> list[int]:
+    if frames is None:
+        return list(range(t))
+    idx = [int(f) for f in np.atleast_1d(np.asarray(frames))]
+    bad = [f for f in idx if not 0 <= f < t]
+    if bad:
+        raise FacebankError(f"{where}: frame {bad[0]} outside 0..{t - 1}")
+    return idx
+
+
+def write_obj_sequence(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, *,
+                       frames: Sequence[int] | None = None, stem: str = "frame",
+                       progress: bool = False) -> list[Path]:
+    """Write the rebuilt mesh E0 + sum_i w_i xi_i of each chosen frame as ``<stem>_<frame>.obj``.
+
+    Parameters
+    ----------
+    outdir : path
+        Created when missing.
+    bank : Bank
+    weights : ndarray of shape (T, N)
+    frames : sequence of int, optional
+        Frame indices to write (default all T); file names carry the frame index, zero-padded.
+    stem : str
+    progress : bool
+        Show a progress bar (OBJ text is slow: about 0.1 s a frame for a 26k-vertex head).
+
+    Returns the paths written, in ``frames`` order. Positions are in the bank's units, with the bank's
+    original polygons (quads stay quads).
+    """
+    from .formats.obj import write_obj
+    from .rebuild import rebuild
+
+    w = _weights(bank, weights)
+    idx = _frames(frames, len(w))
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    width = max(4, len(str(len(w) - 1)))
+    it = idx
+    if progress and len(idx) > 1:
+        from tqdm import tqdm
+
+        it = tqdm(idx, desc="OBJ frames", unit="frame")
+    paths = []
+    for f in it:
+        # the exact dense rebuild: an OBJ frame costs far more to format than to rebuild
+        pos = rebuild(bank, w[f])
+        paths.append(write_obj(out / f"{stem}_{f:0{width}d}.obj", pos, bank.face_sizes, bank.face_vertices))
+    return paths
+
+
+def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, times: np.ndarray, *,
+                head_pose: np.ndarray | None = None,
+                formats: Sequence[Format] = ("csv", "json", "glb", "obj"),
+                arkit: bool = False, obj_frames: Sequence[int] | None = None, name: str = "face",
+                units: str = "cm", progress: bool = False) -> dict[str, Path]:
+    """Write a solved take in every requested format.
+
+    Parameters
+    ----------
+    outdir : path
+        Created when missing.
+    bank : Bank
+        The character, in ``units``.
+    weights : ndarray of shape (T, N)
+        Expression weights in the bank's order.
+    times : ndarray of shape (T,), seconds
+    head_pose : ndarray of shape (T, 4, 4), optional
+        Rigid head pose per frame (``Retarget.head_pose``), bank units; animates the glTF node.
+    formats : sequence of {"csv", "json", "glb", "gltf", "obj"}
+    arkit : bool
+        Weights files (csv, json) carry the 52 ARKit names (see ``facebank.names``); the glTF keeps the
+        bank's own target names, since its morph targets are the bank's shapes.
+    obj_frames : sequence of int, optional
+        Frames written as OBJ (default all).
+    name : str
+        Node name in the glTF and stem of its file.
+    units : str
+        The bank's units, for the glTF (metres).
+
+    Returns
+    -------
+    dict mapping each format to its path: ``weights.csv``, ``weights.json``, ``<name>.glb``,
+    ``<name>.gltf``, and for "obj" the folder ``obj/`` holding ``frame_<t>.obj``.
+    """
+    fmts = list(dict.fromkeys(formats))
+    bad = [f for f in fmts if f not in FORMATS]
+    if bad:
+        raise FacebankError(f"formats: unknown format {bad[0]!r}, expected some of {', '.join(FORMATS)}")
+    w = _weights(bank, weights)
+    t = np.asarray(times, dtype=np.float64).reshape(-1)
+    if t.shape != (len(w),):
+        raise FacebankError(f"times: expected {len(w)} values (one per frame), got {t.shape[0]}")
+    if head_pose is not None and np.shape(head_pose) != (len(w), 4, 4):
+        raise FacebankError(f"head_pose: expected shape ({len(w)}, 4, 4), got {np.shape(head_pose)}")
+    obj_idx = _frames(obj_frames, len(w), "obj_frames")
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    from .formats import weights as wf
+
+    if "csv" in fmts:
+        paths["csv"] = wf.write_weights_csv(out / "weights.csv", bank.names, t, w, arkit=arkit)
+    if "json" in fmts:
+        paths["json"] = wf.write_weights_json(out / "weights.json", bank.names, t, w, arkit=arkit)
+    for kind in ("glb", "gltf"):
+        if kind in fmts:
+            from .formats.gltf import write_gltf
+
+            paths[kind] = write_gltf(out / f"{name}.{kind}", bank, weights=w, times=t, head_pose=head_pose,
+                                     name=name, units=units)
+    if "obj" in fmts:
+        write_obj_sequence(out / "obj", bank, w, frames=obj_idx, progress=progress)
+        paths["obj"] = out / "obj"
+    return paths

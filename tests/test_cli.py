@@ -1,0 +1,69 @@
+"""The command line: the demo runs and says where its outputs went; user errors exit 2 with one line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from facebank.cli import main
+
+
+def test_demo_writes_outputs_and_reports_error(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "-o", str(out), "--frames", "240"]) == 0
+    text = capsys.readouterr().out
+    assert "recovery error: weight RMSE" in text
+    rmse = float(text.split("weight RMSE ")[1].split(",")[0])
+    assert rmse < 0.08
+    for name in ("weights.csv", "true_weights.csv", "weights.png", "inputs/map.toml", "inputs/take.trc"):
+        assert (out / name).exists(), name
+        assert str(out / name.split("/")[0]) in text
+    assert len(list((out / "obj").glob("*.obj"))) >= 2
+    # the same job from the files the demo wrote
+    assert main(["solve", str(out / "inputs" / "bank"), str(out / "inputs" / "take.trc"),
+                 "--map", str(out / "inputs" / "map.toml"), "-o", str(out / "solve"), "--obj-frames", "0,10"]) == 0
+    text = capsys.readouterr().out
+    assert f"weights: {out / 'solve' / 'weights.csv'}" in text
+    from facebank import read_weights_csv
+
+    names, times, w = read_weights_csv(out / "solve" / "weights.csv")
+    names2, _, w2 = read_weights_csv(out / "weights.csv")
+    assert names == names2
+    np.testing.assert_allclose(w, w2, atol=2e-3)  # TRC stores 5 decimals of mm
+    assert len(list((out / "solve" / "obj").glob("*.obj"))) == 2
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["solve", "/nonexistent-bank", "take.trc", "--map", "m.toml"], "no such file or folder"),
+    (["solve", "{bank}", "{take}"], "a marker map is needed"),
+    (["solve", "{bank}", "{bad_take}", "--map", "{map}"], "line 7 has 4 columns, expected"),
+    (["solve", "{bank}", "{take}", "--map", "{bad_map}"], r"markers.X: vertex 999999 is out of range"),
+])
+def test_user_errors_exit_2_without_traceback(tmp_path, argv, message):
+    from facebank.demo import build_demo
+    from facebank.formats.maptoml import write_map
+    from facebank.formats.obj import write_obj
+    from facebank.formats.trc import write_trc
+
+    d = build_demo(frames=10)
+    bank_dir = tmp_path / "bank"
+    bank_dir.mkdir()
+    write_obj(bank_dir / "neutral.obj", d.bank.neutral, d.bank.face_sizes, d.bank.face_vertices)
+    write_obj(bank_dir / "jawOpen.obj", d.bank.expression("jawOpen"), d.bank.face_sizes, d.bank.face_vertices)
+    take = write_trc(tmp_path / "take.trc", d.take)
+    bad_take = tmp_path / "bad.trc"
+    bad_take.write_text("\n".join(take.read_text().splitlines()[:6] + ["1\t0\t1\t2"]) + "\n")
+    mp = write_map(tmp_path / "map.toml", d.marker_map)
+    bad_map = tmp_path / "bad_map.toml"
+    bad_map.write_text('units = "cm"\n[markers.X]\nvertex = 999999\n')
+    fill = dict(bank=bank_dir, take=take, bad_take=bad_take, map=mp, bad_map=bad_map)
+    argv = [a.format(**fill) for a in argv]
+    proc = subprocess.run([sys.executable, "-m", "facebank", *argv, "-o", str(tmp_path / "out")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert message.replace("\\", "") in proc.stderr.replace("\\", "") or __import__("re").search(message, proc.stderr)
+    assert len(proc.stderr.strip().splitlines()) == 1

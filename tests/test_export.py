@@ -1,0 +1,133 @@
+"""Exports of a solved take: weights CSV/JSON (with ARKit renaming), OBJ sequences, export_take."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from facebank.bank import Bank
+from facebank.errors import FacebankError
+from facebank.export import export_take, write_obj_sequence
+from facebank.formats.gltf import read_bank_gltf
+from facebank.formats.obj import read_obj
+from facebank.formats.weights import (read_weights_csv, read_weights_json, write_weights_csv,
+                                      write_weights_json)
+from facebank.names import arkit_names
+from facebank.rebuild import rebuild
+
+NAMES = ("eyeBlink_L", "browInnerUp_L", "browInnerUp_R", "cheekRaiser_L")
+
+
+def small_bank() -> Bank:
+    rng = np.random.default_rng(4)
+    neutral = rng.normal(size=(6, 3)).astype(np.float32)
+    deltas = rng.normal(size=(4, 6, 3)).astype(np.float32)
+    return Bank(names=NAMES, neutral=neutral, deltas=deltas, face_sizes=[4, 3, 3],
+                face_vertices=[0, 1, 2, 3, 2, 4, 5, 0, 3, 5])
+
+
+def take(t: int = 5):
+    rng = np.random.default_rng(5)
+    return np.arange(t) / 60.0, rng.random((t, 4))
+
+
+def test_weights_json_round_trip(tmp_path):
+    times, w = take()
+    path = write_weights_json(tmp_path / "w.json", NAMES, times, w, meta={"take": "x.c3d"})
+    doc = json.loads(path.read_text())
+    assert doc["format"] == "facebank.weights" and doc["version"] == 1 and doc["meta"] == {"take": "x.c3d"}
+    names, t2, w2 = read_weights_json(path)
+    assert names == NAMES
+    np.testing.assert_allclose(t2, times, atol=1e-6)
+    np.testing.assert_allclose(w2, w, atol=1e-6)
+
+
+@pytest.mark.parametrize("fmt", ["csv", "json"])
+def test_weights_arkit(tmp_path, fmt):
+    times, w = take()
+    write, read = (write_weights_csv, read_weights_csv) if fmt == "csv" else (write_weights_json, read_weights_json)
+    names, _, a = read(write(tmp_path / f"w.{fmt}", NAMES, times, w, arkit=True))
+    assert names == arkit_names()
+    np.testing.assert_allclose(a[:, names.index("eyeBlinkLeft")], w[:, 0], atol=1e-6)
+    np.testing.assert_allclose(a[:, names.index("browInnerUp")], w[:, 1:3].mean(axis=1), atol=1e-6)
+    assert not a[:, names.index("jawOpen")].any()  # ARKit shapes the bank lacks are 0
+
+
+def test_weights_json_bad_files(tmp_path):
+    p = tmp_path / "w.json"
+    p.write_text("{nope")
+    with pytest.raises(FacebankError, match=r"w\.json: not JSON \(line 1"):
+        read_weights_json(p)
+    p.write_text(json.dumps({"format": "other"}))
+    with pytest.raises(FacebankError, match=r"w\.json: format must be 'facebank\.weights', got 'other'"):
+        read_weights_json(p)
+    p.write_text(json.dumps({"format": "facebank.weights", "names": ["a", "b"], "times": [0, 1],
+                             "weights": [[0, 1], [1]]}))
+    with pytest.raises(FacebankError, match=r"w\.json: 'times' and 'weights' must hold numbers"):
+        read_weights_json(p)
+    p.write_text(json.dumps({"format": "facebank.weights", "names": ["a", "b"], "times": [0, 1],
+                             "weights": [[0, 1, 2], [1, 2, 3]]}))
+    with pytest.raises(FacebankError, match=r"w\.json: 'weights' has shape \(2, 3\), expected \(2, 2\)"):
+        read_weights_json(p)
+    p.write_text(json.dumps({"format": "facebank.weights", "names": ["a"], "times": 0, "weights": []}))
+    with pytest.raises(FacebankError, match=r"w\.json: field 'times' must be a list, got int"):
+        read_weights_json(p)
+
+
+def test_obj_sequence(tmp_path):
+    bank = small_bank()
+    _, w = take()
+    paths = write_obj_sequence(tmp_path / "seq", bank, w, frames=[3, 0], stem="f")
+    assert [p.name for p in paths] == ["f_0003.obj", "f_0000.obj"]
+    for f, p in zip([3, 0], paths):
+        mesh = read_obj(p)
+        np.testing.assert_allclose(mesh.vertices, rebuild(bank, w[f]), atol=1e-5)
+        np.testing.assert_array_equal(mesh.face_sizes, bank.face_sizes)
+        np.testing.assert_array_equal(mesh.face_vertices, bank.face_vertices)
+    assert len(write_obj_sequence(tmp_path / "all", bank, w)) == len(w)
+    with pytest.raises(FacebankError, match=r"frames: frame 7 outside 0\.\.4"):
+        write_obj_sequence(tmp_path / "bad", bank, w, frames=[7])
+
+
+def test_export_take_all_formats(tmp_path):
+    bank = small_bank()
+    times, w = take()
+    pose = np.tile(np.eye(4), (len(times), 1, 1))
+    pose[:, 0, 3] = np.linspace(0, 1, len(times))
+    paths = export_take(tmp_path / "out", bank, w, times, head_pose=pose,
+                        formats=("csv", "json", "glb", "gltf", "obj"), obj_frames=[0, 4])
+    assert set(paths) == {"csv", "json", "glb", "gltf", "obj"}
+    assert all(p.exists() for p in paths.values())
+    names, t2, w2 = read_weights_csv(paths["csv"])
+    assert names == NAMES
+    np.testing.assert_allclose(w2, w, atol=1e-6)
+    names, _, w3 = read_weights_json(paths["json"])
+    np.testing.assert_allclose(w3, w, atol=1e-6)
+    assert read_bank_gltf(paths["glb"]).names == NAMES
+    assert sorted(p.name for p in paths["obj"].iterdir()) == ["frame_0000.obj", "frame_0004.obj"]
+
+
+def test_export_take_arkit(tmp_path):
+    bank = small_bank()
+    times, w = take()
+    paths = export_take(tmp_path, bank, w, times, formats=["csv", "glb"], arkit=True)
+    assert set(paths) == {"csv", "glb"}
+    assert read_weights_csv(paths["csv"])[0] == arkit_names()
+    assert read_bank_gltf(paths["glb"]).names == NAMES  # the morph targets keep the bank's names
+
+
+def test_export_take_bad_arguments(tmp_path):
+    bank = small_bank()
+    times, w = take()
+    with pytest.raises(FacebankError, match=r"formats: unknown format 'fbx', expected some of csv, json"):
+        export_take(tmp_path, bank, w, times, formats=["csv", "fbx"])
+    with pytest.raises(FacebankError, match=r"weights: expected shape \(T, 4\) for the bank's 4 expressions"):
+        export_take(tmp_path, bank, w[:, :3], times)
+    with pytest.raises(FacebankError, match=r"times: expected 5 values \(one per frame\), got 4"):
+        export_take(tmp_path, bank, w, times[:4])
+    with pytest.raises(FacebankError, match=r"head_pose: expected shape \(5, 4, 4\), got \(5, 3, 4\)"):
+        export_take(tmp_path, bank, w, times, head_pose=np.zeros((5, 3, 4)))
+    with pytest.raises(FacebankError, match=r"obj_frames: frame 9 outside 0\.\.4"):
+        export_take(tmp_path, bank, w, times, obj_frames=[9])
