@@ -2,9 +2,11 @@
 
     python benchmarks/rebuild.py [--quick] [--data ../shared/data/ict-facekit]
 
-Prints median µs per frame, frames/s and the ratio to the dense peer for one frame (realistic sparse
-weights: 5-20 of 57 non-zero; and all 57 non-zero) and for a batch of T frames, plus the max error against
-the float64 reference. The dense peer runs with one BLAS thread and with the default thread count.
+Prints median µs per frame, frames/s and the ratio to the dense peer (x > 1: facebank faster; single
+frame: ratio to the faster of the two peer settings) for one frame (realistic sparse weights: 5-20 of 57
+non-zero; and all 57 non-zero) and for a batch of T frames, plus the max error against the float64
+reference. The dense peer runs with one BLAS thread and with the default thread count. The machine is
+shared: run it twice and read the load average (`uptime`) before trusting a number.
 """
 
 from __future__ import annotations
@@ -88,6 +90,7 @@ def main(argv=None) -> int:
     rb = Rebuilder(bank)
     t2 = time.perf_counter()
     n, v = bank.n_expressions, bank.n_vertices
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"ICT bank: V={v}, N={n}, deltas {bank.deltas.nbytes / 1e6:.1f} MB float32 "
           f"(loaded in {t1 - t0:.2f} s)")
     print(f"Rebuilder: prepared in {t2 - t1:.2f} s; {rb.storage}, {rb.density:.1%} of deltas stored, "
@@ -127,7 +130,7 @@ def main(argv=None) -> int:
         for threads in (1, None):
             r = rb if threads is None else Rebuilder(bank, threads=threads)
             sec = timeit(lambda: r.frame(w, out=out), reps)
-            report(f"Rebuilder.frame, threads={threads or 'auto'}", sec, peer_best)
+            report(f"Rebuilder.frame, threads={threads or 'auto'} ({r.last_path})", sec, peer_best)
         err = np.abs(rb.frame(w) - exact(w)).max()
         print(f"  max error vs float64 reference: {err:.2e} (bound {rb.max_error:.2e})")
 
@@ -142,8 +145,10 @@ def main(argv=None) -> int:
             pbout.__iadd__(neutral)
         peer_sec = timeit(peer_batch, 1, rounds=3)
         report("dense float32 GEMM, default BLAS threads", peer_sec, peer_sec, t_batch)
-        sec = timeit(lambda: rb.batch(w, out=bout), 1, rounds=3)
-        report("Rebuilder.batch", sec, peer_sec, t_batch)
+        for threads in (1, None):
+            r = rb if threads is None else Rebuilder(bank, threads=threads)
+            sec = timeit(lambda: r.batch(w, out=bout), 1, rounds=3)
+            report(f"Rebuilder.batch, threads={threads or 'auto'} ({r.last_path})", sec, peer_sec, t_batch)
         sample = np.arange(0, t_batch, max(1, t_batch // 20))
         err = np.abs(bout[sample] - exact(w[sample])).max()
         print(f"  max error vs float64 reference (20 frames): {err:.2e} (bound {rb.max_error:.2e})")

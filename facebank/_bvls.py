@@ -2,11 +2,14 @@
 
 One call solves one frame on the precomputed normal equations H = (WA)^T (WA) + mu^2 I:
 block principal pivoting (Kim & Park's backup rule) warm-started from the previous frame's active set,
-a primal active-set method as the guaranteed finish, and a KKT check at exit. Missing rows downdate H.
-The kernels trust their inputs: ``facebank.solve.Solver`` validates and packs them.
+on a Cholesky factor of the free block that is kept between frames and updated (add / remove one
+variable, O(f^2)) rather than rebuilt; a primal active-set method as the guaranteed finish; a KKT check
+on a fresh H x at exit. Missing rows downdate H. The kernels trust their inputs: ``facebank.solve``
+validates and packs them.
 
-Memory layout (all float64 / int64, C order). ``S``/``SI`` are read-only problem data, ``fw``/``iw`` the
-per-thread state and workspace (warm start, cached Cholesky factor, masked H); offsets are in ``_layout``.
+Memory layout (float64 / int64, C order): ``S``/``SI`` hold the read-only problem, ``fw``/``iw`` the
+per-thread state (warm start, factor, masked H) and workspace; the offsets are written out in ``frame``.
+Few array arguments on purpose: numba's dispatcher costs ~0.1 us per array argument.
 """
 
 from __future__ import annotations
@@ -17,54 +20,54 @@ from numba import njit, prange
 # LLVM fast-math without 'nnan'/'ninf': NaN tests on the input must survive.
 _FM = {"reassoc", "contract", "nsz", "arcp"}
 
-# status codes of one frame
 OPTIMAL = 0
 MAXITER = 1
 NODATA = 2
 NEED_LSQ = -1  # the caller must solve this frame on the lsq path
 BADINPUT = -2  # an infinite displacement
 
-# SI header: M, m, n, N, nfixed
-# S header (floats): mu2, hscale (|H| * |bounds|), xscale (bound range), spare
-_SH = 4
+_SH = 4  # S header: mu2, hscale (|H| * |bounds|), xscale (bound range), spare
+_IH = 8  # SI header: M, m, n, N, nfixed, nnz, sparse, spare
+_MISC = 16
+# misc slots: 0 factor size f, 1 factor key (H id, -1 invalid), 2 masked H valid, 3 mask version
+_PIV = 1e-11  # a pivot below _PIV * H_jj is singular
 
 
-@njit(cache=True)
-def _layout(SI):
-    M = SI[0]
-    m = SI[1]
-    n = SI[2]
-    N = SI[3]
-    nf = SI[4]
-    return M, m, n, N, nf
+def s_size(M, m, n, N, nf, nnz):
+    return _SH + m * n + n * n + 2 * M + 3 * n + nf + nnz
 
 
-@njit(cache=True)
-def s_size(M, m, n, N, nf):
-    return _SH + m * n + n * n + M + M + 3 * n + nf
-
-
-@njit(cache=True)
 def fw_size(M, m, n):
-    # x, wprev, g, t, rhs, z, L, Hm, we, scale slots
-    return 6 * n + 2 * n * n + m + 8
+    return 7 * n + 2 * n * n + m
 
 
-@njit(cache=True)
 def iw_size(M, m, n):
-    # flag, fidx, cache_idx, mask, misc(16)
-    return 3 * n + m + 16
+    return 4 * n + m + _MISC
 
 
-@njit(cache=True, fastmath=_FM)
+def reset_state(iw, m, n):
+    """Invalidate the factor and the masked-H cache (flags are set by the caller)."""
+    iw[n:] = 0
+    iw[2 * n:3 * n] = 0
+    iw[3 * n:4 * n] = -1  # cached free set: none
+    misc = iw[4 * n + m:]
+    misc[1] = -1
+
+
+# ---------------------------------------------------------------- Cholesky factor of the free block
+
+@njit(cache=True, fastmath=_FM, inline="always")
 def _chol(H, idx, f, L):
-    """Cholesky of H[idx[:f], idx[:f]] into L[:f, :f] (lower). False when a pivot is negligible."""
+    """H[idx[:f], idx[:f]] = L L^T into L[:f, :f] (left-looking: row dot products vectorise).
+
+    False when a pivot is negligible (below _PIV * H_jj).
+    """
     for j in range(f):
         jj = idx[j]
         s = H[jj, jj]
         for k in range(j):
             s -= L[j, k] * L[j, k]
-        if not (s > 1e-11 * H[jj, jj]) or not (s > 0.0):
+        if not (s > _PIV * H[jj, jj]) or not (s > 0.0):
             return False
         d = np.sqrt(s)
         L[j, j] = d
@@ -77,27 +80,15 @@ def _chol(H, idx, f, L):
     return True
 
 
-@njit(cache=True, fastmath=_FM)
-def _cholsolve(L, f, b):
-    """Solve (L L^T) z = b in place, b of length >= f."""
-    for i in range(f):
-        s = b[i]
-        for k in range(i):
-            s -= L[i, k] * b[k]
-        b[i] = s / L[i, i]
-    for i in range(f - 1, -1, -1):
-        s = b[i]
-        for k in range(i + 1, f):
-            s -= L[k, i] * b[k]
-        b[i] = s / L[i, i]
+# ---------------------------------------------------------------- active-set machinery
+# flag: 0 free, 1 at lo, 2 at hi, 3 held at hold[j] (a column no present row sees this frame)
 
+@njit(cache=True, fastmath=_FM, inline="always")
+def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey):
+    """Fix the bound variables, solve exactly for the free ones into x; leaves t = H x.
 
-@njit(cache=True, fastmath=_FM)
-def _subsolve(H, g, lo, hi, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey):
-    """Fix bound variables (flag 1: lo, 2: hi), solve the free ones exactly into x.
-
-    Also leaves t = H x (for all n). Returns False when the free block is singular.
-    The Cholesky factor of the free block is cached between calls (misc[0] count, misc[1] key).
+    The factor of the free block is reused while the free set and H stay the same (misc[0] size,
+    misc[1] key). False when the free block is singular.
     """
     f = 0
     for j in range(n):
@@ -109,78 +100,77 @@ def _subsolve(H, g, lo, hi, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey):
     for j in range(n):
         fl = flag[j]
         if fl != 0:
-            v = lo[j] if fl == 1 else hi[j]
+            v = lo[j] if fl == 1 else (hi[j] if fl == 2 else hold[j])
             x[j] = v
             if v != 0.0:
                 for i in range(n):
                     t[i] += v * H[j, i]
-    if f > 0:
-        same = misc[0] == f and misc[1] == hkey
-        if same:
-            for k in range(f):
-                if cidx[k] != fidx[k]:
-                    same = False
-                    break
-        if not same:
-            misc[0] = -1
-            if not _chol(H, fidx, f, L):
-                return False
-            for k in range(f):
-                cidx[k] = fidx[k]
-            misc[0] = f
-            misc[1] = hkey
+    if f == 0:
+        return True
+    same = misc[0] == f and misc[1] == hkey
+    if same:
         for k in range(f):
-            j = fidx[k]
-            rhs[k] = g[j] - t[j]
-        _cholsolve(L, f, rhs)
+            if cidx[k] != fidx[k]:
+                same = False
+                break
+    if not same:
+        misc[0] = -1
+        if not _chol(H, fidx, f, L):
+            return False
         for k in range(f):
-            j = fidx[k]
-            v = rhs[k]
-            x[j] = v
-            if v != 0.0:
-                for i in range(n):
-                    t[i] += v * H[j, i]
+            cidx[k] = fidx[k]
+        misc[0] = f
+        misc[1] = hkey
+    for k in range(f):
+        j = fidx[k]
+        rhs[k] = g[j] - t[j]
+    # L z = rhs (row dots), then L^T x = z (axpy on rows of L)
+    for i in range(f):
+        s = rhs[i]
+        for k in range(i):
+            s -= L[i, k] * rhs[k]
+        rhs[i] = s / L[i, i]
+    for i in range(f - 1, -1, -1):
+        v = rhs[i] / L[i, i]
+        rhs[i] = v
+        if v != 0.0:
+            for k in range(i):
+                rhs[k] -= v * L[i, k]
+    for k in range(f):
+        j = fidx[k]
+        v = rhs[k]
+        x[j] = v
+        if v != 0.0:
+            for i in range(n):
+                t[i] += v * H[j, i]
     return True
 
 
-@njit(cache=True)
-def _infeasible(x, t, g, lo, hi, flag, n, xtol, ytol):
-    """Count KKT violations; returns (count, largest violating index)."""
-    cnt = 0
-    last = -1
-    for j in range(n):
-        fl = flag[j]
-        bad = False
-        if fl == 0:
-            bad = x[j] < lo[j] - xtol or x[j] > hi[j] + xtol
-        elif fl == 1:
-            bad = t[j] - g[j] < -ytol
-        else:
-            bad = t[j] - g[j] > ytol
-        if bad:
-            cnt += 1
-            last = j
-    return cnt, last
-
-
-@njit(cache=True)
-def _exchange(x, lo, hi, flag, j):
-    fl = flag[j]
-    if fl == 0:
-        flag[j] = 1 if x[j] < lo[j] else 2
-    else:
-        flag[j] = 0
-
-
-@njit(cache=True, fastmath=_FM)
-def _bpp(H, g, lo, hi, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey, xtol, ytol, maxit):
-    """Block principal pivoting; returns (status, iterations). status -1: singular block, 1: no convergence."""
+@njit(cache=True, fastmath=_FM, inline="always")
+def _bpp(H, g, lo, hi, hold, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey, xtol, ytol, maxit):
+    """Block principal pivoting with Kim & Park's backup rule. Returns (status, iterations);
+    status -1: singular block, 1: no convergence within maxit."""
     best = n + 1
     ninf = 3
     for it in range(1, maxit + 1):
-        if not _subsolve(H, g, lo, hi, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey):
+        if not _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey):
             return -1, it
-        cnt, last = _infeasible(x, t, g, lo, hi, flag, n, xtol, ytol)
+        # violations: a free variable outside its bounds, a bound one whose multiplier has the wrong sign
+        cnt = 0
+        last = -1
+        for j in range(n):
+            fl = flag[j]
+            if fl == 0:
+                bad = x[j] < lo[j] - xtol or x[j] > hi[j] + xtol
+            elif fl == 1:
+                bad = t[j] - g[j] < -ytol
+            elif fl == 2:
+                bad = t[j] - g[j] > ytol
+            else:
+                bad = False
+            if bad:
+                cnt += 1
+                last = j
         if cnt == 0:
             return 0, it
         if cnt < best:
@@ -196,22 +186,29 @@ def _bpp(H, g, lo, hi, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey, xtol, ytol
             for j in range(n):
                 fl = flag[j]
                 if fl == 0:
-                    if x[j] < lo[j] - xtol or x[j] > hi[j] + xtol:
-                        _exchange(x, lo, hi, flag, j)
+                    if x[j] < lo[j] - xtol:
+                        flag[j] = 1
+                    elif x[j] > hi[j] + xtol:
+                        flag[j] = 2
                 elif fl == 1:
                     if t[j] - g[j] < -ytol:
                         flag[j] = 0
-                elif t[j] - g[j] > ytol:
-                    flag[j] = 0
+                elif fl == 2:
+                    if t[j] - g[j] > ytol:
+                        flag[j] = 0
+        elif flag[last] == 0:
+            flag[last] = 1 if x[last] < lo[last] else 2
         else:
-            _exchange(x, lo, hi, flag, last)
+            flag[last] = 0
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM)
-def _primal(H, g, lo, hi, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol, maxit):
-    """Primal active-set method from a feasible x (the guaranteed finish). Returns (status, iterations)."""
+@njit(cache=True, fastmath=_FM, inline="always")
+def _primal(H, g, lo, hi, hold, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol, maxit):
+    """Primal active-set method from the feasible x (the guaranteed finish). Returns (status, iterations)."""
     for j in range(n):
+        if flag[j] == 3:
+            continue
         if x[j] <= lo[j]:
             x[j] = lo[j]
             flag[j] = 1
@@ -223,7 +220,7 @@ def _primal(H, g, lo, hi, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol
     for it in range(1, maxit + 1):
         for j in range(n):
             z[j] = x[j]
-        if not _subsolve(H, g, lo, hi, flag, z, t, rhs, L, fidx, cidx, misc, n, hkey):
+        if not _subsolve(H, g, lo, hi, hold, flag, z, t, rhs, L, fidx, cidx, misc, n, hkey):
             return -1, it
         alpha = 1.0
         block = -1
@@ -234,18 +231,13 @@ def _primal(H, g, lo, hi, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol
                 if z[j] < lo[j]:
                     a = (lo[j] - x[j]) / d
                     if a < alpha:
-                        alpha = a
-                        block = j
-                        side = 1
+                        alpha, block, side = a, j, 1
                 elif z[j] > hi[j]:
                     a = (hi[j] - x[j]) / d
                     if a < alpha:
-                        alpha = a
-                        block = j
-                        side = 2
+                        alpha, block, side = a, j, 2
         if block >= 0:
-            if alpha < 0.0:
-                alpha = 0.0
+            alpha = max(alpha, 0.0)
             for j in range(n):
                 if flag[j] == 0:
                     x[j] += alpha * (z[j] - x[j])
@@ -254,13 +246,12 @@ def _primal(H, g, lo, hi, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol
             continue
         for j in range(n):
             x[j] = z[j]
-        # x optimal on the current face: free the bound variable with the worst multiplier
         worst = ytol
         wj = -1
         for j in range(n):
             fl = flag[j]
             if fl == 1:
-                v = -(t[j] - g[j])
+                v = g[j] - t[j]
             elif fl == 2:
                 v = t[j] - g[j]
             else:
@@ -274,8 +265,8 @@ def _primal(H, g, lo, hi, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM)
-def _matvec_t(H, x, t, n):
+@njit(cache=True, fastmath=_FM, inline="always")
+def _matvec(H, x, t, n):
     for i in range(n):
         t[i] = 0.0
     for j in range(n):
@@ -285,15 +276,38 @@ def _matvec_t(H, x, t, n):
                 t[i] += v * H[j, i]
 
 
+@njit(cache=True, inline="always")
+def _kkt_ok(x, t, g, lo, hi, flag, n, tol):
+    for j in range(n):
+        if flag[j] == 3:
+            continue
+        y = t[j] - g[j]
+        if x[j] > lo[j] and x[j] < hi[j]:
+            if abs(y) > tol:
+                return False
+        elif x[j] <= lo[j]:
+            if y < -tol:
+                return False
+        elif y > tol:
+            return False
+    return True
+
+
+# ---------------------------------------------------------------- one frame
+
 @njit(cache=True, fastmath=_FM)
 def frame(e, out, S, SI, fw, iw):
-    """Solve one frame: e (M,) displacements (NaN = missing row), out (N,) full weights.
+    """Solve one frame: e (M,) displacements (NaN = missing row) -> out (N,) full weights.
 
-    Returns (status, iterations, objective). status NEED_LSQ asks the caller to use the lsq path.
+    Returns (status, iterations, objective); status NEED_LSQ asks the caller for the lsq path.
     """
-    M, m, n, N, nf = _layout(SI)
+    M = SI[0]
+    m = SI[1]
+    n = SI[2]
+    nf = SI[4]
+    nnz = SI[5]
+    sparse = SI[6] == 1
     mu2 = S[0]
-    hscale = S[1]
     o = _SH
     Aw = S[o:o + m * n].reshape((m, n))
     o += m * n
@@ -310,12 +324,18 @@ def frame(e, out, S, SI, fw, iw):
     rest = S[o:o + n]
     o += n
     fvals = S[o:o + nf]
-    oi = 5
+    o += nf
+    vals = S[o:o + nnz]
+    oi = _IH
     rows = SI[oi:oi + m]
     oi += m
     idc = SI[oi:oi + n]
     oi += n
     fixed = SI[oi:oi + nf]
+    oi += nf
+    colptr = SI[oi:oi + n + 1]
+    oi += n + 1
+    rowidx = SI[oi:oi + nnz]
 
     x = fw[0:n]
     wprev = fw[n:2 * n]
@@ -323,7 +343,8 @@ def frame(e, out, S, SI, fw, iw):
     t = fw[3 * n:4 * n]
     rhs = fw[4 * n:5 * n]
     z = fw[5 * n:6 * n]
-    o = 6 * n
+    tmp = fw[6 * n:7 * n]
+    o = 7 * n
     L = fw[o:o + n * n].reshape((n, n))
     o += n * n
     Hm = fw[o:o + n * n].reshape((n, n))
@@ -331,13 +352,11 @@ def frame(e, out, S, SI, fw, iw):
     we = fw[o:o + m]
 
     flag = iw[0:n]
-    fidx = iw[n:2 * n]
-    cidx = iw[2 * n:3 * n]
-    mask = iw[3 * n:3 * n + m]
-    misc = iw[3 * n + m:3 * n + m + 16]
-    # misc: 0 cache count, 1 cache key, 2 masked-H valid, 3 mask version
+    fidx = iw[2 * n:3 * n]
+    cidx = iw[3 * n:4 * n]
+    mask = iw[4 * n:4 * n + m]
+    misc = iw[4 * n + m:4 * n + m + _MISC]
 
-    # weighted targets; constant of the objective over all present rows
     const = 0.0
     for i in range(M):
         ei = e[i]
@@ -353,15 +372,14 @@ def frame(e, out, S, SI, fw, iw):
             we[k] = rw[rows[k]] * (ei - c[rows[k]])
             nvalid += 1
         else:
-            we[k] = np.nan
+            we[k] = 0.0
 
     for j in range(nf):
         out[fixed[j]] = fvals[j]
-
     if n == 0:
-        return OPTIMAL, 0, const  # every weight is fixed or unidentifiable: nothing to solve
+        return OPTIMAL, 0, const
     if nvalid == 0:
-        # nothing observed: hold the rest values; warm start and w_prev are kept for the next frame
+        # nothing observed: hold the rest values; the warm start and w_prev stay for the next frame
         q = const
         for j in range(n):
             out[idc[j]] = rest[j]
@@ -371,21 +389,27 @@ def frame(e, out, S, SI, fw, iw):
 
     for j in range(n):
         g[j] = mu2 * wprev[j]
-    if nvalid == m:
-        Hs = H
-        hkey = 0
+    if sparse:
+        for j in range(n):
+            s = g[j]
+            for p in range(colptr[j], colptr[j + 1]):
+                s += vals[p] * we[rowidx[p]]
+            g[j] = s
+    else:
         for k in range(m):
             v = we[k]
             if v != 0.0:
                 for j in range(n):
                     g[j] += v * Aw[k, j]
+    nheld = 0
+    if nvalid == m:
+        Hs = H
+        hkey = 0
     else:
-        if nvalid < n and mu2 == 0.0:
-            return NEED_LSQ, 0, 0.0
         same = misc[2] == 1
         if same:
             for k in range(m):
-                valid = 1 if we[k] == we[k] else 0
+                valid = 1 if e[rows[k]] == e[rows[k]] else 0
                 if mask[k] != valid:
                     same = False
                     break
@@ -393,7 +417,7 @@ def frame(e, out, S, SI, fw, iw):
             misc[2] = 0
             misc[3] += 1
             for k in range(m):
-                mask[k] = 1 if we[k] == we[k] else 0
+                mask[k] = 1 if e[rows[k]] == e[rows[k]] else 0
             if 2 * nvalid >= m:
                 for i in range(n):
                     for j in range(n):
@@ -417,68 +441,53 @@ def frame(e, out, S, SI, fw, iw):
                             if a != 0.0:
                                 for j in range(n):
                                     Hm[i, j] += a * Aw[k, j]
-            # a column the remaining rows barely see makes the system singular: lsq path
-            for i in range(n):
-                if not (Hm[i, i] > 1e-10 * H[i, i]):
-                    return NEED_LSQ, 0, 0.0
             misc[2] = 1
         Hs = Hm
         hkey = 1 + misc[3]
-        for k in range(m):
-            v = we[k]
-            if v == v and v != 0.0:
-                for j in range(n):
-                    g[j] += v * Aw[k, j]
+        # a column no present row sees keeps its previous value (the optimum is flat along it)
+        for i in range(n):
+            if not (Hm[i, i] > 1e-10 * H[i, i]):
+                flag[i] = 3
+                x[i] = wprev[i]
+                nheld += 1
+        if nvalid < n - nheld and mu2 == 0.0:
+            _unhold(x, lo, hi, flag, n)
+            return NEED_LSQ, 0, 0.0
 
     gmax = 0.0
     for j in range(n):
         a = abs(g[j])
         if a > gmax:
             gmax = a
-    ytol = 1e-11 * (gmax + hscale)
+    ytol = 1e-11 * (gmax + S[1])
     xtol = 1e-11 * S[2]
-    maxit = 3 * n + 10
-    status, iters = _bpp(Hs, g, lo, hi, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey, xtol, ytol, maxit)
+    status, iters = _bpp(Hs, g, lo, hi, wprev, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey, xtol, ytol,
+                         3 * n + 10)
     if status == -1:
+        _unhold(x, lo, hi, flag, n)
         return NEED_LSQ, iters, 0.0
     ok = False
     if status == 0:
-        # clip tiny excursions and confirm KKT on the clipped point
-        moved = False
-        for j in range(n):
-            if x[j] < lo[j]:
-                x[j] = lo[j]
-                moved = True
-            elif x[j] > hi[j]:
-                x[j] = hi[j]
-                moved = True
-        if moved:
-            _matvec_t(Hs, x, t, n)
-        ok = True
-        ktol = 10.0 * ytol
-        for j in range(n):
-            y = t[j] - g[j]
-            if x[j] > lo[j] and x[j] < hi[j]:
-                if abs(y) > ktol:
-                    ok = False
-            elif x[j] <= lo[j]:
-                if y < -ktol:
-                    ok = False
-            elif y > ktol:
-                ok = False
-    if not ok:
         for j in range(n):
             x[j] = min(max(x[j], lo[j]), hi[j])
-        status, it2 = _primal(Hs, g, lo, hi, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol,
+        _matvec(Hs, x, t, n)
+        ok = _kkt_ok(x, t, g, lo, hi, flag, n, 10.0 * ytol)
+    if not ok:
+        # the guaranteed finish, on a fresh factorisation
+        misc[1] = -1
+        for j in range(n):
+            x[j] = min(max(x[j], lo[j]), hi[j])
+        status, it2 = _primal(Hs, g, lo, hi, wprev, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol,
                               20 * n + 50)
         iters += it2
         if status == -1:
+            _unhold(x, lo, hi, flag, n)
             return NEED_LSQ, iters, 0.0
         for j in range(n):
             x[j] = min(max(x[j], lo[j]), hi[j])
-        _matvec_t(Hs, x, t, n)
+        _matvec(Hs, x, t, n)
 
-    # objective: ||W(Ax - e)||^2 + mu^2 ||x - wprev||^2 = const + mu2 |wprev|^2 + x.Hx - 2 g.x
+    # ||W(Ax - e)||^2 + mu^2 ||x - wprev||^2 = const + mu^2 |wprev|^2 + x.Hx - 2 g.x
     q = 0.0
     for j in range(n):
         q += x[j] * (t[j] - 2.0 * g[j]) + mu2 * wprev[j] * wprev[j]
@@ -488,29 +497,40 @@ def frame(e, out, S, SI, fw, iw):
         obj = const
         for k in range(m):
             v = we[k]
-            if v == v:
-                obj -= v * v
-                s = -v
+            obj -= v * v
+            s = -v
+            if mask_ok(e, rows, k):
                 for j in range(n):
                     s += Aw[k, j] * x[j]
                 obj += s * s
         for j in range(n):
             d = x[j] - wprev[j]
             obj += mu2 * d * d
-        if obj < 0.0:
-            obj = 0.0
+        obj = max(obj, 0.0)
+    _unhold(x, lo, hi, flag, n)
     for j in range(n):
         out[idc[j]] = x[j]
         wprev[j] = x[j]
     return status, iters, obj
 
 
+@njit(cache=True, inline="always")
+def mask_ok(e, rows, k):
+    v = e[rows[k]]
+    return v == v
+
+
+@njit(cache=True, inline="always")
+def _unhold(x, lo, hi, flag, n):
+    for j in range(n):
+        if flag[j] == 3:
+            flag[j] = 1 if x[j] <= lo[j] else (2 if x[j] >= hi[j] else 0)
+
+
 @njit(cache=True, parallel=True)
 def take(E, W, status, obj, iters, S, SI, fw0, iw0, nchunk, fw_last, iw_last):
-    """Solve T frames in ``nchunk`` chunks in parallel; each chunk warm-starts sequentially from (fw0, iw0).
-
-    The state after the last frame is copied to (fw_last, iw_last).
-    """
+    """Solve T frames in ``nchunk`` chunks in parallel; each chunk warm-starts sequentially from
+    (fw0, iw0). The state after the last frame is copied to (fw_last, iw_last)."""
     T = E.shape[0]
     for ch in prange(nchunk):
         fw = fw0.copy()

@@ -59,37 +59,29 @@ def _frame(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, 
 
 
 def _batch(ws, neutral, chunk, n_vertices, cs_ptr, run_start, run_len, run_off, data, out, block):
-    # ws (T, N) float32; out (T, 3V) float32. Work item = (vertex chunk, block of frames): the chunk's
-    # compact deltas are read from L1 once per block of frames instead of once per frame.
+    # ws (T, N) float32; out (T, 3V) float32. Work item = (vertex chunk, block of frames), frame after
+    # frame inside it: one frame's output chunk stays in L1 and the chunk's deltas in L2. (Shape-outer
+    # order, reusing each run across the block, measured slower: 8 output chunks no longer fit L1.)
     t_frames, n = ws.shape
     n_chunks = (n_vertices + chunk - 1) // chunk
     n_blocks = (t_frames + block - 1) // block
     for item in prange(n_chunks * n_blocks):
         c = item % n_chunks
         b = item // n_chunks
-        t0 = b * block
-        t1 = min(t0 + block, t_frames)
         lo = 3 * c * chunk
         hi = min(3 * (c + 1) * chunk, 3 * n_vertices)
         nc = neutral[lo:hi]
-        for t in range(t0, t1):
-            oc = out[t, lo:hi]
+        for t in range(b * block, min(b * block + block, t_frames)):
+            ot = out[t]
+            oc = ot[lo:hi]
             for k in range(hi - lo):
                 oc[k] = 0.0
-        for i in range(n):
-            p0 = cs_ptr[c * n + i]
-            p1 = cs_ptr[c * n + i + 1]
-            if p0 == p1:
-                continue
-            for t in range(t0, t1):
+            for i in range(n):
                 w = ws[t, i]
                 if w == 0.0:
                     continue
-                ot = out[t]
-                for r in range(p0, p1):
+                for r in range(cs_ptr[c * n + i], cs_ptr[c * n + i + 1]):
                     _axpy(w, data, run_off[r], ot, run_start[r], run_len[r])
-        for t in range(t0, t1):
-            oc = out[t, lo:hi]
             for k in range(hi - lo):
                 oc[k] += nc[k]
 

@@ -6,8 +6,9 @@ D x N block of the bank's deltas at vertex k; ε a small ridge, 1e-6 of the mean
 the first picks are defined):
 
 * ``"D"`` (default): maximise log det M. Adding vertex v changes it by log det(I_D + A_v M⁻¹ A_vᵀ), so
-  one pass scores every candidate with a D x D determinant (the rank-D determinant lemma) and M⁻¹ is
-  updated by Woodbury; a step costs O(C D N²) for C candidates.
+  every candidate is scored with a D x D determinant (the rank-D determinant lemma); M⁻¹ and every
+  candidate's S_v = A_v M⁻¹ A_vᵀ are downdated by Woodbury after each pick, so a step costs
+  O(C D² N) for C candidates instead of O(C D N²).
 * ``"E"``: maximise the smallest eigenvalue of M (the worst-determined direction). The D-criterion's
   best few dozen candidates are shortlisted each step and the exact smallest eigenvalue decides.
 
@@ -164,16 +165,31 @@ def advise(bank: Bank, k: int, *, criterion: Criterion = "D", dims: int = 3,
     scores: list[float] = []
     logdet = n * np.log(eps)
 
+    # S_v = A_v M⁻¹ A_vᵀ for every candidate, kept current by the same rank-D downdate as M⁻¹ and
+    # recomputed exactly now and then so rounding cannot pile up
+    flat = blocks.reshape(-1, n)
+
+    def exact_s() -> np.ndarray:
+        return np.einsum("cdm,cem->cde", (flat @ minv).reshape(blocks.shape), blocks)
+
+    s_all = exact_s()
+
     def take(v: int, blk: np.ndarray) -> None:
-        nonlocal minv, mat, logdet
-        # Woodbury: (M + BᵀB)⁻¹ = M⁻¹ - M⁻¹Bᵀ (I + B M⁻¹ Bᵀ)⁻¹ B M⁻¹
+        nonlocal minv, mat, logdet, s_all
+        # Woodbury: (M + BᵀB)⁻¹ = M⁻¹ - M⁻¹Bᵀ (I + B M⁻¹ Bᵀ)⁻¹ B M⁻¹ = M⁻¹ - Q Qᵀ
         mb = minv @ blk.T
         s = np.eye(blk.shape[0]) + blk @ mb
         logdet += float(np.linalg.slogdet(s)[1])
-        minv = minv - mb @ np.linalg.solve(s, mb.T)
+        q = np.linalg.solve(np.linalg.cholesky(s), mb.T).T  # mb L⁻ᵀ, (N, D)
+        minv = minv - q @ q.T
         minv = (minv + minv.T) / 2
         mat = mat + blk.T @ blk
         chosen.append(int(v))
+        if len(chosen) % 12 == 0:
+            s_all = exact_s()
+        else:
+            bq = (flat @ q).reshape(len(cand), dims, -1)
+            s_all -= np.einsum("cdk,cek->cde", bq, bq)
         if min_spacing > 0:
             alive[np.linalg.norm(pos[cand] - pos[v], axis=1) < min_spacing] = False
         alive[cand == v] = False
@@ -181,15 +197,13 @@ def advise(bank: Bank, k: int, *, criterion: Criterion = "D", dims: int = 3,
     for v in fixed:
         take(v, bank.deltas[cols, v, :dims].T.astype(np.float64))
         scores.append(logdet if criterion == "D" else float(np.linalg.eigvalsh(mat)[0]))
+    eye = np.eye(dims)
     while len(chosen) < k:
         idx = np.nonzero(alive)[0]
         if len(idx) == 0:
             raise FacebankError(f"advise: ran out of candidates after {len(chosen)} markers "
                                 f"(min_spacing {min_spacing} leaves no room for {k})")
-        b = blocks[idx]  # (C', D, N)
-        z = np.einsum("cdn,nm->cdm", b, minv)
-        s = np.einsum("cdm,cem->cde", z, b) + np.eye(dims)
-        gain = np.linalg.slogdet(s)[1]
+        gain = np.linalg.slogdet(s_all[idx] + eye)[1]  # log det(I + A_v M⁻¹ A_vᵀ): the D-gain of v
         if criterion == "D":
             best = idx[int(np.argmax(gain))]
         else:

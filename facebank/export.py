@@ -16,7 +16,7 @@ import numpy as np
 from .bank import Bank
 from .errors import FacebankError
 
-__all__ = ["write_obj_sequence", "export_take", "FORMATS"]
+__all__ = ["write_obj_sequence", "export_take", "head_pose_in_model", "model_head_pose", "FORMATS"]
 
 Format = Literal["csv", "json", "glb", "gltf", "obj"]
 #: The formats ``export_take`` writes.
@@ -43,6 +43,67 @@ def _frames(frames, t: int, where: str = "frames") -> list[int]:
     if bad:
         raise FacebankError(f"{where}: frame {bad[0]} outside 0..{t - 1}")
     return idx
+
+
+def head_pose_in_model(head_pose: np.ndarray, take_points: np.ndarray, model_points: np.ndarray, *,
+                       linear: np.ndarray | None = None) -> np.ndarray:
+    """Re-express a head pose measured in take coordinates as a rigid motion of the character's mesh.
+
+    Stabilisation measures x_t = R_t x + t_t in the tracker's space, about the tracker's origin (often a
+    metre or more from the head); applied to the mesh as it is, a 4 degree nod would swing the head by
+    centimetres. Here the pivot is the centroid c of the markers in the take and p of their bound points on
+    the mesh: the mesh turns by R_t about p, and p moves as c does.
+
+    Parameters
+    ----------
+    head_pose : ndarray of shape (T, 4, 4)
+        Reference head coordinates -> frame t, take axes, map units (``Retarget.head_pose``).
+    take_points : ndarray of shape (K, 3)
+        Neutral marker positions in reference head coordinates, map units.
+    model_points : ndarray of shape (K, 3)
+        The same markers' bound points on the neutral mesh, model units.
+    linear : ndarray of shape (3, 3), optional
+        Take axes -> model axes (a registration); its rotation part turns R_t, all of it the motion of c.
+
+    Returns
+    -------
+    ndarray of shape (T, 4, 4), float64: x_t = R'_t x + t'_t on mesh positions, model units, with
+    R'_t = Q R_t Q^T and t'_t = p + L (R_t c + t_t - c) - R'_t p (Q the rotation of L = ``linear``).
+    """
+    pose = np.asarray(head_pose, dtype=np.float64)
+    if pose.ndim != 3 or pose.shape[1:] != (4, 4):
+        raise FacebankError(f"head_pose: expected shape (T, 4, 4), got {pose.shape}")
+    c = np.nanmean(np.asarray(take_points, dtype=np.float64).reshape(-1, 3), axis=0)
+    p = np.mean(np.asarray(model_points, dtype=np.float64).reshape(-1, 3), axis=0)
+    L = np.eye(3) if linear is None else np.asarray(linear, dtype=np.float64)
+    if L.shape != (3, 3) or abs(np.linalg.det(L)) < 1e-12:
+        raise FacebankError(f"linear: expected an invertible (3, 3) matrix, got shape {L.shape}")
+    u, _, vt = np.linalg.svd(L)
+    Q = u @ vt
+    if np.linalg.det(Q) < 0:  # a mirroring registration: keep the rotation proper
+        Q = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+    R = pose[:, :3, :3]
+    Rm = np.einsum("ij,tjk,lk->til", Q, R, Q)
+    d = (np.einsum("tij,j->ti", R, c) + pose[:, :3, 3] - c) @ L.T
+    out = np.tile(np.eye(4), (len(pose), 1, 1))
+    out[:, :3, :3] = Rm
+    out[:, :3, 3] = p + d - np.einsum("tij,j->ti", Rm, p)
+    return out
+
+
+def model_head_pose(result, bank: Bank, *, linear: np.ndarray | None = None) -> np.ndarray | None:
+    """``head_pose_in_model`` for a ``Retarget`` result: the head motion as a mesh transform, or None.
+
+    The pivots are the solved markers' neutral frame (``result.take``, stabilised, reference head
+    coordinates) and their bound points on ``bank``'s neutral.
+    """
+    if result.head_pose is None:
+        return None
+    from .retarget import neutral_pose
+
+    take_points = neutral_pose(result.take, 0)
+    model_points = result.binding.points(bank.neutral)
+    return head_pose_in_model(result.head_pose, take_points, model_points, linear=linear)
 
 
 def write_obj_sequence(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, *,
@@ -103,7 +164,8 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
         Expression weights in the bank's order.
     times : ndarray of shape (T,), seconds
     head_pose : ndarray of shape (T, 4, 4), optional
-        Rigid head pose per frame (``Retarget.head_pose``), bank units; animates the glTF node.
+        Rigid motion of the mesh per frame, bank units (``model_head_pose(result, bank)``, not the raw
+        ``Retarget.head_pose``, whose pivot is the tracker's origin); animates the glTF node.
     formats : sequence of {"csv", "json", "glb", "gltf", "obj"}
     arkit : bool
         Weights files (csv, json) carry the 52 ARKit names (see ``facebank.names``); the glTF keeps the

@@ -28,14 +28,26 @@ __all__ = ["Rebuilder", "rebuild", "DEFAULT_TOLERANCE"]
 DEFAULT_TOLERANCE = 1e-3
 
 _INT16_MAX = 32767
-_TILE = 16        # components per tile: one 64-byte line of float32 output, one AVX-512 operation
+_TILE = 16        # components per tile: runs start and end on 64-byte lines of float32 output
 # Gaps of at most this many tiles inside a run are stored anyway: a run costs more to start than a few
 # tiles cost to add, and storing a rounded delta never adds error (see _select).
 _MAX_GAP = 2
 _CHUNK = 1024     # vertices per work item (a multiple of 16): 12 KB of output, stays in L1
 _BLOCK = 8        # frames per batch work item
-# Below this many stored components touched, a frame runs on one thread: starting the pool costs more.
-_PARALLEL_MIN_WORK = 150_000
+# Below this many stored components touched (about 40 µs of work), a frame runs on one thread: waking
+# the second costs more than it saves.
+_PARALLEL_MIN_WORK = 200_000
+# Above it, serial and parallel are timed as they run and the faster is used, trying the other every
+# _EXPLORE calls: on a 2-core machine shared with other work the second core is often busy, and a
+# parallel region then waits a whole scheduler slice (ms) for it.
+_EXPLORE = 16
+_EMA = 0.25
+# Batches of at least _GEMM_MIN_FRAMES frames whose weights are mostly non-zero go through BLAS SGEMM on
+# per-chunk dense blocks (the same rounded deltas, only the shapes that touch the chunk): register-blocked
+# GEMM does a multiply-add about 4x cheaper than the sparse kernel, which wins when few weights are zero.
+_GEMM_MIN_FRAMES = 64
+_GEMM_CHUNK = 128      # vertices per dense block: 49% of the ICT (shape, block) pairs are non-empty
+_GEMM_ADVANTAGE = 3.0
 
 
 def rebuild(bank: Bank, weights) -> np.ndarray:
@@ -51,11 +63,16 @@ def rebuild(bank: Bank, weights) -> np.ndarray:
     -------
     positions : ndarray of shape (V, 3) or (T, V, 3), float32
         E0 + sum_i w_i xi_i, model units.
+
+    Slow by design (a float64 copy of the deltas each call, T x 3V float64 for a batch): a check for the
+    fast path, not a replacement.
     """
     w = _check_weights(weights, bank.n_expressions, allow_batch=True)
     n, v = bank.n_expressions, bank.n_vertices
     d = bank.deltas.reshape(n, 3 * v).astype(np.float64)
-    e = w @ d + bank.neutral.reshape(-1).astype(np.float64)
+    # one frame: einsum's own loop, not a (multi-threaded) BLAS GEMV; many frames: a BLAS GEMM
+    e = np.einsum("n,nk->k", w, d) if w.ndim == 1 else w @ d
+    e += bank.neutral.reshape(-1)
     return e.reshape(w.shape[:-1] + (v, 3)).astype(np.float32)
 
 
@@ -74,8 +91,10 @@ class Rebuilder:
         ``0`` keeps every non-zero delta as float32: the only error left is float32 accumulation.
         Float32 accumulation adds about 1e-7 relative to the positions on top of the bound.
     threads : int, optional
-        Most threads a call may use (numba). Default: numba's setting. Frames that touch little data run
-        on one thread whatever this says.
+        Most threads a call may use (numba). Default: numba's setting. ``1`` never starts a thread. A call
+        that touches little data (a sparse frame) runs on one thread whatever this says; for the others
+        the serial and the parallel kernel are timed as they run and the faster one is used (on a
+        2-core machine shared with other work, waiting for a busy second core can cost milliseconds).
 
     Attributes
     ----------
@@ -90,6 +109,10 @@ class Rebuilder:
         Fraction of the N x V (shape, vertex) deltas stored.
     nbytes : int
         Bytes of the compact deltas and their run tables.
+    last_path : {"serial", "parallel", "gemm"}
+        How the last ``frame`` or ``batch`` ran: the sparse kernel on one thread or on several, or (a
+        batch of at least 64 frames with few zero weights) BLAS SGEMM on per-chunk dense blocks of the
+        same rounded deltas, one BLAS thread per block.
     """
 
     def __init__(self, bank: Bank, *, tolerance: float | None = None, threads: int | None = None):
@@ -117,6 +140,9 @@ class Rebuilder:
         err, self.shape_error = _errors(bank.deltas, stored, scale, keep, wmax)
         self.max_error = float(err.max()) if err.size else 0.0
         assert self.max_error <= tol * (1 + 1e-9) + 1e-300, (self.max_error, tol)
+        self._stats: dict = {}
+        self.last_path = ""
+        self._blocks = None
         self.nbytes = int(sum(a.nbytes for a in (self._cs_ptr, self._run_start, self._run_len,
                                                  self._run_off, self._data)))
 
@@ -127,7 +153,8 @@ class Rebuilder:
         Parameters
         ----------
         weights : array_like of shape (N,)
-            Expression weights; shapes with weight 0 are not read.
+            Expression weights; shapes with weight 0 are not read, so a typical frame (5-20 of 57
+            non-zero) costs a fraction of an all-non-zero one.
         out : ndarray of shape (V, 3), float32, C-contiguous, optional
             Written in place and returned.
 
@@ -141,12 +168,20 @@ class Rebuilder:
         out = self._check_out(out, (self.n_vertices, 3))
         ws = (w * self.scale).astype(np.float32)
         work = int(self._shape_comps[w != 0].sum())
-        kern = K.frame_parallel if (work >= _PARALLEL_MIN_WORK and self.threads != 1) else K.frame_serial
-        self._run(kern, ws, out.reshape(-1))
+        if work < _PARALLEL_MIN_WORK or self.threads == 1:
+            self._run(K.frame_serial, ws, out.reshape(-1))
+            self.last_path = "serial"
+        else:
+            self._timed("frame", (K.frame_serial, K.frame_parallel), work, ws, out.reshape(-1))
         return out
 
     def batch(self, weights, *, out: np.ndarray | None = None) -> np.ndarray:
         """Positions of T frames.
+
+        Frames whose weights are mostly zero run the sparse kernel (zero weights skipped per frame); a
+        batch of at least 64 frames with few zero weights runs BLAS SGEMM on per-chunk dense blocks of the
+        same rounded deltas (built on first use, about half the dense deltas' size; not in ``nbytes``).
+        Either way the error stays within ``max_error`` (plus float32 accumulation).
 
         Parameters
         ----------
@@ -165,9 +200,19 @@ class Rebuilder:
                                 f"got {w.shape}")
         t = w.shape[0]
         out = self._check_out(out, (t, self.n_vertices, 3))
+        work = int(self._shape_comps @ np.count_nonzero(w, axis=0))
+        if t >= _GEMM_MIN_FRAMES and self.storage == "int16":
+            blocks = self._gemm_blocks()
+            if t * blocks[2] < _GEMM_ADVANTAGE * work:
+                self._batch_gemm(w, out.reshape(t, -1), blocks)
+                self.last_path = "gemm"
+                return out
         ws = np.ascontiguousarray((w * self.scale).astype(np.float32))
-        kern = K.batch_serial if self.threads == 1 else K.batch_parallel
-        self._run(kern, ws, out.reshape(t, -1), _BLOCK)
+        if work < _PARALLEL_MIN_WORK or self.threads == 1:
+            self._run(K.batch_serial, ws, out.reshape(t, -1), _BLOCK)
+            self.last_path = "serial"
+        else:
+            self._timed("batch", (K.batch_serial, K.batch_parallel), work, ws, out.reshape(t, -1), _BLOCK)
         return out
 
     def vertices(self, weights, idx) -> np.ndarray:
@@ -195,7 +240,8 @@ class Rebuilder:
             raise FacebankError(f"Rebuilder.vertices: vertex {bad} is outside 0..{self.n_vertices - 1}")
         ix = ix.astype(np.intp)
         d = self.bank.deltas[:, ix].astype(np.float64)                  # (N, K, 3)
-        e = np.tensordot(w, d, axes=(-1, 0)) + self.bank.neutral[ix].astype(np.float64)
+        # einsum without optimize runs its own loop: no multi-threaded BLAS call in a per-frame path
+        e = np.einsum("...n,nkc->...kc", w, d) + self.bank.neutral[ix]
         return e.astype(np.float32)
 
     def __repr__(self) -> str:
@@ -203,6 +249,75 @@ class Rebuilder:
                 f"density={self.density:.3f}, max_error={self.max_error:.3g}, nbytes={self.nbytes})")
 
     # -- private ------------------------------------------------------------------------------------
+    def _gemm_blocks(self):
+        """Per-chunk dense float32 blocks of the stored deltas (scale applied), built on first use."""
+        if self._blocks is None:
+            n, ncomp = self.n_expressions, 3 * self.n_vertices
+            eff = np.zeros((n, ncomp), np.float32)
+            # runs are ordered (chunk, shape): entry c*N + i of cs_ptr's differences counts shape i's runs
+            n_chunks = (len(self._cs_ptr) - 1) // max(n, 1)
+            run_shape = np.repeat(np.tile(np.arange(n), n_chunks), np.diff(self._cs_ptr))
+            for r in range(len(self._run_len)):
+                s0, m, o = self._run_start[r], self._run_len[r], self._run_off[r]
+                i = run_shape[r]
+                eff[i, s0:s0 + m] = self._data[o:o + m] * np.float32(self.scale[i])
+            blocks, cost = [], 0
+            L = 3 * _GEMM_CHUNK
+            for lo in range(0, ncomp, L):
+                hi = min(lo + L, ncomp)
+                rows = np.flatnonzero(np.any(eff[:, lo:hi] != 0, axis=1))
+                blocks.append((lo, hi, rows, np.ascontiguousarray(eff[rows, lo:hi])))
+                cost += len(rows) * (hi - lo)
+            self._blocks = (blocks, sum(b[3].nbytes for b in blocks), cost)
+        return self._blocks
+
+    def _batch_gemm(self, w, out2, blocks):
+        from concurrent.futures import ThreadPoolExecutor
+
+        from threadpoolctl import threadpool_limits
+
+        w32 = np.ascontiguousarray(w, dtype=np.float32)
+        items = blocks[0]
+
+        def run(part):
+            for lo, hi, rows, d in part:
+                dst = out2[:, lo:hi]
+                if len(rows):
+                    np.matmul(w32[:, rows], d, out=dst)
+                    dst += self._neutral[lo:hi]
+                else:
+                    dst[:] = self._neutral[lo:hi]
+
+        import numba
+
+        nthreads = min(self.threads or numba.get_num_threads(), len(items)) or 1
+        # one BLAS thread per call, our threads over the blocks: no nested pools, no multi-threaded BLAS
+        # on small matrices
+        with threadpool_limits(limits=1, user_api="blas"):
+            if nthreads == 1:
+                run(items)
+            else:
+                with ThreadPoolExecutor(nthreads) as ex:
+                    list(ex.map(run, [items[k::nthreads] for k in range(nthreads)]))
+
+    def _timed(self, key, kernels, work, *args):
+        """Run the serial or the parallel kernel, whichever has been faster per unit of work lately."""
+        import time
+
+        st = self._stats.setdefault(key, [None, None, 0])   # seconds per component: serial, parallel; calls
+        st[2] += 1
+        if st[0] is None or st[1] is None:
+            pick = 0 if st[0] is None else 1
+        else:
+            pick = int(st[1] < st[0])
+            if st[2] % _EXPLORE == 0:
+                pick = 1 - pick
+        t0 = time.perf_counter()
+        self._run(kernels[pick], *args)
+        sec = (time.perf_counter() - t0) / work
+        st[pick] = sec if st[pick] is None else (1 - _EMA) * st[pick] + _EMA * sec
+        self.last_path = ("serial", "parallel")[pick]
+
     def _run(self, kern, ws, out_flat, *extra):
         args = (ws, self._neutral, self.chunk, self.n_vertices, self._cs_ptr, self._run_start,
                 self._run_len, self._run_off, self._data, out_flat) + extra

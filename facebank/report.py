@@ -151,7 +151,7 @@ def _curves(ax, names, t, w, idx, true=None):
     ax.set_xlabel("time (s)")
     ax.set_ylabel("weight")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)  # off the curves
 
 
 def plot_true_vs_solved(path: str | os.PathLike, names: Sequence[str], times: np.ndarray,
@@ -164,7 +164,7 @@ def plot_true_vs_solved(path: str | os.PathLike, names: Sequence[str], times: np
     _, tr = _check(names, times, true, "true")
     plt = _plt()
     idx = np.argsort(-np.ptp(tr, axis=0), kind="stable")[:top]
-    fig, ax = plt.subplots(figsize=(10, 4.5), dpi=100)
+    fig, ax = plt.subplots(figsize=(11, 4.5), dpi=100)
     _curves(ax, names, t, s, idx, tr)
     rmse = float(np.sqrt(np.mean((s - tr) ** 2)))
     ax.set_title(f"solved (solid) vs true (dashed) weights: RMSE {rmse:.4f}")
@@ -203,7 +203,7 @@ def write_report(outdir: str | os.PathLike, *, names: Sequence[str], times: np.n
 
     # weight curves
     idx = np.argsort(-w.mean(axis=0), kind="stable")[:_TOP_CURVES]
-    fig, ax = plt.subplots(figsize=(10, 4.5), dpi=100)
+    fig, ax = plt.subplots(figsize=(11, 4.5), dpi=100)
     _curves(ax, names, t, w, idx, tw)
     ax.set_title("top shapes by mean weight" + (" (dashed: true)" if tw is not None else ""))
     fig.tight_layout()

@@ -44,6 +44,10 @@ class Retarget:
         Map markers the take lacks (reported, not fatal).
     unused : tuple of str
         Take markers the map does not bind.
+    raw_take : Take
+        The bound markers before stabilisation and filtering (map units).
+    linear : ndarray of shape (D, D) or None
+        The take-axes -> model-axes map applied to the displacements.
     """
 
     names: tuple[str, ...]
@@ -56,6 +60,8 @@ class Retarget:
     head_pose: np.ndarray | None
     missing: tuple[str, ...]
     unused: tuple[str, ...]
+    raw_take: Take | None = None
+    linear: np.ndarray | None = None
 
     def marker_residuals(self, bank: Bank) -> np.ndarray:
         """Per-marker residual distance |A_k w_t - e_k(t)|, shape (T, K), map units; NaN where missing."""
@@ -160,6 +166,7 @@ def retarget(bank: Bank, marker_map: MarkerMap | Binding, take: Take, *,
         warnings.warn(f"{take.source}: {len(missing)} map markers are not in the take and are left out: "
                       f"{', '.join(missing)}", UserWarning, stacklevel=2)
     unused = tuple(n for n in take.names if n not in binding.names)
+    raw_take = take.select(list(binding.names))
     head_pose = None
     if stabilise:
         from .stabilise import stabilise as _stabilise
@@ -180,4 +187,4 @@ def retarget(bank: Bank, marker_map: MarkerMap | Binding, take: Take, *,
     result = solver.solve_take(e.reshape(len(e), -1), progress=progress)
     return Retarget(names=bank.names, times=solved.times, weights=result.weights, solve=result,
                     binding=binding, take=solved, displacements=e, head_pose=head_pose,
-                    missing=missing, unused=unused)
+                    missing=missing, unused=unused, raw_take=raw_take, linear=linear)

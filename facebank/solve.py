@@ -252,13 +252,20 @@ class Solver:
                                  np.abs(self._hi_r[np.isfinite(self._hi_r)]), [1.0]])
         rng = self._hi_r - self._lo_r
         rng = rng[np.isfinite(rng)]
-        S = np.zeros(_bvls.s_size(M, m, n, N, len(fixed_idx)))
+        # g = (WA)^T W e by columns of nonzeros when the deltas at the markers are sparse
+        nz = Aw != 0
+        sparse = n > 0 and nz.mean() < 0.3
+        colptr = np.concatenate([[0], np.cumsum(nz.sum(axis=0))]).astype(np.int64)
+        rowidx = np.concatenate([np.nonzero(nz[:, j])[0] for j in range(n)] + [np.zeros(0, int)])
+        vals = np.concatenate([Aw[nz[:, j], j] for j in range(n)] + [np.zeros(0)])
+        S = np.zeros(_bvls.s_size(M, m, n, N, len(fixed_idx), len(vals)))
         S[0] = mu2
         S[1] = (np.abs(H).max() if n else 0.0) * finite.max()
         S[2] = max(1.0, rng.max() if len(rng) else 1.0)
         S[_bvls._SH:] = np.concatenate([Aw.ravel(), H.ravel(), rw, c, self._lo_r, self._hi_r,
-                                        self._rest_r, self._fvals])
-        SI = np.concatenate([[M, m, n, N, len(fixed_idx)], rows, idc, fixed_idx]).astype(np.int64)
+                                        self._rest_r, self._fvals, vals])
+        SI = np.concatenate([[M, m, n, N, len(fixed_idx), len(vals), int(sparse), 0], rows, idc, fixed_idx,
+                             colptr, rowidx]).astype(np.int64)
         self._S, self._SI = S, SI
         self._fw = np.zeros(_bvls.fw_size(M, m, n))
         self._iw = np.zeros(_bvls.iw_size(M, m, n), dtype=np.int64)
@@ -302,8 +309,8 @@ class Solver:
         n, m = len(self._idc), len(self._rows)
         self._fw[:] = 0.0
         self._iw[:] = 0
+        _bvls.reset_state(self._iw, m, n)
         self._set_state(self._rest_r)
-        self._iw[3 * n + m] = -1
 
     def _set_state(self, x_r: np.ndarray) -> None:
         n = len(self._idc)
@@ -369,7 +376,7 @@ class Solver:
             return _result(out, 2, "rest", 0, obj, self._unid)
         Av = self._Aw[valid]
         bv = r[self._rows][valid]
-        x = self._rest_r.copy()
+        x = wprev.copy()
         # columns this frame's rows cannot see are held at rest (the optimum is not unique in them)
         seen = np.abs(Av).sum(axis=0) > 0 if self._mu2 == 0 else np.ones(n, bool)
         cols = np.nonzero(seen)[0]

@@ -16,6 +16,7 @@ from facebank.formats.weights import (read_weights_csv, read_weights_json, write
                                       write_weights_json)
 from facebank.names import arkit_names
 from facebank.rebuild import rebuild
+from facebank.take import Take
 
 NAMES = ("eyeBlink_L", "browInnerUp_L", "browInnerUp_R", "cheekRaiser_L")
 
@@ -131,3 +132,101 @@ def test_export_take_bad_arguments(tmp_path):
         export_take(tmp_path, bank, w, times, head_pose=np.zeros((5, 3, 4)))
     with pytest.raises(FacebankError, match=r"obj_frames: frame 9 outside 0\.\.4"):
         export_take(tmp_path, bank, w, times, obj_frames=[9])
+
+
+# ---- facebank export (CLI)
+
+def bank_folder(tmp_path, monkeypatch):
+    from facebank.formats.obj import write_obj
+
+    monkeypatch.setenv("FACEBANK_CACHE", str(tmp_path / "cache"))
+    bank = small_bank()
+    folder = tmp_path / "bank"
+    folder.mkdir()
+    write_obj(folder / "neutral.obj", bank.neutral, bank.face_sizes, bank.face_vertices)
+    for i, n in enumerate(bank.names):
+        write_obj(folder / f"{n}.obj", bank.expression(i), bank.face_sizes, bank.face_vertices)
+    return bank, folder
+
+
+def test_cli_export_arkit_weights_onto_bank(tmp_path, monkeypatch, capsys):
+    from facebank.cli import main
+    from facebank.names import map_weights
+
+    bank, folder = bank_folder(tmp_path, monkeypatch)
+    times, w = take()
+    # an edited ARKit-named file (as from Live Link Face) drives the _L/_R bank through the alias table
+    arkit = map_weights(bank.names, w, arkit_names())
+    src = write_weights_csv(tmp_path / "edited.csv", arkit_names(), times, arkit)
+    out = tmp_path / "out"
+    assert main(["export", str(src), "--bank", str(folder), "-o", str(out), "--glb", "--json",
+                 "--obj-frames", "0,2"]) == 0
+    text = capsys.readouterr().out
+    assert f"glb: {out / 'face.glb'}" in text and f"json: {out / 'weights.json'}" in text
+    assert f"obj: {out / 'obj'}" in text
+    assert "warning: 50 columns match no expression of the bank and are ignored: eyeLookDownLeft" in text
+    assert "stay at 0: cheekRaiser_L" in text
+    names, _, back = read_weights_json(out / "weights.json")
+    assert sorted(names) == sorted(bank.names)  # the folder's bank, in its own (file) order
+    col = {n: back[:, names.index(n)] for n in names}
+    np.testing.assert_allclose(col["eyeBlink_L"], w[:, 0], atol=1e-6)
+    np.testing.assert_allclose(col["browInnerUp_L"], w[:, 1:3].mean(axis=1), atol=1e-6)  # ARKit drives both
+    np.testing.assert_allclose(col["browInnerUp_R"], w[:, 1:3].mean(axis=1), atol=1e-6)
+    assert len(list((out / "obj").iterdir())) == 2
+
+
+def test_cli_export_errors(tmp_path, monkeypatch, capsys):
+    from facebank.cli import main
+
+    _, folder = bank_folder(tmp_path, monkeypatch)
+    times, w = take()
+    src = write_weights_csv(tmp_path / "w.csv", ["a", "b", "c", "d"], times, w)
+    assert main(["export", str(src), "--bank", str(folder), "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "w.csv: none of its 4 columns (a, b, c, d...) name an expression of" in err
+    assert main(["export", str(tmp_path / "w.txt"), "--bank", str(folder)]) == 2
+    assert "unknown weights format '.txt', expected .csv or .json" in capsys.readouterr().err
+
+
+# ---- head pose: tracker space -> mesh transform
+
+def test_head_pose_in_model_moves_mesh_like_the_markers():
+    from scipy.spatial.transform import Rotation
+
+    from facebank.export import head_pose_in_model
+
+    rng = np.random.default_rng(7)
+    model = rng.normal(scale=8.0, size=(12, 3))                       # bound points on the mesh, cm
+    q0 = Rotation.from_euler("xyz", [90, 0, 20], degrees=True).as_matrix()  # take axes -> model axes
+    offset = np.array([30.0, 150.0, -40.0])                           # the head is far from the origin
+    take_pts = (model - model.mean(0)) @ q0 + offset                  # rigid registration, inverse
+    t = 6
+    pose = np.tile(np.eye(4), (t, 1, 1))
+    pose[:, :3, :3] = Rotation.from_rotvec(rng.normal(scale=0.05, size=(t, 3))).as_matrix()
+    pose[:, :3, 3] = rng.normal(scale=1.0, size=(t, 3))
+    moved_take = np.einsum("tij,kj->tki", pose[:, :3, :3], take_pts) + pose[:, None, :3, 3]
+    expected = (moved_take - offset) @ q0.T + model.mean(0)           # the same motion seen on the mesh
+    out = head_pose_in_model(pose, take_pts, model, linear=q0)
+    got = np.einsum("tij,kj->tki", out[:, :3, :3], model) + out[:, None, :3, 3]
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+    # the naive use of the tracker-space pose would throw the head by centimetres
+    naive = np.einsum("tij,kj->tki", pose[:, :3, :3], model) + pose[:, None, :3, 3]
+    assert np.abs(naive - expected).max() > 1.0
+
+
+def test_model_head_pose_from_retarget_result():
+    from types import SimpleNamespace
+
+    from facebank.binding import Binding
+    from facebank.export import model_head_pose
+
+    bank = small_bank()
+    binding = Binding.from_vertices([0, 2, 4, 5], names=("a", "b", "c", "d"))
+    pos = np.repeat(binding.points(bank.neutral)[None], 3, axis=0) * 10 + 500  # take: mm, far away
+    tk = Take(names=binding.names, positions=pos, rate=30.0)
+    pose = np.tile(np.eye(4), (3, 1, 1))
+    pose[:, 0, 3] = [0.0, 1.0, 2.0]
+    res = SimpleNamespace(head_pose=pose, take=tk, binding=binding)
+    out = model_head_pose(res, bank)
+    np.testing.assert_allclose(out[:, 0, 3], [0.0, 1.0, 2.0], atol=1e-9)  # pure translation passes through
+    assert model_head_pose(SimpleNamespace(head_pose=None), bank) is None

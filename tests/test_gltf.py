@@ -1,14 +1,15 @@
 """glTF / GLB export and import: round trips, animation contents, and the Khronos glTF-Validator.
 
-The validator is the npm package ``gltf-validator``, installed with
-``npm install --prefix tools/node gltf-validator`` (or ``npm ci --prefix tools/node``) and run through
-``tools/validate_gltf.mjs``; the validator tests skip with that command as the reason when node or the
-package is missing.
+The validator is the npm package ``gltf-validator`` (version pinned by tools/node/package-lock.json),
+installed with ``npm ci --prefix tools/node`` and run through ``tools/validate_gltf.mjs``; the validator
+tests skip with that command as the reason when node or the package is missing, or fail instead when
+``FACEBANK_REQUIRE_VALIDATOR=1`` (CI).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import struct
 import subprocess
@@ -27,14 +28,21 @@ SCRIPT = REPO / "tools" / "validate_gltf.mjs"
 PACKAGE = REPO / "tools" / "node" / "node_modules" / "gltf-validator"
 
 
+def _missing(reason: str) -> None:
+    # CI sets FACEBANK_REQUIRE_VALIDATOR=1 so that a missing validator fails instead of skipping
+    if os.environ.get("FACEBANK_REQUIRE_VALIDATOR"):
+        pytest.fail(reason)
+    pytest.skip(reason)
+
+
 def validate(path: Path) -> dict:
     """The validator's report for ``path``; skips the test when the validator is not installed."""
     node = shutil.which("node")
     if node is None:
-        pytest.skip("node not found on PATH: the glTF-Validator tests need Node.js >= 18")
+        _missing("node not found on PATH: the glTF-Validator tests need Node.js >= 18")
     if not PACKAGE.exists():
-        pytest.skip(f"gltf-validator not installed in {PACKAGE.parent}: run "
-                    "`npm install --prefix tools/node gltf-validator`")
+        _missing(f"gltf-validator not installed in {PACKAGE.parent}: run "
+                 "`npm ci --prefix tools/node` (or `npm install --prefix tools/node gltf-validator`)")
     proc = subprocess.run([node, str(SCRIPT), str(path)], capture_output=True, text=True, timeout=120)
     assert proc.returncode in (0, 1), proc.stderr
     return json.loads(proc.stdout)
@@ -203,3 +211,38 @@ def test_bad_files(tmp_path):
     path.with_suffix(".bin").unlink()
     with pytest.raises(FacebankError, match=r"f\.gltf: buffers\[0\]\.uri 'f\.bin' not found"):
         read_bank_gltf(path)
+
+
+def _foreign_gltf(tmp_path, **extra) -> Path:
+    """A minimal glTF as another tool might write it: data-URI buffer, no indices, no target names."""
+    import base64
+
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+    tgt = np.array([[0, 0, 0.5], [0, 0, 0], [0, 0, 0]], np.float32)
+    blob = pos.tobytes() + tgt.tobytes()
+    doc = {
+        "asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "targets": [{"POSITION": 1}]}]}],
+        "buffers": [{"byteLength": len(blob),
+                     "uri": "data:application/octet-stream;base64," + base64.b64encode(blob).decode()}],
+        "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": 36},
+                        {"buffer": 0, "byteOffset": 36, "byteLength": 36}],
+        "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+                       "min": [0, 0, 0], "max": [1, 1, 0]},
+                      {"bufferView": 1, "componentType": 5126, "count": 3, "type": "VEC3",
+                       "min": [0, 0, 0], "max": [0, 0, 0.5]}],
+        **extra,
+    }
+    path = tmp_path / "foreign.gltf"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_read_foreign_gltf(tmp_path):
+    bank = read_bank_gltf(_foreign_gltf(tmp_path), units="m")
+    assert bank.names == ("target_0",)
+    np.testing.assert_array_equal(bank.triangles, [[0, 1, 2]])
+    np.testing.assert_allclose(bank.deltas[0, 0], [0, 0, 0.5])
+    with pytest.raises(FacebankError, match=r"foreign\.gltf: extensionsRequired \['KHR_draco_mesh_compression'\]"):
+        read_bank_gltf(_foreign_gltf(tmp_path, extensionsRequired=["KHR_draco_mesh_compression"],
+                                     extensionsUsed=["KHR_draco_mesh_compression"]))

@@ -252,3 +252,40 @@ def test_ict_full_head(ict_bank):
         assert np.abs(r.frame(w[k]) - ref[k]).max() <= r.max_error + 1e-5
     idx = np.arange(0, b.n_vertices, 997)
     np.testing.assert_allclose(r.vertices(w[0], idx), ref[0, idx], atol=1e-5, rtol=0)
+
+
+def test_adaptive_threading_tries_both_kernels_and_agrees(bank, monkeypatch):
+    import facebank.rebuild as R
+
+    monkeypatch.setattr(R, "_PARALLEL_MIN_WORK", 0)
+    r = Rebuilder(bank)
+    serial = Rebuilder(bank, threads=1)
+    rng = np.random.default_rng(8)
+    used = set()
+    for _ in range(2 * R._EXPLORE + 2):
+        w = rng.uniform(0, 1, bank.n_expressions)
+        np.testing.assert_array_equal(r.frame(w), serial.frame(w))
+        used.add(r.last_path)
+    assert used == {"serial", "parallel"}
+    s, p, calls = r._stats["frame"]
+    assert s > 0 and p > 0 and calls == 2 * R._EXPLORE + 2
+    wt = rng.uniform(0, 1, (10, bank.n_expressions))
+    for _ in range(3):
+        np.testing.assert_array_equal(r.batch(wt), serial.batch(wt))
+
+
+@pytest.mark.parametrize("threads", [1, None])
+def test_dense_gemm_batch_path_matches_kernel(bank, monkeypatch, threads):
+    import facebank.rebuild as R
+
+    r = Rebuilder(bank, threads=threads)
+    rng = np.random.default_rng(13)
+    w = rng.uniform(-1, 1, (R._GEMM_MIN_FRAMES + 5, bank.n_expressions))
+    monkeypatch.setattr(R, "_GEMM_ADVANTAGE", np.inf)    # force the GEMM path
+    got = r.batch(w)
+    assert r.last_path == "gemm"
+    monkeypatch.setattr(R, "_GEMM_ADVANTAGE", 0.0)       # force the sparse kernel
+    ref = r.batch(w)
+    assert r.last_path in ("serial", "parallel")
+    np.testing.assert_allclose(got, ref, atol=F32, rtol=0)
+    assert np.abs(got - exact(bank, w)).max() <= r.max_error * 1 + F32

@@ -113,3 +113,24 @@ def test_bad_inputs(tmp_path):
         summarise(names=NAMES, times=t, weights=w, residual_per_marker=r[:9], marker_names=MARKERS)
     with pytest.raises(FacebankError, match=r"report: units: unknown units 'parsec'"):
         summarise(names=NAMES, times=t, weights=w, residual_per_marker=r, marker_names=MARKERS, units="parsec")
+
+
+def test_cli_report(tmp_path, capsys):
+    from facebank.cli import main
+    from facebank.formats.trc import write_trc
+    from facebank.formats.weights import write_weights_csv
+
+    t, w, _ = known()
+    src = write_weights_csv(tmp_path / "w.csv", NAMES, t, w)
+    pos = np.cumsum(np.random.default_rng(1).normal(size=(10, 3, 3)), axis=0) + 100
+    pos[2, 1] = np.nan
+    take_path = tmp_path / "take.trc"
+    write_trc(take_path, Take(names=MARKERS, positions=pos, rate=10.0))
+    out = tmp_path / "rep"
+    assert main(["report", str(src), "--take", str(take_path), "--lowpass", "2", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "frames with a gap      10.0 %" in text
+    for name in ("weights.png", "filtering.png", "summary.json", "summary.txt"):
+        assert f"{out / name}" in text and (out / name).exists()
+    assert main(["report", str(src), "--bank", "x", "-o", str(out)]) == 2
+    assert "residuals need all of --take, --bank and --map" in capsys.readouterr().err

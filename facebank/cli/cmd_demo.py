@@ -17,6 +17,8 @@ def register(sub) -> None:
     p.add_argument("-o", "--out", default="facebank-out/demo", metavar="OUTDIR", help="output folder")
     p.add_argument("--frames", type=int, default=600, help="length of the scripted take (default 600 = 10 s)")
     p.add_argument("--seed", type=int, default=0, help="seed of the performance, noise and occlusions")
+    p.add_argument("--lowpass", type=float, default=6.0, metavar="HZ",
+                   help="zero-phase low-pass of the markers before the solve (default 6 Hz; 0 = off)")
     p.set_defaults(func=run)
 
 
@@ -50,9 +52,12 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = retarget(bank, demo.marker_map, take)
+        raw = retarget(bank, demo.marker_map, take)
+        t0 = time.perf_counter()
+        res = retarget(bank, demo.marker_map, take, lowpass_hz=args.lowpass or None)
     dt = time.perf_counter() - t0
     err = res.weights - demo.true_weights
+    raw_rmse = float(np.sqrt(np.mean((raw.weights - demo.true_weights) ** 2)))
     rb = Rebuilder(bank)
     solved_mesh = rb.batch(res.weights.astype(np.float32))
     true_mesh = rb.batch(demo.true_weights.astype(np.float32))
@@ -67,7 +72,10 @@ def run(args: argparse.Namespace) -> int:
     paths["obj"] = objs[0].parent
     paths["plot"] = plot_true_vs_solved(out / "weights.png", res.names, res.times, demo.true_weights, res.weights)
     paths["inputs"] = inputs
-    print(f"solved in {dt * 1e3:.1f} ms ({take.n_frames / dt:,.0f} frames/s incl. setup), path: {res.solve.path}")
+    print(f"solved in {dt * 1e3:.1f} ms ({take.n_frames / dt:,.0f} frames/s incl. binding and filtering), "
+          f"path: {res.solve.path}")
+    if args.lowpass:
+        print(f"without the {args.lowpass:g} Hz low-pass: weight RMSE {raw_rmse:.4f}")
     print(f"recovery error: weight RMSE {np.sqrt(np.mean(err ** 2)):.4f}, max |error| {np.abs(err).max():.4f}, "
           f"full-face vertex RMSE {vrmse_mm:.3f} mm")
     for label, p in paths.items():

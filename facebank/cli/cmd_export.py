@@ -30,6 +30,11 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _some(names, k: int = 8) -> str:
+    more = f" and {len(names) - k} more" if len(names) > k else ""
+    return ", ".join(names[:k]) + more
+
+
 def run(args: argparse.Namespace) -> int:
     from ..export import export_take
     from ..formats.weights import read_weights
@@ -44,9 +49,9 @@ def run(args: argparse.Namespace) -> int:
                             f"name an expression of {args.bank} ({', '.join(bank.names[:4])}...)")
     if dropped:
         print(f"warning: {len(dropped)} columns match no expression of the bank and are ignored: "
-              f"{', '.join(dropped)}")
+              f"{_some(dropped)}")
     if undriven:
-        print(f"warning: {len(undriven)} expressions have no column and stay at 0: {', '.join(undriven)}")
+        print(f"warning: {len(undriven)} expressions have no column and stay at 0: {_some(undriven)}")
     formats = [f for f in ("csv", "json", "glb", "gltf") if getattr(args, f)]
     frames = parse_frames(args.obj_frames, len(w)) if args.obj_frames else None
     if args.obj or frames:

@@ -6,6 +6,8 @@ import argparse
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import FacebankError
 from ._common import add_bank_arguments, load_inputs, parse_frames
 
@@ -56,14 +58,17 @@ def run(args: argparse.Namespace) -> int:
     status = res.solve.status
     ok = int((status == 0).sum())
     print(f"solved {take.n_frames} frames x {len(res.names)} expressions with {res.binding.n_markers} markers "
-          f"({res.solve.path} path): {ok} optimal, {take.n_frames - ok} with a status (see the CSV)")
-    paths: dict[str, Path] = {}
-    names = res.names
-    if args.arkit:
-        from ..names import to_arkit
+          f"({res.solve.path} path): {ok} optimal")
+    if ok < take.n_frames:
+        from ..solve import MESSAGES
 
-        names = tuple(to_arkit(n) or n for n in names)
-    paths["weights"] = write_weights_csv(out / "weights.csv", names, res.times, res.weights)
+        bad = np.nonzero(status != 0)[0]
+        for code in sorted(set(status[bad].tolist())):
+            frames = bad[status[bad] == code]
+            print(f"warning: {len(frames)} frames ({', '.join(map(str, frames[:5]))}{', ...' if len(frames) > 5 else ''})"
+                  f": {MESSAGES[code]}")
+    paths: dict[str, Path] = {}
+    paths["weights"] = write_weights_csv(out / "weights.csv", res.names, res.times, res.weights, arkit=args.arkit)
     frames = list(range(take.n_frames)) if args.obj else parse_frames(args.obj_frames, take.n_frames)
     if frames:
         from ..export import write_obj_sequence
@@ -71,16 +76,17 @@ def run(args: argparse.Namespace) -> int:
         files = write_obj_sequence(out / "obj", bank, res.weights, frames=frames)
         paths["obj"] = files[0].parent
     if args.glb:
+        from ..export import model_head_pose
         from ..formats.gltf import write_gltf
 
         paths["glb"] = write_gltf(out / "character.glb", bank, weights=res.weights, times=res.times,
-                                  head_pose=res.head_pose, units=mmap.units)
+                                  head_pose=model_head_pose(res, bank, linear=res.linear), units=mmap.units)
     if args.report:
         from ..report import write_report
 
         rep = write_report(out / "report", names=res.names, times=res.times, weights=res.weights,
                            residual_per_marker=res.marker_residuals(bank), marker_names=res.binding.names,
-                           units=mmap.units)
+                           raw_take=res.raw_take, filtered_take=res.take, units=mmap.units)
         paths.update({f"report {k}": v for k, v in rep.items()})
     for label, p in paths.items():
         print(f"{label}: {p}")

@@ -226,8 +226,9 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
         Otherwise one ``weights`` animation channel, LINEAR, sampled at ``times``.
     times : ndarray of shape (T,), seconds, strictly increasing
     head_pose : ndarray of shape (T, 4, 4), optional
-        Rigid head pose per frame, in ``units``: x_t = R_t x + t_t takes the stabilised (neutral-frame)
-        head to where the tracker saw it. Written as rotation + translation channels of the face node.
+        Rigid motion of the mesh per frame, in ``units``: x_t = R_t x + t_t on the bank's positions.
+        Written as rotation + translation channels of the face node. A pose measured by stabilisation
+        is about the tracker's origin: convert it with ``facebank.export.model_head_pose`` first.
     name : str
         Node and mesh name.
     accessories : sequence of (name, Bank[, weights (T, Na)]) or objects with ``.name``, ``.bank``,
@@ -271,6 +272,12 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
             raise FacebankError("head_pose: contains NaN or infinite values")
         t_count = pose.shape[0]
         animated = True
+    acc_w = []
+    for an, ab, aw in accs:
+        acc_w.append(None if aw is None else _check_weights(aw, ab.n_expressions, t_count,
+                                                            f"accessories[{an!r}].weights"))
+        if acc_w[-1] is not None and t_count is None and (len(acc_w[-1]) > 1 or times is not None):
+            t_count, animated = len(acc_w[-1]), True
     tt = None
     if animated:
         if times is None:
@@ -282,10 +289,6 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
         if not np.isfinite(tt).all() or (len(t32) > 1 and (np.diff(t32) <= 0).any()):
             bad = int(np.argmax(~(np.diff(t32) > 0))) + 1 if len(t32) > 1 else 0
             raise FacebankError(f"times: must be finite and strictly increasing, frame {bad} is not")
-    acc_w = []
-    for an, ab, aw in accs:
-        acc_w.append(None if aw is None else _check_weights(aw, ab.n_expressions, t_count,
-                                                            f"accessories[{an!r}].weights"))
 
     from .. import __version__
 
@@ -304,11 +307,13 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
     for (an, ab, _), aw in zip(accs, acc_w):
         mi = _mesh(doc, blob, ab, an, scale, normals=normals, target_normals=target_normals,
                    sparse=sparse, material=0)
+        if aw is not None and not animated:
+            doc.meshes[mi].weights = aw[0].tolist()
         doc.nodes.append(g.Node(name=an, mesh=mi))
         children.append(len(doc.nodes) - 1)
     if children:
         doc.nodes[0].children = children
-    doc.scenes.append(g.Scene(name=name, nodes=[0]))
+    doc.scenes.append(g.Scene(name=f"{name}_scene", nodes=[0]))
 
     has_channel = ((w is not None and n > 0) or pose is not None
                    or any(aw is not None and ab.n_expressions for (_, ab, _), aw in zip(accs, acc_w)))
@@ -454,6 +459,10 @@ def read_bank_gltf(path: str | os.PathLike, *, units: str = "cm", mesh: int | st
         raise FacebankError(f"{path}: not a readable glTF/GLB file ({type(exc).__name__}: {exc})") from None
     if doc is None or not doc.meshes:
         raise FacebankError(f"{path}: the file has no meshes")
+    if doc.extensionsRequired:
+        # Draco / meshopt compressed geometry has no plain accessor data to read
+        raise FacebankError(f"{path}: extensionsRequired {doc.extensionsRequired}: facebank reads "
+                            "uncompressed glTF only (re-export without compression)")
     if mesh is None:
         mi = next((i for i, m in enumerate(doc.meshes) if any(p.targets for p in m.primitives)), 0)
     elif isinstance(mesh, str):

@@ -125,7 +125,8 @@ def side_weights(neutral: np.ndarray, plane: Plane, width: float) -> np.ndarray:
     s = plane.signed_distance(neutral)
     if width <= 0:
         return np.where(s > 0, 1.0, np.where(s < 0, 0.0, 0.5))
-    t = np.clip(0.5 + s / width, 0.0, 1.0)
+    with np.errstate(over="ignore"):  # a band far narrower than the mesh is a hard cut
+        t = np.clip(0.5 + s / width, 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
 

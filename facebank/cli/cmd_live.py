@@ -1,0 +1,146 @@
+"""``facebank live BANK|CHARACTER [--map MAP]``: drive a character in real time from a tracker or a phone."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..errors import FacebankError
+from ._common import add_bank_arguments, load_inputs
+
+_DEFAULT_PORT = {"facebank": 9000, "livelink": 11111, "facecap": 9000}
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "live", help="real-time server: tracker or phone packets in, weights out (OSC/VMC, WebSocket), recorded",
+        description="Listen for marker frames (facebank OSC) or ARKit weights (Live Link Face, Face Cap) on UDP, "
+                    "solve each frame and publish the weights. Ctrl-C stops (the recording is closed cleanly).")
+    add_bank_arguments(p)
+    p.add_argument("--input", choices=["facebank", "livelink", "facecap"], default="facebank",
+                   help="input protocol (default facebank: marker frames as OSC)")
+    p.add_argument("--listen", metavar="HOST:PORT", help="UDP address to listen on (default 127.0.0.1:9000; "
+                   "livelink: 127.0.0.1:11111)")
+    p.add_argument("--vmc", default="127.0.0.1:39539", metavar="HOST:PORT",
+                   help="VMC receiver of /VMC/Ext/Blend/Val (default 127.0.0.1:39539)")
+    p.add_argument("--no-vmc", action="store_true", help="send no VMC")
+    p.add_argument("--osc", metavar="HOST:PORT", help="receiver of /facebank/weights (default: the --vmc address)")
+    p.add_argument("--arkit", action="store_true", help="send ARKit names over VMC (\"perfect sync\")")
+    p.add_argument("--ws", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
+                   help="serve the WebSocket feed for the browser viewer (default address 127.0.0.1:8765)")
+    p.add_argument("--ws-origin", action="append", metavar="ORIGIN",
+                   help="allow this page origin on the WebSocket (repeatable; default: same host only)")
+    p.add_argument("--record", metavar="FILE.fbrec", help="record the session (crash-safe)")
+    p.add_argument("--wav", metavar="FILE", help="a WAV fed into the recording in real time from the start")
+    p.add_argument("--mic", action="store_true", help="record the microphone (needs the sounddevice package)")
+    p.add_argument("--2d", dest="two_d", action="store_true", help="markers carry x y only")
+    p.add_argument("--units", help="units of the incoming markers (default: the map's units)")
+    p.add_argument("--neutral-take", metavar="FILE", help="a take whose first frame is the neutral face "
+                   "(default: the first complete frame received; /facebank/neutral re-captures)")
+    p.add_argument("--filter", choices=["kalman", "one-euro", "none"], default="kalman",
+                   help="causal marker filter with prediction (default kalman; a character's [filter] wins)")
+    p.add_argument("--max-gap", type=int, default=8, metavar="FRAMES",
+                   help="frames a missing marker is bridged by prediction (default 8)")
+    p.add_argument("--smooth", type=float, default=0.0, metavar="MU", help="temporal smoothness of the solve")
+    p.add_argument("--arkit-map", metavar="FILE", help="phone inputs: TOML/JSON mapping {bank_expr = {arkitName = c}}")
+    p.add_argument("--rate", type=float, default=0.0, metavar="HZ", help="nominal input rate (recorded)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--quiet", action="store_true", help="no status line")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..live.output import parse_hostport
+    from ..live.server import LiveServer, read_arkit_mapping
+
+    bank, mmap, character = load_inputs(args)
+    if args.input == "facebank" and mmap is None:
+        raise FacebankError("live: marker input needs a marker map: pass --map MAP.toml or a character file")
+    listen = parse_hostport(args.listen or f"127.0.0.1:{_DEFAULT_PORT[args.input]}", what="--listen")
+    vmc = None if args.no_vmc else parse_hostport(args.vmc, what="--vmc")
+    osc = parse_hostport(args.osc, what="--osc") if args.osc else vmc
+    out_bank = character.rig().bank if character is not None else bank
+    vmc_names = None
+    if args.arkit:
+        from ..names import to_arkit
+
+        vmc_names = [to_arkit(n) or n for n in out_bank.names]
+    neutral = None
+    if args.neutral_take:
+        from ..formats import read_take
+        from ..retarget import neutral_pose
+
+        nt = read_take(args.neutral_take)
+        names = (character.marker_map if character is not None else mmap).names
+        neutral = neutral_pose(nt.select([n for n in names if n in nt.names]), 0)
+        if args.units is None and nt.units != "px":
+            args.units = nt.units
+    arkit_matrix = read_arkit_mapping(args.arkit_map, out_bank.names) if args.arkit_map else None
+
+    feed = None
+    box: list = []  # the server, once built, answers the feed's client messages
+    if args.ws:
+        from ..live.wsfeed import WeightFeed
+
+        host, port = parse_hostport(args.ws, what="--ws")
+        feed = WeightFeed(host, port, allowed_origins=args.ws_origin,
+                          on_message=lambda msg: box[0].on_feed_message(msg) if box else None)
+    interactive = sys.stderr.isatty()
+    server = LiveServer(bank, mmap, character=character, input=args.input, listen=listen,
+                        dims=2 if args.two_d else 3, units=args.units, vmc=vmc, osc=osc, vmc_names=vmc_names,
+                        feed=feed, filter=args.filter, max_gap=args.max_gap, neutral=neutral,
+                        smoothness=args.smooth, arkit_matrix=arkit_matrix, status=not args.quiet,
+                        status_interval=0.5 if interactive else 5.0, rate=args.rate)
+    box.append(server)
+    recorder = wav = mic = None
+    try:
+        if feed is not None:
+            feed.start()
+        if args.record:
+            from ..live.recording import Microphone, Recorder, WavFeeder
+
+            fields = server.recorder_fields()
+            recorder = Recorder(args.record, markers=fields["markers"], dims=fields["dims"], names=fields["names"],
+                                units=fields["units"], rate=args.rate,
+                                extra={"input": args.input, "bank": str(args.bank), "map": args.map})
+            server.recorder = recorder
+            if args.wav:
+                wav = WavFeeder(args.wav, recorder).start()
+            if args.mic:
+                if not Microphone.available():
+                    raise FacebankError("--mic: the sounddevice package is not installed (pip install sounddevice)")
+                mic = Microphone(recorder).start()
+        elif args.wav or args.mic:
+            raise FacebankError("--wav/--mic: audio is recorded with the session; add --record FILE.fbrec")
+        host, port = server.address
+        print(f"listening: udp://{host}:{port} ({args.input} input, {len(server.marker_names)} markers, "
+              f"{len(server.out_names)} expressions)")
+        if vmc:
+            print(f"VMC: {vmc[0]}:{vmc[1]} (/VMC/Ext/Blend/Val + /VMC/Ext/Blend/Apply)")
+        if osc:
+            print(f"/facebank/weights: {osc[0]}:{osc[1]}")
+        if feed is not None:
+            print(f"WebSocket feed: {feed.url}")
+        if recorder is not None:
+            print(f"recording: {recorder.path}" + (f" (audio from {args.wav})" if args.wav else ""))
+        sys.stdout.flush()
+        try:
+            server.serve(args.duration)
+        except KeyboardInterrupt:
+            print("", file=sys.stderr)
+    finally:
+        for source in (wav, mic):
+            if source is not None:
+                source.stop()
+        stats = server.stats()
+        server.stop()
+        if recorder is not None:
+            recorder.close(stats.__dict__)
+        if feed is not None:
+            feed.stop()
+    drops = {k: v for k, v in stats.dropped.items() if v}
+    print(f"frames: {stats.solved} solved of {stats.frames} received ({stats.packets} packets); dropped: "
+          + (", ".join(f"{k} {v}" for k, v in drops.items()) or "none"))
+    if recorder is not None:
+        print(f"recording: {recorder.path} ({recorder.frames_written} frames)")
+    return 0

@@ -1,0 +1,38 @@
+"""``facebank replay SESSION --character a.toml --character b.toml -o OUT``: one recorded performance
+through several characters, with the audio kept in sync; ``--edits`` re-exports edited curves."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "replay", help="run a recorded session (.fbrec) through several characters and export each",
+        description="Retarget a recorded live session onto each character and write its weights CSV, GLB and "
+                    "the session audio (audio.wav, starting at the export's time 0). Without --character the "
+                    "session's own live weights are exported. --edits applies per-shape curve edits "
+                    "(scale, offset, keys); a folder's cached solve is reused, so edits re-export without "
+                    "solving again.")
+    p.add_argument("session", metavar="SESSION", help="recorded session (.fbrec)")
+    p.add_argument("--character", action="append", default=[], metavar="FILE.toml",
+                   help="a character file (repeatable)")
+    p.add_argument("-o", "--out", default="facebank-replay", metavar="OUTDIR", help="output folder")
+    p.add_argument("--edits", metavar="FILE", help="curve edits (TOML or JSON: [scale], [offset], [keys])")
+    p.add_argument("--formats", default="csv,glb", help="comma-separated: csv,json,glb,gltf,obj (default csv,glb)")
+    p.add_argument("--resolve", action="store_true", help="solve again even if a cached solve matches")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..live.replay import replay
+
+    formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
+    results = replay(args.session, args.character, args.out, edits=args.edits, formats=formats,
+                     resolve=args.resolve)
+    for name, paths in results.items():
+        print(f"{name}: {paths['frames']} frames ({paths['solved']})")
+        for key, value in paths.items():
+            if key not in ("solved", "frames", "folder"):
+                print(f"  {key}: {value}")
+    return 0

@@ -1,0 +1,551 @@
+"""Crash-safe recording of a live session: the ``.fbrec`` file, its writer and its reader.
+
+A session records, on one clock (``time.perf_counter``, seconds from the recording's start): each
+frame's markers as received (before filtering, the sender's units), the solved weights, the head pose
+and the sender's own time stamp; and audio (a WAV fed alongside in real time, or a microphone through
+``sounddevice`` when it is installed). ``read_recording(path).take`` is a facebank ``Take``, so every
+offline command (``solve``, ``export``, ``replay``) accepts a session.
+
+File layout (all integers little-endian)::
+
+    header   b"FBREC\\0" u16 version (1)  u32 n  JSON (n bytes)  u32 crc32(JSON)
+    chunk*   4-byte tag  u32 length  u32 crc32(tag + payload)  payload (length bytes)
+
+Chunks are only appended, and the writer flushes and fsyncs at least every ``flush_interval`` seconds
+(0.25 s by default; never more than 1 s), so a ``kill -9`` loses at most the frames of the last
+interval. The reader stops cleanly at the first incomplete or corrupt chunk (a torn tail) and says how
+many bytes it ignored. Tags:
+
+``FRMS``  F frames: u32 F, then int64 frame (F), float64 time (F, session clock), float64 sender time
+          (F), float32 markers (F, K, D), float32 weights (F, N), float32 head (F, 16) row-major 4x4
+          (NaN when there was none)
+``AUDI``  float64 start (session clock), u32 rate, u16 channels, int16 samples (S, channels)
+``META``  JSON: events (``{"neutral": [[x, y, z], ...]}`` when the neutral face was captured, ...)
+``ENDS``  JSON: the closing statistics of a clean stop
+
+Numbers are stored float32 (markers, weights, head) and float64 (times).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import threading
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import FacebankError
+from ..take import Take
+
+__all__ = ["Recorder", "Recording", "read_recording", "MAGIC", "VERSION", "WavFeeder", "Microphone"]
+
+MAGIC = b"FBREC\0"
+VERSION = 1
+_CHUNK = struct.Struct("<4sII")
+#: frames a FRMS chunk holds at most (a chunk is also written when the flush interval is up)
+BLOCK_FRAMES = 4096
+
+
+@dataclass(frozen=True, eq=False)
+class Recording:
+    """A recorded session, as read back from a ``.fbrec`` file.
+
+    Attributes
+    ----------
+    path : Path
+    header : dict
+        What the recorder declared: ``markers`` (K names), ``dims``, ``units``, ``names`` (N expression
+        names), ``rate`` (nominal Hz), ``input``, ``started`` (ISO wall-clock time of session time 0).
+    frames : ndarray of shape (T,), int64
+        Frame numbers as the sender numbered them.
+    times : ndarray of shape (T,), float64
+        Session clock of each frame (seconds from the start of the recording), the clock of ``audio``.
+    sender_times : ndarray of shape (T,), float64
+        The time stamp each frame carried.
+    markers : ndarray of shape (T, K, D), float32
+        Markers as received, NaN where missing.
+    weights : ndarray of shape (T, N), float32
+        Solved weights, ``names`` order.
+    head_pose : ndarray of shape (T, 4, 4), float64, or None when no frame had one
+    audio : tuple (samples int16 (S, C), rate, start) or None
+        ``start`` is the session time of the first sample.
+    meta : list of dict
+        META chunks in order (the neutral face, events).
+    end : dict or None
+        The closing statistics (None when the session did not stop cleanly).
+    torn_bytes : int
+        Bytes after the last good chunk that were ignored (0 for a clean file).
+    """
+
+    path: Path
+    header: dict
+    frames: np.ndarray
+    times: np.ndarray
+    sender_times: np.ndarray
+    markers: np.ndarray
+    weights: np.ndarray
+    head_pose: np.ndarray | None
+    audio: tuple | None
+    meta: list = field(default_factory=list)
+    end: dict | None = None
+    torn_bytes: int = 0
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Expression names of ``weights``."""
+        return tuple(self.header.get("names", ()))
+
+    @property
+    def marker_names(self) -> tuple[str, ...]:
+        return tuple(self.header.get("markers", ()))
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames)
+
+    @property
+    def neutral(self) -> np.ndarray | None:
+        """Neutral marker positions (K, D) the live solve used, float64, or None."""
+        for m in reversed(self.meta):
+            if "neutral" in m:
+                return np.asarray(m["neutral"], dtype=np.float64)
+        return None
+
+    @property
+    def take(self) -> Take:
+        """The session's markers as a ``Take`` (session clock, the sender's units)."""
+        if self.n_frames == 0:
+            raise FacebankError(f"{self.path}: the recording holds no frames")
+        rate = float(self.header.get("rate") or 0)
+        if not rate > 0:
+            dt = np.diff(self.times)
+            dt = dt[dt > 0]
+            rate = 1.0 / float(np.median(dt)) if len(dt) else 60.0
+        times = self.times
+        if len(times) > 1 and not np.all(np.diff(times) > 0):
+            times = None  # not strictly increasing (should not happen): fall back to frame / rate
+        return Take(names=self.marker_names, positions=self.markers, rate=rate,
+                    units=str(self.header.get("units", "mm")), times=times, source=str(self.path))
+
+    def neutral_take(self) -> Take | None:
+        """The neutral face the live solve used, as a one-frame ``Take`` (for ``retarget(neutral=...)``)."""
+        n = self.neutral
+        if n is None or n.shape != self.markers.shape[1:]:
+            return None
+        return Take(names=self.marker_names, positions=n[None].astype(np.float32), rate=self.take.rate,
+                    units=str(self.header.get("units", "mm")), source=f"{self.path} (neutral)")
+
+
+# ---------------------------------------------------------------------------------------------------
+# writing
+# ---------------------------------------------------------------------------------------------------
+
+def _chunk(tag: bytes, payload: bytes) -> bytes:
+    return _CHUNK.pack(tag, len(payload), zlib.crc32(payload, zlib.crc32(tag))) + payload
+
+
+class Recorder:
+    """Appends frames and audio to a ``.fbrec`` file, flushing and fsyncing every ``flush_interval``.
+
+    ``append_frame`` copies into a preallocated block and returns at once; a background thread writes
+    the block as a chunk. Thread-safe. Use as a context manager, or call ``close``.
+
+    Parameters
+    ----------
+    path : path of the file (created; an existing file is replaced)
+    markers : sequence of K str
+    dims : 2 or 3
+    names : sequence of N str, the expression names of the weights
+    units : str, units of the markers as received
+    rate : float, nominal frame rate (Hz), 0 if unknown
+    flush_interval : float, seconds (at most 1)
+    extra : dict, more header fields (the input kind, the character file...)
+    clock : callable returning seconds; the session clock is ``clock() - start``
+    """
+
+    def __init__(self, path: str | os.PathLike, *, markers: Sequence[str], dims: int, names: Sequence[str],
+                 units: str = "mm", rate: float = 0.0, flush_interval: float = 0.25,
+                 extra: dict | None = None, clock=time.perf_counter) -> None:
+        if not 0 < flush_interval <= 1.0:
+            raise FacebankError(f"recording: flush_interval must be in (0, 1] s, got {flush_interval}")
+        self.path = Path(path)
+        self.clock = clock
+        self.start = clock()
+        k, d, n = len(markers), int(dims), len(names)
+        self._k, self._d, self._n = k, d, n
+        header = {"format": "facebank session", "version": VERSION, "markers": list(markers), "dims": d,
+                  "names": list(names), "units": units, "rate": float(rate),
+                  "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "clock": "perf_counter, s from start",
+                  **(extra or {})}
+        js = json.dumps(header).encode()
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "wb", buffering=0)
+        except OSError as exc:
+            raise FacebankError(f"{self.path}: cannot create the recording ({exc.strerror})") from None
+        self._f.write(MAGIC + struct.pack("<HI", VERSION, len(js)) + js + struct.pack("<I", zlib.crc32(js)))
+        os.fsync(self._f.fileno())
+        self.flush_interval = float(flush_interval)
+        self._lock = threading.Lock()
+        self._wlock = threading.Lock()
+        self._blocks = [self._new_block(), self._new_block()]
+        self._cur = 0
+        self._fill = 0
+        self._pending: list[bytes] = []  # audio / meta chunks waiting for the writer
+        self.frames_written = 0
+        self.frames_appended = 0
+        self.bytes_written = self._f.tell()
+        self._closed = False
+        self._wake = threading.Event()
+        self._thread = threading.Thread(target=self._writer, name="facebank-recorder", daemon=True)
+        self._thread.start()
+
+    def _new_block(self) -> dict:
+        b, k, d, n = BLOCK_FRAMES, self._k, self._d, self._n
+        return {"frame": np.zeros(b, np.int64), "time": np.zeros(b), "sender": np.zeros(b),
+                "markers": np.zeros((b, k, d), np.float32), "weights": np.zeros((b, n), np.float32),
+                "head": np.zeros((b, 16), np.float32)}
+
+    def now(self) -> float:
+        """The session clock: seconds since the recording started."""
+        return self.clock() - self.start
+
+    def append_frame(self, frame: int, time: float, sender_time: float, markers: np.ndarray | None,
+                     weights: np.ndarray, head: np.ndarray | None = None) -> None:
+        """Record one frame. ``time`` on the session clock (``now()``); markers (K, D) as received."""
+        with self._lock:
+            if self._closed:
+                return
+            i = self._fill
+            if i == BLOCK_FRAMES:
+                self._swap_locked()
+                i = 0
+            blk = self._blocks[self._cur]
+            blk["frame"][i] = frame
+            blk["time"][i] = time
+            blk["sender"][i] = sender_time
+            if markers is not None and self._k:
+                blk["markers"][i] = markers
+            else:
+                blk["markers"][i] = np.nan
+            blk["weights"][i] = weights
+            if head is None:
+                blk["head"][i] = np.nan
+            else:
+                blk["head"][i] = np.asarray(head).reshape(16)
+            self._fill = i + 1
+            self.frames_appended += 1
+
+    def append_audio(self, samples: np.ndarray, rate: int, start: float) -> None:
+        """Record a block of audio: samples (S,) or (S, C) int16 or float in [-1, 1]; ``start`` is the
+        session time of its first sample."""
+        s = np.asarray(samples)
+        if s.ndim == 1:
+            s = s[:, None]
+        if s.dtype.kind == "f":
+            s = np.clip(np.round(s * 32767.0), -32768, 32767).astype(np.int16)
+        s = np.ascontiguousarray(s, dtype="<i2")
+        payload = struct.pack("<dIH", float(start), int(rate), s.shape[1]) + s.tobytes()
+        with self._lock:
+            if not self._closed:
+                self._pending.append(_chunk(b"AUDI", payload))
+
+    def append_meta(self, meta: dict) -> None:
+        """Record an event (JSON-serialisable dict), e.g. ``{"neutral": [[x, y, z], ...]}``."""
+        payload = json.dumps(meta, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)).encode()
+        with self._lock:
+            if not self._closed:
+                self._pending.append(_chunk(b"META", payload))
+        self._wake.set()
+
+    def _swap_locked(self) -> bytes | None:
+        """Take the filled block out as chunk bytes (caller holds the lock)."""
+        n = self._fill
+        if n == 0:
+            return None
+        blk = self._blocks[self._cur]
+        payload = b"".join([struct.pack("<I", n), blk["frame"][:n].astype("<i8").tobytes(),
+                            blk["time"][:n].astype("<f8").tobytes(), blk["sender"][:n].astype("<f8").tobytes(),
+                            blk["markers"][:n].astype("<f4").tobytes(), blk["weights"][:n].astype("<f4").tobytes(),
+                            blk["head"][:n].astype("<f4").tobytes()])
+        self._pending.append(_chunk(b"FRMS", payload))
+        self._cur ^= 1
+        self._fill = 0
+        return None
+
+    def flush(self) -> None:
+        """Write everything recorded so far, flush and fsync."""
+        with self._wlock:  # one writer at a time keeps the chunks in order
+            with self._lock:
+                nframes = self._fill
+                self._swap_locked()
+                chunks, self._pending = self._pending, []
+            if not chunks:
+                return
+            data = b"".join(chunks)
+            try:
+                self._f.write(data)
+                os.fsync(self._f.fileno())
+            except (OSError, ValueError):
+                return
+            self.bytes_written += len(data)
+            self.frames_written += nframes
+
+    def _writer(self) -> None:
+        while not self._closed:
+            self._wake.wait(self.flush_interval)
+            self._wake.clear()
+            if self._closed:
+                break
+            self.flush()
+
+    def close(self, stats: dict | None = None) -> Path:
+        """Write the rest and an ``ENDS`` chunk with ``stats``; returns the path."""
+        if self._closed:
+            return self.path
+        self._closed = True
+        self._wake.set()
+        self._thread.join(5.0)
+        with self._wlock:
+            with self._lock:
+                self._swap_locked()
+                self._pending.append(_chunk(b"ENDS", json.dumps(stats or {}, default=str).encode()))
+                chunks, self._pending = self._pending, []
+            self._f.write(b"".join(chunks))
+            os.fsync(self._f.fileno())
+            self.bytes_written = self._f.tell()
+        self.frames_written = self.frames_appended
+        self._f.close()
+        return self.path
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------------
+# audio sources
+# ---------------------------------------------------------------------------------------------------
+
+class WavFeeder:
+    """Feeds a WAV file into a recorder in real time, as a microphone would, from ``start()`` on.
+
+    Its first sample is stamped with the session time at which ``start`` was called; blocks of
+    ``block`` samples follow at the file's rate. Reads 16-bit PCM (mono or multi-channel) and 8/24/32-bit
+    PCM converted to 16 bit.
+    """
+
+    def __init__(self, path: str | os.PathLike, recorder: Recorder, *, block: int = 1024) -> None:
+        self.path = Path(path)
+        self.samples, self.rate = read_wav(self.path)
+        self.recorder = recorder
+        self.block = int(block)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.start_time: float | None = None
+
+    def start(self) -> "WavFeeder":
+        self.start_time = self.recorder.now()
+        self._thread = threading.Thread(target=self._run, name="facebank-wav", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        t0 = self.start_time
+        n = len(self.samples)
+        clock0 = self.recorder.now()
+        for i in range(0, n, self.block):
+            due = clock0 + i / self.rate
+            while not self._stop.is_set():
+                wait = due - self.recorder.now()
+                if wait <= 0:
+                    break
+                self._stop.wait(min(wait, 0.05))
+            if self._stop.is_set():
+                return
+            self.recorder.append_audio(self.samples[i:i + self.block], self.rate, t0 + i / self.rate)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+
+
+class Microphone:
+    """A microphone recorded through ``sounddevice`` (optional: ``available()`` says if it is installed)."""
+
+    def __init__(self, recorder: Recorder, *, rate: int = 48000, channels: int = 1, device=None) -> None:
+        self.recorder, self.rate, self.channels, self.device = recorder, int(rate), int(channels), device
+        self._stream = None
+
+    @staticmethod
+    def available() -> bool:
+        try:
+            import sounddevice  # noqa: F401
+        except Exception:  # noqa: BLE001 - missing module or missing PortAudio library
+            return False
+        return True
+
+    def start(self) -> "Microphone":
+        import sounddevice as sd
+
+        def callback(indata, frames, _time, _status):
+            # the block's first sample was captured about one block ago
+            self.recorder.append_audio(indata.copy(), self.rate, self.recorder.now() - frames / self.rate)
+
+        self._stream = sd.InputStream(samplerate=self.rate, channels=self.channels, dtype="int16",
+                                      device=self.device, callback=callback)
+        self._stream.start()
+        return self
+
+    def stop(self) -> None:
+        if self._stream is not None:
+            self._stream.stop()
+            self._stream.close()
+            self._stream = None
+
+
+def read_wav(path: str | os.PathLike) -> tuple[np.ndarray, int]:
+    """A PCM WAV as (samples int16 (S, C), rate)."""
+    import wave
+
+    path = Path(path)
+    try:
+        with wave.open(str(path), "rb") as w:
+            rate, ch, width, n = w.getframerate(), w.getnchannels(), w.getsampwidth(), w.getnframes()
+            raw = w.readframes(n)
+    except (OSError, EOFError, wave.Error) as exc:
+        raise FacebankError(f"{path}: not a readable PCM WAV file ({exc})") from None
+    if width == 2:
+        s = np.frombuffer(raw, "<i2")
+    elif width == 1:
+        s = ((np.frombuffer(raw, np.uint8).astype(np.int16) - 128) << 8).astype(np.int16)
+    elif width == 3:
+        b = np.frombuffer(raw, np.uint8).reshape(-1, 3)
+        s = (b[:, 2].astype(np.int8).astype(np.int16) << 8 | b[:, 1]).astype(np.int16)
+    elif width == 4:
+        s = (np.frombuffer(raw, "<i4") >> 16).astype(np.int16)
+    else:
+        raise FacebankError(f"{path}: {8 * width}-bit WAV is not supported (8/16/24/32-bit PCM)")
+    return s.reshape(-1, ch).copy(), rate
+
+
+def write_wav(path: str | os.PathLike, samples: np.ndarray, rate: int) -> Path:
+    """Write int16 samples (S,) or (S, C) as a PCM WAV; returns the path."""
+    import wave
+
+    path = Path(path)
+    s = np.asarray(samples, dtype="<i2")
+    if s.ndim == 1:
+        s = s[:, None]
+    with wave.open(str(path), "wb") as w:
+        w.setnchannels(s.shape[1])
+        w.setsampwidth(2)
+        w.setframerate(int(rate))
+        w.writeframes(np.ascontiguousarray(s).tobytes())
+    return path
+
+
+# ---------------------------------------------------------------------------------------------------
+# reading
+# ---------------------------------------------------------------------------------------------------
+
+def read_recording(path: str | os.PathLike) -> Recording:
+    """Read a ``.fbrec`` session; a torn tail (a crash while writing) is ignored and reported in
+    ``Recording.torn_bytes``. Raises FacebankError when the header itself is unreadable."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    if not data.startswith(MAGIC):
+        raise FacebankError(f"{path}: not a facebank session (expected the FBREC header)")
+    pos = len(MAGIC)
+    if len(data) < pos + 6:
+        raise FacebankError(f"{path}: the header is truncated")
+    version, hlen = struct.unpack_from("<HI", data, pos)
+    pos += 6
+    if version != VERSION:
+        raise FacebankError(f"{path}: session format version {version}, this facebank reads {VERSION}")
+    if len(data) < pos + hlen + 4:
+        raise FacebankError(f"{path}: the header is truncated")
+    js = data[pos:pos + hlen]
+    (crc,) = struct.unpack_from("<I", data, pos + hlen)
+    if zlib.crc32(js) != crc:
+        raise FacebankError(f"{path}: the header is corrupt (CRC mismatch)")
+    header = json.loads(js)
+    pos += hlen + 4
+    k, d, n = len(header["markers"]), int(header["dims"]), len(header["names"])
+    blocks, audio, meta, end = [], [], [], None
+    while pos + _CHUNK.size <= len(data):
+        tag, length, crc = _CHUNK.unpack_from(data, pos)
+        body = pos + _CHUNK.size
+        if body + length > len(data):
+            break
+        payload = data[body:body + length]
+        if zlib.crc32(payload, zlib.crc32(tag)) != crc:
+            break
+        try:
+            if tag == b"FRMS":
+                blocks.append(_frames_chunk(payload, k, d, n))
+            elif tag == b"AUDI":
+                start, rate, ch = struct.unpack_from("<dIH", payload, 0)
+                audio.append((start, rate, np.frombuffer(payload, "<i2", offset=14).reshape(-1, ch)))
+            elif tag == b"META":
+                meta.append(json.loads(payload))
+            elif tag == b"ENDS":
+                end = json.loads(payload)
+        except (ValueError, struct.error):
+            break
+        pos = body + length
+    torn = len(data) - pos
+    cat = (lambda key, shape, dt: np.concatenate([b[key] for b in blocks]) if blocks
+           else np.zeros((0,) + shape, dt))
+    head = cat("head", (16,), np.float32).astype(np.float64).reshape(-1, 4, 4)
+    has_head = np.isfinite(head).all(axis=(1, 2))
+    if has_head.any():
+        head[~has_head] = np.eye(4)
+    else:
+        head = None
+    return Recording(path=path, header=header, frames=cat("frame", (), np.int64), times=cat("time", (), np.float64),
+                     sender_times=cat("sender", (), np.float64), markers=cat("markers", (k, d), np.float32),
+                     weights=cat("weights", (n,), np.float32), head_pose=head, audio=_join_audio(audio),
+                     meta=meta, end=end, torn_bytes=torn)
+
+
+def _frames_chunk(p: bytes, k: int, d: int, n: int) -> dict:
+    (f,) = struct.unpack_from("<I", p, 0)
+    pos = 4
+    out = {}
+    for key, dt, shape in (("frame", "<i8", (f,)), ("time", "<f8", (f,)), ("sender", "<f8", (f,)),
+                           ("markers", "<f4", (f, k, d)), ("weights", "<f4", (f, n)), ("head", "<f4", (f, 16))):
+        count = int(np.prod(shape))
+        out[key] = np.frombuffer(p, dt, count=count, offset=pos).reshape(shape)
+        pos += count * np.dtype(dt).itemsize
+    if pos != len(p):
+        raise ValueError("FRMS chunk size does not match its frame count")
+    return out
+
+
+def _join_audio(blocks: list) -> tuple | None:
+    """Audio blocks placed on the session clock: (samples (S, C) int16, rate, start)."""
+    if not blocks:
+        return None
+    blocks.sort(key=lambda b: b[0])
+    start, rate, first = blocks[0]
+    ch = first.shape[1]
+    blocks = [b for b in blocks if b[1] == rate and b[2].shape[1] == ch]
+    end = max(int(round((s - start) * rate)) + len(x) for s, _, x in blocks)
+    out = np.zeros((end, ch), np.int16)
+    for s, _, x in blocks:
+        i = int(round((s - start) * rate))
+        out[i:i + len(x)] = x
+    return out, rate, start

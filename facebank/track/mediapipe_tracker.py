@@ -1,0 +1,265 @@
+"""MediaPipe face-mesh tracker: video or webcam frames in, 478 landmarks out, streamed to ``facebank live``.
+
+The front of the live path: each frame's landmarks become markers (OSC ``/facebank/frame``: int frame,
+float time, then x y z per marker in the map's order, NaN when no face is found). It runs in its own
+process and virtual environment (mediapipe 0.10.21 pins numpy < 2), so this file imports nothing from
+facebank: only numpy, cv2, mediapipe and python-osc. Run it as a script
+(``.venv-track/bin/python facebank/track/mediapipe_tracker.py --video FILE``) or through
+``facebank track``, which finds that interpreter.
+
+Coordinates sent: MediaPipe's image-normalised landmarks (x right, y down, z towards the camera
+negative, scaled like x) turned into the model frame facebank uses (+x the subject's left as seen by a
+camera facing them, +y up, +z out of the face) and scaled so that the outer eye corners (landmarks 33
+and 263) lie ``eye_corner_distance`` apart: the character's distance, in the map's units, which the map
+stores under ``[track]``. Head motion is left in; ``facebank live`` removes it with the map's
+``[stabilise]`` markers. Landmarks are float64 here and float32 on the wire (OSC floats).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["FaceMeshTracker", "TrackResult", "read_track_map", "to_model_frame", "gaze", "main",
+           "N_LANDMARKS", "EYE_CORNERS"]
+
+#: landmarks with irises (refine_landmarks=True): 468 face + 2 x 5 iris
+N_LANDMARKS = 478
+#: outer eye corners used for scale: subject's right (image left) and subject's left
+EYE_CORNERS = (33, 263)
+_NAME = re.compile(r"^mp(\d{3})$")
+
+
+@dataclass
+class TrackResult:
+    """Landmarks of one frame: ``points`` (478, 3) float64 in image pixels (x, y, z*width), or None."""
+
+    frame: int
+    time: float
+    points: np.ndarray | None
+    width: int
+    height: int
+
+
+def read_track_map(path) -> tuple[list[int], float, str]:
+    """Landmark indices in map order, the eye-corner distance (model units) and the units of a map.
+
+    Map marker names are ``mpNNN`` (NNN the MediaPipe landmark index); other markers are sent as NaN.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise SystemExit(f"facebank track: error: {path}: cannot read the map ({exc})")
+    markers = data.get("markers")
+    if not isinstance(markers, dict) or not markers:
+        raise SystemExit(f"facebank track: error: {path}: no [markers.*] tables")
+    idx = []
+    for name in markers:
+        m = _NAME.match(name)
+        idx.append(int(m.group(1)) if m and int(m.group(1)) < N_LANDMARKS else -1)
+    track = data.get("track", {}) if isinstance(data.get("track"), dict) else {}
+    dist = float(track.get("eye_corner_distance", 9.0))
+    return idx, dist, str(data.get("units", "cm"))
+
+
+def to_model_frame(points: np.ndarray, eye_corner_distance: float | None) -> np.ndarray:
+    """Pixel landmarks (L, 3) -> the model frame (+x subject's left, +y up, +z out of the face), scaled
+    so the outer eye corners lie ``eye_corner_distance`` apart (None: pixels), centred on their midpoint."""
+    p = np.asarray(points, dtype=np.float64)
+    # image x grows to the camera's right = the subject's left; image y grows down; z < 0 is nearer the camera
+    q = np.stack([p[:, 0], -p[:, 1], -p[:, 2]], axis=1)
+    a, b = q[EYE_CORNERS[0]], q[EYE_CORNERS[1]]
+    q -= (a + b) / 2
+    if eye_corner_distance is not None:
+        d = float(np.linalg.norm(a - b))
+        if d > 0:
+            q *= eye_corner_distance / d
+    return q
+
+
+def gaze(points: np.ndarray) -> dict[str, float]:
+    """Eye gaze from the iris landmarks: ARKit ``eyeLook*`` weights in [0, 1] (needs 478 landmarks).
+
+    The iris centre's offset from the eye's centre, over half the eye's width (horizontal) or its
+    height (vertical); a quick read-out for the terminal and for banks driven by weights. The marker
+    path (the iris landmarks bound to the eyeballs in ``mediapipe-ict.toml``) needs none of it."""
+    p = np.asarray(points, dtype=np.float64)
+    out = {}
+    # (side, iris centre, outer corner, inner corner, upper lid, lower lid); image x: subject's right eye left
+    for side, iris, outer, inner, up, down in (("R", 468, 33, 133, 159, 145), ("L", 473, 263, 362, 386, 374)):
+        c = (p[outer, :2] + p[inner, :2]) / 2
+        half = max(np.linalg.norm(p[outer, :2] - p[inner, :2]) / 2, 1e-9)
+        dx = (p[iris, 0] - c[0]) / half     # + towards the image right
+        dy = (p[iris, 1] - (p[up, 1] + p[down, 1]) / 2) / half  # + down
+        toward_nose = dx if side == "R" else -dx
+        out[f"eyeLookIn_{side}"] = float(np.clip(toward_nose / 0.35, 0, 1))
+        out[f"eyeLookOut_{side}"] = float(np.clip(-toward_nose / 0.35, 0, 1))
+        out[f"eyeLookDown_{side}"] = float(np.clip(dy / 0.25, 0, 1))
+        out[f"eyeLookUp_{side}"] = float(np.clip(-dy / 0.25, 0, 1))
+    return out
+
+
+class FaceMeshTracker:
+    """MediaPipe's legacy face mesh (``mediapipe.solutions.face_mesh``) on one face, irises refined.
+
+    ``track(frame_bgr)`` -> (478, 3) float64 pixel landmarks, or None when no face is found.
+    ``static=True`` detects on every frame (still images); otherwise it tracks between frames.
+    """
+
+    def __init__(self, *, static: bool = False, min_confidence: float = 0.5) -> None:
+        import mediapipe as mp
+
+        self._mesh = mp.solutions.face_mesh.FaceMesh(
+            static_image_mode=static, max_num_faces=1, refine_landmarks=True,
+            min_detection_confidence=min_confidence, min_tracking_confidence=min_confidence)
+
+    def track(self, frame_bgr: np.ndarray) -> np.ndarray | None:
+        import cv2
+
+        h, w = frame_bgr.shape[:2]
+        res = self._mesh.process(cv2.cvtColor(frame_bgr, cv2.COLOR_BGR2RGB))
+        if not res.multi_face_landmarks:
+            return None
+        lm = res.multi_face_landmarks[0].landmark
+        return np.array([(p.x * w, p.y * h, p.z * w) for p in lm], dtype=np.float64)
+
+    def close(self) -> None:
+        self._mesh.close()
+
+
+def _frames(args):
+    """(index, time s, BGR image) from --video, --camera or --image."""
+    import cv2
+
+    if args.image:
+        img = cv2.imread(args.image) if args.image != "astronaut" else _astronaut()
+        if img is None:
+            raise SystemExit(f"facebank track: error: {args.image}: cannot read the image")
+        for i in range(args.max_frames or 1):
+            yield i, i / args.rate, img
+        return
+    cap = cv2.VideoCapture(args.video if args.video else int(args.camera))
+    if not cap.isOpened():
+        what = args.video or f"camera {args.camera}"
+        raise SystemExit(f"facebank track: error: {what}: cannot open")
+    rate = cap.get(cv2.CAP_PROP_FPS) or args.rate
+    t0 = time.monotonic()
+    i = 0
+    try:
+        while args.max_frames is None or i < args.max_frames:
+            ok, img = cap.read()
+            if not ok:
+                break
+            t = i / rate if args.video else time.monotonic() - t0
+            yield i, t, img
+            i += 1
+    finally:
+        cap.release()
+
+
+def _astronaut():
+    import cv2
+    from skimage import data
+
+    return cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+
+
+def _parse_send(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    try:
+        return host or "127.0.0.1", int(port)
+    except ValueError:
+        raise SystemExit(f"facebank track: error: --send must be HOST:PORT, got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="facebank track", description=__doc__.split("\n\n")[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--video", metavar="FILE", help="a video file")
+    src.add_argument("--camera", metavar="N", help="a camera index (0 = the first webcam)")
+    src.add_argument("--image", metavar="FILE", help="a still image ('astronaut': scikit-image's), repeated")
+    p.add_argument("--map", metavar="MAP.toml", help="marker map with mpNNN markers (default: all 478 landmarks)")
+    p.add_argument("--send", metavar="HOST:PORT", help="stream /facebank/frame over OSC to facebank live")
+    p.add_argument("--save", metavar="FILE.npz", help="save landmarks (T, 478, 3) pixels, times and image size")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--rate", type=float, default=30.0, help="frame rate of --image / a video without one")
+    p.add_argument("--realtime", action="store_true", help="pace a video at its frame rate (default: as fast as possible)")
+    p.add_argument("--quiet", action="store_true", help="no per-second status line")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.map:
+        order, eye_dist, units = read_track_map(args.map)
+    else:
+        order, eye_dist, units = list(range(N_LANDMARKS)), 9.0, "cm"
+    order_arr = np.array(order)
+    valid = order_arr >= 0
+    client = None
+    if args.send:
+        from pythonosc.udp_client import SimpleUDPClient
+
+        client = SimpleUDPClient(*_parse_send(args.send))
+    tracker = FaceMeshTracker(static=bool(args.image))
+    saved_pts, saved_t = [], []
+    n_found = n_frames = 0
+    size = (0, 0)
+    t_start = time.perf_counter()
+    t_track = 0.0
+    last_status = t_start
+    nan_row = np.full((len(order), 3), np.nan)
+    for i, t, img in _frames(args):
+        if args.realtime and args.video:
+            delay = t - (time.perf_counter() - t_start)
+            if delay > 0:
+                time.sleep(delay)
+        size = img.shape[1], img.shape[0]
+        t0 = time.perf_counter()
+        pts = tracker.track(img)
+        t_track += time.perf_counter() - t0
+        n_frames += 1
+        if pts is not None:
+            n_found += 1
+        if args.save:
+            saved_pts.append(pts if pts is not None else np.full((N_LANDMARKS, 3), np.nan))
+            saved_t.append(t)
+        if client is not None:
+            out = nan_row.copy()
+            if pts is not None and len(pts) >= N_LANDMARKS:
+                model = to_model_frame(pts, eye_dist)
+                out[valid] = model[order_arr[valid]]
+            elif pts is not None:  # 468 landmarks (no irises): iris markers stay NaN
+                model = to_model_frame(pts, eye_dist)
+                ok = valid & (order_arr < len(pts))
+                out[ok] = model[order_arr[ok]]
+            client.send_message("/facebank/frame", [int(i), float(t), *map(float, out.reshape(-1))])
+        now = time.perf_counter()
+        if not args.quiet and now - last_status >= 1.0:
+            last_status = now
+            sys.stderr.write(f"\rtrack: frame {i}, face in {n_found}/{n_frames}, "
+                             f"{n_frames / max(t_track, 1e-9):.1f} frames/s\n")
+    tracker.close()
+    wall = time.perf_counter() - t_start
+    if args.save:
+        np.savez(args.save, landmarks=np.array(saved_pts, dtype=np.float64).reshape(-1, N_LANDMARKS, 3),
+                 times=np.array(saved_t), size=np.array(size))
+    fps = n_frames / t_track if t_track > 0 else math.nan
+    print(f"track: {n_frames} frames, face found in {n_found}; tracking {fps:.1f} frames/s = "
+          f"{fps * N_LANDMARKS:,.0f} landmarks/s ({t_track / max(n_frames, 1) * 1e3:.1f} ms a frame, "
+          f"{wall:.2f} s wall)" + (f"; sent {len(order)} markers in {units} to {args.send}" if client else "")
+          + (f"; saved {args.save}" if args.save else ""), flush=True)
+    return 0 if n_found else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,14 @@
+"""The browser viewer: the character shaded in 3D on the browser's GPU, its markers and mask, live weights.
+
+``start_viewer(bank, binding)`` serves the page on 127.0.0.1 and returns a ``ViewerServer``; its
+``session`` (``ViewerSession``) holds what the page edits: the mask solve, bounds, gains, keys and the
+timeline. ``facebank view`` and ``facebank live --view`` are thin layers over it.
+"""
+
+from __future__ import annotations
+
+from .server import (STATIC, Key, Timeline, ViewerServer, ViewerSession, interpolate_keys, load_timeline,
+                     mask_edges, start_viewer)
+
+__all__ = ["start_viewer", "ViewerServer", "ViewerSession", "Timeline", "Key", "load_timeline",
+           "interpolate_keys", "mask_edges", "STATIC"]

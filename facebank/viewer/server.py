@@ -1,0 +1,929 @@
+"""The browser viewer's server side: an HTTP server for the page and the character, and a session.
+
+The page (``static/``) loads the character once as a GLB with morph targets and blends on the browser's
+GPU; per frame it receives only weights (and the mask's positions) over the WebSocket feed
+(``facebank.live.wsfeed.WeightFeed``). ``ViewerSession`` owns what the page edits: a ``Solver`` for
+the mask (dragging a control point re-solves the face from the mask's positions), per-expression bounds
+and per-marker gains (applied to the running solve at once, saved back to the character on request),
+keys of poses that interpolate into a sequence, and a timeline (a recorded session or an offline take).
+
+Wire conventions: positions are in the bank's model units (``hello.units``); ``hello.scale`` is metres
+per model unit, the scale the GLB was written with (glTF is metres). Weights follow ``hello.names``,
+the bank's order, which is also the GLB's morph-target order. Solves run in float64; the wire carries
+JSON numbers. The HTTP server and the feed bind 127.0.0.1 and refuse foreign Host / Origin headers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import http.server
+import json
+import mimetypes
+import os
+import tempfile
+import threading
+import time
+import webbrowser
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Literal, Sequence
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from ..bank import Bank
+from ..binding import Binding, MarkerMap
+from ..errors import FacebankError
+from ..take import unit_scale
+
+__all__ = ["Timeline", "Key", "ViewerSession", "ViewerServer", "start_viewer", "mask_edges",
+           "load_timeline", "interpolate_keys", "STATIC"]
+
+#: the page, its script and the vendored three.js modules
+STATIC = Path(__file__).resolve().parent / "static"
+
+Interpolation = Literal["linear", "smooth"]
+
+
+# --------------------------------------------------------------------------------------------- mask
+
+def mask_edges(points: np.ndarray, *, max_ratio: float = 2.5) -> np.ndarray:
+    """The mask: control points linked into a mesh, as the edges of a Delaunay triangulation.
+
+    Parameters
+    ----------
+    points : ndarray of shape (K, 3) or (K, 2)
+        Neutral bound points, model units; triangulated as seen from the front (x, y).
+    max_ratio : float
+        Edges longer than ``max_ratio`` times the median edge are dropped (the long slivers of the
+        convex hull that link, say, a temple to the chin).
+
+    Returns
+    -------
+    edges : ndarray of shape (E, 2), int64
+        Index pairs (i < j) into ``points``, sorted.
+    """
+    p = np.asarray(points, dtype=np.float64)[:, :2]
+    k = len(p)
+    if k < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    uniq, first = np.unique(np.round(p, 9), axis=0, return_index=True)
+    if len(uniq) < 3 or np.linalg.matrix_rank(uniq - uniq.mean(axis=0)) < 2:
+        order = np.argsort(p[:, 0] + 1e-6 * p[:, 1])  # collinear: a polyline
+        e = np.stack([order[:-1], order[1:]], axis=1)
+        return np.unique(np.sort(e, axis=1), axis=0)
+    from scipy.spatial import Delaunay
+
+    tri = Delaunay(p[first]).simplices
+    tri = first[tri]
+    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    length = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1)
+    keep = length <= max_ratio * np.median(length)
+    return e[keep].astype(np.int64)
+
+
+# ----------------------------------------------------------------------------------------- timeline
+
+@dataclass(frozen=True, eq=False)
+class Timeline:
+    """Weight curves to scrub: a recorded session, an offline take solved on the bank, or keys.
+
+    Attributes
+    ----------
+    times : ndarray of shape (T,), float64, seconds
+    weights : ndarray of shape (T, N), float64
+        In the bank's expression order (columns a source lacks are at the bank's rest value).
+    markers : ndarray of shape (T, K, 3), float64, or None
+        Marker positions in model space (neutral bound point + displacement), model units, NaN where
+        missing; present when the timeline was solved from markers.
+    source : str
+    """
+
+    times: np.ndarray
+    weights: np.ndarray
+    markers: np.ndarray | None = None
+    source: str = "<memory>"
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.times)
+
+
+def _align_weights(bank: Bank, names: Sequence[str], weights: np.ndarray, source: str) -> np.ndarray:
+    """Columns named ``names`` -> the bank's order; unknown names are an error, absent ones rest."""
+    from ..names import to_arkit
+
+    w = np.asarray(weights, dtype=np.float64)
+    out = np.tile(bank.rest, (len(w), 1))
+    lookup = {n: i for i, n in enumerate(bank.names)}
+    lookup.update({to_arkit(n): i for i, n in enumerate(bank.names) if to_arkit(n)})
+    matched = 0
+    for j, name in enumerate(names):
+        i = lookup.get(name, lookup.get(to_arkit(name) or "", None))
+        if i is not None:
+            out[:, i] = w[:, j]
+            matched += 1
+    if matched == 0:
+        raise FacebankError(f"{source}: none of its {len(names)} weight columns ({', '.join(list(names)[:4])}...) "
+                            f"name an expression of the bank ({', '.join(bank.names[:4])}...)")
+    return out
+
+
+def load_timeline(path: str | os.PathLike, bank: Bank, marker_map: MarkerMap | Binding | None = None, *,
+                  kind: Literal["auto", "weights", "take", "session"] = "auto") -> Timeline:
+    """A timeline from a weights CSV, a recorded session (.fbrec) or a take solved on ``bank``.
+
+    ``kind="auto"`` reads a ``.csv`` whose header starts ``frame,time`` as weights, ``.fbrec`` as a
+    session (its recorded weights when it holds them, else its markers solved), anything else as a take
+    of markers (needs ``marker_map``).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FacebankError(f"{path}: no such file")
+    if kind == "auto":
+        ext = path.suffix.lower()
+        if ext == ".fbrec":
+            kind = "session"
+        elif ext == ".csv" and path.read_text(errors="replace")[:11].startswith("frame,time,"):
+            kind = "weights"
+        else:
+            kind = "take"
+    if kind == "weights":
+        from ..formats.weights import read_weights_csv
+
+        names, times, weights = read_weights_csv(path)
+        return Timeline(times, _align_weights(bank, names, weights, str(path)), None, str(path))
+    if kind == "session":
+        from ..live.recording import read_recording
+
+        rec = read_recording(path)
+        w = getattr(rec, "weights", None)
+        names = getattr(rec, "names", None)
+        if w is not None and names is not None and len(w):
+            times = np.asarray(getattr(rec, "times", None) if getattr(rec, "times", None) is not None
+                               else rec.take.times, dtype=np.float64)
+            return Timeline(times, _align_weights(bank, names, w, str(path)), None, str(path))
+        take = rec.take
+    else:
+        from ..formats import read_take
+
+        take = read_take(path)
+    if marker_map is None:
+        raise FacebankError(f"{path}: a marker map is needed to solve a take of markers (--map MAP.toml)")
+    return solve_timeline(bank, marker_map, take)
+
+
+def solve_timeline(bank: Bank, marker_map: MarkerMap | Binding, take, *, gains: np.ndarray | None = None,
+                   ) -> Timeline:
+    """Solve ``take`` on ``bank`` (its bounds) into a Timeline; ``gains`` (K, 3) override the map's."""
+    import warnings
+
+    from ..retarget import retarget
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        mm = marker_map
+        if gains is not None:
+            binding = marker_map.bind(bank) if isinstance(marker_map, MarkerMap) else marker_map
+            mm = dataclasses.replace(binding, gains=np.asarray(gains, dtype=np.float64))
+            stab = None
+            if isinstance(marker_map, MarkerMap) and isinstance(marker_map.extra.get("stabilise"), dict):
+                stab = marker_map.extra["stabilise"].get("markers")
+            res = retarget(bank, mm, take.to_units(marker_map.units) if take.units != "px" else take,
+                           stabilise=stab)
+        else:
+            res = retarget(bank, mm, take)
+    p0 = res.binding.points(bank.neutral)[:, : res.displacements.shape[2]]
+    markers = None
+    if res.displacements.shape[2] == 3:
+        markers = p0[None] + res.displacements / np.where(res.binding.gains == 0, 1.0, res.binding.gains)[None]
+    return Timeline(np.asarray(res.times, dtype=np.float64), res.weights, markers, take.source)
+
+
+# ---------------------------------------------------------------------------------------------- keys
+
+@dataclass(frozen=True)
+class Key:
+    """A stored pose: weights (N,) float64 at ``time`` seconds."""
+
+    time: float
+    weights: np.ndarray
+
+
+def interpolate_keys(keys: Sequence[Key], rate: float = 30.0, *,
+                     interpolation: Interpolation = "smooth") -> tuple[np.ndarray, np.ndarray]:
+    """Sample keys into a sequence: times (T,) from the first key to the last at ``rate`` Hz, weights (T, N).
+
+    ``"linear"`` blends neighbouring keys linearly; ``"smooth"`` eases in and out of each key
+    (smoothstep), so the curve is flat at every key. Weights stay within the keys' range, hence
+    within the bounds the keys obeyed.
+    """
+    if not keys:
+        raise FacebankError("keys: no keys to interpolate; store a pose as a key first")
+    if interpolation not in ("linear", "smooth"):
+        raise FacebankError(f"keys: unknown interpolation {interpolation!r}, expected linear or smooth")
+    if not (np.isfinite(rate) and rate > 0):
+        raise FacebankError(f"keys: rate must be > 0, got {rate}")
+    ks = sorted(keys, key=lambda k: k.time)
+    kt = np.array([k.time for k in ks], dtype=np.float64)
+    kw = np.stack([np.asarray(k.weights, dtype=np.float64) for k in ks])
+    if len(ks) == 1:
+        return kt.copy(), kw.copy()
+    n = int(np.floor((kt[-1] - kt[0]) * rate + 1e-9)) + 1
+    t = kt[0] + np.arange(n) / rate
+    if t[-1] < kt[-1] - 1e-9:
+        t = np.append(t, kt[-1])
+    seg = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, len(kt) - 2)
+    span = kt[seg + 1] - kt[seg]
+    u = np.where(span > 0, (t - kt[seg]) / np.where(span > 0, span, 1.0), 1.0)
+    u = np.clip(u, 0.0, 1.0)
+    if interpolation == "smooth":
+        u = u * u * (3.0 - 2.0 * u)
+    w = kw[seg] * (1.0 - u)[:, None] + kw[seg + 1] * u[:, None]
+    return t, w
+
+
+# ------------------------------------------------------------------------------------------- session
+
+class ViewerSession:
+    """What the viewer page edits, and the Solver that answers it.
+
+    Parameters
+    ----------
+    bank : Bank
+        The character's solve bank: N expressions, V vertices, model units ``units``.
+    binding : Binding
+        The K markers, which are also the mask's control points (their neutral bound points P0).
+    character : object, optional
+        A loaded character (``facebank.character``); ``save`` writes bounds and gains back to it.
+    character_path : path, optional
+        Where ``save`` writes (default: the character's own path; else ``<bank>.viewer.toml``).
+    marker_map : MarkerMap, optional
+        The map, for re-solving a take of markers when gains or bounds change, and for saving gains.
+    timeline : Timeline, optional
+    take : Take, optional
+        When given, the timeline is solved from it and re-solved on every bound or gain change.
+    units : str
+        Model units of the bank.
+    drag_weight : float
+        Importance of the dragged control point relative to the others (which hold the mask where
+        it is): the mask solve is ``minimize sum_k w_k^2 |P0_k + A_k w - m_k|^2  s.t.  lo <= w <= hi``
+        with w_dragged multiplied by ``drag_weight``.
+    publish : callable, optional
+        Called with every frame message the session produces (``WeightFeed.publish``).
+
+    Callbacks (decorators, like viser's ``@handle.on_update``): ``on_bounds(fn(lo, hi))``,
+    ``on_gains(fn(gains))``, ``on_weights(fn(weights))`` -- a live server applies bound and gain
+    changes to its own running solve through them.
+    """
+
+    def __init__(self, bank: Bank, binding: Binding, *, character=None, character_path=None,
+                 marker_map: MarkerMap | None = None, timeline: Timeline | None = None, take=None,
+                 units: str = "cm", drag_weight: float = 10.0, rate: float = 30.0,
+                 publish: Callable[[dict], None] | None = None) -> None:
+        from ..solve import Solver
+
+        if binding.n_markers == 0:
+            raise FacebankError(f"{binding.source}: the viewer needs at least one marker for the mask")
+        if not (np.isfinite(drag_weight) and drag_weight > 0):
+            raise FacebankError(f"viewer: drag_weight must be > 0, got {drag_weight}")
+        self.bank = bank
+        self.binding = binding
+        self.character = character
+        self.character_path = Path(character_path) if character_path else None
+        self.marker_map = marker_map
+        self.units = units
+        self.scale = unit_scale(units, "m", where="viewer: units")
+        self.drag_weight = float(drag_weight)
+        self.rate = float(rate)
+        self.publish = publish
+        self._Solver = Solver
+        self._lock = threading.RLock()
+        self.lo = np.array(bank.lo, dtype=np.float64)
+        self.hi = np.array(bank.hi, dtype=np.float64)
+        self.gains = np.array(binding.gains, dtype=np.float64)
+        # neutral bound points P0 (K, 3) and the bank's deltas there A (K, 3, N), model units
+        self.p0 = binding.points(bank.neutral)
+        self.A = np.ascontiguousarray(np.moveaxis(binding.points(bank.deltas), 0, -1))
+        self.edges = mask_edges(self.p0)
+        self.weights = np.array(bank.rest, dtype=np.float64)
+        self.mask = self.fit()
+        self.keys: list[Key] = []
+        self.frame = 0
+        self.take = take
+        self.timeline = timeline
+        if take is not None and timeline is None and marker_map is not None:
+            self.timeline = solve_timeline(bank, marker_map, take)
+        self.last: dict = {}
+        self._solvers: dict[int, object] = {}
+        self._cb: dict[str, list[Callable]] = {"bounds": [], "gains": [], "weights": []}
+
+    # ---- callbacks
+    def on_bounds(self, fn: Callable[[np.ndarray, np.ndarray], None]):
+        """Register ``fn(lo (N,), hi (N,))``, called after every bound change."""
+        self._cb["bounds"].append(fn)
+        return fn
+
+    def on_gains(self, fn: Callable[[np.ndarray], None]):
+        """Register ``fn(gains (K, 3))``, called after every gain change."""
+        self._cb["gains"].append(fn)
+        return fn
+
+    def on_weights(self, fn: Callable[[np.ndarray], None]):
+        """Register ``fn(weights (N,))``, called whenever the session's pose changes."""
+        self._cb["weights"].append(fn)
+        return fn
+
+    def _emit(self, what: str, *args) -> None:
+        for fn in self._cb[what]:
+            fn(*args)
+
+    # ---- geometry
+    def fit(self, weights: np.ndarray | None = None) -> np.ndarray:
+        """Bound points of the face at ``weights`` (default the current pose): P0 + A w, (K, 3) model units."""
+        w = self.weights if weights is None else np.asarray(weights, dtype=np.float64)
+        return self.p0 + self.A @ w
+
+    def _solver(self, dragged: int):
+        s = self._solvers.get(dragged)
+        if s is None:
+            rw = self.binding.weights.copy()
+            if dragged >= 0:
+                rw[dragged] *= self.drag_weight
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # unidentifiable shapes are listed in hello instead
+                s = self._Solver(self.binding.design(self.bank, 3), row_weights=np.repeat(rw, 3),
+                                 lo=self.lo, hi=self.hi, rest=np.clip(self.bank.rest, self.lo, self.hi),
+                                 names=self.bank.names)
+            self._solvers[dragged] = s
+        return s
+
+    def solve_mask(self, dragged: int = -1):
+        """Solve the face from the mask's positions: e = mask - P0 (deltas, model units).
+
+        Returns the ``SolveResult``; the session's weights take its weights."""
+        e = (self.mask - self.p0).reshape(-1)
+        t0 = time.perf_counter()
+        res = self._solver(dragged).solve(e, x0=self.weights)
+        self._solve_us = (time.perf_counter() - t0) * 1e6
+        self.weights = res.weights.copy()
+        self._last_status = (res.status, res.message, res.path)
+        return res
+
+    # ---- operations (each validates its input; the handlers below only parse the wire)
+    def drag(self, index: int, position: Sequence[float], *, release: bool = False) -> dict:
+        """Move control point ``index`` to ``position`` (3,) model units and re-solve the whole face.
+
+        While dragging, the point stays where the pointer put it and the others at the solved face;
+        on ``release`` every point snaps onto the solved face."""
+        k = self._marker_index(index)
+        p = np.asarray(position, dtype=np.float64)
+        if p.shape != (3,) or not np.isfinite(p).all():
+            raise FacebankError(f"mask: position must be 3 finite numbers, got {list(np.ravel(p))}")
+        with self._lock:
+            self.mask[k] = p
+            self.solve_mask(k)
+            fit = self.fit()
+            self.mask = fit.copy()
+            if not release:
+                self.mask[k] = p
+            return self._frame_message()
+
+    def set_weights(self, values: dict[str, float] | np.ndarray) -> dict:
+        """Pose by hand: set some weights (clipped to the bounds); the mask follows the face."""
+        with self._lock:
+            w = self.weights.copy()
+            if isinstance(values, dict):
+                for name, v in values.items():
+                    w[self._expr_index(name)] = float(v)
+            else:
+                v = np.asarray(values, dtype=np.float64)
+                if v.shape != w.shape:
+                    raise FacebankError(f"weights: expected {len(w)} values, got {v.shape}")
+                w = v.copy()
+            if not np.isfinite(w).all():
+                raise FacebankError("weights: values must be finite numbers")
+            self.weights = np.clip(w, self.lo, self.hi)
+            self.mask = self.fit()
+            self._solve_us = 0.0
+            return self._frame_message()
+
+    def set_bounds(self, index: int | str, lo: float | None = None, hi: float | None = None) -> dict:
+        """New bounds for one expression, applied to the running solve at once (the mask re-solves)."""
+        j = self._expr_index(index)
+        with self._lock:
+            nlo = self.lo[j] if lo is None else float(lo)
+            nhi = self.hi[j] if hi is None else float(hi)
+            if not (np.isfinite(nlo) and np.isfinite(nhi)) or nlo > nhi:
+                raise FacebankError(f"bounds: {self.bank.names[j]} needs finite lo <= hi, got lo {nlo}, hi {nhi}")
+            self.lo[j], self.hi[j] = nlo, nhi
+            self._solvers.clear()
+            self.solve_mask()
+            self.mask = self.fit()
+            self._resolve_timeline()
+            self._emit("bounds", self.lo.copy(), self.hi.copy())
+            return self._frame_message()
+
+    def set_gain(self, marker: int | str, gain: float | Sequence[float]) -> dict:
+        """Per-axis gain of one marker's displacement (a number sets all three axes).
+
+        Gains scale *tracked* displacements before the solve (a take's, a live server's); the mask is
+        already in model space, so its solve does not change, but a take is re-solved at once."""
+        k = self._marker_index(marker)
+        g = np.broadcast_to(np.asarray(gain, dtype=np.float64), (3,)) if np.ndim(gain) == 0 else \
+            np.asarray(gain, dtype=np.float64)
+        if g.shape != (3,) or not np.isfinite(g).all():
+            raise FacebankError(f"gain: marker {self.binding.names[k]} needs 1 or 3 finite numbers, got {gain!r}")
+        with self._lock:
+            self.gains[k] = g
+            self._resolve_timeline()
+            self._emit("gains", self.gains.copy())
+            return self._frame_message()
+
+    def add_key(self, t: float | None = None) -> Key:
+        """Store the current pose as a key at time ``t`` (default: one second after the last key)."""
+        with self._lock:
+            if t is None:
+                t = (max(k.time for k in self.keys) + 1.0) if self.keys else 0.0
+            t = float(t)
+            if not np.isfinite(t):
+                raise FacebankError(f"key: time must be a finite number of seconds, got {t}")
+            self.keys = [k for k in self.keys if abs(k.time - t) > 1e-9]
+            key = Key(t, self.weights.copy())
+            self.keys.append(key)
+            self.keys.sort(key=lambda k: k.time)
+            return key
+
+    def delete_key(self, index: int) -> None:
+        with self._lock:
+            if not 0 <= int(index) < len(self.keys):
+                raise FacebankError(f"key: index {index} is outside 0..{len(self.keys) - 1}")
+            del self.keys[int(index)]
+
+    def key_sequence(self, rate: float | None = None, interpolation: Interpolation = "smooth"):
+        """The keys interpolated: (times (T,), weights (T, N)); see ``interpolate_keys``."""
+        with self._lock:
+            return interpolate_keys(self.keys, self.rate if rate is None else rate, interpolation=interpolation)
+
+    def export_keys(self, path: str | os.PathLike, *, rate: float | None = None,
+                    interpolation: Interpolation = "smooth") -> Path:
+        """Write the key sequence like any take's result: a weights CSV (``.csv``) or an animated GLB."""
+        path = Path(path)
+        t, w = self.key_sequence(rate, interpolation)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix.lower() in (".glb", ".gltf"):
+            from ..formats.gltf import write_gltf
+
+            if len(t) == 1:
+                return write_gltf(path, self.bank, weights=w, units=self.units)
+            return write_gltf(path, self.bank, weights=w, times=t, units=self.units)
+        from ..formats.weights import write_weights_csv
+
+        return write_weights_csv(path, self.bank.names, t, w)
+
+    def seek(self, frame: int) -> dict:
+        """Show frame ``frame`` of the timeline (weights, and markers when it has them)."""
+        with self._lock:
+            if self.timeline is None:
+                raise FacebankError("seek: no timeline loaded (view --take, --session or --weights FILE)")
+            f = int(frame)
+            if not 0 <= f < self.timeline.n_frames:
+                raise FacebankError(f"seek: frame {f} is outside 0..{self.timeline.n_frames - 1}")
+            self.frame = f
+            self.weights = np.clip(self.timeline.weights[f], self.lo, self.hi)
+            self.mask = self.fit()
+            self._solve_us = 0.0
+            msg = self._frame_message()
+            if self.timeline.markers is not None:
+                msg["markers"] = self.timeline.markers[f]
+            msg["time"] = float(self.timeline.times[f])
+            return msg
+
+    def save(self, path: str | os.PathLike | None = None) -> Path:
+        """Write the bounds and gains back: into the character file, else beside the bank.
+
+        A character is written through ``facebank.character`` (its ``save_character``) when that is
+        available; otherwise bounds go to a ``[bounds]`` table and gains to the map in one TOML file."""
+        with self._lock:
+            lo, hi, gains = self.lo.copy(), self.hi.copy(), self.gains.copy()
+        target = Path(path) if path else self.character_path
+        if self.character is not None:
+            try:
+                from .. import character as _ch
+            except ImportError:  # pragma: no cover - the rig issue's module is absent
+                _ch = None
+            saver = getattr(_ch, "save_character", None) if _ch else None
+            if saver is not None:
+                updated = _updated_character(self.character, self.bank, lo, hi, self.binding, gains)
+                if updated is not None:
+                    return Path(saver(updated, target) if target else saver(updated))
+        if target is None:
+            src = Path(self.bank.source)
+            target = (src.parent / f"{src.name}.viewer.toml") if src.exists() else \
+                Path("facebank-out/view/character.viewer.toml")
+        return _write_bounds_toml(target, self.bank.names, lo, hi, self.binding, gains,
+                                  self.marker_map, self.units)
+
+    # ---- wire
+    def hello(self, **extra) -> dict:
+        """The hello message: names, bounds, markers, the mask, the bank's deltas at the bound points."""
+        with self._lock:
+            msg = {
+                "type": "hello", "names": list(self.bank.names), "lo": self.lo, "hi": self.hi,
+                "rest": self.bank.rest, "markers": list(self.binding.names), "rate": self.rate,
+                "units": self.units, "scale": self.scale, "glb": "/character.glb",
+                "bound_points": self.p0, "bound_deltas": self.A, "mask_edges": self.edges,
+                "gains": self.gains, "weights": self.weights, "mask": self.mask,
+                "keys": [{"time": k.time} for k in self.keys],
+                "timeline": None if self.timeline is None else {
+                    "frames": self.timeline.n_frames, "url": "/api/timeline",
+                    "source": self.timeline.source},
+            }
+        msg.update(extra)
+        return msg
+
+    def state(self) -> dict:
+        """The session's state, for the page and tests: weights, bounds, gains, mask, keys, frame."""
+        with self._lock:
+            return {"type": "state", "names": list(self.bank.names), "weights": self.weights.tolist(),
+                    "lo": self.lo.tolist(), "hi": self.hi.tolist(), "gains": self.gains.tolist(),
+                    "mask": self.mask.tolist(), "frame": self.frame,
+                    "keys": [{"time": k.time, "weights": k.weights.tolist()} for k in self.keys],
+                    "status": list(getattr(self, "_last_status", (0, "", "")))}
+
+    def handle(self, msg: dict) -> dict | None:
+        """A client message -> the reply (sent back to that client); frames go to ``publish``.
+
+        Messages (positions in model units, ``index`` a marker or expression index, or a name)::
+
+            {"type": "mask", "index": k, "position": [x, y, z], "release": bool}
+            {"type": "weights", "weights": {name: value}}           # pose by hand
+            {"type": "bounds", "index": j, "lo": float, "hi": float}
+            {"type": "gain", "marker": k, "gain": g | [gx, gy, gz]}
+            {"type": "key", "time": t | null}  {"type": "delete_key", "index": i}
+            {"type": "export", "path": "keys.csv", "rate": 30, "interpolation": "smooth"}
+            {"type": "save", "path": null}     {"type": "seek", "frame": f}    {"type": "state"}
+        """
+        kind = msg.get("type")
+        try:
+            if kind == "mask":
+                out = self.drag(msg["index"], msg["position"], release=bool(msg.get("release", False)))
+            elif kind == "weights":
+                out = self.set_weights(msg["weights"])
+            elif kind == "bounds":
+                out = self.set_bounds(msg["index"], msg.get("lo"), msg.get("hi"))
+                self._publish(out)
+                return {"type": "bounds", "lo": self.lo.tolist(), "hi": self.hi.tolist()}
+            elif kind == "gain":
+                out = self.set_gain(msg["marker"], msg["gain"])
+                self._publish(out)
+                return {"type": "gains", "gains": self.gains.tolist()}
+            elif kind == "key":
+                key = self.add_key(msg.get("time"))
+                return {"type": "keys", "keys": [{"time": k.time} for k in self.keys], "added": key.time}
+            elif kind == "delete_key":
+                self.delete_key(msg["index"])
+                return {"type": "keys", "keys": [{"time": k.time} for k in self.keys]}
+            elif kind == "export":
+                p = self.export_keys(msg.get("path") or "facebank-out/view/keys.csv", rate=msg.get("rate"),
+                                     interpolation=msg.get("interpolation", "smooth"))
+                return {"type": "saved", "what": "keys", "path": str(p)}
+            elif kind == "save":
+                return {"type": "saved", "what": "character", "path": str(self.save(msg.get("path")))}
+            elif kind == "seek":
+                out = self.seek(msg["frame"])
+            elif kind == "state":
+                return self.state()
+            else:
+                return {"type": "error", "message": f"unknown message type {kind!r}"}
+        except FacebankError as exc:
+            return {"type": "error", "message": str(exc)}
+        except (KeyError, TypeError, ValueError) as exc:
+            return {"type": "error", "message": f"{kind}: malformed message ({exc!r})"}
+        self._publish(out)
+        return None
+
+    def _publish(self, msg: dict) -> None:
+        self.last = msg
+        self._emit("weights", self.weights.copy())
+        if self.publish is not None:
+            self.publish(msg)
+
+    def _frame_message(self) -> dict:
+        return {"type": "frame", "frame": self.frame, "time": 0.0, "weights": self.weights.copy(),
+                "head": None, "markers": None, "mask": self.mask.copy(),
+                "solve_us": float(getattr(self, "_solve_us", 0.0))}
+
+    def _resolve_timeline(self) -> None:
+        if self.take is None or self.marker_map is None:
+            return
+        self.timeline = solve_timeline(self.bank.with_bounds(self.lo, self.hi), self.marker_map, self.take,
+                                       gains=self.gains)
+
+    def _expr_index(self, index: int | str) -> int:
+        if isinstance(index, str):
+            return self.bank.index(index)
+        j = int(index)
+        if not 0 <= j < self.bank.n_expressions:
+            raise FacebankError(f"expression index {j} is outside 0..{self.bank.n_expressions - 1}")
+        return j
+
+    def _marker_index(self, index: int | str) -> int:
+        if isinstance(index, str):
+            if index not in self.binding.names:
+                raise FacebankError(f"marker {index!r} is not in the map")
+            return self.binding.names.index(index)
+        k = int(index)
+        if not 0 <= k < self.binding.n_markers:
+            raise FacebankError(f"marker index {k} is outside 0..{self.binding.n_markers - 1}")
+        return k
+
+
+def _updated_character(character, bank, lo, hi, binding, gains):
+    """The character with new bounds and gains, when its dataclass has the fields for it."""
+    try:
+        changes = {}
+        if hasattr(character, "with_bounds"):
+            character = character.with_bounds(dict(zip(bank.names, zip(lo.tolist(), hi.tolist()))))
+        elif dataclasses.is_dataclass(character) and hasattr(character, "bounds"):
+            changes["bounds"] = dict(zip(bank.names, zip(lo.tolist(), hi.tolist())))
+        mm = getattr(character, "marker_map", None)
+        if isinstance(mm, MarkerMap):
+            g = dict(zip(binding.names, map(tuple, gains.tolist())))
+            entries = tuple(dataclasses.replace(m, gain=g.get(m.name, m.gain)) for m in mm.markers)
+            changes["marker_map"] = dataclasses.replace(mm, markers=entries)
+        return dataclasses.replace(character, **changes) if changes else character
+    except (TypeError, ValueError):
+        return None
+
+
+def _write_bounds_toml(path: Path, names, lo, hi, binding: Binding, gains, marker_map, units) -> Path:
+    from ..formats.maptoml import map_to_dict
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = ["# bounds and marker gains saved by the facebank viewer", f'units = "{units}"', "", "[bounds]"]
+    for n, a, b in zip(names, lo, hi):
+        lines.append(f'"{n}" = [{a:.6g}, {b:.6g}]')
+    lines += ["", "[gains]"]
+    for n, g in zip(binding.names, gains):
+        lines.append(f'"{n}" = [{g[0]:.6g}, {g[1]:.6g}, {g[2]:.6g}]')
+    if marker_map is not None:
+        g = dict(zip(binding.names, map(tuple, np.asarray(gains).tolist())))
+        mm = dataclasses.replace(marker_map, markers=tuple(
+            dataclasses.replace(m, gain=g.get(m.name, m.gain)) for m in marker_map.markers))
+        d = map_to_dict(mm)
+        lines += ["", "# the marker map with the gains applied"]
+        for name, entry in d.get("markers", {}).items():
+            lines.append(f'[markers."{name}"]')
+            for key, val in entry.items():
+                lines.append(f"{key} = {json.dumps(val)}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# -------------------------------------------------------------------------------------------- server
+
+_ALLOWED_HOSTS = ("127.0.0.1", "localhost", "[::1]")
+
+
+class _Handler(http.server.BaseHTTPRequestHandler):
+    server_version = "facebank-viewer"
+    viewer: "ViewerServer"  # set on the subclass made per server
+
+    def log_message(self, fmt, *args):  # quiet: the CLI prints the URL, not every request
+        pass
+
+    def _host_ok(self) -> bool:
+        host = (self.headers.get("Host") or "").rsplit(":", 1)[0] if "]" not in (self.headers.get("Host") or "") \
+            else (self.headers.get("Host") or "").split("]")[0] + "]"
+        if host in _ALLOWED_HOSTS or host == self.viewer.host:
+            return True
+        self._send(403, b"forbidden host\n", "text/plain")
+        return False
+
+    def _send(self, code: int, body: bytes, ctype: str, extra: dict | None = None) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        for k, v in (extra or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def _json(self, obj, code: int = 200) -> None:
+        from ..live.wsfeed import encode
+
+        self._send(code, encode(obj).encode(), "application/json")
+
+    def do_HEAD(self):  # noqa: N802
+        self.do_GET()
+
+    def do_GET(self):  # noqa: N802
+        if not self._host_ok():
+            return
+        v = self.viewer
+        route = urlsplit(self.path).path
+        try:
+            if route in ("/", "/index.html"):
+                self._send(200, (STATIC / "index.html").read_bytes(), "text/html; charset=utf-8")
+            elif route.startswith("/static/"):
+                self._static(route[len("/static/"):])
+            elif route == "/favicon.ico":
+                self._send(204, b"", "image/x-icon")
+            elif route == "/character.glb":
+                self._send(200, v.glb(), "model/gltf-binary")
+            elif route == "/api/hello":
+                self._json(v.hello())
+            elif route == "/api/state":
+                self._json(v.session.state())
+            elif route == "/api/timeline":
+                tl = v.session.timeline
+                if tl is None:
+                    self._json({"type": "error", "message": "no timeline loaded"}, 404)
+                else:
+                    small = tl.markers is not None and tl.markers.size <= 600_000
+                    self._json({"type": "timeline", "times": tl.times, "weights": tl.weights,
+                                "markers": tl.markers if small else None, "source": tl.source})
+            elif route == "/api/keys.csv":
+                from ..formats.weights import write_weights_csv
+
+                with tempfile.TemporaryDirectory() as d:
+                    p = v.session.export_keys(Path(d) / "keys.csv")
+                    body = p.read_bytes()
+                self._send(200, body, "text/csv", {"Content-Disposition": 'attachment; filename="keys.csv"'})
+            else:
+                self._send(404, b"not found\n", "text/plain")
+        except FacebankError as exc:
+            self._json({"type": "error", "message": str(exc)}, 400)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+
+    def do_POST(self):  # noqa: N802
+        if not self._host_ok():
+            return
+        if urlsplit(self.path).path != "/api/message":
+            self._send(404, b"not found\n", "text/plain")
+            return
+        origin = self.headers.get("Origin")
+        if origin is not None and urlsplit(origin).hostname not in ("127.0.0.1", "localhost", "::1",
+                                                                    self.viewer.host):
+            self._send(403, b"forbidden origin\n", "text/plain")
+            return
+        n = int(self.headers.get("Content-Length") or 0)
+        if n > 65536:
+            self._send(413, b"message too large\n", "text/plain")
+            return
+        try:
+            msg = json.loads(self.rfile.read(n) or b"null")
+        except ValueError:
+            self._json({"type": "error", "message": "body is not JSON"}, 400)
+            return
+        if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
+            self._json({"type": "error", "message": "expected a JSON object with a \"type\""}, 400)
+            return
+        reply = self.viewer.session.handle(msg)
+        self._json(reply if reply is not None else {"type": "ok", "frame": self.viewer.session.last or None})
+
+    def _static(self, rel: str) -> None:
+        root = STATIC.resolve()
+        p = (root / rel).resolve()
+        if root not in p.parents or not p.is_file():
+            self._send(404, b"not found\n", "text/plain")
+            return
+        ctype = {".js": "text/javascript", ".mjs": "text/javascript", ".css": "text/css",
+                 ".html": "text/html; charset=utf-8"}.get(p.suffix, mimetypes.guess_type(p.name)[0] or
+                                                          "application/octet-stream")
+        self._send(200, p.read_bytes(), ctype)
+
+
+class ViewerServer:
+    """The viewer: an HTTP server (page, scripts, GLB, JSON API) and a WebSocket feed, both on 127.0.0.1.
+
+    Use ``start_viewer`` to make one. Attributes: ``session`` (ViewerSession), ``feed`` (WeightFeed),
+    ``url`` (the page), ``port``.
+    """
+
+    def __init__(self, session: ViewerSession, feed, *, host: str = "127.0.0.1", port: int = 8080,
+                 own_feed: bool = True) -> None:
+        self.session = session
+        self.feed = feed
+        self.host = host
+        self._own_feed = own_feed
+        self._glb: bytes | None = None
+        self._glb_lock = threading.Lock()
+        handler = type("Handler", (_Handler,), {"viewer": self})
+        try:
+            self._httpd = http.server.ThreadingHTTPServer((host, int(port)), handler)
+        except OSError as exc:
+            raise FacebankError(f"viewer: cannot listen on {host}:{port} ({exc.strerror})") from None
+        self._httpd.daemon_threads = True
+        self.port = self._httpd.server_address[1]
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
+
+    def hello(self) -> dict:
+        return self.session.hello(ws=self.feed.url)
+
+    def glb(self) -> bytes:
+        """The character as GLB (morph targets in the bank's order), written once and kept."""
+        with self._glb_lock:
+            if self._glb is None:
+                from ..formats.gltf import write_gltf
+
+                with tempfile.TemporaryDirectory() as d:
+                    p = write_gltf(Path(d) / "character.glb", self.session.bank, units=self.session.units)
+                    self._glb = p.read_bytes()
+            return self._glb
+
+    def start(self) -> "ViewerServer":
+        self._thread = threading.Thread(target=self._httpd.serve_forever, name="facebank-viewer-http",
+                                        daemon=True)
+        self._thread.start()
+        self.feed.set_hello(self.hello())
+        return self
+
+    def stop(self) -> None:
+        self._httpd.shutdown()
+        self._httpd.server_close()
+        if self._own_feed:
+            self.feed.stop()
+
+    def __enter__(self) -> "ViewerServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def publish_frame(self, weights: np.ndarray, *, frame: int = 0, t: float = 0.0,
+                      head: np.ndarray | None = None, markers: np.ndarray | None = None,
+                      solve_us: float = 0.0) -> None:
+        """Show a pose from elsewhere (a live server's solve): weights (N,), markers (K, 3) model units.
+
+        The session's pose follows it, so the page's mask, keys and bound changes start from it."""
+        s = self.session
+        with s._lock:
+            s.weights = np.clip(np.asarray(weights, dtype=np.float64), s.lo, s.hi)
+            s.mask = s.fit()
+            s.frame = int(frame)
+            mask = s.mask.copy()
+        self.feed.publish({"type": "frame", "frame": int(frame), "time": float(t), "weights": weights,
+                           "head": None if head is None else np.asarray(head).reshape(-1),
+                           "markers": markers, "mask": mask, "solve_us": float(solve_us)})
+
+
+def start_viewer(bank: Bank, binding: Binding, feed=None, *, port: int = 8080, ws_port: int = 0,
+                 host: str = "127.0.0.1", character=None, character_path=None,
+                 marker_map: MarkerMap | None = None, timeline: Timeline | None = None, take=None,
+                 units: str | None = None, rate: float = 30.0, open_browser: bool = False,
+                 prebuild_glb: bool = True) -> ViewerServer:
+    """Serve the viewer for ``bank`` + ``binding`` and return the running ``ViewerServer``.
+
+    Parameters
+    ----------
+    bank, binding : Bank, Binding
+        The character's solve bank and its K markers (the mask's control points).
+    feed : WeightFeed, optional
+        A feed to publish on (a live server's). It must route client messages to the viewer:
+        construct it with ``on_message=lambda m: viewer.session.handle(m)``. None: the viewer makes and
+        owns one on ``ws_port`` (0 = any free port) with ``on_message=session.handle``.
+    port : int
+        HTTP port of the page (0 = any free port; read ``.port``/``.url``).
+    character, character_path, marker_map, timeline, take, rate :
+        See ``ViewerSession``.
+    units : str, optional
+        Model units (default the map's units, else "cm").
+    open_browser : bool
+        Open the page in the default browser.
+    """
+    if units is None:
+        units = marker_map.units if marker_map is not None else "cm"
+    session = ViewerSession(bank, binding, character=character, character_path=character_path,
+                            marker_map=marker_map, timeline=timeline, take=take, units=units, rate=rate)
+    own = feed is None
+    if own:
+        from ..live.wsfeed import WeightFeed
+
+        feed = WeightFeed(host, ws_port, on_message=session.handle).start()
+    session.publish = feed.publish
+    try:
+        server = ViewerServer(session, feed, host=host, port=port, own_feed=own)
+    except FacebankError:
+        if own:
+            feed.stop()
+        raise
+    if prebuild_glb:
+        server.glb()
+    server.start()
+    if open_browser:
+        webbrowser.open(server.url)
+    return server

@@ -1,0 +1,433 @@
+// facebank viewer: the character's GLB is loaded once and blended on the GPU (morphTargetInfluences);
+// the server sends only weights per frame. Positions on the wire are in model units (hello.units);
+// hello.scale (metres per unit) brings them into the GLB's metres.
+import * as THREE from 'three';
+import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
+import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
+
+const $ = (id) => document.getElementById(id);
+const params = new URLSearchParams(location.search);
+
+// everything a test or a benchmark may read (window.facebank)
+const S = {
+  hello: null, names: [], weights: null, lo: null, hi: null, gains: null, mask: null,
+  markers: null, targetIndex: [], framesReceived: 0, framesApplied: 0, renders: 0, lastSolveUs: 0,
+  timeline: null, frame: 0, playing: false, dragging: -1, ready: false, error: null, fps: 0,
+  renderedApplied: 0,
+};
+let resolveReady;
+const ready = new Promise((r) => { resolveReady = r; });
+window.facebank = { state: S, ready, screenOf, send, render: () => requestRender(), setWeightsLocal };
+
+let renderer, scene, camera, controls, mesh, faceRoot, maskPoints, maskLines, markerPoints;
+let ws = null;
+let needRender = true;
+const bench = params.has('bench');
+
+function status(text) { $('status').textContent = text; }
+
+// ---------------------------------------------------------------- wire
+function send(msg) {
+  if (ws && ws.readyState === 1) { ws.send(JSON.stringify(msg)); return Promise.resolve(null); }
+  return fetch('/api/message', { method: 'POST', headers: { 'Content-Type': 'application/json' },
+                                 body: JSON.stringify(msg) })
+    .then((r) => r.json()).then((m) => { onMessage(m); if (m && m.frame) onMessage(m.frame); return m; });
+}
+
+function connect(url) {
+  try { ws = new WebSocket(url); } catch (e) { ws = null; return; }
+  ws.onmessage = (ev) => { try { onMessage(JSON.parse(ev.data)); } catch (e) { console.error(e); } };
+  ws.onclose = () => { status('feed closed; retrying…'); setTimeout(() => connect(url), 1000); };
+}
+
+function onMessage(m) {
+  if (!m || typeof m !== 'object') return;
+  switch (m.type) {
+    case 'hello':
+      if (S.hello && m.names && m.names.join() !== S.names.join()) { location.reload(); return; }
+      if (m.lo) S.lo = m.lo.map(Number); if (m.hi) S.hi = m.hi.map(Number);
+      if (m.gains) S.gains = m.gains; updateBounds(); break;
+    case 'frame':
+      S.framesReceived++;
+      if (S.dragging >= 0 && m.mask == null) break;
+      applyFrame(m); break;
+    case 'bounds': S.lo = m.lo; S.hi = m.hi; updateBounds(); break;
+    case 'gains': S.gains = m.gains; break;
+    case 'keys': showKeys(m.keys); break;
+    case 'saved': $('saved').textContent = `${m.what} saved: ${m.path}`; break;
+    case 'state': break;
+    case 'error': $('saved').textContent = `error: ${m.message}`; console.warn(m.message); break;
+  }
+}
+
+// ---------------------------------------------------------------- pose
+function setWeightsLocal(w) {
+  S.weights = Float64Array.from(w, (x) => (x == null ? 0 : x));
+  if (mesh) {
+    const inf = mesh.morphTargetInfluences;
+    for (let i = 0; i < S.names.length; i++) { const t = S.targetIndex[i]; if (t >= 0) inf[t] = S.weights[i]; }
+  }
+  updateBars();
+  requestRender();
+}
+
+function fitMask(w) {
+  // P0 + A w, model units (K, 3)
+  const P0 = S.hello.bound_points, A = S.hello.bound_deltas, n = w.length;
+  return P0.map((p, k) => {
+    const out = [p[0], p[1], p[2]];
+    for (let d = 0; d < 3; d++) { const row = A[k][d]; let s = 0; for (let j = 0; j < n; j++) s += row[j] * w[j]; out[d] += s; }
+    return out;
+  });
+}
+
+function applyFrame(m) {
+  if (m.weights) setWeightsLocal(m.weights);
+  S.mask = m.mask || fitMask(S.weights);
+  S.markers = m.markers || null;
+  if (m.solve_us != null) S.lastSolveUs = m.solve_us;
+  if (m.head && faceRoot) {
+    const h = m.head, s = S.hello.scale;
+    faceRoot.matrix.set(h[0], h[1], h[2], h[3] * s, h[4], h[5], h[6], h[7] * s,
+                        h[8], h[9], h[10], h[11] * s, h[12], h[13], h[14], h[15]);
+    faceRoot.matrixWorldNeedsUpdate = true;
+  }
+  if (m.frame != null && S.timeline && !S.playing) setTimelineFrame(m.frame, false);
+  updateOverlay();
+  S.framesApplied++;
+}
+
+// ---------------------------------------------------------------- scene
+function toScene(p, out) { const s = S.hello.scale; return out.set(p[0] * s, p[1] * s, p[2] * s); }
+
+function updateOverlay() {
+  if (!maskPoints || !S.mask) return;
+  const pos = maskPoints.geometry.attributes.position, v = new THREE.Vector3();
+  S.mask.forEach((p, k) => { toScene(p, v); pos.setXYZ(k, v.x, v.y, v.z); });
+  pos.needsUpdate = true;
+  const lp = maskLines.geometry.attributes.position, E = S.hello.mask_edges;
+  for (let e = 0; e < E.length; e++) {
+    const a = S.mask[E[e][0]], b = S.mask[E[e][1]], s = S.hello.scale;
+    lp.setXYZ(2 * e, a[0] * s, a[1] * s, a[2] * s); lp.setXYZ(2 * e + 1, b[0] * s, b[1] * s, b[2] * s);
+  }
+  lp.needsUpdate = true;
+  const mp = markerPoints.geometry.attributes.position;
+  let shown = 0;
+  if (S.markers) S.markers.forEach((p, k) => {
+    if (p && p[0] != null && k < mp.count) { toScene(p, v); mp.setXYZ(shown++, v.x, v.y, v.z); }
+  });
+  markerPoints.geometry.setDrawRange(0, shown);
+  mp.needsUpdate = true;
+  requestRender();
+}
+
+function requestRender() { needRender = true; }
+
+function makeOverlay(K, E, size) {
+  const pg = new THREE.BufferGeometry();
+  pg.setAttribute('position', new THREE.BufferAttribute(new Float32Array(K * 3), 3));
+  maskPoints = new THREE.Points(pg, new THREE.PointsMaterial({ color: 0x4fd1ff, size: 7, sizeAttenuation: false,
+                                                               depthTest: false, transparent: true }));
+  const lg = new THREE.BufferGeometry();
+  lg.setAttribute('position', new THREE.BufferAttribute(new Float32Array(Math.max(1, E) * 6), 3));
+  maskLines = new THREE.LineSegments(lg, new THREE.LineBasicMaterial({ color: 0x4fd1ff, transparent: true,
+                                                                       opacity: 0.45, depthTest: false }));
+  const mg = new THREE.BufferGeometry();
+  mg.setAttribute('position', new THREE.BufferAttribute(new Float32Array(K * 3), 3));
+  markerPoints = new THREE.Points(mg, new THREE.PointsMaterial({ color: 0xff5f7a, size: 5, sizeAttenuation: false,
+                                                                 depthTest: false, transparent: true }));
+  for (const o of [maskLines, maskPoints, markerPoints]) { o.renderOrder = 10; o.frustumCulled = false; faceRoot.add(o); }
+}
+
+async function setupScene() {
+  const canvas = $('view');
+  renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+  renderer.setPixelRatio(Math.min(2, window.devicePixelRatio || 1));
+  scene = new THREE.Scene();
+  scene.background = new THREE.Color(0x15171c);
+  camera = new THREE.PerspectiveCamera(28, 1, 0.005, 20);
+  scene.add(new THREE.HemisphereLight(0xf4f1ea, 0x30343c, 1.6));
+  const key = new THREE.DirectionalLight(0xffffff, 2.2); key.position.set(0.6, 0.8, 1.2); scene.add(key);
+  const rim = new THREE.DirectionalLight(0x9fb7ff, 0.8); rim.position.set(-1.0, 0.4, -0.8); scene.add(rim);
+  faceRoot = new THREE.Group(); faceRoot.matrixAutoUpdate = false; scene.add(faceRoot);
+
+  const gltf = await new GLTFLoader().loadAsync(S.hello.glb || '/character.glb');
+  gltf.scene.traverse((o) => { if (o.isMesh && o.morphTargetInfluences && !mesh) mesh = o; });
+  if (!mesh) gltf.scene.traverse((o) => { if (o.isMesh && !mesh) mesh = o; });
+  faceRoot.add(gltf.scene);
+  if (mesh) {
+    mesh.material.side = THREE.DoubleSide;
+    const dict = mesh.morphTargetDictionary || {};
+    S.targetIndex = S.names.map((n, i) => (n in dict ? dict[n] : (mesh.morphTargetInfluences && i < mesh.morphTargetInfluences.length ? i : -1)));
+    mesh.frustumCulled = false;
+  }
+  const box = new THREE.Box3().setFromObject(gltf.scene), c = box.getCenter(new THREE.Vector3());
+  const size = box.getSize(new THREE.Vector3()).length();
+  camera.position.set(c.x + size * 0.25, c.y + size * 0.08, c.z + size * 1.6);
+  controls = new OrbitControls(camera, canvas);
+  controls.target.copy(c); controls.update();
+  controls.addEventListener('change', requestRender);
+  makeOverlay(S.names.length ? S.hello.markers.length : 0, S.hello.mask_edges.length, size);
+  new ResizeObserver(resize).observe(canvas);
+  resize();
+}
+
+function resize() {
+  const canvas = $('view'), w = canvas.clientWidth, h = canvas.clientHeight;
+  if (!w || !h) return;
+  renderer.setSize(w, h, false);
+  camera.aspect = w / h; camera.updateProjectionMatrix();
+  requestRender();
+}
+
+let fpsCount = 0, fpsT0 = performance.now();
+function loop() {
+  requestAnimationFrame(loop);
+  if (bench) benchStep();
+  if (S.playing) playStep();
+  if (!needRender) return;
+  needRender = false;
+  renderer.render(scene, camera);
+  S.renders++; fpsCount++; S.renderedApplied = S.framesApplied;
+  const now = performance.now();
+  if (now - fpsT0 >= 1000) {
+    S.fps = fpsCount * 1000 / (now - fpsT0); fpsCount = 0; fpsT0 = now;
+    status(`${S.fps.toFixed(0)} fps · ${S.framesReceived} frames · solve ${S.lastSolveUs.toFixed(0)} µs`);
+  }
+}
+
+// bench mode (?bench): new weights every animation frame, rendered; S.fps is what the page holds
+let benchT = 0;
+function benchStep() {
+  benchT += 1;
+  const w = S.names.map((_, i) => 0.5 + 0.5 * Math.sin(benchT * 0.05 + i));
+  setWeightsLocal(w);
+  S.mask = fitMask(S.weights); updateOverlay();
+}
+
+// ---------------------------------------------------------------- mask dragging
+function screenOf(k) {
+  // CSS pixel position of mask point k in the page (for tests and picking)
+  const v = toScene(S.mask[k], new THREE.Vector3());
+  faceRoot.updateMatrixWorld(); v.applyMatrix4(faceRoot.matrixWorld).project(camera);
+  const r = $('view').getBoundingClientRect();
+  return { x: r.left + (v.x + 1) / 2 * r.width, y: r.top + (1 - v.y) / 2 * r.height, z: v.z };
+}
+
+function setupDrag() {
+  const canvas = $('view'), ray = new THREE.Raycaster(), plane = new THREE.Plane(), hit = new THREE.Vector3();
+  let pending = null, inflight = false;
+  const flush = () => {
+    if (!pending || inflight) return;
+    const msg = pending; pending = null; inflight = true;
+    Promise.resolve(send(msg)).finally(() => { inflight = false; requestAnimationFrame(flush); });
+  };
+  const toModel = (ev) => {
+    const r = canvas.getBoundingClientRect();
+    const ndc = new THREE.Vector2((ev.clientX - r.left) / r.width * 2 - 1, -((ev.clientY - r.top) / r.height) * 2 + 1);
+    ray.setFromCamera(ndc, camera);
+    if (!ray.ray.intersectPlane(plane, hit)) return null;
+    const inv = faceRoot.matrixWorld.clone().invert(), p = hit.clone().applyMatrix4(inv), s = S.hello.scale;
+    return [p.x / s, p.y / s, p.z / s];
+  };
+  canvas.addEventListener('pointerdown', (ev) => {
+    if (ev.button !== 0 || !S.mask) return;
+    let best = -1, bd = 14 * 14;
+    for (let k = 0; k < S.mask.length; k++) {
+      const q = screenOf(k), d = (q.x - ev.clientX) ** 2 + (q.y - ev.clientY) ** 2;
+      if (d < bd) { bd = d; best = k; }
+    }
+    if (best < 0) return;
+    S.dragging = best; controls.enabled = false; canvas.setPointerCapture(ev.pointerId);
+    const p = toScene(S.mask[best], new THREE.Vector3()).applyMatrix4(faceRoot.matrixWorld);
+    plane.setFromNormalAndCoplanarPoint(camera.getWorldDirection(new THREE.Vector3()), p);
+    ev.preventDefault(); ev.stopPropagation();
+  }, { capture: true });
+  canvas.addEventListener('pointermove', (ev) => {
+    if (S.dragging < 0) return;
+    const p = toModel(ev); if (!p) return;
+    S.mask[S.dragging] = p; updateOverlay();
+    pending = { type: 'mask', index: S.dragging, position: p }; flush();
+  });
+  const end = (ev) => {
+    if (S.dragging < 0) return;
+    const p = toModel(ev) || S.mask[S.dragging], k = S.dragging;
+    S.dragging = -1; controls.enabled = true;
+    pending = null;
+    const go = () => (inflight ? setTimeout(go, 10) : send({ type: 'mask', index: k, position: p, release: true }));
+    go();
+  };
+  canvas.addEventListener('pointerup', end);
+  canvas.addEventListener('pointercancel', end);
+}
+
+// ---------------------------------------------------------------- panel
+let bars = [];
+function buildPanel() {
+  const box = $('exprs'); box.textContent = '';
+  bars = S.names.map((name, j) => {
+    const row = document.createElement('div'); row.className = 'expr'; row.dataset.name = name;
+    row.innerHTML = `<span class="name" title="${name}">${name}</span><div class="bar"><div class="lim"></div><div class="fill"></div></div>` +
+      `<span class="val">0.00</span><input class="lo" type="range" min="-1" max="2" step="0.01" title="lo">` +
+      `<input class="hi" type="range" min="-1" max="2" step="0.01" title="hi">`;
+    const lo = row.querySelector('.lo'), hi = row.querySelector('.hi'), bar = row.querySelector('.bar');
+    lo.value = S.lo[j]; hi.value = S.hi[j];
+    const bounds = () => {
+      let a = parseFloat(lo.value), b = parseFloat(hi.value);
+      if (a > b) { if (document.activeElement === lo) b = a; else a = b; lo.value = a; hi.value = b; }
+      send({ type: 'bounds', index: j, lo: a, hi: b });
+    };
+    lo.addEventListener('input', bounds); hi.addEventListener('input', bounds);
+    const poke = (ev) => {
+      const r = bar.getBoundingClientRect(), v = Math.min(1, Math.max(0, (ev.clientX - r.left) / r.width));
+      send({ type: 'weights', weights: { [name]: v } });
+    };
+    bar.addEventListener('pointerdown', (ev) => { poke(ev); bar.setPointerCapture(ev.pointerId); bar.onpointermove = poke; });
+    bar.addEventListener('pointerup', () => { bar.onpointermove = null; });
+    box.appendChild(row);
+    return { fill: row.querySelector('.fill'), val: row.querySelector('.val'), lim: row.querySelector('.lim'), lo, hi };
+  });
+  const gbox = $('gains'); gbox.textContent = '';
+  S.hello.markers.forEach((name, k) => {
+    const row = document.createElement('div'); row.className = 'gain';
+    const g = S.gains ? S.gains[k][0] : 1;
+    row.innerHTML = `<span class="name" title="${name}">${name}</span><input type="range" min="0" max="3" step="0.05" value="${g}"><span class="val">${Number(g).toFixed(2)}</span>`;
+    const inp = row.querySelector('input'), val = row.querySelector('.val');
+    inp.addEventListener('input', () => { val.textContent = Number(inp.value).toFixed(2); send({ type: 'gain', marker: k, gain: parseFloat(inp.value) }); });
+    gbox.appendChild(row);
+  });
+  updateBounds();
+  $('addkey').onclick = () => { const t = $('keytime').value; send({ type: 'key', time: t === '' ? null : parseFloat(t) }); };
+  $('exportkeys').onclick = () => send({ type: 'export' });
+  $('save').onclick = () => send({ type: 'save' });
+  $('reset').onclick = () => send({ type: 'weights', weights: Object.fromEntries(S.names.map((n, j) => [n, S.hello.rest ? S.hello.rest[j] : 0])) });
+}
+
+function updateBars() {
+  if (!bars.length || !S.weights) return;
+  for (let j = 0; j < bars.length; j++) {
+    const w = S.weights[j];
+    bars[j].fill.style.width = `${Math.max(0, Math.min(1, w)) * 100}%`;
+    bars[j].val.textContent = w.toFixed(2);
+  }
+}
+
+function updateBounds() {
+  if (!bars.length) return;
+  for (let j = 0; j < bars.length; j++) {
+    const b = bars[j], lo = S.lo[j], hi = S.hi[j];
+    if (document.activeElement !== b.lo) b.lo.value = lo;
+    if (document.activeElement !== b.hi) b.hi.value = hi;
+    const a = Math.max(0, Math.min(1, lo)), c = Math.max(0, Math.min(1, hi));
+    b.lim.style.left = `${a * 100}%`; b.lim.style.width = `${Math.max(0, c - a) * 100}%`;
+  }
+}
+
+function showKeys(keys) {
+  const box = $('keys'); box.textContent = '';
+  keys.forEach((k, i) => {
+    const el = document.createElement('span'); el.className = 'key'; el.textContent = `${k.time.toFixed(2)} s`;
+    el.title = 'click to delete'; el.onclick = () => send({ type: 'delete_key', index: i });
+    box.appendChild(el);
+  });
+}
+
+// ---------------------------------------------------------------- timeline
+const palette = (j, n) => `hsl(${(j * 360 / Math.max(1, n)) | 0}, 70%, 60%)`;
+
+async function setupTimeline() {
+  if (!S.hello.timeline) return;
+  const tl = await (await fetch(S.hello.timeline.url || '/api/timeline')).json();
+  if (tl.type !== 'timeline') return;
+  S.timeline = tl;
+  $('timeline').hidden = false;
+  const scrub = $('scrub'); scrub.max = tl.times.length - 1;
+  scrub.addEventListener('input', () => setTimelineFrame(parseInt(scrub.value, 10), true));
+  const cv = $('curves');
+  const pick = (ev) => { const r = cv.getBoundingClientRect(); setTimelineFrame(Math.round((ev.clientX - r.left) / r.width * (tl.times.length - 1)), true); };
+  cv.addEventListener('pointerdown', (ev) => { pick(ev); cv.setPointerCapture(ev.pointerId); cv.onpointermove = pick; });
+  cv.addEventListener('pointerup', () => { cv.onpointermove = null; });
+  $('play').onclick = togglePlay;
+  window.addEventListener('keydown', (ev) => { if (ev.code === 'Space' && ev.target === document.body) { ev.preventDefault(); togglePlay(); } });
+  new ResizeObserver(drawCurves).observe(cv);
+  drawCurves();
+  setTimelineFrame(0, false);
+  resize();
+}
+
+function drawCurves() {
+  const tl = S.timeline, cv = $('curves'); if (!tl) return;
+  const w = cv.clientWidth, h = cv.clientHeight, dpr = window.devicePixelRatio || 1;
+  cv.width = w * dpr; cv.height = h * dpr;
+  const g = cv.getContext('2d'); g.scale(dpr, dpr);
+  g.fillStyle = '#1a1d23'; g.fillRect(0, 0, w, h);
+  const T = tl.times.length, n = S.names.length;
+  let lo = 0, hi = 1;
+  for (const row of tl.weights) for (const v of row) { if (v < lo) lo = v; if (v > hi) hi = v; }
+  const y = (v) => h - 4 - (v - lo) / (hi - lo) * (h - 8), x = (t) => (T > 1 ? t / (T - 1) : 0) * w;
+  g.strokeStyle = '#2a2e38'; g.beginPath(); g.moveTo(0, y(0)); g.lineTo(w, y(0)); g.moveTo(0, y(1)); g.lineTo(w, y(1)); g.stroke();
+  const step = Math.max(1, Math.floor(T / (2 * w)));
+  for (let j = 0; j < n; j++) {
+    let peak = 0; for (let t = 0; t < T; t++) peak = Math.max(peak, Math.abs(tl.weights[t][j]));
+    if (peak < 0.02) continue;
+    g.strokeStyle = palette(j, n); g.lineWidth = 1; g.beginPath();
+    for (let t = 0; t < T; t += step) { const X = x(t), Y = y(tl.weights[t][j]); if (t === 0) g.moveTo(X, Y); else g.lineTo(X, Y); }
+    g.stroke();
+  }
+  g.strokeStyle = '#ffb347'; g.lineWidth = 1.5; g.beginPath(); g.moveTo(x(S.frame), 0); g.lineTo(x(S.frame), h); g.stroke();
+}
+
+let lastSeek = 0;
+function setTimelineFrame(f, tellServer) {
+  const tl = S.timeline; if (!tl) return;
+  f = Math.max(0, Math.min(tl.times.length - 1, f | 0));
+  S.frame = f;
+  $('scrub').value = f;
+  $('tlabel').textContent = `${f} / ${tl.times.length - 1} · ${tl.times[f].toFixed(2)} s`;
+  if (tellServer) {
+    setWeightsLocal(tl.weights[f]);
+    S.mask = fitMask(S.weights); S.markers = tl.markers ? tl.markers[f] : null; updateOverlay();
+    const now = performance.now();
+    if (now - lastSeek > 50 && !S.playing) { lastSeek = now; send({ type: 'seek', frame: f }); }
+  }
+  drawCurves();
+}
+
+let playT0 = 0, playFrom = 0;
+function togglePlay() {
+  S.playing = !S.playing; $('play').textContent = S.playing ? '❚❚' : '▶';
+  if (S.playing) { playT0 = performance.now(); playFrom = S.timeline.times[S.frame] || 0; if (S.frame >= S.timeline.times.length - 1) playFrom = S.timeline.times[0]; }
+  else send({ type: 'seek', frame: S.frame });
+}
+
+function playStep() {
+  const tl = S.timeline, t = playFrom + (performance.now() - playT0) / 1000;
+  let f = S.frame; while (f < tl.times.length - 1 && tl.times[f + 1] <= t) f++;
+  if (f >= tl.times.length - 1 && t > tl.times[tl.times.length - 1]) { togglePlay(); }
+  setTimelineFrame(f, true);
+}
+
+// ---------------------------------------------------------------- start
+async function main() {
+  try {
+    const hello = await (await fetch('/api/hello')).json();
+    S.hello = hello; S.names = hello.names; S.lo = hello.lo; S.hi = hello.hi; S.gains = hello.gains;
+    S.weights = Float64Array.from(hello.weights || hello.names.map(() => 0));
+    S.mask = hello.mask || hello.bound_points;
+    $('charname').textContent = `${hello.names.length} expressions · ${hello.markers.length} markers`;
+    buildPanel();
+    await setupScene();
+    setupDrag();
+    showKeys(hello.keys || []);
+    setWeightsLocal(S.weights); updateOverlay();
+    await setupTimeline();
+    if (hello.ws) connect(hello.ws);
+    S.ready = true;
+    status('ready');
+    requestAnimationFrame(loop);
+    resolveReady(true);
+  } catch (e) {
+    S.error = String(e && e.stack || e); status(`error: ${e}`); console.error(e); resolveReady(false);
+  }
+}
+main();

@@ -1,0 +1,141 @@
+"""Marker-placement advisor (facebank.advisor) and ``facebank advise``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facebank import Bank, Binding, FacebankError
+from facebank.advisor import advise, candidate_vertices, evaluate
+from facebank.cli import main
+from facebank.formats.maptoml import read_map, write_map
+from facebank.formats.obj import write_obj
+
+
+def random_bank(v: int = 300, n: int = 8, seed: int = 0) -> Bank:
+    """Smooth random bumps on a plane; the last 40 vertices never move."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-1, 1, (v, 2))
+    neutral = np.concatenate([xy, np.zeros((v, 1))], axis=1)
+    deltas = []
+    for _ in range(n):
+        c = rng.uniform(-0.8, 0.8, 2)
+        g = np.exp(-((xy - c) ** 2).sum(axis=1) / 0.1)
+        deltas.append(g[:, None] * rng.normal(size=3))
+    deltas = np.array(deltas)
+    deltas[:, -40:] = 0
+    faces = np.array([[i, i + 1, i + 2] for i in range(v - 2)]).ravel()
+    return Bank(names=tuple(f"e{i}" for i in range(n)), neutral=neutral, deltas=deltas,
+                face_sizes=np.full(v - 2, 3), face_vertices=faces, source="random")
+
+
+def cond(bank: Bank, vertices) -> float:
+    s = np.linalg.svd(Binding.from_vertices(vertices).design(bank), compute_uv=False)
+    return s[0] / s[-1]
+
+
+def test_candidates_skip_still_and_forbidden_vertices():
+    bank = random_bank()
+    c = candidate_vertices(bank, forbidden=[0, 1, 2], forbidden_spheres=[((0, 0, 0), 0.2)])
+    assert not set(c) & {0, 1, 2} and not set(c) & set(range(260, 300))
+    assert np.all(np.linalg.norm(bank.neutral[c], axis=1) > 0.2)
+    assert set(candidate_vertices(bank, allowed=range(10))) <= set(range(10))
+
+
+def test_d_optimal_logdet_matches_a_direct_computation():
+    bank = random_bank()
+    adv = advise(bank, 6)
+    a = Binding.from_vertices(adv.vertices).design(bank)
+    n = bank.n_expressions
+    blocks = np.transpose(bank.deltas[:, candidate_vertices(bank), :], (1, 2, 0))
+    eps = 1e-6 * (blocks ** 2).sum(axis=(0, 1)).mean() / len(blocks) * 6
+    assert adv.scores[-1] == pytest.approx(np.linalg.slogdet(a.T @ a + eps * np.eye(n))[1], rel=1e-9)
+    assert np.all(np.diff(adv.scores) > 0)
+    assert adv.condition == pytest.approx(cond(bank, adv.vertices), rel=1e-9)
+
+
+def test_greedy_choice_beats_random_layouts():
+    bank = random_bank()
+    cand = candidate_vertices(bank)
+    rng = np.random.default_rng(5)
+    random_conds = [cond(bank, rng.choice(cand, 6, replace=False)) for _ in range(50)]
+    for crit in ("D", "E"):
+        adv = advise(bank, 6, criterion=crit)
+        assert adv.condition < np.median(random_conds)
+
+
+def test_exhaustive_best_first_pick_for_one_marker():
+    bank = random_bank(n=3)
+    adv = advise(bank, 1)
+    cand = candidate_vertices(bank)
+    # with a tiny ridge the first pick maximises det(I + A_v A_v^T / eps), i.e. the product of (1 + s^2/eps)
+    blocks = bank.deltas[:, cand, :].transpose(1, 2, 0).astype(np.float64)
+    eps = 1e-6 * (blocks ** 2).sum(axis=(0, 1)).mean() / len(cand) * 1
+    score = [np.linalg.slogdet(np.eye(3) + b @ b.T / eps)[1] for b in blocks]
+    assert adv.vertices[0] == cand[int(np.argmax(score))]
+
+
+def test_spacing_fixed_and_forbidden():
+    bank = random_bank()
+    adv = advise(bank, 8, min_spacing=0.3, fixed=[7])
+    assert adv.vertices[0] == 7
+    p = bank.neutral[adv.vertices]
+    d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(8) * 9
+    assert d.min() >= 0.3
+    with pytest.raises(FacebankError, match="ran out of candidates"):
+        advise(bank, 50, min_spacing=1.0)
+    with pytest.raises(FacebankError, match="only 2 candidate vertices"):
+        advise(bank, 3, candidates=[3, 4])
+    with pytest.raises(FacebankError, match="unknown criterion 'A'"):
+        advise(bank, 3, criterion="A")
+
+
+def test_map_round_trip(tmp_path):
+    bank = random_bank()
+    adv = advise(bank, 5)
+    mmap = adv.marker_map(units="mm")
+    assert mmap.names == ("M00", "M01", "M02", "M03", "M04")
+    back = read_map(write_map(tmp_path / "m.toml", mmap))
+    assert [m.vertex for m in back.markers] == adv.vertices.tolist() and back.units == "mm"
+
+
+def test_evaluate_prefers_the_better_layout():
+    bank = random_bank()
+    good = Binding.from_vertices(advise(bank, 6).vertices)
+    cand = candidate_vertices(bank)
+    # a clumped layout: the 6 candidates nearest one point
+    clump = cand[np.argsort(np.linalg.norm(bank.neutral[cand] - bank.neutral[cand[0]], axis=1))[:6]]
+    a = evaluate(bank, good, noise=0.001)
+    b = evaluate(bank, Binding.from_vertices(clump), noise=0.001)
+    assert a.condition < b.condition and a.weight_rmse < b.weight_rmse
+    assert a.rank == bank.n_expressions
+
+
+def test_cli_advise(tmp_path, capsys):
+    bank = random_bank()
+    folder = tmp_path / "bank"
+    folder.mkdir()
+    write_obj(folder / "neutral.obj", bank.neutral, bank.face_sizes, bank.face_vertices)
+    for i, n in enumerate(bank.names):
+        write_obj(folder / f"{n}.obj", bank.neutral + bank.deltas[i], bank.face_sizes, bank.face_vertices)
+    out = tmp_path / "adv" / "map.toml"
+    ref = write_map(tmp_path / "ref.toml", advise(bank, 6, criterion="E").marker_map())
+    rc = main(["advise", str(folder), "-k", "6", "-o", str(out), "--forbid", "0:10", "--compare", str(ref)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert f"wrote the map to {out}" in text and "advised" in text and "ref.toml" in text
+    got = read_map(out)
+    assert len(got.markers) == 6 and all(m.vertex >= 10 for m in got.markers)
+    assert main(["advise", str(folder), "-k", "0", "-o", str(out)]) == 2
+
+
+def test_ict_advice_beats_the_68_landmarks(ict_bank, ict_landmarks):
+    bank = ict_bank.subset([n for n in ict_bank.names if not n.startswith("PupilDilate")])
+    cand = candidate_vertices(bank, allowed=np.arange(9409))  # the face region; no eyeballs, teeth
+    adv = advise(bank, 68, candidates=cand)
+    land = Binding.from_vertices(ict_landmarks["idx_to_landmark_verts"])
+    ours = evaluate(bank, Binding.from_vertices(adv.vertices), frames=100)
+    theirs = evaluate(bank, land, frames=100)
+    assert ours.rank == theirs.rank == bank.n_expressions
+    assert ours.condition < theirs.condition
+    assert ours.weight_rmse < theirs.weight_rmse

@@ -1,0 +1,146 @@
+"""Assisted registration: Umeyama known answers, exact closest points, a known mesh and the ICT head."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from facebank.bank import Bank
+from facebank.errors import FacebankError
+from facebank.register import closest_point_on_triangles, closest_surface_points, register, umeyama
+
+
+def _grid_bank(n=12, bump=True) -> Bank:
+    """A bumpy height-field patch of n x n vertices, quads split into triangles."""
+    u, v = np.meshgrid(np.linspace(0, 10, n), np.linspace(0, 10, n), indexing="ij")
+    z = np.sin(u / 2) * np.cos(v / 3) * 2 if bump else np.zeros_like(u)
+    verts = np.stack([u, v, z], -1).reshape(-1, 3)
+    quads = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a = i * n + j
+            quads.append([a, a + n, a + n + 1, a + 1])
+    quads = np.asarray(quads)
+    return Bank(names=("e",), neutral=verts, deltas=np.zeros((1, len(verts), 3)),
+                face_sizes=np.full(len(quads), 4), face_vertices=quads.ravel())
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_umeyama_recovers_a_known_similarity(seed):
+    rng = np.random.default_rng(seed)
+    P = rng.standard_normal((8, 3))
+    R = Rotation.random(random_state=seed).as_matrix()
+    s = float(rng.uniform(0.1, 10))
+    t = rng.standard_normal(3) * 3
+    s2, R2, t2 = umeyama(P, s * P @ R.T + t)
+    assert s2 == pytest.approx(s, rel=1e-9)
+    np.testing.assert_allclose(R2, R, atol=1e-9)
+    np.testing.assert_allclose(t2, t, atol=1e-8)
+
+
+def test_closest_point_regions_against_brute_force():
+    """Every Voronoi region of the triangle, checked against a dense sampling of it."""
+    rng = np.random.default_rng(0)
+    a, b, c = np.array([0.0, 0, 0]), np.array([2.0, 0, 0]), np.array([0.5, 1.5, 0])
+    P = rng.uniform(-2, 4, (400, 3))
+    q, bary = closest_point_on_triangles(P, *(np.broadcast_to(x, P.shape) for x in (a, b, c)))
+    uu, vv = np.meshgrid(np.linspace(0, 1, 301), np.linspace(0, 1, 301))
+    keep = uu + vv <= 1
+    S = a + uu[keep, None] * (b - a) + vv[keep, None] * (c - a)
+    d_brute = np.sqrt(((P[:, None] - S[None]) ** 2).sum(-1)).min(1)
+    d = np.linalg.norm(P - q, axis=1)
+    assert (d <= d_brute + 1e-12).all()
+    assert np.abs(d - d_brute).max() < 0.01
+    np.testing.assert_allclose(bary.sum(1), 1)
+    assert bary.min() >= -1e-12
+    np.testing.assert_allclose(bary @ np.stack([a, b, c]), q, atol=1e-12)
+
+
+def test_closest_surface_points_is_exact_on_a_mesh():
+    bank = _grid_bank()
+    rng = np.random.default_rng(1)
+    P = rng.uniform([-1, -1, -3], [11, 11, 3], (50, 3))
+    ti, bary, q, d = closest_surface_points(P, bank.neutral, bank.triangles)
+    V = bank.neutral.astype(np.float64)
+    F = bank.triangles
+    for i in range(len(P)):  # brute force over all triangles
+        qq, _ = closest_point_on_triangles(np.broadcast_to(P[i], (len(F), 3)), V[F[:, 0]], V[F[:, 1]], V[F[:, 2]])
+        assert d[i] == pytest.approx(np.linalg.norm(qq - P[i], axis=1).min(), abs=1e-9)
+
+
+def test_register_recovers_similarity_and_exact_barycentrics():
+    bank = _grid_bank()
+    V = bank.neutral.astype(np.float64)
+    rng = np.random.default_rng(2)
+    tri_ids = rng.choice(len(bank.triangles), 12, replace=False)
+    bary = rng.dirichlet([3, 3, 3], 12)
+    on_mesh = np.einsum("kc,kcd->kd", bary, V[bank.triangles[tri_ids]])
+    names = [f"m{i}" for i in range(12)] + ["c0", "c1", "c2", "c3", "c4"]
+    corr_vertices = [0, 11, 132, 143, 70]
+    pts_mesh = np.vstack([on_mesh, V[corr_vertices]])
+    # the performer's markers: the mesh points under the inverse of a known similarity (mm vs cm, turned)
+    s, R, t = 0.1, Rotation.from_euler("xyz", [20, -30, 45], degrees=True).as_matrix(), np.array([3.0, -1, 2])
+    markers = ((pts_mesh - t) @ R) / s
+    reg = register(bank, names, markers, {n: v for n, v in zip(names[12:], corr_vertices)}, units="cm")
+    assert reg.scale == pytest.approx(s, rel=1e-9)
+    np.testing.assert_allclose(reg.rotation, R, atol=1e-9)
+    np.testing.assert_allclose(reg.translation, t, atol=1e-9)
+    assert reg.correspondence_rms < 1e-9 and reg.distance.max() < 1e-9
+    for k in range(12):
+        e = reg.marker_map.markers[k]
+        want = dict(zip(bank.triangles[tri_ids[k]].tolist(), bary[k]))
+        got = dict(zip(e.triangle, e.barycentric))
+        for vtx, w in want.items():
+            assert got[vtx] == pytest.approx(w, abs=1e-9)
+    binding = reg.marker_map.bind(bank)
+    np.testing.assert_allclose(binding.points(bank.neutral), pts_mesh, atol=1e-5)
+    assert reg.marker_map.units == "cm"
+
+
+def test_register_projects_off_surface_markers_and_writes_a_map(tmp_path):
+    from facebank.formats.maptoml import read_map, write_map
+
+    bank = _grid_bank(bump=False)  # a flat patch: the projection drops z
+    names = ["a", "b", "c", "d", "e"]
+    markers = np.array([[0, 0, 0.0], [10, 0, 0], [0, 10, 0], [10, 10, 0], [3.3, 4.4, 0.7]])
+    reg = register(bank, names, markers, {"a": 0, "b": 132, "c": 11, "d": 143}, units="mm",
+                   weights={"e": 2.0}, stable=["a", "b", "c"])
+    np.testing.assert_allclose(reg.surface[4], [3.3, 4.4, 0.0], atol=1e-9)
+    assert reg.distance[4] == pytest.approx(0.7)
+    path = write_map(tmp_path / "m.toml", reg.marker_map)
+    back = read_map(path)
+    assert back.extra["stabilise"]["markers"] == ["a", "b", "c"]
+    assert back.markers[4].weight == 2.0
+    np.testing.assert_allclose(back.bind(bank).points(bank.neutral), reg.surface, atol=1e-6)
+
+
+def test_register_region_restricts_candidates():
+    bank = _grid_bank(bump=False)
+    region = np.arange(0, 72)  # the half u <= 5
+    markers = np.array([[0, 0, 0.0], [10, 0, 0], [0, 10, 0], [10, 10, 0], [8.0, 5.0, 0]])
+    reg = register(bank, list("abcde"), markers, {"a": 0, "b": 132, "c": 11, "d": 143}, units="mm",
+                   region=region)
+    assert all(v < 72 for v in reg.marker_map.markers[4].triangle)
+    assert reg.surface[4][0] <= 5.0 + 1e-9
+
+
+def test_register_errors():
+    bank = _grid_bank()
+    m = np.zeros((4, 3))
+    with pytest.raises(FacebankError, match="at least 4"):
+        register(bank, list("abcd"), m, {"a": 0, "b": 1, "c": 2}, units="cm")
+    with pytest.raises(FacebankError, match="'z', which is not among"):
+        register(bank, list("abcd"), m, {"a": 0, "b": 1, "c": 2, "z": 3}, units="cm")
+    with pytest.raises(FacebankError, match="vertex 9999 is out of range"):
+        register(bank, list("abcd"), m, {"a": 0, "b": 1, "c": 2, "d": 9999}, units="cm")
+    with pytest.raises(FacebankError, match="collinear"):
+        register(bank, list("abcd"), np.outer(np.arange(4), [1, 1, 0.0]), {"a": 0, "b": 1, "c": 2, "d": 3},
+                 units="cm")
+    bad = np.ones((4, 3))
+    bad[1] = np.nan
+    with pytest.raises(FacebankError, match="marker 'b' has no position"):
+        register(bank, list("abcd"), bad, {"a": 0, "b": 1, "c": 2, "d": 3}, units="cm")

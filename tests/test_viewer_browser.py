@@ -1,0 +1,179 @@
+"""The viewer in a real browser: headless Chromium (Debian's) driven by playwright.
+
+The page must render the demo character (a screenshot region is not blank and changes when a weight
+changes), dragging a mask point must change the weights the server reports, and a bound slider must
+change the solve. Skipped, with the reason, when playwright or chromium is missing.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import time
+import urllib.request
+import warnings
+
+import numpy as np
+import pytest
+
+sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed "
+                               "(pip install playwright; no browser download is needed)")
+CHROMIUM = os.environ.get("FACEBANK_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+if not os.path.exists(CHROMIUM):
+    pytest.skip(f"no chromium binary at {CHROMIUM} (apt-get install chromium, or set FACEBANK_CHROMIUM)",
+                allow_module_level=True)
+
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run",
+        "--disable-component-update", "--disable-sync", "--disable-quic"]
+
+
+@pytest.fixture(scope="module")
+def viewer():
+    from facebank.demo import build_demo
+    from facebank.viewer import start_viewer
+
+    demo = build_demo(frames=120)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        v = start_viewer(demo.bank, demo.binding, port=0, marker_map=demo.marker_map, take=demo.take)
+    yield v
+    v.stop()
+
+
+@pytest.fixture(scope="module")
+def page(viewer, tmp_path_factory):
+    profile = tmp_path_factory.mktemp("chromium-profile")
+    with sync_api.sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(str(profile), executable_path=CHROMIUM, args=ARGS,
+                                                   headless=True, viewport={"width": 1100, "height": 760})
+        pg = ctx.new_page()
+        errors: list[str] = []
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        pg.goto(viewer.url)
+        assert pg.evaluate("window.facebank.ready") is True, pg.evaluate("window.facebank.state.error")
+        pg.wait_for_function("window.facebank.state.renders > 0", timeout=20000)
+        pg.errors = errors
+        yield pg
+        ctx.close()
+
+
+def _state(viewer) -> dict:
+    with urllib.request.urlopen(viewer.url + "api/state", timeout=10) as r:
+        return json.loads(r.read())
+
+
+def _post(viewer, msg) -> dict:
+    req = urllib.request.Request(viewer.url + "api/message", data=json.dumps(msg).encode(), method="POST",
+                                 headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return json.loads(r.read())
+
+
+def _shot(page) -> np.ndarray:
+    from matplotlib.image import imread
+
+    box = page.locator("#view").bounding_box()
+    clip = {"x": box["x"] + box["width"] * 0.2, "y": box["y"] + box["height"] * 0.1,
+            "width": box["width"] * 0.6, "height": box["height"] * 0.8}
+    return imread(io.BytesIO(page.screenshot(clip=clip)), format="png")[..., :3] * 255.0
+
+
+def _wait(pred, timeout=10.0):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    return pred()
+
+
+def _neutral(viewer, page):
+    n = page.evaluate("window.facebank.state.framesApplied")
+    names = viewer.session.bank.names
+    _post(viewer, {"type": "weights", "weights": {k: 0.0 for k in names}})
+    page.wait_for_function(f"window.facebank.state.framesApplied > {n}", timeout=10000)
+
+
+def _rendered_after(page, frames_applied):
+    # the page renders on demand: wait until a render has drawn the new frame
+    page.wait_for_function(f"window.facebank.state.renderedApplied > {frames_applied}", timeout=10000)
+
+
+def test_page_connects_and_builds_the_panel(page, viewer):
+    assert page.errors == []
+    assert page.locator(".expr").count() == viewer.session.bank.n_expressions
+    assert page.locator(".gain").count() == viewer.session.binding.n_markers
+    assert page.evaluate("window.facebank.state.targetIndex.every(i => i >= 0)")
+    assert page.locator("#timeline").is_visible()
+
+
+def test_mesh_renders_and_changes_with_a_weight(page, viewer):
+    _neutral(viewer, page)
+    page.evaluate("window.facebank.render()")
+    page.wait_for_timeout(200)
+    a = _shot(page)
+    background = np.array([0x15, 0x17, 0x1C], float)
+    face = np.abs(a - background).sum(axis=2) > 30
+    assert face.mean() > 0.2, "the character covers too little of the view: nothing rendered?"
+    assert a[face].std() > 5, "the face is one flat colour: no shading"
+    n = page.evaluate("window.facebank.state.framesApplied")
+    _post(viewer, {"type": "weights", "weights": {"jawOpen": 1.0}})  # published over the WebSocket
+    _rendered_after(page, n)
+    page.wait_for_timeout(200)
+    b = _shot(page)
+    changed = np.abs(a - b).sum(axis=2) > 30
+    assert changed.mean() > 0.005, "opening the jaw did not change the picture"
+    assert page.evaluate("window.facebank.state.framesReceived") > 0  # it came over the feed
+
+
+def test_dragging_a_mask_point_changes_the_weights(page, viewer):
+    _neutral(viewer, page)
+    before = np.array(_state(viewer)["weights"])
+    k = viewer.session.binding.names.index("Mouth_L")
+    p = page.evaluate(f"window.facebank.screenOf({k})")
+    page.mouse.move(p["x"], p["y"])
+    page.mouse.down()
+    for i in range(1, 11):  # up and out, towards the cheek: a smile
+        page.mouse.move(p["x"] + 3 * i, p["y"] - 3 * i)
+        page.wait_for_timeout(30)
+    page.mouse.up()
+    names = viewer.session.bank.names
+    assert _wait(lambda: _state(viewer)["weights"][names.index("mouthSmile_L")] > 0.1), \
+        "the drag did not pull the mouth corner into a smile"
+    page.wait_for_timeout(200)  # the release message
+    after = np.array(_state(viewer)["weights"])
+    assert np.abs(after - before).max() > 0.1
+    assert after[names.index("mouthSmile_L")] > 0.1
+    # the page shows what the server solved
+    page.wait_for_timeout(300)
+    shown = np.array(page.evaluate("Array.from(window.facebank.state.weights)"))
+    np.testing.assert_allclose(shown, np.array(_state(viewer)["weights"]), atol=1e-6)
+
+
+def test_a_bound_slider_changes_the_solve(page, viewer):
+    names = viewer.session.bank.names
+    w = np.array(_state(viewer)["weights"])
+    j = int(np.argmax(w))
+    assert w[j] > 0.1, "the drag test leaves a pose to bound"
+    page.locator(f'.expr[data-name="{names[j]}"] .hi').fill("0.05")
+    st = _wait(lambda: (s := _state(viewer))["hi"][j] == pytest.approx(0.05) and s)
+    assert st, "the slider did not reach the server"
+    w2 = np.array(st["weights"])
+    assert w2[j] <= 0.05 + 1e-9
+    assert np.abs(w2 - w).max() > 0.05
+    assert viewer.session.solve_mask().weights[j] <= 0.05 + 1e-9  # the running solver has the bound
+    page.locator(f'.expr[data-name="{names[j]}"] .hi').fill("1")
+    assert _wait(lambda: _state(viewer)["hi"][j] == 1.0)
+
+
+def test_timeline_scrub_poses_the_face(page, viewer):
+    page.locator("#scrub").fill("60")
+    tl = viewer.session.timeline
+    st = _wait(lambda: (s := _state(viewer))["frame"] == 60 and s)
+    assert st, "scrubbing did not seek the server"
+    np.testing.assert_allclose(st["weights"], np.clip(tl.weights[60], viewer.session.lo, viewer.session.hi),
+                               atol=1e-9)
+    assert page.evaluate("window.facebank.state.frame") == 60

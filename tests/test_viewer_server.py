@@ -1,0 +1,343 @@
+"""The viewer's server side without a browser: mask, keys, session operations, HTTP routes, the feed."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+import urllib.error
+import urllib.request
+import warnings
+
+import numpy as np
+import pytest
+
+from facebank.errors import FacebankError
+from facebank.formats.weights import read_weights_csv, write_weights_csv
+from facebank.viewer import Key, ViewerSession, interpolate_keys, load_timeline, mask_edges, start_viewer
+
+
+@pytest.fixture(scope="module")
+def demo():
+    from facebank.demo import build_demo
+
+    return build_demo(frames=90)
+
+
+@pytest.fixture()
+def session(demo):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return ViewerSession(demo.bank, demo.binding, marker_map=demo.marker_map)
+
+
+@pytest.fixture(scope="module")
+def viewer(demo):
+    v = start_viewer(demo.bank, demo.binding, port=0, marker_map=demo.marker_map, take=demo.take)
+    yield v
+    v.stop()
+
+
+# ------------------------------------------------------------------------------------------- mask
+
+def test_mask_edges_square_with_centre():
+    p = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 0]], float)
+    e = mask_edges(p)
+    assert {tuple(x) for x in e} >= {(0, 4), (1, 4), (2, 4), (3, 4)}
+    assert (e[:, 0] < e[:, 1]).all()
+
+
+def test_mask_edges_drop_long_hull_edges():
+    # a dense grid plus one far point: the edges to it are far longer than the median and are dropped
+    g = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0)), -1).reshape(-1, 2)
+    p = np.vstack([g, [[40.0, 2.0]]])
+    e = mask_edges(p)
+    assert not (e == len(p) - 1).any()
+
+
+def test_mask_edges_collinear_and_tiny():
+    assert mask_edges(np.zeros((1, 3))).shape == (0, 2)
+    e = mask_edges(np.array([[0, 0], [2, 0], [1, 0]], float))
+    assert {tuple(x) for x in e} == {(0, 2), (1, 2)}
+
+
+def test_demo_mask_is_connected(session):
+    k = session.binding.n_markers
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    e = session.edges
+    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(k, k))
+    assert connected_components(g, directed=False)[0] == 1
+
+
+# ------------------------------------------------------------------------------------------- keys
+
+def test_interpolate_keys_linear_and_smooth():
+    keys = [Key(1.0, np.array([0.0, 1.0])), Key(0.0, np.array([1.0, 0.0]))]  # unsorted on purpose
+    t, w = interpolate_keys(keys, rate=10, interpolation="linear")
+    assert t[0] == 0.0 and t[-1] == pytest.approx(1.0) and len(t) == 11
+    np.testing.assert_allclose(w[5], [0.5, 0.5], atol=1e-12)
+    t, w = interpolate_keys(keys, rate=100, interpolation="smooth")
+    np.testing.assert_allclose(w[0], [1, 0]); np.testing.assert_allclose(w[-1], [0, 1])
+    assert abs(w[1, 0] - 1.0) < 1e-3  # flat at the key
+    assert w.min() >= 0 and w.max() <= 1
+
+
+def test_interpolate_keys_errors():
+    with pytest.raises(FacebankError, match="no keys"):
+        interpolate_keys([])
+    with pytest.raises(FacebankError, match="unknown interpolation 'cubic'"):
+        interpolate_keys([Key(0, np.zeros(2))], interpolation="cubic")
+    with pytest.raises(FacebankError, match="rate must be > 0"):
+        interpolate_keys([Key(0, np.zeros(2))], rate=0)
+
+
+def test_keys_export_like_a_take(session, tmp_path):
+    session.add_key(0.0)
+    session.set_weights({"jawOpen": 0.8, "mouthSmile_L": 0.5})
+    session.add_key(2.0)
+    p = session.export_keys(tmp_path / "keys.csv", rate=10)
+    names, times, weights = read_weights_csv(p)
+    assert names == session.bank.names and len(times) == 21
+    j = session.bank.index("jawOpen")
+    assert weights[0, j] == 0 and weights[-1, j] == pytest.approx(0.8)
+    # a second key at the same time replaces the first
+    session.add_key(2.0)
+    assert [k.time for k in session.keys] == [0.0, 2.0]
+    session.delete_key(0)
+    assert [k.time for k in session.keys] == [2.0]
+    with pytest.raises(FacebankError, match=r"key: index 5 is outside 0\.\.0"):
+        session.delete_key(5)
+
+
+# ---------------------------------------------------------------------------------------- session
+
+def test_drag_resolves_the_whole_face(session):
+    k = session.binding.names.index("Mouth_L")
+    before = session.weights.copy()
+    target = session.mask[k] + [0.6, 0.5, 0.0]  # corner of the mouth up and out: a smile
+    msg = session.drag(k, target)
+    w = session.weights
+    assert not np.allclose(w, before)
+    assert w[session.bank.index("mouthSmile_L")] > 0.3
+    assert (w >= session.lo - 1e-12).all() and (w <= session.hi + 1e-12).all()
+    np.testing.assert_allclose(msg["mask"][k], target)  # the dragged point stays under the pointer
+    others = np.delete(np.arange(session.binding.n_markers), k)
+    np.testing.assert_allclose(msg["mask"][others], session.fit()[others])  # the rest sit on the face
+    session.drag(k, target, release=True)
+    np.testing.assert_allclose(session.mask, session.fit())  # on release every point snaps onto the face
+
+
+def test_drag_errors(session):
+    with pytest.raises(FacebankError, match=r"marker index 99 is outside 0\.\.43"):
+        session.drag(99, [0, 0, 0])
+    with pytest.raises(FacebankError, match="position must be 3 finite numbers"):
+        session.drag(0, [0, np.nan, 0])
+    with pytest.raises(FacebankError, match="marker 'Nope' is not in the map"):
+        session.drag("Nope", [0, 0, 0])
+
+
+def test_bounds_apply_to_the_running_solve(session):
+    k = session.binding.names.index("Mouth_L")
+    session.drag(k, session.mask[k] + [0.6, 0.5, 0.0], release=True)
+    j = session.bank.index("mouthSmile_L")
+    assert session.weights[j] > 0.3
+    seen = []
+    session.on_bounds(lambda lo, hi: seen.append(hi[j]))
+    session.set_bounds("mouthSmile_L", hi=0.1)
+    assert session.weights[j] <= 0.1 + 1e-12
+    assert seen == [0.1]
+    with pytest.raises(FacebankError, match="bounds: mouthSmile_L needs finite lo <= hi, got lo 0.5, hi 0.1"):
+        session.set_bounds(j, lo=0.5)
+    with pytest.raises(FacebankError, match="unknown expression 'smile'"):
+        session.set_bounds("smile", hi=1)
+
+
+def test_gains_resolve_a_take(demo):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = ViewerSession(demo.bank, demo.binding, marker_map=demo.marker_map, take=demo.take)
+    w0 = s.timeline.weights.copy()
+    got = []
+    s.on_gains(got.append)
+    s.set_gain("Mouth_L", 2.0)
+    assert got and got[0][s.binding.names.index("Mouth_L")].tolist() == [2.0, 2.0, 2.0]
+    assert not np.allclose(s.timeline.weights, w0)
+    with pytest.raises(FacebankError, match=r"gain: marker Mouth_L needs 1 or 3 finite numbers"):
+        s.set_gain("Mouth_L", [1, 2])
+
+
+def test_set_weights_clips_to_bounds(session):
+    session.set_bounds("jawOpen", hi=0.5)
+    session.set_weights({"jawOpen": 0.9})
+    assert session.weights[session.bank.index("jawOpen")] == 0.5
+    np.testing.assert_allclose(session.mask, session.fit())
+
+
+def test_handle_messages(session):
+    assert session.handle({"type": "nope"}) == {"type": "error", "message": "unknown message type 'nope'"}
+    r = session.handle({"type": "mask", "index": 0})
+    assert r["type"] == "error" and "malformed" in r["message"]
+    published = []
+    session.publish = published.append
+    assert session.handle({"type": "weights", "weights": {"jawOpen": 0.3}}) is None
+    assert published[-1]["type"] == "frame" and published[-1]["weights"][0] == pytest.approx(0.3)
+    r = session.handle({"type": "bounds", "index": 0, "lo": 0.0, "hi": 0.2})
+    assert r["type"] == "bounds" and r["hi"][0] == 0.2
+    r = session.handle({"type": "key", "time": 1.5})
+    assert r == {"type": "keys", "keys": [{"time": 1.5}], "added": 1.5}
+    r = session.handle({"type": "seek", "frame": 0})
+    assert r["type"] == "error" and "no timeline" in r["message"]
+    assert session.handle({"type": "state"})["weights"][0] == pytest.approx(0.2)
+
+
+def test_save_writes_bounds_and_gains(session, tmp_path):
+    session.set_bounds("jawOpen", lo=-0.1, hi=0.7)
+    session.set_gain("Chin", [1.0, 2.0, 1.0])
+    p = session.save(tmp_path / "char.viewer.toml")
+    data = tomllib.loads(p.read_text())
+    assert data["bounds"]["jawOpen"] == [-0.1, 0.7]
+    assert data["gains"]["Chin"] == [1.0, 2.0, 1.0]
+    assert data["markers"]["Chin"]["gain"] == [1.0, 2.0, 1.0]
+
+
+def test_timeline_from_weights_csv_and_take(demo, tmp_path):
+    names = ("jawOpen", "eyeBlink_L", "notAShape")
+    w = np.array([[0.0, 0.0, 1.0], [0.5, 1.0, 1.0]])
+    p = write_weights_csv(tmp_path / "w.csv", names, np.array([0.0, 0.1]), w)
+    tl = load_timeline(p, demo.bank)
+    assert tl.weights.shape == (2, demo.bank.n_expressions) and tl.markers is None
+    assert tl.weights[1, demo.bank.index("eyeBlink_L")] == 1.0
+    bad = write_weights_csv(tmp_path / "bad.csv", ("x", "y"), np.array([0.0]), np.zeros((1, 2)))
+    with pytest.raises(FacebankError, match="none of its 2 weight columns"):
+        load_timeline(bad, demo.bank)
+    from facebank.formats.trc import write_trc
+
+    trc = write_trc(tmp_path / "take.trc", demo.take.frames(0, 30))
+    with pytest.raises(FacebankError, match="a marker map is needed"):
+        load_timeline(trc, demo.bank)
+    tl = load_timeline(trc, demo.bank, demo.marker_map)
+    assert tl.n_frames == 30 and tl.markers.shape == (30, demo.binding.n_markers, 3)
+    from facebank.retarget import retarget
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = retarget(demo.bank, demo.marker_map, demo.take.frames(0, 30))
+    np.testing.assert_allclose(tl.weights, ref.weights, atol=1e-4)  # the TRC text rounds positions
+
+
+def test_seek(demo):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = ViewerSession(demo.bank, demo.binding, marker_map=demo.marker_map, take=demo.take)
+    msg = s.seek(60)
+    np.testing.assert_allclose(msg["weights"], np.clip(s.timeline.weights[60], s.lo, s.hi))
+    assert msg["markers"].shape == (s.binding.n_markers, 3) and msg["time"] == pytest.approx(1.0)
+    with pytest.raises(FacebankError, match=r"seek: frame 90 is outside 0\.\.89"):
+        s.seek(90)
+
+
+# ------------------------------------------------------------------------------------------- HTTP
+
+def _get(url, headers=None):
+    req = urllib.request.Request(url, headers=headers or {})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return r.status, r.headers.get("Content-Type"), r.read()
+
+
+def _post(viewer, msg, headers=None):
+    req = urllib.request.Request(viewer.url + "api/message", data=json.dumps(msg).encode(), method="POST",
+                                 headers={"Content-Type": "application/json", **(headers or {})})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return json.loads(r.read())
+
+
+def test_routes(viewer):
+    code, ctype, body = _get(viewer.url)
+    assert code == 200 and ctype.startswith("text/html") and b'type="importmap"' in body
+    assert b"cdn" not in body.lower() and b"https://" not in body
+    code, ctype, body = _get(viewer.url + "static/app.js")
+    assert ctype == "text/javascript" and b"morphTargetInfluences" in body
+    for vendored in ("vendor/three.module.js", "vendor/three.core.js", "vendor/addons/loaders/GLTFLoader.js",
+                     "vendor/addons/controls/OrbitControls.js", "vendor/LICENSE"):
+        assert _get(viewer.url + "static/" + vendored)[0] == 200
+    code, ctype, body = _get(viewer.url + "character.glb")
+    assert body[:4] == b"glTF" and ctype == "model/gltf-binary"
+    hello = json.loads(_get(viewer.url + "api/hello")[2])
+    assert hello["type"] == "hello" and hello["names"] == list(viewer.session.bank.names)
+    assert hello["ws"] == viewer.feed.url and hello["scale"] == pytest.approx(0.01)
+    assert np.asarray(hello["bound_deltas"]).shape == (44, 3, 33)
+    assert np.asarray(hello["mask_edges"]).shape[1] == 2
+    tl = json.loads(_get(viewer.url + "api/timeline")[2])
+    assert np.asarray(tl["weights"]).shape == (90, 33)
+
+
+def test_routes_refuse_escapes_and_foreign_hosts(viewer):
+    for bad in ("static/../server.py", "static/%2e%2e/server.py", "nothing"):
+        with pytest.raises(urllib.error.HTTPError) as exc:
+            _get(viewer.url + bad)
+        assert exc.value.code == 404
+    with pytest.raises(urllib.error.HTTPError) as exc:
+        _get(viewer.url, headers={"Host": "evil.example:80"})  # DNS rebinding
+    assert exc.value.code == 403
+    with pytest.raises(urllib.error.HTTPError) as exc:
+        _post(viewer, {"type": "state"}, headers={"Origin": "http://evil.example"})
+    assert exc.value.code == 403
+
+
+def test_post_message(viewer):
+    r = _post(viewer, {"type": "weights", "weights": {"jawOpen": 0.4}})
+    assert r["type"] == "ok" and r["frame"]["weights"][0] == pytest.approx(0.4)
+    state = json.loads(_get(viewer.url + "api/state")[2])
+    assert state["weights"][0] == pytest.approx(0.4)
+    r = _post(viewer, {"type": "seek", "frame": 10})
+    assert r["frame"]["frame"] == 10
+    _post(viewer, {"type": "key", "time": 0})
+    _post(viewer, {"type": "weights", "weights": {"jawOpen": 1.0}})
+    _post(viewer, {"type": "key", "time": 1})
+    code, ctype, body = _get(viewer.url + "api/keys.csv")
+    assert ctype == "text/csv" and body.startswith(b"frame,time,jawOpen")
+
+
+def test_feed_hello_and_mask_over_websocket(viewer):
+    import asyncio
+
+    from websockets.asyncio.client import connect
+
+    async def go():
+        async with connect(viewer.feed.url, origin=viewer.url.rstrip("/")) as ws:
+            hello = json.loads(await asyncio.wait_for(ws.recv(), 5))
+            while hello["type"] != "hello":
+                hello = json.loads(await asyncio.wait_for(ws.recv(), 5))
+            k = hello["markers"].index("Mouth_L")
+            p = (np.asarray(hello["mask"][k]) + [0.6, 0.5, 0]).tolist()
+            await ws.send(json.dumps({"type": "mask", "index": k, "position": p}))
+            while True:
+                m = json.loads(await asyncio.wait_for(ws.recv(), 5))
+                if m["type"] == "frame" and m["mask"][k] == pytest.approx(p):
+                    return m
+
+    m = asyncio.run(go())
+    assert m["weights"][viewer.session.bank.index("mouthSmile_L")] > 0.3
+
+
+def test_cli_view_prints_the_url(capsys):
+    from facebank.cli import main
+
+    assert main(["view", "demo", "--no-browser", "--port", "0", "--seconds", "0.2"]) == 0
+    out = capsys.readouterr().out
+    assert "viewer: http://127.0.0.1:" in out and "44 markers" in out
+
+
+def test_cli_view_needs_a_map(tmp_path, capsys):
+    from facebank.cli import main
+
+    from facebank.demo import demo_bank
+    from facebank.formats.obj import write_obj
+
+    b = demo_bank(resolution=(24, 20))
+    (tmp_path / "bank").mkdir()
+    write_obj(tmp_path / "bank" / "neutral.obj", b.neutral, b.face_sizes, b.face_vertices)
+    write_obj(tmp_path / "bank" / "a.obj", b.neutral + b.deltas[0], b.face_sizes, b.face_vertices)
+    assert main(["view", str(tmp_path / "bank"), "--no-browser", "--port", "0", "--seconds", "0"]) == 2
+    assert "view: a marker map is needed" in capsys.readouterr().err
