@@ -11,7 +11,8 @@ How it was made (rerun it to reproduce the map):
    the mesh, a thin-plate warp through the pairs absorbs the performer's other proportions, and every
    marker is projected onto the closest point of the face region (vertices 0..9408).
 3. Stable markers: the forehead row and the nose bridge.
-4. Calibration (facebank.calibrate) on both AnimFace takes pooled as the range of motion, stabilised.
+4. Calibration (facebank.calibrate) on both AnimFace takes pooled as the range of motion, stabilised,
+   gains bounded to [0.5, 2] (the takes are not a full range of motion).
 5. Check: per marker, the distance to the surface and the expressions that move its bound point most
    are printed; they should name the region's shapes (mouth corners -> smile/stretch, eyelids -> blink).
 
@@ -91,7 +92,9 @@ def main() -> None:
                    region=np.arange(FACE_VERTICES), stable=STABLE, warp=True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        mmap = calibrate(bank, reg.marker_map, [cheeks, brows])
+        # the AnimFace takes are expressive passages, not a full range of motion: bound the gains to
+        # [0.5, 2] so a shape the performer barely visits is not blown up to the bank's full extent
+        mmap = calibrate(bank, reg.marker_map, [cheeks, brows], limits=(0.5, 2.0))
     for w in caught:
         print(f"calibrate: {w.message}")
 

@@ -29,7 +29,8 @@ BADINPUT = -2  # an infinite displacement
 _SH = 4  # S header: mu2, hscale (|H| * |bounds|), xscale (bound range), spare
 _IH = 8  # SI header: M, m, n, N, nfixed, nnz, sparse, spare
 _MISC = 16
-# misc slots: 0 factor size f, 1 factor key (H id, -1 invalid), 2 masked H valid, 3 mask version
+# misc slots: 0 |S1|, 1 key of H the S1 factor belongs to (-1 invalid), 2 masked H valid, 3 mask version,
+#             4 |F2| of the cached Schur factor, 5 S1 version of that factor (-1 invalid), 6 S1 version
 _PIV = 1e-11  # a pivot below _PIV * H_jj is singular
 
 
@@ -38,20 +39,19 @@ def s_size(M, m, n, N, nf, nnz):
 
 
 def fw_size(M, m, n):
-    return 7 * n + 2 * n * n + m
+    return 7 * n + 4 * n * n + m
 
 
 def iw_size(M, m, n):
-    return 4 * n + m + _MISC
+    return 5 * n + m + _MISC
 
 
 def reset_state(iw, m, n):
     """Invalidate the factor and the masked-H cache (flags are set by the caller)."""
     iw[n:] = 0
-    iw[2 * n:3 * n] = 0
-    iw[3 * n:4 * n] = -1  # cached free set: none
-    misc = iw[4 * n + m:]
+    misc = iw[5 * n + m:]
     misc[1] = -1
+    misc[5] = -1
 
 
 # ---------------------------------------------------------------- Cholesky factor of the free block
@@ -84,19 +84,103 @@ def _chol(H, idx, f, L):
 # flag: 0 free, 1 at lo, 2 at hi, 3 held at hold[j] (a column no present row sees this frame)
 
 @njit(cache=True, fastmath=_FM, inline="always")
-def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey):
-    """Fix the bound variables, solve exactly for the free ones into x; leaves t = H x.
+def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
+    """Fix the bound variables, solve exactly for the free ones into x. False if the free block is singular.
 
-    The factor of the free block is reused while the free set and H stay the same (misc[0] size,
-    misc[1] key). False when the free block is singular.
+    Leaves t[j] = (H x)_j for every bound j (free entries of t are scratch).
+
+    The free set is split into a *stable* block S1 (free and well inside the bounds when it was chosen)
+    whose factor L11 is kept across iterations and frames, and the rest F2 (the few variables that
+    come and go): with W = L11^-1 H[S1, F2] (columns cached per variable), the Schur complement
+    H22 - W^T W is small and cheap to factor. S1 is rebuilt only when one of its members leaves the
+    free set, or H changes (missing rows).
     """
-    f = 0
+    L11 = Fk[0]
+    Wc = Fk[1]
+    L22 = Fk[2]
+    sidx = ib[0]
+    f2 = ib[1]
+    c2 = ib[2]
+    insel = ib[3]  # 1 in S1, 2 Wc row computed, 0 neither
+    p = misc[0]
+    rebuild = misc[1] != hkey
+    if not rebuild:
+        for a in range(p):
+            if flag[sidx[a]] != 0:
+                rebuild = True
+                break
+    if rebuild:
+        misc[1] = -1
+        misc[5] = -1
+        misc[6] += 1
+        p = 0
+        for j in range(n):
+            insel[j] = 0
+            if flag[j] == 0:
+                d = 0.05 * (hi[j] - lo[j])
+                if x[j] > lo[j] + d and x[j] < hi[j] - d:
+                    sidx[p] = j
+                    insel[j] = 1
+                    p += 1
+        misc[0] = 0
+        if not _chol(H, sidx, p, L11):
+            return False
+        misc[0] = p
+        misc[1] = hkey
+    # F2: the other free variables; W rows computed on first use (forward substitution, row dots)
+    q = 0
     for j in range(n):
-        if flag[j] == 0:
-            fidx[f] = j
-            f += 1
-    for j in range(n):
-        t[j] = 0.0
+        if flag[j] == 0 and insel[j] != 1:
+            f2[q] = j
+            q += 1
+            if insel[j] == 0:
+                w = Wc[j]
+                for a in range(p):
+                    s = H[sidx[a], j]
+                    for k in range(a):
+                        s -= L11[a, k] * w[k]
+                    w[a] = s / L11[a, a]
+                insel[j] = 2
+    same = misc[5] == misc[6] and misc[4] == q
+    if same:
+        for c in range(q):
+            if c2[c] != f2[c]:
+                same = False
+                break
+    if not same:
+        misc[5] = -1
+        for c in range(q):
+            jc = f2[c]
+            wc = Wc[jc]
+            for d in range(c + 1):
+                jd = f2[d]
+                wd = Wc[jd]
+                s = H[jc, jd]
+                for k in range(p):
+                    s -= wc[k] * wd[k]
+                L22[c, d] = s
+        # Cholesky of the Schur complement in place (lower triangle of L22)
+        for c in range(q):
+            s = L22[c, c]
+            for k in range(c):
+                s -= L22[c, k] * L22[c, k]
+            if not (s > _PIV * H[f2[c], f2[c]]) or not (s > 0.0):
+                return False
+            dd = np.sqrt(s)
+            L22[c, c] = dd
+            inv = 1.0 / dd
+            for r in range(c + 1, q):
+                s2 = L22[r, c]
+                for k in range(c):
+                    s2 -= L22[r, k] * L22[c, k]
+                L22[r, c] = s2 * inv
+        for c in range(q):
+            c2[c] = f2[c]
+        misc[4] = q
+        misc[5] = misc[6]
+    # bound values and their pull on the free rows
+    for i in range(n):
+        t[i] = 0.0
     for j in range(n):
         fl = flag[j]
         if fl != 0:
@@ -105,55 +189,60 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey)
             if v != 0.0:
                 for i in range(n):
                     t[i] += v * H[j, i]
-    if f == 0:
-        return True
-    same = misc[0] == f and misc[1] == hkey
-    if same:
-        for k in range(f):
-            if cidx[k] != fidx[k]:
-                same = False
-                break
-    if not same:
-        misc[0] = -1
-        if not _chol(H, fidx, f, L):
-            return False
-        for k in range(f):
-            cidx[k] = fidx[k]
-        misc[0] = f
-        misc[1] = hkey
-    for k in range(f):
-        j = fidx[k]
-        rhs[k] = g[j] - t[j]
-    # L z = rhs (row dots), then L^T x = z (axpy on rows of L)
-    for i in range(f):
-        s = rhs[i]
-        for k in range(i):
-            s -= L[i, k] * rhs[k]
-        rhs[i] = s / L[i, i]
-    for i in range(f - 1, -1, -1):
-        v = rhs[i] / L[i, i]
-        rhs[i] = v
+    # block forward solve: L11 z1 = b1; z2 = L22^-1 (b2 - W^T z1)
+    for a in range(p):
+        j = sidx[a]
+        s = g[j] - t[j]
+        for k in range(a):
+            s -= L11[a, k] * rhs[k]
+        rhs[a] = s / L11[a, a]
+    for c in range(q):
+        jc = f2[c]
+        wc = Wc[jc]
+        s = g[jc] - t[jc]
+        for k in range(p):
+            s -= wc[k] * rhs[k]
+        for k in range(c):
+            s -= L22[c, k] * tmp[k]
+        tmp[c] = s / L22[c, c]
+    # block back solve: L22^T x2 = z2; L11^T x1 = z1 - W x2
+    for c in range(q - 1, -1, -1):
+        v = tmp[c] / L22[c, c]
+        tmp[c] = v
+        for k in range(c):
+            tmp[k] -= v * L22[c, k]
+    for c in range(q):
+        v = tmp[c]
+        x[f2[c]] = v
         if v != 0.0:
-            for k in range(i):
-                rhs[k] -= v * L[i, k]
-    for k in range(f):
-        j = fidx[k]
-        v = rhs[k]
-        x[j] = v
+            wc = Wc[f2[c]]
+            for k in range(p):
+                rhs[k] -= v * wc[k]
+    for a in range(p - 1, -1, -1):
+        v = rhs[a] / L11[a, a]
+        rhs[a] = v
+        x[sidx[a]] = v
         if v != 0.0:
+            for k in range(a):
+                rhs[k] -= v * L11[a, k]
+    # multipliers of the bound variables need (H x)_j: one row dot each
+    for j in range(n):
+        if flag[j] != 0:
+            s = 0.0
             for i in range(n):
-                t[i] += v * H[j, i]
+                s += H[j, i] * x[i]
+            t[j] = s
     return True
 
 
 @njit(cache=True, fastmath=_FM, inline="always")
-def _bpp(H, g, lo, hi, hold, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey, xtol, ytol, maxit):
+def _bpp(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol, ytol, maxit):
     """Block principal pivoting with Kim & Park's backup rule. Returns (status, iterations);
     status -1: singular block, 1: no convergence within maxit."""
     best = n + 1
     ninf = 3
     for it in range(1, maxit + 1):
-        if not _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey):
+        if not _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
             return -1, it
         # violations: a free variable outside its bounds, a bound one whose multiplier has the wrong sign
         cnt = 0
@@ -204,7 +293,7 @@ def _bpp(H, g, lo, hi, hold, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey, xtol
 
 
 @njit(cache=True, fastmath=_FM, inline="always")
-def _primal(H, g, lo, hi, hold, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol, maxit):
+def _primal(H, g, lo, hi, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol, maxit):
     """Primal active-set method from the feasible x (the guaranteed finish). Returns (status, iterations)."""
     for j in range(n):
         if flag[j] == 3:
@@ -220,7 +309,7 @@ def _primal(H, g, lo, hi, hold, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey
     for it in range(1, maxit + 1):
         for j in range(n):
             z[j] = x[j]
-        if not _subsolve(H, g, lo, hi, hold, flag, z, t, rhs, L, fidx, cidx, misc, n, hkey):
+        if not _subsolve(H, g, lo, hi, hold, flag, z, t, rhs, Fk, ib, tmp, misc, n, hkey):
             return -1, it
         alpha = 1.0
         block = -1
@@ -345,17 +434,16 @@ def frame(e, out, S, SI, fw, iw):
     z = fw[5 * n:6 * n]
     tmp = fw[6 * n:7 * n]
     o = 7 * n
-    L = fw[o:o + n * n].reshape((n, n))
-    o += n * n
+    Fk = fw[o:o + 3 * n * n].reshape((3, n, n))
+    o += 3 * n * n
     Hm = fw[o:o + n * n].reshape((n, n))
     o += n * n
     we = fw[o:o + m]
 
     flag = iw[0:n]
-    fidx = iw[2 * n:3 * n]
-    cidx = iw[3 * n:4 * n]
-    mask = iw[4 * n:4 * n + m]
-    misc = iw[4 * n + m:4 * n + m + _MISC]
+    ib = iw[n:5 * n].reshape((4, n))
+    mask = iw[5 * n:5 * n + m]
+    misc = iw[5 * n + m:5 * n + m + _MISC]
 
     const = 0.0
     for i in range(M):
@@ -461,7 +549,7 @@ def frame(e, out, S, SI, fw, iw):
             gmax = a
     ytol = 1e-11 * (gmax + S[1])
     xtol = 1e-11 * S[2]
-    status, iters = _bpp(Hs, g, lo, hi, wprev, flag, x, t, rhs, L, fidx, cidx, misc, n, hkey, xtol, ytol,
+    status, iters = _bpp(Hs, g, lo, hi, wprev, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol, ytol,
                          3 * n + 10)
     if status == -1:
         _unhold(x, lo, hi, flag, n)
@@ -477,7 +565,7 @@ def frame(e, out, S, SI, fw, iw):
         misc[1] = -1
         for j in range(n):
             x[j] = min(max(x[j], lo[j]), hi[j])
-        status, it2 = _primal(Hs, g, lo, hi, wprev, flag, x, t, z, rhs, L, fidx, cidx, misc, n, hkey, ytol,
+        status, it2 = _primal(Hs, g, lo, hi, wprev, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
                               20 * n + 50)
         iters += it2
         if status == -1:

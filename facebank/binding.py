@@ -83,8 +83,6 @@ class MarkerMap:
             if m.name in seen:
                 raise FacebankError(f"{where}: marker name appears twice")
             seen.add(m.name)
-            if m.name not in keep:
-                continue
             if m.vertex is not None:
                 if not 0 <= m.vertex < v:
                     raise FacebankError(f"{where}: vertex {m.vertex} is out of range 0..{v - 1}")
@@ -107,6 +105,8 @@ class MarkerMap:
                 raise FacebankError(f"{where}: weight must be a finite number >= 0, got {m.weight}")
             if len(m.gain) != 3 or not np.all(np.isfinite(m.gain)):
                 raise FacebankError(f"{where}: gain must be 3 finite numbers, got {list(m.gain)}")
+            if m.name not in keep:  # every entry is checked, only the kept ones are bound
+                continue
             tri.append(t)
             bary.append(b)
             out_names.append(m.name)

@@ -527,7 +527,7 @@ def _load_source(src: BankSource, units: str, ctx: _Ctx, where: str) -> Bank:
     ctx.fail(where, f"{path}: expected a folder of OBJs or a .glb/.gltf file")
 
 
-def _bank_source(t: Mapping, where: str, base: Path, ctx: _Ctx, *, extra: set[str] = frozenset()) -> BankSource:
+def _bank_source(t: Mapping, where: str, base: Path, ctx: _Ctx) -> BankSource:
     if "source" not in t:
         ctx.fail(f"{where}.source", "missing: the bank's folder of OBJs or .glb file")
     return BankSource(path=_resolve(base, ctx.str_(t["source"], f"{where}.source")),
@@ -792,8 +792,9 @@ def parse_character(data: Mapping[str, Any], *, source: str = "<character>", bas
                 if not isinstance(rl, list):
                     ctx.fail(f"{w}.ranges", f"expected a list of [start, stop] pairs, got {rl!r}")
                 for i, r in enumerate(rl):
-                    a, b = ctx.ints(r, f"{w}.ranges[{i}]", v_count + 1).tolist() if isinstance(r, list) and len(r) == 2 \
-                        else ctx.fail(f"{w}.ranges[{i}]", f"expected [start, stop], got {r!r}")
+                    if not (isinstance(r, list) and len(r) == 2):
+                        ctx.fail(f"{w}.ranges[{i}]", f"expected [start, stop], got {r!r}")
+                    a, b = ctx.ints(r, f"{w}.ranges[{i}]", v_count + 1).tolist()
                     if b <= a:
                         ctx.fail(f"{w}.ranges[{i}]", f"empty range [{a}, {b})")
                     core += list(range(a, b))

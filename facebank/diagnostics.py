@@ -142,7 +142,8 @@ class Diagnostics:
         if other:
             out.append(f"  expressions the others reproduce exactly ({len(other)}): {', '.join(other)}")
         if self.weak:
-            out.append(f"  poorly determined expressions ({len(self.weak)}; separation from the others' span, 1 = independent):")
+            out.append(f"  poorly determined expressions ({len(self.weak)}; separation from the others' span, "
+                       "1 = independent):")
             out += [f"    {name:<24s} {s:.3f}" for name, s in self.weak]
         if self.faint:
             out.append(f"  expressions the markers barely see ({len(self.faint)}; column norm / median):")
@@ -151,9 +152,10 @@ class Diagnostics:
             out.append(f"  nearly indistinguishable pairs (cos > {self.threshold:g}; {len(self.pairs)}):")
             out += [f"    {p.a} ~ {p.b}: cos {p.cosine:.4f} (angle {p.angle_deg:.1f} deg)" for p in self.pairs]
         if self.opposites:
-            out.append(f"  opposite pairs (cos < -{self.threshold:g}; told apart by the bounds; {len(self.opposites)}):")
+            out.append(f"  opposite pairs (cos < -{self.threshold:g}; told apart by the bounds; "
+                       f"{len(self.opposites)}):")
             out += [f"    {p.a} ~ -{p.b}: cos {p.cosine:.4f} (angle {p.angle_deg:.1f} deg)" for p in self.opposites]
-        if not (self.unidentifiable or self.weak or self.pairs or self.zero_rows or self.faint):
+        if not (self.unidentifiable or self.weak or self.pairs or self.dead_markers or self.faint):
             out.append("  every expression is identifiable and distinct at the markers")
         if self.suggestions:
             out.append("suggestions:")
@@ -186,7 +188,8 @@ def describe_vertex(neutral: np.ndarray, v: int) -> str:
 
 
 def diagnose(bank: Bank, binding: Binding, *, dims: int = 3, threshold: float = 0.95,
-             weak_tol: float = 0.1, span_tol: float = 1e-6, faint_tol: float = 0.01, candidates: np.ndarray | None = None,
+             weak_tol: float = 0.1, span_tol: float = 1e-6, faint_tol: float = 0.01,
+             candidates: np.ndarray | None = None,
              max_pairs: int = 40) -> Diagnostics:
     """Identifiability of ``bank``'s expressions at ``binding``'s markers.
 

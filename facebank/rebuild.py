@@ -315,7 +315,9 @@ class Rebuilder:
         t0 = time.perf_counter()
         self._run(kernels[pick], *args)
         sec = (time.perf_counter() - t0) / work
-        st[pick] = sec if st[pick] is None else (1 - _EMA) * st[pick] + _EMA * sec
+        # a faster sample is taken at once (the first call of each kernel pays for loading it and for
+        # starting threads); a slower one moves the estimate by _EMA only (one preempted call)
+        st[pick] = sec if st[pick] is None or sec < st[pick] else (1 - _EMA) * st[pick] + _EMA * sec
         self.last_path = ("serial", "parallel")[pick]
 
     def _run(self, kern, ws, out_flat, *extra):

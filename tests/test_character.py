@@ -301,13 +301,15 @@ BAD = [
      "[[accessories.teeth.drivers]]\ntarget='open'\nsources={'teeth.smile'=1}\n"
      "[[accessories.teeth.drivers]]\ntarget='smile'\nsources={'teeth.open'=1}\n[markers.a]\nvertex=1\n",
      r"c.toml: accessories: drivers form a cycle"),
-    ("[bank]\nsource='face'\n[accessories.glasses]\nkind='rigid'\nanchors=[5, 5, 6]\nmesh='g.obj'\n[markers.a]\nvertex=1\n",
+    ("[bank]\nsource='face'\n[accessories.glasses]\nkind='rigid'\nanchors=[5, 5, 6]\nmesh='g.obj'\n"
+     "[markers.a]\nvertex=1\n",
      r"c.toml: accessories.glasses.anchors: the anchors are collinear"),
     ("[bank]\nsource='face'\n[accessories.hat]\nkind='hat'\n[markers.a]\nvertex=1\n",
      r"c.toml: accessories.hat.kind: expected one of 'bank', 'rigid'"),
     ("[bank]\nsource='face'\n[subbanks.m]\nmarkers=['a']\nexpressions=['jawOpen']\n[markers.a]\nvertex=1\n",
      r"c.toml: subbanks.m: selects no vertex"),
-    ("[bank]\nsource='face'\n[subbanks.m]\nmarkers=['z']\nexpressions=['jawOpen']\nvertices=[1]\n[markers.a]\nvertex=1\n",
+    ("[bank]\nsource='face'\n[subbanks.m]\nmarkers=['z']\nexpressions=['jawOpen']\nvertices=[1]\n"
+     "[markers.a]\nvertex=1\n",
      r'c.toml: subbanks.m.markers\[0\]: unknown marker "z"'),
     ("[bank\nsource='face'\n", r"c.toml: not valid TOML"),
 ]

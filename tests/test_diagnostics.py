@@ -15,9 +15,9 @@ def bump_bank() -> Bank:
     neutral = np.stack([np.linspace(-1, 1, v), np.zeros(v), np.zeros(v)], axis=1)
     t = np.arange(v)
 
-    def bump(c, axis=0, s=1.0):
+    def bump(c, axis=0, s=1.0):  # compact support: exactly zero 3 vertices away
         d = np.zeros((v, 3))
-        d[:, axis] = s * np.exp(-((t - c) ** 2) / 4.0)
+        d[:, axis] = s * np.clip(1 - np.abs(t - c) / 3.0, 0, None)
         return d
 
     names = ["a", "b", "twice_a", "far", "up", "down", "mix"]
@@ -106,7 +106,8 @@ def test_ict_with_its_68_landmarks(ict_bank, ict_landmarks):
     d = diagnose(ict_bank, binding, candidates=np.arange(9409))
     assert d.n_rows == 204 and d.n_columns == 57
     assert d.zero_columns == ("PupilDilate_L",)  # moves only the eyeball
-    assert d.rank == 56 and d.condition == np.inf
+    assert d.rank == 56  # the condition number is over the columns the markers see
+    assert 1e4 < d.condition < 1e5 and 40 < d.condition_normalised < 70
     assert [n for n, _ in d.faint] == ["PupilDilate_R"]
     opp = {(p.a, p.b) for p in d.opposites}
     assert ("jawLeft", "jawRight") in opp

@@ -345,7 +345,8 @@ def test_accessory_graph_errors():
     cyc = AccessoryBank("teeth", _teeth(), drivers=(
         Driver("open", (("teeth.smile", 1.0),)), Driver("smile", (("teeth.clench", 1.0),)),
         Driver("clench", (("teeth.open", 1.0),))))
-    with pytest.raises(FacebankError, match="drivers form a cycle: teeth.open <- teeth.smile <- teeth.clench <- teeth.open"):
+    with pytest.raises(FacebankError,
+                       match="drivers form a cycle: teeth.open <- teeth.smile <- teeth.clench <- teeth.open"):
         DriverGraph(face, [cyc])
     with pytest.raises(FacebankError, match='unknown target "opn"'):
         DriverGraph(face, [AccessoryBank("teeth", _teeth(), drivers=(Driver("opn", (("smile", 1.0),)),))])

@@ -40,10 +40,12 @@ def register(sub) -> None:
     p.add_argument("--neutral", default="neutral", metavar="NAME", help="neutral OBJ stem (ICT: generic_neutral_mesh)")
     p.add_argument("-k", type=int, default=68, help="number of markers (default 68)")
     p.add_argument("-o", "--out", default="advised-map.toml", metavar="MAP.toml", help="map to write")
-    p.add_argument("--criterion", choices=["D", "E"], default="D", help="D-optimal (log det) or E-optimal (min eigenvalue)")
+    p.add_argument("--criterion", choices=["D", "E"], default="D",
+                   help="D-optimal (log det) or E-optimal (min eigenvalue)")
     p.add_argument("--dims", type=int, choices=[2, 3], default=3)
     p.add_argument("--candidates", metavar="LIST",
-                   help="vertices markers may go on, e.g. 0:9409 (ICT's face) or a file of indices; default all that move")
+                   help="vertices markers may go on, e.g. 0:9409 (ICT's face) or a file of indices; "
+                        "default all that move")
     p.add_argument("--forbid", metavar="LIST", help="vertices where no marker may go (same syntax)")
     p.add_argument("--min-spacing", type=float, default=0.0, metavar="DIST",
                    help="minimum distance between markers on the neutral, model units (default 0)")

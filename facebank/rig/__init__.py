@@ -99,7 +99,9 @@ class Rig:
         self.rigid = tuple(rigid)
         for item in self.rigid:
             if len(item.anchors) < 3:
-                raise FacebankError(f"accessories.{item.name}.anchors: need at least 3 anchors, got {len(item.anchors)}")
+                raise FacebankError(f"accessories.{item.name}.anchors: need at least 3 anchors, "
+                                    f"got {len(item.anchors)}")
+        self._rigid_data = [item.anchor_data(bank) for item in self.rigid]
         self.eyelids = tuple(eyelids)
         self._lids = []
         bound = binding.points(bank.neutral)
@@ -146,7 +148,8 @@ class Rig:
                 face = lid.apply(face, self.bank.names, o)
         ext = face if not len(self._alias_idx) else np.concatenate([face, face[..., self._alias_idx]], axis=-1)
         acc = self.graph.evaluate(ext) if self.graph.accessories else {}
-        transforms = {item.name: item.transform(self.bank, face) for item in self.rigid}
+        transforms = {item.name: item.transform(self.bank, face, data=d)
+                      for item, d in zip(self.rigid, self._rigid_data)}
         return RigOutput(face=face, accessories=acc, transforms=transforms, openings=openings)
 
     __call__ = evaluate

@@ -82,12 +82,20 @@ class RigidItem:
     vertices: np.ndarray | None = None
     faces: np.ndarray | None = None
 
-    def transform(self, bank: Bank, weights: np.ndarray) -> np.ndarray:
-        """The item's rigid transform per frame: weights (..., N) -> (..., 4, 4) float64 homogeneous."""
+    def anchor_data(self, bank: Bank) -> tuple[np.ndarray, np.ndarray]:
+        """The anchors' neutral positions (A, 3) and deltas (N, A*3), float64: what a frame reads."""
+        rest = bank.neutral[self.anchors].astype(np.float64)
+        return rest, bank.deltas[:, self.anchors].astype(np.float64).reshape(bank.n_expressions, -1)
+
+    def transform(self, bank: Bank, weights: np.ndarray, *, data=None) -> np.ndarray:
+        """The item's rigid transform per frame: weights (..., N) -> (..., 4, 4) float64 homogeneous.
+
+        ``data``: ``anchor_data(bank)``, precomputed once for a per-frame loop.
+        """
         w = np.asarray(weights, dtype=np.float64)
-        anchors_now = bank.neutral[self.anchors].astype(np.float64) + np.einsum(
-            "...n,nad->...ad", w, bank.deltas[:, self.anchors].astype(np.float64))
-        r, t = kabsch(bank.neutral[self.anchors], anchors_now)
+        rest, deltas = self.anchor_data(bank) if data is None else data
+        anchors_now = rest + (w @ deltas).reshape(w.shape[:-1] + rest.shape)
+        r, t = kabsch(rest, anchors_now)
         m = np.zeros(w.shape[:-1] + (4, 4))
         m[..., :3, :3] = r
         m[..., :3, 3] = t

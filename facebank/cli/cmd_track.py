@@ -1,0 +1,52 @@
+"""``facebank track --video FILE | --camera N [--send HOST:PORT]``: MediaPipe face mesh -> ``facebank live``."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub) -> None:
+    p = sub.add_parser("track", help="track a face in a video or webcam with MediaPipe and stream it to facebank live",
+                       description="Runs MediaPipe's face mesh (478 landmarks with irises) on each frame in its own "
+                                   "process (.venv-track; see 'facebank track --setup') and sends the landmarks as "
+                                   "markers over OSC /facebank/frame, in the order of --map.")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--video", metavar="FILE", help="a video file")
+    src.add_argument("--camera", metavar="N", help="a camera index (0 = the first webcam)")
+    src.add_argument("--image", metavar="FILE", help="a still image, repeated ('astronaut': scikit-image's)")
+    src.add_argument("--setup", action="store_true", help="print the commands that set up .venv-track")
+    p.add_argument("--map", default=None, metavar="MAP",
+                   help="the live server's map: 'ict', 'demo' (shipped MediaPipe maps) or a TOML with mpNNN markers "
+                        "(default: all 478 landmarks in index order)")
+    p.add_argument("--send", metavar="HOST:PORT", help="facebank live's address (its default is 127.0.0.1:9000)")
+    p.add_argument("--save", metavar="FILE.npz", help="also save the landmarks (T, 478, 3) in pixels")
+    p.add_argument("--max-frames", type=int, help="stop after N frames")
+    p.add_argument("--realtime", action="store_true", help="pace a video at its frame rate")
+    p.add_argument("--quiet", action="store_true", help="no status line")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import FacebankError
+    from ..track import SETUP, resolve_map, run_tracker
+
+    if args.setup:
+        print(SETUP.replace(" && ", "\n"))
+        return 0
+    if not (args.video or args.camera is not None or args.image):
+        raise FacebankError("track: give a source: --video FILE, --camera N or --image FILE")
+    argv: list[str] = []
+    for flag, value in (("--video", args.video), ("--camera", args.camera), ("--image", args.image),
+                        ("--send", args.send), ("--save", args.save)):
+        if value is not None:
+            argv += [flag, str(value)]
+    mp_map = resolve_map(args.map)
+    if mp_map is not None:
+        argv += ["--map", str(mp_map)]
+    if args.max_frames is not None:
+        argv += ["--max-frames", str(args.max_frames)]
+    argv += ["--realtime"] * bool(args.realtime) + ["--quiet"] * bool(args.quiet)
+    done = run_tracker(argv)
+    if args.save and done.returncode == 0:
+        print(f"landmarks: {args.save}")
+    return done.returncode
