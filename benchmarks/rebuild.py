@@ -62,16 +62,19 @@ def realistic_weights(rng, t: int, n: int) -> np.ndarray:
     return w
 
 
-def timeit(fn, reps: int, rounds: int = 5) -> float:
-    """Median over rounds of the mean seconds per call of `reps` calls."""
+def timeit(fn, reps: int, rounds: int = 5) -> tuple[float, float]:
+    """Median over rounds of the mean wall seconds per call of `reps` calls, and the least CPU seconds of
+    this thread per call (robust to other work on a shared machine; meaningful for one-thread rows)."""
     fn()
-    res = []
+    wall, cpu = [], []
     for _ in range(rounds):
+        c = time.thread_time()
         t = time.perf_counter()
         for _ in range(reps):
             fn()
-        res.append((time.perf_counter() - t) / reps)
-    return float(np.median(res))
+        wall.append((time.perf_counter() - t) / reps)
+        cpu.append((time.thread_time() - c) / reps)
+    return float(np.median(wall)), float(min(cpu))
 
 
 def main(argv=None) -> int:
@@ -108,9 +111,11 @@ def main(argv=None) -> int:
     rows = []
 
     def report(label, sec, peer_sec, frames=1):
+        (sec, cpu), peer_sec = sec, peer_sec[0]
         us = sec / frames * 1e6
         rows.append((label, us, 1e6 / us, peer_sec / sec))
-        print(f"  {label:<44s} {us:9.1f} µs/frame {1e6 / us:10.0f} frames/s   x{peer_sec / sec:6.2f}")
+        print(f"  {label:<48s} {us:9.1f} µs/frame {1e6 / us:10.0f} frames/s   x{peer_sec / sec:6.2f}"
+              f"   (cpu {cpu / frames * 1e6:8.1f} µs)")
 
     out = np.empty((v, 3), np.float32)
     pout = np.empty(3 * v, np.float32)
@@ -124,7 +129,7 @@ def main(argv=None) -> int:
                     np.matmul(dense, w32, out=pout)
                     pout.__iadd__(neutral)
                 peers[th] = timeit(peer, reps)
-        peer_best = min(peers.values())
+        peer_best = min(peers.values(), key=lambda p: p[0])
         report("dense float32 GEMV, 1 BLAS thread", peers[1], peer_best)
         report("dense float32 GEMV, default BLAS threads", peers[None], peer_best)
         for threads in (1, None):

@@ -53,14 +53,19 @@ def occlude(E: np.ndarray, K: int, n_gone: int, span: int, seed: int = 1) -> np.
     return E
 
 
-def timed(fn, frames) -> np.ndarray:
+def timed(fn, frames, clock=time.perf_counter) -> np.ndarray:
     out = np.empty(len(frames))
-    clock = time.perf_counter
     for i, f in enumerate(frames):
         t0 = clock()
         fn(f)
         out[i] = clock() - t0
     return out * 1e6
+
+
+def cpu_timed(fn, frames) -> np.ndarray:
+    """Per-frame thread CPU time: what a frame costs when the shared machine is busy (wall time then
+    also counts the time other processes hold the core)."""
+    return timed(fn, frames, time.thread_time)
 
 
 def scipy_peer(A, rw, lo, hi):
@@ -107,16 +112,16 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from threadpoolctl import threadpool_limits
 
-    T = 2000 if args.quick else 20000
-    T_scipy = 20 if args.quick else 200
-    T_batch = 100_000 if args.quick else 400_000
+    T = 2000 if args.quick else 5000
+    T_scipy = 20 if args.quick else 100
+    T_batch = 100_000 if args.quick else 200_000
     sizes = [(30, 52), (100, 52), (150, 52), (30, 60), (100, 60), (150, 60)]
     import numba
 
     print(f"facebank solve benchmark: {T} frames per case, scipy on {T_scipy}, batch on {T_batch} frames, "
           f"numba threads {numba.get_num_threads()}")
-    head = (f"{'case':<22}{'median us':>10}{'p99 us':>9}{'frames/s':>11}{'DAQP us':>9}{'scipy us':>10}"
-            f"{'x DAQP':>8}{'x scipy':>9}{'batch f/s':>11}{'max rel obj':>13}")
+    head = (f"{'case':<22}{'median us':>10}{'p99 us':>9}{'frames/s':>11}{'cpu us':>8}{'DAQP us':>9}"
+            f"{'DAQP cpu':>9}{'scipy us':>10}{'x DAQP':>8}{'x scipy':>9}{'batch f/s':>11}{'max rel obj':>13}")
     print(head)
     print("-" * len(head))
     rows = []
@@ -134,10 +139,13 @@ def main(argv=None) -> int:
                 s.reset()
                 us = timed(s.solve, Ec)
                 med, p99, fps = stats(us)
+                s.reset()
+                cpu = float(np.median(cpu_timed(s.solve, Ec)))
                 lo, hi = s.lo.copy(), s.hi.copy()
                 dq = daqp_peer(A, rw, lo, hi)
                 timed(dq, Ec[:50])
                 dq_med = stats(timed(dq, Ec))[0]
+                dq_cpu = float(np.median(cpu_timed(dq, Ec)))
                 sp = scipy_peer(A, rw, lo, hi)
                 sel = Ec[:: max(1, len(Ec) // T_scipy)][:T_scipy]
                 sp_us = np.empty(len(sel))
@@ -164,11 +172,13 @@ def main(argv=None) -> int:
                 tk = s.solve_take(Eb)
                 bfps = len(Eb) / (time.perf_counter() - t0)
                 assert (tk.status == 0).all(), tk.message
-                row = (f"{label:<22}{med:>10.2f}{p99:>9.2f}{fps:>11,.0f}{dq_med:>9.2f}{sp_med:>10.0f}"
-                       f"{dq_med / med:>8.1f}{sp_med / med:>9.0f}{bfps:>11,.0f}{worst:>13.1e}")
+                row = (f"{label:<22}{med:>10.2f}{p99:>9.2f}{fps:>11,.0f}{cpu:>8.2f}{dq_med:>9.2f}{dq_cpu:>9.2f}"
+                       f"{sp_med:>10.0f}{dq_med / med:>8.1f}{sp_med / med:>9.0f}{bfps:>11,.0f}{worst:>13.1e}")
                 print(row, flush=True)
                 rows.append((label, med, p99, fps, bfps))
-    print("\n'x DAQP' / 'x scipy': peer median / facebank median (higher is better for facebank).")
+    print("\nmedian/p99/frames/s: wall clock per Solver.solve call (Python call included); 'cpu us': median "
+          "thread CPU time per call, the cost without other processes' share of the core.")
+    print("'x DAQP' / 'x scipy': peer median / facebank median, wall clock (higher is better for facebank).")
     print("'max rel obj': worst relative excess of facebank's objective over scipy's (and of its reported "
           "objective) on the scipy frames.")
     targets = {"K=100 N=52": ("median", 4.0), "K=100 N=52 occl 5/30f": ("median", 15.0)}

@@ -21,13 +21,16 @@ from .formats import read_take
 from .formats.maptoml import read_map, write_map
 from .formats.obj import load_bank, read_obj, write_obj
 from .formats.weights import read_weights_csv, write_weights_csv
-from .retarget import Retarget, retarget
+from .retarget import Retarget, retarget, retarget_character
 from .take import Take
 
 __all__ = [
     "Bank", "Binding", "MarkerEntry", "MarkerMap", "FacebankError", "Take", "Retarget",
     "load_bank", "read_obj", "write_obj", "read_map", "write_map", "read_take",
-    "read_weights_csv", "write_weights_csv", "retarget", "__version__",
+    "read_weights_csv", "write_weights_csv", "retarget", "retarget_character", "__version__",
+    # loaded on first use
+    "Solver", "SolveResult", "TakeSolveResult", "solve_bounded", "Rebuilder", "rebuild",
+    "Character", "load_character", "diagnose",
 ]
 
 
@@ -37,6 +40,14 @@ def __getattr__(name: str):
         from . import solve
 
         return getattr(solve, name)
+    if name in ("Character", "load_character"):
+        from . import character
+
+        return getattr(character, name)
+    if name == "diagnose":
+        from .diagnostics import diagnose
+
+        return diagnose
     if name in ("Rebuilder", "rebuild"):
         from . import rebuild as _rebuild
 

@@ -1,15 +1,17 @@
 """Compiled kernels of the bounded least-squares solve (see ``facebank.solve`` for the public API).
 
 One call solves one frame on the precomputed normal equations H = (WA)^T (WA) + mu^2 I:
-block principal pivoting (Kim & Park's backup rule) warm-started from the previous frame's active set,
-on a Cholesky factor of the free block that is kept between frames and updated (add / remove one
-variable, O(f^2)) rather than rebuilt; a primal active-set method as the guaranteed finish; a KKT check
-on a fresh H x at exit. Missing rows downdate H. The kernels trust their inputs: ``facebank.solve``
-validates and packs them.
+block principal pivoting (Kim & Park's backup rule, an iteration cap) warm-started from the previous
+frame's active set, then a primal active-set method as the guaranteed finish when BPP does not end on a
+KKT point. The free block is solved through a *stable* block S1 (variables well inside their bounds,
+factor kept across frames) plus a small Schur complement for the variables that come and go (see
+``_subsolve``). Missing rows downdate H (or rebuild it from the present rows when most are missing).
+The kernels trust their inputs: ``facebank.solve.Solver`` validates and packs them.
 
 Memory layout (float64 / int64, C order): ``S``/``SI`` hold the read-only problem, ``fw``/``iw`` the
-per-thread state (warm start, factor, masked H) and workspace; the offsets are written out in ``frame``.
-Few array arguments on purpose: numba's dispatcher costs ~0.1 us per array argument.
+per-thread state (warm start, factors, masked H) and workspace; the offsets are written out in ``frame``.
+Few array arguments and helpers inlined on purpose: numba's dispatcher costs ~0.1 us per array
+argument, and a non-inlined helper taking arrays costs as much per call inside a loop.
 """
 
 from __future__ import annotations
@@ -556,10 +558,23 @@ def frame(e, out, S, SI, fw, iw):
         return NEED_LSQ, iters, 0.0
     ok = False
     if status == 0:
+        # BPP stopped on a KKT point: free variables feasible (within xtol), bound multipliers of the
+        # right sign, free stationarity by the exact solve of the free block. If clipping the xtol
+        # excursions moved x, the KKT conditions are checked again on a fresh H x.
+        moved = False
         for j in range(n):
-            x[j] = min(max(x[j], lo[j]), hi[j])
-        _matvec(Hs, x, t, n)
-        ok = _kkt_ok(x, t, g, lo, hi, flag, n, 10.0 * ytol)
+            v = min(max(x[j], lo[j]), hi[j])
+            if v != x[j]:
+                x[j] = v
+                moved = True
+        if moved:
+            _matvec(Hs, x, t, n)
+            ok = _kkt_ok(x, t, g, lo, hi, flag, n, 10.0 * ytol)
+        else:
+            for j in range(n):
+                if flag[j] == 0:
+                    t[j] = g[j]
+            ok = True
     if not ok:
         # the guaranteed finish, on a fresh factorisation
         misc[1] = -1
@@ -599,6 +614,9 @@ def frame(e, out, S, SI, fw, iw):
     for j in range(n):
         out[idc[j]] = x[j]
         wprev[j] = x[j]
+    # too many free variables outside the stable block: choose it afresh next frame
+    if misc[4] > 6 and misc[4] > misc[0]:
+        misc[1] = -1
     return status, iters, obj
 
 

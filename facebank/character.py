@@ -100,7 +100,15 @@ Schema (every table but the bank and the markers is optional)::
 Banks. ``Character.bank`` is the source bank as loaded. ``character_bank()`` is it after ``leave_out``,
 splits and ``[bounds]``; ``solve_bank()`` is that minus the eyelid in-between shapes (keys strictly
 between 0 and 1), which only the eyelid control drives. ``rig()`` turns the solver's weights into
-the character's outputs (face weights with eyelid overrides, accessory weights, rigid transforms).
+the character's outputs (face weights with eyelid overrides, accessory weights, rigid transforms);
+``animate(displacements)`` runs solve + rig for a frame or a take.
+
+Sub-banks. With ``[subbanks]`` the face's weights are the blended bank's, named
+``<region>.<expression>``; accessory drivers name those, or the plain expression (its first region),
+and an eyelid overrides its expressions in every region that solves them.
+
+Stabilisation markers given here are also written into ``marker_map.extra["stabilise"]``, where the
+offline pipeline looks for them; without ``[stabilise]`` the map file's own table is used.
 """
 
 from __future__ import annotations
@@ -340,6 +348,42 @@ class Character:
     def solve_displacements(self, real: np.ndarray) -> np.ndarray:
         """Real marker displacements (..., K, D) -> the solver's (..., K + J, D) with virtual markers."""
         return np.asarray(real, dtype=np.float64) if self._virtual is None else self._virtual.augment(real)
+
+    def animate(self, displacements: np.ndarray, *, solver=None):
+        """Solve and rig: real marker displacements -> (solver weights, RigOutput).
+
+        Parameters
+        ----------
+        displacements : ndarray of shape (T, K, D) or (K, D)
+            The real markers' displacements from the neutral (``binding()`` order, gains applied, model
+            units; NaN where missing); D = ``solve.dims``.
+        solver : Solver, optional
+            A prepared ``solver()`` to reuse (ignored with sub-banks, which keep their own).
+
+        Returns
+        -------
+        weights : ndarray of shape (T, N_solve) or (N_solve,), float64 — the solver's weights
+        out : RigOutput — face weights (``rig().bank`` order), accessories, transforms, openings
+        """
+        e = np.asarray(displacements, dtype=np.float64)
+        single = e.ndim == 2
+        frames = e[None] if single else e
+        k = self.marker_map.bind(self._character_bank).n_markers
+        if frames.ndim != 3 or frames.shape[1] != k or frames.shape[2] != self.solve.dims:
+            raise FacebankError(f"{self.name}: expected displacements of shape (T, {k}, {self.solve.dims}), "
+                                f"got {e.shape}")
+        flat = self.solve_displacements(frames).reshape(len(frames), -1)
+        opts = {"method": self.solve.method, "smoothness": self.solve.smoothness}
+        if self._subbanks is not None:
+            w = self._subbanks.solve_take(flat, self.solve_binding().names, dims=self.solve.dims, **opts)
+        else:
+            w = (solver or self.solver()).solve_take(flat).weights
+        w = w[0] if single else w
+        return w, self._rig.evaluate(w, e)
+
+    @cached_property
+    def _rig(self):
+        return self.rig()
 
     # -- prepared objects --------------------------------------------------------------------
     @cached_property
@@ -686,6 +730,14 @@ def parse_character(data: Mapping[str, Any], *, source: str = "<character>", bas
     stabilise = ctx.strs(stt.get("markers", []), "stabilise.markers")
     if stabilise and len(stabilise) < 3:
         ctx.fail("stabilise.markers", f"need at least 3 rigid markers for a head pose, got {len(stabilise)}")
+    # one place for the head markers: the character's win, else the map's; the map carries them on, so
+    # the pipeline that reads map.extra["stabilise"] sees the character's choice
+    map_stab = mmap.extra.get("stabilise")
+    map_stab = map_stab.get("markers", []) if isinstance(map_stab, Mapping) else []
+    if stabilise:
+        mmap = dataclasses.replace(mmap, extra={**mmap.extra, "stabilise": {"markers": list(stabilise)}})
+    else:
+        stabilise = tuple(str(m) for m in map_stab)
 
     v_count = bank.n_vertices
 
@@ -929,7 +981,9 @@ def parse_character(data: Mapping[str, Any], *, source: str = "<character>", bas
             with _prefix(Path(source)):
                 lids.append(Eyelid(name=L.name, top=L.top, bottom=L.bottom, closed=cl, open=op,
                                    shapes=L.shapes, overrides=L.overrides))
+    cached = {k: v for k, v in ch.__dict__.items() if k == "_character_bank"}  # the split is not free
     ch = dataclasses.replace(ch, eyelids=tuple(lids))
+    ch.__dict__.update(cached)
     # build what can still fail on geometry now, so a bad file fails on load, not mid-session
     with _prefix(Path(source)):
         ch.character_bank()

@@ -42,12 +42,12 @@ _PARALLEL_MIN_WORK = 200_000
 # parallel region then waits a whole scheduler slice (ms) for it.
 _EXPLORE = 16
 _EMA = 0.25
-# Batches of at least _GEMM_MIN_FRAMES frames whose weights are mostly non-zero go through BLAS SGEMM on
-# per-chunk dense blocks (the same rounded deltas, only the shapes that touch the chunk): register-blocked
-# GEMM does a multiply-add about 4x cheaper than the sparse kernel, which wins when few weights are zero.
+# Batches of at least _GEMM_MIN_FRAMES frames whose weights are mostly non-zero go through one dense BLAS
+# SGEMM on the bank's float32 deltas: register-blocked GEMM does a multiply-add about 4-5x cheaper than
+# the sparse kernel, which wins when few weights are zero. (SGEMM on per-chunk blocks of only the shapes
+# touching each chunk, 49% of the multiply-adds on ICT, measured no faster than the one dense SGEMM.)
 _GEMM_MIN_FRAMES = 64
-_GEMM_CHUNK = 128      # vertices per dense block: 49% of the ICT (shape, block) pairs are non-empty
-_GEMM_ADVANTAGE = 3.0
+_GEMM_ADVANTAGE = 4.0
 
 
 def rebuild(bank: Bank, weights) -> np.ndarray:
@@ -111,8 +111,7 @@ class Rebuilder:
         Bytes of the compact deltas and their run tables.
     last_path : {"serial", "parallel", "gemm"}
         How the last ``frame`` or ``batch`` ran: the sparse kernel on one thread or on several, or (a
-        batch of at least 64 frames with few zero weights) BLAS SGEMM on per-chunk dense blocks of the
-        same rounded deltas, one BLAS thread per block.
+        batch of at least 64 frames with few zero weights) dense BLAS SGEMM on the float32 deltas.
     """
 
     def __init__(self, bank: Bank, *, tolerance: float | None = None, threads: int | None = None):
@@ -142,7 +141,6 @@ class Rebuilder:
         assert self.max_error <= tol * (1 + 1e-9) + 1e-300, (self.max_error, tol)
         self._stats: dict = {}
         self.last_path = ""
-        self._blocks = None
         self.nbytes = int(sum(a.nbytes for a in (self._cs_ptr, self._run_start, self._run_len,
                                                  self._run_off, self._data)))
 
@@ -179,9 +177,9 @@ class Rebuilder:
         """Positions of T frames.
 
         Frames whose weights are mostly zero run the sparse kernel (zero weights skipped per frame); a
-        batch of at least 64 frames with few zero weights runs BLAS SGEMM on per-chunk dense blocks of the
-        same rounded deltas (built on first use, about half the dense deltas' size; not in ``nbytes``).
-        Either way the error stays within ``max_error`` (plus float32 accumulation).
+        batch of at least 64 frames with few zero weights runs one dense BLAS SGEMM on the bank's own
+        float32 deltas (single-threaded BLAS, frames split over our threads), which is then exact to
+        float32 accumulation. Either way the error stays within ``max_error``.
 
         Parameters
         ----------
@@ -201,12 +199,10 @@ class Rebuilder:
         t = w.shape[0]
         out = self._check_out(out, (t, self.n_vertices, 3))
         work = int(self._shape_comps @ np.count_nonzero(w, axis=0))
-        if t >= _GEMM_MIN_FRAMES and self.storage == "int16":
-            blocks = self._gemm_blocks()
-            if t * blocks[2] < _GEMM_ADVANTAGE * work:
-                self._batch_gemm(w, out.reshape(t, -1), blocks)
-                self.last_path = "gemm"
-                return out
+        if t >= _GEMM_MIN_FRAMES and t * self.n_expressions * 3 * self.n_vertices < _GEMM_ADVANTAGE * work:
+            self._batch_gemm(w, out.reshape(t, -1))
+            self.last_path = "gemm"
+            return out
         ws = np.ascontiguousarray((w * self.scale).astype(np.float32))
         if work < _PARALLEL_MIN_WORK or self.threads == 1:
             self._run(K.batch_serial, ws, out.reshape(t, -1), _BLOCK)
@@ -249,56 +245,33 @@ class Rebuilder:
                 f"density={self.density:.3f}, max_error={self.max_error:.3g}, nbytes={self.nbytes})")
 
     # -- private ------------------------------------------------------------------------------------
-    def _gemm_blocks(self):
-        """Per-chunk dense float32 blocks of the stored deltas (scale applied), built on first use."""
-        if self._blocks is None:
-            n, ncomp = self.n_expressions, 3 * self.n_vertices
-            eff = np.zeros((n, ncomp), np.float32)
-            # runs are ordered (chunk, shape): entry c*N + i of cs_ptr's differences counts shape i's runs
-            n_chunks = (len(self._cs_ptr) - 1) // max(n, 1)
-            run_shape = np.repeat(np.tile(np.arange(n), n_chunks), np.diff(self._cs_ptr))
-            for r in range(len(self._run_len)):
-                s0, m, o = self._run_start[r], self._run_len[r], self._run_off[r]
-                i = run_shape[r]
-                eff[i, s0:s0 + m] = self._data[o:o + m] * np.float32(self.scale[i])
-            blocks, cost = [], 0
-            L = 3 * _GEMM_CHUNK
-            for lo in range(0, ncomp, L):
-                hi = min(lo + L, ncomp)
-                rows = np.flatnonzero(np.any(eff[:, lo:hi] != 0, axis=1))
-                blocks.append((lo, hi, rows, np.ascontiguousarray(eff[rows, lo:hi])))
-                cost += len(rows) * (hi - lo)
-            self._blocks = (blocks, sum(b[3].nbytes for b in blocks), cost)
-        return self._blocks
-
-    def _batch_gemm(self, w, out2, blocks):
+    def _batch_gemm(self, w, out2):
+        """out2 (T, 3V) = w (T, N) @ deltas (N, 3V) + neutral, by BLAS SGEMM on the bank's float32 deltas."""
         from concurrent.futures import ThreadPoolExecutor
 
+        import numba
         from threadpoolctl import threadpool_limits
 
         w32 = np.ascontiguousarray(w, dtype=np.float32)
-        items = blocks[0]
+        d = self.bank.deltas.reshape(self.n_expressions, -1)
+        t = w32.shape[0]
 
-        def run(part):
-            for lo, hi, rows, d in part:
-                dst = out2[:, lo:hi]
-                if len(rows):
-                    np.matmul(w32[:, rows], d, out=dst)
-                    dst += self._neutral[lo:hi]
-                else:
-                    dst[:] = self._neutral[lo:hi]
+        def run(rows):
+            for a in range(rows.start, rows.stop, 256):     # measured: 256 rows ~ one call, 64 rows 30% slower
+                b = min(a + 256, rows.stop)
+                np.matmul(w32[a:b], d, out=out2[a:b])
+                out2[a:b] += self._neutral
 
-        import numba
-
-        nthreads = min(self.threads or numba.get_num_threads(), len(items)) or 1
-        # one BLAS thread per call, our threads over the blocks: no nested pools, no multi-threaded BLAS
-        # on small matrices
+        nthreads = max(1, min(self.threads or numba.get_num_threads(), t // 32))
+        # BLAS held to one thread, our threads over the frames: no nested pools, and no multi-threaded
+        # BLAS call that a busy second core can stall
         with threadpool_limits(limits=1, user_api="blas"):
             if nthreads == 1:
-                run(items)
+                run(range(t))
             else:
+                cuts = np.linspace(0, t, nthreads + 1).astype(int)
                 with ThreadPoolExecutor(nthreads) as ex:
-                    list(ex.map(run, [items[k::nthreads] for k in range(nthreads)]))
+                    list(ex.map(run, [range(cuts[k], cuts[k + 1]) for k in range(nthreads)]))
 
     def _timed(self, key, kernels, work, *args):
         """Run the serial or the parallel kernel, whichever has been faster per unit of work lately."""

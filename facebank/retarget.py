@@ -188,3 +188,25 @@ def retarget(bank: Bank, marker_map: MarkerMap | Binding, take: Take, *,
     return Retarget(names=bank.names, times=solved.times, weights=result.weights, solve=result,
                     binding=binding, take=solved, displacements=e, head_pose=head_pose,
                     missing=missing, unused=unused, raw_take=raw_take, linear=linear)
+
+
+def retarget_character(character, take: Take, *, neutral: int | Take = 0, lowpass_hz: float | None = None,
+                       progress: bool = False):
+    """Retarget a take onto a character file: the plain solve, then virtual markers, sub-banks and the rig.
+
+    Returns ``(result, rig_output, face_bank)``: ``result.weights`` are the face bank's weights
+    (``face_bank.names`` order, eyelid overrides applied); ``rig_output`` carries accessory weights,
+    rigid transforms and eyelid openings.
+    """
+    import dataclasses
+
+    lowpass_hz = lowpass_hz if lowpass_hz is not None else character.filter.lowpass_hz
+    res = retarget(character.solve_bank(), character.marker_map, take, neutral=neutral, lowpass_hz=lowpass_hz,
+                   smoothness=character.solve.smoothness, method=character.solve.method, progress=progress)
+    names = character.binding().names
+    full = np.full((len(res.displacements), len(names), res.displacements.shape[2]), np.nan)
+    for j, n in enumerate(res.binding.names):
+        full[:, names.index(n)] = res.displacements[:, j]
+    _, out = character.animate(full)
+    rig = character.rig()
+    return dataclasses.replace(res, weights=out.face, names=rig.bank.names), out, rig.bank

@@ -21,6 +21,9 @@ Two paths, chosen once per ``Solver`` (``Solver.path``) and reported on every re
 
 Columns the markers cannot see (W-weighted norm <= 1e-12 of the largest) are *unidentifiable*: held at
 their rest value, listed in ``Solver.unidentifiable`` and warned about once. Rows of zeros are removed.
+In a frame whose gaps hide every marker that sees an expression, that expression keeps its previous
+weight (the objective is flat along it). A frame with no usable row at all returns the rest values
+(status 2). Warm start and w_prev are the previous *solved* frame's weights.
 """
 
 from __future__ import annotations

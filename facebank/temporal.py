@@ -265,9 +265,27 @@ def _solve_box(prob: _Problem, x, lo, hi, fixed, coupled, max_iter):
     x1, it1, ok = _pdas(prob, x, lo, hi, fixed, coupled, max_iter)
     if ok:
         return x1, it1, 0
-    x2, it2 = _projected_newton(prob, x, lo, hi, fixed, coupled, max_iter)
+    x2, it2 = _projected_newton(prob, x, lo, hi, fixed, coupled, min(max_iter, 50))
     x3, it3, ok = _pdas(prob, x2, lo, hi, fixed, coupled, max_iter)
     return (x3, it1 + it2 + it3, 2) if ok else (x2, it1 + it2 + it3, 1)
+
+
+def _per_frame(A, E, w, lo, hi, rest, prob, fixed, max_iter):
+    """The per-frame bounded optimum (the start of the coupled solve): the prepared per-frame solver
+    when it is there (microseconds a frame), else the active-set method on the uncoupled problem."""
+    try:
+        from .solve import Solver
+    except ImportError:  # pragma: no cover - the solver module ships with facebank
+        Solver = None
+    if Solver is not None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # unidentifiable shapes are reported by TemporalResult
+            res = Solver(A, row_weights=w, lo=lo, hi=hi, rest=rest).solve_take(E)
+        x = np.where(fixed, rest[None, :], np.asarray(res.weights, dtype=np.float64))
+        return x, (0 if res.success else 1)
+    x, _, status = _solve_box(prob, np.broadcast_to(rest, E.shape[:1] + rest.shape).copy(), lo, hi, fixed,
+                              False, max_iter)
+    return x, status
 
 
 def temporal_objective(A, E, weights, *, row_weights=None, first=0.0, second=0.0) -> float:
@@ -348,16 +366,16 @@ def temporal_solve(A, E, *, row_weights=None, lo=0.0, hi=1.0, rest=None, first: 
     fixed = np.broadcast_to(prob.unseen[None, :] | (lo == hi)[None, :], (T, n)).copy()
     rest_full = np.where(lo == hi, lo, rest)
     prob.rest = rest_full
+    coupled = bool(first or second)
+    st0 = None
     if x0 is None:
-        start = np.broadcast_to(rest_full, (T, n)).copy()
-        start, _, st0 = _solve_box(prob, start, lo, hi, fixed, False, max_iter)
+        start, st0 = _per_frame(A, E, w, lo, hi, rest_full, prob, fixed, max_iter)
     else:
         start = np.asarray(x0, dtype=np.float64)
         if start.shape != (T, n):
             raise FacebankError(f"solve_temporal: x0 must have shape ({T}, {n}), got {start.shape}")
-        start, st0 = np.clip(np.nan_to_num(start), lo, hi), None
+        start = np.clip(np.nan_to_num(start), lo, hi)
     start = np.where(fixed, rest_full[None, :], start)
-    coupled = bool(first or second)
     if coupled or st0 is None:
         x, iters, status = _solve_box(prob, start, lo, hi, fixed, coupled, max_iter)
     else:

@@ -57,6 +57,7 @@ def bank_dir(tmp_path_factory):
     write_obj(teeth / "teeth_neutral.obj", tri, fs, fv)
     for name, off in (("open", [0, -0.1, 0]), ("smile", [0.05, 0, 0]), ("clench", [0, 0.01, 0])):
         write_obj(teeth / f"{name}.obj", tri + off, fs, fv)
+    write_obj(root / "glasses.obj", tri + [0, 0.5, 1.2], fs, fv)
     return root, bank
 
 
@@ -127,6 +128,11 @@ kind = "rigid"
 anchors = [{a0}, {a1}, {a2}]
 ranges = [[0, 3]]
 
+[accessories.glasses]
+kind = "rigid"
+anchors = [{a0}, {a1}, {a2}]
+mesh = "glasses.obj"
+
 {markers}
 """
 
@@ -160,6 +166,7 @@ def test_a_full_character(bank_dir):
     assert ch.filter.lowpass_hz == 8.0 and ch.filter.causal == "one-euro"
     assert ch.filter.options() == {"min_cutoff": 1.5, "beta": 0.01}
     assert ch.solve.smoothness == 0.1 and ch.stabilise == ("Head1", "Head2", "Head3")
+    assert ch.marker_map.extra["stabilise"] == {"markers": ["Head1", "Head2", "Head3"]}  # the pipeline reads it
     vm = ch.virtual_markers()
     assert vm.n_virtual == 2
     sb = ch.solve_binding()
@@ -186,6 +193,8 @@ def test_a_full_character(bank_dir):
     assert out.accessories["teeth"][teeth.index("open")] == pytest.approx(min(1.0, out.face[cb.index("jawOpen")]))
     assert out.face[cb.index("jawOpen")] == pytest.approx(0.5, abs=0.05)
     assert "eyeL" in out.transforms and "left" in out.openings
+    assert rig.accessory_positions(out, "glasses").shape == (4, 3)
+    assert ch.rigid[1].faces.shape == (2, 3)
 
 
 def test_map_file_and_subbanks(bank_dir):
@@ -350,3 +359,26 @@ def test_cli_check(bank_dir, capsys):
     assert main(["check", str(bad)]) == 2
     err = capsys.readouterr().err
     assert 'bank.leave_out[0]: unknown expression "jawOpn"' in err and "Traceback" not in err
+
+
+def test_animate_solves_and_rigs(bank_dir):
+    root, bank = bank_dir
+    ch = load_character(write(root, full_text(bank), "anim.toml"))
+    names = ch.solve_bank().names
+    truth = np.zeros((4, len(names)))
+    truth[:, names.index("jawOpen")] = [0.0, 0.2, 0.4, 0.6]
+    truth[:, names.index("brow_L")] = 0.3
+    real = ch.binding()
+    e = (truth @ real.design(ch.solve_bank()).T).reshape(4, -1, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        w, out = ch.animate(e)
+        w1, out1 = ch.animate(e[2])
+    assert w.shape == truth.shape and out.face.shape == (4, ch.character_bank().n_expressions)
+    np.testing.assert_allclose(w[:, names.index("jawOpen")], truth[:, names.index("jawOpen")], atol=0.05)
+    assert w1.shape == (len(names),) and out1.face.shape == (ch.character_bank().n_expressions,)
+    teeth = ch.accessories[0].bank
+    np.testing.assert_allclose(out.accessories["teeth"][:, teeth.index("open")],
+                               out.face[:, ch.character_bank().index("jawOpen")], atol=1e-12)
+    with pytest.raises(FacebankError, match=r"expected displacements of shape \(T, 10, 3\)"):
+        ch.animate(np.zeros((2, 9, 3)))

@@ -37,6 +37,16 @@ def test_demo_writes_outputs_and_reports_error(tmp_path, capsys):
     w2 = w2[:, [names2.index(n) for n in names]]
     np.testing.assert_allclose(w, w2, atol=5e-3)  # TRC stores 5 decimals of mm
     assert len(list((out / "solve" / "obj").glob("*.obj"))) == 2
+    # and through the character file (its [filter] low-pass and eyelid control)
+    assert main(["solve", str(out / "inputs" / "character.toml"), str(out / "inputs" / "take.trc"),
+                 "-o", str(out / "char")]) == 0
+    names3, _, w3 = read_weights_csv(out / "char" / "weights.csv")
+    keep = [i for i, n in enumerate(names3) if not n.startswith("eyeBlink")]
+    w3 = w3[:, [names3.index(n) for n in names]]
+    moving = [i for i, n in enumerate(names) if not n.startswith("eyeBlink")]
+    np.testing.assert_allclose(w3[:, moving], w[:, moving], atol=5e-3)
+    assert keep
+    assert main(["check", str(out / "inputs" / "character.toml")]) == 0
 
 
 @pytest.mark.parametrize("argv, message", [

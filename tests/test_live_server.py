@@ -384,3 +384,43 @@ def test_cli_live_records_and_solve_reads_the_session(tmp_path, rx, capsys):
     assert f"listening: udp://127.0.0.1:{port}" in text and f"recording: {session}" in text
     assert main(["solve", str(folder), str(session), "--map", str(mfile), "-o", str(tmp_path / "out")]) == 0
     assert (tmp_path / "out" / "weights.csv").exists()
+
+
+def _write_bank(folder, bank, neutral="neutral"):
+    from facebank.formats.obj import write_obj
+
+    folder.mkdir()
+    write_obj(folder / f"{neutral}.obj", bank.neutral, bank.face_sizes, bank.face_vertices)
+    for i, n in enumerate(bank.names):
+        write_obj(folder / f"{n}.obj", bank.neutral + bank.deltas[i], bank.face_sizes, bank.face_vertices)
+
+
+def test_character_drives_its_accessories_live(tmp_path, rx):
+    from facebank.character import load_character
+
+    bank, mmap = small_bank(), small_map()
+    _write_bank(tmp_path / "face", bank)
+    teeth = Bank(names=("open", "clench"), neutral=np.eye(3) * 10, deltas=np.array([np.eye(3), -np.eye(3)]),
+                 face_sizes=[3], face_vertices=[0, 1, 2])
+    _write_bank(tmp_path / "teeth", teeth, neutral="teeth_neutral")
+    lines = ['name = "hero"', 'units = "mm"', "[bank]", 'source = "face"', "[filter]", 'causal = "one-euro"',
+             "min_cutoff = 50.0", "[accessories.teeth]", 'kind = "bank"', 'source = "teeth"',
+             'neutral = "teeth_neutral"', "[[accessories.teeth.drivers]]", 'target = "open"',
+             "sources = { jawOpen = 1.0 }"]
+    for m in mmap.markers:
+        lines += [f"[markers.{m.name}]", f"vertex = {m.vertex}"]
+    (tmp_path / "hero.toml").write_text("\n".join(lines) + "\n")
+    ch = load_character(tmp_path / "hero.toml")
+    srv = LiveServer(ch.solve_bank(), character=ch, listen=("127.0.0.1", 0), vmc=None, osc=rx.address)
+    assert srv.out_names == bank.names + ("teeth.open", "teeth.clench")
+    w = np.zeros((30, bank.n_expressions))
+    w[10:, 0] = 0.6  # jawOpen held
+    p = markers_for(bank, mmap, w)
+    tx = _sender()
+    with srv:
+        for i in range(30):
+            tx.sendto(encode_frame(i, i / 60, p[i]), srv.address)
+            _, _, out = rx.weights()
+    assert out[0] == pytest.approx(0.6, abs=0.02)          # the face, through the one-euro filter
+    assert out[-2] == pytest.approx(out[0], abs=1e-6)     # teeth.open follows jawOpen
+    assert out[-1] == 0.0

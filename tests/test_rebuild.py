@@ -275,7 +275,7 @@ def test_adaptive_threading_tries_both_kernels_and_agrees(bank, monkeypatch):
 
 
 @pytest.mark.parametrize("threads", [1, None])
-def test_dense_gemm_batch_path_matches_kernel(bank, monkeypatch, threads):
+def test_dense_gemm_batch_path(bank, monkeypatch, threads):
     import facebank.rebuild as R
 
     r = Rebuilder(bank, threads=threads)
@@ -284,8 +284,8 @@ def test_dense_gemm_batch_path_matches_kernel(bank, monkeypatch, threads):
     monkeypatch.setattr(R, "_GEMM_ADVANTAGE", np.inf)    # force the GEMM path
     got = r.batch(w)
     assert r.last_path == "gemm"
+    np.testing.assert_allclose(got, exact(bank, w), atol=F32, rtol=0)   # dense float32: exact
     monkeypatch.setattr(R, "_GEMM_ADVANTAGE", 0.0)       # force the sparse kernel
     ref = r.batch(w)
     assert r.last_path in ("serial", "parallel")
-    np.testing.assert_allclose(got, ref, atol=F32, rtol=0)
-    assert np.abs(got - exact(bank, w)).max() <= r.max_error * 1 + F32
+    assert np.abs(ref - got).max() <= r.max_error + F32

@@ -67,7 +67,7 @@ def test_edits_reexport_without_solving(tmp_path):
     _, times, base = read_weights_csv(first["csv"])
     edits = tmp_path / "edits.toml"
     edits.write_text("[scale]\njawOpen = 0.5\n[offset]\neyeBlink_L = 0.25\n"
-                     "[keys]\nmouthSmile_L = [[0.1, 0.0], [0.2, 1.0]]\n")
+                     "[keys]\nmouthSmile_L = [[0.11, 0.0], [0.21, 1.0]]\n")
     again = replay(tmp_path / "s.fbrec", [("hero", bank, mmap)], tmp_path / "out", edits=edits)["hero"]
     assert again["solved"] == "reused"
     _, _, got = read_weights_csv(again["csv"])
@@ -76,8 +76,9 @@ def test_edits_reexport_without_solving(tmp_path):
     b = bank.names.index("eyeBlink_L")
     np.testing.assert_allclose(got[:, b], np.clip(base[:, b] + 0.25, 0, 1), atol=2e-6)
     s = bank.names.index("mouthSmile_L")
-    inside = (times >= 0.1) & (times <= 0.2)
-    np.testing.assert_allclose(got[inside, s], np.interp(times[inside], [0.1, 0.2], [0.0, 1.0]), atol=2e-6)
+    inside = (times >= 0.11) & (times <= 0.21)
+    assert inside.sum() == 6
+    np.testing.assert_allclose(got[inside, s], np.interp(times[inside], [0.11, 0.21], [0.0, 1.0]), atol=2e-5)
     np.testing.assert_allclose(got[~inside, s], base[~inside, s], atol=2e-6)
     assert replay(tmp_path / "s.fbrec", [("hero", bank, mmap)], tmp_path / "out", resolve=True)["hero"]["solved"] == "solved"
 

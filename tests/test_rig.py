@@ -422,3 +422,28 @@ def test_rig_overrides_blinks_and_drives_accessories():
     with pytest.raises(FacebankError, match="marker 'lidTop' is not in the map"):
         Rig(bank, binding, eyelids=[Eyelid("left", "lidTop", "bottom", 0.0, 1.0,
                                            (EyelidShape(0.0, "blink_L"), EyelidShape(1.0)))])
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2 ** 32 - 1))
+def test_property_blend_weights_partition_unity(seed):
+    rng = np.random.default_rng(seed)
+    neutral = rng.uniform(-1, 1, (120, 3))
+    regions = [Region(f"r{g}", ("m",), ("e",), vertices=rng.choice(120, rng.integers(1, 30), replace=False),
+                      border=float(rng.uniform(0, 0.8))) for g in range(rng.integers(1, 5))]
+    b = blend_weights(neutral, regions)
+    assert (b >= 0).all()
+    np.testing.assert_allclose(b.sum(axis=0), 1.0, atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2 ** 32 - 1))
+def test_property_accessory_weights_stay_in_bounds(seed):
+    rng = np.random.default_rng(seed)
+    face = tuple(f"f{i}" for i in range(5))
+    acc = _teeth().with_bounds(lo=[-0.5, 0.0, 0.2], hi=[0.5, 1.0, 0.9], rest=[0.0, 0.0, 0.2])
+    drivers = tuple(Driver(t, tuple((f, float(rng.normal(0, 2))) for f in rng.choice(face, 2, replace=False)))
+                    for t in ("smile", "open"))
+    out = DriverGraph(face, [AccessoryBank("teeth", acc, drivers)]).evaluate(rng.uniform(-1, 2, (20, 5)))["teeth"]
+    assert (out >= acc.lo).all() and (out <= acc.hi).all()
+    np.testing.assert_array_equal(out[:, 2], 0.2)  # undriven: rest

@@ -321,3 +321,35 @@ def test_error_messages():
         s.solve(e, x0=np.zeros(3))
     with pytest.raises(FacebankError, match=r"dims must be 2 or 3, got 4"):
         Solver.from_binding(tiny_bank(0), Binding.from_vertices([0, 1, 2]), dims=4)
+
+
+def test_gap_hiding_an_expression_keeps_its_previous_weight():
+    A, e, rw = problem(27, M=90, N=10, density=1.0)
+    A[:, 4] = 0.0
+    A[60:66, 4] = 1.0  # only rows 60..65 see expression 4
+    s = Solver(A, row_weights=rw, method="normal")
+    first = s.solve(e)
+    e2 = e.copy()
+    e2[60:66] = np.nan
+    res = s.solve(e2)
+    assert res.status == 0 and res.path == "normal"
+    assert res.weights[4] == first.weights[4]
+    assert_matches(res, A, e2, rw, unique=False)
+    # the lsq path does the same
+    s2 = Solver(A, row_weights=rw, method="lsq")
+    s2.solve(e)
+    assert s2.solve(e2).weights[4] == first.weights[4]
+
+
+def test_take_with_gaps_and_fallback_frames():
+    A, e, rw = problem(28, M=60, N=12)
+    rng = np.random.default_rng(3)
+    E = e + 0.1 * rng.normal(size=(400, 60))
+    E[rng.random(E.shape) < 0.05] = np.nan
+    E[100:110, 8:] = np.nan  # 8 rows for 12 unknowns: these frames take the lsq path
+    s = Solver(A, row_weights=rw)
+    take = s.solve_take(E, progress=False)
+    assert "10 solved on the lsq path" in take.message
+    for t in (0, 50, 105, 399):
+        assert_matches(SolveResult(take.weights[t], 0, "", "", 0, take.objective[t], ()), A, E[t], rw,
+                       unique=t < 100 or t >= 110)

@@ -194,11 +194,74 @@ def test_handle_messages(session):
 def test_save_writes_bounds_and_gains(session, tmp_path):
     session.set_bounds("jawOpen", lo=-0.1, hi=0.7)
     session.set_gain("Chin", [1.0, 2.0, 1.0])
-    p = session.save(tmp_path / "char.viewer.toml")
+    (p,) = session.save(tmp_path / "char.viewer.toml")
     data = tomllib.loads(p.read_text())
     assert data["bounds"]["jawOpen"] == [-0.1, 0.7]
     assert data["gains"]["Chin"] == [1.0, 2.0, 1.0]
     assert data["markers"]["Chin"]["gain"] == [1.0, 2.0, 1.0]
+
+
+CHARACTER = """# a test character
+name = "tiny"
+units = "cm"
+
+[bank]
+source = "bank"
+
+[bounds]
+jawOpen = { rest = 0.0 }
+
+[markers.Chin]
+vertex = {chin}
+weight = 1.0
+
+[markers.Mouth_L]
+vertex = {mouth}
+
+[markers.Brow_L]
+vertex = {brow}
+gain = [1.0, 1.0, 1.0]
+
+[solve]
+dims = 3
+"""
+
+
+def test_save_back_to_the_character_file(tmp_path):
+    from facebank.character import load_character
+    from facebank.demo import demo_bank
+    from facebank.formats.obj import write_obj
+
+    b = demo_bank(resolution=(24, 20))
+    (tmp_path / "bank").mkdir()
+    write_obj(tmp_path / "bank" / "neutral.obj", b.neutral, b.face_sizes, b.face_vertices)
+    for name in ("jawOpen", "mouthSmile_L", "browInnerUp_L"):
+        write_obj(tmp_path / "bank" / f"{name}.obj", b.neutral + b.deltas[b.index(name)], b.face_sizes,
+                  b.face_vertices)
+    p = b.neutral
+    front = np.nonzero(p[:, 2] > 0)[0]
+    near = lambda x, y: int(front[np.argmin((p[front, 0] - x) ** 2 + (p[front, 1] - y) ** 2)])  # noqa: E731
+    path = tmp_path / "tiny.toml"
+    path.write_text(CHARACTER.replace("{chin}", str(near(0, -9.5))).replace("{mouth}", str(near(2.6, -6.6)))
+                    .replace("{brow}", str(near(3.2, 2.9))))
+    ch = load_character(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = ViewerSession(ch.solve_bank(), ch.marker_map.bind(ch.solve_bank()), character=ch,
+                          marker_map=ch.marker_map)
+    s.set_bounds("mouthSmile_L", hi=0.6)
+    s.set_gain("Mouth_L", [2.0, 1.0, 1.0])
+    s.set_gain("Brow_L", 0.5)
+    assert s.save() == (path,)
+    text = path.read_text()
+    assert text.startswith("# a test character") and "[solve]" in text
+    again = load_character(path)
+    bounds = {n: (lo, hi, rest) for n, lo, hi, rest in again.bounds}
+    assert bounds["mouthSmile_L"][:2] == (0.0, 0.6)
+    assert bounds["jawOpen"] == (0.0, 1.0, 0.0)  # its rest is kept
+    assert again.solve_bank().hi[again.solve_bank().index("mouthSmile_L")] == 0.6
+    gains = {m.name: m.gain for m in again.marker_map.markers}
+    assert gains == {"Chin": (1.0, 1.0, 1.0), "Mouth_L": (2.0, 1.0, 1.0), "Brow_L": (0.5, 0.5, 0.5)}
 
 
 def test_timeline_from_weights_csv_and_take(demo, tmp_path):
@@ -341,3 +404,55 @@ def test_cli_view_needs_a_map(tmp_path, capsys):
     write_obj(tmp_path / "bank" / "a.obj", b.neutral + b.deltas[0], b.face_sizes, b.face_vertices)
     assert main(["view", str(tmp_path / "bank"), "--no-browser", "--port", "0", "--seconds", "0"]) == 2
     assert "view: a marker map is needed" in capsys.readouterr().err
+
+
+def test_live_server_publishes_through_the_viewer(demo):
+    """``facebank live --view``: LiveServer(feed=viewer); frames reach the page, the session follows."""
+    import asyncio
+    import time
+
+    from pythonosc.udp_client import SimpleUDPClient
+    from websockets.asyncio.client import connect
+
+    from facebank.live.server import LiveServer
+
+    holder = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        viewer = start_viewer(demo.bank, demo.binding, port=0, marker_map=demo.marker_map,
+                              on_message=lambda m: holder["live"].on_feed_message(m))
+        live = holder["live"] = LiveServer(demo.bank, demo.marker_map, listen=("127.0.0.1", 0), vmc=None,
+                                           osc=None, feed=viewer, filter="none", feed_hz=1000.0)
+    viewer.set_hello(live.hello())
+    live.start()
+    try:
+        client = SimpleUDPClient(*live.address)
+        p0 = demo.binding.points(demo.bank.neutral)
+        j = demo.bank.index("jawOpen")
+        target = p0 + demo.binding.points(demo.bank.deltas[j]) * 0.5
+
+        async def go():
+            async with connect(viewer.feed.url) as ws:
+                client.send_message("/facebank/frame", [0, 0.0, *p0.astype(float).ravel()])
+                for i in range(1, 6):
+                    time.sleep(0.02)
+                    client.send_message("/facebank/frame", [i, i / 60, *target.astype(float).ravel()])
+                await ws.send(json.dumps({"type": "neutral"}))  # not the viewer's: routed to live
+                got, ack = None, None
+                t_end = time.monotonic() + 10
+                while (got is None or ack is None) and time.monotonic() < t_end:
+                    m = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                    if m["type"] == "frame" and m.get("frame") == 5:
+                        got = m
+                    elif m["type"] == "ack":
+                        ack = m
+                return got, ack
+
+        frame, ack = asyncio.run(go())
+    finally:
+        live.stop()
+        viewer.stop()
+    assert ack == {"type": "ack", "what": "neutral"}
+    assert frame is not None and abs(frame["weights"][j] - 0.5) < 0.05
+    assert abs(viewer.session.weights[j] - 0.5) < 0.05  # the session's pose follows the live one
+    assert np.asarray(frame["markers"]).shape == (demo.binding.n_markers, 3)

@@ -27,7 +27,9 @@ def run(args: argparse.Namespace) -> int:
     from ..diagnostics import diagnose
 
     path = Path(args.character)
-    if path.suffix.lower() == ".toml" and path.is_file():
+    if path.suffix.lower() == ".toml" and not path.is_file():
+        raise FacebankError(f"{path}: no such character file")
+    if path.suffix.lower() == ".toml":
         from ..character import load_character
 
         ch = load_character(path)

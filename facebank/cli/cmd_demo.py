@@ -10,6 +10,29 @@ from pathlib import Path
 import numpy as np
 
 
+DEMO_CHARACTER = """# the demo character: bank + map + filter + eyelids (see facebank/character.py for the schema)
+name = "demo"
+map = "map.toml"
+
+[bank]
+source = "bank"
+neutral = "neutral"
+
+[filter]
+lowpass_hz = 6.0
+
+[eyelids.left]
+top = "Eyelid_L_Upper"
+bottom = "Eyelid_L_Lower"
+shapes = [{ at = 0.0, expression = "eyeBlink_L" }, { at = 1.0 }]
+
+[eyelids.right]
+top = "Eyelid_R_Upper"
+bottom = "Eyelid_R_Lower"
+shapes = [{ at = 0.0, expression = "eyeBlink_R" }, { at = 1.0 }]
+"""
+
+
 def register(sub) -> None:
     p = sub.add_parser("demo", help="solve the embedded demo performance and write weights, OBJs and a plot",
                        description="Builds a demo character (head mesh, expressions, marker map) and a scripted "
@@ -48,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         write_obj(inputs / "bank" / f"{name}.obj", bank.neutral + bank.deltas[i], bank.face_sizes, bank.face_vertices)
     write_map(inputs / "map.toml", demo.marker_map, header="marker map of the facebank demo character")
     write_trc(inputs / "take.trc", take)
+    (inputs / "character.toml").write_text(DEMO_CHARACTER)
 
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -81,4 +105,5 @@ def run(args: argparse.Namespace) -> int:
     for label, p in paths.items():
         print(f"{label}: {p}")
     print(f"re-run from files: facebank solve {inputs / 'bank'} {inputs / 'take.trc'} --map {inputs / 'map.toml'} -o {out / 'solve'}")
+    print(f"           or with the character file: facebank solve {inputs / 'character.toml'} {inputs / 'take.trc'} -o {out / 'solve'}")
     return 0

@@ -37,9 +37,9 @@ def register(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..formats import read_take
     from ..formats.weights import write_weights_csv
-    from ..retarget import retarget
+    from ..retarget import retarget, retarget_character
 
-    bank, mmap, _character = load_inputs(args)
+    bank, mmap, character = load_inputs(args)
     if mmap is None:
         raise FacebankError("solve: a marker map is needed: pass --map MAP.toml or a character file")
     opts = {"units": args.units} if args.units and args.take.lower().endswith(".csv") else {}
@@ -49,10 +49,14 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = retarget(bank, mmap, take, neutral=neutral,
-                       stabilise=args.stabilise.split(",") if args.stabilise else None,
-                       lowpass_hz=args.lowpass, smoothness=args.smooth, method=args.method,
-                       progress=take.n_frames >= 2000)
+        if character is not None and not args.map:
+            res, _rig, bank = retarget_character(character, take, neutral=neutral, lowpass_hz=args.lowpass,
+                                                 progress=take.n_frames >= 2000)
+        else:
+            res = retarget(bank, mmap, take, neutral=neutral,
+                           stabilise=args.stabilise.split(",") if args.stabilise else None,
+                           lowpass_hz=args.lowpass, smoothness=args.smooth, method=args.method,
+                           progress=take.n_frames >= 2000)
     for w in caught:
         print(f"warning: {w.message}")
     status = res.solve.status

@@ -253,15 +253,12 @@ class _Decoder:
             if frame == last:
                 self.drops["duplicate"] += 1
                 return False
-            if frame < last:
-                if frame > last - RESTART_FRAMES and time > self._last_time - RESTART_SECONDS:
+            if frame < last or not time > self._last_time:
+                if frame <= last - RESTART_FRAMES or time < self._last_time - RESTART_SECONDS:
+                    self.restarts += 1  # the sender restarted (its numbering or its clock): accept
+                else:
                     self.drops["out_of_order"] += 1
                     return False
-                self.restarts += 1  # the sender restarted: accept, and let time restart too
-                self._last_time = -math.inf
-            elif not time > self._last_time:
-                self.drops["out_of_order"] += 1
-                return False
         self._last_frame, self._last_time = frame, time
         self.frames += 1
         return True

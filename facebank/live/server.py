@@ -35,7 +35,7 @@ from ..errors import FacebankError
 from .output import VmcOutput, WeightsOutput
 from .protocol import DROP_REASONS, MAX_PACKET, Control, MarkerFrame, WeightFrame, make_decoder
 
-__all__ = ["LiveServer", "LiveStats", "arkit_mapping", "read_arkit_mapping"]
+__all__ = ["LiveServer", "LiveStats", "LiveKalman", "arkit_mapping", "read_arkit_mapping"]
 
 Input = Literal["facebank", "livelink", "facecap"]
 #: datagrams drained per loop turn at most (then the newest frame among them is solved)
@@ -156,6 +156,113 @@ class _Ring:
         return tuple(float(x) for x in np.percentile(self.a[:k], q))
 
 
+def _kalman_step_py(z, t, x, v, t_upd, alive, missed, p11, p12, p22, q, r, max_gap, out):  # pragma: no cover
+    """One frame of ``facebank.filter.ConstantVelocityKalman.step``, marker by marker, in place.
+
+    The same arithmetic as the library filter (the test suite checks they agree); compiled, it costs
+    a couple of microseconds a frame where the vectorised version costs about 100 (fancy indexing of
+    small arrays). z, x, v, p11, p12, p22, out: (K, D); t_upd (K,); alive (K,) bool; missed (K,) int.
+    """
+    k, d = z.shape
+    for i in range(k):
+        seen = True
+        for j in range(d):
+            if not math.isfinite(z[i, j]):
+                seen = False
+        if seen and not alive[i]:
+            for j in range(d):
+                x[i, j] = z[i, j]
+                v[i, j] = 0.0
+                p11[i, j] = r
+                p12[i, j] = 0.0
+                p22[i, j] = 1e6 * r
+            t_upd[i] = t
+            alive[i] = True
+        elif seen:
+            dt = t - t_upd[i]
+            for j in range(d):
+                a11 = p11[i, j] + dt * (2 * p12[i, j] + dt * p22[i, j]) + q * dt ** 3 / 3
+                a12 = p12[i, j] + dt * p22[i, j] + q * dt ** 2 / 2
+                a22 = p22[i, j] + q * dt
+                xp = x[i, j] + v[i, j] * dt
+                s = a11 + r
+                k1 = a11 / s
+                k2 = a12 / s
+                y = z[i, j] - xp
+                x[i, j] = xp + k1 * y
+                v[i, j] = v[i, j] + k2 * y
+                p11[i, j] = (1 - k1) * a11
+                p12[i, j] = (1 - k1) * a12
+                p22[i, j] = a22 - k2 * a12
+            t_upd[i] = t
+        if seen:
+            missed[i] = 0
+            for j in range(d):
+                out[i, j] = x[i, j]
+        else:
+            missed[i] += 1
+            if alive[i] and missed[i] <= max_gap:
+                dt = t - t_upd[i]
+                for j in range(d):
+                    out[i, j] = x[i, j] + v[i, j] * dt
+            else:
+                for j in range(d):
+                    out[i, j] = math.nan
+                if missed[i] > max_gap:
+                    alive[i] = False
+
+
+_kalman_kernel = None
+
+
+def _kernel():
+    global _kalman_kernel
+    if _kalman_kernel is None:
+        try:
+            import numba
+
+            _kalman_kernel = numba.njit(cache=True, nogil=True)(_kalman_step_py)
+        except Exception:  # noqa: BLE001 - numba missing or failing: the Python version is exact too
+            _kalman_kernel = _kalman_step_py
+    return _kalman_kernel
+
+
+class LiveKalman:
+    """``facebank.filter.ConstantVelocityKalman`` for the live path: the same filter (same parameters,
+    same output frame by frame), compiled, writing into a preallocated output.
+
+    Parameters as ``ConstantVelocityKalman``: shape (K, D), accel_std (units/s^2), noise_std (units),
+    max_gap (frames). ``step(x, t)`` returns the filter's own (K, D) output buffer: copy it to keep it.
+    """
+
+    def __init__(self, shape, *, accel_std: float = 500.0, noise_std: float = 0.5, max_gap: int = 10):
+        from ..filter import ConstantVelocityKalman
+
+        ConstantVelocityKalman(shape, accel_std=accel_std, noise_std=noise_std, max_gap=max_gap)  # validates
+        self.shape = tuple(int(s) for s in shape)
+        self.q, self.r, self.max_gap = float(accel_std) ** 2, float(noise_std) ** 2, int(max_gap)
+        self._step = _kernel()
+        self._out = np.zeros(self.shape)
+        self.reset()
+
+    def reset(self) -> None:
+        k, d = self.shape
+        self._x, self._v = np.zeros((k, d)), np.zeros((k, d))
+        self._p11, self._p12, self._p22 = np.zeros((k, d)), np.zeros((k, d)), np.zeros((k, d))
+        self._t_upd = np.full(k, np.nan)
+        self._alive = np.zeros(k, np.bool_)
+        self._missed = np.zeros(k, np.int64)
+        self._t = -math.inf
+
+    def step(self, x: np.ndarray, t: float) -> np.ndarray:
+        if not t > self._t:
+            raise FacebankError(f"causal filter: time {t} does not increase (last {self._t})")
+        self._t = t
+        self._step(np.asarray(x, dtype=np.float64), float(t), self._x, self._v, self._t_upd, self._alive,
+                   self._missed, self._p11, self._p12, self._p22, self.q, self.r, self.max_gap, self._out)
+        return self._out
+
+
 class LiveServer:
     """A live retargeting session on one UDP port.
 
@@ -234,7 +341,9 @@ class LiveServer:
             if filter == "kalman" and character.filter.causal != "none":
                 filter = character.filter.causal
                 filter_options = {**character.filter.options(), **(filter_options or {})}
-            self.out_names = self.rig.bank.names
+            self._acc = [(a.name, a.bank) for a in self.rig.graph.accessories]
+            self.out_names = self.rig.bank.names + tuple(f"{a}.{n}" for a, b in self._acc for n in b.names)
+            self._solve_names = tuple(self.rig.solve_names)
         else:
             self._virtual = self._subbanks = None
             self.rig = None
@@ -254,7 +363,9 @@ class LiveServer:
                 self.solver = Solver.from_binding(bank, self.binding, dims=dims, smoothness=smoothness)
             else:
                 self.solver = None
+            self._acc = []
             self.out_names = bank.names
+            self._solve_names = bank.names
             if isinstance(extra.get("stabilise"), dict):
                 stable = extra["stabilise"].get("markers") or ()
         if isinstance(extra.get("registration"), dict) and "linear" in extra["registration"]:
@@ -278,15 +389,20 @@ class LiveServer:
         if dims == 2:
             self._stable = np.zeros(0, np.int64)  # rigid stabilisation needs 3D markers
 
-        # ---- ARKit inputs
+        # ---- ARKit inputs: mapped onto the solved expressions, then the rig as for a solve
         self._arkit = None
+        solve_bank = character.solve_bank() if character is not None else bank
         if not self._markers_mode:
-            self._arkit = arkit_matrix if arkit_matrix is not None else arkit_mapping(self.out_names)
-            if self._arkit.shape != (len(self.out_names), 52):
-                raise FacebankError(f"live: ARKit mapping must have shape ({len(self.out_names)}, 52), "
-                                    f"got {self._arkit.shape}")
-        lo_hi_bank = self.rig.bank if self.rig is not None else bank
-        self._lo, self._hi = lo_hi_bank.lo, lo_hi_bank.hi
+            n_solve = len(self._solve_names)
+            self._arkit = arkit_matrix if arkit_matrix is not None else arkit_mapping(self._solve_names)
+            if self._arkit.shape != (n_solve, 52):
+                raise FacebankError(f"live: ARKit mapping must have shape ({n_solve}, 52), got {self._arkit.shape}")
+        self._solve_lo = solve_bank.lo if len(solve_bank.names) == len(self._solve_names) else None
+        self._solve_hi = solve_bank.hi if self._solve_lo is not None else None
+        out_banks = [self.rig.bank if self.rig is not None else bank] + [b for _, b in self._acc]
+        self._lo = np.concatenate([b.lo for b in out_banks])
+        self._hi = np.concatenate([b.hi for b in out_banks])
+        rest = np.concatenate([b.rest for b in out_banks])
 
         # ---- filter
         self.filter = self._make_filter(filter, (k, dims), max_gap, filter_options or {}) if self._markers_mode else None
@@ -331,8 +447,9 @@ class LiveServer:
         self._e = np.zeros(k * dims)
         self._ekd = self._e.reshape(k, dims)
         self._out = np.zeros(len(self.out_names))
+        self._wsolve = np.zeros(len(self._solve_names))
         self._head: np.ndarray | None = None
-        self._last_weights = np.array(lo_hi_bank.rest, dtype=np.float64)
+        self._last_weights = rest.copy()
 
         # ---- counters
         self._extra_drops = collections.Counter({"no_neutral": 0, "bad_frame": 0})
@@ -377,7 +494,7 @@ class LiveServer:
         from .. import filter as filt
 
         if kind == "kalman":
-            return filt.ConstantVelocityKalman(shape, max_gap=max_gap, **options)
+            return LiveKalman(shape, max_gap=max_gap, **options)
         if kind in ("one-euro", "oneeuro", "one_euro"):
             return filt.OneEuro(shape, max_gap=max_gap, **options)
         raise FacebankError(f"live: unknown filter {kind!r}, expected kalman, one-euro or none")
@@ -575,11 +692,21 @@ class LiveServer:
         self._solve_us.add((time.perf_counter_ns() - t0) / 1000.0)
         self.last_status = status
         if self.rig is not None:
-            disp = e if self.dims == 3 else np.concatenate([e, np.zeros((len(e), 1))], axis=1)
-            out = self.rig.evaluate(w, disp)
-            w = out.face
+            w = self._rig(w, e if self.dims == 3 else np.concatenate([e, np.zeros((len(e), 1))], axis=1))
         self._publish(fr, w, head, raw, e)
         return True
+
+    def _rig(self, w: np.ndarray, disp: np.ndarray | None) -> np.ndarray:
+        """Solved weights -> face weights (eyelids applied) then each accessory's, in ``out_names`` order."""
+        out = self.rig.evaluate(w, disp)
+        buf = self._out
+        nf = len(out.face)
+        buf[:nf] = out.face
+        pos = nf
+        for name, b in self._acc:
+            buf[pos:pos + b.n_expressions] = out.accessories[name]
+            pos += b.n_expressions
+        return buf
 
     def _stabilise(self, xf: np.ndarray):
         from ..stabilise import kabsch
@@ -599,21 +726,24 @@ class LiveServer:
         return head, (xf - t) @ R  # the inverse motion: back to the neutral head frame
 
     def _process_weights(self, fr: WeightFrame) -> bool:
-        w = self._out
+        w = self._wsolve
         np.matmul(self._arkit, fr.weights, out=w)
-        np.clip(w, self._lo, self._hi, out=w)
+        if self._solve_lo is not None:
+            np.clip(w, self._solve_lo, self._solve_hi, out=w)
+        if self.rig is not None:
+            w = self._rig(w, None)
         self.missing = self.left_out = 0
         self.last_status = 0
         self._publish(fr, w, fr.head, None, None)
         return True
 
     def _publish(self, fr, w: np.ndarray, head, raw, e) -> None:
+        self.solved += 1  # counted first: a receiver that reads stats() on a reply sees this frame
+        self._last_weights = w
         if self.osc is not None:
             self.osc.send_weights(fr.frame, fr.time, w)
         if self.vmc is not None:
             self.vmc.send_weights(w)
-        self.solved += 1
-        self._last_weights = w
         if self.recorder is not None:
             self.recorder.append_frame(fr.frame, self.recorder.now(), fr.time, raw, w, head)
         if self.feed is not None:

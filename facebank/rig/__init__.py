@@ -142,8 +142,9 @@ class Rig:
             for lid, (kt, kb, pt, pb) in zip(self.eyelids, self._lids):
                 if e is None:
                     o = np.full(lead, np.nan)
-                else:
-                    o = lid.factor(pt + e[..., kt, :], pb + e[..., kb, :])
+                else:  # D = 2 (image-plane solve) measures the lid in x and y
+                    dd = e.shape[-1]
+                    o = lid.factor(pt[:dd] + e[..., kt, :], pb[:dd] + e[..., kb, :])
                 openings[lid.name] = o
                 face = lid.apply(face, self.bank.names, o)
         ext = face if not len(self._alias_idx) else np.concatenate([face, face[..., self._alias_idx]], axis=-1)

@@ -7,8 +7,8 @@ timeline. ``facebank view`` and ``facebank live --view`` are thin layers over it
 
 from __future__ import annotations
 
-from .server import (STATIC, Key, Timeline, ViewerServer, ViewerSession, interpolate_keys, load_timeline,
+from .server import (MESSAGE_TYPES, STATIC, Key, Timeline, ViewerServer, ViewerSession, interpolate_keys, load_timeline,
                      mask_edges, start_viewer)
 
-__all__ = ["start_viewer", "ViewerServer", "ViewerSession", "Timeline", "Key", "load_timeline",
+__all__ = ["MESSAGE_TYPES", "start_viewer", "ViewerServer", "ViewerSession", "Timeline", "Key", "load_timeline",
            "interpolate_keys", "mask_edges", "STATIC"]

@@ -36,13 +36,16 @@ from ..binding import Binding, MarkerMap
 from ..errors import FacebankError
 from ..take import unit_scale
 
-__all__ = ["Timeline", "Key", "ViewerSession", "ViewerServer", "start_viewer", "mask_edges",
+__all__ = ["MESSAGE_TYPES", "Timeline", "Key", "ViewerSession", "ViewerServer", "start_viewer", "mask_edges",
            "load_timeline", "interpolate_keys", "STATIC"]
 
 #: the page, its script and the vendored three.js modules
 STATIC = Path(__file__).resolve().parent / "static"
 
 Interpolation = Literal["linear", "smooth"]
+#: client -> server message types the viewer session answers (see ``ViewerSession.handle``)
+MESSAGE_TYPES = frozenset({"mask", "weights", "bounds", "gain", "key", "delete_key", "export", "save", "seek",
+                           "state"})
 
 
 # --------------------------------------------------------------------------------------------- mask
@@ -502,30 +505,24 @@ class ViewerSession:
             msg["time"] = float(self.timeline.times[f])
             return msg
 
-    def save(self, path: str | os.PathLike | None = None) -> Path:
-        """Write the bounds and gains back: into the character file, else beside the bank.
+    def save(self, path: str | os.PathLike | None = None) -> tuple[Path, ...]:
+        """Write the bounds and gains back; returns the files written.
 
-        A character is written through ``facebank.character`` (its ``save_character``) when that is
-        available; otherwise bounds go to a ``[bounds]`` table and gains to the map in one TOML file."""
+        With a character file: its ``[bounds]`` table is rewritten (every other line kept) and changed
+        gains go into its inline ``[markers.*]`` tables, or into the map file it names. Without one: a
+        TOML beside the bank (or ``path``) with ``[bounds]``, ``[gains]`` and the map with its gains."""
         with self._lock:
             lo, hi, gains = self.lo.copy(), self.hi.copy(), self.gains.copy()
-        target = Path(path) if path else self.character_path
-        if self.character is not None:
-            try:
-                from .. import character as _ch
-            except ImportError:  # pragma: no cover - the rig issue's module is absent
-                _ch = None
-            saver = getattr(_ch, "save_character", None) if _ch else None
-            if saver is not None:
-                updated = _updated_character(self.character, self.bank, lo, hi, self.binding, gains)
-                if updated is not None:
-                    return Path(saver(updated, target) if target else saver(updated))
+        char_file = self.character_path or getattr(self.character, "path", None)
+        if path is None and char_file is not None and Path(char_file).is_file():
+            return save_to_character(Path(char_file), self.bank, lo, hi, self.binding, gains)
+        target = Path(path) if path else None
         if target is None:
             src = Path(self.bank.source)
             target = (src.parent / f"{src.name}.viewer.toml") if src.exists() else \
                 Path("facebank-out/view/character.viewer.toml")
-        return _write_bounds_toml(target, self.bank.names, lo, hi, self.binding, gains,
-                                  self.marker_map, self.units)
+        return (_write_bounds_toml(target, self.bank.names, lo, hi, self.binding, gains,
+                                   self.marker_map, self.units),)
 
     # ---- wire
     def hello(self, **extra) -> dict:
@@ -592,7 +589,8 @@ class ViewerSession:
                                      interpolation=msg.get("interpolation", "smooth"))
                 return {"type": "saved", "what": "keys", "path": str(p)}
             elif kind == "save":
-                return {"type": "saved", "what": "character", "path": str(self.save(msg.get("path")))}
+                paths = self.save(msg.get("path"))
+                return {"type": "saved", "what": "bounds and gains", "path": ", ".join(map(str, paths))}
             elif kind == "seek":
                 out = self.seek(msg["frame"])
             elif kind == "state":
@@ -605,6 +603,16 @@ class ViewerSession:
             return {"type": "error", "message": f"{kind}: malformed message ({exc!r})"}
         self._publish(out)
         return None
+
+    def handler(self, fallback: Callable[[dict], dict | None] | None = None) -> Callable[[dict], dict | None]:
+        """A ``WeightFeed`` ``on_message`` that gives the viewer's messages (``MESSAGE_TYPES``) to ``handle``
+        and every other one to ``fallback`` (a live server's ``on_feed_message``)."""
+        def route(msg: dict) -> dict | None:
+            if msg.get("type") in MESSAGE_TYPES or fallback is None:
+                return self.handle(msg)
+            return fallback(msg)
+
+        return route
 
     def _publish(self, msg: dict) -> None:
         self.last = msg
@@ -642,22 +650,81 @@ class ViewerSession:
         return k
 
 
-def _updated_character(character, bank, lo, hi, binding, gains):
-    """The character with new bounds and gains, when its dataclass has the fields for it."""
-    try:
-        changes = {}
-        if hasattr(character, "with_bounds"):
-            character = character.with_bounds(dict(zip(bank.names, zip(lo.tolist(), hi.tolist()))))
-        elif dataclasses.is_dataclass(character) and hasattr(character, "bounds"):
-            changes["bounds"] = dict(zip(bank.names, zip(lo.tolist(), hi.tolist())))
-        mm = getattr(character, "marker_map", None)
-        if isinstance(mm, MarkerMap):
-            g = dict(zip(binding.names, map(tuple, gains.tolist())))
-            entries = tuple(dataclasses.replace(m, gain=g.get(m.name, m.gain)) for m in mm.markers)
-            changes["marker_map"] = dataclasses.replace(mm, markers=entries)
-        return dataclasses.replace(character, **changes) if changes else character
-    except (TypeError, ValueError):
-        return None
+_HEADER = __import__("re").compile(r"^\s*\[(?!\[)\s*([^\]]+?)\s*\]\s*(#.*)?$")
+
+
+def _sections(text: str) -> list[tuple[str | None, list[str]]]:
+    """A TOML text cut at its [table] headers: (header key or None for the top, lines)."""
+    out: list[tuple[str | None, list[str]]] = [(None, [])]
+    for line in text.splitlines():
+        m = _HEADER.match(line)
+        if m:
+            out.append((m.group(1).replace('"', "").replace("'", "").replace(" ", ""), [line]))
+        else:
+            out[-1][1].append(line)
+    return out
+
+
+def _set_gain(text: str, gains: dict[str, tuple]) -> str:
+    """Set ``gain = [...]`` in the ``[markers.NAME]`` tables of ``gains``; other lines untouched."""
+    import re
+
+    secs = _sections(text)
+    for key, lines in secs:
+        if key is None or not key.startswith("markers."):
+            continue
+        name = key[len("markers."):]
+        if name not in gains:
+            continue
+        g = gains[name]
+        new = f"gain = [{g[0]:.6g}, {g[1]:.6g}, {g[2]:.6g}]"
+        for i, line in enumerate(lines):
+            if re.match(r"^\s*gain\s*=", line):
+                lines[i] = new
+                break
+        else:
+            at = len(lines)
+            while at > 1 and not lines[at - 1].strip():
+                at -= 1
+            lines.insert(at, new)
+    return "\n".join(line for _, ls in secs for line in ls) + "\n"
+
+
+def save_to_character(path: Path, bank: Bank, lo: np.ndarray, hi: np.ndarray, binding: Binding,
+                      gains: np.ndarray) -> tuple[Path, ...]:
+    """Write bounds into a character file's ``[bounds]`` and changed gains into its markers.
+
+    Only expressions whose bounds differ from [0, 1] are listed (the file's other bounds keys, such as
+    ``rest``, are kept); gains are written where they differ from the map's."""
+    import tomllib
+
+    text = path.read_text()
+    data = tomllib.loads(text)
+    old = data.get("bounds", {}) if isinstance(data.get("bounds"), dict) else {}
+    entries = []
+    for name, a, b in zip(bank.names, lo.tolist(), hi.tolist()):
+        spec = {k: v for k, v in (old.get(name) or {}).items() if k not in ("lo", "hi")}
+        if a != 0.0 or b != 1.0 or name in old:
+            spec = {"lo": a, "hi": b, **spec}
+        if spec:
+            entries.append(f"{name} = {{ " + ", ".join(f"{k} = {v:.6g}" for k, v in spec.items()) + " }")
+    secs = [(k, ls) for k, ls in _sections(text) if not (k == "bounds" or (k or "").startswith("bounds."))]
+    body = "\n".join(line for _, ls in secs for line in ls).rstrip("\n")
+    if entries:
+        body += "\n\n[bounds]  # written by the facebank viewer\n" + "\n".join(entries)
+    changed = {n: tuple(g) for n, g, g0 in zip(binding.names, gains.tolist(), binding.gains.tolist())
+               if not np.allclose(g, g0)}
+    written = [path]
+    if changed and "map" in data:
+        map_path = (path.parent / data["map"]).resolve()
+        map_path.write_text(_set_gain(map_path.read_text(), changed))
+        tomllib.loads(map_path.read_text())
+        written.append(map_path)
+    elif changed:
+        body = _set_gain(body, changed)
+    tomllib.loads(body)  # never leave a file that does not parse
+    path.write_text(body.rstrip("\n") + "\n")
+    return tuple(written)
 
 
 def _write_bounds_toml(path: Path, names, lo, hi, binding: Binding, gains, marker_map, units) -> Path:
@@ -818,6 +885,8 @@ class ViewerServer:
         self._own_feed = own_feed
         self._glb: bytes | None = None
         self._glb_lock = threading.Lock()
+        self._feed_names: tuple[str, ...] | None = None
+        self._feed_index: np.ndarray | None = None
         handler = type("Handler", (_Handler,), {"viewer": self})
         try:
             self._httpd = http.server.ThreadingHTTPServer((host, int(port)), handler)
@@ -864,6 +933,36 @@ class ViewerServer:
     def __exit__(self, *exc) -> None:
         self.stop()
 
+    # ---- feed-like: a live server can publish through the viewer (``LiveServer(..., feed=viewer)``)
+    @property
+    def feed_names(self) -> tuple[str, ...] | None:
+        return self._feed_names
+
+    def set_hello(self, message: dict) -> None:
+        """A live server's hello: its output names map its weights onto the bank's; passed on to the page."""
+        names = message.get("names")
+        self._feed_names = tuple(names) if names is not None else None
+        if names is not None and tuple(names) != self.session.bank.names:
+            pos = {n: i for i, n in enumerate(names)}
+            self._feed_index = np.array([pos.get(n, -1) for n in self.session.bank.names])
+        else:
+            self._feed_index = None
+        self.feed.set_hello(message)
+
+    def publish(self, message: dict) -> None:
+        """Forward a frame to the page; the session's pose follows it (keys, bounds and the mask start there)."""
+        w = message.get("weights") if message.get("type") == "frame" else None
+        if w is not None:
+            w = np.asarray(w, dtype=np.float64)
+            s = self.session
+            if self._feed_index is not None:
+                w = np.where(self._feed_index >= 0, w[np.clip(self._feed_index, 0, None)], s.weights)
+            if w.shape == s.weights.shape and np.isfinite(w).all():
+                with s._lock:
+                    s.weights = w
+                    s.frame = int(message.get("frame", s.frame))
+        self.feed.publish(message)
+
     def publish_frame(self, weights: np.ndarray, *, frame: int = 0, t: float = 0.0,
                       head: np.ndarray | None = None, markers: np.ndarray | None = None,
                       solve_us: float = 0.0) -> None:
@@ -885,6 +984,7 @@ def start_viewer(bank: Bank, binding: Binding, feed=None, *, port: int = 8080, w
                  host: str = "127.0.0.1", character=None, character_path=None,
                  marker_map: MarkerMap | None = None, timeline: Timeline | None = None, take=None,
                  units: str | None = None, rate: float = 30.0, open_browser: bool = False,
+                 on_message: Callable[[dict], dict | None] | None = None,
                  prebuild_glb: bool = True) -> ViewerServer:
     """Serve the viewer for ``bank`` + ``binding`` and return the running ``ViewerServer``.
 
@@ -893,9 +993,12 @@ def start_viewer(bank: Bank, binding: Binding, feed=None, *, port: int = 8080, w
     bank, binding : Bank, Binding
         The character's solve bank and its K markers (the mask's control points).
     feed : WeightFeed, optional
-        A feed to publish on (a live server's). It must route client messages to the viewer:
-        construct it with ``on_message=lambda m: viewer.session.handle(m)``. None: the viewer makes and
-        owns one on ``ws_port`` (0 = any free port) with ``on_message=session.handle``.
+        None (usual): the viewer makes and owns a feed on ``ws_port`` (0 = any free port). An existing
+        feed must route client messages to the viewer: build it with
+        ``on_message=lambda m: viewer.session.handler(other)(m)``.
+    on_message : callable, optional
+        Where client messages the viewer does not answer go (a live server's ``on_feed_message``,
+        for ``{"type": "neutral"}``); see ``ViewerSession.handler``.
     port : int
         HTTP port of the page (0 = any free port; read ``.port``/``.url``).
     character, character_path, marker_map, timeline, take, rate :
@@ -904,6 +1007,16 @@ def start_viewer(bank: Bank, binding: Binding, feed=None, *, port: int = 8080, w
         Model units (default the map's units, else "cm").
     open_browser : bool
         Open the page in the default browser.
+
+    With ``facebank live`` (``--view``): the returned server is feed-like, so the live server
+    publishes through it and the page's pose, keys and mask follow the performance::
+
+        viewer = start_viewer(bank, binding, port=8080, ws_port=8765, marker_map=mmap,
+                              character=character, on_message=lambda m: live.on_feed_message(m))
+        live = LiveServer(bank, mmap, character=character, feed=viewer, ...)
+        viewer.set_hello(live.hello())            # its output names map its weights onto the bank's
+        viewer.session.on_bounds(lambda lo, hi: ...)   # apply the page's bounds to the live solve
+        viewer.session.on_gains(lambda gains: ...)     # and its marker gains (K, 3)
     """
     if units is None:
         units = marker_map.units if marker_map is not None else "cm"
@@ -913,7 +1026,7 @@ def start_viewer(bank: Bank, binding: Binding, feed=None, *, port: int = 8080, w
     if own:
         from ..live.wsfeed import WeightFeed
 
-        feed = WeightFeed(host, ws_port, on_message=session.handle).start()
+        feed = WeightFeed(host, ws_port, on_message=session.handler(on_message)).start()
     session.publish = feed.publish
     try:
         server = ViewerServer(session, feed, host=host, port=port, own_feed=own)

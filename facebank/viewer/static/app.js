@@ -13,7 +13,7 @@ const S = {
   hello: null, names: [], weights: null, lo: null, hi: null, gains: null, mask: null,
   markers: null, targetIndex: [], framesReceived: 0, framesApplied: 0, renders: 0, lastSolveUs: 0,
   timeline: null, frame: 0, playing: false, dragging: -1, ready: false, error: null, fps: 0,
-  renderedApplied: 0,
+  renderedApplied: 0, feedIndex: null, renderMs: 0,
 };
 let resolveReady;
 const ready = new Promise((r) => { resolveReady = r; });
@@ -43,10 +43,18 @@ function connect(url) {
 function onMessage(m) {
   if (!m || typeof m !== 'object') return;
   switch (m.type) {
-    case 'hello':
-      if (S.hello && m.names && m.names.join() !== S.names.join()) { location.reload(); return; }
-      if (m.lo) S.lo = m.lo.map(Number); if (m.hi) S.hi = m.hi.map(Number);
-      if (m.gains) S.gains = m.gains; updateBounds(); break;
+    case 'hello': {
+      // a live server's hello may name its outputs in another order (or more of them): map by name
+      const same = !m.names || m.names.join() === S.names.join();
+      S.feedIndex = same ? null : m.names.map((n) => S.names.indexOf(n));
+      const byName = (v, old) => S.names.map((n, j) => {
+        const i = same ? j : m.names.indexOf(n); return i >= 0 && v[i] != null ? Number(v[i]) : old[j];
+      });
+      if (m.lo) S.lo = byName(m.lo, S.lo);
+      if (m.hi) S.hi = byName(m.hi, S.hi);
+      if (m.gains && same) S.gains = m.gains;
+      updateBounds(); break;
+    }
     case 'frame':
       S.framesReceived++;
       if (S.dragging >= 0 && m.mask == null) break;
@@ -67,8 +75,16 @@ function setWeightsLocal(w) {
     const inf = mesh.morphTargetInfluences;
     for (let i = 0; i < S.names.length; i++) { const t = S.targetIndex[i]; if (t >= 0) inf[t] = S.weights[i]; }
   }
-  updateBars();
+  scheduleBars();
   requestRender();
+}
+
+// the panel's bars follow at most ~15 times a second: DOM layout each frame would cost the 3D view
+let barsDue = false;
+function scheduleBars() {
+  if (barsDue) return;
+  barsDue = true;
+  setTimeout(() => { barsDue = false; updateBars(); }, 66);
 }
 
 function fitMask(w) {
@@ -82,7 +98,11 @@ function fitMask(w) {
 }
 
 function applyFrame(m) {
-  if (m.weights) setWeightsLocal(m.weights);
+  if (m.weights && S.feedIndex && !m.mask) {
+    const w = Array.from(S.weights);
+    S.feedIndex.forEach((j, i) => { if (j >= 0) w[j] = m.weights[i]; });
+    setWeightsLocal(w);
+  } else if (m.weights) setWeightsLocal(m.weights);
   S.mask = m.mask || fitMask(S.weights);
   S.markers = m.markers || null;
   if (m.solve_us != null) S.lastSolveUs = m.solve_us;
@@ -139,9 +159,22 @@ function makeOverlay(K, E, size) {
   for (const o of [maskLines, maskPoints, markerPoints]) { o.renderOrder = 10; o.frustumCulled = false; faceRoot.add(o); }
 }
 
+function glRenderer() {
+  try {
+    const gl = document.createElement('canvas').getContext('webgl2');
+    const ext = gl.getExtension('WEBGL_debug_renderer_info');
+    return String(gl.getParameter(ext ? ext.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+  } catch (e) { return ''; }
+}
+
 async function setupScene() {
   const canvas = $('view');
-  renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+  // multisampling costs software WebGL (SwiftShader, headless browsers) half its frame rate: off
+  // there unless ?aa; ?noaa turns it off anywhere
+  const soft = /swiftshader|llvmpipe|software/i.test(glRenderer());
+  const aa = params.has('aa') || (!soft && !params.has('noaa'));
+  renderer = new THREE.WebGLRenderer({ canvas, antialias: aa, preserveDrawingBuffer: params.has('pdb') });
+  S.renderer = `${glRenderer()}${aa ? ' (antialiased)' : ''}`;
   renderer.setPixelRatio(Math.min(2, window.devicePixelRatio || 1));
   scene = new THREE.Scene();
   scene.background = new THREE.Color(0x15171c);
@@ -187,7 +220,10 @@ function loop() {
   if (S.playing) playStep();
   if (!needRender) return;
   needRender = false;
+  const t0 = performance.now();
   renderer.render(scene, camera);
+  renderer.getContext().finish();  // so renderMs is the GPU's (or SwiftShader's) time, not the queueing
+  S.renderMs = 0.9 * S.renderMs + 0.1 * (performance.now() - t0);
   S.renders++; fpsCount++; S.renderedApplied = S.framesApplied;
   const now = performance.now();
   if (now - fpsT0 >= 1000) {
