@@ -41,8 +41,20 @@ def _pin(cpu: int | None) -> None:
             pass
 
 
-def receiver(ready, result, seconds: float, warmup: float, cpu) -> None:
+def _fifo() -> bool:
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+def receiver(ready, result, seconds: float, warmup: float, cpu, realtime: bool = False) -> None:
     _pin(cpu)
+    if realtime:
+        _fifo()
     from facebank.live.protocol import osc_messages
 
     osc = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -107,6 +119,8 @@ def main() -> int:
     ap.add_argument("--filter", default="kalman", choices=["kalman", "one-euro", "none"])
     ap.add_argument("--warmup", type=float, default=1.0)
     ap.add_argument("--pin", action="store_true", help="pin server, sender and receiver to CPUs 0, 1, 2")
+    ap.add_argument("--realtime", action="store_true",
+                    help="server thread and receiver under SCHED_FIFO (Linux, CAP_SYS_NICE)")
     args = ap.parse_args()
 
     from facebank import load_bank
@@ -139,12 +153,12 @@ def main() -> int:
     ctx = mp.get_context("spawn")
     ready, result = ctx.Queue(), ctx.Queue()
     pins = (0, 1, 2) if args.pin else (None, None, None)
-    rxp = ctx.Process(target=receiver, args=(ready, result, args.seconds, args.warmup, pins[2]))
+    rxp = ctx.Process(target=receiver, args=(ready, result, args.seconds, args.warmup, pins[2], args.realtime))
     rxp.start()
     osc_port, vmc_port = ready.get(timeout=60)
     _pin(pins[0])
     srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=("127.0.0.1", vmc_port), osc=("127.0.0.1", osc_port),
-                     filter=args.filter, rate=args.rate)
+                     filter=args.filter, rate=args.rate, realtime=args.realtime)
     th = threading.Thread(target=srv.serve, daemon=True)
     th.start()
     txp = ctx.Process(target=sender, args=(srv.address[1], args.rate, args.seconds, pos.astype(np.float32), pins[1]))
@@ -159,7 +173,8 @@ def main() -> int:
 
     lat = np.asarray(res["latency_s"]) * 1e3
     sent = int(args.rate * args.seconds)
-    print(f"sent {sent} frames at {args.rate:g} Hz for {args.seconds:g} s ({args.filter} filter); "
+    mode = ("SCHED_FIFO" if srv.realtime_ok else "SCHED_FIFO refused, normal") if args.realtime else "normal"
+    print(f"sent {sent} frames at {args.rate:g} Hz for {args.seconds:g} s ({args.filter} filter, {mode} scheduling); "
           f"server: {st.packets} packets, {st.solved} solved, {st.superseded} superseded, "
           f"{sum(st.dropped.values())} dropped; receiver: {len(lat)} weights packets after warm-up, "
           f"{res['vmc']} VMC bundles")

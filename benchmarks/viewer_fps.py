@@ -8,7 +8,8 @@ Two loads per character:
   mask re-fitted in JS) and renders as fast as it can: the page's ceiling.
 * ``live 60 Hz``: Python publishes a frame of new weights over the WebSocket feed 60 times a second, as
   ``facebank live`` does; the page renders each one it receives.
-Prints renders/s for each and the ICT / demo ratio. A real GPU browser is far faster; this machine
+Prints renders/s for each, the time of one render waited for to its last pixel ("render ms": the
+GPU's work, here SwiftShader's), and the ICT / demo ratio. A real GPU browser is far faster; this machine
 renders WebGL on its CPU (SwiftShader).
 """
 
@@ -84,6 +85,8 @@ def main() -> int:
             bench = measure(page, args.seconds)
             page.goto(viewer.url)
             page.evaluate("window.facebank.ready")
+            page.wait_for_timeout(500)
+            render_ms = page.evaluate("window.facebank.timeRender(10)")
             stop = threading.Event()
             rng = np.random.default_rng(0)
 
@@ -106,15 +109,15 @@ def main() -> int:
             stop.set()
             th.join()
             rows.append((label, bank.n_vertices, bank.n_expressions, len(mmap.markers), len(viewer.glb()) / 1e6,
-                         load_s, bench, live, (f1 - f0) / args.seconds))
+                         load_s, bench, live, (f1 - f0) / args.seconds, render_ms))
             page.close()
             viewer.stop()
         ctx.close()
     print(f"viewer frame rate, headless Chromium {args.size}, software WebGL (--disable-gpu)")
     print(f"{'character':<12} {'V':>7} {'N':>4} {'K':>4} {'GLB MB':>7} {'load s':>7} {'bench fps':>10} "
-          f"{'live fps':>9} {'recv/s':>7}")
+          f"{'live fps':>9} {'recv/s':>7} {'render ms':>10}")
     for r in rows:
-        print(f"{r[0]:<12} {r[1]:>7} {r[2]:>4} {r[3]:>4} {r[4]:>7.1f} {r[5]:>7.2f} {r[6]:>10.1f} {r[7]:>9.1f} {r[8]:>7.1f}")
+        print(f"{r[0]:<12} {r[1]:>7} {r[2]:>4} {r[3]:>4} {r[4]:>7.1f} {r[5]:>7.2f} {r[6]:>10.1f} {r[7]:>9.1f} {r[8]:>7.1f} {r[9]:>10.1f}")
     if len(rows) == 2:
         print(f"ratio ICT / demo: bench {rows[1][6] / rows[0][6]:.2f}, live {rows[1][7] / rows[0][7]:.2f}")
     return 0

@@ -599,13 +599,24 @@ def frame(e, out, S, SI, fw, iw):
         # cancellation: evaluate the residual directly
         obj = const
         for k in range(m):
-            v = we[k]
-            obj -= v * v
-            s = -v
-            if mask_ok(e, rows, k):
-                for j in range(n):
-                    s += Aw[k, j] * x[j]
-                obj += s * s
+            obj -= we[k] * we[k]
+        if sparse:
+            # residual in place of we (not needed after this), one pass over the nonzeros
+            for j in range(n):
+                v = x[j]
+                if v != 0.0:
+                    for p in range(colptr[j], colptr[j + 1]):
+                        we[rowidx[p]] -= vals[p] * v
+            for k in range(m):
+                if mask_ok(e, rows, k):
+                    obj += we[k] * we[k]
+        else:
+            for k in range(m):
+                if mask_ok(e, rows, k):
+                    s = -we[k]
+                    for j in range(n):
+                        s += Aw[k, j] * x[j]
+                    obj += s * s
         for j in range(n):
             d = x[j] - wprev[j]
             obj += mu2 * d * d

@@ -434,6 +434,7 @@ class Solver:
         if self._path == "normal" and self._mu2 == 0.0:
             import numba
 
+            fw0_start = self._fw[len(self._idc):2 * len(self._idc)].copy()  # w_prev at the start
             block = T if not progress else max(1, min(T, 20000))
             for b0 in range(0, T, block):
                 b1 = min(T, b0 + block)
@@ -444,9 +445,16 @@ class Solver:
                 self._fw[:], self._iw[:] = fw_last, iw_last
                 if progress:
                     sys.stderr.write(f"\rsolve: {b1}/{T} frames")
-            for t in np.nonzero(status < 0)[0]:
-                r = self._solve_lsq(E[t])
-                W[t], status[t], obj[t], iters[t], paths[t] = r.weights, r.status, r.objective, r.iterations, 1
+            fallback = np.nonzero(status < 0)[0]
+            if len(fallback):
+                fw_end, iw_end = self._fw.copy(), self._iw.copy()
+                for t in fallback:
+                    # as if solved in sequence: the previous frame's weights are the held values
+                    self._set_state(W[t - 1, self._idc] if t > 0 else fw0_start)
+                    r = self._solve_lsq(E[t])
+                    W[t], status[t], obj[t], iters[t], paths[t] = (r.weights, r.status, r.objective,
+                                                                   r.iterations, 1)
+                self._fw[:], self._iw[:] = fw_end, iw_end
         else:
             for t in range(T):
                 r = self.solve(E[t])

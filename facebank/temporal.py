@@ -25,7 +25,7 @@ import scipy.linalg as sla
 from .errors import FacebankError
 
 __all__ = ["TemporalResult", "solve_temporal", "temporal_solve", "solve_temporal_binding",
-           "temporal_objective", "difference_bands"]
+           "temporal_objective", "difference_bands", "stacked_system"]
 
 # keeps H positive definite where A is rank-deficient or a shape is unseen for a stretch of frames;
 # relative to the mean diagonal, it moves the optimum's objective by far less than 1e-9 relative
@@ -336,6 +336,16 @@ def temporal_solve(A, E, *, row_weights=None, lo=0.0, hi=1.0, rest=None, first: 
     -------
     TemporalResult
     """
+    # LAPACK's banded Cholesky makes many small BLAS-2 calls: multi-threaded BLAS makes it 50-100x
+    # slower on a busy machine, so the whole solve runs single-threaded
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        return _temporal_solve(A, E, row_weights=row_weights, lo=lo, hi=hi, rest=rest, first=first,
+                               second=second, x0=x0, max_iter=max_iter)
+
+
+def _temporal_solve(A, E, *, row_weights, lo, hi, rest, first, second, x0, max_iter) -> TemporalResult:
     A = np.asarray(A, dtype=np.float64)
     E = np.asarray(E, dtype=np.float64)
     if A.ndim != 2:

@@ -39,8 +39,8 @@ def test_lowpass_respects_gaps_and_short_runs():
     pos = take.positions.copy()
     pos[50:60, 0] = np.nan  # a gap
     pos[100, 0] = np.nan
-    pos[102, 0] = np.nan  # a run of one frame at 101
-    pos[104:107, 0] = np.nan  # a run of two frames at 102..103? no: 103 alone, then 107...
+    pos[102, 0] = np.nan  # leaves a run of one frame (101)
+    pos[104:107, 0] = np.nan  # and another of one frame (103)
     take = take.with_positions(pos)
     out = lowpass(take, 5.0)
     np.testing.assert_array_equal(np.isnan(out.positions), np.isnan(pos))

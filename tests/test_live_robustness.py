@@ -3,9 +3,7 @@ flood at 10x the nominal rate keeps memory bounded and the server answering, and
 
 from __future__ import annotations
 
-import os
 import socket
-import struct
 import subprocess
 import sys
 import textwrap

@@ -367,7 +367,7 @@ def test_cli_live_records_and_solve_reads_the_session(tmp_path, rx, capsys):
     p = markers_for(bank, mmap, np.linspace(0, 0.5, 20)[:, None] * np.ones((1, 6)))
     tx = _sender()
     got = 0
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 120  # a clean clone compiles the solver's kernels first
     i = 0
     while got < 20 and time.monotonic() < deadline and t.is_alive():
         tx.sendto(encode_frame(i, i / 60, p[i % 20]), ("127.0.0.1", port))
@@ -378,7 +378,7 @@ def test_cli_live_records_and_solve_reads_the_session(tmp_path, rx, capsys):
             i += 1
         except TimeoutError:
             pass  # the server was still loading
-    t.join(30)
+    t.join(120)
     assert result.get("rc") == 0 and got == 20
     text = capsys.readouterr().out
     assert f"listening: udp://127.0.0.1:{port}" in text and f"recording: {session}" in text
@@ -412,7 +412,9 @@ def test_character_drives_its_accessories_live(tmp_path, rx):
     (tmp_path / "hero.toml").write_text("\n".join(lines) + "\n")
     ch = load_character(tmp_path / "hero.toml")
     srv = LiveServer(ch.solve_bank(), character=ch, listen=("127.0.0.1", 0), vmc=None, osc=rx.address)
-    assert srv.out_names == bank.names + ("teeth.open", "teeth.clench")
+    face = ch.rig().bank.names  # the OBJ folder's order
+    tn = ch.accessories[0].bank.names
+    assert sorted(face) == sorted(bank.names) and srv.out_names == face + tuple(f"teeth.{n}" for n in tn)
     w = np.zeros((30, bank.n_expressions))
     w[10:, 0] = 0.6  # jawOpen held
     p = markers_for(bank, mmap, w)
@@ -421,6 +423,32 @@ def test_character_drives_its_accessories_live(tmp_path, rx):
         for i in range(30):
             tx.sendto(encode_frame(i, i / 60, p[i]), srv.address)
             _, _, out = rx.weights()
-    assert out[0] == pytest.approx(0.6, abs=0.02)          # the face, through the one-euro filter
-    assert out[-2] == pytest.approx(out[0], abs=1e-6)     # teeth.open follows jawOpen
-    assert out[-1] == 0.0
+    jaw = out[face.index("jawOpen")]
+    assert jaw == pytest.approx(0.6, abs=0.02)             # the face, through the one-euro filter
+    acc = dict(zip(tn, out[len(face):]))
+    assert acc["open"] == pytest.approx(jaw, abs=1e-6)     # teeth.open follows jawOpen
+    assert acc["clench"] == 0.0
+
+
+def test_neutral_from_a_tracker_that_never_sees_some_markers(rx):
+    from facebank.live.server import NEUTRAL_WAIT
+
+    bank, mmap = small_bank(), small_map()
+    p0 = markers_for(bank, mmap, np.zeros((1, bank.n_expressions)))[0]
+    p0[15] = np.nan  # never tracked
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.address, filter="none")
+    tx = _sender()
+    with srv:
+        for i in range(NEUTRAL_WAIT):
+            tx.sendto(encode_frame(i, i / 60, p0), srv.address)
+            deadline = time.monotonic() + 10
+            while srv.stats().dropped["no_neutral"] <= i and time.monotonic() < deadline:
+                time.sleep(0.002)
+        tx.sendto(encode_frame(NEUTRAL_WAIT, NEUTRAL_WAIT / 60, p0), srv.address)
+        _, _, w = rx.weights()  # taken as the neutral, without marker 15
+        assert np.allclose(w, 0, atol=1e-6) and np.isnan(srv.neutral[15]).all()
+        p1 = p0.copy()
+        p1[15] = [1.0, 2.0, 3.0]  # seen at last: its first sample is its neutral
+        tx.sendto(encode_frame(NEUTRAL_WAIT + 1, (NEUTRAL_WAIT + 1) / 60, p1), srv.address)
+        rx.weights()
+        np.testing.assert_allclose(srv.neutral[15], [1.0, 2.0, 3.0])

@@ -144,3 +144,47 @@ def test_register_errors():
     bad[1] = np.nan
     with pytest.raises(FacebankError, match="marker 'b' has no position"):
         register(bank, list("abcd"), bad, {"a": 0, "b": 1, "c": 2, "d": 3}, units="cm")
+
+
+def test_register_on_the_ict_head_recovers_a_known_similarity(ict_bank, ict_landmarks):
+    """Markers placed on ICT landmark vertices, moved by a known similarity, register back exactly."""
+    lm = np.asarray(ict_landmarks["idx_to_landmark_verts"])
+    V = ict_bank.neutral.astype(np.float64)
+    picks = [8, 27, 30, 36, 45, 48, 54, 19, 24, 51, 57]
+    names = [f"lm{i}" for i in picks]
+    R = Rotation.from_euler("xyz", [5, -10, 3], degrees=True).as_matrix()
+    s, t = 10.0, np.array([130.0, 720.0, 20.0])  # a performer in mm, standing elsewhere
+    markers = s * V[lm[picks]] @ R.T + t
+    corr = {n: int(lm[i]) for n, i in zip(names[:5], picks[:5])}
+    reg = register(ict_bank, names, markers, corr, units="cm", marker_units="mm",
+                   region=np.arange(9409))
+    assert reg.scale == pytest.approx(1.0, rel=1e-6)  # 10 mm per cm: the same size once in cm
+    np.testing.assert_allclose(reg.rotation, R.T, atol=1e-6)
+    assert reg.distance.max() < 1e-4
+    np.testing.assert_allclose(reg.marker_map.bind(ict_bank).points(ict_bank.neutral), V[lm[picks]], atol=1e-4)
+
+
+def test_shipped_animface_map_is_reproducible(ict_dir, animface_dir, tmp_path):
+    """examples/animface-ict.toml is what examples/make_animface_map.py makes, and it binds every marker."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from facebank.formats.c3d import read_c3d
+    from facebank.formats.maptoml import read_map
+
+    repo = Path(__file__).resolve().parents[1]
+    shipped = repo / "examples" / "animface-ict.toml"
+    out = tmp_path / "map.toml"
+    subprocess.run([sys.executable, str(repo / "examples" / "make_animface_map.py"), "--shared",
+                    str(ict_dir.parent), "-o", str(out)], check=True, capture_output=True)
+    mmap, again = read_map(shipped), read_map(out)
+    assert mmap.names == again.names
+    for a, b in zip(mmap.markers, again.markers):  # numerically, not byte for byte (BLAS differ)
+        assert (a.vertex, a.triangle) == (b.vertex, b.triangle), a.name
+        np.testing.assert_allclose(a.barycentric or (1, 0, 0), b.barycentric or (1, 0, 0), atol=1e-6)
+        np.testing.assert_allclose(a.gain, b.gain, rtol=1e-4)
+    take = read_c3d(animface_dir / "CheeksMoCap.c3d")
+    assert set(mmap.names) == set(take.names) and len(mmap.names) == 41
+    assert mmap.extra["stabilise"]["markers"] == ["ForeHead_L", "ForeHead_M", "ForeHead_R", "NoseTop"]
+    assert any(e.gain != (1.0, 1.0, 1.0) for e in mmap.markers)

@@ -341,6 +341,13 @@ def test_gap_hiding_an_expression_keeps_its_previous_weight():
     assert s2.solve(e2).weights[4] == first.weights[4]
 
 
+def test_take_progress_line(capsys):
+    A, e, rw = problem(29)
+    take = Solver(A, row_weights=rw).solve_take(np.tile(e, (5, 1)), progress=True)
+    assert take.success
+    assert "solve: 5/5 frames" in capsys.readouterr().err
+
+
 def test_take_with_gaps_and_fallback_frames():
     A, e, rw = problem(28, M=60, N=12)
     rng = np.random.default_rng(3)

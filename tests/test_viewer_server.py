@@ -227,8 +227,7 @@ dims = 3
 """
 
 
-def test_save_back_to_the_character_file(tmp_path):
-    from facebank.character import load_character
+def _tiny_character(tmp_path):
     from facebank.demo import demo_bank
     from facebank.formats.obj import write_obj
 
@@ -244,6 +243,13 @@ def test_save_back_to_the_character_file(tmp_path):
     path = tmp_path / "tiny.toml"
     path.write_text(CHARACTER.replace("{chin}", str(near(0, -9.5))).replace("{mouth}", str(near(2.6, -6.6)))
                     .replace("{brow}", str(near(3.2, 2.9))))
+    return path
+
+
+def test_save_back_to_the_character_file(tmp_path):
+    from facebank.character import load_character
+
+    path = _tiny_character(tmp_path)
     ch = load_character(path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -422,29 +428,31 @@ def test_live_server_publishes_through_the_viewer(demo):
         viewer = start_viewer(demo.bank, demo.binding, port=0, marker_map=demo.marker_map,
                               on_message=lambda m: holder["live"].on_feed_message(m))
         live = holder["live"] = LiveServer(demo.bank, demo.marker_map, listen=("127.0.0.1", 0), vmc=None,
-                                           osc=None, feed=viewer, filter="none", feed_hz=1000.0)
+                                           osc=None, feed=viewer, filter="none", feed_hz=1000.0,
+                                           neutral=demo.binding.points(demo.bank.neutral))
     viewer.set_hello(live.hello())
     live.start()
     try:
         client = SimpleUDPClient(*live.address)
-        p0 = demo.binding.points(demo.bank.neutral)
+        p0 = demo.binding.points(demo.bank.neutral)  # model units: the map's, which live expects
         j = demo.bank.index("jawOpen")
         target = p0 + demo.binding.points(demo.bank.deltas[j]) * 0.5
 
         async def go():
             async with connect(viewer.feed.url) as ws:
-                client.send_message("/facebank/frame", [0, 0.0, *p0.astype(float).ravel()])
                 for i in range(1, 6):
-                    time.sleep(0.02)
                     client.send_message("/facebank/frame", [i, i / 60, *target.astype(float).ravel()])
-                await ws.send(json.dumps({"type": "neutral"}))  # not the viewer's: routed to live
+                    await asyncio.sleep(0.02)
                 got, ack = None, None
                 t_end = time.monotonic() + 10
-                while (got is None or ack is None) and time.monotonic() < t_end:
+                while got is None and time.monotonic() < t_end:
                     m = json.loads(await asyncio.wait_for(ws.recv(), 10))
                     if m["type"] == "frame" and m.get("frame") == 5:
                         got = m
-                    elif m["type"] == "ack":
+                await ws.send(json.dumps({"type": "neutral"}))  # not the viewer's: routed to live
+                while ack is None and time.monotonic() < t_end:
+                    m = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                    if m["type"] == "ack":
                         ack = m
                 return got, ack
 
@@ -456,3 +464,28 @@ def test_live_server_publishes_through_the_viewer(demo):
     assert frame is not None and abs(frame["weights"][j] - 0.5) < 0.05
     assert abs(viewer.session.weights[j] - 0.5) < 0.05  # the session's pose follows the live one
     assert np.asarray(frame["markers"]).shape == (demo.binding.n_markers, 3)
+
+
+def test_timeline_from_a_recorded_session(demo, tmp_path):
+    from facebank.live.recording import Recorder
+
+    names = demo.bank.names
+    path = tmp_path / "s.fbrec"
+    rec = Recorder(path, markers=demo.binding.names, dims=3, names=names, units="cm", rate=60)
+    w = np.zeros((12, len(names)))
+    w[:, names.index("jawOpen")] = np.linspace(0, 1, 12)
+    for i in range(12):
+        rec.append_frame(i, i / 60, i / 60, demo.binding.points(demo.bank.neutral), w[i])
+    rec.close()
+    tl = load_timeline(path, demo.bank)
+    assert tl.n_frames == 12 and tl.source == str(path)
+    np.testing.assert_allclose(tl.weights, w, atol=1e-6)  # float32 on disk
+    np.testing.assert_allclose(tl.times, np.arange(12) / 60, atol=1e-9)
+
+
+def test_cli_view_a_character_file(tmp_path, capsys):
+    from facebank.cli import main
+
+    path = _tiny_character(tmp_path)
+    assert main(["view", str(path), "--no-browser", "--port", "0", "--seconds", "0"]) == 0
+    assert "3 expressions, 3 markers" in capsys.readouterr().out

@@ -45,6 +45,8 @@ def register(sub) -> None:
     p.add_argument("--arkit-map", metavar="FILE", help="phone inputs: TOML/JSON mapping {bank_expr = {arkitName = c}}")
     p.add_argument("--rate", type=float, default=0.0, metavar="HZ", help="nominal input rate (recorded)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--realtime", action="store_true",
+                   help="serve under SCHED_FIFO (Linux, needs CAP_SYS_NICE): other processes cannot delay a frame")
     p.add_argument("--quiet", action="store_true", help="no status line")
     p.set_defaults(func=run)
 
@@ -90,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
                         dims=2 if args.two_d else 3, units=args.units, vmc=vmc, osc=osc, vmc_names=vmc_names,
                         feed=feed, filter=args.filter, max_gap=args.max_gap, neutral=neutral,
                         smoothness=args.smooth, arkit_matrix=arkit_matrix, status=not args.quiet,
-                        status_interval=0.5 if interactive else 5.0, rate=args.rate)
+                        status_interval=0.5 if interactive else 5.0, rate=args.rate, realtime=args.realtime)
     box.append(server)
     recorder = wav = mic = None
     try:

@@ -58,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     viewer = start_viewer(bank, binding, port=args.port, ws_port=args.ws_port, character=character,
                           character_path=char_path, marker_map=mmap, timeline=timeline, take=take,
                           open_browser=not args.no_browser)
+    viewer.session.on_saved(lambda what, paths: print(f"{what}: {', '.join(map(str, paths))}", flush=True))
     tl = viewer.session.timeline
     print(f"viewer: {bank.n_vertices} vertices, {bank.n_expressions} expressions, {binding.n_markers} markers"
           + (f"; timeline {tl.n_frames} frames from {tl.source}" if tl is not None else ""))

@@ -138,6 +138,11 @@ class Recording:
         n = self.neutral
         if n is None or n.shape != self.markers.shape[1:]:
             return None
+        n = n.copy()
+        for k in np.nonzero(~np.isfinite(n).all(axis=1))[0]:  # not seen at capture: its first sample
+            valid = np.nonzero(np.isfinite(self.markers[:, k]).all(axis=1))[0]
+            if len(valid):
+                n[k] = self.markers[valid[0], k]
         return Take(names=self.marker_names, positions=n[None].astype(np.float32), rate=self.take.rate,
                     units=str(self.header.get("units", "mm")), source=f"{self.path} (neutral)")
 

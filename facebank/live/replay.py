@@ -196,6 +196,12 @@ def solve_session(rec: Recording, target) -> tuple[np.ndarray, np.ndarray | None
 
     take = rec.take
     neutral = rec.neutral_take() or 0
+    seen = [n for k, n in enumerate(take.names) if np.isfinite(take.positions[:, k]).all(axis=1).any()]
+    if len(seen) < take.n_markers:  # markers the tracker never saw cannot be solved for
+        info["never_seen"] = [n for n in take.names if n not in seen]
+        take = take.select(seen)
+        if not isinstance(neutral, int):
+            neutral = neutral.select(seen)
     ch = tg.character
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -42,6 +42,8 @@ Input = Literal["facebank", "livelink", "facecap"]
 MAX_DRAIN = 4096
 #: samples kept for the solve-time and latency percentiles (a ring: memory does not grow)
 RING = 4096
+#: incomplete frames waited for before the fullest one is taken as the neutral face
+NEUTRAL_WAIT = 30
 
 
 @dataclass(frozen=True)
@@ -81,9 +83,11 @@ class LiveStats:
         drops = {k: v for k, v in self.dropped.items() if v}
         d = sum(drops.values())
         detail = (" (" + ", ".join(f"{k} {v}" for k, v in drops.items()) + ")") if drops else ""
-        return (f"in {self.input_hz:6.1f} Hz | solve {self.solve_us[0]:6.1f} us (p99 {self.solve_us[1]:.0f}) | "
-                f"latency p99 {self.latency_us[1] / 1000:.2f} ms | frames {self.solved} | dropped {d}{detail} | "
-                f"missing {self.missing} (left out {self.left_out})")
+        solve = ("solve     -    " if math.isnan(self.solve_us[0])
+                 else f"solve {self.solve_us[0]:6.1f} us (p99 {self.solve_us[1]:.0f})")
+        lat = "-" if math.isnan(self.latency_us[1]) else f"{self.latency_us[1] / 1000:.2f} ms"
+        return (f"in {self.input_hz:6.1f} Hz | {solve} | latency p99 {lat} | frames {self.solved} | "
+                f"dropped {d}{detail} | missing {self.missing} (left out {self.left_out})")
 
 
 def arkit_mapping(bank_names: Sequence[str], src_names: Sequence[str] | None = None) -> np.ndarray:
@@ -302,6 +306,10 @@ class LiveServer:
         Print a status line (to stderr, or this stream) every ``status_interval`` seconds.
     max_packet : int, bytes; larger datagrams are dropped as "oversized"
     clock : callable returning seconds (``time.perf_counter``)
+    rate : float, nominal input rate (Hz), for the hello and the recording
+    realtime : bool
+        Run the serving thread under SCHED_FIFO (Linux, needs CAP_SYS_NICE) so other processes do not
+        delay a frame; ``realtime_ok`` says whether it took effect.
     """
 
     def __init__(self, bank: Bank, marker_map: MarkerMap | Binding | None = None, *, character=None,
@@ -312,7 +320,8 @@ class LiveServer:
                  filter="kalman", max_gap: int = 8, filter_options: dict | None = None,
                  neutral: np.ndarray | None = None, smoothness: float = 0.0,
                  arkit_matrix: np.ndarray | None = None, status=False, status_interval: float = 0.5,
-                 max_packet: int = MAX_PACKET, clock=time.perf_counter, rate: float = 0.0) -> None:
+                 max_packet: int = MAX_PACKET, clock=time.perf_counter, rate: float = 0.0,
+                 realtime: bool = False) -> None:
         if input not in ("facebank", "livelink", "facecap"):
             raise FacebankError(f"live: unknown input {input!r}, expected facebank, livelink or facecap")
         if dims not in (2, 3):
@@ -413,10 +422,10 @@ class LiveServer:
             n = np.asarray(neutral, dtype=np.float64)
             if n.shape != (k, dims):
                 raise FacebankError(f"live: neutral must have shape ({k}, {dims}), got {n.shape}")
-            if not np.isfinite(n).all():
-                raise FacebankError("live: the neutral face has missing markers")
             self.neutral = n * self._scale
         self._want_neutral = self.neutral is None
+        self._neutral_tries = 0
+        self._neutral_missing = np.zeros(k, bool) if self.neutral is None else ~np.isfinite(self.neutral).all(axis=1)
         self._neutral_raw = None if neutral is None else np.asarray(neutral, dtype=np.float64)
 
         # ---- socket and outputs
@@ -442,6 +451,8 @@ class LiveServer:
         self.recorder = recorder
         self.status = status
         self.status_interval = float(status_interval)
+        self.realtime = bool(realtime)
+        self.realtime_ok = False
 
         # ---- preallocated per-frame buffers
         self._e = np.zeros(k * dims)
@@ -487,6 +498,9 @@ class LiveServer:
     # ---------------------------------------------------------------------------------------------
     @staticmethod
     def _make_filter(kind, shape, max_gap, options):
+        options = dict(options)
+        if "max_gap" in options:  # a character's [filter] may set it
+            max_gap = int(options.pop("max_gap"))
         if kind is None or kind == "none":
             return None
         if not isinstance(kind, str):
@@ -572,6 +586,12 @@ class LiveServer:
 
     def serve(self, duration: float | None = None) -> None:
         """Serve in this thread until ``stop()`` (or for ``duration`` seconds)."""
+        if self.realtime:
+            try:  # this thread only: on Linux, pid 0 is the calling thread
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+                self.realtime_ok = True
+            except (AttributeError, OSError, PermissionError):
+                self.realtime_ok = False
         end = math.inf if duration is None else self.clock() + float(duration)
         next_status = self.clock() + self.status_interval
         sock = self._sock
@@ -653,22 +673,33 @@ class LiveServer:
         seen = np.isfinite(x).all(axis=1)
         self.missing = int(len(seen) - seen.sum())
         if self._want_neutral:
-            if self.missing:
+            # the first complete frame; for a tracker that never sees some markers (no irises, say), after
+            # NEUTRAL_WAIT incomplete frames the next with half of them, the rest taking their first sample later
+            k = len(seen)
+            if self.missing and not (self._neutral_tries >= NEUTRAL_WAIT and seen.sum() >= max(3, k // 2)):
+                self._neutral_tries += 1
                 self._extra_drops["no_neutral"] += 1
                 return False
             self.neutral = x.copy()
             self._neutral_raw = raw.copy()
+            self._neutral_missing = ~seen
             self._want_neutral = False
+            self._neutral_tries = 0
             if self.filter is not None:
                 self.filter.reset()
             if self.solver is not None:
                 self.solver.reset()
-            if self.recorder is not None:
-                self.recorder.append_meta({"neutral": self._neutral_raw, "frame": fr.frame,
-                                           "time": self.recorder.now()})
+            self._record_neutral(fr)
         if self.neutral is None:
             self._extra_drops["no_neutral"] += 1
             return False
+        if self._neutral_missing.any():
+            fill = self._neutral_missing & seen
+            if fill.any():
+                self.neutral[fill] = x[fill]
+                self._neutral_raw[fill] = raw[fill]
+                self._neutral_missing &= ~fill
+                self._record_neutral(fr)
         xf = self.filter.step(x, fr.time) if self.filter is not None else x
         left = ~np.isfinite(xf).all(axis=1)
         self.left_out = int(left.sum())
@@ -708,11 +739,15 @@ class LiveServer:
             pos += b.n_expressions
         return buf
 
+    def _record_neutral(self, fr) -> None:
+        if self.recorder is not None:
+            self.recorder.append_meta({"neutral": self._neutral_raw, "frame": fr.frame, "time": self.recorder.now()})
+
     def _stabilise(self, xf: np.ndarray):
         from ..stabilise import kabsch
 
         idx = self._stable
-        ok = np.isfinite(xf[idx]).all(axis=1)
+        ok = np.isfinite(xf[idx]).all(axis=1) & np.isfinite(self.neutral[idx]).all(axis=1)
         if ok.sum() < 3:
             head = self._head  # hold the last pose
         else:

@@ -27,7 +27,7 @@ from typing import Any, Callable, Sequence
 
 from ..errors import FacebankError
 
-__all__ = ["WeightFeed"]
+__all__ = ["WeightFeed", "encode"]
 
 #: largest client message accepted (bytes); a viewer sends small control objects
 MAX_CLIENT_MESSAGE = 64 * 1024

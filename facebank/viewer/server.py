@@ -277,8 +277,8 @@ class ViewerSession:
         Called with every frame message the session produces (``WeightFeed.publish``).
 
     Callbacks (decorators, like viser's ``@handle.on_update``): ``on_bounds(fn(lo, hi))``,
-    ``on_gains(fn(gains))``, ``on_weights(fn(weights))`` -- a live server applies bound and gain
-    changes to its own running solve through them.
+    ``on_gains(fn(gains))``, ``on_weights(fn(weights))``, ``on_saved(fn(what, paths))`` -- a live
+    server applies bound and gain changes to its own running solve through them.
     """
 
     def __init__(self, bank: Bank, binding: Binding, *, character=None, character_path=None,
@@ -320,7 +320,7 @@ class ViewerSession:
             self.timeline = solve_timeline(bank, marker_map, take)
         self.last: dict = {}
         self._solvers: dict[int, object] = {}
-        self._cb: dict[str, list[Callable]] = {"bounds": [], "gains": [], "weights": []}
+        self._cb: dict[str, list[Callable]] = {"bounds": [], "gains": [], "weights": [], "saved": []}
 
     # ---- callbacks
     def on_bounds(self, fn: Callable[[np.ndarray, np.ndarray], None]):
@@ -336,6 +336,11 @@ class ViewerSession:
     def on_weights(self, fn: Callable[[np.ndarray], None]):
         """Register ``fn(weights (N,))``, called whenever the session's pose changes."""
         self._cb["weights"].append(fn)
+        return fn
+
+    def on_saved(self, fn: Callable[[str, tuple[Path, ...]], None]):
+        """Register ``fn(what, paths)``, called after keys are exported or bounds and gains saved."""
+        self._cb["saved"].append(fn)
         return fn
 
     def _emit(self, what: str, *args) -> None:
@@ -587,9 +592,11 @@ class ViewerSession:
             elif kind == "export":
                 p = self.export_keys(msg.get("path") or "facebank-out/view/keys.csv", rate=msg.get("rate"),
                                      interpolation=msg.get("interpolation", "smooth"))
+                self._emit("saved", "keys", (p,))
                 return {"type": "saved", "what": "keys", "path": str(p)}
             elif kind == "save":
                 paths = self.save(msg.get("path"))
+                self._emit("saved", "bounds and gains", paths)
                 return {"type": "saved", "what": "bounds and gains", "path": ", ".join(map(str, paths))}
             elif kind == "seek":
                 out = self.seek(msg["frame"])
@@ -819,8 +826,6 @@ class _Handler(http.server.BaseHTTPRequestHandler):
                     self._json({"type": "timeline", "times": tl.times, "weights": tl.weights,
                                 "markers": tl.markers if small else None, "source": tl.source})
             elif route == "/api/keys.csv":
-                from ..formats.weights import write_weights_csv
-
                 with tempfile.TemporaryDirectory() as d:
                     p = v.session.export_keys(Path(d) / "keys.csv")
                     body = p.read_bytes()
@@ -855,7 +860,11 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
             self._json({"type": "error", "message": "expected a JSON object with a \"type\""}, 400)
             return
-        reply = self.viewer.session.handle(msg)
+        try:
+            reply = self.viewer.session.handle(msg)
+        except Exception as exc:  # noqa: BLE001 - a bug in a handler answers 500, the server lives on
+            self._json({"type": "error", "message": f"{msg['type']}: internal error ({exc!r})"}, 500)
+            return
         self._json(reply if reply is not None else {"type": "ok", "frame": self.viewer.session.last or None})
 
     def _static(self, rel: str) -> None:
@@ -875,6 +884,14 @@ class ViewerServer:
 
     Use ``start_viewer`` to make one. Attributes: ``session`` (ViewerSession), ``feed`` (WeightFeed),
     ``url`` (the page), ``port``.
+
+    Routes: ``/`` the page, ``/static/*`` its script and the vendored three.js, ``/character.glb`` the
+    bank with its morph targets (written once), ``/api/hello``, ``/api/state``, ``/api/timeline``,
+    ``/api/keys.csv`` (the keys interpolated), and ``POST /api/message`` (the same messages as the
+    WebSocket, for clients without one). Requests whose Host is not this machine get 403 (DNS
+    rebinding), POSTs from a foreign Origin too.
+
+    It is also feed-like (``publish``, ``set_hello``), so a live server can publish through it.
     """
 
     def __init__(self, session: ViewerSession, feed, *, host: str = "127.0.0.1", port: int = 8080,

@@ -13,11 +13,11 @@ const S = {
   hello: null, names: [], weights: null, lo: null, hi: null, gains: null, mask: null,
   markers: null, targetIndex: [], framesReceived: 0, framesApplied: 0, renders: 0, lastSolveUs: 0,
   timeline: null, frame: 0, playing: false, dragging: -1, ready: false, error: null, fps: 0,
-  renderedApplied: 0, feedIndex: null, renderMs: 0,
+  renderedApplied: 0, feedIndex: null,
 };
 let resolveReady;
 const ready = new Promise((r) => { resolveReady = r; });
-window.facebank = { state: S, ready, screenOf, send, render: () => requestRender(), setWeightsLocal };
+window.facebank = { state: S, ready, screenOf, send, render: () => requestRender(), setWeightsLocal, timeRender };
 
 let renderer, scene, camera, controls, mesh, faceRoot, maskPoints, maskLines, markerPoints;
 let ws = null;
@@ -143,7 +143,18 @@ function updateOverlay() {
 
 function requestRender() { needRender = true; }
 
-function makeOverlay(K, E, size) {
+// one render, waited for to the last pixel (a 1-pixel readback): the GPU's (or SwiftShader's) time, ms
+function timeRender(n = 10) {
+  const gl = renderer.getContext(), px = new Uint8Array(4), t0 = performance.now();
+  for (let i = 0; i < n; i++) {
+    if (mesh) mesh.morphTargetInfluences[i % mesh.morphTargetInfluences.length] += 1e-3;
+    renderer.render(scene, camera);
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
+  }
+  return (performance.now() - t0) / n;
+}
+
+function makeOverlay(K, E) {
   const pg = new THREE.BufferGeometry();
   pg.setAttribute('position', new THREE.BufferAttribute(new Float32Array(K * 3), 3));
   maskPoints = new THREE.Points(pg, new THREE.PointsMaterial({ color: 0x4fd1ff, size: 7, sizeAttenuation: false,
@@ -189,6 +200,11 @@ async function setupScene() {
   if (!mesh) gltf.scene.traverse((o) => { if (o.isMesh && !mesh) mesh = o; });
   faceRoot.add(gltf.scene);
   if (mesh) {
+    if (params.has('lambert') || (soft && !params.has('pbr'))) {
+      // software WebGL spends most of a frame in the PBR fragment shader: a Lambert skin there
+      const m = mesh.material;
+      mesh.material = new THREE.MeshLambertMaterial({ color: m.color ? m.color.clone() : 0xcc9e8a });
+    }
     mesh.material.side = THREE.DoubleSide;
     const dict = mesh.morphTargetDictionary || {};
     S.targetIndex = S.names.map((n, i) => (n in dict ? dict[n] : (mesh.morphTargetInfluences && i < mesh.morphTargetInfluences.length ? i : -1)));
@@ -200,7 +216,7 @@ async function setupScene() {
   controls = new OrbitControls(camera, canvas);
   controls.target.copy(c); controls.update();
   controls.addEventListener('change', requestRender);
-  makeOverlay(S.names.length ? S.hello.markers.length : 0, S.hello.mask_edges.length, size);
+  makeOverlay(S.hello.markers.length, S.hello.mask_edges.length);
   new ResizeObserver(resize).observe(canvas);
   resize();
 }
@@ -220,10 +236,7 @@ function loop() {
   if (S.playing) playStep();
   if (!needRender) return;
   needRender = false;
-  const t0 = performance.now();
   renderer.render(scene, camera);
-  renderer.getContext().finish();  // so renderMs is the GPU's (or SwiftShader's) time, not the queueing
-  S.renderMs = 0.9 * S.renderMs + 0.1 * (performance.now() - t0);
   S.renders++; fpsCount++; S.renderedApplied = S.framesApplied;
   const now = performance.now();
   if (now - fpsT0 >= 1000) {
