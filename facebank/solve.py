@@ -246,6 +246,7 @@ class Solver:
         self._mu2 = mu2
         self._unid = tuple(int(j) for j in np.nonzero(unid)[0])
         self._path = path
+        self._method = method
         self._cond = cond
         self._idc, self._fixed, self._fvals = idc, fixed_idx, fvals[fixed_idx]
         self._rows, self._Aw, self._c, self._H = rows, Aw, c, H
@@ -306,6 +307,15 @@ class Solver:
     lo = property(lambda self: self._lo, doc="Lower bounds, shape (N,).")
     hi = property(lambda self: self._hi, doc="Upper bounds, shape (N,).")
     rest = property(lambda self: self._rest, doc="Rest values, shape (N,).")
+
+    def with_bounds(self, lo=None, hi=None) -> "Solver":
+        """A new solver for the same design with other bounds (rest values clipped into them)."""
+        lo = self._lo if lo is None else _vector(lo, self._N, "lo", 0.0)
+        hi = self._hi if hi is None else _vector(hi, self._N, "hi", 1.0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the unidentifiable ones were reported already
+            return Solver(self._A, row_weights=self._rw, lo=lo, hi=hi, rest=np.clip(self._rest, lo, hi),
+                          names=self._names, method=self._method, smoothness=float(np.sqrt(self._mu2)))
 
     def reset(self) -> None:
         """Forget the warm start and the previous weights (the next frame starts cold from rest)."""

@@ -30,6 +30,8 @@ def register(sub) -> None:
                    help="serve the WebSocket feed for the browser viewer (default address 127.0.0.1:8765)")
     p.add_argument("--ws-origin", action="append", metavar="ORIGIN",
                    help="allow this page origin on the WebSocket (repeatable; default: same host only)")
+    p.add_argument("--view", nargs="?", const=8080, type=int, metavar="PORT",
+                   help="also serve the browser viewer on 127.0.0.1:PORT (default 8080), fed by this session")
     p.add_argument("--record", metavar="FILE.fbrec", help="record the session (crash-safe)")
     p.add_argument("--wav", metavar="FILE", help="a WAV fed into the recording in real time from the start")
     p.add_argument("--mic", action="store_true", help="record the microphone (needs the sounddevice package)")
@@ -87,6 +89,20 @@ def run(args: argparse.Namespace) -> int:
         host, port = parse_hostport(args.ws, what="--ws")
         feed = WeightFeed(host, port, allowed_origins=args.ws_origin,
                           on_message=lambda msg: box[0].on_feed_message(msg) if box else None)
+    viewer = None
+    if args.view is not None:
+        from ..binding import Binding
+        from ..viewer.server import start_viewer
+
+        import numpy as np
+
+        binding = (character.binding() if character is not None
+                   else mmap.bind(bank) if mmap is not None else Binding.from_vertices(np.zeros(0, np.int32)))
+        ws_port = parse_hostport(args.ws, what="--ws")[1] if args.ws else 0
+        viewer = start_viewer(bank, binding, port=args.view, ws_port=ws_port, marker_map=mmap, character=character,
+                              character_path=args.bank if character is not None else None,
+                              on_message=lambda msg: box[0].on_feed_message(msg) if box else None)
+        feed = viewer
     interactive = sys.stderr.isatty()
     server = LiveServer(bank, mmap, character=character, input=args.input, listen=listen,
                         dims=2 if args.two_d else 3, units=args.units, vmc=vmc, osc=osc, vmc_names=vmc_names,
@@ -94,9 +110,14 @@ def run(args: argparse.Namespace) -> int:
                         smoothness=args.smooth, arkit_matrix=arkit_matrix, status=not args.quiet,
                         status_interval=0.5 if interactive else 5.0, rate=args.rate, realtime=args.realtime)
     box.append(server)
+    if viewer is not None:
+        viewer.set_hello(server.hello())
+        if server.solver is not None and character is None:
+            viewer.session.on_bounds(lambda lo, hi: server.set_bounds(lo, hi))
+            viewer.session.on_gains(lambda gains: server.set_gains(gains))
     recorder = wav = mic = None
     try:
-        if feed is not None:
+        if feed is not None and viewer is None:
             feed.start()
         if args.record:
             from ..live.recording import Microphone, Recorder, WavFeeder
@@ -121,7 +142,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"VMC: {vmc[0]}:{vmc[1]} (/VMC/Ext/Blend/Val + /VMC/Ext/Blend/Apply)")
         if osc:
             print(f"/facebank/weights: {osc[0]}:{osc[1]}")
-        if feed is not None:
+        if viewer is not None:
+            print(f"viewer: {viewer.url} (WebSocket feed {viewer.feed.url})")
+        elif feed is not None:
             print(f"WebSocket feed: {feed.url}")
         if recorder is not None:
             print(f"recording: {recorder.path}" + (f" (audio from {args.wav})" if args.wav else ""))
@@ -138,7 +161,9 @@ def run(args: argparse.Namespace) -> int:
         server.stop()
         if recorder is not None:
             recorder.close(stats.__dict__)
-        if feed is not None:
+        if viewer is not None:
+            viewer.stop()
+        elif feed is not None:
             feed.stop()
     drops = {k: v for k, v in stats.dropped.items() if v}
     print(f"frames: {stats.solved} solved of {stats.frames} received ({stats.packets} packets); dropped: "

@@ -527,6 +527,19 @@ class LiveServer:
         """Take the next complete frame as the neutral face (thread-safe)."""
         self._pending_controls.append("neutral")
 
+    def set_bounds(self, lo, hi) -> None:
+        """New per-expression bounds for the running solve (from the viewer's sliders); thread-safe swap."""
+        if self.solver is None:
+            raise FacebankError("live: this input carries weights, there is no marker solve to bound")
+        self.solver = self.solver.with_bounds(lo, hi)
+
+    def set_gains(self, gains) -> None:
+        """New per-marker gains (K, 3) for the running solve."""
+        g = np.asarray(gains, dtype=np.float64)
+        if g.shape[0] != len(self.marker_names):
+            raise FacebankError(f"live: gains for {g.shape[0]} markers, the map has {len(self.marker_names)}")
+        self._gains[:] = g[:, : self.dims]
+
     def on_feed_message(self, msg: dict) -> dict | None:
         """Handler for the WebSocket feed's client messages (``{"type": "neutral"}``)."""
         if msg.get("type") == "neutral":
