@@ -114,6 +114,7 @@ def retarget(bank: Bank, marker_map: MarkerMap | Binding, take: Take, *,
              smoothness: float = 0.0,
              method: Literal["auto", "normal", "lsq"] = "auto",
              linear: np.ndarray | None = None,
+             temporal: tuple[float, float] | None = None,
              progress: bool = False) -> Retarget:
     """Retarget a take onto a bank and return the weights of every frame.
 
@@ -140,6 +141,10 @@ def retarget(bank: Bank, marker_map: MarkerMap | Binding, take: Take, *,
     linear : ndarray of shape (D, D), optional
         Take-axes -> model-axes map applied to displacements (default: the map's
         ``[registration] linear`` when present, else the identity).
+    temporal : (mu1, mu2), optional
+        Solve the whole take at once instead (``facebank.temporal``): the data term plus
+        mu1^2 sum ||w_t - w_{t-1}||^2 + mu2^2 sum ||w_{t+1} - 2 w_t + w_{t-1}||^2, bounds exact; the
+        per-frame solve is its starting point.
     """
     from .solve import Solver
 
@@ -185,7 +190,17 @@ def retarget(bank: Bank, marker_map: MarkerMap | Binding, take: Take, *,
     dims = take.dims
     solver = Solver.from_binding(bank, binding, dims=dims, method=method, smoothness=smoothness)
     result = solver.solve_take(e.reshape(len(e), -1), progress=progress)
-    return Retarget(names=bank.names, times=solved.times, weights=result.weights, solve=result,
+    weights = result.weights
+    if temporal is not None:
+        from .temporal import solve_temporal_binding
+
+        first, second = temporal
+        tres = solve_temporal_binding(bank, binding, e.reshape(len(e), -1), first=first, second=second,
+                                      dims=dims, x0=weights)
+        if not tres.success:
+            warnings.warn(f"{take.source}: temporal solve: {tres.message}", UserWarning, stacklevel=2)
+        weights = tres.weights
+    return Retarget(names=bank.names, times=solved.times, weights=weights, solve=result,
                     binding=binding, take=solved, displacements=e, head_pose=head_pose,
                     missing=missing, unused=unused, raw_take=raw_take, linear=linear)
 

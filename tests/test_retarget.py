@@ -99,3 +99,22 @@ def test_binding_input_and_weights():
     take = _take(bank, mmap, w, units="cm")
     res = retarget(bank, b, take)
     np.testing.assert_allclose(res.weights, w, atol=1e-5)
+
+
+def test_temporal_option_smooths_and_keeps_bounds():
+    bank = _bank()
+    mmap = _map(bank)
+    rng = np.random.default_rng(5)
+    t = np.linspace(0, 1, 60)[:, None]
+    w = np.clip(0.5 + 0.4 * np.sin(2 * np.pi * (t + np.arange(bank.n_expressions) / 7)), 0, 1)
+    w[0] = 0
+    take = _take(bank, mmap, w)
+    noisy = Take(names=take.names, positions=take.positions + rng.normal(scale=0.5, size=take.positions.shape),
+                 rate=take.rate, units="mm")
+    per_frame = retarget(bank, mmap, noisy)
+    smooth = retarget(bank, mmap, noisy, temporal=(2.0, 10.0))
+    jit = lambda x: np.abs(np.diff(x[3:], 2, axis=0)).mean()  # noqa: E731  (frame 0 is the neutral)
+    assert jit(smooth.weights) < 0.5 * jit(per_frame.weights)
+    err = lambda x: np.abs(x[3:] - w[3:]).mean()  # noqa: E731
+    assert err(smooth.weights) < err(per_frame.weights)  # smoother and closer to the truth
+    assert smooth.weights.min() >= 0 and smooth.weights.max() <= 1

@@ -24,6 +24,8 @@ def register(sub) -> None:
                    "(default: the map's [stabilise] markers)")
     p.add_argument("--lowpass", type=float, metavar="HZ", help="zero-phase low-pass of the markers before solving")
     p.add_argument("--smooth", type=float, default=0.0, metavar="MU", help="temporal smoothness mu (default 0)")
+    p.add_argument("--temporal", metavar="MU1[,MU2]",
+                   help="solve the whole take at once with first (and second) difference penalties")
     p.add_argument("--method", choices=["auto", "normal", "lsq"], default="auto", help="solver path")
     p.add_argument("--obj", action="store_true", help="also write a rebuilt OBJ for every frame")
     p.add_argument("--obj-frames", metavar="LIST", help="write rebuilt OBJs for these frames only, e.g. 0,10,20 or 0:100:5")
@@ -56,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
             res = retarget(bank, mmap, take, neutral=neutral,
                            stabilise=args.stabilise.split(",") if args.stabilise else None,
                            lowpass_hz=args.lowpass, smoothness=args.smooth, method=args.method,
-                           progress=take.n_frames >= 2000)
+                           temporal=_temporal(args.temporal), progress=take.n_frames >= 2000)
     for w in caught:
         print(f"warning: {w.message}")
     status = res.solve.status
@@ -95,3 +97,15 @@ def run(args: argparse.Namespace) -> int:
     for label, p in paths.items():
         print(f"{label}: {p}")
     return 0
+
+
+def _temporal(text: str | None) -> tuple[float, float] | None:
+    if not text:
+        return None
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise FacebankError(f"--temporal: expected MU1 or MU1,MU2 (numbers), got {text!r}") from None
+    if len(parts) not in (1, 2) or min(parts) < 0:
+        raise FacebankError(f"--temporal: expected one or two numbers >= 0, got {text!r}")
+    return (parts[0], parts[1] if len(parts) == 2 else 0.0)
