@@ -18,10 +18,17 @@ import warnings
 import numpy as np
 import pytest
 
-sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed "
-                               "(pip install playwright; no browser download is needed)")
+# CI sets FACEBANK_REQUIRE_BROWSER=1 where it installed chromium: a missing piece then fails, not skips
+_REQUIRED = bool(os.environ.get("FACEBANK_REQUIRE_BROWSER"))
+if _REQUIRED:
+    import playwright.sync_api as sync_api
+else:
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed "
+                                   "(pip install playwright; no browser download is needed)")
 CHROMIUM = os.environ.get("FACEBANK_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 if not os.path.exists(CHROMIUM):
+    if _REQUIRED:
+        raise RuntimeError(f"FACEBANK_REQUIRE_BROWSER is set but there is no chromium at {CHROMIUM}")
     pytest.skip(f"no chromium binary at {CHROMIUM} (apt-get install chromium, or set FACEBANK_CHROMIUM)",
                 allow_module_level=True)
 
