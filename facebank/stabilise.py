@@ -48,12 +48,12 @@ def kabsch(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None) -> t
         raise FacebankError(f"kabsch: weights must be {len(P)} finite non-negative numbers, not all zero")
     if len(P) < 3:
         raise FacebankError(f"kabsch: need at least 3 point pairs, got {len(P)}")
-    R, t = _kabsch_batch(P[None], Q[None], w[None])
+    R, t = kabsch_batch(P[None], Q[None], w[None])
     return R[0], t[0]
 
 
-def _kabsch_batch(P: np.ndarray, Q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Kabsch for a batch: P, Q (B, K, 3), w (B, K) -> R (B, 3, 3), t (B, 3). Zero weight = unused."""
+def kabsch_batch(P: np.ndarray, Q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Kabsch for a batch (trusts its inputs): P, Q (B, K, 3), w (B, K) -> R (B, 3, 3), t (B, 3). Zero weight = unused."""
     ws = w.sum(axis=1, keepdims=True)
     ws = np.where(ws > 0, ws, 1.0)
     pc = np.einsum("bk,bkd->bd", w, P) / ws
@@ -144,7 +144,7 @@ def head_poses(take: Take, stable: Sequence[str], *, reference: int = 0) -> Head
     P = np.broadcast_to(np.where(ok[reference][:, None], ref, 0.0), S.shape)
     Q = np.where(ok[..., None], S, 0.0)
     good = _spread_ok(np.where(ok[..., None], P, 0.0), ok)
-    R, t = _kabsch_batch(P, Q, w)
+    R, t = kabsch_batch(P, Q, w)
     fit = np.einsum("bij,bkj->bki", R, P) + t[:, None]
     err2 = (((fit - Q) ** 2).sum(axis=2) * w).sum(axis=1) / np.maximum(w.sum(axis=1), 1)
     rms = np.where(good, np.sqrt(err2), np.nan)

@@ -42,20 +42,15 @@ def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = 
     R : ndarray of shape (..., 3, 3), float64, a proper rotation (det +1)
     t : ndarray of shape (..., 3), float64
     """
+    from ..stabilise import kabsch_batch  # the one Kabsch of the package
+
     p = np.asarray(source, dtype=np.float64)
     q = np.asarray(target, dtype=np.float64)
     w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / w.sum()
-    pc = w @ p
-    qc = np.einsum("a,...ad->...d", w, q)
-    h = np.einsum("a,ad,...ae->...de", w, p - pc, q - qc[..., None, :])  # (..., 3, 3) cross-covariance
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(np.einsum("...ij,...jk->...ik", u, vt)))
-    fix = np.ones(h.shape[:-2] + (3,))
-    fix[..., 2] = np.where(d == 0, 1.0, d)
-    r = np.einsum("...ji,...j,...kj->...ik", vt, fix, u)  # V diag(fix) U^T
-    t = qc - np.einsum("...ij,j->...i", r, pc)
-    return r, t
+    lead = q.shape[:-2]
+    qb = q.reshape(-1, len(p), 3)
+    r, t = kabsch_batch(np.broadcast_to(p, qb.shape), qb, np.broadcast_to(w, qb.shape[:2]))
+    return r.reshape(lead + (3, 3)), t.reshape(lead + (3,))
 
 
 @dataclass(frozen=True, eq=False)
