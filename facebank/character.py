@@ -116,7 +116,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import os
-import tomllib
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -413,7 +412,7 @@ class Character:
         Without sub-banks the solver's weights are in ``solve_bank().names`` order and the face bank is
         ``character_bank()``; with sub-banks both are the blended bank's (``sub_banks().bank``).
         """
-        from .rig import Eyelid, EyelidShape, Rig
+        from .rig import EyelidShape, Rig
 
         sb = self._subbanks
         face = self._character_bank if sb is None else sb.bank
@@ -604,14 +603,10 @@ def load_character(path: str | os.PathLike, *, bank: Bank | None = None) -> Char
 
     Raises FacebankError naming the file and key path at the first problem.
     """
+    from .formats.maptoml import read_toml
+
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise FacebankError(f"{path}: not valid TOML ({exc})") from None
-    return parse_character(data, source=str(path), base=path.parent, bank=bank, path=path)
+    return parse_character(read_toml(path), source=str(path), base=path.parent, bank=bank, path=path)
 
 
 def parse_character(data: Mapping[str, Any], *, source: str = "<character>", base: str | os.PathLike = ".",

@@ -125,7 +125,7 @@ class Rebuilder:
         self.bank = bank
         self.tolerance = tol
         self.threads = None if threads is None else int(threads)
-        self.n_expressions = n = bank.n_expressions
+        self.n_expressions = bank.n_expressions
         self.n_vertices = v = bank.n_vertices
         self.chunk = _CHUNK
         self._neutral = np.ascontiguousarray(bank.neutral.reshape(3 * v))

@@ -403,7 +403,13 @@ class Solver:
             with threadpool_limits(1):
                 res = lsq_linear(Av, bv, bounds=(self._lo_r[cols], self._hi_r[cols]), method="bvls",
                                  tol=1e-12, max_iter=max(100, 20 * n))
-            x[cols] = np.clip(res.x, self._lo_r[cols], self._hi_r[cols])
+            lo_c, hi_c = self._lo_r[cols], self._hi_r[cols]
+            xc = np.clip(res.x, lo_c, hi_c)
+            # bvls leaves round-off (1e-17) off a bound it means: snap it, so the active set is exact
+            span = np.where(np.isfinite(hi_c - lo_c), hi_c - lo_c, 1.0)
+            xc[np.abs(xc - lo_c) <= 1e-12 * span] = lo_c[np.abs(xc - lo_c) <= 1e-12 * span]
+            xc[np.abs(hi_c - xc) <= 1e-12 * span] = hi_c[np.abs(hi_c - xc) <= 1e-12 * span]
+            x[cols] = xc
             status, iters = (0 if res.status > 0 else 1), int(res.nit)
         resid = Av @ x[cols] - bv
         obj = const + float(resid @ resid)

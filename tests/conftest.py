@@ -6,6 +6,13 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# property tests draw the same examples on every run (a CI gate must not be flaky) and have no deadline
+# (the machine is shared); run with HYPOTHESIS_PROFILE=explore to search afresh
+settings.register_profile("facebank", derandomize=True, deadline=None)
+settings.register_profile("explore", deadline=None, max_examples=500)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "facebank"))
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FACEBANK_SHARED", REPO.parent / "shared")) / "data"

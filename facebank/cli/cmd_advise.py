@@ -57,7 +57,6 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..advisor import advise, candidate_vertices, evaluate
-    from ..binding import Binding
     from ..formats.maptoml import read_map, write_map
     from ._common import load_bank_any
 

@@ -26,21 +26,25 @@ from ..binding import MarkerEntry, MarkerMap
 from ..errors import FacebankError
 from ..take import UNITS
 
-__all__ = ["read_map", "parse_map", "write_map", "map_to_dict"]
+__all__ = ["read_map", "parse_map", "write_map", "map_to_dict", "read_toml"]
 
 _KEYS = {"vertex", "triangle", "face", "barycentric", "weight", "gain"}
 
 
-def read_map(path: str | os.PathLike) -> MarkerMap:
-    """Read a marker map TOML file; errors name the file and the marker."""
+def read_toml(path: str | os.PathLike) -> dict:
+    """A TOML file as data; an unreadable or invalid file is a FacebankError naming it."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except OSError as exc:
         raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
         raise FacebankError(f"{path}: not valid TOML ({exc})") from None
-    return parse_map(data, source=str(path))
+
+
+def read_map(path: str | os.PathLike) -> MarkerMap:
+    """Read a marker map TOML file; errors name the file and the marker."""
+    return parse_map(read_toml(path), source=str(path))
 
 
 def _num(value: Any, where: str, what: str) -> float:
