@@ -106,6 +106,74 @@ def stats(us: np.ndarray) -> tuple[float, float, float]:
     return float(np.median(us)), float(np.percentile(us, 99)), 1e6 / float(np.mean(us))
 
 
+def run_case(label, A, rw, Ec, T_scipy, T_batch, lo=None, hi=None):
+    """Time facebank and its peers on one case and print its row."""
+    s = Solver(A, row_weights=rw, lo=lo, hi=hi)
+    assert s.path == "normal", (label, s.path, s.condition)
+    s.solve_take(Ec[:50])  # compile / warm caches
+    s.reset()
+    us = timed(s.solve, Ec)
+    med, p99, fps = stats(us)
+    s.reset()
+    cpu = float(np.median(cpu_timed(s.solve, Ec)))
+    lo, hi = s.lo.copy(), s.hi.copy()
+    dq = daqp_peer(A, rw, lo, hi)
+    timed(dq, Ec[:50])
+    dq_med = stats(timed(dq, Ec))[0]
+    dq_cpu = float(np.median(cpu_timed(dq, Ec)))
+    sp = scipy_peer(A, rw, lo, hi)
+    sel = Ec[:: max(1, len(Ec) // T_scipy)][:T_scipy]
+    sp_us = np.empty(len(sel))
+    worst = 0.0
+    s.reset()
+    for i, e in enumerate(sel):
+        t0 = time.perf_counter()
+        x = sp(e)
+        sp_us[i] = (time.perf_counter() - t0) * 1e6
+        ok = ~np.isnan(e)
+        r_ref = (rw * (A @ x - e))[ok]
+        res = s.solve(e)
+        r = (rw * (A @ res.weights - e))[ok]
+        ref = r_ref @ r_ref
+        den = max(ref, 1e-30)  # frame 0 of a real take is the neutral: an exact fit
+        worst = max(worst, (r @ r - ref) / den, abs(res.objective - ref) / den)
+    sp_med = float(np.median(sp_us))
+    # batch: a long take, chunks in parallel
+    reps = -(-T_batch // len(Ec))
+    Eb = np.ascontiguousarray(np.concatenate([Ec] * reps)[:T_batch])
+    s.reset()
+    s.solve_take(Eb[:1000])
+    s.reset()
+    t0 = time.perf_counter()
+    tk = s.solve_take(Eb)
+    bfps = len(Eb) / (time.perf_counter() - t0)
+    assert (tk.status == 0).all(), tk.message
+    row = (f"{label:<22}{med:>10.2f}{p99:>9.2f}{fps:>11,.0f}{cpu:>8.2f}{dq_med:>9.2f}{dq_cpu:>9.2f}"
+           f"{sp_med:>10.0f}{dq_med / med:>8.1f}{sp_med / med:>9.0f}{bfps:>11,.0f}{worst:>13.1e}")
+    print(row, flush=True)
+    return (label, med, p99, fps, bfps)
+
+
+def real_case():
+    """The AnimFace Cheeks take on the ICT-FaceKit bank (K=41, N=57), when ../shared/data is present."""
+    import warnings
+
+    import facebank
+
+    data = Path(__file__).resolve().parents[2] / "shared" / "data"
+    if not (data / "ict-facekit").exists():
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bank = facebank.load_bank(data / "ict-facekit", neutral="generic_neutral_mesh")
+        mmap = facebank.read_map(Path(__file__).resolve().parents[1] / "examples" / "animface-ict.toml")
+        res = facebank.retarget(bank, mmap, facebank.read_take(data / "animface" / "CheeksMoCap.c3d"))
+    E = np.ascontiguousarray(res.displacements.reshape(len(res.displacements), -1))
+    A = res.binding.design(bank)
+    keep = np.linalg.norm(A, axis=0) > 1e-9 * np.linalg.norm(A, axis=0).max()  # PupilDilate: unseen
+    return A[:, keep], res.binding.row_weights(), E
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames and sizes")
@@ -133,49 +201,11 @@ def main(argv=None) -> int:
                 cases.append((f"K={K} N={N} occl 5/30f", occlude(E, K, 5, 30)))
                 cases.append((f"K={K} N={N} occl 5/1f", occlude(E, K, 5, 1)))
             for label, Ec in cases:
-                s = Solver(A, row_weights=rw)
-                assert s.path == "normal", (label, s.path, s.condition)
-                s.solve_take(Ec[:50])  # compile / warm caches
-                s.reset()
-                us = timed(s.solve, Ec)
-                med, p99, fps = stats(us)
-                s.reset()
-                cpu = float(np.median(cpu_timed(s.solve, Ec)))
-                lo, hi = s.lo.copy(), s.hi.copy()
-                dq = daqp_peer(A, rw, lo, hi)
-                timed(dq, Ec[:50])
-                dq_med = stats(timed(dq, Ec))[0]
-                dq_cpu = float(np.median(cpu_timed(dq, Ec)))
-                sp = scipy_peer(A, rw, lo, hi)
-                sel = Ec[:: max(1, len(Ec) // T_scipy)][:T_scipy]
-                sp_us = np.empty(len(sel))
-                worst = 0.0
-                s.reset()
-                for i, e in enumerate(sel):
-                    t0 = time.perf_counter()
-                    x = sp(e)
-                    sp_us[i] = (time.perf_counter() - t0) * 1e6
-                    ok = ~np.isnan(e)
-                    r_ref = (rw * (A @ x - e))[ok]
-                    res = s.solve(e)
-                    r = (rw * (A @ res.weights - e))[ok]
-                    ref = r_ref @ r_ref
-                    worst = max(worst, (r @ r - ref) / ref, abs(res.objective - ref) / ref)
-                sp_med = float(np.median(sp_us))
-                # batch: a long take, chunks in parallel
-                reps = -(-T_batch // len(Ec))
-                Eb = np.ascontiguousarray(np.concatenate([Ec] * reps)[:T_batch])
-                s.reset()
-                s.solve_take(Eb[:1000])
-                s.reset()
-                t0 = time.perf_counter()
-                tk = s.solve_take(Eb)
-                bfps = len(Eb) / (time.perf_counter() - t0)
-                assert (tk.status == 0).all(), tk.message
-                row = (f"{label:<22}{med:>10.2f}{p99:>9.2f}{fps:>11,.0f}{cpu:>8.2f}{dq_med:>9.2f}{dq_cpu:>9.2f}"
-                       f"{sp_med:>10.0f}{dq_med / med:>8.1f}{sp_med / med:>9.0f}{bfps:>11,.0f}{worst:>13.1e}")
-                print(row, flush=True)
-                rows.append((label, med, p99, fps, bfps))
+                rows.append(run_case(label, A, rw, Ec, T_scipy, T_batch))
+        real = real_case()
+        if real is not None:
+            A, rw, E = real
+            rows.append(run_case("AnimFace->ICT K=41 N=55", A, rw, E, T_scipy, T_batch))
     print("\nmedian/p99/frames/s: wall clock per Solver.solve call (Python call included); 'cpu us': median "
           "thread CPU time per call, the cost without other processes' share of the core.")
     print("'x DAQP' / 'x scipy': peer median / facebank median, wall clock (higher is better for facebank).")
