@@ -46,6 +46,7 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .. import filter as _filter  # noqa: F401  (imported before the timing below)
     from ..demo import build_demo
     from ..export import write_obj_sequence
     from ..formats.maptoml import write_map

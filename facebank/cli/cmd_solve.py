@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     if frames:
         from ..export import write_obj_sequence
 
-        files = write_obj_sequence(out / "obj", bank, res.weights, frames=frames)
+        files = write_obj_sequence(out / "obj", bank, res.weights, frames=frames, progress=len(frames) > 10)
         paths["obj"] = files[0].parent
     if args.glb:
         from ..export import model_head_pose
