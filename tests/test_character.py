@@ -382,3 +382,36 @@ def test_animate_solves_and_rigs(bank_dir):
                                out.face[:, ch.character_bank().index("jawOpen")], atol=1e-12)
     with pytest.raises(FacebankError, match=r"expected displacements of shape \(T, 10, 3\)"):
         ch.animate(np.zeros((2, 9, 3)))
+
+
+def test_solve_cli_exports_the_accessories(bank_dir, tmp_path):
+    """`facebank solve CHARACTER TAKE --glb`: the teeth bank's weights follow the face, in CSV and GLB."""
+    import pygltflib
+
+    from facebank import Take, read_weights_csv
+    from facebank.cli import main
+    from facebank.formats.trc import write_trc
+
+    root, bank = bank_dir
+    path = write(root, full_text(bank), "export.toml")
+    ch = load_character(path)
+    names = ch.solve_bank().names
+    truth = np.zeros((6, len(names)))
+    truth[:, names.index("jawOpen")] = np.linspace(0, 0.6, 6)
+    real = ch.binding()
+    p0 = real.points(ch.solve_bank().neutral)
+    pos = p0[None] + (truth @ real.design(ch.solve_bank()).T).reshape(6, -1, 3)
+    head = np.repeat(np.array([[[0.0, 0, 5], [3, 0, 5], [0, 3, 5]]]), 6, axis=0)  # the still head markers
+    stable = tuple(ch.marker_map.extra["stabilise"]["markers"])
+    take = write_trc(tmp_path / "t.trc", Take(names=real.names + stable, positions=np.concatenate([pos, head], 1),
+                                              rate=30, units=ch.marker_map.units))
+    out = tmp_path / "out"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["solve", str(path), str(take), "-o", str(out), "--glb"]) == 0
+    tnames, _, tw = read_weights_csv(out / "weights_teeth.csv")
+    fnames, _, fw = read_weights_csv(out / "weights.csv")
+    np.testing.assert_allclose(tw[:, tnames.index("open")], fw[:, fnames.index("jawOpen")], atol=1e-6)
+    assert tw[-1, tnames.index("open")] > 0.5
+    gltf = pygltflib.GLTF2().load(str(out / "character.glb"))
+    assert len(gltf.meshes) == 2  # the face and the teeth, each with its morph targets

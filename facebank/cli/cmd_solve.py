@@ -51,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
+        rig_out = None
         if character is not None and not args.map:
-            res, _rig, bank = retarget_character(character, take, neutral=neutral, lowpass_hz=args.lowpass,
+            res, rig_out, bank = retarget_character(character, take, neutral=neutral, lowpass_hz=args.lowpass,
                                                  progress=take.n_frames >= 2000)
         else:
             res = retarget(bank, mmap, take, neutral=neutral,
@@ -75,6 +76,13 @@ def run(args: argparse.Namespace) -> int:
                   f": {MESSAGES[code]}")
     paths: dict[str, Path] = {}
     paths["weights"] = write_weights_csv(out / "weights.csv", res.names, res.times, res.weights, arkit=args.arkit)
+    accessories = []
+    if rig_out is not None:
+        for acc in character.accessories:  # teeth, tongue: their own banks, driven by the face
+            w_acc = rig_out.accessories[acc.name]
+            accessories.append((acc.name, acc.bank, w_acc))
+            paths[f"weights {acc.name}"] = write_weights_csv(out / f"weights_{acc.name}.csv", acc.bank.names,
+                                                            res.times, w_acc)
     frames = list(range(take.n_frames)) if args.obj else parse_frames(args.obj_frames, take.n_frames)
     if frames:
         from ..export import write_obj_sequence
@@ -86,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
         from ..formats.gltf import write_gltf
 
         paths["glb"] = write_gltf(out / "character.glb", bank, weights=res.weights, times=res.times,
-                                  head_pose=model_head_pose(res, bank, linear=res.linear), units=mmap.units)
+                                  head_pose=model_head_pose(res, bank, linear=res.linear), units=mmap.units,
+                                  accessories=accessories)
     if args.report:
         from ..report import write_report
 
