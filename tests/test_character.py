@@ -408,7 +408,8 @@ def test_solve_cli_exports_the_accessories(bank_dir, tmp_path):
     out = tmp_path / "out"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        assert main(["solve", str(path), str(take), "-o", str(out), "--glb"]) == 0
+        assert main(["solve", str(path), str(take), "-o", str(out), "--glb", "--obj-frames", "5"]) == 0
+    assert (out / "obj" / "frame_0005.obj").exists() and (out / "obj" / "teeth_0005.obj").exists()
     tnames, _, tw = read_weights_csv(out / "weights_teeth.csv")
     fnames, _, fw = read_weights_csv(out / "weights.csv")
     np.testing.assert_allclose(tw[:, tnames.index("open")], fw[:, fnames.index("jawOpen")], atol=1e-6)

@@ -80,3 +80,28 @@ def test_user_errors_exit_2_without_traceback(tmp_path, argv, message):
     assert "Traceback" not in proc.stderr
     assert message.replace("\\", "") in proc.stderr.replace("\\", "") or __import__("re").search(message, proc.stderr)
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_the_animface_example_end_to_end(ict_dir, animface_dir, tmp_path, capsys):
+    """The README's real example: AnimFace Cheeks -> ICT-FaceKit through the example character file."""
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "animface-ict-character.toml"
+    if not (example.parent / "../../shared/data/ict-facekit").resolve().exists():
+        pytest.skip("the example character expects ../shared beside the checkout")
+    out = tmp_path / "cheeks"
+    assert main(["solve", str(example), str(animface_dir / "CheeksMoCap.c3d"), "-o", str(out),
+                 "--glb", "--report"]) == 0
+    text = capsys.readouterr().out
+    assert "1499 optimal" in text and f"glb: {out / 'character.glb'}" in text
+    import json
+
+    summary = json.loads((out / "report" / "summary.json").read_text())
+    from facebank import read_weights_csv
+
+    names, times, w = read_weights_csv(out / "weights.csv")
+    assert w.shape == (1499, 47) and "eyeLookUp_L" not in names  # left out by the character
+    assert (w >= 0).all() and (w <= 1).all()
+    assert summary["residual_rms_mm"] < 4.0  # about 2.6 mm on this take
+    assert main(["check", str(example)]) == 0
+    assert "rank" in capsys.readouterr().out

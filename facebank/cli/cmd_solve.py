@@ -88,6 +88,8 @@ def run(args: argparse.Namespace) -> int:
         from ..export import write_obj_sequence
 
         files = write_obj_sequence(out / "obj", bank, res.weights, frames=frames, progress=len(frames) > 10)
+        for name, acc_bank, w_acc in accessories:
+            write_obj_sequence(out / "obj", acc_bank, w_acc, frames=frames, stem=name)
         paths["obj"] = files[0].parent
     if args.glb:
         from ..export import model_head_pose
