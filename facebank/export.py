@@ -16,7 +16,7 @@ import numpy as np
 from .bank import Bank
 from .errors import FacebankError
 
-__all__ = ["write_obj_sequence", "export_take", "head_pose_in_model", "model_head_pose", "FORMATS"]
+__all__ = ["write_obj_sequence", "write_rig_obj_sequence", "export_take", "head_pose_in_model", "model_head_pose", "FORMATS"]
 
 Format = Literal["csv", "json", "glb", "gltf", "obj"]
 #: The formats ``export_take`` writes.
@@ -144,6 +144,43 @@ def write_obj_sequence(outdir: str | os.PathLike, bank: Bank, weights: np.ndarra
         # the exact dense rebuild: an OBJ frame costs far more to format than to rebuild
         pos = rebuild(bank, w[f])
         paths.append(write_obj(out / f"{stem}_{f:0{width}d}.obj", pos, bank.face_sizes, bank.face_vertices))
+    return paths
+
+
+def write_rig_obj_sequence(outdir: str | os.PathLike, rig, rig_out, *, frames: Sequence[int],
+                           progress: bool = False) -> list[Path]:
+    """OBJs of a rigged character for the chosen frames: ``frame_<f>.obj`` (the face, with the rigid
+    parts of its own mesh moved rigidly), ``<accessory>_<f>.obj`` for each accessory bank, and
+    ``<item>_<f>.obj`` for each rigid item with a mesh of its own (glasses).
+
+    rig : facebank.rig.Rig; rig_out : its RigOutput for all T frames (leading axis T).
+    """
+    from .formats.obj import write_obj
+    from .rig import RigOutput
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = len(rig_out.face)
+    idx = _frames(frames, t)
+    width = max(4, len(str(t - 1)))
+    it = idx
+    if progress and len(idx) > 1:
+        from tqdm import tqdm
+
+        it = tqdm(idx, desc="OBJ frames", unit="frame")
+    paths = []
+    for f in it:
+        one = RigOutput(face=rig_out.face[f], accessories={k: v[f] for k, v in rig_out.accessories.items()},
+                        transforms={k: v[f] for k, v in rig_out.transforms.items()})
+        paths.append(write_obj(out / f"frame_{f:0{width}d}.obj", rig.face_positions(one),
+                               rig.bank.face_sizes, rig.bank.face_vertices))
+        for acc in rig.graph.accessories:
+            write_obj(out / f"{acc.name}_{f:0{width}d}.obj", rig.accessory_positions(one, acc.name),
+                      acc.bank.face_sizes, acc.bank.face_vertices)
+        for item in rig.rigid:
+            if item.vertices is None and item.faces is not None:
+                write_obj(out / f"{item.name}_{f:0{width}d}.obj", rig.accessory_positions(one, item.name),
+                          np.full(len(item.faces), 3), np.asarray(item.faces).ravel())
     return paths
 
 

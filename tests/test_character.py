@@ -409,7 +409,14 @@ def test_solve_cli_exports_the_accessories(bank_dir, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert main(["solve", str(path), str(take), "-o", str(out), "--glb", "--obj-frames", "5"]) == 0
-    assert (out / "obj" / "frame_0005.obj").exists() and (out / "obj" / "teeth_0005.obj").exists()
+    from facebank.formats.obj import read_obj
+
+    teeth = read_obj(out / "obj" / "teeth_0005.obj").vertices
+    rest = ch.accessories[0].bank.neutral
+    assert not np.allclose(teeth, rest, atol=1e-4)  # the teeth opened with the jaw
+    glasses = read_obj(out / "obj" / "glasses_0005.obj").vertices
+    assert glasses.shape == (len(ch.rigid[1].rest), 3)
+    assert read_obj(out / "obj" / "frame_0005.obj").vertices.shape == (ch.character_bank().n_vertices, 3)
     tnames, _, tw = read_weights_csv(out / "weights_teeth.csv")
     fnames, _, fw = read_weights_csv(out / "weights.csv")
     np.testing.assert_allclose(tw[:, tnames.index("open")], fw[:, fnames.index("jawOpen")], atol=1e-6)

@@ -87,9 +87,13 @@ def run(args: argparse.Namespace) -> int:
     if frames:
         from ..export import write_obj_sequence
 
-        files = write_obj_sequence(out / "obj", bank, res.weights, frames=frames, progress=len(frames) > 10)
-        for name, acc_bank, w_acc in accessories:
-            write_obj_sequence(out / "obj", acc_bank, w_acc, frames=frames, stem=name)
+        if rig_out is not None:  # the face with its rigid parts, accessory banks, rigid items
+            from ..export import write_rig_obj_sequence
+
+            files = write_rig_obj_sequence(out / "obj", character.rig(), rig_out, frames=frames,
+                                           progress=len(frames) > 10)
+        else:
+            files = write_obj_sequence(out / "obj", bank, res.weights, frames=frames, progress=len(frames) > 10)
         paths["obj"] = files[0].parent
     if args.glb:
         from ..export import model_head_pose
