@@ -422,4 +422,13 @@ def test_solve_cli_exports_the_accessories(bank_dir, tmp_path):
     np.testing.assert_allclose(tw[:, tnames.index("open")], fw[:, fnames.index("jawOpen")], atol=1e-6)
     assert tw[-1, tnames.index("open")] > 0.5
     gltf = pygltflib.GLTF2().load(str(out / "character.glb"))
-    assert len(gltf.meshes) == 2  # the face and the teeth, each with its morph targets
+    assert [m.name for m in gltf.meshes] == ["face", "teeth", "glasses"]  # teeth morph, glasses rigid
+    glasses = [i for i, nd in enumerate(gltf.nodes) if nd.name == "glasses"][0]
+    paths = {(c.target.node, c.target.path) for c in gltf.animations[0].channels}
+    assert (glasses, "rotation") in paths and (glasses, "translation") in paths
+    import shutil
+
+    from test_gltf import PACKAGE, errors, validate
+
+    if PACKAGE.exists() and shutil.which("node"):  # the Khronos validator, where installed
+        assert errors(validate(out / "character.glb")) == []

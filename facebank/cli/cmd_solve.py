@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
 
         paths["glb"] = write_gltf(out / "character.glb", bank, weights=res.weights, times=res.times,
                                   head_pose=model_head_pose(res, bank, linear=res.linear), units=mmap.units,
-                                  accessories=accessories)
+                                  accessories=accessories, rigid=_rigid_meshes(character, rig_out))
     if args.report:
         from ..report import write_report
 
@@ -124,3 +124,19 @@ def _temporal(text: str | None) -> tuple[float, float] | None:
     if len(parts) not in (1, 2) or min(parts) < 0:
         raise FacebankError(f"--temporal: expected one or two numbers >= 0, got {text!r}")
     return (parts[0], parts[1] if len(parts) == 2 else 0.0)
+
+
+def _rigid_meshes(character, rig_out) -> list:
+    """(name, mesh as a bank without expressions, transforms (T, 4, 4)) for rigid items with their own mesh."""
+    if rig_out is None:
+        return []
+    from ..bank import Bank
+
+    out = []
+    for item in character.rig().rigid:
+        if item.vertices is None and item.faces is not None:
+            faces = np.asarray(item.faces, dtype=np.int32)
+            mesh = Bank(names=(), neutral=item.rest, deltas=np.zeros((0, len(item.rest), 3)),
+                        face_sizes=np.full(len(faces), 3), face_vertices=faces.ravel(), source=item.name)
+            out.append((item.name, mesh, rig_out.transforms[item.name]))
+    return out

@@ -212,7 +212,8 @@ def _mesh(doc: g.GLTF2, blob: _Blob, bank: Bank, name: str, scale: float, *, nor
 
 def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | None = None,
                times: np.ndarray | None = None, head_pose: np.ndarray | None = None, name: str = "face",
-               accessories: Sequence[Any] = (), units: str = "cm", normals: bool = True,
+               accessories: Sequence[Any] = (), rigid: Sequence[tuple[str, Bank, np.ndarray]] = (),
+               units: str = "cm", normals: bool = True,
                target_normals: bool = False, sparse: bool | None = None) -> Path:
     """Write a bank (and optionally a take's animation) as ``.glb`` (binary) or ``.gltf`` + ``.bin``.
 
@@ -235,6 +236,10 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
         ``.weights``
         Extra meshes (eyes, teeth, tongue) written as children of the face node, so they follow the head;
         each with its own morph targets and weights channel.
+    rigid : sequence of (name, Bank, transforms (T, 4, 4))
+        Rigid items with a mesh of their own (glasses): the mesh at rest in the face's coordinates (a
+        bank without expressions) and its rigid motion per frame (``RigOutput.transforms``), written as
+        child nodes of the face with rotation + translation channels.
     units : str
         Units of the bank's positions ("cm" for ICT-FaceKit); glTF is metres.
     normals : bool
@@ -278,6 +283,15 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
                                                             f"accessories[{an!r}].weights"))
         if acc_w[-1] is not None and t_count is None and (len(acc_w[-1]) > 1 or times is not None):
             t_count, animated = len(acc_w[-1]), True
+    rig_items = []
+    for rn, rb, rt in rigid:
+        m = np.asarray(rt, dtype=np.float64)
+        if m.ndim != 3 or m.shape[1:] != (4, 4) or (t_count is not None and m.shape[0] != t_count):
+            raise FacebankError(f"rigid[{rn!r}]: transforms must have shape ({t_count or 'T'}, 4, 4), got {m.shape}")
+        if not np.isfinite(m).all():
+            raise FacebankError(f"rigid[{rn!r}]: transforms contain NaN or infinite values")
+        t_count, animated = m.shape[0], True
+        rig_items.append((rn, rb, m))
     tt = None
     if animated:
         if times is None:
@@ -311,11 +325,17 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
             doc.meshes[mi].weights = aw[0].tolist()
         doc.nodes.append(g.Node(name=an, mesh=mi))
         children.append(len(doc.nodes) - 1)
+    rigid_nodes = []
+    for rn, rb, _ in rig_items:
+        mi = _mesh(doc, blob, rb, rn, scale, normals=normals, target_normals=False, sparse=False, material=0)
+        doc.nodes.append(g.Node(name=rn, mesh=mi))
+        children.append(len(doc.nodes) - 1)
+        rigid_nodes.append(len(doc.nodes) - 1)
     if children:
         doc.nodes[0].children = children
     doc.scenes.append(g.Scene(name=f"{name}_scene", nodes=[0]))
 
-    has_channel = ((w is not None and n > 0) or pose is not None
+    has_channel = ((w is not None and n > 0) or pose is not None or bool(rig_items)
                    or any(aw is not None and ab.n_expressions for (_, ab, _), aw in zip(accs, acc_w)))
     if animated and has_channel:
         anim = g.Animation(name=f"{name}_take", samplers=[], channels=[])
@@ -336,6 +356,10 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
         for node, ((_, ab, _), aw) in enumerate(zip(accs, acc_w), start=1):
             if aw is not None and ab.n_expressions:
                 channel(node, "weights", aw.reshape(-1), "SCALAR")
+        for node, (_, _, m) in zip(rigid_nodes, rig_items):
+            q, tr = _pose_trs(m, scale)
+            channel(node, "rotation", q, "VEC4")
+            channel(node, "translation", tr, "VEC3")
         doc.animations.append(anim)
 
     data = blob.bytes()
