@@ -76,3 +76,11 @@ def parse_frames(text: str | None, n_frames: int) -> list[int]:
     if bad:
         raise FacebankError(f"--obj-frames: frame {bad[0]} is outside 0..{n_frames - 1}")
     return out
+
+
+def note_first_compile() -> None:
+    """Say so when the compiled kernels have no cache yet (the first run compiles them for ~30 s)."""
+    cache = Path(__file__).resolve().parents[1] / "__pycache__"
+    if not any(cache.glob("_bvls*.nbi")):
+        print("first run: compiling the solver and rebuild kernels (about 30 s; cached for later runs)",
+              flush=True)

@@ -57,6 +57,9 @@ def run(args: argparse.Namespace) -> int:
     from ..report import plot_true_vs_solved
     from ..retarget import retarget
 
+    from ._common import note_first_compile
+
+    note_first_compile()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     demo = build_demo(seed=args.seed, frames=args.frames)

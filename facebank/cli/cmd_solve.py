@@ -42,6 +42,9 @@ def run(args: argparse.Namespace) -> int:
     from ..retarget import retarget, retarget_character
 
     bank, mmap, character = load_inputs(args)
+    from ._common import note_first_compile
+
+    note_first_compile()
     if mmap is None:
         raise FacebankError("solve: a marker map is needed: pass --map MAP.toml or a character file")
     opts = {"units": args.units} if args.units and args.take.lower().endswith(".csv") else {}
