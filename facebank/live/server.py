@@ -599,6 +599,14 @@ class LiveServer:
 
     def serve(self, duration: float | None = None) -> None:
         """Serve in this thread until ``stop()`` (or for ``duration`` seconds)."""
+        from threadpoolctl import threadpool_limits
+
+        # the per-frame path multiplies small matrices (registration, rig): multi-threaded BLAS on those
+        # stalls for milliseconds on a busy machine, so BLAS runs on one thread while serving
+        with threadpool_limits(1):
+            self._serve(duration)
+
+    def _serve(self, duration: float | None) -> None:
         if self.realtime:
             try:  # this thread only: on Linux, pid 0 is the calling thread
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
