@@ -16,7 +16,7 @@ import numpy as np
 from .bank import Bank
 from .errors import FacebankError
 
-__all__ = ["write_obj_sequence", "write_rig_obj_sequence", "export_take", "head_pose_in_model", "model_head_pose", "FORMATS"]
+__all__ = ["write_obj_sequence", "write_rig_obj_sequence", "rig_export_parts", "export_take", "head_pose_in_model", "model_head_pose", "FORMATS"]
 
 Format = Literal["csv", "json", "glb", "gltf", "obj"]
 #: The formats ``export_take`` writes.
@@ -182,6 +182,23 @@ def write_rig_obj_sequence(outdir: str | os.PathLike, rig, rig_out, *, frames: S
                 write_obj(out / f"{item.name}_{f:0{width}d}.obj", rig.accessory_positions(one, item.name),
                           np.full(len(item.faces), 3), np.asarray(item.faces).ravel())
     return paths
+
+
+def rig_export_parts(rig, rig_out) -> tuple[list, list]:
+    """What ``formats.gltf.write_gltf`` needs of a rigged take beside the face.
+
+    Returns ``accessories`` — (name, bank, weights (T, N_acc)) per accessory bank — and ``rigid`` —
+    (name, mesh as a bank without expressions, transforms (T, 4, 4)) per rigid item with its own mesh.
+    """
+    accessories = [(acc.name, acc.bank, rig_out.accessories[acc.name]) for acc in rig.graph.accessories]
+    rigid = []
+    for item in rig.rigid:
+        if item.vertices is None and item.faces is not None:
+            faces = np.asarray(item.faces, dtype=np.int32)
+            mesh = Bank(names=(), neutral=item.rest, deltas=np.zeros((0, len(item.rest), 3)),
+                        face_sizes=np.full(len(faces), 3), face_vertices=faces.ravel(), source=item.name)
+            rigid.append((item.name, mesh, rig_out.transforms[item.name]))
+    return accessories, rigid
 
 
 def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, times: np.ndarray, *,

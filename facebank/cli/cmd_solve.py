@@ -79,13 +79,14 @@ def run(args: argparse.Namespace) -> int:
                   f": {MESSAGES[code]}")
     paths: dict[str, Path] = {}
     paths["weights"] = write_weights_csv(out / "weights.csv", res.names, res.times, res.weights, arkit=args.arkit)
-    accessories = []
+    accessories, rigid = [], []
     if rig_out is not None:
-        for acc in character.accessories:  # teeth, tongue: their own banks, driven by the face
-            w_acc = rig_out.accessories[acc.name]
-            accessories.append((acc.name, acc.bank, w_acc))
-            paths[f"weights {acc.name}"] = write_weights_csv(out / f"weights_{acc.name}.csv", acc.bank.names,
-                                                            res.times, w_acc)
+        from ..export import rig_export_parts
+
+        accessories, rigid = rig_export_parts(character.rig(), rig_out)
+        for name, acc_bank, w_acc in accessories:  # teeth, tongue: their own banks, driven by the face
+            paths[f"weights {name}"] = write_weights_csv(out / f"weights_{name}.csv", acc_bank.names,
+                                                          res.times, w_acc)
     frames = list(range(take.n_frames)) if args.obj else parse_frames(args.obj_frames, take.n_frames)
     if frames:
         from ..export import write_obj_sequence
@@ -104,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
 
         paths["glb"] = write_gltf(out / "character.glb", bank, weights=res.weights, times=res.times,
                                   head_pose=model_head_pose(res, bank, linear=res.linear), units=mmap.units,
-                                  accessories=accessories, rigid=_rigid_meshes(character, rig_out))
+                                  accessories=accessories, rigid=rigid)
     if args.report:
         from ..report import write_report
 
@@ -128,18 +129,3 @@ def _temporal(text: str | None) -> tuple[float, float] | None:
         raise FacebankError(f"--temporal: expected one or two numbers >= 0, got {text!r}")
     return (parts[0], parts[1] if len(parts) == 2 else 0.0)
 
-
-def _rigid_meshes(character, rig_out) -> list:
-    """(name, mesh as a bank without expressions, transforms (T, 4, 4)) for rigid items with their own mesh."""
-    if rig_out is None:
-        return []
-    from ..bank import Bank
-
-    out = []
-    for item in character.rig().rigid:
-        if item.vertices is None and item.faces is not None:
-            faces = np.asarray(item.faces, dtype=np.int32)
-            mesh = Bank(names=(), neutral=item.rest, deltas=np.zeros((0, len(item.rest), 3)),
-                        face_sizes=np.full(len(faces), 3), face_vertices=faces.ravel(), source=item.name)
-            out.append((item.name, mesh, rig_out.transforms[item.name]))
-    return out
