@@ -113,7 +113,7 @@ def main() -> int:
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(10.0)
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.getsockname(), filter="kalman")
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.getsockname(), filter="kalman")
     th = threading.Thread(target=srv.serve, daemon=True)
     th.start()
     before = probes(srv, rx, base, 0, 480, args.rate, 5_000.0)

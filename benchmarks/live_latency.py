@@ -157,7 +157,7 @@ def main() -> int:
     rxp.start()
     osc_port, vmc_port = ready.get(timeout=60)
     _pin(pins[0])
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=("127.0.0.1", vmc_port), osc=("127.0.0.1", osc_port),
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=("127.0.0.1", vmc_port), osc=("127.0.0.1", osc_port),
                      filter=args.filter, rate=args.rate, realtime=args.realtime)
     th = threading.Thread(target=srv.serve, daemon=True)
     th.start()

@@ -1,20 +1,25 @@
-"""Make examples/animface-ict.toml: the 41 AnimFace markers bound to the ICT-FaceKit head.
+"""Make examples/animface-ict.toml: the 41 AnimFace markers bound to the ICT-FaceKit head, calibrated.
 
-How it was made (rerun it to reproduce the map):
+The same as the two commands (which is all a new performer needs):
+
+    facebank register ../shared/data/animface/CheeksMoCap.c3d --bank ../shared/data/ict-facekit \\
+        --neutral generic_neutral_mesh --pairs examples/animface-ict-pairs.toml -o examples/animface-ict.toml
+    facebank calibrate examples/animface-ict.toml ../shared/data/animface/CheeksMoCap.c3d \\
+        ../shared/data/animface/EyebrowsMoCap.c3d --character examples/animface-ict-character.toml \\
+        -o examples/animface-ict.toml
+
 1. Orientation. Both the ICT neutral and the AnimFace takes are Y up, +Z forward (the nose tip has the
-   largest Z) and +X on the subject's left (ICT landmark 45, the left eye's outer corner, is at
-   x = +4.46 cm; the performer's L markers are at larger X), so markers pair with vertices without a
-   mirror.
-2. Registration (facebank.register) from frame 0 of CheeksMoCap, a near-neutral face: 15 markers on
-   well-defined features are paired with ICT landmark vertices (68-point Multi-PIE order from
-   vertex_indices.json) plus a chin-front vertex; a similarity (Umeyama) carries the marker cloud onto
-   the mesh, a thin-plate warp through the pairs absorbs the performer's other proportions, and every
-   marker is projected onto the closest point of the face region (vertices 0..9408).
-3. Stable markers: the forehead row and the nose bridge.
-4. Calibration (facebank.calibrate) on both AnimFace takes pooled as the range of motion, stabilised,
-   gains bounded to [0.5, 2] (the takes are not a full range of motion).
-5. Check: per marker, the distance to the surface and the expressions that move its bound point most
-   are printed; they should name the region's shapes (mouth corners -> smile/stretch, eyelids -> blink).
+   largest Z) and +X on the subject's left, so markers pair with vertices without a mirror (checked).
+2. Registration (``register.register_take``) from the density neutral of CheeksMoCap (stabilised on the
+   forehead row and nose bridge, 6 Hz zero-phase low-pass, per-marker mean shift with a 3 mm Gaussian
+   from frame 0): a similarity (Umeyama) from the pairs in examples/animface-ict-pairs.toml, no warp, no
+   snapping; every marker bound to the closest point of the face region (vertices 0..9408).
+3. Calibration (``calibrate.fit_ratios``) on both takes: one performer/character motion ratio per marker,
+   by alternating exact solves (L1 prior 0.03 cm^2, six rigid nuisance columns, the character's
+   leave-outs and bounds read from examples/animface-ict-character.toml) and closed-form ratios pulled
+   toward 1 (1 mm) within [0.5, 2]. No per-axis gains.
+4. Check: per marker, the distance to the surface, the ratio and the expressions that move its bound
+   point most are printed; they should name the region's shapes.
 
     python examples/make_animface_map.py [--shared ../shared/data] [-o examples/animface-ict.toml]
 """
@@ -22,10 +27,9 @@ How it was made (rerun it to reproduce the map):
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import warnings
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -37,86 +41,72 @@ except ImportError:  # run from a checkout without installing
     sys.path.insert(0, str(REPO))
 
 from facebank import load_bank  # noqa: E402
-from facebank.calibrate import calibrate, calibration_table  # noqa: E402
+from facebank.calibrate import fit_ratios  # noqa: E402
 from facebank.formats.c3d import read_c3d  # noqa: E402
-from facebank.formats.maptoml import write_map  # noqa: E402
-from facebank.register import register  # noqa: E402
+from facebank.register import read_pairs, register_take, write_protocol_map  # noqa: E402
 
-STABLE = ["ForeHead_L", "ForeHead_M", "ForeHead_R", "NoseTop"]
-FACE_VERTICES = 9409  # ICT-FaceKit: vertices 0..9408 are the face (no eyeballs, teeth, back of head)
+EXAMPLES = REPO / "examples"
+L1 = 0.03            # cm^2 = 3 mm^2
+LOWPASS_HZ = 6.0
+BANDWIDTH_MM = 3.0
 
-# marker -> 68-point landmark index (Multi-PIE order; subject's left = +X)
-LANDMARK_PAIRS = {
-    "NoseHead": 30,         # nose tip
-    "NoseTop": 27,          # nose bridge, between the eyes
-    "NoseHead_L": 35,       # left nostril wing
-    "NoseHead_R": 31,
-    "Mouth_Up": 51,         # upper lip, centre top
-    "Mouth_Down": 57,       # lower lip, centre bottom
-    "Mouth_Lend": 54,       # mouth corners
-    "Mouth_Rend": 48,
-    "Leyebrow_Inside": 22,  # brows
-    "Reyebrow_Inside": 21,
-    "Leyebrow_M": 24,
-    "Reyebrow_M": 19,
-    "Leyebrow_Outside": 26,
-    "Reyebrow_Outside": 17,
-}
-CHIN_FRONT_VERTEX = 963  # ICT midline, 2.5 cm below the lower lip, front of the chin
+
+def character_bank(ict: Path):
+    """ICT-FaceKit as the example character solves it: the character file's leave_out and [bounds]."""
+    spec = tomllib.loads((EXAMPLES / "animface-ict-character.toml").read_text())
+    bank = load_bank(ict, neutral="generic_neutral_mesh")
+    drop = set(spec["bank"].get("leave_out", []))
+    bank = bank.subset([n for n in bank.names if n not in drop])
+    lo, hi = bank.lo.copy(), bank.hi.copy()
+    for n, b in spec.get("bounds", {}).items():
+        i = bank.index(n)
+        lo[i], hi[i] = b.get("lo", lo[i]), b.get("hi", hi[i])
+    return bank.with_bounds(lo=lo, hi=hi)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     default_shared = Path(os.environ.get("FACEBANK_SHARED", REPO.parent / "shared")) / "data"
     ap.add_argument("--shared", type=Path, default=default_shared, help="folder holding ict-facekit/, animface/")
-    ap.add_argument("-o", "--out", type=Path, default=REPO / "examples" / "animface-ict.toml")
+    ap.add_argument("-o", "--out", type=Path, default=EXAMPLES / "animface-ict.toml")
     args = ap.parse_args()
 
     ict = args.shared / "ict-facekit"
     anim = args.shared / "animface"
-    bank = load_bank(ict, neutral="generic_neutral_mesh")
-    landmarks = json.loads((ict / "vertex_indices.json").read_text())["idx_to_landmark_verts"]
+    bank = character_bank(ict)
     cheeks = read_c3d(anim / "CheeksMoCap.c3d")
     brows = read_c3d(anim / "EyebrowsMoCap.c3d")
+    pairs = read_pairs(EXAMPLES / "animface-ict-pairs.toml", bank_path=ict)
 
     V = bank.neutral
-    assert V[landmarks[45], 0] > 0 > V[landmarks[36], 0], "ICT: +X should be the subject's left"
-    assert V[landmarks[30], 2] > V[landmarks[27], 2], "ICT: +Z should point forward"
+    lm = [v for n, v in pairs.vertices.items() if n in ("Mouth_Lend", "Mouth_Rend")]
+    assert V[lm[0], 0] > 0 > V[lm[1], 0], "ICT: +X should be the subject's left"
     names = cheeks.names
     i_l, i_r = names.index("Leye_Outside"), names.index("Reye_Outside")
     assert cheeks.positions[0, i_l, 0] > cheeks.positions[0, i_r, 0], "AnimFace: L markers at larger X"
 
-    pairs = {m: int(landmarks[i]) for m, i in LANDMARK_PAIRS.items()}
-    pairs["Chin"] = CHIN_FRONT_VERTEX
-    reg = register(bank, names, cheeks.positions[0], pairs, units="cm", marker_units=cheeks.units,
-                   region=np.arange(FACE_VERTICES), stable=STABLE, warp=True)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        # the AnimFace takes are expressive passages, not a full range of motion: bound the gains to
-        # [0.5, 2] so a shape the performer barely visits is not blown up to the bank's full extent
-        mmap = calibrate(bank, reg.marker_map, [cheeks, brows], limits=(0.5, 2.0))
-    for w in caught:
-        print(f"calibrate: {w.message}")
+    reg = register_take(bank, cheeks, pairs, lowpass_hz=LOWPASS_HZ, bandwidth_mm=BANDWIDTH_MM)
+    fit = fit_ratios(bank, reg.marker_map, [cheeks, brows], l1=L1, rigid=True, lowpass_hz=LOWPASS_HZ,
+                     bandwidth_mm=BANDWIDTH_MM)
 
     # -- check ---------------------------------------------------------------------------------------
-    print(f"similarity: scale {reg.scale:.3f} (performer -> ICT), correspondence RMS "
-          f"{reg.correspondence_rms:.2f} cm, marker-to-surface RMS {reg.rms:.2f} cm")
-    tab = calibration_table(bank, mmap, [cheeks, brows])
-    binding = mmap.bind(bank)
+    print(f"similarity: scale {reg.scale:.3f} (performer -> ICT), pair RMS {reg.correspondence_rms:.2f} cm, "
+          f"marker-to-surface RMS {reg.rms:.2f} cm; ratios in {len(fit.history)} alternations "
+          f"({'converged' if fit.converged else 'iteration limit'})")
+    binding = fit.marker_map.bind(bank)
     deltas = np.linalg.norm(binding.points(bank.deltas), axis=2)  # (N, K) cm
-    print(f"{'marker':<18}{'dist cm':>8}  {'gain x y z':<20} moved most by")
+    print(f"{'marker':<18}{'dist cm':>8}{'ratio':>7}  moved most by")
     for k, n in enumerate(binding.names):
         top = np.argsort(deltas[:, k])[::-1][:3]
         movers = ", ".join(f"{bank.names[i]} {deltas[i, k]:.2f}" for i in top)
-        g = " ".join(f"{x:.2f}" for x in tab["gain"][k])
-        print(f"{n:<18}{reg.distance[k]:>8.2f}  {g:<20} {movers}")
+        print(f"{n:<18}{reg.distance[k]:>8.2f}{fit.ratios[k]:>7.2f}  {movers}")
 
     header = (
         "AnimFace markers (41) -> ICT-FaceKit generic neutral mesh, made by examples/make_animface_map.py\n"
-        "(registration from frame 0 of CheeksMoCap, calibration on CheeksMoCap + EyebrowsMoCap).\n"
-        "Derived from the AnimFace motion capture (bigoMay/AnimFace, Miguel Ramos Carretero, Bournemouth\n"
-        "University 2019), licensed CC BY-SA 4.0; this map carries the same license and attribution.")
-    path = write_map(args.out, mmap, header=header)
+        "(registration from the density neutral of CheeksMoCap, motion ratios fitted on CheeksMoCap +\n"
+        "EyebrowsMoCap). Derived from the AnimFace motion capture (bigoMay/AnimFace, Miguel Ramos Carretero,\n"
+        "Bournemouth University 2019), licensed CC BY-SA 4.0; this map carries the same license and attribution.")
+    path = write_protocol_map(args.out, fit.marker_map, header=header)
     print(f"wrote {path}")
 
 

@@ -1,15 +1,20 @@
 """Compiled kernels of the bounded least-squares solve (see ``facebank.solve`` for the public API).
 
-One call solves one frame on the precomputed normal equations H = (WA)^T (WA) + mu^2 I:
+One call solves one frame on the precomputed normal equations H = (WA)^T (WA) + mu^2 I (the variables
+are the free expression weights, then any unbounded nuisance columns, which get no mu^2):
 block principal pivoting (Kim & Park's backup rule, an iteration cap) warm-started from the previous
 frame's active set, then a primal active-set method as the guaranteed finish when BPP does not end on a
 KKT point. The free block is solved through a *stable* block S1 (variables well inside their bounds,
 factor kept across frames) plus a small Schur complement for the variables that come and go (see
 ``_subsolve``). Missing rows downdate H (or rebuild it from the present rows when most are missing).
+The L1 prior enters as a linear term: a shift of g for a weight whose box lies on one side of 0, and for
+a weight with lo < 0 < hi a sign state sigma (its box is [0, hi] or [lo, 0], its linear term
+-sigma*beta/2) that flips when the weight sits at 0 with a subgradient outside [-beta/2, beta/2] -- the
+split lambda = p - q without the singular p/q pair. The kernels work on these *effective* bounds.
 The kernels trust their inputs: ``facebank.solve.Solver`` validates and packs them.
 
-Memory layout (float64 / int64, C order): ``S``/``SI`` hold the read-only problem, ``fw``/``iw`` the
-per-thread state (warm start, factors, masked H) and workspace; the offsets are written out in ``frame``.
+Memory layout (float64 / int64, C order): ``S``/``SI`` hold the read-only problem, ``fw``/``iw``/``eb``
+the per-thread state (warm start, factors, masked H, L1 sign states, effective bounds) and workspace; the offsets are written out in ``frame``.
 Few array arguments and helpers inlined on purpose: numba's dispatcher costs ~0.1 us per array
 argument, and a non-inlined helper taking arrays costs as much per call inside a loop.
 """
@@ -28,16 +33,17 @@ NODATA = 2
 NEED_LSQ = -1  # the caller must solve this frame on the lsq path
 BADINPUT = -2  # an infinite displacement
 
-_SH = 4  # S header: mu2, hscale (|H| * |bounds|), xscale (bound range), spare
-_IH = 8  # SI header: M, m, n, N, nfixed, nnz, sparse, spare
+_SH = 4  # S header: mu2, hscale (|H| * |bounds|), xscale (bound range), L1 of the fixed weights
+_IH = 8  # SI header: M, m, n, N, nfixed, nnz, sparse, nl (weights first, then nuisance columns)
 _MISC = 16
 # misc slots: 0 |S1|, 1 key of H the S1 factor belongs to (-1 invalid), 2 masked H valid, 3 mask version,
-#             4 |F2| of the cached Schur factor, 5 S1 version of that factor (-1 invalid), 6 S1 version
+#             4 |F2| of the cached Schur factor, 5 S1 version of that factor (-1 invalid), 6 S1 version,
+#             7 how many variables the last frame held (their flags are in ``hl``)
 _PIV = 1e-11  # a pivot below _PIV * H_jj is singular
 
 
 def s_size(M, m, n, N, nf, nnz):
-    return _SH + m * n + n * n + 2 * M + 3 * n + nf + nnz
+    return _SH + m * n + n * n + 2 * M + 5 * n + nf + nnz
 
 
 def fw_size(M, m, n):
@@ -45,7 +51,17 @@ def fw_size(M, m, n):
 
 
 def iw_size(M, m, n):
-    return 5 * n + m + _MISC
+    return 7 * n + m + _MISC
+
+
+def eb_size(n):
+    return 2 * n
+
+
+def iw_offsets(m, n):
+    """(flag, misc, sign, held) offsets in iw."""
+    o = 5 * n + m
+    return 0, o, o + _MISC, o + _MISC + n
 
 
 def reset_state(iw, m, n):
@@ -119,7 +135,8 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
         for j in range(n):
             insel[j] = 0
             if flag[j] == 0:
-                d = 0.05 * (hi[j] - lo[j])
+                d = hi[j] - lo[j]
+                d = 0.05 * d if d < np.inf else 0.0  # a nuisance column (unbounded) is always stable
                 if x[j] > lo[j] + d and x[j] < hi[j] - d:
                     sidx[p] = j
                     insel[j] = 1
@@ -237,10 +254,52 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     return True
 
 
+@njit(cache=True, fastmath=_FM)
+def _flip(j, sg, lo, hi, blo, bhi, g, bk):
+    """Move an L1 kink variable sitting at 0 to the other side: its box and its linear term change."""
+    s = sg[j]
+    g[j] += 2.0 * s * bk[j]
+    sg[j] = -s
+    if s > 0:
+        lo[j] = blo[j]
+        hi[j] = 0.0
+    else:
+        lo[j] = 0.0
+        hi[j] = bhi[j]
+
+
 @njit(cache=True, fastmath=_FM, inline="always")
-def _bpp(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol, ytol, maxit):
-    """Block principal pivoting with Kim & Park's backup rule. Returns (status, iterations);
-    status -1: singular block, 1: no convergence within maxit."""
+def _violation(j, fl, x, t, g, lo, hi, bk, sg, xtol, ytol):
+    """0 none; 1 free below lo; 2 free above hi; 3 bound with a wrong-sign multiplier; 4 an L1 kink
+    variable at 0 whose subgradient leaves [-beta/2, beta/2] (it moves to the other side of 0)."""
+    if fl == 0:
+        if x[j] < lo[j] - xtol:
+            return 1
+        if x[j] > hi[j] + xtol:
+            return 2
+        return 0
+    if fl == 1:
+        y = t[j] - g[j]
+        if y < -ytol:
+            return 3
+        if bk[j] > 0.0 and sg[j] > 0 and y > 2.0 * bk[j] + ytol:
+            return 4
+        return 0
+    if fl == 2:
+        y = t[j] - g[j]
+        if y > ytol:
+            return 3
+        if bk[j] > 0.0 and sg[j] < 0 and y < -2.0 * bk[j] - ytol:
+            return 4
+        return 0
+    return 0
+
+
+@njit(cache=True, fastmath=_FM, inline="always")
+def _bpp(H, g, lo, hi, blo, bhi, bk, sg, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol, ytol,
+         maxit):
+    """Block principal pivoting with Kim & Park's backup rule on the effective bounds (lo, hi).
+    Returns (status, iterations); status -1: singular block, 1: no convergence within maxit."""
     best = n + 1
     ninf = 3
     for it in range(1, maxit + 1):
@@ -249,19 +308,13 @@ def _bpp(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol, 
         # violations: a free variable outside its bounds, a bound one whose multiplier has the wrong sign
         cnt = 0
         last = -1
+        lastv = 0
         for j in range(n):
-            fl = flag[j]
-            if fl == 0:
-                bad = x[j] < lo[j] - xtol or x[j] > hi[j] + xtol
-            elif fl == 1:
-                bad = t[j] - g[j] < -ytol
-            elif fl == 2:
-                bad = t[j] - g[j] > ytol
-            else:
-                bad = False
-            if bad:
+            v = _violation(j, flag[j], x, t, g, lo, hi, bk, sg, xtol, ytol)
+            if v != 0:
                 cnt += 1
                 last = j
+                lastv = v
         if cnt == 0:
             return 0, it
         if cnt < best:
@@ -275,27 +328,27 @@ def _bpp(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol, 
             full = False
         if full:
             for j in range(n):
-                fl = flag[j]
-                if fl == 0:
-                    if x[j] < lo[j] - xtol:
-                        flag[j] = 1
-                    elif x[j] > hi[j] + xtol:
-                        flag[j] = 2
-                elif fl == 1:
-                    if t[j] - g[j] < -ytol:
-                        flag[j] = 0
-                elif fl == 2:
-                    if t[j] - g[j] > ytol:
-                        flag[j] = 0
-        elif flag[last] == 0:
-            flag[last] = 1 if x[last] < lo[last] else 2
+                v = _violation(j, flag[j], x, t, g, lo, hi, bk, sg, xtol, ytol)
+                if v == 1 or v == 2:
+                    flag[j] = v
+                elif v == 3:
+                    flag[j] = 0
+                elif v == 4:
+                    _flip(j, sg, lo, hi, blo, bhi, g, bk)
+                    flag[j] = 0
+        elif lastv == 1 or lastv == 2:
+            flag[last] = lastv
+        elif lastv == 3:
+            flag[last] = 0
         else:
+            _flip(last, sg, lo, hi, blo, bhi, g, bk)
             flag[last] = 0
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
-def _primal(H, g, lo, hi, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol, maxit):
+@njit(cache=True, fastmath=_FM)
+def _primal(H, g, lo, hi, blo, bhi, bk, sg, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
+            maxit):
     """Primal active-set method from the feasible x (the guaranteed finish). Returns (status, iterations)."""
     for j in range(n):
         if flag[j] == 3:
@@ -339,19 +392,31 @@ def _primal(H, g, lo, hi, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, 
             x[j] = z[j]
         worst = ytol
         wj = -1
+        wflip = False
         for j in range(n):
             fl = flag[j]
             if fl == 1:
                 v = g[j] - t[j]
+                f = False
+                if bk[j] > 0.0 and sg[j] > 0 and (t[j] - g[j]) - 2.0 * bk[j] > v:
+                    v = (t[j] - g[j]) - 2.0 * bk[j]
+                    f = True
             elif fl == 2:
                 v = t[j] - g[j]
+                f = False
+                if bk[j] > 0.0 and sg[j] < 0 and (g[j] - t[j]) - 2.0 * bk[j] > v:
+                    v = (g[j] - t[j]) - 2.0 * bk[j]
+                    f = True
             else:
                 continue
             if v > worst:
                 worst = v
                 wj = j
+                wflip = f
         if wj < 0:
             return 0, it
+        if wflip:
+            _flip(wj, sg, lo, hi, blo, bhi, g, bk)
         flag[wj] = 0
     return 1, maxit
 
@@ -367,8 +432,8 @@ def _matvec(H, x, t, n):
                 t[i] += v * H[j, i]
 
 
-@njit(cache=True, inline="always")
-def _kkt_ok(x, t, g, lo, hi, flag, n, tol):
+@njit(cache=True)
+def _kkt_ok(x, t, g, lo, hi, bk, sg, flag, n, tol):
     for j in range(n):
         if flag[j] == 3:
             continue
@@ -379,18 +444,23 @@ def _kkt_ok(x, t, g, lo, hi, flag, n, tol):
         elif x[j] <= lo[j]:
             if y < -tol:
                 return False
-        elif y > tol:
-            return False
+            if bk[j] > 0.0 and sg[j] > 0 and y > 2.0 * bk[j] + tol:
+                return False
+        else:
+            if y > tol:
+                return False
+            if bk[j] > 0.0 and sg[j] < 0 and y < -2.0 * bk[j] - tol:
+                return False
     return True
 
 
 # ---------------------------------------------------------------- one frame
 
 @njit(cache=True, fastmath=_FM)
-def frame(e, out, S, SI, fw, iw):
-    """Solve one frame: e (M,) displacements (NaN = missing row) -> out (N,) full weights.
-
-    Returns (status, iterations, objective); status NEED_LSQ asks the caller for the lsq path.
+def frame(e, out, S, SI, fw, iw, eb):
+    """Solve one frame: e (M,) displacements (NaN = missing row) -> out (N + nuisance,) full weights, then
+    the nuisance coefficients. Returns (status, iterations, objective); status NEED_LSQ asks the caller
+    for the lsq path. ``misc[7]`` and ``hl`` say which variables were held at their previous value.
     """
     M = SI[0]
     m = SI[1]
@@ -398,6 +468,7 @@ def frame(e, out, S, SI, fw, iw):
     nf = SI[4]
     nnz = SI[5]
     sparse = SI[6] == 1
+    nl = SI[7]
     mu2 = S[0]
     o = _SH
     Aw = S[o:o + m * n].reshape((m, n))
@@ -408,11 +479,15 @@ def frame(e, out, S, SI, fw, iw):
     o += M
     c = S[o:o + M]
     o += M
-    lo = S[o:o + n]
+    blo = S[o:o + n]
     o += n
-    hi = S[o:o + n]
+    bhi = S[o:o + n]
     o += n
     rest = S[o:o + n]
+    o += n
+    gsh = S[o:o + n]
+    o += n
+    bk = S[o:o + n]
     o += n
     fvals = S[o:o + nf]
     o += nf
@@ -441,11 +516,20 @@ def frame(e, out, S, SI, fw, iw):
     Hm = fw[o:o + n * n].reshape((n, n))
     o += n * n
     we = fw[o:o + m]
+    o += m
+    # effective bounds: (blo, bhi), or one side of 0 for an L1 kink variable. Their own array: as a
+    # slice of fw (written in every loop) LLVM could not keep them apart from x and t (half the speed)
+    lo = eb[0:n]
+    hi = eb[n:2 * n]
 
     flag = iw[0:n]
     ib = iw[n:5 * n].reshape((4, n))
     mask = iw[5 * n:5 * n + m]
     misc = iw[5 * n + m:5 * n + m + _MISC]
+    oi = 5 * n + m + _MISC
+    sg = iw[oi:oi + n]
+    hl = iw[oi + n:oi + 2 * n]
+    misc[7] = 0
 
     const = 0.0
     for i in range(M):
@@ -455,6 +539,7 @@ def frame(e, out, S, SI, fw, iw):
                 return BADINPUT, 0, 0.0
             r = rw[i] * (ei - c[i])
             const += r * r
+    const += S[3]
     nvalid = 0
     for k in range(m):
         ei = e[rows[k]]
@@ -473,12 +558,17 @@ def frame(e, out, S, SI, fw, iw):
         q = const
         for j in range(n):
             out[idc[j]] = rest[j]
-            d = rest[j] - wprev[j]
-            q += mu2 * d * d
+            if j < nl:
+                d = rest[j] - wprev[j]
+                q += mu2 * d * d
+            q += 2.0 * (abs(gsh[j]) + bk[j]) * abs(rest[j])
         return NODATA, 0, q
 
     for j in range(n):
-        g[j] = mu2 * wprev[j]
+        g[j] = gsh[j] - sg[j] * bk[j]
+    if mu2 != 0.0:
+        for j in range(nl):
+            g[j] += mu2 * wprev[j]
     if sparse:
         for j in range(n):
             s = g[j]
@@ -523,7 +613,7 @@ def frame(e, out, S, SI, fw, iw):
                 for i in range(n):
                     for j in range(n):
                         Hm[i, j] = 0.0
-                    Hm[i, i] = mu2
+                    Hm[i, i] = mu2 if i < nl else 0.0
                 for k in range(m):
                     if mask[k] == 1:
                         for i in range(n):
@@ -534,12 +624,19 @@ def frame(e, out, S, SI, fw, iw):
             misc[2] = 1
         Hs = Hm
         hkey = 1 + misc[3]
-        # a column no present row sees keeps its previous value (the optimum is flat along it)
+        # a column no present row sees keeps its previous value (the optimum is flat along it, up to
+        # the constant of its L1 term: its sign state follows the held value)
         for i in range(n):
             if not (Hm[i, i] > 1e-10 * H[i, i]):
                 flag[i] = 3
                 x[i] = wprev[i]
+                if bk[i] > 0.0 and ((sg[i] > 0 and wprev[i] < 0.0) or (sg[i] < 0 and wprev[i] > 0.0)):
+                    _flip(i, sg, lo, hi, blo, bhi, g, bk)
+                hl[i] = 1
                 nheld += 1
+            else:
+                hl[i] = 0
+        misc[7] = nheld
         if nvalid < n - nheld and mu2 == 0.0:
             _unhold(x, lo, hi, flag, n)
             return NEED_LSQ, 0, 0.0
@@ -551,8 +648,8 @@ def frame(e, out, S, SI, fw, iw):
             gmax = a
     ytol = 1e-11 * (gmax + S[1])
     xtol = 1e-11 * S[2]
-    status, iters = _bpp(Hs, g, lo, hi, wprev, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol, ytol,
-                         3 * n + 10)
+    status, iters = _bpp(Hs, g, lo, hi, blo, bhi, bk, sg, wprev, flag, x, t, rhs, Fk, ib, tmp, misc, n,
+                         hkey, xtol, ytol, 3 * n + 10)
     if status == -1:
         _unhold(x, lo, hi, flag, n)
         return NEED_LSQ, iters, 0.0
@@ -569,7 +666,7 @@ def frame(e, out, S, SI, fw, iw):
                 moved = True
         if moved:
             _matvec(Hs, x, t, n)
-            ok = _kkt_ok(x, t, g, lo, hi, flag, n, 10.0 * ytol)
+            ok = _kkt_ok(x, t, g, lo, hi, bk, sg, flag, n, 10.0 * ytol)
         else:
             for j in range(n):
                 if flag[j] == 0:
@@ -580,8 +677,8 @@ def frame(e, out, S, SI, fw, iw):
         misc[1] = -1
         for j in range(n):
             x[j] = min(max(x[j], lo[j]), hi[j])
-        status, it2 = _primal(Hs, g, lo, hi, wprev, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
-                              20 * n + 50)
+        status, it2 = _primal(Hs, g, lo, hi, blo, bhi, bk, sg, wprev, flag, x, t, z, rhs, Fk, ib, tmp, misc,
+                              n, hkey, ytol, 20 * n + 50)
         iters += it2
         if status == -1:
             _unhold(x, lo, hi, flag, n)
@@ -590,10 +687,14 @@ def frame(e, out, S, SI, fw, iw):
             x[j] = min(max(x[j], lo[j]), hi[j])
         _matvec(Hs, x, t, n)
 
-    # ||W(Ax - e)||^2 + mu^2 ||x - wprev||^2 = const + mu^2 |wprev|^2 + x.Hx - 2 g.x
+    # ||W(Ax - e)||^2 + mu^2 ||x - wprev||^2 + beta |x| = const + mu^2 |wprev|^2 + x.Hx - 2 g.x
+    # (g holds the L1 term as -beta/2 sign(x): x.g picks up beta |x| / 2)
     q = 0.0
     for j in range(n):
-        q += x[j] * (t[j] - 2.0 * g[j]) + mu2 * wprev[j] * wprev[j]
+        q += x[j] * (t[j] - 2.0 * g[j])
+    if mu2 != 0.0:
+        for j in range(nl):
+            q += mu2 * wprev[j] * wprev[j]
     obj = const + q
     if obj < 1e-7 * const or obj < 0.0:
         # cancellation: evaluate the residual directly
@@ -618,8 +719,10 @@ def frame(e, out, S, SI, fw, iw):
                         s += Aw[k, j] * x[j]
                     obj += s * s
         for j in range(n):
-            d = x[j] - wprev[j]
-            obj += mu2 * d * d
+            if j < nl:
+                d = x[j] - wprev[j]
+                obj += mu2 * d * d
+            obj += 2.0 * (abs(gsh[j]) + bk[j]) * abs(x[j])
         obj = max(obj, 0.0)
     _unhold(x, lo, hi, flag, n)
     for j in range(n):
@@ -645,20 +748,58 @@ def _unhold(x, lo, hi, flag, n):
 
 
 @njit(cache=True, parallel=True)
-def take(E, W, status, obj, iters, S, SI, fw0, iw0, nchunk, fw_last, iw_last):
+def take(E, W, status, obj, iters, nh, held, S, SI, fw0, iw0, eb0, nchunk, fw_last, iw_last, eb_last):
     """Solve T frames in ``nchunk`` chunks in parallel; each chunk warm-starts sequentially from
-    (fw0, iw0). The state after the last frame is copied to (fw_last, iw_last)."""
+    (fw0, iw0). The state after the last frame is copied to (fw_last, iw_last).
+
+    A frame that holds variables (no present row sees them) records them in nh[f], held[f]: their
+    values are those of the chunk's own history, which ``fill_held`` then replaces by the take's.
+    """
     T = E.shape[0]
+    n = SI[2]
+    om = 5 * n + SI[1]
+    oh = om + _MISC + n
     for ch in prange(nchunk):
         fw = fw0.copy()
         iw = iw0.copy()
+        eb = eb0.copy()
         t0 = ch * T // nchunk
         t1 = (ch + 1) * T // nchunk
         for f in range(t0, t1):
-            st, it, ob = frame(E[f], W[f], S, SI, fw, iw)
+            st, it, ob = frame(E[f], W[f], S, SI, fw, iw, eb)
             status[f] = st
             iters[f] = it
             obj[f] = ob
+            k = iw[om + 7]
+            nh[f] = k
+            if k > 0:
+                for j in range(n):
+                    held[f, j] = iw[oh + j]
         if ch == nchunk - 1:
             fw_last[:] = fw
             iw_last[:] = iw
+            eb_last[:] = eb
+
+
+@njit(cache=True)
+def fill_held(W, obj, status, nh, held, idc, beta, start, t0, last):
+    """Give held variables the value they have in sequence: that of the last frame before with data
+    (``last``; -1: ``start``, the state before the take), and the objective its L1 constant
+    (beta (n,)). Walks frames t0.. and stops at the first frame that needs the lsq path, returning
+    (that frame or T, last)."""
+    T = W.shape[0]
+    n = len(idc)
+    for f in range(t0, T):
+        st = status[f]
+        if st < 0:
+            return f, last
+        if st == NODATA:
+            continue
+        if nh[f] > 0:
+            for j in range(n):
+                if held[f, j] != 0:
+                    v = start[j] if last < 0 else W[last, idc[j]]
+                    obj[f] += beta[j] * (abs(v) - abs(W[f, idc[j]]))
+                    W[f, idc[j]] = v
+        last = f
+    return T, last

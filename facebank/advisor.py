@@ -29,7 +29,7 @@ from .bank import Bank
 from .binding import Binding, MarkerEntry, MarkerMap
 from .errors import FacebankError
 
-__all__ = ["Advice", "advise", "candidate_vertices", "Evaluation", "evaluate"]
+__all__ = ["Advice", "advise", "candidate_vertices", "region_names", "Evaluation", "evaluate"]
 
 Criterion = Literal["D", "E"]
 
@@ -61,13 +61,62 @@ class Advice:
     condition: float
     n_candidates: int
     ignored: tuple[str, ...] = ()
+    names: tuple[str, ...] = ()
 
-    def marker_map(self, *, units: str = "cm", prefix: str = "M", source: str = "<advisor>") -> MarkerMap:
-        """The choice as a marker map: markers ``M00``, ``M01``, ... bound to the chosen vertices."""
-        width = max(2, len(str(len(self.vertices) - 1)))
-        entries = tuple(MarkerEntry(name=f"{prefix}{i:0{width}d}", vertex=int(v))
-                        for i, v in enumerate(self.vertices))
+    def marker_map(self, *, units: str = "cm", prefix: str | None = None, source: str = "<advisor>") -> MarkerMap:
+        """The choice as a marker map bound to the chosen vertices.
+
+        Markers are named by face region (``names``: ``Brow_L1``, ``Mouth_M1``, ...); with ``prefix``
+        they are numbered instead (``M00``, ``M01``, ...).
+        """
+        if prefix is not None or len(self.names) != len(self.vertices):
+            width = max(2, len(str(len(self.vertices) - 1)))
+            names = [f"{prefix or 'M'}{i:0{width}d}" for i in range(len(self.vertices))]
+        else:
+            names = list(self.names)
+        entries = tuple(MarkerEntry(name=n, vertex=int(v)) for n, v in zip(names, self.vertices))
         return MarkerMap(markers=entries, units=units, source=source)
+
+
+#: face regions by the leading word of an expression's name (ARKit and ICT-FaceKit spellings)
+_REGIONS = {"brow": "Brow", "eye": "Eye", "pupil": "Eye", "cheek": "Cheek", "nose": "Nose", "mouth": "Mouth",
+            "lip": "Mouth", "tongue": "Mouth", "jaw": "Jaw", "chin": "Chin"}
+
+
+def region_names(bank: Bank, vertices: Sequence[int]) -> tuple[str, ...]:
+    """A readable marker name per vertex: the face region whose expressions move it most, its side and a
+    number counted from the top (``Brow_L1``, ``Mouth_M2``, ``Jaw_R1``).
+
+    The region is the leading word of the expression names (brow, eye, cheek, nose, mouth, jaw: the ARKit
+    and ICT-FaceKit convention), summed over the expressions that move the vertex; "Face" when no name
+    says. The side follows the model's axes, +x the character's left, within 3 % of the face's width
+    of the centre line counting as the middle (M).
+    """
+    import re
+
+    v = np.asarray(vertices, dtype=np.int64)
+    if len(v) == 0:
+        return ()
+    words = []
+    for n in bank.names:
+        m = re.match(r"[A-Za-z][a-z]*", n)
+        words.append(_REGIONS.get(m.group(0).lower() if m else "", "Face"))
+    move = np.linalg.norm(bank.deltas[:, v].astype(np.float64), axis=2)  # (N, K)
+    regions = sorted(set(words))
+    score = np.stack([move[[i for i, w in enumerate(words) if w == r]].sum(axis=0) for r in regions])
+    region = [regions[i] if score[i, j] > 0 else "Face" for j, i in enumerate(np.argmax(score, axis=0))]
+    x = bank.neutral.astype(np.float64)
+    centre = (x[:, 0].min() + x[:, 0].max()) / 2
+    tol = 0.03 * max(x[:, 0].max() - x[:, 0].min(), 1e-12)
+    side = ["L" if x[i, 0] > centre + tol else "R" if x[i, 0] < centre - tol else "M" for i in v]
+    order = np.argsort(-x[v, 1], kind="stable")  # top to bottom
+    count: dict[str, int] = {}
+    out = [""] * len(v)
+    for j in order:
+        key = f"{region[j]}_{side[j]}"
+        count[key] = count.get(key, 0) + 1
+        out[j] = f"{key}{count[key]}"
+    return tuple(out)
 
 
 def candidate_vertices(bank: Bank, *, move_tol: float = 0.01, allowed: Sequence[int] | np.ndarray | None = None,
@@ -216,7 +265,7 @@ def advise(bank: Bank, k: int, *, criterion: Criterion = "D", dims: int = 3,
     sv = np.linalg.svd(a, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if len(a) >= n and sv[-1] > 0 else float("inf")
     return Advice(vertices=np.array(chosen, dtype=np.int32), criterion=criterion, scores=np.array(scores),
-                  condition=cond, n_candidates=len(cand), ignored=ignored)
+                  condition=cond, n_candidates=len(cand), ignored=ignored, names=region_names(bank, chosen))
 
 
 def _design(bank: Bank, vertices: np.ndarray, dims: int) -> np.ndarray:

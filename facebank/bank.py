@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import FacebankError
+from .errors import FacebankError, did_you_mean
 
 __all__ = ["Bank", "triangulate"]
 
@@ -160,11 +160,8 @@ class Bank:
         try:
             return self.names.index(name)
         except ValueError:
-            import difflib
-
-            near = difflib.get_close_matches(name, self.names, n=3)
-            hint = f" (did you mean {', '.join(near)}?)" if near else ""
-            raise FacebankError(f"{self.source}: unknown expression {name!r}{hint}") from None
+            raise FacebankError(f"{self.source}: unknown expression {name!r}"
+                                f"{did_you_mean(name, self.names, n=3)}") from None
 
     def expression(self, name_or_index: str | int) -> np.ndarray:
         """Positions E_i of one expression, shape (V, 3), float32."""

@@ -8,13 +8,17 @@ checks it against a bank and gives a ``Binding``: arrays the solver reads, K mar
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, Mapping
 
 import numpy as np
 
 from .bank import Bank
-from .errors import FacebankError
+from .errors import FacebankError, did_you_mean
 
-__all__ = ["MarkerEntry", "MarkerMap", "Binding"]
+__all__ = ["MarkerEntry", "MarkerMap", "Binding", "Registration", "MAP_TABLES"]
+
+#: the tables a marker map may hold besides ``units`` and ``[markers]``
+MAP_TABLES = ("stabilise", "registration", "calibration", "track")
 
 
 @dataclass(frozen=True)
@@ -48,18 +52,158 @@ class MarkerEntry:
     gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """``[registration]``: the similarity that carried the performer's markers onto the model.
+
+    Attributes
+    ----------
+    linear : ndarray of shape (3, 3), float64
+        Take axes -> model axes, applied to every displacement (s R for a similarity).
+    scale : float
+    rotation : ndarray of shape (3, 3) or None
+    translation : ndarray of shape (3,) or None
+        Positions: x_model = scale * rotation @ x_take + translation (model units).
+    fields : dict
+        Any further keys the registration wrote (reported, e.g. residuals), kept as written.
+    """
+
+    linear: np.ndarray
+    scale: float = 1.0
+    rotation: np.ndarray | None = None
+    translation: np.ndarray | None = None
+    fields: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        out: dict[str, Any] = {"scale": float(self.scale)}
+        if self.rotation is not None:
+            out["rotation"] = np.round(self.rotation, 9).tolist()
+        if self.translation is not None:
+            out["translation"] = np.round(self.translation, 9).tolist()
+        out["linear"] = np.round(self.linear, 9).tolist()
+        out.update(self.fields)
+        return out
+
+
+def _matrix(value: Any, shape: tuple, where: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != shape or not np.isfinite(arr).all():
+        raise FacebankError(f"{where}: expected {'a ' + 'x'.join(map(str, shape)) + ' matrix' if len(shape) == 2 else f'{shape[0]} numbers'} "
+                            f"of finite numbers, got {value!r}")
+    return arr
+
+
+def parse_registration(t: Any, where: str) -> Registration:
+    """Check a ``[registration]`` table; the displacement map must be an invertible 3x3 matrix."""
+    if not isinstance(t, Mapping):
+        raise FacebankError(f"{where}: expected a table, got {t!r}")
+    rot = _matrix(t["rotation"], (3, 3), f"{where}.rotation") if "rotation" in t else None
+    tr = _matrix(t["translation"], (3,), f"{where}.translation") if "translation" in t else None
+    scale = t.get("scale", 1.0)
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) or scale <= 0:
+        raise FacebankError(f"{where}.scale: expected a number > 0, got {scale!r}")
+    if "linear" in t:
+        lin = _matrix(t["linear"], (3, 3), f"{where}.linear")
+    elif rot is not None:
+        lin = float(scale) * rot
+    else:
+        raise FacebankError(f"{where}: needs linear = 3x3 matrix (or scale and rotation)")
+    if abs(np.linalg.det(lin)) < 1e-12:
+        raise FacebankError(f"{where}.linear: the matrix is singular (determinant {np.linalg.det(lin):.3g})")
+    rest = {k: v for k, v in t.items() if k not in ("scale", "rotation", "translation", "linear")}
+    return Registration(linear=lin, scale=float(scale), rotation=rot, translation=tr, fields=rest)
+
+
+def parse_stabilise(t: Any, where: str) -> tuple[str, ...]:
+    """Check a ``[stabilise]`` table: ``markers`` = at least 3 distinct names."""
+    if not isinstance(t, Mapping):
+        raise FacebankError(f"{where}: expected a table with markers = [...], got {t!r}")
+    unknown = [k for k in t if k != "markers"]
+    if unknown:
+        raise FacebankError(f"{where}.{unknown[0]}: unknown key{did_you_mean(unknown[0], ['markers'])}; expected markers")
+    m = t.get("markers", [])
+    if not isinstance(m, list) or not all(isinstance(x, str) for x in m):
+        raise FacebankError(f"{where}.markers: expected a list of marker names, got {m!r}")
+    if m and len(set(m)) < 3:
+        raise FacebankError(f"{where}.markers: need at least 3 distinct rigid markers for a head pose, got {m}")
+    return tuple(m)
+
+
 @dataclass(frozen=True)
 class MarkerMap:
-    """The user's marker map: entries in order, the model's units and where it came from."""
+    """The user's marker map: entries in order, the model's units and where it came from.
+
+    Attributes
+    ----------
+    markers : tuple of MarkerEntry
+    units : str
+        The model's units.
+    source : str
+    stabilise : tuple of str
+        ``[stabilise] markers``: rigid head markers (take names); empty when none.
+    registration : Registration or None
+        ``[registration]``: its ``linear`` maps take axes onto model axes for every displacement.
+    calibration : dict
+        ``[calibration]``: what calibration recorded (kept as written; gains live on the markers).
+    track : dict
+        ``[track]``: what a tracker's map tells the tracker (``eye_corner_distance``, map units).
+    """
 
     markers: tuple[MarkerEntry, ...]
     units: str = "cm"
     source: str = "<memory>"
     extra: dict = field(default_factory=dict, compare=False, repr=False)
+    stabilise: tuple[str, ...] = ()
+    registration: Registration | None = field(default=None, compare=False)
+    calibration: dict = field(default_factory=dict, compare=False, repr=False)
+    track: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        # ``extra`` is the tables as read: each is checked and typed here, once; unknown ones are errors
+        extra = dict(self.extra or {})
+        for k in extra:
+            if k not in MAP_TABLES:
+                raise FacebankError(f"{self.source}: [{k}]: unknown table{did_you_mean(k, MAP_TABLES)}; "
+                                    f"a map holds units, [markers.NAME] and {', '.join('[' + t + ']' for t in MAP_TABLES)}")
+        if "stabilise" in extra and not self.stabilise:
+            object.__setattr__(self, "stabilise", parse_stabilise(extra["stabilise"], f"{self.source}: stabilise"))
+        if "registration" in extra and self.registration is None:
+            object.__setattr__(self, "registration",
+                               parse_registration(extra["registration"], f"{self.source}: registration"))
+        if "calibration" in extra and not self.calibration:
+            c = extra["calibration"]
+            if not isinstance(c, Mapping):
+                raise FacebankError(f"{self.source}: calibration: expected a table, got {c!r}")
+            object.__setattr__(self, "calibration", dict(c))
+        if "track" in extra and not self.track:
+            t = extra["track"]
+            if not isinstance(t, Mapping) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in t.values()):
+                raise FacebankError(f"{self.source}: track: expected a table of finite numbers, got {t!r}")
+            object.__setattr__(self, "track", dict(t))
+        object.__setattr__(self, "stabilise", tuple(self.stabilise))
+        tables: dict[str, Any] = {}
+        if self.registration is not None:
+            tables["registration"] = self.registration.to_dict()
+        if self.stabilise:
+            tables["stabilise"] = {"markers": list(self.stabilise)}
+        if self.calibration:
+            tables["calibration"] = dict(self.calibration)
+        if self.track:
+            tables["track"] = dict(self.track)
+        object.__setattr__(self, "extra", tables)
 
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(m.name for m in self.markers)
+
+    @property
+    def linear(self) -> np.ndarray | None:
+        """The registration's displacement map (3, 3), or None (identity)."""
+        return None if self.registration is None else self.registration.linear
 
     def bind(self, bank: Bank, names: tuple[str, ...] | list[str] | None = None) -> "Binding":
         """Check the map against ``bank`` and build the arrays of the solve.

@@ -1,15 +1,22 @@
-"""Scale calibration: per-marker, per-axis gains from a range-of-motion take.
+"""Calibration: how much the performer's face moves where the character's moves by one unit.
 
-A performer's markers move by their own amounts; the character's bound points by the bank's. Before the
-solve each marker displacement is multiplied by a gain per axis so that the performer's largest
-gesture asks for about the bank's largest expression. The gains are written into the map entries.
-Computation in float64.
+After registration and before the solve. The protocol's calibration (``fit_ratios``) fits one motion
+ratio m_k per marker over training takes: the character's deltas at marker k are scaled by m_k in the
+design (A -> diag(m) A), by alternating exact solves of the weights and closed-form ratios, regularised
+toward 1 and bounded. It only rescales, never turns, a displacement. ``prior_solve`` is the exact
+per-frame solve it alternates with (``facebank.Solver`` with its L1 prior, rigid nuisance columns and
+bounds), returning the model's fit as well.
+
+``calibrate`` (per-axis gains on the displacements from a range-of-motion take's extents) is the older,
+manual control: it turns displacements as well as scaling them and saturates on takes that are not a
+full range of motion, so the protocol leaves gains at 1. Computation in float64.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import warnings
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -19,7 +26,8 @@ from .binding import MarkerMap
 from .errors import FacebankError
 from .take import Take, unit_scale
 
-__all__ = ["calibrate", "calibration_table"]
+__all__ = ["calibrate", "calibration_table", "PriorSolve", "prior_solve", "Ratios",
+           "fit_ratios", "ratio_vector", "with_ratios", "protocol_displacements"]
 
 
 def _as_takes(rom: Take | Sequence[Take]) -> list[Take]:
@@ -145,7 +153,9 @@ def calibrate(bank: Bank, marker_map: MarkerMap, rom_take: Take | Sequence[Take]
     # the gains already hold the overrides; the table records how they were made
     new_extra["calibration"] = {"min_motion_mm": float(min_motion_mm), "limits": [float(lo), float(hi)],
                                 "overridden": sorted(overrides)}
-    return dataclasses.replace(marker_map, markers=tuple(entries), extra=new_extra)
+    from .register import with_tables
+
+    return with_tables(dataclasses.replace(marker_map, markers=tuple(entries)), new_extra)
 
 
 def calibration_table(bank: Bank, marker_map: MarkerMap, rom_take: Take | Sequence[Take], *,
@@ -156,3 +166,291 @@ def calibration_table(bank: Bank, marker_map: MarkerMap, rom_take: Take | Sequen
     marker = marker_extents(marker_map, rom_take, reference=reference)
     return {"names": np.asarray(binding.names), "model": model, "marker": marker,
             "gain": np.asarray([e.gain for e in marker_map.markers])}
+
+
+# ------------------------------------------------------------------------------------------------
+# the protocol: an exact solve with an L1 prior and rigid nuisance columns; per-marker motion ratios
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class PriorSolve:
+    """The exact per-frame solve of a take with the protocol's terms.
+
+    Attributes
+    ----------
+    weights : ndarray of shape (T, N), float64
+    nuisance : ndarray of shape (T, 6) or None
+        Rigid motion nu per frame (rotations in radians about x, y, z through the bound points'
+        centroid, then translations in model units); None without ``rigid``.
+    objective : ndarray of shape (T,), float64
+        ||W (A w + R nu - e)||^2 + l1 * sum |w| at the optimum, over the rows present.
+    status : ndarray of shape (T,), int8
+        The underlying ``Solver`` status of the chosen branch (0 optimum).
+    fit : ndarray of shape (T, M), float64
+        A w + R nu, the model's displacements (model units).
+    """
+
+    weights: np.ndarray
+    nuisance: np.ndarray | None
+    objective: np.ndarray
+    status: np.ndarray
+    fit: np.ndarray
+
+    @property
+    def success(self) -> bool:
+        return bool(np.all(self.status == 0))
+
+
+def prior_solve(A: np.ndarray, E: np.ndarray, *, lo: np.ndarray, hi: np.ndarray,
+                row_weights: np.ndarray | None = None, l1: float = 0.0,
+                rigid_points: np.ndarray | None = None, dims: int = 3) -> PriorSolve:
+    """Solve every frame of a take exactly (``facebank.Solver`` with ``l1`` and ``rigid``):
+
+        minimize  ||W (A w + R nu - e_t)||^2 + l1 * sum_i |w_i|   subject to  lo <= w <= hi,  nu free
+
+    with R the rigid-motion columns of ``rigid_points`` (``solve.rigid_columns``; none when None).
+    Returns the weights together with the model's fit A w + R nu, which calibration needs.
+
+    Parameters
+    ----------
+    A : ndarray of shape (M, N), model units, rows marker-major (M = K*D)
+    E : ndarray of shape (T, M), displacements (deltas, model units), NaN where missing
+    lo, hi : ndarray of shape (N,)
+    row_weights : ndarray of shape (M,), optional (W's diagonal; default ones)
+    l1 : float
+        beta >= 0, in model units squared (cm^2 for a bank in cm).
+    rigid_points : ndarray of shape (K, 3), optional
+        Bound points of the K markers (model units) for the nuisance columns.
+    dims : int, D
+    """
+    from .solve import Solver, rigid_columns
+
+    A = np.asarray(A, dtype=np.float64)
+    E = np.atleast_2d(np.asarray(E, dtype=np.float64))
+    M, N = A.shape
+    if E.shape[1] != M:
+        raise FacebankError(f"prior_solve: E must have {M} columns (rows of A), got {E.shape[1]}")
+    if not (np.isfinite(l1) and l1 >= 0):
+        raise FacebankError(f"prior_solve: l1 must be a finite number >= 0, got {l1}")
+    rigid = rigid_points is not None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # columns no marker sees: held at rest, as the solve says
+        solver = Solver(A, row_weights=row_weights, lo=lo, hi=hi, l1=l1, rigid=rigid,
+                        points=np.asarray(rigid_points, dtype=np.float64) if rigid else None)
+    res = solver.solve_take(E)
+    fit = res.weights @ A.T
+    if rigid:
+        fit = fit + res.rigid @ rigid_columns(rigid_points, dims).T
+    rw = np.ones(M) if row_weights is None else np.asarray(row_weights, dtype=np.float64)
+    r = np.where(np.isfinite(E), (fit - E) * rw, 0.0)
+    obj = (r ** 2).sum(axis=1) + l1 * np.abs(res.weights).sum(axis=1)
+    return PriorSolve(weights=res.weights, nuisance=res.rigid if rigid else None, objective=obj,
+                      status=np.asarray(res.status, dtype=np.int8), fit=fit)
+
+
+def ratio_vector(marker_map: MarkerMap, names: Sequence[str] | None = None) -> np.ndarray:
+    """The map's ``[calibration] ratios`` as a vector (K,) in ``names`` order (default map order); 1 where absent."""
+    names = marker_map.names if names is None else tuple(names)
+    cal = (marker_map.extra or {}).get("calibration")
+    table = cal.get("ratios") if isinstance(cal, Mapping) else None
+    if table is None:
+        return np.ones(len(names))
+    if not isinstance(table, Mapping):
+        raise FacebankError(f"{marker_map.source}: calibration.ratios must be a table of marker = ratio")
+    out = np.ones(len(names))
+    for k, n in enumerate(names):
+        if n in table:
+            v = table[n]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v > 0):
+                raise FacebankError(f"{marker_map.source}: calibration.ratios.{n} must be a number > 0, got {v!r}")
+            out[k] = float(v)
+    return out
+
+
+def protocol_displacements(marker_map: MarkerMap, take: Take, *, lowpass_hz: float | None = 6.0,
+                           neutral: str = "density", bandwidth_mm: float = 3.0, frame: int = 0
+                           ) -> tuple[np.ndarray, np.ndarray, Take, np.ndarray | None]:
+    """A take's marker displacements as the protocol forms them, for the map's markers the take has.
+
+    Units -> stabilise on the map's ``[stabilise] markers`` -> zero-phase low-pass -> neutral
+    (``neutral.estimate_neutral``) -> e_k(t) = L (x_k(t) - n_k), with L = ``register.take_linear``
+    (s Q: the registration's scale, this take's head frame aligned to the registration's).
+
+    Returns
+    -------
+    E : ndarray of shape (T, K, 3), model units, NaN where missing
+    linear : ndarray of shape (3, 3)
+    prepared : Take, the stabilised, filtered take (map units) with the K markers in map order
+    poses : ndarray of shape (T, 4, 4) or None, the removed head motion
+    """
+    from .neutral import estimate_neutral
+    from .register import prepare_take, take_linear
+
+    extra = marker_map.extra or {}
+    stable = (extra.get("stabilise") or {}).get("markers") if isinstance(extra.get("stabilise"), Mapping) else None
+    if take.dims != 3:
+        raise FacebankError(f"{take.source}: calibration needs 3D markers, the take has D = {take.dims}")
+    present = [n for n in marker_map.names if n in take.names]
+    if not present:
+        raise FacebankError(f"{take.source}: none of the map's markers are in the take")
+    prepared, poses = prepare_take(take, units=marker_map.units, stable=stable, lowpass_hz=lowpass_hz)
+    prepared = prepared.select(present)
+    n0 = estimate_neutral(prepared, method=neutral, bandwidth=bandwidth_mm, frame=frame)  # type: ignore[arg-type]
+    L = take_linear(marker_map, prepared.names, n0)
+    E = (prepared.positions.astype(np.float64) - n0[None]) @ L.T
+    return E, L, prepared, poses
+
+
+@dataclass(frozen=True, eq=False)
+class Ratios:
+    """Result of ``fit_ratios``.
+
+    Attributes
+    ----------
+    marker_map : MarkerMap
+        The map with ``[calibration] ratios = {name = m_k}`` (and how they were fitted).
+    names : tuple of str, length K
+    ratios : ndarray of shape (K,), the performer/character motion ratio per marker
+    history : ndarray of shape (I, K), the ratios after each alternation
+    objective : ndarray of shape (I,), the joint objective after each alternation
+    converged : bool
+    """
+
+    marker_map: MarkerMap
+    names: tuple[str, ...]
+    ratios: np.ndarray
+    history: np.ndarray
+    objective: np.ndarray
+    converged: bool
+
+
+def with_ratios(marker_map: MarkerMap, ratios: Mapping[str, float], **record) -> MarkerMap:
+    """A copy of the map whose ``[calibration]`` table holds ``ratios`` (and ``record``)."""
+    extra = dict(marker_map.extra or {})
+    cal = {"method": "ratio", **record, "ratios": {n: float(round(v, 6)) for n, v in ratios.items()}}
+    extra["calibration"] = cal
+    from .register import with_tables
+
+    return with_tables(marker_map, extra)
+
+
+def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], *, l1: float = 0.03,
+               rigid: bool = True, bounds: tuple[float, float] = (0.5, 2.0), prior_mm: float = 1.0,
+               lowpass_hz: float | None = 6.0, neutral: str = "density", bandwidth_mm: float = 3.0,
+               max_iter: int = 60, tol: float = 1e-3, stride: int | None = None,
+               fixed: Sequence[str] = (), prior_centre: str = "one") -> Ratios:
+    """Per-marker motion ratios m_k over training takes, by alternating exact solves.
+
+    With a_k(t) = A_k w_t (the character's displacement of marker k's bound point, model units, A the
+    bank's deltas, bounds ``bank.lo``/``bank.hi``) and r_k(t) the rigid nuisance at marker k::
+
+        minimize over m, w_t, nu_t   sum_t [ ||W (diag(m) A w_t + R nu_t - e_t)||^2 + l1 sum_i |w_ti| ]
+                                     + sum_k w_k^2 gamma (m_k - 1)^2,    lo <= w_t <= hi,  m_lo <= m_k <= m_hi
+
+    1. w, nu: ``prior_solve`` of every frame with diag(m) A (exact).
+    2. m: each m_k in closed form, clipped to ``bounds``:
+       m_k = (sum_t a_k . (e_k - r_k) + gamma) / (sum_t |a_k|^2 + gamma),  gamma = T (prior_mm)^2.
+       The prior acts as one extra observation per frame of ``prior_mm`` of motion matched at ratio 1:
+       a marker whose bank motion is well above ``prior_mm`` is fitted by its data, one that barely
+       moves stays near 1.
+    Each step minimises the joint objective over its block, so the objective never increases; it stops
+    when no ratio moves by more than ``tol``.
+
+    Parameters
+    ----------
+    bank : Bank
+        The character as solved (expressions left out and bounds set, e.g. ``Character.solve_bank()``).
+    marker_map : MarkerMap
+        A registered map (``[registration]`` with its carried neutral, ``[stabilise] markers``).
+    takes : Take or sequence of Take
+        Training takes of the performer (3D, any length units).
+    l1 : float
+        beta of the L1 prior, model units squared.
+    rigid : bool
+        Free rigid-motion nuisance columns in the solve.
+    bounds : (m_lo, m_hi)
+        A performer's face moves within half to twice the character's after scaling by the registration.
+    prior_mm : float
+        Strength of the pull toward 1, millimetres (see above).
+    lowpass_hz, neutral, bandwidth_mm : how displacements are formed (``protocol_displacements``).
+    fixed : sequence of str
+        Markers whose ratio stays 1.
+    stride : int, optional
+        Fit on every ``stride``-th frame. Default: after a low-pass at f Hz the trajectories carry
+        nothing above f, so sampling at 2.5 f loses no information: stride = floor(rate / (2.5 f))
+        (4 for 60 Hz and 6 Hz); 1 without a low-pass.
+    """
+    m_lo, m_hi = bounds
+    if not 0 < m_lo <= 1 <= m_hi:
+        raise FacebankError(f"fit_ratios: bounds must satisfy 0 < lo <= 1 <= hi, got {bounds}")
+    if not (np.isfinite(prior_mm) and prior_mm >= 0):
+        raise FacebankError(f"fit_ratios: prior_mm must be a finite number >= 0, got {prior_mm}")
+    takes = [takes] if isinstance(takes, Take) else list(takes)
+    if not takes:
+        raise FacebankError("fit_ratios: no training take given")
+    names = marker_map.names
+    binding = marker_map.bind(bank)
+    K = len(names)
+    A = binding.design(bank, 3)  # (3K, N)
+    rw = binding.row_weights(3)
+    pts = binding.points(bank.neutral)
+    # every take's displacements over the full marker list (absent markers: NaN rows)
+    Es = []
+    for take in takes:
+        E, _, prep, _ = protocol_displacements(marker_map, take, lowpass_hz=lowpass_hz, neutral=neutral,
+                                               bandwidth_mm=bandwidth_mm)
+        full = np.full((len(E), K, 3), np.nan)
+        for j, n in enumerate(prep.names):
+            full[:, names.index(n)] = E[:, j]
+        step = stride if stride is not None else (max(1, int(take.rate // (2.5 * lowpass_hz))) if lowpass_hz else 1)
+        if int(step) != step or step < 1:
+            raise FacebankError(f"fit_ratios: stride must be an integer >= 1, got {stride}")
+        Es.append(full.reshape(len(E), 3 * K)[:: int(step)])
+    E = np.vstack(Es)
+    valid = np.isfinite(E)
+    T_k = valid.reshape(len(E), K, 3).all(axis=2).sum(axis=0)  # frames per marker
+    gamma = T_k * (prior_mm * unit_scale("mm", marker_map.units, where="fit_ratios: map units")) ** 2
+    wk2 = binding.weights ** 2
+    if prior_centre not in ("one", "performer"):
+        raise FacebankError(f"fit_ratios: prior_centre must be 'one' or 'performer', got {prior_centre!r}")
+    unknown = [n for n in fixed if n not in names]
+    if unknown:
+        raise FacebankError(f"fit_ratios: fixed names markers {unknown} that the map does not have")
+    keep = np.isin(np.asarray(names), list(fixed))
+    m = np.ones(K)
+    centre = 1.0
+    history, objective = [], []
+    converged = False
+    for _ in range(int(max_iter)):
+        Am = A * np.repeat(m, 3)[:, None]
+        sol = prior_solve(Am, E, lo=bank.lo, hi=bank.hi, row_weights=rw, l1=l1,
+                          rigid_points=pts if rigid else None)
+        a = (sol.weights @ A.T).reshape(len(E), K, 3)
+        rig = (sol.fit - sol.weights @ Am.T).reshape(len(E), K, 3)
+        e = E.reshape(len(E), K, 3)
+        ok = valid.reshape(len(E), K, 3)
+        num = np.where(ok, a * (e - rig), 0.0).sum(axis=(0, 2))
+        den = np.where(ok, a * a, 0.0).sum(axis=(0, 2))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            new = np.where(den + gamma > 0, (num + gamma * centre) / (den + gamma), 1.0)
+        new = np.clip(new, m_lo, m_hi)
+        new[keep] = 1.0
+        step = float(np.abs(new - m).max())
+        if prior_centre == "performer":
+            dom = (den > gamma) & ~keep
+            c_new = float(np.median(new[dom])) if dom.any() else 1.0
+            step, centre = max(step, abs(c_new - centre)), c_new
+        m = new
+        r = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig - e, 0.0)
+        obj = float(((r ** 2).sum(axis=2) * wk2).sum() + l1 * np.abs(sol.weights).sum()
+                    + (wk2 * gamma * (m - centre) ** 2).sum())
+        history.append(m.copy())
+        objective.append(obj)
+        if step < tol:
+            converged = True
+            break
+    out = with_ratios(marker_map, dict(zip(names, m)), l1=float(l1), rigid=bool(rigid),
+                      bounds=[float(m_lo), float(m_hi)], prior_mm=float(prior_mm),
+                      takes=[str(t.source).split("/")[-1] for t in takes], iterations=len(history))
+    return Ratios(marker_map=out, names=names, ratios=m, history=np.asarray(history),
+                  objective=np.asarray(objective), converged=converged)

@@ -311,6 +311,16 @@ def _separating_vertex(bank: Bank, i: int, j: int, dims: int, candidates) -> int
     return int(idx[np.argmax(np.linalg.norm(diff, axis=1))])
 
 
+def _same_shape(bank: Bank, i: int, j: int, dims: int) -> bool:
+    """Whether shapes i and j are proportional at every vertex (no placement separates them)."""
+    di = bank.deltas[i, :, :dims].astype(np.float64).ravel()
+    dj = bank.deltas[j, :, :dims].astype(np.float64).ravel()
+    ni, nj = np.linalg.norm(di), np.linalg.norm(dj)
+    if ni == 0 or nj == 0:
+        return False
+    return abs(float(di @ dj)) / (ni * nj) > 1 - 1e-9
+
+
 def _best_vertex(bank: Bank, i: int, dims: int, candidates) -> int:
     idx, di = _moving(bank, i, candidates)
     return int(idx[np.argmax(np.linalg.norm(di[:, :dims], axis=1))])
@@ -346,6 +356,10 @@ def _suggest(bank, binding, dims, zero_columns, unid, weak, faint, pairs, opposi
                    f"keep them apart, but not both at once; add a marker near "
                    f"{describe_vertex(bank.neutral, p.vertex)}, or bound one while the other is active")
     for p in pairs:
+        if _same_shape(bank, bank.index(p.a), bank.index(p.b), dims):
+            out.append(f"{p.a} and {p.b} are the same shape (proportional deltas at every vertex): no marker "
+                       f"can tell them apart; leave one of them out of the character")
+            continue
         out.append(f"{p.a} and {p.b} look alike at the markers (cos {p.cosine:.3f}): add a marker near "
                    f"{describe_vertex(bank.neutral, p.vertex)}, where they differ most; or merge them into "
                    f"one expression; or bound one of them (hi = 0) so the other takes the motion")

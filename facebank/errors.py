@@ -6,8 +6,19 @@ that names the thing, what was expected and what was found. The CLI prints that 
 
 from __future__ import annotations
 
-__all__ = ["FacebankError"]
+import difflib
+from typing import Iterable
+
+__all__ = ["FacebankError", "did_you_mean"]
 
 
 class FacebankError(ValueError):
     """Bad user input: the message names the file or field, what was expected and what was found."""
+
+
+def did_you_mean(name: object, pool: Iterable[object], *, n: int = 1) -> str:
+    """The hint appended to an unknown-name message: ``' (did you mean "smile"?)'``, or "" when nothing is close."""
+    near = difflib.get_close_matches(str(name), [str(p) for p in pool], n=n)
+    if not near:
+        return ""
+    return " (did you mean " + " or ".join(f'"{x}"' for x in near) + "?)"

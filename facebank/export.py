@@ -16,7 +16,8 @@ import numpy as np
 from .bank import Bank
 from .errors import FacebankError
 
-__all__ = ["write_obj_sequence", "write_rig_obj_sequence", "rig_export_parts", "export_take", "head_pose_in_model", "model_head_pose", "FORMATS"]
+__all__ = ["write_obj_sequence", "write_rig_obj_sequence", "rig_export_parts", "export_take", "write_confidence_csv",
+           "head_pose_in_model", "model_head_pose", "FORMATS"]
 
 Format = Literal["csv", "json", "glb", "gltf", "obj"]
 #: The formats ``export_take`` writes.
@@ -99,11 +100,11 @@ def model_head_pose(result, bank: Bank, *, linear: np.ndarray | None = None) -> 
     """
     if result.head_pose is None:
         return None
-    from .retarget import neutral_pose
-
-    take_points = neutral_pose(result.take, 0)
-    model_points = result.binding.points(bank.neutral)
-    return head_pose_in_model(result.head_pose, take_points, model_points, linear=linear)
+    take_points = np.asarray(result.neutral, dtype=np.float64)
+    ok = np.isfinite(take_points).all(axis=1)
+    model_points = result.binding.points(bank.neutral)[ok]
+    lin = result.linear if linear is None else linear
+    return head_pose_in_model(result.head_pose, take_points[ok], model_points, linear=lin)
 
 
 def write_obj_sequence(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, *,
@@ -204,37 +205,47 @@ def rig_export_parts(rig, rig_out) -> tuple[list, list]:
 def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, times: np.ndarray, *,
                 head_pose: np.ndarray | None = None,
                 formats: Sequence[Format] = ("csv", "json", "glb", "obj"),
+                rig=None, rig_out=None, confidence=None,
                 arkit: bool = False, obj_frames: Sequence[int] | None = None, name: str = "face",
-                units: str = "cm", progress: bool = False) -> dict[str, Path]:
-    """Write a solved take in every requested format.
+                stem: str | None = None, units: str = "cm", progress: bool = False) -> dict[str, Path]:
+    """Write a solved take in every requested format: the one export of solve, export and replay.
 
     Parameters
     ----------
     outdir : path
         Created when missing.
     bank : Bank
-        The character, in ``units``.
+        The character's face bank, in ``units``.
     weights : ndarray of shape (T, N)
         Expression weights in the bank's order.
     times : ndarray of shape (T,), seconds
     head_pose : ndarray of shape (T, 4, 4), optional
         Rigid motion of the mesh per frame, bank units (``model_head_pose(result, bank)``, not the raw
-        ``Retarget.head_pose``, whose pivot is the tracker's origin); animates the glTF node.
+        ``TakeResult.head_pose``, whose pivot is the tracker's origin); animates the glTF node and is
+        written as ``head.csv`` so a re-export of edited weights keeps it.
     formats : sequence of {"csv", "json", "glb", "gltf", "obj"}
+    rig, rig_out : Rig and its RigOutput for the T frames, optional
+        A character's accessories: their weights CSVs, their meshes in the glTF (accessory banks with
+        morph targets, rigid items with a mesh as animated child nodes) and per-frame OBJs. With ``rig``
+        and no ``rig_out``, the accessories are driven from ``weights`` (a re-export of edited weights).
+    confidence : Confidence, optional
+        Written as ``confidence.csv`` (share of markers seen, residual, held expressions per frame).
     arkit : bool
-        Weights files (csv, json) carry the 52 ARKit names (see ``facebank.names``); the glTF keeps the
-        bank's own target names, since its morph targets are the bank's shapes.
+        Weights files (csv, json) carry the 52 ARKit names (see ``facebank.names``); shapes without an
+        ARKit name keep their own, with a warning; the glTF keeps the bank's own target names.
     obj_frames : sequence of int, optional
         Frames written as OBJ (default all).
     name : str
-        Node name in the glTF and stem of its file.
+        Node name in the glTF.
+    stem : str, optional
+        The glTF file's stem (default ``name``).
     units : str
         The bank's units, for the glTF (metres).
 
     Returns
     -------
-    dict mapping each format to its path: ``weights.csv``, ``weights.json``, ``<name>.glb``,
-    ``<name>.gltf``, and for "obj" the folder ``obj/`` holding ``frame_<t>.obj``.
+    dict label -> path: "csv" ``weights.csv``, "json", "glb"/"gltf" ``<name>.glb``, "obj" the folder
+    ``obj/``, "head" ``head.csv``, "confidence" ``confidence.csv``, "csv <accessory>" per accessory bank.
     """
     fmts = list(dict.fromkeys(formats))
     bad = [f for f in fmts if f not in FORMATS]
@@ -247,22 +258,65 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
     if head_pose is not None and np.shape(head_pose) != (len(w), 4, 4):
         raise FacebankError(f"head_pose: expected shape ({len(w)}, 4, 4), got {np.shape(head_pose)}")
     obj_idx = _frames(obj_frames, len(w), "obj_frames")
+    if rig is not None and rig_out is None:
+        rig_out = rig.drive(w)
+    if rig is not None and rig.bank.names != bank.names:
+        raise FacebankError(f"export: the rig's face bank ({rig.bank.n_expressions} expressions) is not the "
+                            f"exported bank ({bank.n_expressions})")
+    if arkit and ("csv" in fmts or "json" in fmts):
+        from .names import to_arkit
+
+        lost = [n for n in bank.names if to_arkit(n) is None]
+        if lost:
+            import warnings
+
+            warnings.warn(f"--arkit: {len(lost)} expressions have no ARKit name and are not in the weights "
+                          f"files: {', '.join(lost[:8])}{' ...' if len(lost) > 8 else ''} (they stay in the glTF)",
+                          UserWarning, stacklevel=2)
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     paths: dict[str, Path] = {}
     from .formats import weights as wf
 
+    accessories, rigid = rig_export_parts(rig, rig_out) if rig is not None else ([], [])
     if "csv" in fmts:
         paths["csv"] = wf.write_weights_csv(out / "weights.csv", bank.names, t, w, arkit=arkit)
+        for acc_name, acc_bank, w_acc in accessories:  # teeth, tongue: their own banks, driven by the face
+            paths[f"csv {acc_name}"] = wf.write_weights_csv(out / f"weights_{acc_name}.csv", acc_bank.names, t, w_acc)
     if "json" in fmts:
         paths["json"] = wf.write_weights_json(out / "weights.json", bank.names, t, w, arkit=arkit)
+    if head_pose is not None:
+        from .formats.headpose import write_head_csv
+
+        paths["head"] = write_head_csv(out / "head.csv", t, head_pose)
+    if confidence is not None:
+        paths["confidence"] = write_confidence_csv(out / "confidence.csv", t, confidence)
     for kind in ("glb", "gltf"):
         if kind in fmts:
             from .formats.gltf import write_gltf
 
-            paths[kind] = write_gltf(out / f"{name}.{kind}", bank, weights=w, times=t, head_pose=head_pose,
-                                     name=name, units=units)
+            paths[kind] = write_gltf(out / f"{stem or name}.{kind}", bank, weights=w, times=t, head_pose=head_pose,
+                                     name=name, units=units, accessories=accessories, rigid=rigid)
     if "obj" in fmts:
-        write_obj_sequence(out / "obj", bank, w, frames=obj_idx, progress=progress)
+        if rig is not None:
+            write_rig_obj_sequence(out / "obj", rig, rig_out, frames=obj_idx, progress=progress)
+        else:
+            write_obj_sequence(out / "obj", bank, w, frames=obj_idx, progress=progress)
         paths["obj"] = out / "obj"
     return paths
+
+
+def write_confidence_csv(path: str | os.PathLike, times: np.ndarray, confidence) -> Path:
+    """``frame,time,seen,residual,held``: per frame the share of markers seen, the marker residual (map
+    units) and the expressions held because no present marker sees them (``;``-separated)."""
+    path = Path(path)
+    lines = ["frame,time,seen,residual,held"]
+    held = confidence.held
+    names = confidence.names
+    for f, (tt, s, r) in enumerate(zip(times, confidence.seen, confidence.residual)):
+        h = ";".join(n for n, x in zip(names, held[f]) if x)
+        lines.append(f"{f},{tt:.6f},{s:.4f},{'' if not np.isfinite(r) else f'{r:.6g}'},{h}")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+    return path

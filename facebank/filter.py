@@ -9,6 +9,7 @@ Filters compute in float64; takes are stored as float32.
 
 from __future__ import annotations
 
+import math
 from typing import Literal, Sequence
 
 import numpy as np
@@ -18,8 +19,11 @@ from scipy.ndimage import gaussian_filter1d
 from .errors import FacebankError
 from .take import Take
 
-__all__ = ["lowpass", "valid_runs", "OneEuro", "ConstantVelocityKalman", "filter_take", "measured_lag",
-           "smooth_weights", "add_noise", "jitter", "lag"]
+__all__ = ["lowpass", "valid_runs", "OneEuro", "ConstantVelocityKalman", "make_causal", "filter_take",
+           "measured_lag", "smooth_weights", "add_noise", "jitter", "lag", "CAUSAL"]
+
+#: the causal filters by name (a character's ``[filter] causal``, ``facebank live --filter``)
+CAUSAL = ("none", "kalman", "one-euro")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -259,35 +263,111 @@ class ConstantVelocityKalman(_Causal):
         self._p12 = np.zeros((k, d))
         self._p22 = np.zeros((k, d))
 
-    def _init(self, idx: np.ndarray) -> None:
-        self._p11[idx] = self.r
-        self._p12[idx] = 0.0
-        self._p22[idx] = 1e6 * self.r  # velocity unknown
-
-    def _update(self, idx: np.ndarray, x: np.ndarray, t: float) -> None:
-        dt = (t - self._t_upd[idx])[:, None]
-        p11, p12, p22 = self._p11[idx], self._p12[idx], self._p22[idx]
-        q = self.q
-        # predict: F = [[1, dt], [0, 1]]
-        p11 = p11 + dt * (2 * p12 + dt * p22) + q * dt ** 3 / 3
-        p12 = p12 + dt * p22 + q * dt ** 2 / 2
-        p22 = p22 + q * dt
-        xp = self._x[idx] + self._v[idx] * dt
-        # update with the measured position
-        s = p11 + self.r
-        k1, k2 = p11 / s, p12 / s
-        y = x[idx] - xp
-        self._x[idx] = xp + k1 * y
-        self._v[idx] = self._v[idx] + k2 * y
-        self._p11[idx] = (1 - k1) * p11
-        self._p12[idx] = (1 - k1) * p12
-        self._p22[idx] = p22 - k2 * p12
-        self._t_upd[idx] = t
+    def step(self, x: np.ndarray, t: float) -> np.ndarray:
+        """Filter one frame (see ``_Causal.step``); compiled: a few microseconds for 100 markers."""
+        x = self._check(x, t)
+        out = np.empty(self.shape)
+        _kalman_kernel()(x, float(t), self._x, self._v, self._t_upd, self._alive, self._missed, self._p11,
+                         self._p12, self._p22, self.q, self.r, self.max_gap, out)
+        self._t = t
+        return out
 
     def lag_frames(self, rate: float, *, hz: float = 1.0) -> float:
         """Lag behind a sine of ``hz`` Hz sampled at ``rate``, in frames (measured; a ramp has none)."""
         return measured_lag(ConstantVelocityKalman((1, 1), accel_std=np.sqrt(self.q), noise_std=np.sqrt(self.r)),
                             rate, hz=hz)
+
+
+def _kalman_step(z, t, x, v, t_upd, alive, missed, p11, p12, p22, q, r, max_gap, out):  # pragma: no cover
+    """One frame of the constant-velocity Kalman filter, marker by marker, in place (compiled).
+
+    z, x, v, p11, p12, p22, out: (K, D); t_upd (K,); alive (K,) bool; missed (K,) int. F = [[1, dt], [0, 1]],
+    Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]], R = r; a marker first seen starts at its sample, velocity unknown.
+    """
+    k, d = z.shape
+    for i in range(k):
+        seen = True
+        for j in range(d):
+            if not math.isfinite(z[i, j]):
+                seen = False
+        if seen and not alive[i]:
+            for j in range(d):
+                x[i, j] = z[i, j]
+                v[i, j] = 0.0
+                p11[i, j] = r
+                p12[i, j] = 0.0
+                p22[i, j] = 1e6 * r
+            t_upd[i] = t
+            alive[i] = True
+        elif seen:
+            dt = t - t_upd[i]
+            for j in range(d):
+                a11 = p11[i, j] + dt * (2 * p12[i, j] + dt * p22[i, j]) + q * dt ** 3 / 3
+                a12 = p12[i, j] + dt * p22[i, j] + q * dt ** 2 / 2
+                a22 = p22[i, j] + q * dt
+                xp = x[i, j] + v[i, j] * dt
+                s = a11 + r
+                k1 = a11 / s
+                k2 = a12 / s
+                y = z[i, j] - xp
+                x[i, j] = xp + k1 * y
+                v[i, j] = v[i, j] + k2 * y
+                p11[i, j] = (1 - k1) * a11
+                p12[i, j] = (1 - k1) * a12
+                p22[i, j] = a22 - k2 * a12
+            t_upd[i] = t
+        if seen:
+            missed[i] = 0
+            for j in range(d):
+                out[i, j] = x[i, j]
+        else:
+            missed[i] += 1
+            if alive[i] and missed[i] <= max_gap:
+                dt = t - t_upd[i]
+                for j in range(d):
+                    out[i, j] = x[i, j] + v[i, j] * dt
+            else:
+                for j in range(d):
+                    out[i, j] = math.nan
+                if missed[i] > max_gap:
+                    alive[i] = False
+
+
+_KALMAN = None
+
+
+def _kalman_kernel():
+    global _KALMAN
+    if _KALMAN is None:
+        try:
+            import numba
+
+            _KALMAN = numba.njit(cache=True, nogil=True)(_kalman_step)
+        except Exception:  # noqa: BLE001 - numba missing or failing: the Python loop is exact too
+            _KALMAN = _kalman_step
+    return _KALMAN
+
+
+def make_causal(kind: str | None, shape: tuple[int, int], *, max_gap: int = 8, **params: float):
+    """The causal filter ``kind`` ("kalman", "one-euro" or "none" -> None) for (K, D) frames.
+
+    ``params`` are the filter's own (``OneEuro``: min_cutoff, beta, d_cutoff; ``ConstantVelocityKalman``:
+    accel_std, noise_std); ``max_gap`` in ``params`` wins over the keyword.
+    """
+    max_gap = int(params.pop("max_gap", max_gap))
+    if kind in (None, "none"):
+        if params:
+            raise FacebankError(f"causal filter: parameters {sorted(params)} given without a filter")
+        return None
+    allowed = {"kalman": ("accel_std", "noise_std"), "one-euro": ("min_cutoff", "beta", "d_cutoff")}
+    if kind not in allowed:
+        raise FacebankError(f"causal filter: unknown filter {kind!r}, expected one of {', '.join(CAUSAL)}")
+    bad = [k for k in params if k not in allowed[kind]]
+    if bad:
+        raise FacebankError(f"causal filter: {bad[0]!r} is not a parameter of {kind} "
+                            f"(its parameters: {', '.join(allowed[kind])})")
+    cls = ConstantVelocityKalman if kind == "kalman" else OneEuro
+    return cls(shape, max_gap=max_gap, **params)
 
 
 def filter_take(take: Take, filt: _Causal) -> Take:

@@ -27,7 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import FacebankError
+from .errors import FacebankError, did_you_mean
 
 __all__ = ["arkit_names", "to_arkit", "from_arkit", "canonical", "alias_matrix", "map_weights",
            "unmapped", "conform_weights"]
@@ -136,11 +136,8 @@ def from_arkit(name: str) -> str:
             return _lr(a)
     if len(_DRIVES.get(key, ())) == 1:  # already the _L/_R spelling of a table name
         return _DRIVES[key][0]
-    import difflib
-
-    near = difflib.get_close_matches(name, _ARKIT, n=3)
-    hint = f" (did you mean {', '.join(near)}?)" if near else ""
-    raise FacebankError(f"blendshape name {name!r}: expected one of the 52 ARKit names{hint}")
+    raise FacebankError(f"blendshape name {name!r}: expected one of the 52 ARKit names"
+                        f"{did_you_mean(name, _ARKIT, n=3)}")
 
 
 def alias_matrix(src_names: Sequence[str], dst_names: Sequence[str]) -> np.ndarray:

@@ -1,15 +1,20 @@
 """Assisted registration: bind a performer's markers to a character's neutral mesh.
 
-From a few marker <-> vertex correspondences picked by the user, a similarity transform (Umeyama: scale,
-rotation, translation) carries the performer's neutral marker cloud onto the neutral mesh; every marker
-is then projected onto the closest point of the surface, giving a triangle + barycentric binding that is
-written out as an editable marker map. The scale absorbs the size difference between performer and
-character. Computation in float64.
+From a few marker <-> vertex (or landmark) pairs picked by the user, a similarity transform (Umeyama:
+scale, rotation, translation) carries the performer's neutral marker cloud onto the neutral mesh; every
+marker is then bound to the closest point of the surface from its carried position (triangle +
+barycentric), written out as an editable marker map. Displacements are later carried into model axes by
+s R only: no warp, no snapping, so a bound point is where the marker really sits on the character's
+face. The scale absorbs the size difference between performer and character. Computation in float64.
 """
 
 from __future__ import annotations
 
+import json
+import os
 from dataclasses import dataclass
+from dataclasses import replace as dataclass_replace
+from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -18,9 +23,11 @@ from scipy.spatial import cKDTree
 from .bank import Bank
 from .binding import MarkerEntry, MarkerMap
 from .errors import FacebankError
-from .take import UNITS, unit_scale
+from .take import UNITS, Take, unit_scale
 
-__all__ = ["umeyama", "closest_point_on_triangles", "closest_surface_points", "Registration", "register"]
+__all__ = ["umeyama", "closest_point_on_triangles", "closest_surface_points", "Registration", "register",
+           "Pairs", "read_pairs", "register_take", "prepare_take", "take_linear", "with_tables",
+           "write_protocol_map"]
 
 
 def umeyama(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None
@@ -159,7 +166,7 @@ class Registration:
     ----------
     marker_map : MarkerMap
         One triangle + barycentric entry per marker, in the given order (edit it, write it with
-        ``formats.maptoml.write_map``).
+        ``write_protocol_map``).
     scale : float
         s of the similarity marker -> mesh (mesh units per marker unit).
     rotation : ndarray of shape (3, 3)
@@ -194,7 +201,7 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
              correspondences: Mapping[str, int], *, units: str,
              weights: Mapping[str, float] | Sequence[float] | np.ndarray | None = None,
              region: np.ndarray | None = None, stable: Sequence[str] | None = None,
-             marker_units: str | None = None, snap: bool = True, warp: bool = False) -> Registration:
+             marker_units: str | None = None, snap: bool = False, warp: bool = False) -> Registration:
     """Register a performer's neutral markers onto a bank's neutral mesh.
 
     1. Similarity from the correspondences: minimize sum_c ||s R m_c + t - E0[v_c]||^2 (Umeyama).
@@ -222,16 +229,19 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
         Units of ``neutral_markers``; they are converted to ``units`` first, so ``scale`` is the
         performer-to-character size ratio. Default: the markers are already in ``units``.
     snap : bool
-        Bind each correspondence marker to its vertex exactly (the user said so), instead of to the
-        closest surface point of its carried position.
+        Bind each correspondence marker to its vertex exactly instead of to the closest surface point
+        of its carried position. Off by default: a pair says which feature a marker is near, and
+        snapping moves the bound point away from where the marker sits (up to 12 mm on real data).
     warp : bool
         After the similarity, bend the carried cloud with a thin-plate spline through the
-        correspondences (they land exactly on their vertices and their neighbours follow), for
-        performers whose proportions differ from the character's, not only their size.
+        correspondences. Off by default, for the same reason; kept for meshes far from the performer's
+        proportions.
 
-    The map's ``[registration]`` table records ``scale``, ``rotation``, ``translation`` and
-    ``linear`` = scale * rotation, the map from take axes to model axes that the retarget applies to
-    marker displacements (in map units).
+    The map's ``[registration]`` table records ``scale``, ``rotation``, ``translation``, ``linear`` =
+    scale * rotation (the map from take axes to model axes that the retarget applies to marker
+    displacements, in map units) and ``neutral``: each marker's carried neutral position
+    ``{name = [x, y, z]}`` in model units, from which ``take_linear`` aligns other takes of the
+    performer to the registration's head frame.
     """
     names = tuple(str(n) for n in names)
     X = np.asarray(neutral_markers, dtype=np.float64)
@@ -264,6 +274,7 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
     s, R, t = umeyama(P, Q)
     fit_rms = float(np.sqrt(np.mean(((s * P @ R.T + t - Q) ** 2).sum(1))))
     Y = s * X @ R.T + t
+    Y_similarity = Y.copy()
     if warp:
         from scipy.interpolate import RBFInterpolator
 
@@ -306,7 +317,8 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
         entries.append(MarkerEntry(name=n, triangle=tuple(int(x) for x in tris[ti[k]]),
                                    barycentric=tuple(float(x) for x in b), weight=float(wk[k])))
     extra: dict = {"registration": {
-        "scale": s, "rotation": R.tolist(), "translation": t.tolist(), "linear": (s * R).tolist()}}
+        "scale": s, "rotation": R.tolist(), "translation": t.tolist(), "linear": (s * R).tolist(),
+        "neutral": {n: [float(x) for x in Y_similarity[k]] for k, n in enumerate(names)}}}
     if stable is not None:
         missing = [n for n in stable if n not in names]
         if missing:
@@ -315,3 +327,230 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
     mm = MarkerMap(markers=tuple(entries), units=units, source="<registration>", extra=extra)
     return Registration(marker_map=mm, scale=s, rotation=R, translation=t, transformed=Y, surface=surf,
                         distance=dist, correspondence_rms=fit_rms)
+
+
+# ------------------------------------------------------------------------------------------------
+# the registration protocol: a pairs file, a take's neutral, the per-take carry into model axes
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Pairs:
+    """A pairs file, resolved: which vertex each paired marker stands for.
+
+    Attributes
+    ----------
+    vertices : dict of str -> int
+        Marker name -> vertex index of the bank's neutral mesh.
+    region : tuple (start, stop) of int, or None
+        Half-open vertex range the markers may bind to (the face, without eyeballs, teeth, back of head).
+    stable : tuple of str, or None
+        Stable (skull) markers for head stabilisation.
+    source : str
+    """
+
+    vertices: dict
+    region: tuple[int, int] | None = None
+    stable: tuple[str, ...] | None = None
+    source: str = "<pairs>"
+
+
+def _landmark_table(path: Path, where: str) -> list[int]:
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise FacebankError(f"{where}: cannot read the landmark file {path} ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise FacebankError(f"{where}: landmark file {path} is not valid JSON ({exc})") from None
+    if isinstance(data, dict):
+        data = data.get("idx_to_landmark_verts", data.get("landmarks"))
+    if not isinstance(data, list) or not all(isinstance(x, int) for x in data):
+        raise FacebankError(f"{where}: landmark file {path} must hold a list of vertex indices (or an object "
+                            "with 'idx_to_landmark_verts')")
+    return data
+
+
+def read_pairs(path: str | os.PathLike, *, bank_path: str | os.PathLike | None = None) -> Pairs:
+    """Read a pairs file: marker name -> vertex or landmark of the character's neutral mesh.
+
+    ```toml
+    landmarks = "vertex_indices.json"  # optional: JSON list of landmark vertex indices (or ICT-FaceKit's
+                                       # {"idx_to_landmark_verts": [...]}), relative to this file; default:
+                                       # vertex_indices.json in the bank folder
+    region = [0, 9409]                 # optional: vertices [start, stop) the markers may bind to
+    stable = ["ForeHead_L", "ForeHead_M", "ForeHead_R", "NoseTop"]   # optional
+    [pairs]
+    NoseHead = { landmark = 30 }       # a landmark of the table above
+    Chin = { vertex = 963 }            # or a vertex
+    Mouth_Up = 3456                    # a bare integer is a vertex
+    ```
+    """
+    from .formats.maptoml import read_toml
+
+    path = Path(path)
+    data = read_toml(path)
+    where = str(path)
+    unknown = sorted(set(data) - {"landmarks", "region", "stable", "pairs"})
+    if unknown:
+        raise FacebankError(f"{where}: unknown keys {unknown}, expected landmarks, region, stable, pairs")
+    raw = data.get("pairs")
+    if not isinstance(raw, Mapping) or not raw:
+        raise FacebankError(f"{where}: needs a [pairs] table of marker = {{ vertex = N }} or {{ landmark = N }}")
+    table: list[int] | None = None
+    if "landmarks" in data:
+        table = _landmark_table(path.parent / str(data["landmarks"]), where)
+    elif bank_path is not None and (Path(bank_path) / "vertex_indices.json").is_file():
+        table = _landmark_table(Path(bank_path) / "vertex_indices.json", where)
+    vertices: dict[str, int] = {}
+    for name, spec in raw.items():
+        key = f"{where}: pairs.{name}"
+        if isinstance(spec, int) and not isinstance(spec, bool):
+            spec = {"vertex": spec}
+        if not isinstance(spec, Mapping) or len(spec) != 1 or next(iter(spec)) not in ("vertex", "landmark"):
+            raise FacebankError(f"{key}: expected {{ vertex = N }} or {{ landmark = N }}, got {spec!r}")
+        (kind, value), = spec.items()
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise FacebankError(f"{key}: {kind} must be an integer >= 0, got {value!r}")
+        if kind == "landmark":
+            if table is None:
+                raise FacebankError(f"{key}: names a landmark but no landmark file is given "
+                                    "(set landmarks = \"file.json\" in the pairs file)")
+            if value >= len(table):
+                raise FacebankError(f"{key}: landmark {value} is out of range 0..{len(table) - 1}")
+            value = table[value]
+        vertices[str(name)] = int(value)
+    region = None
+    if "region" in data:
+        r = data["region"]
+        if not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, int) for x in r) and 0 <= r[0] < r[1]):
+            raise FacebankError(f"{where}: region must be [start, stop] vertex indices with start < stop, got {r!r}")
+        region = (int(r[0]), int(r[1]))
+    stable = None
+    if "stable" in data:
+        st = data["stable"]
+        if not (isinstance(st, list) and all(isinstance(x, str) for x in st)):
+            raise FacebankError(f"{where}: stable must be a list of marker names, got {st!r}")
+        stable = tuple(st)
+    return Pairs(vertices=vertices, region=region, stable=stable, source=where)
+
+
+def prepare_take(take: Take, *, units: str, stable: Sequence[str] | None = None,
+                 lowpass_hz: float | None = None) -> tuple[Take, np.ndarray | None]:
+    """A take as the protocol measures it: in ``units``, stabilised on ``stable`` (frame 0's head
+    coordinates), low-passed (zero phase). Returns the take and the removed head poses (T, 4, 4) or None."""
+    from .filter import lowpass
+    from .stabilise import stabilise
+
+    take = take.to_units(units)
+    poses = None
+    if stable:
+        take, poses = stabilise(take, list(stable))
+    if lowpass_hz:
+        take = lowpass(take, lowpass_hz)
+    return take, poses
+
+
+def register_take(bank: Bank, take: Take, pairs: Pairs | Mapping[str, int], *, units: str = "cm",
+                  stable: Sequence[str] | None = None, region: np.ndarray | None = None,
+                  lowpass_hz: float | None = 6.0, neutral_method: str = "density",
+                  bandwidth_mm: float = 3.0, frame: int = 0) -> Registration:
+    """Register a take's performer: its neutral (``neutral.estimate_neutral`` on the stabilised,
+    low-passed take), then ``register`` with the pairs (similarity, closest surface points).
+
+    ``stable`` and ``region`` default to the pairs file's. The result's map carries the stable markers
+    and, in ``[registration]``, how the neutral was found (``neutral_method``, ``neutral_bandwidth_mm``,
+    ``neutral_frame``, ``lowpass_hz``, ``take``).
+    """
+    from .neutral import estimate_neutral
+
+    if isinstance(pairs, Pairs):
+        vertices = pairs.vertices
+        stable = stable if stable is not None else pairs.stable
+        if region is None and pairs.region is not None:
+            region = np.arange(*pairs.region)
+    else:
+        vertices = dict(pairs)
+    if take.dims != 3:
+        raise FacebankError(f"{take.source}: registration needs 3D markers, the take has D = {take.dims}")
+    prepared, _ = prepare_take(take, units=units, stable=stable, lowpass_hz=lowpass_hz)
+    neutral = estimate_neutral(prepared, method=neutral_method,  # type: ignore[arg-type]
+                               bandwidth=bandwidth_mm, frame=frame)
+    reg = register(bank, prepared.names, neutral, vertices, units=units, region=region, stable=stable)
+    extra = dict(reg.marker_map.extra)
+    extra["registration"] = {**extra["registration"], "neutral_method": str(neutral_method),
+                             "neutral_bandwidth_mm": float(bandwidth_mm), "neutral_frame": int(frame),
+                             "lowpass_hz": float(lowpass_hz or 0.0), "take": Path(str(take.source)).name}
+    mm = with_tables(reg.marker_map, extra)
+    return dataclass_replace(reg, marker_map=mm)
+
+
+def with_tables(marker_map: MarkerMap, extra: Mapping) -> MarkerMap:
+    """The same markers with new tables (``[registration]``, ``[stabilise]``, ``[calibration]``), checked anew."""
+    return MarkerMap(markers=marker_map.markers, units=marker_map.units, source=marker_map.source, extra=dict(extra))
+
+
+def take_linear(marker_map: MarkerMap, names: Sequence[str], neutral: np.ndarray) -> np.ndarray:
+    """The take-axes -> model-axes map (3, 3) for a take of the registered performer.
+
+    Each take is stabilised in its own frame 0's head coordinates, which differ from the registration
+    take's by a rotation. With s the registration scale and n_k the map's carried neutral positions
+    (``[registration] neutral``, model units), the rotation Q of
+
+        minimize sum_k ||s Q x_k + t - n_k||^2   over rotations Q, t,   k over the stable markers
+
+    (all markers when fewer than 3 stable ones are known), with x_k this take's neutral (map units),
+    gives ``linear = s Q``. A map without a carried neutral gives its ``[registration] linear``.
+
+    Parameters
+    ----------
+    marker_map : MarkerMap
+    names : sequence of K str, the take's marker names
+    neutral : ndarray of shape (K, 3), the take's neutral positions, map units
+    """
+    from .stabilise import kabsch
+
+    reg = (marker_map.extra or {}).get("registration")
+    if not isinstance(reg, Mapping) or "scale" not in reg:
+        return np.eye(3)
+    ref = reg.get("neutral")
+    if not isinstance(ref, Mapping):
+        return np.asarray(reg.get("linear", np.eye(3) * float(reg["scale"])), dtype=np.float64)
+    s = float(reg["scale"])
+    st = (marker_map.extra.get("stabilise") or {}).get("markers") or []
+    use = [n for n in st if n in ref and n in names]
+    if len(use) < 3:
+        use = [n for n in names if n in ref]
+    if len(use) < 3:
+        raise FacebankError(f"{marker_map.source}: take_linear needs 3 markers with a registered neutral, got {use}")
+    X = np.asarray([neutral[list(names).index(n)] for n in use], dtype=np.float64)
+    Y = np.asarray([ref[n] for n in use], dtype=np.float64)
+    Q, _ = kabsch(s * X, Y)
+    return s * Q
+
+
+def _inline(v) -> str:
+    from .formats.maptoml import _fmt, _key
+
+    if isinstance(v, Mapping):
+        return "{ " + ", ".join(f"{_key(str(k))} = {_inline(x)}" for k, x in v.items()) + " }"
+    return _fmt(v)
+
+
+def write_protocol_map(path: str | os.PathLike, marker_map: MarkerMap, *, header: str = "") -> Path:
+    """``formats.maptoml.write_map``, plus the nested tables it leaves out (``[registration] neutral``,
+    ``[calibration] ratios``), written as inline tables under their table."""
+    from .formats.maptoml import write_map
+
+    path = write_map(path, marker_map, header=header)
+    lines = path.read_text().splitlines()
+    for table, body in (marker_map.extra or {}).items():
+        if not isinstance(body, Mapping):
+            continue
+        nested = [(k, v) for k, v in body.items() if isinstance(v, Mapping)]
+        if not nested:
+            continue
+        at = lines.index(f"[{table}]") + 1
+        while at < len(lines) and lines[at].strip() and not lines[at].startswith("["):
+            at += 1
+        lines[at:at] = [f"{k} = {_inline(v)}" for k, v in nested]
+    path.write_text("\n".join(lines) + "\n")
+    return path

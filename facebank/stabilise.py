@@ -16,7 +16,7 @@ import numpy as np
 from .errors import FacebankError
 from .take import Take
 
-__all__ = ["kabsch", "HeadPoses", "head_poses", "stabilise", "apply_poses"]
+__all__ = ["fit_pose", "kabsch", "HeadPoses", "head_poses", "stabilise", "apply_poses"]
 
 # A marker set whose second principal spread is below this fraction of the first is collinear: the
 # rotation about that line is not determined.
@@ -161,6 +161,25 @@ def head_poses(take: Take, stable: Sequence[str], *, reference: int = 0) -> Head
         poses = poses[src]
     return HeadPoses(poses=poses, held=held, n_used=ok.sum(axis=1), rms=rms, stable=stable,
                      centroid=ref[ok[reference]].mean(axis=0))
+
+
+def fit_pose(reference: np.ndarray, current: np.ndarray) -> np.ndarray | None:
+    """One frame's head pose (4, 4) from the stable markers, as ``head_poses`` fits each frame of a take.
+
+    reference, current : ndarray of shape (S, 3): the stable markers in the reference (neutral) frame and
+    now, NaN where missing. Returns x_now = R x_ref + t as a 4x4 matrix, or None when fewer than 3
+    non-collinear markers are valid in both (the caller holds its last pose).
+    """
+    P = np.asarray(reference, dtype=np.float64)[None]
+    Q = np.asarray(current, dtype=np.float64)[None]
+    ok = np.isfinite(P).all(axis=2) & np.isfinite(Q).all(axis=2)
+    P0 = np.where(ok[..., None], P, 0.0)
+    if not _spread_ok(P0, ok)[0]:
+        return None
+    R, t = kabsch_batch(P0, np.where(ok[..., None], Q, 0.0), ok.astype(np.float64))
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = R[0], t[0]
+    return pose
 
 
 def _spread_ok(P: np.ndarray, ok: np.ndarray) -> np.ndarray:

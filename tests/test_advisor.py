@@ -94,7 +94,8 @@ def test_map_round_trip(tmp_path):
     bank = random_bank()
     adv = advise(bank, 5)
     mmap = adv.marker_map(units="mm")
-    assert mmap.names == ("M00", "M01", "M02", "M03", "M04")
+    assert mmap.names == adv.names and len(set(mmap.names)) == 5  # named by face region
+    assert adv.marker_map(prefix="M").names == ("M00", "M01", "M02", "M03", "M04")
     back = read_map(write_map(tmp_path / "m.toml", mmap))
     assert [m.vertex for m in back.markers] == adv.vertices.tolist() and back.units == "mm"
 
@@ -139,3 +140,16 @@ def test_ict_advice_beats_the_68_landmarks(ict_bank, ict_landmarks):
     assert ours.rank == theirs.rank == bank.n_expressions
     assert ours.condition < theirs.condition
     assert ours.weight_rmse < theirs.weight_rmse
+
+
+def test_region_names_follow_the_expressions_and_the_side():
+    """Advised markers are named by the region whose expressions move them, the side and a number."""
+    from facebank.advisor import region_names
+
+    x = np.array([[2.0, 5, 0], [-2.0, 5, 0], [0.0, -3, 0], [2.0, -3, 0], [0.0, 9, 0]])
+    d = np.zeros((3, 5, 3))
+    d[0, 0] = d[0, 1] = [0, 1, 0]     # browInnerUp moves the two upper points
+    d[1, 2] = d[1, 3] = [0, -1, 0]    # jawOpen the lower ones
+    bank = Bank(names=("browInnerUp", "jawOpen", "custom"), neutral=x, deltas=d,
+                face_sizes=np.array([3]), face_vertices=np.array([0, 1, 2]))
+    assert region_names(bank, [0, 1, 2, 3, 4]) == ("Brow_L1", "Brow_R1", "Jaw_M1", "Jaw_L1", "Face_M1")

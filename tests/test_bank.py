@@ -117,7 +117,7 @@ def test_error_missing_faces_and_neutral(tmp_path):
 def test_error_short_vertex_line(tmp_path):
     p = tmp_path / "bad.obj"
     p.write_text("v 0 0 0\nv 1 0\nv 0 1 0\nf 1 2 3\n")
-    with pytest.raises(FacebankError, match=r"bad\.obj: vertex 2 .* should have 3 numbers"):
+    with pytest.raises(FacebankError, match=r"bad\.obj: vertex 2 \(.v 1 0.\) has 2 numbers, expected 3 or 4"):
         read_obj(p)
 
 
@@ -149,3 +149,85 @@ def test_ict_warm_load_reads_the_cache(ict_dir, tmp_path):
     elapsed = time.perf_counter() - t
     assert bank.n_expressions == 57
     print(f"ICT warm load {elapsed * 1e3:.1f} ms")  # reported, not asserted (no timing thresholds)
+
+
+# ---------------------------------------------------------------------------------------------------
+# OBJ lines that used to read wrongly, and the content-keyed cache
+
+@pytest.mark.parametrize("text, message", [
+    ("v 0 0 0 9\nv 1 0\nv 0 1 0\nf 1 2 3\n", r"bad\.obj: vertex 2 \('v 1 0'\) has 2 numbers"),
+    ("v 0 0 0 9 9\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", r"bad\.obj: vertex 1 \('v 0 0 0 9 9'\) has 5 numbers"),
+    ("v 0 0 0\nv 1 x 0\nv 0 1 0\nf 1 2 3\n", r"bad\.obj: vertex 2 \('v 1 x 0'\): 'x' is not a number"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 99999999999999999999\n",
+     r"bad\.obj: a face has a vertex index that is not an integer in 1\.\.3"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", r"bad\.obj: face 1 refers to a vertex outside 1\.\.3"),
+])
+def test_obj_damage_is_refused(tmp_path, text, message):
+    p = tmp_path / "bad.obj"
+    p.write_text(text)
+    with pytest.raises(FacebankError, match=message):
+        read_obj(p)
+
+
+def test_obj_comments_tabs_and_vertex_colours_read(tmp_path):
+    p = tmp_path / "ok.obj"
+    # a trailing comment, a tab after the keyword (once skipped, renumbering every later vertex),
+    # x y z r g b colours, an indented line
+    p.write_text("v 0 0 0 # origin\nv\t1 0 0\nv 1 1 0 0.5 0.5 0.5\n  v 0 1 0\nf 1 2 3 4 # quad\n")
+    mesh = read_obj(p)
+    np.testing.assert_array_equal(mesh.vertices, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    assert mesh.face_vertices.tolist() == [0, 1, 2, 3]
+
+
+def test_cache_is_keyed_on_content_not_mtime(tmp_path):
+    """``cp -p`` of an edited file keeps its size and modification time: the cache must still miss."""
+    folder = _write_bank(tmp_path / "bank")
+    cache = tmp_path / "cache"
+    load_bank(folder, cache_dir=cache)
+    f = folder / "smile.obj"
+    st = f.stat()
+    text = f.read_text()
+    assert "v 1.0 0.0 0.5" in text
+    f.write_text(text.replace("v 1.0 0.0 0.5", "v 1.0 0.0 0.7"))  # same size
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert f.stat().st_size == st.st_size and f.stat().st_mtime_ns == st.st_mtime_ns
+    changed = load_bank(folder, cache_dir=cache)
+    assert changed.deltas[1, 1, 2] == pytest.approx(0.7)
+    assert len(list(cache.glob("bank-*.npz"))) == 2
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "wrong_arrays"])
+def test_damaged_cache_is_rebuilt(tmp_path, damage):
+    folder = _write_bank(tmp_path / "bank")
+    cache = tmp_path / "cache"
+    good = load_bank(folder, cache_dir=cache)
+    (npz,) = cache.glob("bank-*.npz")
+    if damage == "truncate":
+        npz.write_bytes(npz.read_bytes()[:200])
+    elif damage == "garbage":
+        npz.write_bytes(b"PK\x03\x04" + os.urandom(500))
+    else:
+        np.savez(npz.with_suffix(".tmp.npz"), names=np.array(["x"]), neutral=np.zeros((2, 3)),
+                 deltas=np.zeros((3, 2, 3)), face_sizes=np.array([3]), face_vertices=np.array([0, 1, 1]),
+                 uvs=np.zeros((0, 2)))
+        os.replace(npz.with_suffix(".tmp.npz"), npz)
+    back = load_bank(folder, cache_dir=cache)
+    np.testing.assert_array_equal(back.deltas, good.deltas)
+    assert back.names == good.names
+    again = load_bank(folder, cache_dir=cache)  # the rebuilt cache serves the next load
+    np.testing.assert_array_equal(again.neutral, good.neutral)
+
+
+def test_load_bank_reads_gltf_with_a_mesh_choice(tmp_path):
+    from facebank.formats.gltf import write_gltf
+
+    folder = _write_bank(tmp_path / "bank")
+    bank = load_bank(folder, use_cache=False)
+    glb = write_gltf(tmp_path / "face.glb", bank, units="cm")
+    back = load_bank(glb, mesh="face")
+    assert back.names == bank.names
+    np.testing.assert_allclose(back.neutral, bank.neutral, atol=1e-6)
+    with pytest.raises(FacebankError, match=r"face\.glb: mesh: no mesh or node named 'nose' \(meshes: face\)"):
+        load_bank(glb, mesh="nose")
+    with pytest.raises(FacebankError, match=r"bank: mesh='face' selects a mesh of a glTF file"):
+        load_bank(folder, mesh="face")

@@ -171,12 +171,16 @@ def test_corrupt_parameter_record(tmp_path):
         read_c3d(path)
 
 
-def test_all_nan_marker_is_refused(tmp_path):
+def test_never_valid_marker_is_kept_as_gaps_with_a_warning(tmp_path):
+    """Real class: a marker with no valid sample in any frame (4 files of the public corpus)."""
     pos = np.ones((10, 2, 3), np.float32)
     pos[:, 1] = np.nan
     path = write_c3d(tmp_path / "dead.c3d", Take(names=("ok", "dead"), positions=pos, rate=60.0))
-    with pytest.raises(FacebankError, match=r"dead\.c3d: .*'dead' has no valid sample"):
-        read_c3d(path)
+    with pytest.warns(UserWarning, match=r"dead\.c3d: 1 marker\(s\) have no valid sample in any of the 10 "
+                                         r"frames \('dead'\); kept as gaps"):
+        got = read_c3d(path)
+    assert got.names == ("ok", "dead") and np.isnan(got.positions[:, 1]).all()
+    np.testing.assert_array_equal(got.positions, _ezc3d_points(path).astype(np.float32))
 
 
 def test_empty_take_is_refused(tmp_path):
@@ -245,3 +249,121 @@ def test_dec_processor_floats(tmp_path):
     got = read_c3d(path)
     assert got.rate == 120.0
     np.testing.assert_allclose(got.positions, take.positions, rtol=1e-6, equal_nan=True)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the classes of real files the references read, and damage that must not read silently
+
+def _ezc3d_file(path, labels, t=12, analog_channels=0, seed=0):
+    rng = np.random.default_rng(seed)
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [60.0]
+    c["parameters"]["POINT"]["LABELS"]["value"] = list(labels)
+    pts = np.ones((4, len(labels), t))
+    pts[:3] = rng.normal(size=(3, len(labels), t)) * 50
+    c["data"]["points"] = pts
+    if analog_channels:
+        c["parameters"]["ANALOG"]["RATE"]["value"] = [240.0]
+        c["parameters"]["ANALOG"]["LABELS"]["value"] = [f"an{i}" for i in range(analog_channels)]
+        c["data"]["analogs"] = rng.normal(size=(1, analog_channels, 4 * t))
+    c.write(str(path))
+    return path
+
+
+def test_duplicate_and_empty_labels_are_named_deterministically(tmp_path):
+    """Real classes: a label used by two points (9 files: RTHI of points 3 and 4), an empty label (1)."""
+    path = _ezc3d_file(tmp_path / "dup.c3d", ["LASI", "RASI", "RTHI", "RTHI", "", "RTHI_4"])
+    with pytest.warns(UserWarning) as rec:
+        got = read_c3d(path)
+    assert got.names == ("LASI", "RASI", "RTHI", "RTHI_4_", "point5", "RTHI_4")
+    messages = " | ".join(str(w.message) for w in rec)
+    assert "POINT:LABELS: 1 point(s) have an empty label (first: point 5)" in messages
+    assert "'RTHI' of point 4 (also point 3) -> 'RTHI_4_'" in messages
+    np.testing.assert_array_equal(got.positions, _ezc3d_points(path).astype(np.float32))
+    with pytest.warns(UserWarning):
+        assert read_c3d(path).names == got.names  # the same names every time
+
+
+def test_parameter_section_longer_than_its_block_count(tmp_path):
+    """Real class (5 files): parameter block count too small; the record chain is followed, like ezc3d."""
+    path = _ezc3d_file(tmp_path / "blocks.c3d", [f"m{i}" for i in range(8)])
+    raw = bytearray(path.read_bytes())
+    pstart = (raw[0] - 1) * 512
+    assert raw[pstart + 2] >= 2  # ezc3d's section spans several blocks
+    raw[pstart + 2] = 1
+    path.write_bytes(bytes(raw))
+    got = read_c3d(path)
+    assert got.names == tuple(f"m{i}" for i in range(8)) and got.rate == 60.0
+    np.testing.assert_array_equal(got.positions, _ezc3d_points(path).astype(np.float32))
+
+
+def test_analog_channels_between_the_points(tmp_path):
+    path = _ezc3d_file(tmp_path / "analog.c3d", ["a", "b", "c"], analog_channels=3)
+    np.testing.assert_array_equal(read_c3d(path).positions, _ezc3d_points(path).astype(np.float32))
+
+
+def _patch_param(path, group, name, fmt, value):
+    raw = bytearray(path.read_bytes())
+    struct.pack_into(fmt, raw, read_c3d_parameters(path)[(group, name)].offset, value)
+    path.write_bytes(bytes(raw))
+
+
+def test_point_used_one_less_than_stored_reads_what_the_data_holds(tmp_path):
+    path = _ezc3d_file(tmp_path / "used.c3d", ["a", "b", "c", "d"], t=40)
+    want = _ezc3d_points(path).astype(np.float32)
+    _patch_param(path, "POINT", "USED", "<h", 3)
+    with pytest.warns(UserWarning, match=r"used\.c3d: the file's counts disagree \(POINT:USED 3 vs header word 2 "
+                                         r"4\); reading 4 points"):
+        got = read_c3d(path)
+    np.testing.assert_array_equal(got.positions, want)
+
+
+def test_point_counts_that_fit_no_reading_are_refused(tmp_path):
+    path = _ezc3d_file(tmp_path / "used.c3d", ["a", "b", "c", "d"], t=40)
+    _patch_param(path, "POINT", "USED", "<h", 9)
+    raw = bytearray(path.read_bytes())
+    struct.pack_into("<H", raw, 2, 7)
+    path.write_bytes(bytes(raw))
+    with pytest.raises(FacebankError, match=r"used\.c3d: POINT:USED: the file's counts disagree \(POINT:USED 9 vs "
+                                            r"header word 2 7\) and neither fits the \d+ bytes of data for 40 frames"):
+        read_c3d(path)
+
+
+@pytest.mark.parametrize("off", [1, 2])
+def test_header_analog_word_off_by_one_or_two(tmp_path, off):
+    path = _ezc3d_file(tmp_path / "w3.c3d", ["a", "b", "c"], t=30)
+    want = _ezc3d_points(path).astype(np.float32)
+    raw = bytearray(path.read_bytes())
+    struct.pack_into("<H", raw, 4, off)  # header word 3: analog words a frame
+    path.write_bytes(bytes(raw))
+    np.testing.assert_array_equal(_ezc3d_points(path).astype(np.float32), want)  # ezc3d goes by ANALOG:*
+    with pytest.warns(UserWarning, match=rf"w3\.c3d: the file's counts disagree \(header word 3 \({off} analog"):
+        got = read_c3d(path)
+    np.testing.assert_array_equal(got.positions, want)
+
+
+def test_absurd_rate(tmp_path):
+    path = _ezc3d_file(tmp_path / "rate.c3d", ["a", "b"])
+    _patch_param(path, "POINT", "RATE", "<f", 1e-30)
+    with pytest.warns(UserWarning, match=r"rate\.c3d: POINT:RATE is 1e-30, outside 0.01\.\.1e\+06 Hz; using the "
+                                         r"header's 60 Hz"):
+        assert read_c3d(path).rate == 60.0
+    raw = bytearray(path.read_bytes())
+    struct.pack_into("<f", raw, 20, 1e-30)  # header word 11 too
+    path.write_bytes(bytes(raw))
+    with pytest.raises(FacebankError, match=r"rate\.c3d: POINT:RATE: 1e-30 Hz \(header word 11: 1e-30\), expected "
+                                            r"a frame rate between 0.01 and 1e\+06 Hz"):
+        read_c3d(path)
+
+
+def test_nan_frame_count_parameter_is_a_clean_error(tmp_path):
+    path = _ezc3d_file(tmp_path / "frames.c3d", ["a"])
+    raw = bytearray(path.read_bytes())
+    # retype POINT:FRAMES (int16, no dimensions) as a float holding NaN
+    fr = read_c3d_parameters(path)[("POINT", "FRAMES")]
+    assert fr.type == 2 and fr.dims == ()
+    raw[fr.offset - 2] = 4  # type byte: float
+    struct.pack_into("<f", raw, fr.offset, float("nan"))
+    path.write_bytes(bytes(raw))
+    with pytest.raises(FacebankError, match=r"frames\.c3d: POINT:FRAMES: nan, expected a whole number >= 0"):
+        read_c3d(path)

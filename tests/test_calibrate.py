@@ -113,3 +113,147 @@ def test_missing_reference_marker_is_reported():
     pos[0, 5] = np.nan
     with pytest.raises(FacebankError, match=r"markers \['m5'\] are missing in the reference frame 0"):
         calibrate(_bank(), _map(), rom.with_positions(pos))
+
+
+# ------------------------------------------------------------------------------------------------
+# the protocol: prior_solve (exact vs scipy) and fit_ratios (known ratios recovered)
+# ------------------------------------------------------------------------------------------------
+
+from scipy.optimize import lsq_linear  # noqa: E402
+
+from facebank.calibrate import fit_ratios, prior_solve  # noqa: E402
+from facebank.solve import rigid_columns  # noqa: E402
+
+
+def _scipy_l1(B, e, lo, hi, l1, ns):
+    """Reference: for each sign branch of the lo < 0 < hi shapes, the linear L1 term is a shift of e
+    (B^T delta = c/2), solved by lsq_linear(bvls); the best branch wins."""
+    both = [j for j in range(ns) if lo[j] < 0 < hi[j]]
+    best = (np.inf, None)
+    for signs in np.array(np.meshgrid(*[[1, -1]] * len(both))).reshape(len(both), -1).T if both else [[]]:
+        blo, bhi = lo.copy(), hi.copy()
+        slope = np.where(lo[:ns] >= 0, 1.0, -1.0)
+        for j, sg in zip(both, signs):
+            slope[j] = sg
+            (blo.__setitem__ if sg > 0 else bhi.__setitem__)(j, 0.0)
+        c = np.concatenate([l1 * slope, np.zeros(B.shape[1] - ns)])
+        delta = B @ np.linalg.solve(B.T @ B, c / 2)
+        x = lsq_linear(B, e - delta, bounds=(blo, bhi), method="bvls", tol=1e-12).x
+        obj = float(np.sum((B @ x - e) ** 2) + l1 * np.abs(x[:ns]).sum())
+        if obj < best[0]:
+            best = (obj, x)
+    return best
+
+
+@pytest.mark.parametrize("l1", [0.0, 0.05, 0.5])
+def test_prior_solve_is_exact_against_scipy(l1):
+    rng = np.random.default_rng(7)
+    K, N = 15, 8
+    A = rng.standard_normal((3 * K, N))
+    pts = rng.standard_normal((K, 3)) * 3
+    lo, hi = np.zeros(N), np.ones(N)
+    lo[2] = -0.5  # a shape allowed below 0: split exactly
+    E = (A @ rng.uniform(-0.3, 1.2, (N, 20))).T + rng.normal(0, 0.3, (20, 3 * K))
+    sol = prior_solve(A, E, lo=lo, hi=hi, l1=l1, rigid_points=pts)
+    assert sol.success and sol.weights.shape == (20, N) and sol.nuisance.shape == (20, 6)
+    B = np.hstack([A, rigid_columns(pts, 3)])
+    flo, fhi = np.r_[lo, np.full(6, -np.inf)], np.r_[hi, np.full(6, np.inf)]
+    for t in range(20):
+        obj, x = _scipy_l1(B, E[t], flo, fhi, l1, N)
+        assert sol.objective[t] == pytest.approx(obj, rel=1e-9)
+        np.testing.assert_allclose(np.r_[sol.weights[t], sol.nuisance[t]], x, atol=1e-7)
+    assert (sol.weights >= lo - 1e-12).all() and (sol.weights <= hi + 1e-12).all()
+
+
+def test_prior_solve_l1_keeps_opposite_shapes_from_cancelling():
+    """Two near-opposite shapes (cos -0.99): without L1 both switch on and cancel; with it, one does."""
+    rng = np.random.default_rng(1)
+    a = rng.standard_normal(30)
+    b = -a + 0.1 * rng.standard_normal(30)
+    A = np.stack([a, b], 1)
+    e = 0.5 * a + 0.3 * (a + b)  # a small motion that the pair explains only by cancelling
+    plain = prior_solve(A, e[None], lo=np.zeros(2), hi=np.ones(2) * 2).weights[0]
+    sparse = prior_solve(A, e[None], lo=np.zeros(2), hi=np.ones(2) * 2, l1=1.0).weights[0]
+    np.testing.assert_allclose(plain, [0.8, 0.3], atol=1e-9)  # both on, cancelling
+    assert sparse[1] == 0.0 and sparse[0] == pytest.approx(0.5, abs=0.05)
+
+
+def test_rigid_columns_absorb_a_small_rigid_motion():
+    rng = np.random.default_rng(2)
+    pts = rng.standard_normal((12, 3)) * 4
+    A = rng.standard_normal((36, 3)) * 0.3
+    w = np.array([0.4, 0.0, 0.7])
+    R = Rotation.from_euler("xyz", [0.5, -0.3, 0.2], degrees=True).as_matrix()
+    c = pts.mean(0)
+    rigid = ((pts - c) @ R.T + c + [0.05, -0.02, 0.03]) - pts
+    e = A @ w + rigid.ravel()
+    with_r = prior_solve(A, e[None], lo=np.zeros(3), hi=np.ones(3), rigid_points=pts)
+    without = prior_solve(A, e[None], lo=np.zeros(3), hi=np.ones(3))
+    np.testing.assert_allclose(with_r.weights[0], w, atol=2e-3)  # small-angle linearisation only
+    assert np.abs(without.weights[0] - w).max() > 5 * np.abs(with_r.weights[0] - w).max()
+
+
+def test_prior_solve_errors():
+    A = np.ones((6, 2))
+    with pytest.raises(FacebankError, match="E must have 6 columns"):
+        prior_solve(A, np.zeros((3, 5)), lo=np.zeros(2), hi=np.ones(2))
+    with pytest.raises(FacebankError, match="l1 must be a finite number >= 0"):
+        prior_solve(A, np.zeros((1, 6)), lo=np.zeros(2), hi=np.ones(2), l1=-1.0)
+
+
+def _performer(m_true, seed=0):
+    """A bank of 3 shapes over 10 moving vertices + 4 still skull vertices, a map bound to them, and a
+    take of a performer whose markers move m_true times the character's, resting 60% of the time."""
+    rng = np.random.default_rng(seed)
+    V = 14
+    verts = rng.uniform(-5, 5, (V, 3))
+    verts[:4] = [[0, 6, 0], [4, 6, 1], [-4, 6, 1], [0, 8, 3]]  # skull
+    deltas = np.zeros((3, V, 3))
+    deltas[:, 4:] = rng.normal(0, 0.5, (3, 10, 3))
+    bank = Bank(names=("a", "b", "c"), neutral=verts, deltas=deltas, face_sizes=[3], face_vertices=[0, 1, 2])
+    names = tuple(f"m{v}" for v in range(V))
+    neutral = {n: verts[v].tolist() for v, n in enumerate(names)}
+    mmap = MarkerMap(markers=tuple(MarkerEntry(name=n, vertex=v) for v, n in enumerate(names)), units="cm",
+                     extra={"stabilise": {"markers": list(names[:4])},
+                            "registration": {"scale": 1.0, "rotation": np.eye(3).tolist(),
+                                             "translation": [0.0, 0.0, 0.0], "linear": np.eye(3).tolist(),
+                                             "neutral": neutral}})
+    T = 400
+    w = np.zeros((T, 3))
+    on = rng.random(T) < 0.4
+    w[on] = rng.uniform(0, 0.9, (on.sum(), 3)) * (rng.random((on.sum(), 3)) < 0.6)
+    w[0] = 0.0  # frame 0 at rest: the known neutral
+    disp = np.einsum("tn,nvd->tvd", w, deltas) * np.asarray(m_true)[None, :, None]
+    pos = verts[None] + disp
+    head = Rotation.from_euler("xyz", rng.normal(0, 2, (T, 3)), degrees=True).as_matrix()
+    pos = np.einsum("tij,tvj->tvi", head, pos) + rng.normal(0, 1, (T, 1, 3))  # head moves
+    take = Take(names=names, positions=pos * 10.0, rate=60.0, units="mm")  # the performer in mm
+    return bank, mmap, take
+
+
+def test_fit_ratios_recovers_known_ratios():
+    m_true = np.ones(14)
+    m_true[4:] = np.linspace(0.7, 1.6, 10)
+    bank, mmap, take = _performer(m_true)
+    fit = fit_ratios(bank, mmap, take, l1=0.0, rigid=True, prior_mm=0.0, lowpass_hz=None, bounds=(0.5, 2.0),
+                     neutral="frame")
+    assert fit.converged
+    # the scale of (m, w) is fixed by m_k = 1 at no marker: ratios agree up to one common factor
+    r = fit.ratios[4:] / m_true[4:]
+    np.testing.assert_allclose(r / np.median(r), 1.0, atol=0.01)
+    np.testing.assert_allclose(fit.ratios[:4], 1.0)  # still markers: no data, no change
+    assert np.all(np.diff(fit.objective) <= 1e-9 * fit.objective[0])  # alternation never increases it
+    cal = fit.marker_map.extra["calibration"]
+    assert cal["method"] == "ratio" and set(cal["ratios"]) == set(mmap.names)
+
+
+def test_fit_ratios_prior_and_bounds():
+    m_true = np.ones(14)
+    m_true[4:] = 3.0  # beyond the bound
+    bank, mmap, take = _performer(m_true, seed=1)
+    fit = fit_ratios(bank, mmap, take, l1=0.0, prior_mm=0.0, lowpass_hz=None, bounds=(0.5, 2.0))
+    assert fit.ratios[4:].max() <= 2.0 and fit.ratios[4:].min() > 1.5
+    strong = fit_ratios(bank, mmap, take, l1=0.0, prior_mm=50.0, lowpass_hz=None)
+    assert np.abs(strong.ratios - 1).max() < np.abs(fit.ratios - 1).max() / 2  # pulled toward 1
+    with pytest.raises(FacebankError, match="bounds must satisfy 0 < lo <= 1 <= hi"):
+        fit_ratios(bank, mmap, take, bounds=(1.2, 2.0))

@@ -166,7 +166,7 @@ def test_a_full_character(bank_dir):
     assert ch.filter.lowpass_hz == 8.0 and ch.filter.causal == "one-euro"
     assert ch.filter.options() == {"min_cutoff": 1.5, "beta": 0.01}
     assert ch.solve.smoothness == 0.1 and ch.stabilise == ("Head1", "Head2", "Head3")
-    assert ch.marker_map.extra["stabilise"] == {"markers": ["Head1", "Head2", "Head3"]}  # the pipeline reads it
+    assert ch.stabilise == ("Head1", "Head2", "Head3")  # the pipeline reads it
     vm = ch.virtual_markers()
     assert vm.n_virtual == 2
     sb = ch.solve_binding()
@@ -181,7 +181,7 @@ def test_a_full_character(bank_dir):
     truth[names.index("jawOpen")] = 0.5
     real = ch.binding()
     e_real = (real.design(ch.solve_bank()) @ truth).reshape(-1, 3)
-    e = ch.solve_displacements(e_real)
+    e = ch.virtual_markers().augment(e_real)
     assert e.shape == (12, 3)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -361,7 +361,11 @@ def test_cli_check(bank_dir, capsys):
     assert 'bank.leave_out[0]: unknown expression "jawOpn"' in err and "Traceback" not in err
 
 
-def test_animate_solves_and_rigs(bank_dir):
+def test_pipeline_solves_and_rigs_offline_and_live_alike(bank_dir):
+    """A character's pipeline: a take and the same frames streamed give the same face and accessories."""
+    from facebank import Take
+    from facebank.options import SolveOptions
+
     root, bank = bank_dir
     ch = load_character(write(root, full_text(bank), "anim.toml"))
     names = ch.solve_bank().names
@@ -369,19 +373,27 @@ def test_animate_solves_and_rigs(bank_dir):
     truth[:, names.index("jawOpen")] = [0.0, 0.2, 0.4, 0.6]
     truth[:, names.index("brow_L")] = 0.3
     real = ch.binding()
-    e = (truth @ real.design(ch.solve_bank()).T).reshape(4, -1, 3)
+    p0 = real.points(ch.solve_bank().neutral)
+    pos = p0[None] + (truth @ real.design(ch.solve_bank()).T).reshape(4, -1, 3)
+    opts = SolveOptions(neutral=Take(names=real.names, positions=p0[None], rate=30, units="cm"), stabilise=())
+    pipe = ch.pipeline(opts)
+    take = Take(names=real.names, positions=pos, rate=30, units="cm")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        w, out = ch.animate(e)
-        w1, out1 = ch.animate(e[2])
-    assert w.shape == truth.shape and out.face.shape == (4, ch.character_bank().n_expressions)
-    np.testing.assert_allclose(w[:, names.index("jawOpen")], truth[:, names.index("jawOpen")], atol=0.05)
-    assert w1.shape == (len(names),) and out1.face.shape == (ch.character_bank().n_expressions,)
+        res = pipe.take(take)
+        stream = pipe.stream(neutral=opts.neutral.positions[0])  # the same float32 samples as the take
+        live = [stream.step(x, i / 30) for i, x in enumerate(take.positions)]
+    face = ch.rig().bank
+    assert res.weights.shape == (4, face.n_expressions) and res.names == face.names
+    np.testing.assert_allclose(res.weights[:, face.index("jawOpen")], truth[:, names.index("jawOpen")], atol=0.05)
+    np.testing.assert_allclose(np.stack([f.weights for f in live]), res.weights, atol=1e-9)
     teeth = ch.accessories[0].bank
-    np.testing.assert_allclose(out.accessories["teeth"][:, teeth.index("open")],
-                               out.face[:, ch.character_bank().index("jawOpen")], atol=1e-12)
-    with pytest.raises(FacebankError, match=r"expected displacements of shape \(T, 10, 3\)"):
-        ch.animate(np.zeros((2, 9, 3)))
+    np.testing.assert_allclose(res.rig.accessories["teeth"][:, teeth.index("open")],
+                               res.weights[:, face.index("jawOpen")], atol=1e-12)
+    np.testing.assert_allclose(live[2].rig.accessories["teeth"], res.rig.accessories["teeth"][2], atol=1e-9)
+    assert res.confidence.seen.tolist() == [1.0] * 4 and not res.confidence.held.any()
+    with pytest.raises(FacebankError, match=r"a frame must have shape \(10, 3\)"):
+        stream.step(np.zeros((9, 3)), 1.0)
 
 
 def test_solve_cli_exports_the_accessories(bank_dir, tmp_path):
@@ -402,7 +414,7 @@ def test_solve_cli_exports_the_accessories(bank_dir, tmp_path):
     p0 = real.points(ch.solve_bank().neutral)
     pos = p0[None] + (truth @ real.design(ch.solve_bank()).T).reshape(6, -1, 3)
     head = np.repeat(np.array([[[0.0, 0, 5], [3, 0, 5], [0, 3, 5]]]), 6, axis=0)  # the still head markers
-    stable = tuple(ch.marker_map.extra["stabilise"]["markers"])
+    stable = ch.stabilise
     take = write_trc(tmp_path / "t.trc", Take(names=real.names + stable, positions=np.concatenate([pos, head], 1),
                                               rate=30, units=ch.marker_map.units))
     out = tmp_path / "out"

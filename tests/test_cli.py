@@ -101,7 +101,10 @@ def test_the_animface_example_end_to_end(ict_dir, animface_dir, tmp_path, capsys
 
     names, times, w = read_weights_csv(out / "weights.csv")
     assert w.shape == (1499, 47) and "eyeLookUp_L" not in names  # left out by the character
-    assert (w >= 0).all() and (w <= 1).all()
+    from facebank.character import load_character
+
+    face = load_character(example).rig().bank  # within the character's own bounds (jawForward may retract)
+    assert (w >= face.lo - 1e-6).all() and (w <= face.hi + 1e-6).all()
     assert summary["residual_rms_mm"] < 4.0  # about 2.6 mm on this take
     assert main(["check", str(example)]) == 0
     assert "rank" in capsys.readouterr().out

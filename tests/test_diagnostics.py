@@ -79,7 +79,9 @@ def test_suggestions_and_text(diag):
     assert "rank 5 of 7" in text and "condition number inf" in text
     assert "expressions no marker sees (1): far" in text
     assert any(s.startswith("far is invisible to the markers: add a marker near vertex 38") for s in d.suggestions)
-    assert any("a and twice_a look alike" in s and "merge" in s and "bound" in s for s in d.suggestions)
+    # proportional everywhere: no marker helps, so no "add a marker near vertex 0" (issue 9)
+    assert any("a and twice_a are the same shape" in s and "leave one of them out" in s for s in d.suggestions)
+    assert not any("a and twice_a" in s and "add a marker" in s for s in d.suggestions)
     assert any("marker m_dead does not move" in s for s in d.suggestions)
 
 

@@ -99,7 +99,7 @@ def test_export_take_all_formats(tmp_path):
     pose[:, 0, 3] = np.linspace(0, 1, len(times))
     paths = export_take(tmp_path / "out", bank, w, times, head_pose=pose,
                         formats=("csv", "json", "glb", "gltf", "obj"), obj_frames=[0, 4])
-    assert set(paths) == {"csv", "json", "glb", "gltf", "obj"}
+    assert set(paths) == {"csv", "json", "glb", "gltf", "obj", "head"}  # head.csv: the head motion, re-exportable
     assert all(p.exists() for p in paths.values())
     names, t2, w2 = read_weights_csv(paths["csv"])
     assert names == NAMES
@@ -226,7 +226,7 @@ def test_model_head_pose_from_retarget_result():
     tk = Take(names=binding.names, positions=pos, rate=30.0)
     pose = np.tile(np.eye(4), (3, 1, 1))
     pose[:, 0, 3] = [0.0, 1.0, 2.0]
-    res = SimpleNamespace(head_pose=pose, take=tk, binding=binding)
+    res = SimpleNamespace(head_pose=pose, take=tk, binding=binding, neutral=pos[0].astype(np.float64), linear=None)
     out = model_head_pose(res, bank)
     np.testing.assert_allclose(out[:, 0, 3], [0.0, 1.0, 2.0], atol=1e-9)  # pure translation passes through
     assert model_head_pose(SimpleNamespace(head_pose=None), bank) is None

@@ -209,7 +209,7 @@ def test_bad_files(tmp_path):
         read_bank_gltf(tmp_path / "missing.glb")
     path = write_gltf(tmp_path / "f.gltf", grid_bank())
     path.with_suffix(".bin").unlink()
-    with pytest.raises(FacebankError, match=r"f\.gltf: buffers\[0\]\.uri 'f\.bin' not found"):
+    with pytest.raises(FacebankError, match=r"f\.gltf: buffers\[0\]\.uri: 'f\.bin' not found"):
         read_bank_gltf(path)
 
 

@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 def setup():
     bank, mmap = small_bank(), small_map()
     rx = Receiver()
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.address, filter="kalman",
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address, filter="kalman",
                      max_packet=4096)
     p = markers_for(bank, mmap, np.zeros((1, bank.n_expressions)))[0]
     srv.start()
@@ -139,7 +139,7 @@ def test_flood_at_ten_times_the_rate(tmp_path):
     """3 s at 2400 packets/s (10 x 240 Hz, a tenth garbage): bounded memory, answers, recovers."""
     bank, mmap = small_bank(), small_map()
     rx = Receiver()
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.address, filter="kalman")
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address, filter="kalman")
     p = markers_for(bank, mmap, np.zeros((1, bank.n_expressions)))[0]
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     replies = []

@@ -98,7 +98,7 @@ def test_end_to_end_matches_offline_solve(rx):
 
     demo = build_demo(frames=40, occlusion=0.05)
     take = demo.take
-    srv = LiveServer(demo.bank, demo.marker_map, listen=("127.0.0.1", 0), units=take.units, vmc=None,
+    srv = LiveServer(demo.bank, demo.marker_map, listen=("127.0.0.1", 0), neutral_frames=1, units=take.units, vmc=None,
                      osc=rx.address, filter="none")
     tx = _sender()
     got = {}
@@ -131,7 +131,7 @@ def test_causal_filter_live_equals_filter_then_offline_solve(rx):
     pos = markers_for(bank, mmap, w) + rng.normal(0, 0.05, (T, 16, 3))
     pos[10:13, 4] = np.nan  # bridged (3 frames <= max_gap)
     take = Take(names=mmap.names, positions=pos, rate=60.0, units="mm")
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.address, filter="kalman", max_gap=5)
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address, filter="kalman", max_gap=5)
     tx = _sender()
     live, left = [], []
     with srv:
@@ -148,7 +148,7 @@ def test_causal_filter_live_equals_filter_then_offline_solve(rx):
 def test_long_gap_is_bridged_then_left_out(rx):
     bank, mmap = small_bank(), small_map()
     p0 = markers_for(bank, mmap, np.zeros((1, bank.n_expressions)))[0]
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.address, filter="kalman", max_gap=3)
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address, filter="kalman", max_gap=3)
     tx = _sender()
     left = []
     with srv:
@@ -167,7 +167,7 @@ def test_long_gap_is_bridged_then_left_out(rx):
 def test_neutral_waits_for_a_complete_frame_and_can_be_recaptured(rx):
     bank, mmap = small_bank(), small_map()
     p0 = markers_for(bank, mmap, np.zeros((1, bank.n_expressions)))[0]
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.address, filter="none")
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address, filter="none")
     tx = _sender()
     with srv:
         incomplete = p0.copy()
@@ -192,7 +192,7 @@ def test_neutral_waits_for_a_complete_frame_and_can_be_recaptured(rx):
 
 def test_vmc_bundle_carries_every_shape_then_apply(rx):
     bank, mmap = small_bank(), small_map()
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=rx.address, osc=None, filter="none",
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=rx.address, osc=None, filter="none",
                      vmc_names=[f"S{i}" for i in range(bank.n_expressions)])
     p = markers_for(bank, mmap, np.array([[0.0] * 6, [0.5, 0, 0, 0, 0, 0]]))
     tx = _sender()
@@ -229,7 +229,7 @@ def test_vmc_without_bundles():
 
 def test_livelink_input_maps_arkit_weights_by_name(rx):
     bank = small_bank()
-    srv = LiveServer(bank, None, input="livelink", listen=("127.0.0.1", 0), vmc=None, osc=rx.address)
+    srv = LiveServer(bank, None, input="livelink", listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address)
     v = np.zeros(61)
     ark = arkit_names()
     v[ark.index("jawOpen")] = 0.6
@@ -264,7 +264,7 @@ def test_feed_receives_frames_with_markers(rx):
 
     bank, mmap = small_bank(), small_map()
     feed = WeightFeed("127.0.0.1", 0).start()
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.address, filter="none", feed=feed,
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address, filter="none", feed=feed,
                      feed_hz=0)
     p = markers_for(bank, mmap, np.zeros((1, 6)))[0]
     tx = _sender()
@@ -288,7 +288,7 @@ def test_feed_receives_frames_with_markers(rx):
 def test_status_line_and_bind_errors():
     bank, mmap = small_bank(), small_map()
     out = io.StringIO()
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, status=out, status_interval=0.05)
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, status=out, status_interval=0.05)
     t = threading.Thread(target=srv.serve, args=(0.3,))
     t.start()
     t.join(10)
@@ -298,11 +298,11 @@ def test_status_line_and_bind_errors():
         s2 = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s2.bind(("127.0.0.1", 0))
         try:
-            LiveServer(bank, mmap, listen=s2.getsockname(), vmc=None)
+            LiveServer(bank, mmap, listen=s2.getsockname(), neutral_frames=1, vmc=None)
         finally:
             s2.close()
     with pytest.raises(FacebankError, match="marker input needs a marker map"):
-        LiveServer(bank, None, listen=("127.0.0.1", 0), vmc=None)
+        LiveServer(bank, None, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None)
 
 
 def test_recording_during_a_session(tmp_path, rx):
@@ -310,7 +310,7 @@ def test_recording_during_a_session(tmp_path, rx):
     from facebank.live.recording import Recorder, read_recording
 
     bank, mmap = small_bank(), small_map()
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.address, filter="none")
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address, filter="none")
     f = srv.recorder_fields()
     rec = Recorder(tmp_path / "s.fbrec", markers=f["markers"], dims=f["dims"], names=f["names"], units=f["units"])
     srv.recorder = rec
@@ -360,7 +360,8 @@ def test_cli_live_records_and_solve_reads_the_session(tmp_path, rx, capsys):
     port = _free_port()
     session = tmp_path / "s.fbrec"
     argv = ["live", str(folder), "--map", str(mfile), "--listen", f"127.0.0.1:{port}", "--no-vmc",
-            "--osc", f"{rx.address[0]}:{rx.address[1]}", "--record", str(session), "--duration", "4", "--quiet"]
+            "--osc", f"{rx.address[0]}:{rx.address[1]}", "--record", str(session), "--duration", "4", "--quiet",
+            "--neutral-frames", "1"]
     result = {}
     t = threading.Thread(target=lambda: result.setdefault("rc", main(argv)))
     t.start()
@@ -411,7 +412,7 @@ def test_character_drives_its_accessories_live(tmp_path, rx):
         lines += [f"[markers.{m.name}]", f"vertex = {m.vertex}"]
     (tmp_path / "hero.toml").write_text("\n".join(lines) + "\n")
     ch = load_character(tmp_path / "hero.toml")
-    srv = LiveServer(ch.solve_bank(), character=ch, listen=("127.0.0.1", 0), vmc=None, osc=rx.address)
+    srv = LiveServer(ch.solve_bank(), character=ch, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address)
     face = ch.rig().bank.names  # the OBJ folder's order
     tn = ch.accessories[0].bank.names
     assert sorted(face) == sorted(bank.names) and srv.out_names == face + tuple(f"teeth.{n}" for n in tn)
@@ -431,12 +432,12 @@ def test_character_drives_its_accessories_live(tmp_path, rx):
 
 
 def test_neutral_from_a_tracker_that_never_sees_some_markers(rx):
-    from facebank.live.server import NEUTRAL_WAIT
+    from facebank.pipeline import NEUTRAL_WAIT
 
     bank, mmap = small_bank(), small_map()
     p0 = markers_for(bank, mmap, np.zeros((1, bank.n_expressions)))[0]
     p0[15] = np.nan  # never tracked
-    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), vmc=None, osc=rx.address, filter="none")
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address, filter="none")
     tx = _sender()
     with srv:
         for i in range(NEUTRAL_WAIT):

@@ -53,7 +53,7 @@ barycentric = [1, 0, 0]
 def test_round_trip(bank, tmp_path):
     m = _map("""units = "mm"
 [stabilise]
-markers = ["Chin"]
+markers = ["Chin", "Nose", "Brow"]
 [markers.Chin]
 vertex = 3
 [markers."Lip Upper"]
@@ -64,7 +64,7 @@ gain = [1.0, 2.0, 0.5]
     p = write_map(tmp_path / "out.toml", m, header="test")
     back = read_map(p)
     assert back.markers == m.markers and back.units == "mm"
-    assert back.extra["stabilise"]["markers"] == ["Chin"]
+    assert back.stabilise == ("Chin", "Nose", "Brow")
 
 
 @pytest.mark.parametrize("body, message", [
@@ -94,6 +94,35 @@ def test_duplicate_name_in_memory_map(bank):
         m.bind(bank)
 
 
-def test_parse_map_keeps_extra_tables():
-    m = parse_map({"units": "cm", "markers": {"A": {"vertex": 0}}, "registration": {"linear": [[1, 0, 0]] * 3}})
-    assert "registration" in m.extra
+def test_parse_map_types_its_tables():
+    m = parse_map({"units": "cm", "markers": {"A": {"vertex": 0}},
+                   "registration": {"linear": [[2, 0, 0], [0, 2, 0], [0, 0, 2]]}, "stabilise": {"markers": ["a", "b", "c"]}})
+    np.testing.assert_array_equal(m.linear, 2 * np.eye(3))
+    assert m.stabilise == ("a", "b", "c") and m.registration.scale == 1.0
+
+
+@pytest.mark.parametrize("tables, message", [
+    ({"registration": {"linear": [[1, 0], [0, 1]]}}, r"registration\.linear: expected a 3x3 matrix of finite numbers"),
+    ({"registration": {"linear": [[1, 0, 0]] * 3}}, r"registration\.linear: the matrix is singular"),
+    ({"registration": {"scale": 2.0}}, r"registration: needs linear = 3x3 matrix"),
+    ({"stablise": {"markers": ["a", "b", "c"]}}, r"\[stablise\]: unknown table \(did you mean \"stabilise\"\?\)"),
+    ({"stabilise": {"markers": 5}}, r"stabilise\.markers: expected a list of marker names, got 5"),
+    ({"stabilise": {"marker": ["a"]}}, r"stabilise\.marker: unknown key \(did you mean \"markers\"\?\)"),
+    ({"stabilise": {"markers": ["a", "a", "b"]}}, r"stabilise\.markers: need at least 3 distinct rigid markers"),
+])
+def test_map_tables_are_checked_once_when_read(tables, message):
+    """Typed [stabilise]/[registration] tables (issue 9): a bad one is one clean error, never a traceback later."""
+    with pytest.raises(FacebankError, match=message):
+        parse_map({"units": "cm", "markers": {"A": {"vertex": 0}}, **tables}, source="m.toml")
+
+
+@pytest.mark.parametrize("content, message", [
+    (b'units = "cm"\n[markers.A]\nvertex = 1 # caf\xe9\n', r"m\.toml: byte 41 is not UTF-8, expected a UTF-8 TOML file"),
+    (b"a = " + b"[" * 5000 + b"]" * 5000 + b"\n", r"m\.toml: not valid TOML \(arrays or tables nested too deeply\)"),
+    (b'units = []\n[markers.A]\nvertex = 1\n', r"m\.toml: units: unknown units \[\], expected one of"),
+])
+def test_toml_decoding_and_value_damage(tmp_path, content, message):
+    p = tmp_path / "m.toml"
+    p.write_bytes(content)
+    with pytest.raises(FacebankError, match=message):
+        read_map(p)

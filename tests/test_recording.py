@@ -84,14 +84,97 @@ def test_torn_tail_reads_back_the_complete_chunks(tmp_path, cut):
     np.testing.assert_array_equal(r.frames, np.arange(r.n_frames))
 
 
-def test_corrupt_chunk_stops_the_reader(tmp_path):
+def _chunks(data: bytes) -> list[tuple[bytes, int, int]]:
+    """(tag, offset, end) of every chunk of a clean file."""
+    hlen = struct.unpack_from("<I", data, 8)[0]
+    pos, out = 6 + 6 + hlen + 4, []
+    while pos < len(data):
+        tag, length, _ = struct.unpack_from("<4sII", data, pos)
+        out.append((tag, pos, pos + 12 + length))
+        pos += 12 + length
+    return out
+
+
+def test_corrupt_last_frames_chunk_is_reported_and_the_end_chunk_still_read(tmp_path):
     path = tmp_path / "s.fbrec"
     _record(path, audio=False)
     data = bytearray(path.read_bytes())
-    data[-40] ^= 0xFF  # inside the last frames chunk
+    frms = [c for c in _chunks(bytes(data)) if c[0] == b"FRMS"]
+    data[frms[-1][2] - 40] ^= 0xFF  # inside the last frames chunk
     (tmp_path / "bad.fbrec").write_bytes(bytes(data))
-    r = read_recording(tmp_path / "bad.fbrec")
-    assert r.n_frames == 11 and r.torn_bytes > 0
+    with pytest.warns(UserWarning, match=r"bad\.fbrec: 1 corrupt chunk\(s\) skipped \(first at byte \d+, \d+ bytes "
+                                         r"in all\): 39 frame\(s\) lost"):
+        r = read_recording(tmp_path / "bad.fbrec")
+    assert r.n_frames == 11 and r.frames_lost == 39 and r.end == {} and r.torn_bytes == 0
+
+
+def test_a_corrupt_chunk_in_the_middle_loses_only_its_frames(tmp_path):
+    """One bad chunk once dropped every later chunk unreported (471 of 589 frames gone, exit 0)."""
+    path = tmp_path / "s.fbrec"
+    rng = np.random.default_rng(1)
+    with Recorder(path, markers=["a", "b"], dims=3, names=["x"], rate=60.0) as rec:
+        for i in range(60):
+            rec.append_frame(i, i / 60, i / 60, rng.normal(size=(2, 3)), rng.random(1))
+            if i % 10 == 9:
+                rec.flush()  # six chunks of ten frames
+    data = bytearray(path.read_bytes())
+    frms = [c for c in _chunks(bytes(data)) if c[0] == b"FRMS"]
+    assert len(frms) == 6
+    data[frms[1][1] + 30] ^= 0x55  # the second chunk's payload
+    data[frms[3][1] + 1] ^= 0x55   # the fourth chunk's tag: its header no longer reads
+    bad = tmp_path / "bad.fbrec"
+    bad.write_bytes(bytes(data))
+    with pytest.warns(UserWarning, match=r"2 corrupt chunk\(s\) skipped .*: 20 frame\(s\) lost; the frames after "
+                                         r"them are read"):
+        r = read_recording(bad)
+    assert r.frames.tolist() == list(range(10)) + list(range(20, 30)) + list(range(40, 60))
+    assert r.frames_lost == 20 and [d[0] for d in r.damage] == [frms[1][1], frms[3][1]]
+    assert r.end == {} and r.take.n_frames == 40
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("markers", 5, r"header\.markers: expected a list of names, got 5"),
+    ("names", ["a", 3], r"header\.names: expected a list of names"),
+    ("dims", "3", r"header\.dims: expected 2 or 3, got '3'"),
+    ("rate", "fast", r"header\.rate: expected a frame rate >= 0 \(0 = unknown\), got 'fast'"),
+    ("units", 1, r"header\.units: expected a string, got 1"),
+])
+def test_header_fields_of_the_wrong_type(tmp_path, field, value, message):
+    import json
+    import zlib
+
+    header = {"format": "facebank session", "version": 1, "markers": ["a"], "dims": 3, "names": ["x"],
+              "units": "mm", "rate": 60.0, field: value}
+    js = json.dumps(header).encode()
+    f = tmp_path / "h.fbrec"
+    f.write_bytes(b"FBREC\0" + struct.pack("<HI", 1, len(js)) + js + struct.pack("<I", zlib.crc32(js)))
+    with pytest.raises(FacebankError, match=message):
+        read_recording(f)
+
+
+@pytest.mark.parametrize("start", [float("nan"), float("inf"), 1e15])
+def test_audio_with_an_impossible_start_is_skipped(tmp_path, start):
+    path = tmp_path / "a.fbrec"
+    with Recorder(path, markers=["a"], dims=3, names=["x"], rate=60.0) as rec:
+        rec.append_frame(0, 0.0, 0.0, np.zeros((1, 3)), np.zeros(1))
+        rec.append_audio(np.ones(100, np.int16), 8000, 0.0)
+        rec.append_audio(np.ones(100, np.int16), 8000, start)
+    with pytest.warns(UserWarning, match=r"1 audio chunk\(s\) with an impossible start, rate or size skipped"):
+        r = read_recording(path)
+    samples, rate, t0 = r.audio
+    assert samples.shape == (100, 1) and rate == 8000 and t0 == 0.0
+
+
+def test_audio_far_outside_the_session_is_left_out(tmp_path):
+    """A start of a day later passes the field check but would ask for gigabytes of silence."""
+    path = tmp_path / "a.fbrec"
+    with Recorder(path, markers=["a"], dims=3, names=["x"], rate=60.0) as rec:
+        rec.append_frame(0, 0.0, 0.0, np.zeros((1, 3)), np.zeros(1))
+        rec.append_frame(1, 1.0, 1.0, np.zeros((1, 3)), np.zeros(1))
+        rec.append_audio(np.ones(100, np.int16), 48000, 0.0)
+        rec.append_audio(np.ones(100, np.int16), 48000, 86400.0)
+    samples, _, _ = read_recording(path).audio
+    assert samples.shape == (100, 1)
 
 
 def test_bad_headers(tmp_path):

@@ -164,12 +164,84 @@ def test_register_on_the_ict_head_recovers_a_known_similarity(ict_bank, ict_land
     np.testing.assert_allclose(reg.marker_map.bind(ict_bank).points(ict_bank.neutral), V[lm[picks]], atol=1e-4)
 
 
+def test_register_does_not_snap_or_warp_by_default():
+    """A paired marker off the surface binds to its closest surface point, not to its paired vertex."""
+    bank = _grid_bank(bump=False)
+    markers = np.array([[0, 0, 0.0], [10, 0, 0], [0, 10, 0], [10, 10, 0], [5.0, 5.0, 0.4]])
+    reg = register(bank, list("abcde"), markers, {"a": 0, "b": 132, "c": 11, "d": 143, "e": 78}, units="mm")
+    e = reg.marker_map.markers[4]
+    assert e.vertex is None
+    np.testing.assert_allclose(reg.surface[4], [5.0, 5.0, 0.0], atol=0.3)  # the least-squares fit moves it a little
+    snapped = register(bank, list("abcde"), markers, {"a": 0, "b": 132, "c": 11, "d": 143, "e": 78}, units="mm",
+                       snap=True)
+    assert snapped.marker_map.markers[4].vertex == 78
+
+
+def test_read_pairs(tmp_path):
+    from facebank.register import read_pairs
+
+    (tmp_path / "lm.json").write_text('{"idx_to_landmark_verts": [5, 6, 7]}')
+    p = tmp_path / "pairs.toml"
+    p.write_text('landmarks = "lm.json"\nregion = [0, 100]\nstable = ["a", "b", "c"]\n'
+                 '[pairs]\na = { landmark = 2 }\nb = { vertex = 40 }\nc = 41\n')
+    pairs = read_pairs(p)
+    assert pairs.vertices == {"a": 7, "b": 40, "c": 41}
+    assert pairs.region == (0, 100) and pairs.stable == ("a", "b", "c")
+    p.write_text('[pairs]\na = { landmark = 9 }\n')
+    with pytest.raises(FacebankError, match="pairs.a: names a landmark but no landmark file"):
+        read_pairs(p)
+    (tmp_path / "vertex_indices.json").write_text("[1, 2]")
+    with pytest.raises(FacebankError, match="pairs.a: landmark 9 is out of range 0..1"):
+        read_pairs(p, bank_path=tmp_path)
+    p.write_text('[pairs]\na = { vertex = -1 }\n')
+    with pytest.raises(FacebankError, match="pairs.a: vertex must be an integer >= 0"):
+        read_pairs(p)
+    p.write_text('pair = 1\n[pairs]\na = 1\n')
+    with pytest.raises(FacebankError, match=r"unknown keys \['pair'\]"):
+        read_pairs(p)
+
+
+def test_take_linear_aligns_another_take_of_the_performer():
+    """A second take whose head frame is turned by a known rotation gets linear = s R Q^T."""
+    from facebank.register import take_linear
+
+    bank = _grid_bank()
+    rng = np.random.default_rng(4)
+    names = [f"m{i}" for i in range(8)]
+    X = rng.uniform(0, 10, (8, 3))
+    corr = {"m0": 0, "m1": 11, "m2": 132, "m3": 143}
+    reg = register(bank, names, X, corr, units="cm", stable=["m0", "m1", "m2", "m3"])
+    np.testing.assert_allclose(take_linear(reg.marker_map, names, X), reg.scale * reg.rotation, atol=1e-9)
+    Q = Rotation.from_euler("xyz", [4, -7, 2], degrees=True).as_matrix()
+    X2 = X @ Q.T + [1.0, 2.0, -3.0]  # the same face in a head frame turned by Q
+    L2 = take_linear(reg.marker_map, names, X2)
+    np.testing.assert_allclose(L2, reg.scale * reg.rotation @ Q.T, atol=1e-9)
+
+
+def test_protocol_map_roundtrips_nested_tables(tmp_path):
+    from facebank.calibrate import ratio_vector, with_ratios
+    from facebank.formats.maptoml import read_map
+    from facebank.register import write_protocol_map
+
+    bank = _grid_bank(bump=False)
+    markers = np.array([[0, 0, 0.0], [10, 0, 0], [0, 10, 0], [10, 10, 0], [3.3, 4.4, 0.7]])
+    reg = register(bank, list("abcde"), markers, {"a": 0, "b": 132, "c": 11, "d": 143}, units="mm",
+                   stable=["a", "b", "c"])
+    mm = with_ratios(reg.marker_map, {"e": 1.25, "a": 1.0}, l1=0.03)
+    back = read_map(write_protocol_map(tmp_path / "m.toml", mm))
+    np.testing.assert_allclose(ratio_vector(back), [1, 1, 1, 1, 1.25])
+    ref = back.extra["registration"]["neutral"]
+    np.testing.assert_allclose(ref["e"], reg.transformed[4], atol=1e-8)
+    assert back.extra["calibration"]["l1"] == 0.03
+
+
 def test_shipped_animface_map_is_reproducible(ict_dir, animface_dir, tmp_path):
     """examples/animface-ict.toml is what examples/make_animface_map.py makes, and it binds every marker."""
     import subprocess
     import sys
     from pathlib import Path
 
+    from facebank.calibrate import ratio_vector
     from facebank.formats.c3d import read_c3d
     from facebank.formats.maptoml import read_map
 
@@ -183,8 +255,28 @@ def test_shipped_animface_map_is_reproducible(ict_dir, animface_dir, tmp_path):
     for a, b in zip(mmap.markers, again.markers):  # numerically, not byte for byte (BLAS differ)
         assert (a.vertex, a.triangle) == (b.vertex, b.triangle), a.name
         np.testing.assert_allclose(a.barycentric or (1, 0, 0), b.barycentric or (1, 0, 0), atol=1e-6)
-        np.testing.assert_allclose(a.gain, b.gain, rtol=1e-4)
+        assert a.gain == (1.0, 1.0, 1.0)  # the protocol leaves gains at 1
+    np.testing.assert_allclose(ratio_vector(mmap), ratio_vector(again), rtol=1e-4)
     take = read_c3d(animface_dir / "CheeksMoCap.c3d")
     assert set(mmap.names) == set(take.names) and len(mmap.names) == 41
     assert mmap.extra["stabilise"]["markers"] == ["ForeHead_L", "ForeHead_M", "ForeHead_R", "NoseTop"]
-    assert any(e.gain != (1.0, 1.0, 1.0) for e in mmap.markers)
+    m = dict(zip(mmap.names, ratio_vector(mmap)))
+    assert 0.8 < m["Chin"] < 1.3 and m["Mouth_Up"] > 1.2  # jaw ~1, upper lip moves more than ICT's
+
+
+def test_register_cli_on_the_animface_take(ict_dir, animface_dir, tmp_path):
+    from pathlib import Path
+
+    from facebank.cli import main
+    from facebank.formats.maptoml import read_map
+
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "reg.toml"
+    rc = main(["register", str(animface_dir / "CheeksMoCap.c3d"), "--bank", str(ict_dir), "--neutral",
+               "generic_neutral_mesh", "--pairs", str(repo / "examples" / "animface-ict-pairs.toml"), "-o", str(out)])
+    assert rc == 0
+    mm = read_map(out)
+    assert len(mm.names) == 41 and all(e.vertex is None for e in mm.markers)  # no snapping
+    assert 0.85 < mm.extra["registration"]["scale"] < 0.92
+    assert main(["register", str(animface_dir / "CheeksMoCap.c3d"), "--bank", str(ict_dir), "--pairs",
+                 str(tmp_path / "none.toml"), "-o", str(out)]) == 2

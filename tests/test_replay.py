@@ -118,7 +118,7 @@ def test_edit_errors(tmp_path):
     f.write_text("[scale]\njawOpen = 'big'\n")
     with pytest.raises(FacebankError, match="scale.jawOpen: expected a finite number"):
         read_edits(f)
-    with pytest.raises(FacebankError, match="unknown shape 'jawOpn' \\(did you mean jawOpen\\?\\)"):
+    with pytest.raises(FacebankError, match="unknown shape 'jawOpn' \\(did you mean \"jawOpen\"\\?\\)"):
         apply_edits(["jawOpen"], np.zeros(2), np.zeros((2, 1)), read_edits({"scale": {"jawOpn": 1.0}}))
 
 

@@ -133,4 +133,4 @@ def test_cli_report(tmp_path, capsys):
     for name in ("weights.png", "filtering.png", "summary.json", "summary.txt"):
         assert f"{out / name}" in text and (out / name).exists()
     assert main(["report", str(src), "--bank", "x", "-o", str(out)]) == 2
-    assert "residuals need all of --take, --bank and --map" in capsys.readouterr().err
+    assert "residuals need --take and --bank with --map (or a character file as --bank)" in capsys.readouterr().err

@@ -256,7 +256,7 @@ def test_tracker_drives_facebank_live(video):
     mm = read_map(MAPS["demo"])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        live = LiveServer(bank, mm, listen=("127.0.0.1", 0), vmc=None, osc=None)
+        live = LiveServer(bank, mm, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=None)
     live.start()
     try:
         host, port = live.address[:2]

@@ -427,7 +427,7 @@ def test_live_server_publishes_through_the_viewer(demo):
         warnings.simplefilter("ignore")
         viewer = start_viewer(demo.bank, demo.binding, port=0, marker_map=demo.marker_map,
                               on_message=lambda m: holder["live"].on_feed_message(m))
-        live = holder["live"] = LiveServer(demo.bank, demo.marker_map, listen=("127.0.0.1", 0), vmc=None,
+        live = holder["live"] = LiveServer(demo.bank, demo.marker_map, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None,
                                            osc=None, feed=viewer, filter="none", feed_hz=1000.0,
                                            neutral=demo.binding.points(demo.bank.neutral))
     viewer.set_hello(live.hello())

@@ -11,6 +11,7 @@ import argparse
 import importlib
 import pkgutil
 import sys
+import warnings
 
 from ..errors import FacebankError
 
@@ -31,14 +32,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _print_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    # a user reads one line per warning, not a source location
+    print(f"warning: {message}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    show = warnings.showwarning
+    warnings.showwarning = _print_warning
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            warnings.showwarning = _print_warning
+            return int(args.func(args) or 0)
     except FacebankError as exc:
         print(f"facebank {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -48,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `facebank ... | head`: the reader left, nothing is wrong
         sys.stderr.close()
         return 0
+    finally:
+        warnings.showwarning = show
 
 
 if __name__ == "__main__":  # pragma: no cover

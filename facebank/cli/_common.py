@@ -1,13 +1,18 @@
-"""Argument helpers shared by the sub-commands: load a bank + map, or a character file."""
+"""Argument helpers shared by the sub-commands: inputs (a bank + map, or a character), the solve options,
+and the output folder (validated first, written through a staging folder, moved into place at the end)."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import shutil
 from pathlib import Path
 
 from ..bank import Bank
 from ..binding import MarkerMap
 from ..errors import FacebankError
+from ..options import Noise, SolveOptions, WeightFilter
 
 
 def add_bank_arguments(p: argparse.ArgumentParser) -> None:
@@ -16,38 +21,36 @@ def add_bank_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--neutral", default="neutral", metavar="NAME",
                    help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
     p.add_argument("--map", dest="map", metavar="MAP.toml",
-                   help="marker map (TOML); not needed with a character file")
+                   help="marker map (TOML); not with a character file, which brings its own")
 
 
 def load_bank_any(path: str | Path, neutral: str = "neutral") -> Bank:
-    """A bank from a folder of OBJs or a glTF/GLB file."""
+    """A bank from a folder of OBJs or a glTF/GLB file (``facebank.character.load_source``)."""
+    from ..character.schema import BankSource, load_source
+
     path = Path(path)
-    if path.is_dir():
-        from ..formats.obj import load_bank
-
-        return load_bank(path, neutral=neutral)
-    if path.suffix.lower() in (".glb", ".gltf"):
-        from ..formats.gltf import read_bank_gltf
-
-        return read_bank_gltf(path)
     if not path.exists():
         raise FacebankError(f"{path}: no such file or folder")
-    raise FacebankError(f"{path}: expected a folder of OBJ files, a .glb/.gltf file or a character .toml")
+    if path.is_file() and path.suffix.lower() == ".toml":
+        raise FacebankError(f"{path}: a character file is not a bank here; pass its bank's folder or .glb")
+    return load_source(BankSource(path, neutral), "cm", str(path))
 
 
 def load_inputs(args: argparse.Namespace) -> tuple[Bank, MarkerMap | None, object | None]:
-    """(bank, marker map, character or None) from the BANK/--neutral/--map arguments."""
+    """(bank, marker map, character or None) from the BANK/--neutral/--map arguments.
+
+    With a character file the bank is its solve bank and the map its own; ``--map`` is refused there
+    (edit the character's ``map =`` instead), so no argument is silently ignored.
+    """
     path = Path(args.bank)
     if path.suffix.lower() == ".toml" and path.is_file():
         from ..character import load_character
 
-        character = load_character(path)
-        mmap = character.marker_map
         if getattr(args, "map", None):
-            from ..formats.maptoml import read_map
-
-            mmap = read_map(args.map)
-        return character.solve_bank(), mmap, character
+            raise FacebankError(f"--map: {path} is a character file and brings its own map; "
+                                "change its map = ... (or pass a bank folder with --map)")
+        character = load_character(path)
+        return character.solve_bank(), character.marker_map, character
     bank = load_bank_any(path, args.neutral)
     mmap = None
     if getattr(args, "map", None):
@@ -55,6 +58,139 @@ def load_inputs(args: argparse.Namespace) -> tuple[Bank, MarkerMap | None, objec
 
         mmap = read_map(args.map)
     return bank, mmap, None
+
+
+def load_face(path: str | Path, neutral: str = "neutral"):
+    """(face bank, character or None) for the commands that take weights: a bank, or a character file
+    whose face bank (splits, sub-banks) the weights index."""
+    p = Path(path)
+    if p.suffix.lower() == ".toml" and p.is_file():
+        from ..character import load_character
+
+        ch = load_character(p)
+        return ch.rig().bank, ch
+    return load_bank_any(p, neutral), None
+
+
+# ---------------------------------------------------------------------------------------------- options
+
+def add_solve_options(p: argparse.ArgumentParser) -> None:
+    """The flags of ``SolveOptions``: every one reaches the pipeline, with or without a character."""
+    g = p.add_argument_group("solve options (a character file's [solve]/[filter]/[neutral] give defaults)")
+    g.add_argument("--neutral-frame", type=int, metavar="N", help="frame of TAKE holding the neutral face")
+    g.add_argument("--neutral-take", metavar="FILE", help="a separate take whose first frame is the neutral face")
+    g.add_argument("--neutral-method", choices=["frame", "density"],
+                   help="density: each marker's nearest trajectory density peak to the neutral frame")
+    g.add_argument("--stabilise", metavar="M1,M2,...|none",
+                   help="stable markers for head stabilisation (default: the map's [stabilise]); none: off")
+    g.add_argument("--lowpass", type=float, metavar="HZ", help="zero-phase low-pass of the markers before solving")
+    g.add_argument("--smooth", type=float, metavar="MU", help="per-frame temporal smoothness mu")
+    g.add_argument("--temporal", metavar="MU1[,MU2]",
+                   help="solve the whole take at once with first (and second) difference penalties")
+    g.add_argument("--method", choices=["auto", "normal", "lsq"], help="solver path")
+    g.add_argument("--l1", type=float, metavar="BETA", help="sparsity prior beta * sum|w| (model units squared)")
+    g.add_argument("--rigid", action=argparse.BooleanOptionalAction, default=None,
+                   help="free rigid-motion columns absorb head motion stabilisation left")
+    g.add_argument("--post", metavar="KIND", help="post-filter of the weights: gaussian[:SIGMA] or savgol[:WINDOW[,ORDER]]")
+    g.add_argument("--noise", metavar="STD[,SEED]", help="re-introduce seeded noise on the weight curves")
+    g.add_argument("--hold", choices=["last", "rest"], help="a frame with no marker: hold the last pose or rest")
+    g.add_argument("--allow-partial", action="store_true",
+                   help="go on when the take carries fewer than half of the map's markers")
+
+
+def solve_options(args: argparse.Namespace, base: SolveOptions | None = None) -> SolveOptions:
+    """The run's options: ``base`` (a character's, or the defaults) with the flags given laid over it."""
+    from ..formats import read_take
+
+    base = base or SolveOptions()
+    neutral = None
+    if getattr(args, "neutral_take", None):
+        if args.neutral_frame is not None:
+            raise FacebankError("--neutral-take and --neutral-frame: give one neutral, not both")
+        neutral = read_take(args.neutral_take)
+    elif getattr(args, "neutral_frame", None) is not None:
+        neutral = args.neutral_frame
+    stab = None
+    if args.stabilise:
+        stab = () if args.stabilise.strip().lower() == "none" else tuple(s.strip() for s in args.stabilise.split(",") if s.strip())
+    noise = None
+    if args.noise:
+        parts = args.noise.split(",")
+        try:
+            noise = Noise(std=float(parts[0]), seed=int(parts[1]) if len(parts) > 1 else 0)
+        except (ValueError, IndexError):
+            raise FacebankError(f"--noise: expected STD[,SEED], got {args.noise!r}") from None
+    try:
+        return base.override(neutral=neutral, neutral_method=args.neutral_method, stabilise=stab,
+                             lowpass_hz=args.lowpass, smoothness=args.smooth, temporal=_temporal(args.temporal),
+                             method=args.method, l1=args.l1, rigid=args.rigid,
+                             weight_filter=WeightFilter.parse(args.post) if args.post else None, noise=noise,
+                             hold=args.hold, allow_partial=True if args.allow_partial else None)
+    except FacebankError as exc:
+        msg = str(exc)
+        raise FacebankError(msg if msg.startswith("--") else f"solve options: {msg}") from None
+
+
+def _temporal(text: str | None) -> tuple[float, float] | None:
+    if not text:
+        return None
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise FacebankError(f"--temporal: expected MU1 or MU1,MU2 (numbers), got {text!r}") from None
+    if len(parts) not in (1, 2) or min(parts) < 0:
+        raise FacebankError(f"--temporal: expected one or two numbers >= 0, got {text!r}")
+    return (parts[0], parts[1] if len(parts) == 2 else 0.0)
+
+
+# ---------------------------------------------------------------------------------------------- outputs
+
+def check_output_dir(path: str | Path, what: str = "-o") -> Path:
+    """The output folder, checked before anything runs: not a file, and creatable."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise FacebankError(f"{what} {out}: exists and is not a folder")
+    parent = out if out.exists() else next((p for p in out.parents if p.exists()), Path("."))
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise FacebankError(f"{what} {out}: cannot write into {parent}")
+    return out
+
+
+@contextlib.contextmanager
+def staged_output(path: str | Path, what: str = "-o"):
+    """Write into a staging folder beside ``path`` and move its contents into ``path`` when the block
+    ends without an error; on an error nothing is left behind. Yields the staging folder."""
+    out = check_output_dir(path, what)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir(parents=True)
+    try:
+        yield stage
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    out.mkdir(parents=True, exist_ok=True)
+    for item in sorted(stage.iterdir()):
+        dst = out / item.name
+        if dst.is_dir() and not dst.is_symlink():
+            shutil.rmtree(dst)
+        elif dst.exists() or dst.is_symlink():
+            dst.unlink()
+        os.replace(item, dst)
+    shutil.rmtree(stage, ignore_errors=True)
+
+
+def final_paths(paths: dict, stage: Path, out: Path) -> dict:
+    """Paths inside the staging folder -> where they are once moved into ``out``."""
+    res = {}
+    for k, p in paths.items():
+        p = Path(p)
+        try:
+            res[k] = out / p.relative_to(stage)
+        except ValueError:
+            res[k] = p
+    return res
 
 
 def parse_frames(text: str | None, n_frames: int) -> list[int]:
@@ -79,8 +215,17 @@ def parse_frames(text: str | None, n_frames: int) -> list[int]:
 
 
 def note_first_compile() -> None:
-    """Say so when the compiled kernels have no cache yet (the first run compiles them for ~30 s)."""
-    cache = Path(__file__).resolve().parents[1] / "__pycache__"
-    if not any(cache.glob("_bvls*.nbi")):
+    """Say so when the compiled kernels have no cache yet (the first run compiles them for ~30 s).
+
+    numba keeps its cache below ``NUMBA_CACHE_DIR`` when set (mirroring the package's path there), else in
+    the package's ``__pycache__``.
+    """
+    root = os.environ.get("NUMBA_CACHE_DIR")
+    if root:
+        pkg = Path(root) / Path(__file__).resolve().parents[1].relative_to(Path(__file__).resolve().anchor)
+        found = pkg.is_dir() and any(pkg.rglob("_bvls*.nbi"))
+    else:
+        found = any((Path(__file__).resolve().parents[1] / "__pycache__").glob("_bvls*.nbi"))
+    if not found:
         print("first run: compiling the solver and rebuild kernels (about 30 s; cached for later runs)",
               flush=True)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import FacebankError
 from ._common import parse_frames
 
@@ -14,7 +16,11 @@ def register(sub) -> None:
                        description="Read a weights file (.csv 'frame,time,<names>' or .json; ARKit names are "
                                    "mapped onto the bank's through the alias table) and export it.")
     p.add_argument("weights", metavar="WEIGHTS", help="weights file (.csv or .json) written by solve or edited")
-    p.add_argument("--bank", required=True, metavar="BANK", help="folder of OBJ expressions or a .glb/.gltf")
+    p.add_argument("--bank", required=True, metavar="BANK",
+                   help="folder of OBJ expressions, a .glb/.gltf, or a character .toml (its split shapes, "
+                        "sub-banks and accessories are exported too)")
+    p.add_argument("--head", metavar="HEAD.csv",
+                   help="head motion to animate (default: head.csv beside WEIGHTS when present)")
     p.add_argument("--neutral", default="neutral", metavar="NAME",
                    help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
     p.add_argument("-o", "--out", default="facebank-out/export", metavar="OUTDIR", help="output folder")
@@ -25,7 +31,7 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="the weights as JSON")
     p.add_argument("--csv", action="store_true", help="the weights as CSV (with --arkit: renamed)")
     p.add_argument("--arkit", action="store_true", help="ARKit-52 names in the written weights files")
-    p.add_argument("--units", default="cm", help="units of the bank, for glTF's metres (default cm)")
+    p.add_argument("--units", help="units of the bank, for glTF's metres (default: the character's, else cm)")
     p.add_argument("--name", default="face", help="node name and file stem of the glTF (default face)")
     p.set_defaults(func=run)
 
@@ -39,10 +45,11 @@ def run(args: argparse.Namespace) -> int:
     from ..export import export_take
     from ..formats.weights import read_weights
     from ..names import conform_weights
-    from ._common import load_bank_any
+    from ._common import check_output_dir, final_paths, load_face, staged_output
 
+    out = check_output_dir(args.out)
     names, times, weights = read_weights(args.weights)
-    bank = load_bank_any(args.bank, args.neutral)
+    bank, character = load_face(args.bank, args.neutral)
     w, dropped, undriven = conform_weights(names, weights, bank.names)
     if len(undriven) == bank.n_expressions:
         raise FacebankError(f"{args.weights}: none of its {len(names)} columns ({', '.join(names[:4])}...) "
@@ -52,15 +59,35 @@ def run(args: argparse.Namespace) -> int:
               f"{_some(dropped)}")
     if undriven:
         print(f"warning: {len(undriven)} expressions have no column and stay at 0: {_some(undriven)}")
+    head = _head(args, times)
     formats = [f for f in ("csv", "json", "glb", "gltf") if getattr(args, f)]
     frames = parse_frames(args.obj_frames, len(w)) if args.obj_frames else None
     if args.obj or frames:
         formats.append("obj")
     if not formats:
         formats = ["glb"]
-    paths = export_take(Path(args.out), bank, w, times, formats=formats, arkit=args.arkit, obj_frames=frames,
-                        name=args.name, units=args.units, progress=True)
-    print(f"exported {len(w)} frames x {bank.n_expressions} expressions from {args.weights}")
-    for label, p in paths.items():
+    units = args.units or (character.marker_map.units if character is not None else "cm")
+    with staged_output(out) as stage:
+        paths = export_take(stage, bank, w, times, head_pose=head, formats=formats, arkit=args.arkit,
+                            obj_frames=frames, name=args.name, units=units, progress=True,
+                            rig=None if character is None else character.rig())
+    print(f"exported {len(w)} frames x {bank.n_expressions} expressions from {args.weights}"
+          + ("" if head is None else " with the head motion"))
+    for label, p in final_paths(paths, stage, out).items():
         print(f"{label}: {p}")
     return 0
+
+
+def _head(args: argparse.Namespace, times: np.ndarray):
+    from ..formats.headpose import read_head_csv
+
+    path = Path(args.head) if args.head else Path(args.weights).with_name("head.csv")
+    if not path.is_file():
+        if args.head:
+            raise FacebankError(f"--head {path}: no such file")
+        return None
+    t, poses = read_head_csv(path)
+    if len(t) != len(times) or not np.allclose(t, times, atol=1e-5):
+        raise FacebankError(f"{path}: {len(t)} head poses at times that do not match the {len(times)} frames "
+                            f"of {args.weights}")
+    return poses

@@ -38,12 +38,14 @@ def register(sub) -> None:
     p.add_argument("--2d", dest="two_d", action="store_true", help="markers carry x y only")
     p.add_argument("--units", help="units of the incoming markers (default: the map's units)")
     p.add_argument("--neutral-take", metavar="FILE", help="a take whose first frame is the neutral face "
-                   "(default: the first complete frame received; /facebank/neutral re-captures)")
-    p.add_argument("--filter", choices=["kalman", "one-euro", "none"], default="kalman",
-                   help="causal marker filter with prediction (default kalman; a character's [filter] wins)")
-    p.add_argument("--max-gap", type=int, default=8, metavar="FRAMES",
+                   "(default: the median of the first complete frames; /facebank/neutral re-captures)")
+    p.add_argument("--filter", choices=["kalman", "one-euro", "none"],
+                   help="causal marker filter with prediction (default: the character's [filter], else kalman)")
+    p.add_argument("--max-gap", type=int, metavar="FRAMES",
                    help="frames a missing marker is bridged by prediction (default 8)")
-    p.add_argument("--smooth", type=float, default=0.0, metavar="MU", help="temporal smoothness of the solve")
+    p.add_argument("--smooth", type=float, metavar="MU", help="temporal smoothness of the solve")
+    p.add_argument("--neutral-frames", type=int, default=10, metavar="N",
+                   help="complete frames whose per-marker median is the neutral face (default 10)")
     p.add_argument("--arkit-map", metavar="FILE", help="phone inputs: TOML/JSON mapping {bank_expr = {arkitName = c}}")
     p.add_argument("--rate", type=float, default=0.0, metavar="HZ", help="nominal input rate (recorded)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -72,11 +74,14 @@ def run(args: argparse.Namespace) -> int:
     neutral = None
     if args.neutral_take:
         from ..formats import read_take
-        from ..retarget import neutral_pose
+        from ..pipeline import neutral_pose
 
         nt = read_take(args.neutral_take)
         names = (character.marker_map if character is not None else mmap).names
-        neutral = neutral_pose(nt.select([n for n in names if n in nt.names]), 0)
+        absent = [n for n in names if n not in nt.names]
+        if absent:
+            raise FacebankError(f"--neutral-take {args.neutral_take}: lacks the map's markers {absent[:8]}")
+        neutral = neutral_pose(nt.select(list(names)), 0)[:, : (2 if args.two_d else 3)]
         if args.units is None and nt.units != "px":
             args.units = nt.units
     arkit_matrix = read_arkit_mapping(args.arkit_map, out_bank.names) if args.arkit_map else None
@@ -107,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     server = LiveServer(bank, mmap, character=character, input=args.input, listen=listen,
                         dims=2 if args.two_d else 3, units=args.units, vmc=vmc, osc=osc, vmc_names=vmc_names,
                         feed=feed, filter=args.filter, max_gap=args.max_gap, neutral=neutral,
-                        smoothness=args.smooth, arkit_matrix=arkit_matrix, status=not args.quiet,
+                        neutral_frames=args.neutral_frames, smoothness=args.smooth, arkit_matrix=arkit_matrix, status=not args.quiet,
                         status_interval=0.5 if interactive else 5.0, rate=args.rate, realtime=args.realtime)
     box.append(server)
     if viewer is not None:

@@ -17,10 +17,11 @@ def register(sub) -> None:
                                    "the per-marker residual of these weights (e.g. after hand edits).")
     p.add_argument("weights", metavar="WEIGHTS", help="weights file (.csv or .json)")
     p.add_argument("--take", metavar="TAKE", help="the take the weights were solved from (.trc, .c3d, .csv)")
-    p.add_argument("--bank", metavar="BANK", help="folder of OBJ expressions or a .glb/.gltf (for residuals)")
+    p.add_argument("--bank", metavar="BANK", help="folder of OBJ expressions, a .glb/.gltf or a character .toml "
+                   "(for residuals)")
     p.add_argument("--neutral", default="neutral", metavar="NAME", help="stem of the neutral OBJ in BANK")
     p.add_argument("--map", metavar="MAP.toml", help="marker map (for residuals)")
-    p.add_argument("--neutral-frame", type=int, default=0, metavar="N", help="frame of TAKE holding the neutral face")
+    p.add_argument("--neutral-frame", type=int, metavar="N", help="frame of TAKE holding the neutral face")
     p.add_argument("--stabilise", metavar="M1,M2,...", help="stable markers (default: the map's)")
     p.add_argument("--lowpass", type=float, metavar="HZ", help="low-pass used in the solve (for the filter plot)")
     p.add_argument("--truth", metavar="WEIGHTS", help="known weights to compare with (synthetic takes)")
@@ -30,6 +31,9 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..formats.weights import read_weights
+    from ._common import check_output_dir
+
+    check_output_dir(args.out)
     from ..report import write_report
 
     names, times, weights = read_weights(args.weights)
@@ -41,8 +45,9 @@ def run(args: argparse.Namespace) -> int:
         kw["true_weights"], _, _ = conform_weights(tn, tw, names)
         if kw["true_weights"].shape != weights.shape:
             raise FacebankError(f"{args.truth}: {len(tw)} frames, {args.weights} has {len(weights)}")
-    if (args.bank or args.map) and not (args.bank and args.map and args.take):
-        raise FacebankError("report: residuals need all of --take, --bank and --map")
+    is_char = bool(args.bank) and Path(args.bank).suffix.lower() == ".toml"
+    if (args.bank or args.map) and not (args.bank and (args.map or is_char) and args.take):
+        raise FacebankError("report: residuals need --take and --bank with --map (or a character file as --bank)")
     if args.take:
         from ..formats import read_take
 
@@ -56,28 +61,43 @@ def run(args: argparse.Namespace) -> int:
 
             kw["filtered_take"] = lowpass(take, args.lowpass)
         if args.bank:
-            from ..formats.maptoml import read_map
             from ..names import conform_weights
-            from ..retarget import retarget
+            from ..options import SolveOptions
+            from ..pipeline import FramePipeline
             from ._common import load_bank_any
 
-            bank = load_bank_any(args.bank, args.neutral)
-            mmap = read_map(args.map)
-            w, _, _ = conform_weights(names, weights, bank.names)
+            if Path(args.bank).suffix.lower() == ".toml" and Path(args.bank).is_file():
+                from ..character import load_character
+
+                if args.map:
+                    raise FacebankError(f"--map: {args.bank} is a character file and brings its own map")
+                ch = load_character(args.bank)
+                pipe = FramePipeline.from_character(ch)
+            else:
+                from ..formats.maptoml import read_map
+
+                pipe = FramePipeline.from_map(load_bank_any(args.bank, args.neutral), read_map(args.map),
+                                              dims=min(take.dims, 3))
+            opts = pipe.options.override(
+                neutral=args.neutral_frame, lowpass_hz=args.lowpass,
+                stabilise=tuple(args.stabilise.split(",")) if args.stabilise else None)
+            w, _, _ = conform_weights(names, weights, pipe.names)
             # the same pipeline as the solve, so the residual is measured on the same displacements
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                res = retarget(bank, mmap, take, neutral=args.neutral_frame, lowpass_hz=args.lowpass,
-                               stabilise=args.stabilise.split(",") if args.stabilise else None)
+                res = pipe.take(take, opts)
             res = dataclasses.replace(res, weights=w)
-            kw.update(residual_per_marker=res.marker_residuals(bank), marker_names=res.binding.names,
-                      units=mmap.units)
-            names = bank.names
+            kw.update(residual_per_marker=res.marker_residuals(), marker_names=res.binding.names,
+                      units=pipe.units)
+            names = pipe.names
             weights = w
             if "true_weights" in kw:
                 kw["true_weights"], _, _ = conform_weights(tn, tw, names)
-    paths = write_report(Path(args.out), names=names, times=times, weights=weights, **kw)
-    print(Path(paths["summary_txt"]).read_text(), end="")
-    for label, p in paths.items():
+    from ._common import final_paths, staged_output
+
+    with staged_output(args.out) as stage:
+        paths = write_report(stage, names=names, times=times, weights=weights, **kw)
+        print(Path(paths["summary_txt"]).read_text(), end="")
+    for label, p in final_paths(paths, stage, Path(args.out)).items():
         print(f"{label}: {p}")
     return 0

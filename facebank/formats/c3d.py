@@ -8,6 +8,13 @@ The header counts frames in 16 bits. Longer takes are read through TRIAL:ACTUAL_
 ACTUAL_END_FIELD or POINT:LONG_FRAMES when present, else through the size of the data section when the
 16-bit count is saturated (65535) or wrapped; a take whose length cannot be told is refused, never
 silently truncated.
+
+Real files are read as ezc3d reads them: the parameter section is followed along its record chain (some
+writers declare fewer blocks than they fill), duplicate labels are made unique (``RTHI``, ``RTHI_4``)
+and empty labels named by their index (``point7``), with a warning; a marker that is never valid stays
+in the take as a gap, with a warning. Fields that contradict each other (POINT:USED against header word
+2, the analog words of header word 3 against ANALOG:USED and ANALOG:RATE) are resolved by the size of
+the data actually present, with a warning, or refused when no reading fits it.
 """
 
 from __future__ import annotations
@@ -87,11 +94,18 @@ class _Reader:
             if proc not in (_INTEL, _DEC, _MIPS):
                 raise FacebankError(f"{self.src}: parameter section: processor type {proc}, "
                                     "expected 84 (Intel), 85 (DEC) or 86 (MIPS)")
+            self.proc = proc
+            self.bo = ">" if proc == _MIPS else "<"
+            # The record chain, not the declared block count, says where the section ends (ezc3d reads
+            # it so): read up to the data section when that follows, else the declared blocks.
+            end = pstart + max(nblocks, 1) * _BLOCK
+            data_off = (self.header_u16(9) - 1) * _BLOCK
+            if data_off > end:
+                end = data_off
             fh.seek(pstart)
-            self.pbytes = fh.read(max(nblocks, 1) * _BLOCK)
+            self.pbytes = fh.read(min(end, self.size) - pstart)
         self.pstart = pstart
-        self.proc = proc
-        self.bo = ">" if proc == _MIPS else "<"
+        self.declared_blocks = nblocks
         self.params: dict[tuple[str, str], C3DParameter] = {}
         self._parse_parameters()
 
@@ -187,7 +201,18 @@ class _Reader:
         v = p.value[0]  # type: ignore[index]
         if p.type == 2 and unsigned:
             return int(np.uint16(np.int16(v)))
+        if p.type == 1 and unsigned:
+            return int(np.uint8(np.int8(v)))
         return float(v) if p.type == 4 else int(v)
+
+    def count(self, group: str, name: str) -> int | None:
+        """A non-negative integer count (int16 read unsigned, or a float holding a whole number)."""
+        v = self.scalar(group, name, unsigned=True)
+        if v is None:
+            return None
+        if not (np.isfinite(v) and 0 <= v < 2 ** 31 and float(v) == int(v)):
+            raise FacebankError(f"{self.src}: {group}:{name}: {v}, expected a whole number >= 0")
+        return int(v)
 
     def strings(self, group: str, name: str) -> tuple[str, ...] | None:
         p = self.get(group, name)
@@ -201,6 +226,8 @@ class _Reader:
         if p is None or isinstance(p.value, tuple):
             return None
         v = np.asarray(p.value)
+        if len(v) and not (np.isfinite(v[:2]).all() and (np.abs(v[:2]) < 2 ** 31).all()):
+            raise FacebankError(f"{self.src}: TRIAL:{name}: {v[:2].tolist()}, expected two 16-bit words")
         if len(v) >= 2:  # ezc3d stores the two words as floats, others as int16
             w = v[:2].astype(np.int64) & 0xFFFF
             return int(w[0] + (w[1] << 16))
@@ -225,6 +252,9 @@ def read_c3d_parameters(path: str | os.PathLike) -> dict[tuple[str, str], C3DPar
 
 
 def _labels(r: _Reader, k: int) -> tuple[str, ...]:
+    """K unique labels: POINT:LABELS, LABELS2, ...; missing or empty ones named ``point<i>`` and
+    repeated ones ``<label>_<i>`` (i the 1-based point index), with a warning, as the references keep
+    such files readable."""
     labels: list[str] = []
     for name in ["LABELS"] + [f"LABELS{i}" for i in range(2, 100)]:
         chunk = r.strings("POINT", name)
@@ -236,15 +266,28 @@ def _labels(r: _Reader, k: int) -> tuple[str, ...]:
         if len(labels) >= k:
             break
     names = [s.strip() for s in labels[:k]]
+    empty = [i for i, n in enumerate(names) if not n]
+    if empty:
+        warnings.warn(f"{r.src}: POINT:LABELS: {len(empty)} point(s) have an empty label (first: point "
+                      f"{empty[0] + 1}); named point<index>", stacklevel=3)
+    names = [n or f"point{i + 1}" for i, n in enumerate(names)]
     names += [f"point{i + 1}" for i in range(len(names), k)]
-    seen: dict[str, int] = {}
+    taken = set(names)
+    first_at: dict[str, int] = {}
+    renamed = []
     for i, n in enumerate(names):
-        if not n:
-            raise FacebankError(f"{r.src}: POINT:LABELS: point {i + 1} has an empty label")
-        if n in seen:
-            raise FacebankError(f"{r.src}: POINT:LABELS: label {n!r} is used by points "
-                                f"{seen[n] + 1} and {i + 1}, expected unique labels")
-        seen[n] = i
+        if n not in first_at:
+            first_at[n] = i
+            continue
+        new = f"{n}_{i + 1}"
+        while new in taken:
+            new += "_"
+        taken.add(new)
+        renamed.append(f"{n!r} of point {i + 1} (also point {first_at[n] + 1}) -> {new!r}")
+        names[i] = new
+    if renamed:
+        warnings.warn(f"{r.src}: POINT:LABELS: {len(renamed)} duplicate label(s) renamed: "
+                      + "; ".join(renamed[:5]) + ("; ..." if len(renamed) > 5 else ""), stacklevel=3)
     return tuple(names)
 
 
@@ -254,20 +297,14 @@ def _frame_count(r: _Reader, data_off: int, frame_bytes: int, read_bytes) -> int
     n_file = avail // frame_bytes
     tail_partial = avail - n_file * frame_bytes
 
-    first = r.header_u16(4)
-    last = r.header_u16(5)
-    n_header = (last - first + 1) % 65536 if first else last
-    n_param = r.scalar("POINT", "FRAMES", unsigned=True)
-    n16 = int(n_param) if n_param is not None else int(n_header)
-    if r.get("POINT", "FRAMES") is not None and r.get("POINT", "FRAMES").type == 4:  # type: ignore[union-attr]
-        n16 = int(r.scalar("POINT", "FRAMES"))  # a float count is not limited to 16 bits
+    n16 = _declared_frames(r)
 
     start, end = r.long_field("ACTUAL_START_FIELD"), r.long_field("ACTUAL_END_FIELD")
     n_long: int | None = None
     field_name = "POINT:FRAMES"
     if start is not None and end is not None and end >= start:
         n_long, field_name = end - start + 1, "TRIAL:ACTUAL_END_FIELD"
-    lf = r.scalar("POINT", "LONG_FRAMES")
+    lf = r.count("POINT", "LONG_FRAMES") if r.get("POINT", "LONG_FRAMES") is not None else None
     if n_long is None and lf is not None and lf > 0:
         n_long, field_name = int(lf), "POINT:LONG_FRAMES"
 
@@ -312,6 +349,90 @@ def _frame_count(r: _Reader, data_off: int, frame_bytes: int, read_bytes) -> int
     return n16
 
 
+def _declared_frames(r: _Reader) -> int:
+    """The frame count of POINT:FRAMES (16 bits, or a float count), else header words 4-5."""
+    first = r.header_u16(4)
+    last = r.header_u16(5)
+    n_header = (last - first + 1) % 65536 if first else last
+    if r.get("POINT", "FRAMES") is None:
+        return int(n_header)
+    n = r.count("POINT", "FRAMES")
+    return int(n_header) if n is None else n
+
+
+#: frame rates (Hz) taken as real; outside, the field is damaged
+_RATE_MIN, _RATE_MAX = 0.01, 1e6
+
+
+def _rate(r: _Reader) -> float:
+    """POINT:RATE, else header word 11; a value outside a plausible range falls back to the other
+    source with a warning, or is refused when both are absurd."""
+    header = r.header_float(11)
+    sane = lambda x: x is not None and np.isfinite(x) and _RATE_MIN <= x <= _RATE_MAX  # noqa: E731
+    param = r.scalar("POINT", "RATE") if r.get("POINT", "RATE") is not None else None
+    if sane(param):
+        return float(param)  # type: ignore[arg-type]
+    if sane(header):
+        if param is not None and param != 0:
+            warnings.warn(f"{r.src}: POINT:RATE is {param:g}, outside {_RATE_MIN:g}..{_RATE_MAX:g} Hz; "
+                          f"using the header's {header:g} Hz", stacklevel=3)
+        return float(header)
+    got = param if param is not None else header
+    raise FacebankError(f"{r.src}: POINT:RATE: {got:g} Hz (header word 11: {header:g}), expected a "
+                        f"frame rate between {_RATE_MIN:g} and {_RATE_MAX:g} Hz")
+
+
+def _layout(r: _Reader, rate: float, data_off: int, word: int) -> tuple[int, int]:
+    """(K points, analog words per frame), from the parameters and the header; where they disagree,
+    the reading whose frame size fits the data present (to within a block of padding) wins."""
+    k_head, aw_head = r.header_u16(2), r.header_u16(3)
+    k_param = r.count("POINT", "USED") if r.get("POINT", "USED") is not None else None
+    ks = [k_param] if k_param is not None else []
+    if k_head not in ks:
+        ks.append(k_head)
+    aws: list[int] = []
+    a_used = r.count("ANALOG", "USED") if r.get("ANALOG", "USED") is not None else None
+    a_rate = r.scalar("ANALOG", "RATE") if r.get("ANALOG", "RATE") is not None else None
+    if a_used is not None:
+        if a_used == 0:
+            aws.append(0)
+        elif a_rate is not None and np.isfinite(a_rate) and a_rate > 0:
+            per_frame = a_rate / rate
+            if abs(per_frame - round(per_frame)) < 1e-6 and round(per_frame) >= 1:
+                aws.append(int(a_used * round(per_frame)))
+    if aw_head not in aws:
+        aws.append(aw_head)
+    if len(ks) == 1 and len(aws) == 1:
+        return ks[0], aws[0]
+    avail = max(r.size - data_off, 0)
+    n = _declared_frames(r)
+    lf = r.get("POINT", "LONG_FRAMES")
+    start, end = r.long_field("ACTUAL_START_FIELD"), r.long_field("ACTUAL_END_FIELD")
+    if start is not None and end is not None and end >= start:
+        n = max(n, end - start + 1)
+    elif lf is not None:
+        n = max(n, r.count("POINT", "LONG_FRAMES") or 0)
+    # where the data really ends: trailing zero bytes within the last two blocks are padding
+    with open(r.path, "rb") as fh:
+        tail_at = max(data_off, r.size - 2 * _BLOCK)
+        fh.seek(tail_at)
+        nz = np.flatnonzero(np.frombuffer(fh.read(), np.uint8))
+    data_end = (tail_at + int(nz[-1]) + 1 - data_off) if len(nz) else 0
+    loose = [(k, aw) for k in ks for aw in aws
+             if 0 <= avail - n * (4 * k + aw) * word < _BLOCK + (4 * k + aw) * word]
+    fits = [c for c in loose if n * (4 * c[0] + c[1]) * word >= data_end] or loose
+    what = (f"POINT:USED {k_param} vs header word 2 {k_head}" if len(ks) > 1 else
+            f"header word 3 ({aw_head} analog words a frame) vs ANALOG:USED x ANALOG:RATE / POINT:RATE "
+            f"({aws[0]})")
+    if not fits:
+        raise FacebankError(f"{r.src}: POINT:USED: the file's counts disagree ({what}) and neither fits the "
+                            f"{avail} bytes of data for {n} frames")
+    k, aw = fits[0]
+    warnings.warn(f"{r.src}: the file's counts disagree ({what}); reading {k} points and {aw} analog "
+                  f"words a frame, which fit the {avail} bytes of data", stacklevel=3)
+    return k, aw
+
+
 def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
     """Read the 3D points of a C3D file.
 
@@ -337,12 +458,6 @@ def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
     r = _Reader(path)
     src = r.src
 
-    k_param = r.scalar("POINT", "USED", unsigned=True)
-    k = int(k_param) if k_param is not None else r.header_u16(2)
-    if k == 0:
-        raise FacebankError(f"{src}: POINT:USED: the file has no 3D points, expected at least 1 marker")
-    analog_words = r.header_u16(3)
-
     scale_p = r.scalar("POINT", "SCALE")
     scale = float(scale_p) if scale_p is not None else r.header_float(7)
     if not np.isfinite(scale) or scale == 0:
@@ -352,7 +467,7 @@ def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
 
     data_block = r.header_u16(9)
     if data_block == 0:
-        ds = r.scalar("POINT", "DATA_START", unsigned=True)
+        ds = r.count("POINT", "DATA_START") if r.get("POINT", "DATA_START") is not None else None
         data_block = int(ds) if ds else 0
     if data_block < 2:
         raise FacebankError(f"{src}: header: data start block is {data_block}, expected >= 2")
@@ -361,10 +476,10 @@ def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
         raise FacebankError(f"{src}: header: the data block starts at byte {data_off}, "
                             f"beyond the end of the file ({r.size} bytes, truncated?)")
 
-    rate_p = r.scalar("POINT", "RATE")
-    rate = float(rate_p) if rate_p is not None and rate_p > 0 else r.header_float(11)
-    if not (np.isfinite(rate) and rate > 0):
-        raise FacebankError(f"{src}: POINT:RATE: {rate}, expected a frame rate > 0")
+    rate = _rate(r)
+    k, analog_words = _layout(r, rate, data_off, word)
+    if k == 0:
+        raise FacebankError(f"{src}: POINT:USED: the file has no 3D points, expected at least 1 marker")
 
     unit_s = r.strings("POINT", "UNITS")
     file_units = (unit_s[0].strip() if unit_s and unit_s[0].strip() else "mm")
@@ -406,10 +521,15 @@ def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
         bad = block[:, :, 3] < 0
     if bad.any():
         pos[bad] = np.nan
-    gone = ~np.isfinite(pos).all(axis=2).any(axis=0)
-    if gone.any():
-        raise FacebankError(f"{src}: POINT:LABELS: marker {names[int(np.argmax(gone))]!r} has no valid "
-                            f"sample in any of the {t} frames ({int(gone.sum())} such markers)")
+    if np.isinf(pos).any():
+        f, m = (int(x[0]) for x in np.nonzero(np.isinf(pos).any(axis=2)))
+        raise FacebankError(f"{src}: data: frame {f + 1}, point {names[m]!r} is infinite, expected a "
+                            "finite coordinate or a negative residual")
+    gone = np.nonzero(~np.isfinite(pos).all(axis=2).any(axis=0))[0]
+    if len(gone):
+        shown = ", ".join(repr(names[i]) for i in gone[:5]) + (", ..." if len(gone) > 5 else "")
+        warnings.warn(f"{src}: {len(gone)} marker(s) have no valid sample in any of the {t} frames "
+                      f"({shown}); kept as gaps", stacklevel=2)
     take = Take(names=names, positions=pos, rate=rate, units=file_units, source=src)
     return take.to_units(units) if units is not None else take
 

@@ -24,29 +24,64 @@ from ..take import UNITS, Take
 
 __all__ = ["read_csv_take", "write_csv_take"]
 
-_UNITS_LINE = re.compile(r"^#.*?units\s*=\s*(\w+)(?:.*?rate\s*=\s*([0-9.eE+-]+))?")
+_UNITS_LINE = re.compile(r"^#.*?units\s*=\s*(\w+)(?:.*?rate\s*=\s*(\S+))?")
+_RATE_MIN, _RATE_MAX = 0.01, 1e6
+
+
+def _rate_value(text: str, path: Path) -> float:
+    try:
+        rate = float(text)
+    except ValueError:
+        raise FacebankError(f"{path}: line 1: rate={text!r} is not a number, expected e.g. rate=60") from None
+    if not (np.isfinite(rate) and _RATE_MIN <= rate <= _RATE_MAX):
+        raise FacebankError(f"{path}: line 1: rate={text}, expected a frame rate between {_RATE_MIN:g} "
+                            f"and {_RATE_MAX:g} Hz")
+    return rate
+
+
+def _decode(raw: bytes, path: Path) -> str:
+    """UTF-8 text; other bytes (an exporter's Latin-1 or cp1252 marker names) read as Latin-1, with a
+    warning, so that a name keeps its letters instead of a replacement character."""
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        import warnings
+
+        warnings.warn(f"{path}: byte {exc.start} is not UTF-8; the file is read as Latin-1", stacklevel=3)
+        return raw.decode("latin-1")
 
 
 def read_csv_take(path: str | os.PathLike, *, units: str | None = None, rate: float | None = None) -> Take:
-    """Read the facebank CSV take layout (see module docstring)."""
+    """Read the facebank CSV take layout (see module docstring).
+
+    Raises FacebankError naming the file, the line and the column for bad input: unknown units or rate,
+    a header that is not ``frame,time,<name>_x,...``, a row of another width, a cell that is not a
+    number, times that are not finite and increasing."""
     path = Path(path)
     try:
-        text = path.read_text(errors="replace")
+        raw = path.read_bytes()
     except OSError as exc:
         raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    text = _decode(raw, path)
     lines = text.splitlines()
     meta_units, meta_rate = None, None
+    skipped = 0
     while lines and lines[0].startswith("#"):
         m = _UNITS_LINE.match(lines[0])
         if m:
-            meta_units, meta_rate = m.group(1), (float(m.group(2)) if m.group(2) else None)
+            meta_units = m.group(1)
+            meta_rate = _rate_value(m.group(2), path) if m.group(2) else None
         lines = lines[1:]
+        skipped += 1
     units = units or meta_units
     if units is None:
         raise FacebankError(f"{path}: units unknown; start the file with '# units=mm rate=60' or pass units")
     if units not in UNITS and units != "px":
         raise FacebankError(f"{path}: units {units!r} is not one of {', '.join(UNITS)}, px")
-    rows = list(csv.reader(io.StringIO("\n".join(lines))))
+    try:
+        rows = list(csv.reader(io.StringIO("\n".join(lines))))
+    except csv.Error as exc:
+        raise FacebankError(f"{path}: not a readable CSV file ({exc})") from None
     if len(rows) < 2:
         raise FacebankError(f"{path}: expected a header row and at least one frame")
     header = [h.strip() for h in rows[0]]
@@ -63,10 +98,13 @@ def read_csv_take(path: str | os.PathLike, *, units: str | None = None, rate: fl
         if cols[i:i + dims] != want:
             raise FacebankError(f"{path}: header columns {cols[i:i + dims]} should be {want}")
         names.append(stem)
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise FacebankError(f"{path}: header: marker {dup!r} appears twice, expected unique names")
     ncol = len(header)
     data = np.empty((len(rows) - 1, ncol - 1))
     for r, row in enumerate(rows[1:]):
-        lineno = r + 2 + (len(text.splitlines()) - len(lines))
+        lineno = r + 2 + skipped
         if len(row) != ncol:
             raise FacebankError(f"{path}: line {lineno} has {len(row)} columns, the header has {ncol}")
         for j, cell in enumerate(row[1:]):
@@ -75,13 +113,20 @@ def read_csv_take(path: str | os.PathLike, *, units: str | None = None, rate: fl
                 data[r, j] = float(c) if c else np.nan
             except ValueError:
                 raise FacebankError(f"{path}: line {lineno}, column {header[j + 1]!r}: {c!r} is not a number") from None
+            if np.isinf(data[r, j]) or (j == 0 and np.isnan(data[r, j])):
+                raise FacebankError(f"{path}: line {lineno}, column {header[j + 1]!r}: {c!r}, expected a "
+                                    f"finite number{'' if j == 0 else ' or an empty cell (a gap)'}")
     times = data[:, 0]
+    if len(times) > 1 and not (np.diff(times) > 0).all():
+        i = int(np.argmax(~(np.diff(times) > 0))) + 1
+        raise FacebankError(f"{path}: line {i + 2 + skipped}, column 'time': {times[i]:g} s does not follow "
+                            f"{times[i - 1]:g} s, expected increasing times")
     if rate is None:
         rate = meta_rate
     if rate is None:
         dt = np.diff(times)
-        if len(dt) == 0 or not np.all(dt > 0):
-            raise FacebankError(f"{path}: cannot infer the rate from the time column; declare rate= in the first line")
+        if len(dt) == 0:
+            raise FacebankError(f"{path}: cannot infer the rate from one frame; declare rate= in the first line")
         rate = 1.0 / float(np.median(dt))
     pos = data[:, 1:].reshape(len(data), len(names), dims)
     pos[np.isnan(pos).any(axis=2)] = np.nan

@@ -10,7 +10,12 @@ units once, here. Everything is stored as float32, as glTF requires.
 from __future__ import annotations
 
 import base64
+import binascii
+import json
 import os
+import struct
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -378,66 +383,499 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
 
 # ---------------------------------------------------------------------------------------------------
 # reading
+#
+# The reader parses the GLB container and the JSON itself and checks every field it follows (types,
+# indices, counts against the bytes present) before it allocates anything: a damaged file is one
+# FacebankError naming the file, the JSON path and what was expected.
 
-def _buffers(doc: g.GLTF2, path: Path) -> list[bytes]:
-    out = []
-    for i, b in enumerate(doc.buffers):
-        if b.uri is None:
-            data = doc.binary_blob()
-            if data is None:
-                raise FacebankError(f"{path}: buffers[{i}] has no uri and the file has no binary chunk")
-        elif b.uri.startswith("data:"):
-            data = base64.b64decode(b.uri.split(",", 1)[1])
+_GLB_MAGIC, _JSON_CHUNK, _BIN_CHUNK = b"glTF", 0x4E4F534A, 0x004E4942
+#: required extensions the reader decodes
+_DECODED = {"KHR_mesh_quantization"}
+#: required extensions about materials, textures, lights or metadata only: the geometry reads without them
+_NON_GEOMETRY_PREFIXES = ("KHR_texture_", "EXT_texture_", "KHR_materials_", "KHR_lights_", "EXT_lights_",
+                          "MSFT_texture_", "KHR_xmp", "MSFT_packing_", "KHR_animation_pointer")
+_INDEX_TYPES = (5121, 5123, 5125)
+#: the largest bank the reader builds (N x V x 3 float32 deltas)
+_MAX_DELTA_BYTES = 8 << 30
+_MAX_NODE_DEPTH = 256
+
+
+def _fail(path: Path, where: str, msg: str) -> FacebankError:
+    return FacebankError(f"{path}: {where}: {msg}" if where else f"{path}: {msg}")
+
+
+class _Doc:
+    """A glTF's JSON and binary chunk, with checked access; messages name the file and the JSON path."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise _fail(path, "", f"cannot read ({exc.strerror})") from None
+        self.bin: bytes | None = None
+        if data[:4] == _GLB_MAGIC:
+            js = self._glb(data)
+        else:
+            js = data
+        try:
+            text = js.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            raise _fail(path, "", f"not a readable glTF/GLB file (JSON byte {exc.start} is not UTF-8)") from None
+        try:
+            self.js = json.loads(text)
+        except RecursionError:
+            raise _fail(path, "", "not a readable glTF/GLB file (JSON nested too deeply)") from None
+        except ValueError as exc:
+            raise _fail(path, "", f"not a readable glTF/GLB file ({exc})") from None
+        if not isinstance(self.js, dict):
+            raise _fail(path, "", f"not a readable glTF/GLB file (the JSON is a {type(self.js).__name__}, "
+                                  "expected an object)")
+        self._buffers: dict[int, bytes] = {}
+
+    def _glb(self, data: bytes) -> bytes:
+        p = self.path
+        if len(data) < 20:
+            raise _fail(p, "GLB header", f"{len(data)} bytes, expected a 12-byte header and a JSON chunk")
+        version, length = struct.unpack_from("<II", data, 4)
+        if version != 2:
+            raise _fail(p, "GLB header", f"version {version}, expected 2")
+        if length > len(data):
+            raise _fail(p, "GLB header", f"declares {length} bytes, the file has {len(data)} (truncated?)")
+        pos, js = 12, None
+        while pos + 8 <= length:
+            clen, ctype = struct.unpack_from("<II", data, pos)
+            if pos + 8 + clen > length:
+                raise _fail(p, f"GLB chunk at byte {pos}", f"declares {clen} bytes, the file ends first")
+            body = data[pos + 8:pos + 8 + clen]
+            if js is None:
+                if ctype != _JSON_CHUNK:
+                    raise _fail(p, "GLB chunk 0", f"type 0x{ctype:08x}, expected JSON (0x4e4f534a)")
+                js = body
+            elif ctype == _BIN_CHUNK and self.bin is None:
+                self.bin = body
+            pos += 8 + clen + (-clen % 4 if pos + 8 + clen + (-clen % 4) <= length else 0)
+        if js is None:
+            raise _fail(p, "GLB", "no JSON chunk")
+        return js
+
+    # -- typed access -------------------------------------------------------------------------------
+    def list(self, key: str) -> list:
+        v = self.js.get(key, [])
+        if not isinstance(v, list):
+            raise _fail(self.path, key, f"expected an array, got {type(v).__name__}")
+        return v
+
+    def item(self, key: str, i: int, where: str) -> dict:
+        arr = self.list(key)
+        if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < len(arr):
+            raise _fail(self.path, where, f"index {i!r} outside {key}[0..{len(arr) - 1}]")
+        v = arr[i]
+        if not isinstance(v, dict):
+            raise _fail(self.path, f"{key}[{i}]", f"expected an object, got {type(v).__name__}")
+        return v
+
+    def get(self, obj: dict, key: str, kind: type | tuple, where: str, default: Any = None) -> Any:
+        """obj[key] checked to be of ``kind`` (int excludes bool), or ``default`` when absent."""
+        if key not in obj:
+            return default
+        v = obj[key]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        ok = isinstance(v, kinds) and not (isinstance(v, bool) and bool not in kinds)
+        if ok and isinstance(v, float) and not np.isfinite(v):
+            ok = False
+        if not ok:
+            names = "/".join("number" if k is float else "integer" if k is int else
+                             {str: "string", list: "array", dict: "object", bool: "boolean"}.get(k, k.__name__)
+                             for k in kinds)
+            raise _fail(self.path, f"{where}.{key}" if where else key, f"expected {names}, got {v!r:.60}")
+        return v
+
+    def count(self, obj: dict, key: str, where: str, *, lo: int = 0, default: int | None = None) -> int:
+        v = self.get(obj, key, int, where, default)
+        if v is None:
+            raise _fail(self.path, f"{where}.{key}", "missing, expected an integer")
+        if not lo <= v < 2 ** 40:
+            raise _fail(self.path, f"{where}.{key}", f"{v}, expected an integer >= {lo}")
+        return v
+
+    def numbers(self, obj: dict, key: str, n: int, where: str) -> np.ndarray | None:
+        v = self.get(obj, key, list, where)
+        if v is None:
+            return None
+        if len(v) != n or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            raise _fail(self.path, f"{where}.{key}", f"expected {n} numbers, got {v!r:.80}")
+        arr = np.asarray(v, dtype=np.float64)
+        if not np.isfinite(arr).all():
+            raise _fail(self.path, f"{where}.{key}", "expected finite numbers")
+        return arr
+
+    # -- binary data --------------------------------------------------------------------------------
+    def buffer(self, i: int, where: str) -> bytes:
+        if i in self._buffers:
+            return self._buffers[i]
+        b = self.item("buffers", i, where)
+        w = f"buffers[{i}]"
+        length = self.count(b, "byteLength", w, lo=1)
+        uri = self.get(b, "uri", str, w)
+        if uri is None:
+            if self.bin is None:
+                raise _fail(self.path, w, "has no uri and the file has no binary chunk")
+            data = self.bin
+        elif uri.startswith("data:"):
+            head, sep, payload = uri.partition(",")
+            if not sep or not head.endswith(";base64"):
+                raise _fail(self.path, f"{w}.uri", "a data URI must be base64 (data:...;base64,...)")
+            try:
+                data = base64.b64decode(payload, validate=True)
+            except (binascii.Error, ValueError):
+                raise _fail(self.path, f"{w}.uri", "the data URI is not valid base64") from None
         else:
             from urllib.parse import unquote
 
-            src = path.parent / unquote(b.uri)
-            if not src.exists():
-                raise FacebankError(f"{path}: buffers[{i}].uri {b.uri!r} not found next to the file")
-            data = src.read_bytes()
-        if len(data) < (b.byteLength or 0):
-            raise FacebankError(f"{path}: buffers[{i}] holds {len(data)} bytes, byteLength says {b.byteLength}")
-        out.append(data)
+            src = self.path.parent / unquote(uri)
+            try:
+                data = src.read_bytes()
+            except OSError:
+                raise _fail(self.path, f"{w}.uri", f"{uri!r} not found next to the file") from None
+        if len(data) < length:
+            raise _fail(self.path, w, f"holds {len(data)} bytes, byteLength says {length}")
+        self._buffers[i] = data
+        return data
+
+    def _view(self, vi: int, where: str, itemsize: int, width: int, count: int, offset: int,
+              packed: bool = False) -> np.ndarray:
+        bv = self.item("bufferViews", vi, where)
+        w = f"bufferViews[{vi}]"
+        raw = self.buffer(self.count(bv, "buffer", w), f"{w}.buffer")
+        start = self.count(bv, "byteOffset", w, default=0)
+        length = self.count(bv, "byteLength", w, lo=1)
+        if start + length > len(raw):
+            raise _fail(self.path, w, f"bytes {start}..{start + length} lie beyond its buffer's {len(raw)}")
+        elem = itemsize * width
+        stride = elem if packed else self.count(bv, "byteStride", w, default=elem) or elem
+        if stride < elem:
+            raise _fail(self.path, f"{w}.byteStride", f"{stride}, expected at least {elem} (one element)")
+        need = offset + stride * (count - 1) + elem
+        if need > length:
+            raise _fail(self.path, where, f"{count} elements of {elem} bytes need {need} bytes of "
+                                          f"{w}, which has {length}")
+        base = np.frombuffer(raw, np.uint8, count=need - offset, offset=start + offset)
+        return np.lib.stride_tricks.as_strided(base, (count, elem), (stride, 1)).copy()
+
+    def accessor(self, i: int, where: str, *, types: tuple[str, ...], expect_count: int | None = None,
+                 need_view: bool = False) -> np.ndarray:
+        """Accessor ``i`` as a (count, width) array: float32 for float or normalized data, else as stored."""
+        acc = self.item("accessors", i, where)
+        w = f"accessors[{i}]"
+        ctype = self.get(acc, "componentType", int, w)
+        kind = self.get(acc, "type", str, w)
+        if ctype not in _DTYPES or kind not in types:
+            raise _fail(self.path, w, f"componentType {ctype} / type {kind!r}, expected one of "
+                                      f"{sorted(_DTYPES)} / {', '.join(types)} for {where}")
+        dtype = np.dtype(_DTYPES[ctype]).newbyteorder("<")
+        width = _WIDTH[kind]
+        count = self.count(acc, "count", w, lo=1)
+        if expect_count is not None and count != expect_count:
+            raise _fail(self.path, w, f"count {count}, expected {expect_count} for {where}")
+        normalized = self.get(acc, "normalized", bool, w, False)
+        sparse = self.get(acc, "sparse", dict, w)
+        vi = self.get(acc, "bufferView", int, w)
+        if vi is not None:
+            raw = self._view(vi, w, dtype.itemsize, width, count, self.count(acc, "byteOffset", w, default=0))
+            arr = raw.view(dtype).reshape(count, width)
+        elif need_view or expect_count is None:  # a count no bytes stand behind
+            raise _fail(self.path, w, f"has no bufferView, expected stored values for {where}")
+        else:
+            arr = np.zeros((count, width), dtype)
+        if sparse is not None:
+            sw = f"{w}.sparse"
+            n = self.count(sparse, "count", sw, lo=1)
+            if n > count:
+                raise _fail(self.path, f"{sw}.count", f"{n}, more than the accessor's count {count}")
+            ind = self.get(sparse, "indices", dict, sw)
+            val = self.get(sparse, "values", dict, sw)
+            if ind is None or val is None:
+                raise _fail(self.path, sw, "expected indices and values")
+            itype = self.get(ind, "componentType", int, f"{sw}.indices")
+            if itype not in _INDEX_TYPES:
+                raise _fail(self.path, f"{sw}.indices.componentType", f"{itype}, expected 5121, 5123 or 5125")
+            idt = np.dtype(_DTYPES[itype]).newbyteorder("<")
+            idx = self._view(self.count(ind, "bufferView", f"{sw}.indices"), f"{sw}.indices", idt.itemsize, 1, n,
+                             self.count(ind, "byteOffset", f"{sw}.indices", default=0), packed=True)
+            idx = idx.view(idt).reshape(n).astype(np.int64)
+            vals = self._view(self.count(val, "bufferView", f"{sw}.values"), f"{sw}.values", dtype.itemsize,
+                              width, n, self.count(val, "byteOffset", f"{sw}.values", default=0), packed=True)
+            if idx.max() >= count:
+                raise _fail(self.path, f"{sw}.indices", f"index {int(idx.max())} beyond the count {count}")
+            arr = arr.copy()
+            arr[idx] = vals.view(dtype).reshape(n, width)
+        if dtype.kind == "f":
+            out = arr.astype(np.float32)
+            if not np.isfinite(out).all():
+                raise _fail(self.path, w, f"holds non-finite values ({where})")
+            return out
+        if normalized:
+            info = np.iinfo(dtype)
+            return np.maximum(arr.astype(np.float32) / np.float32(info.max), -1.0)
+        return arr.astype(np.int64)
+
+
+# -- the scene: node transforms ----------------------------------------------------------------------
+
+def _local_matrix(doc: _Doc, node: dict, where: str) -> np.ndarray:
+    m = doc.numbers(node, "matrix", 16, where)
+    if m is not None:
+        return m.reshape(4, 4).T  # column-major
+    out = np.eye(4)
+    t = doc.numbers(node, "translation", 3, where)
+    r = doc.numbers(node, "rotation", 4, where)
+    sc = doc.numbers(node, "scale", 3, where)
+    if r is not None:
+        norm = np.linalg.norm(r)
+        if norm < 1e-12:
+            raise _fail(doc.path, f"{where}.rotation", "a zero quaternion, expected a unit quaternion")
+        x, y, z, w = r / norm
+        out[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                       [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                       [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    if sc is not None:
+        out[:3, :3] = out[:3, :3] * sc[None, :]
+    if t is not None:
+        out[:3, 3] = t
     return out
 
 
-def _read_view(doc, bufs, path, view_index, dtype, width, count, offset):
-    bv = doc.bufferViews[view_index]
-    raw = bufs[bv.buffer]
-    itemsize = np.dtype(dtype).itemsize
-    stride = bv.byteStride or itemsize * width
-    start = (bv.byteOffset or 0) + (offset or 0)
-    need = stride * (count - 1) + itemsize * width if count else 0
-    if start + need > (bv.byteOffset or 0) + bv.byteLength or start + need > len(raw):
-        raise FacebankError(f"{path}: bufferViews[{view_index}] is too short for {count} elements")
-    arr = np.ndarray((count, width), dtype=dtype, buffer=raw, offset=start, strides=(stride, itemsize))
-    return arr.copy()
-
-
-def _read_accessor(doc: g.GLTF2, bufs: list[bytes], path: Path, index: int) -> np.ndarray:
-    """Accessor ``index`` as a (count, width) array; float for float or normalized data."""
-    acc = doc.accessors[index]
-    dtype = _DTYPES.get(acc.componentType)
-    if dtype is None or acc.type not in _WIDTH:
-        raise FacebankError(f"{path}: accessors[{index}] has componentType {acc.componentType} / type "
-                            f"{acc.type!r}, which facebank does not read")
-    width = _WIDTH[acc.type]
-    if acc.bufferView is not None:
-        arr = _read_view(doc, bufs, path, acc.bufferView, dtype, width, acc.count, acc.byteOffset)
+def _world_matrices(doc: _Doc) -> tuple[list[np.ndarray], list[int]]:
+    """World matrix of every node and the nodes of the scene (in traversal order)."""
+    nodes = doc.list("nodes")
+    n = len(nodes)
+    parent = [-1] * n
+    for i in range(n):
+        node = doc.item("nodes", i, f"nodes[{i}]")
+        kids = doc.get(node, "children", list, f"nodes[{i}]", [])
+        for c in kids:
+            if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c < n:
+                raise _fail(doc.path, f"nodes[{i}].children", f"{c!r} is not a node index 0..{n - 1}")
+            if parent[c] != -1 or c == i:
+                raise _fail(doc.path, f"nodes[{i}].children", f"node {c} has two parents (or is its own), "
+                                                              "expected a tree")
+            parent[c] = i
+    world: list[np.ndarray | None] = [None] * n
+    for i in range(n):
+        chain, j = [], i
+        while j != -1 and world[j] is None:
+            chain.append(j)
+            j = parent[j]
+            if len(chain) > min(n, _MAX_NODE_DEPTH):
+                raise _fail(doc.path, f"nodes[{i}]", "the node hierarchy has a cycle or is deeper than "
+                                                     f"{_MAX_NODE_DEPTH}")
+        m = np.eye(4) if j == -1 else world[j]
+        for k in reversed(chain):
+            m = m @ _local_matrix(doc, nodes[k], f"nodes[{k}]")
+            world[k] = m
+    scenes = doc.list("scenes")
+    roots: list[int]
+    if scenes:
+        si = doc.get(doc.js, "scene", int, "", 0)
+        scene = doc.item("scenes", si, "scene")
+        roots = doc.get(scene, "nodes", list, f"scenes[{si}]", [])
+        for r in roots:
+            if isinstance(r, bool) or not isinstance(r, int) or not 0 <= r < n:
+                raise _fail(doc.path, f"scenes[{si}].nodes", f"{r!r} is not a node index 0..{n - 1}")
     else:
-        arr = np.zeros((acc.count, width), dtype)
-    if acc.sparse is not None and acc.sparse.count:
-        sp = acc.sparse
-        idx = _read_view(doc, bufs, path, sp.indices.bufferView, _DTYPES[sp.indices.componentType], 1,
-                         sp.count, sp.indices.byteOffset)[:, 0].astype(np.int64)
-        vals = _read_view(doc, bufs, path, sp.values.bufferView, dtype, width, sp.count, sp.values.byteOffset)
-        if len(idx) and (idx.max() >= acc.count):
-            raise FacebankError(f"{path}: accessors[{index}].sparse.indices go beyond its count {acc.count}")
-        arr[idx] = vals
-    if acc.normalized and dtype is not np.float32:
-        info = np.iinfo(dtype)
-        arr = np.maximum(arr.astype(np.float32) / info.max, -1.0)
-    return arr
+        roots = [i for i in range(n) if parent[i] == -1]
+    order, stack, seen = [], list(reversed(roots)), set()
+    while stack:
+        i = stack.pop()
+        if i in seen:
+            raise _fail(doc.path, "scene", f"node {i} appears twice in the scene")
+        seen.add(i)
+        order.append(i)
+        stack.extend(reversed(doc.get(nodes[i], "children", list, f"nodes[{i}]", [])))
+    return world, order  # type: ignore[return-value]
+
+
+def _skin_matrices(doc: _Doc, world: list[np.ndarray], si: int, prim: dict, count: int,
+                   where: str) -> np.ndarray:
+    """Per-vertex rest-pose matrices (V, 4, 4) of a skinned primitive: sum_k w_k J_k IBM_k."""
+    skin = doc.item("skins", si, f"{where}.skin")
+    sw = f"skins[{si}]"
+    joints = doc.get(skin, "joints", list, sw)
+    if not joints:
+        raise _fail(doc.path, f"{sw}.joints", "expected at least one joint")
+    n_nodes = len(world)
+    for j in joints:
+        if isinstance(j, bool) or not isinstance(j, int) or not 0 <= j < n_nodes:
+            raise _fail(doc.path, f"{sw}.joints", f"{j!r} is not a node index 0..{n_nodes - 1}")
+    ibm = np.tile(np.eye(4), (len(joints), 1, 1))
+    ia = doc.get(skin, "inverseBindMatrices", int, sw)
+    if ia is not None:
+        ibm = doc.accessor(ia, f"{sw}.inverseBindMatrices", types=("MAT4",), expect_count=len(joints),
+                           need_view=True).astype(np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
+    jm = np.stack([world[j] for j in joints]) @ ibm  # (J, 4, 4)
+    attrs = prim["attributes"]
+    out = np.zeros((count, 4, 4))
+    total = np.zeros(count)
+    for k in range(8):
+        ja, wa = attrs.get(f"JOINTS_{k}"), attrs.get(f"WEIGHTS_{k}")
+        if ja is None and wa is None:
+            break
+        if ja is None or wa is None:
+            raise _fail(doc.path, f"{where}.attributes", f"JOINTS_{k} and WEIGHTS_{k} go together")
+        jv = doc.accessor(ja, f"{where}.attributes.JOINTS_{k}", types=("VEC4",), expect_count=count,
+                          need_view=True)
+        wv = doc.accessor(wa, f"{where}.attributes.WEIGHTS_{k}", types=("VEC4",), expect_count=count,
+                          need_view=True).astype(np.float64)
+        if jv.dtype.kind == "f" or jv.min() < 0 or jv.max() >= len(joints):
+            raise _fail(doc.path, f"{where}.attributes.JOINTS_{k}", f"joint indices outside 0..{len(joints) - 1}")
+        for c in range(4):
+            out += wv[:, c, None, None] * jm[jv[:, c]]
+        total += wv.sum(axis=1)
+    none = total <= 1e-12
+    out[none] = np.eye(4)
+    out[~none] /= total[~none, None, None]
+    return out
+
+
+# -- meshes -------------------------------------------------------------------------------------------
+
+@dataclass
+class _Part:
+    """One mesh instance, in world coordinates (metres): positions (V, 3), target deltas by name."""
+
+    name: str
+    mesh: int
+    node: int | None
+    positions: np.ndarray
+    targets: list[np.ndarray]
+    target_names: list[str]
+    face_sizes: np.ndarray
+    face_vertices: np.ndarray
+    uvs: np.ndarray | None
+    extras: dict = field(default_factory=dict)
+
+
+def _target_names(doc: _Doc, mesh: dict, n: int, where: str) -> list[str]:
+    extras = doc.get(mesh, "extras", dict, where, {})
+    names = extras.get("targetNames")
+    src = f"{where}.extras.targetNames"
+    if names is None:
+        prims = mesh.get("primitives") or [{}]
+        p0 = prims[0] if isinstance(prims[0], dict) else {}
+        pex = p0.get("extras") if isinstance(p0.get("extras"), dict) else {}
+        names, src = pex.get("targetNames"), f"{where}.primitives[0].extras.targetNames"
+    if names is None:
+        return [f"target_{i}" for i in range(n)]
+    if not isinstance(names, list) or not all(isinstance(x, str) for x in names):
+        raise _fail(doc.path, src, f"expected an array of strings, got {names!r:.60}")
+    if len(names) != n:
+        raise _fail(doc.path, src, f"{len(names)} names for {n} morph targets, expected one name a target")
+    if len(set(names)) != n:
+        dup = next(x for x in names if names.count(x) > 1)
+        raise _fail(doc.path, src, f"name {dup!r} appears twice, expected unique names")
+    return list(names)
+
+
+def _read_mesh(doc: _Doc, mi: int) -> tuple[np.ndarray, list[np.ndarray], list[str], np.ndarray, np.ndarray,
+                                             np.ndarray | None, list[dict], dict]:
+    """Mesh ``mi`` in its own coordinates: positions, target deltas, names, polygons, uvs."""
+    where = f"meshes[{mi}]"
+    mesh = doc.item("meshes", mi, where)
+    prims = doc.get(mesh, "primitives", list, where)
+    if not prims:
+        raise _fail(doc.path, f"{where}.primitives", "expected at least one primitive")
+    counts = set()
+    for pi, p in enumerate(prims):
+        if not isinstance(p, dict):
+            raise _fail(doc.path, f"{where}.primitives[{pi}]", "expected an object")
+        counts.add(len(doc.get(p, "targets", list, f"{where}.primitives[{pi}]", [])))
+    if len(counts) != 1:
+        raise _fail(doc.path, where, f"primitives have different numbers of morph targets {sorted(counts)}")
+    n = counts.pop()
+    names = _target_names(doc, mesh, n, where)
+    neutral, deltas, tris, uvs, prim_list = [], [], [], [], []
+    seen: dict[int, tuple[int, int]] = {}
+    offset = 0
+    for pi, p in enumerate(prims):
+        pw = f"{where}.primitives[{pi}]"
+        mode = doc.get(p, "mode", int, pw, 4)
+        if mode != 4:
+            raise _fail(doc.path, f"{pw}.mode", f"{mode}, expected 4 (triangles)")
+        attrs = doc.get(p, "attributes", dict, pw)
+        if attrs is None or "POSITION" not in attrs:
+            raise _fail(doc.path, f"{pw}.attributes", "no POSITION attribute")
+        pa = doc.get(attrs, "POSITION", int, f"{pw}.attributes")
+        if pa in seen:
+            base, count = seen[pa]
+        else:
+            pos = doc.accessor(pa, f"{pw}.attributes.POSITION", types=("VEC3",), need_view=True)
+            count = len(pos)
+            base = offset
+            seen[pa] = (base, count)
+            offset += count
+            neutral.append(pos)
+            d = []
+            for ti, t in enumerate(p.get("targets") or []):
+                tw = f"{pw}.targets[{ti}]"
+                if not isinstance(t, dict):
+                    raise _fail(doc.path, tw, "expected an object")
+                ta = doc.get(t, "POSITION", int, tw)
+                d.append(np.zeros((count, 3), np.float32) if ta is None else
+                         doc.accessor(ta, f"{tw}.POSITION", types=("VEC3",), expect_count=count).astype(np.float32))
+            deltas.append(d)
+            ua = doc.get(attrs, "TEXCOORD_0", int, f"{pw}.attributes")
+            uv = None
+            if ua is not None:
+                uv = doc.accessor(ua, f"{pw}.attributes.TEXCOORD_0", types=("VEC2",), expect_count=count,
+                                  need_view=True).astype(np.float32)
+                uv[:, 1] = 1.0 - uv[:, 1]
+            uvs.append(uv)
+            prim_list.append(p)
+        ia = doc.get(p, "indices", int, pw)
+        if ia is None:
+            idx = np.arange(count)
+        else:
+            acc = doc.item("accessors", ia, f"{pw}.indices")
+            if acc.get("componentType") not in _INDEX_TYPES:
+                raise _fail(doc.path, f"accessors[{ia}].componentType",
+                            f"{acc.get('componentType')!r}, expected 5121, 5123 or 5125 for indices")
+            idx = doc.accessor(ia, f"{pw}.indices", types=("SCALAR",), need_view=True)[:, 0]
+        if len(idx) % 3:
+            raise _fail(doc.path, f"{pw}.indices", f"{len(idx)} indices is not a multiple of 3")
+        if len(idx) and idx.max() >= count:
+            raise _fail(doc.path, f"{pw}.indices", f"index {int(idx.max())} beyond {count} vertices")
+        tris.append(idx.reshape(-1, 3) + base)
+    pos = np.concatenate(neutral).astype(np.float64)
+    dl = [np.concatenate([d[i] for d in deltas]) for i in range(n)]
+    tri = np.concatenate(tris).astype(np.int32) if tris else np.zeros((0, 3), np.int32)
+    fb = doc.get(doc.get(mesh, "extras", dict, where, {}), "facebank", dict, f"{where}.extras", {})
+    rle = doc.get(fb, "faceSizes", list, f"{where}.extras.facebank")
+    if rle:
+        sizes = _face_sizes(doc, rle, len(tri), f"{where}.extras.facebank.faceSizes")
+        fverts = _unfan(sizes, tri, doc.path)
+    else:
+        sizes = np.full(len(tri), 3, np.int32)
+        fverts = tri.reshape(-1)
+    uv_all = np.concatenate(uvs) if all(u is not None for u in uvs) else None
+    return pos, dl, names, sizes, fverts, uv_all, prim_list, fb
+
+
+def _face_sizes(doc: _Doc, rle: list, n_tri: int, where: str) -> np.ndarray:
+    """Run-length face sizes [[size, count], ...], checked against the triangles present first."""
+    total = 0
+    for i, pair in enumerate(rle):
+        if (not isinstance(pair, list) or len(pair) != 2
+                or not all(isinstance(x, int) and not isinstance(x, bool) for x in pair)
+                or pair[0] < 3 or pair[1] < 1):
+            raise _fail(doc.path, f"{where}[{i}]", f"expected [size >= 3, count >= 1], got {pair!r:.40}")
+        total += (pair[0] - 2) * pair[1]
+        if total > n_tri:
+            break
+    if total != n_tri:
+        raise _fail(doc.path, where, f"describe {'more than ' if total > n_tri else ''}{total} triangles, "
+                                     f"the mesh has {n_tri}")
+    return np.repeat([s for s, _ in rle], [c for _, c in rle]).astype(np.int32)
 
 
 def _unfan(face_sizes: np.ndarray, tris: np.ndarray, path: Path) -> np.ndarray:
@@ -457,114 +895,280 @@ def _unfan(face_sizes: np.ndarray, tris: np.ndarray, path: Path) -> np.ndarray:
     return out
 
 
-def read_bank_gltf(path: str | os.PathLike, *, units: str = "cm", mesh: int | str | None = None) -> Bank:
-    """Read a bank from the morph targets of a glTF / GLB mesh.
+def _check_extensions(doc: _Doc) -> None:
+    req = doc.get(doc.js, "extensionsRequired", list, "", [])
+    if not all(isinstance(e, str) for e in req):
+        raise _fail(doc.path, "extensionsRequired", "expected an array of strings")
+    skipped = [e for e in req if e.startswith(_NON_GEOMETRY_PREFIXES)]
+    blocking = [e for e in req if e not in _DECODED and e not in skipped]
+    if blocking:
+        # Draco / meshopt compressed geometry has no plain accessor data to read
+        raise _fail(doc.path, "", f"extensionsRequired {blocking}: facebank reads plain or "
+                                  "KHR_mesh_quantization geometry only (re-export without compression)")
+    if skipped:
+        warnings.warn(f"{doc.path}: extensionsRequired {skipped} concern materials or textures only; "
+                      "the geometry is read without them", stacklevel=3)
+
+
+def _select(doc: _Doc, mesh: int | str | Sequence[str | int] | None, instances: list[tuple[int, int | None]],
+            nodes: list) -> list[tuple[int, int | None]]:
+    """The mesh instances (mesh index, node index) that ``mesh`` names."""
+    meshes = doc.list("meshes")
+    wanted = [mesh] if isinstance(mesh, (int, str)) else list(mesh)  # type: ignore[arg-type]
+    if not wanted:
+        raise FacebankError(f"{doc.path}: mesh: expected a mesh name or index, got an empty list")
+    mesh_names = [m.get("name") if isinstance(m, dict) else None for m in meshes]
+    node_names = [n.get("name") if isinstance(n, dict) else None for n in nodes]
+    out: list[tuple[int, int | None]] = []
+    for w in wanted:
+        if isinstance(w, bool) or not isinstance(w, (int, str)):
+            raise FacebankError(f"{doc.path}: mesh: expected a mesh name or index, got {w!r}")
+        if isinstance(w, int):
+            if not 0 <= w < len(meshes):
+                raise FacebankError(f"{doc.path}: mesh index {w} outside 0..{len(meshes) - 1}")
+            hit = [x for x in instances if x[0] == w] or [(w, None)]
+        elif w in mesh_names:
+            mi = mesh_names.index(w)
+            hit = [x for x in instances if x[0] == mi] or [(mi, None)]
+        else:
+            hit = [x for x in instances if x[1] is not None and node_names[x[1]] == w]
+            if not hit:
+                shown = ", ".join(str(n) for n in mesh_names)
+                raise FacebankError(f"{doc.path}: mesh: no mesh or node named {w!r} (meshes: {shown})")
+        out += [x for x in hit if x not in out]
+    return out
+
+
+def _vrm_expressions(doc: _Doc) -> list[tuple[str, list[tuple[str, int, int, float]]]] | None:
+    """VRM expressions as (name, [("mesh"|"node", index, target, weight 0..1), ...]); None if not VRM."""
+    ext = doc.get(doc.js, "extensions", dict, "", {})
+    out: list[tuple[str, list]] = []
+    if isinstance(ext.get("VRMC_vrm"), dict):  # VRM 1.0
+        w = "extensions.VRMC_vrm.expressions"
+        exprs = doc.get(ext["VRMC_vrm"], "expressions", dict, "extensions.VRMC_vrm", {})
+        for group in ("preset", "custom"):
+            for name, e in doc.get(exprs, group, dict, w, {}).items():
+                if not isinstance(e, dict):
+                    raise _fail(doc.path, f"{w}.{group}.{name}", "expected an object")
+                binds = []
+                for bi, b in enumerate(doc.get(e, "morphTargetBinds", list, f"{w}.{group}.{name}", [])):
+                    bw = f"{w}.{group}.{name}.morphTargetBinds[{bi}]"
+                    if not isinstance(b, dict):
+                        raise _fail(doc.path, bw, "expected an object")
+                    binds.append(("node", doc.count(b, "node", bw), doc.count(b, "index", bw),
+                                  float(doc.get(b, "weight", (int, float), bw, 1.0))))
+                out.append((str(name), binds))
+        return out
+    if isinstance(ext.get("VRM"), dict):  # VRM 0.x
+        w = "extensions.VRM.blendShapeMaster"
+        master = doc.get(ext["VRM"], "blendShapeMaster", dict, "extensions.VRM", {})
+        for gi, grp in enumerate(doc.get(master, "blendShapeGroups", list, w, [])):
+            gw = f"{w}.blendShapeGroups[{gi}]"
+            if not isinstance(grp, dict):
+                raise _fail(doc.path, gw, "expected an object")
+            preset = doc.get(grp, "presetName", str, gw, "unknown")
+            name = preset if preset and preset != "unknown" else doc.get(grp, "name", str, gw, f"group{gi}")
+            binds = []
+            for bi, b in enumerate(doc.get(grp, "binds", list, gw, [])):
+                bw = f"{gw}.binds[{bi}]"
+                if not isinstance(b, dict):
+                    raise _fail(doc.path, bw, "expected an object")
+                binds.append(("mesh", doc.count(b, "mesh", bw), doc.count(b, "index", bw),
+                              float(doc.get(b, "weight", (int, float), bw, 100.0)) / 100.0))
+            out.append((name, binds))
+        return out
+    return None
+
+
+def read_bank_gltf(path: str | os.PathLike, *, units: str = "cm",
+                   mesh: int | str | Sequence[str | int] | None = None) -> Bank:
+    """Read a bank from the morph targets of a glTF / GLB / VRM file.
 
     Parameters
     ----------
-    path : .glb or .gltf file
+    path : .glb, .gltf or .vrm file
     units : str
         Units of the returned bank; glTF positions (metres) are converted.
-    mesh : int or str, optional
-        Index or name of the mesh; default the first mesh with morph targets.
+    mesh : int, str or sequence of them, optional
+        The mesh(es) to read: a mesh index, a mesh name or a node name. Default: every mesh of the scene
+        that carries morph targets and shares target names with the one that has the most (face, teeth
+        and eyes of an avatar as one character); a file written by facebank gives back its face mesh.
 
-    Returns a Bank: the mesh's POSITION as the neutral, each target's POSITION as an expression delta,
-    named from ``mesh.extras.targetNames`` (``target_<i>`` where absent). All triangle primitives of the
-    mesh are merged; node transforms are ignored (positions are mesh-local). Polygons and bounds written
-    by ``write_gltf`` (``extras.facebank``) come back as they were.
+    Returns a Bank: the meshes' POSITION, with their node transforms (and, for skinned meshes, the rest
+    pose of their skin) applied, as the neutral; each target name an expression, its deltas the targets
+    of that name in every mesh (zero where a mesh lacks it). Names come from ``extras.targetNames``
+    (``target_<i>`` where absent); a VRM file's expressions (VRM 0.x blend shape groups, VRM 1.0
+    expressions) become the expressions instead, each the weighted sum of its morph targets.
+    ``KHR_mesh_quantization`` data is decoded; required extensions about textures or materials only are
+    skipped with a warning. Polygons and bounds written by ``write_gltf`` (``extras.facebank``) come back
+    as they were.
+
+    Raises FacebankError naming the file and the JSON field for any damaged or unsupported file, and
+    when the selection carries no morph targets (a bank needs at least one expression).
     """
     path = Path(path)
     if not path.exists():
         raise FacebankError(f"{path}: file not found")
     scale = unit_scale("m", units, where=f"{path}: units")
-    try:
-        doc = g.GLTF2().load(str(path))
-    except Exception as exc:  # pygltflib raises bare exceptions for broken JSON / chunks
-        raise FacebankError(f"{path}: not a readable glTF/GLB file ({type(exc).__name__}: {exc})") from None
-    if doc is None or not doc.meshes:
+    doc = _Doc(path)
+    meshes = doc.list("meshes")
+    if not meshes:
         raise FacebankError(f"{path}: the file has no meshes")
-    if doc.extensionsRequired:
-        # Draco / meshopt compressed geometry has no plain accessor data to read
-        raise FacebankError(f"{path}: extensionsRequired {doc.extensionsRequired}: facebank reads "
-                            "uncompressed glTF only (re-export without compression)")
-    if mesh is None:
-        mi = next((i for i, m in enumerate(doc.meshes) if any(p.targets for p in m.primitives)), 0)
-    elif isinstance(mesh, str):
-        names = [m.name for m in doc.meshes]
-        if mesh not in names:
-            raise FacebankError(f"{path}: no mesh named {mesh!r} (meshes: {', '.join(map(str, names))})")
-        mi = names.index(mesh)
-    else:
-        if not 0 <= mesh < len(doc.meshes):
-            raise FacebankError(f"{path}: mesh index {mesh} outside 0..{len(doc.meshes) - 1}")
-        mi = mesh
-    m = doc.meshes[mi]
-    where = f"{path}: meshes[{mi}]"
-    bufs = _buffers(doc, path)
-    n_targets = {len(p.targets or []) for p in m.primitives}
-    if len(n_targets) != 1:
-        raise FacebankError(f"{where}: primitives have different numbers of morph targets {sorted(n_targets)}")
-    n = n_targets.pop()
+    _check_extensions(doc)
+    asset = doc.get(doc.js, "asset", dict, "", {})
+    by_facebank = str(asset.get("generator", "")).startswith("facebank")
+    world, order = _world_matrices(doc)
+    nodes = doc.list("nodes")
+    instances: list[tuple[int, int | None]] = []
+    for ni in order:
+        m = doc.get(nodes[ni], "mesh", int, f"nodes[{ni}]")
+        if m is not None:
+            doc.item("meshes", m, f"nodes[{ni}].mesh")
+            instances.append((m, ni))
+    if not instances:  # no scene: every mesh as it is
+        instances = [(i, None) for i in range(len(meshes))]
+    vrm = _vrm_expressions(doc)
 
-    neutral, deltas, tris, uvs = [], [], [], []
-    seen: dict[int, int] = {}  # POSITION accessor -> vertex offset, for primitives sharing vertices
-    offset = 0
-    for pi, p in enumerate(m.primitives):
-        if p.mode not in (None, 4):
-            raise FacebankError(f"{where}.primitives[{pi}]: mode {p.mode}, expected 4 (triangles)")
-        if p.attributes.POSITION is None:
-            raise FacebankError(f"{where}.primitives[{pi}]: no POSITION attribute")
-        pa = p.attributes.POSITION
-        if pa in seen:
-            base = seen[pa]
-            count = doc.accessors[pa].count
+    raw: dict[int, tuple] = {}
+
+    def mesh_data(mi: int) -> tuple:
+        if mi not in raw:
+            raw[mi] = _read_mesh(doc, mi)
+        return raw[mi]
+
+    def n_targets(mi: int) -> int:
+        m = doc.item("meshes", mi, "mesh")
+        prims = m.get("primitives") if isinstance(m.get("primitives"), list) else []
+        p0 = prims[0] if prims and isinstance(prims[0], dict) else {}
+        t = p0.get("targets")
+        return len(t) if isinstance(t, list) else 0
+
+    notes = []
+    if mesh is not None:
+        chosen = _select(doc, mesh, instances, nodes)
+    elif vrm:
+        used_meshes = {idx for kind, idx, _, _ in (b for _, bs in vrm for b in bs) if kind == "mesh"}
+        used_nodes = {idx for kind, idx, _, _ in (b for _, bs in vrm for b in bs) if kind == "node"}
+        chosen = [x for x in instances if x[0] in used_meshes or x[1] in used_nodes]
+    elif by_facebank:
+        first = next((i for i in range(len(meshes)) if n_targets(i) > 0), 0)
+        chosen = [next(x for x in instances if x[0] == first) if any(x[0] == first for x in instances)
+                  else (first, None)]
+    else:
+        chosen = [x for x in instances if n_targets(x[0]) > 0]
+        if len(chosen) > 1:
+            primary = max(chosen, key=lambda x: n_targets(x[0]))
+            pnames = set(mesh_data(primary[0])[2])
+            keep = [x for x in chosen if x == primary or pnames & set(mesh_data(x[0])[2])]
+            left = [x for x in chosen if x not in keep]
+            if left:
+                notes.append("meshes sharing no target name with the main mesh are left out: "
+                             + ", ".join(repr(_instance_name(doc, x)) for x in left) + " (choose with mesh=)")
+            chosen = keep
+    if not chosen:
+        raise FacebankError(f"{path}: no mesh carries morph targets, expected at least one expression "
+                            "(a bank needs expressions)")
+
+    parts: list[_Part] = []
+    for mi, ni in chosen:
+        pos, dl, names, sizes, fverts, uv, prims, fb = mesh_data(mi)
+        m4 = world[ni] if ni is not None else np.eye(4)
+        skin = doc.get(nodes[ni], "skin", int, f"nodes[{ni}]") if ni is not None else None
+        if skin is not None:
+            per_v = np.concatenate([
+                _skin_matrices(doc, world, skin, pr, _count_of(doc, pr["attributes"]["POSITION"]),
+                               f"meshes[{mi}].primitives[{k}]") for k, pr in enumerate(prims)])
+            lin = per_v[:, :3, :3]
+            wpos = np.einsum("vij,vj->vi", lin, pos) + per_v[:, :3, 3]
+            wd = [np.einsum("vij,vj->vi", lin, d.astype(np.float64)) for d in dl]
         else:
-            base = seen[pa] = offset
-            pos = _read_accessor(doc, bufs, path, pa)
-            count = len(pos)
-            offset += count
-            neutral.append(pos)
-            d = np.zeros((n, count, 3), np.float32)
-            for ti, t in enumerate(p.targets or []):
-                ta = t.get("POSITION") if isinstance(t, dict) else t.POSITION  # pygltflib reads dicts
-                if ta is None:
-                    raise FacebankError(f"{where}.primitives[{pi}].targets[{ti}]: no POSITION")
-                d[ti] = _read_accessor(doc, bufs, path, ta)
-            deltas.append(d)
-            uv = None
-            if p.attributes.TEXCOORD_0 is not None:
-                uv = _read_accessor(doc, bufs, path, p.attributes.TEXCOORD_0).astype(np.float32)
-                uv[:, 1] = 1.0 - uv[:, 1]
-            uvs.append(uv)
-        idx = (_read_accessor(doc, bufs, path, p.indices)[:, 0].astype(np.int64) if p.indices is not None
-               else np.arange(count))
-        if len(idx) % 3:
-            raise FacebankError(f"{where}.primitives[{pi}]: {len(idx)} indices is not a multiple of 3")
-        if len(idx) and idx.max() >= count:
-            raise FacebankError(f"{where}.primitives[{pi}]: index {int(idx.max())} beyond {count} vertices")
-        tris.append(idx.reshape(-1, 3) + base)
+            lin = m4[:3, :3]
+            wpos = pos @ lin.T + m4[:3, 3]
+            wd = [d.astype(np.float64) @ lin.T for d in dl]
+        if not (np.isfinite(wpos).all() and all(np.isfinite(d).all() for d in wd)):
+            raise _fail(path, f"nodes[{ni}]", "its transform makes positions non-finite")
+        parts.append(_Part(name=_instance_name(doc, (mi, ni)), mesh=mi, node=ni, positions=wpos,
+                           targets=wd, target_names=names, face_sizes=sizes, face_vertices=fverts, uvs=uv,
+                           extras=fb))
 
-    extras = m.extras or {}
-    names = extras.get("targetNames") or (m.primitives[0].extras or {}).get("targetNames")
-    if not isinstance(names, list) or len(names) != n:
-        names = [f"target_{i}" for i in range(n)]
-    tri = np.concatenate(tris).astype(np.int32) if tris else np.zeros((0, 3), np.int32)
-    fb = extras.get("facebank") or {}
-    if fb.get("faceSizes"):
-        sizes = np.repeat([s for s, _ in fb["faceSizes"]], [c for _, c in fb["faceSizes"]]).astype(np.int32)
-        fverts = _unfan(sizes, tri, path)
+    if vrm:
+        exprs = []
+        for name, binds in vrm:
+            if any(kind == "mesh" and idx in {p.mesh for p in parts} or
+                   kind == "node" and idx in {p.node for p in parts} for kind, idx, _, _ in binds):
+                exprs.append((name, binds))
+        if exprs:
+            names_out = []
+            for name, _ in exprs:
+                if name in names_out:
+                    notes.append(f"VRM expression {name!r} defined twice: the first is kept")
+                else:
+                    names_out.append(name)
+            exprs = [e for e in exprs if e[0] in names_out and names_out.index(e[0]) == exprs.index(e)]
+        elif mesh is None:
+            vrm = None
+    total_v = sum(len(p.positions) for p in parts)
+    if vrm:
+        n = len(exprs)
     else:
-        sizes = np.full(len(tri), 3, np.int32)
-        fverts = tri.reshape(-1)
-    uv_all = None
-    if all(u is not None for u in uvs):
-        uv_all = np.concatenate(uvs)
-    s32 = np.float32(scale) if scale != 1.0 else None
-    neu = np.concatenate(neutral).astype(np.float32)
-    dl = np.concatenate(deltas, axis=1)
-    if s32 is not None:
-        neu = (neu.astype(np.float64) * scale).astype(np.float32)
-        dl = (dl.astype(np.float64) * scale).astype(np.float32)
-    return Bank(names=tuple(str(x) for x in names), neutral=neu, deltas=dl, face_sizes=sizes,
-                face_vertices=fverts, lo=fb.get("lo"), hi=fb.get("hi"), rest=fb.get("rest"),
+        union: list[str] = []
+        for p in parts:
+            union += [x for x in p.target_names if x not in union]
+        n = len(union)
+    if n == 0:
+        raise FacebankError(f"{path}: the selected mesh(es) {', '.join(repr(p.name) for p in parts)} have no "
+                            "morph targets, expected at least one expression (a bank needs expressions)")
+    if n * total_v * 12 > _MAX_DELTA_BYTES:
+        raise FacebankError(f"{path}: {n} expressions of {total_v} vertices would need "
+                            f"{n * total_v * 12 / 2 ** 30:.1f} GiB, more than facebank reads")
+    deltas = np.zeros((n, total_v, 3), np.float32)
+    off = 0
+    for p in parts:
+        v = len(p.positions)
+        if vrm:
+            for ei, (_, binds) in enumerate(exprs):
+                for kind, idx, ti, wgt in binds:
+                    if (kind == "mesh" and idx == p.mesh) or (kind == "node" and idx == p.node):
+                        if ti >= len(p.targets):
+                            raise _fail(path, f"VRM expression {exprs[ei][0]!r}",
+                                        f"target index {ti} beyond the {len(p.targets)} targets of mesh {p.name!r}")
+                        deltas[ei, off:off + v] += (p.targets[ti] * wgt).astype(np.float32)
+        else:
+            for ti, tname in enumerate(p.target_names):
+                deltas[union.index(tname), off:off + v] = p.targets[ti]
+        off += v
+    names_final = [e[0] for e in exprs] if vrm else union
+    neutral = np.concatenate([p.positions for p in parts])
+    sizes = np.concatenate([p.face_sizes for p in parts])
+    offsets = np.cumsum([0] + [len(p.positions) for p in parts[:-1]])
+    fverts = np.concatenate([p.face_vertices.astype(np.int64) + o for p, o in zip(parts, offsets)])
+    uv_all = np.concatenate([p.uvs for p in parts]) if all(p.uvs is not None for p in parts) else None
+    lo = hi = rest = None
+    if len(parts) == 1 and not vrm:
+        fb = parts[0].extras
+        got = []
+        for key in ("lo", "hi", "rest"):
+            got.append(doc.numbers(fb, key, n, f"meshes[{parts[0].mesh}].extras.facebank"))
+        lo, hi, rest = got
+    for note in notes:
+        warnings.warn(f"{path}: {note}", stacklevel=2)
+    return Bank(names=tuple(names_final), neutral=(neutral * scale).astype(np.float32),
+                deltas=deltas if scale == 1.0 else (deltas.astype(np.float64) * scale).astype(np.float32),
+                face_sizes=sizes, face_vertices=fverts.astype(np.int32), lo=lo, hi=hi, rest=rest,
                 uvs=uv_all, source=str(path))
+
+
+def _count_of(doc: _Doc, accessor: int) -> int:
+    """The count of an accessor already read (so already checked)."""
+    return int(doc.item("accessors", accessor, "accessor")["count"])
+
+
+def _instance_name(doc: _Doc, inst: tuple[int, int | None]) -> str:
+    mi, ni = inst
+    if ni is not None:
+        nn = doc.list("nodes")[ni].get("name")
+        if isinstance(nn, str) and nn:
+            return nn
+    mn = doc.list("meshes")[mi]
+    mn = mn.get("name") if isinstance(mn, dict) else None
+    return mn if isinstance(mn, str) and mn else f"mesh{mi}"

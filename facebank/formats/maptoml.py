@@ -35,11 +35,19 @@ def read_toml(path: str | os.PathLike) -> dict:
     """A TOML file as data; an unreadable or invalid file is a FacebankError naming it."""
     path = Path(path)
     try:
-        return tomllib.loads(path.read_text())
+        raw = path.read_bytes()
     except OSError as exc:
         raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FacebankError(f"{path}: byte {exc.start} is not UTF-8, expected a UTF-8 TOML file") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise FacebankError(f"{path}: not valid TOML ({exc})") from None
+    except RecursionError:
+        raise FacebankError(f"{path}: not valid TOML (arrays or tables nested too deeply)") from None
 
 
 def read_map(path: str | os.PathLike) -> MarkerMap:
@@ -66,7 +74,7 @@ def _vec(value: Any, n: int, where: str, what: str, *, integer: bool = False) ->
 def parse_map(data: Mapping[str, Any], *, source: str = "<map>", base: str = "markers") -> MarkerMap:
     """Build a MarkerMap from parsed TOML data (``data[base]`` holds the marker tables)."""
     units = data.get("units", "cm")
-    if units not in UNITS:
+    if not isinstance(units, str) or units not in UNITS:
         raise FacebankError(f"{source}: units: unknown units {units!r}, expected one of {', '.join(UNITS)}")
     markers = data.get(base)
     if not isinstance(markers, Mapping) or not markers:

@@ -3,11 +3,19 @@
 Tab-separated text: a ``PathFileType`` line, a header of keys and values (rate, frame and marker counts,
 units), a line of marker names (each over three columns), a line of X1 Y1 Z1 ..., then one row a frame:
 ``frame  time  x y z ...``. Blank or NaN cells are gaps (occluded markers).
+
+Dialects read: header values padded with extra tabs or spaces, comma-separated files, a blank line or
+none between the axis line and the data, units spelt out (``millimeters``). Damage is refused, never
+absorbed: a row with a broken marker triple, fewer rows than ``NumFrames``, times that are not finite
+and increasing. A row that stops early by whole markers (writers that trim trailing gaps) reads those
+markers as gaps, with a warning; a marker never valid stays a gap, with a warning.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -17,19 +25,53 @@ from ..take import UNITS, Take
 
 __all__ = ["read_trc", "write_trc"]
 
+_UNIT_ALIASES = {"millimeters": "mm", "millimetres": "mm", "centimeters": "cm", "centimetres": "cm",
+                 "meters": "m", "metres": "m", "inches": "in", "feet": "ft"}
+_RATE_MIN, _RATE_MAX = 0.01, 1e6
+
+
+def _cells(line: str) -> list[str]:
+    """Header cells split on tabs or commas (on spaces when there are neither), padding dropped."""
+    parts = re.split(r"[\t,]", line) if re.search(r"[\t,]", line) else line.split()
+    return [c.strip() for c in parts if c.strip()]
+
+
+def _header(path: Path, keys_line: str, vals_line: str) -> dict[str, str]:
+    """Header keys (line 2) -> values (line 3)."""
+    keys, vals = _cells(keys_line), _cells(vals_line)
+    if len(keys) != len(vals):
+        raise FacebankError(f"{path}: header line 2 has {len(keys)} keys, line 3 has {len(vals)} values, "
+                            "expected one value a key")
+    return dict(zip(keys, vals))
+
+
+def _decode(raw: bytes, path: Path) -> str:
+    """UTF-8 text; other bytes (an exporter's Latin-1 or cp1252 marker names) read as Latin-1, with a
+    warning, so that a name keeps its letters instead of a replacement character."""
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        import warnings
+
+        warnings.warn(f"{path}: byte {exc.start} is not UTF-8; the file is read as Latin-1", stacklevel=3)
+        return raw.decode("latin-1")
+
 
 def read_trc(path: str | os.PathLike) -> Take:
-    """Read a TRC file into a Take (positions in the file's units, gaps as NaN)."""
+    """Read a TRC file into a Take (positions in the file's units, gaps as NaN).
+
+    Raises FacebankError naming the file, the line and the field on damaged input (see the module
+    docstring for what is read and what is refused)."""
     path = Path(path)
     try:
-        lines = path.read_text(errors="replace").splitlines()
+        raw = path.read_bytes()
     except OSError as exc:
         raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    lines = _decode(raw, path).splitlines()
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
-        raise FacebankError(f"{path}: not a TRC file (expected a first line starting with 'PathFileType')")
-    keys = lines[1].split("\t")
-    vals = lines[2].split("\t")
-    header = {k.strip(): v.strip() for k, v in zip(keys, vals)}
+        raise FacebankError(f"{path}: not a TRC file (expected a first line starting with 'PathFileType' "
+                            "and at least 5 lines)")
+    header = _header(path, lines[1], lines[2])
     for key in ("DataRate", "NumMarkers", "Units"):
         if key not in header:
             raise FacebankError(f"{path}: header line 2 lacks {key}")
@@ -39,54 +81,91 @@ def read_trc(path: str | os.PathLike) -> Take:
     except ValueError:
         raise FacebankError(f"{path}: header DataRate/NumMarkers must be numbers, got "
                             f"{header['DataRate']!r}/{header['NumMarkers']!r}") from None
+    if not (np.isfinite(rate) and _RATE_MIN <= rate <= _RATE_MAX):
+        raise FacebankError(f"{path}: header DataRate is {rate:g}, expected a frame rate between "
+                            f"{_RATE_MIN:g} and {_RATE_MAX:g} Hz")
+    if not 1 <= n_markers <= 100_000:
+        raise FacebankError(f"{path}: header NumMarkers is {n_markers}, expected at least 1 marker")
+    n_frames = None
+    if header.get("NumFrames", "") != "":
+        try:
+            n_frames = int(header["NumFrames"])
+        except ValueError:
+            raise FacebankError(f"{path}: header NumFrames must be a whole number, got "
+                                f"{header['NumFrames']!r}") from None
     units = header["Units"]
+    units = _UNIT_ALIASES.get(units.lower(), units)
     if units not in UNITS:
-        raise FacebankError(f"{path}: header Units {units!r} is not one of {', '.join(UNITS)}")
-    name_cells = lines[3].split("\t")[2:]
+        raise FacebankError(f"{path}: header Units {header['Units']!r} is not one of {', '.join(UNITS)}")
+
+    delim = "\t" if "\t" in lines[3] else ("," if "," in lines[3] else None)
+    name_cells = (lines[3].split(delim) if delim else lines[3].split())[2:]
     names = [c.strip() for c in name_cells if c.strip()]
     if len(names) != n_markers:
         raise FacebankError(f"{path}: line 4 names {len(names)} markers, the header declares {n_markers}")
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise FacebankError(f"{path}: line 4: marker name {dup!r} appears twice, expected unique names")
     ncol = 2 + 3 * n_markers
-    rows = []
-    frame_numbers = []
-    first_data = 5
-    for lineno in range(first_data, len(lines)):
+    rows: list[list[float]] = []
+    short: list[int] = []
+    for lineno in range(5, len(lines)):
         line = lines[lineno]
         if not line.strip():
             continue
-        cells = line.split("\t")
+        cells = line.split(delim) if delim else line.split()
         if len(cells) > ncol and any(c.strip() for c in cells[ncol:]):
             raise FacebankError(f"{path}: line {lineno + 1} has {(len(cells) - 2) / 3:.4g} markers' columns, "
                                 f"the header declares {n_markers}")
         if len(cells) < ncol:
             if len(cells) < 2 or (len(cells) - 2) % 3:
-                raise FacebankError(f"{path}: line {lineno + 1} has {len(cells)} columns, expected {ncol}")
+                raise FacebankError(f"{path}: line {lineno + 1} has {len(cells)} columns, expected {ncol} "
+                                    f"(frame, time and 3 for each of {n_markers} markers)")
+            short.append(lineno + 1)
             cells = cells + [""] * (ncol - len(cells))
-        try:
-            row = [float(c) if c.strip() else np.nan for c in cells[1:ncol]]
-        except ValueError:
-            for j, c in enumerate(cells[1:ncol]):
-                try:
-                    float(c) if c.strip() else None
-                except ValueError:
-                    what = "Time" if j == 0 else f"marker {names[(j - 1) // 3]} {'XYZ'[(j - 1) % 3]}"
-                    raise FacebankError(
-                        f"{path}: line {lineno + 1}, column {j + 2} ({what}): {c!r} is not a number") from None
-            raise
-        frame_numbers.append(cells[0])
+        row = []
+        for j, c in enumerate(cells[1:ncol]):
+            c = c.strip()
+            try:
+                row.append(float(c) if c else np.nan)
+            except ValueError:
+                what = "Time" if j == 0 else f"marker {names[(j - 1) // 3]} {'XYZ'[(j - 1) % 3]}"
+                raise FacebankError(
+                    f"{path}: line {lineno + 1}, column {j + 2} ({what}): {c!r} is not a number") from None
         rows.append(row)
     if not rows:
         raise FacebankError(f"{path}: no frames after the header")
+    if n_frames is not None and len(rows) < n_frames:
+        raise FacebankError(f"{path}: header NumFrames declares {n_frames} frames, the file has "
+                            f"{len(rows)} rows (truncated?)")
+    if n_frames is not None and len(rows) > n_frames:
+        warnings.warn(f"{path}: header NumFrames declares {n_frames} frames, the file has {len(rows)} rows; "
+                      "all rows are read", stacklevel=2)
+    if short:
+        warnings.warn(f"{path}: {len(short)} row(s) stop before the last marker (first: line {short[0]}); "
+                      "the missing markers read as gaps", stacklevel=2)
     data = np.asarray(rows, dtype=np.float64)
     times = data[:, 0]
-    if np.isnan(times).any():
+    if np.isnan(times).all():
         times = np.arange(len(rows)) / rate
+    elif not np.isfinite(times).all():
+        i = int(np.argmax(~np.isfinite(times)))
+        raise FacebankError(f"{path}: row {i + 1} (Time): {times[i]}, expected a finite time")
+    elif len(times) > 1 and not (np.diff(times) > 0).all():
+        i = int(np.argmax(~(np.diff(times) > 0))) + 1
+        raise FacebankError(f"{path}: row {i + 1} (Time): {times[i]:g} s does not follow {times[i - 1]:g} s, "
+                            "expected increasing times")
     pos = data[:, 1:].reshape(len(rows), n_markers, 3)
+    if np.isinf(pos).any():
+        f, m = (int(x[0]) for x in np.nonzero(np.isinf(pos).any(axis=2)))
+        raise FacebankError(f"{path}: row {f + 1}, marker {names[m]}: infinite coordinate, expected a number "
+                            "or an empty cell")
     bad = np.isnan(pos).any(axis=2)
     pos[bad] = np.nan
     allnan = np.nonzero(bad.all(axis=0))[0]
     if len(allnan):
-        raise FacebankError(f"{path}: marker {names[allnan[0]]} has no valid sample in any frame")
+        warnings.warn(f"{path}: {len(allnan)} marker(s) have no valid sample in any frame (first: "
+                      f"{names[allnan[0]]}); kept as gaps", stacklevel=2)
     return Take(names=tuple(names), positions=pos, rate=rate, units=units, times=times, source=str(path))
 
 

@@ -55,10 +55,7 @@ def write_weights_csv(path: str | os.PathLike, names: Sequence[str], times: np.n
 def read_weights_csv(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
     """Read a weights CSV: returns (names, times (T,), weights (T, N))."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
-        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    lines = _text(path).splitlines()
     if not lines:
         raise FacebankError(f"{path}: empty file, expected a 'frame,time,<names>' header")
     header = lines[0].split(",")
@@ -75,11 +72,51 @@ def read_weights_csv(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarr
         try:
             rows.append([float(c) for c in cells[1:]])
         except ValueError:
-            raise FacebankError(f"{path}: line {i} has a non-numeric cell") from None
+            j = next(j for j, c in enumerate(cells[1:]) if not _is_number(c))
+            raise FacebankError(f"{path}: line {i}, column {header[j + 1].strip()!r}: {cells[j + 1]!r} is "
+                                "not a number") from None
     if not rows:
         raise FacebankError(f"{path}: no frames after the header")
     data = np.asarray(rows)
+    _check_values(path, names, data[:, 0], data[:, 1:])
     return names, data[:, 0], data[:, 1:]
+
+
+def _is_number(c: str) -> bool:
+    try:
+        float(c)
+    except ValueError:
+        return False
+    return True
+
+
+def _text(path: Path) -> str:
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FacebankError(f"{path}: byte {exc.start} is not UTF-8 text, expected a UTF-8 weights file") from None
+
+
+def _check_values(path: Path, names: tuple[str, ...], t: np.ndarray, w: np.ndarray) -> None:
+    """Times finite and strictly increasing, weights finite: a weights file is solver output, so any
+    other value is damage."""
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise FacebankError(f"{path}: names: expression {dup!r} appears twice, expected unique names")
+    if not np.isfinite(t).all():
+        i = int(np.argmax(~np.isfinite(t)))
+        raise FacebankError(f"{path}: frame {i}: time {t[i]}, expected a finite time")
+    if len(t) > 1 and not (np.diff(t) > 0).all():
+        i = int(np.argmax(~(np.diff(t) > 0))) + 1
+        raise FacebankError(f"{path}: frame {i}: time {t[i]:g} s does not follow {t[i - 1]:g} s, "
+                            "expected increasing times")
+    if not np.isfinite(w).all():
+        f, j = (int(x[0]) for x in np.nonzero(~np.isfinite(w)))
+        raise FacebankError(f"{path}: frame {f}: weight {names[j]!r} is {w[f, j]}, expected a finite number")
 
 
 def write_weights_json(path: str | os.PathLike, names: Sequence[str], times: np.ndarray,
@@ -114,22 +151,24 @@ def read_weights_json(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndar
 
     path = Path(path)
     try:
-        doc = json.loads(path.read_text())
-    except OSError as exc:
-        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+        doc = json.loads(_text(path))
     except json.JSONDecodeError as exc:
         raise FacebankError(f"{path}: not JSON (line {exc.lineno}: {exc.msg})") from None
+    except RecursionError:
+        raise FacebankError(f"{path}: not a weights file (JSON nested too deeply)") from None
     if not isinstance(doc, dict) or doc.get("format") != "facebank.weights":
         got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise FacebankError(f"{path}: format must be 'facebank.weights', got {got!r}")
     for key in ("names", "times", "weights"):
         if not isinstance(doc.get(key), list):
             raise FacebankError(f"{path}: field {key!r} must be a list, got {type(doc.get(key)).__name__}")
-    names = tuple(str(n) for n in doc["names"])
+    if not all(isinstance(n, str) for n in doc["names"]):
+        raise FacebankError(f"{path}: field 'names' must hold strings")
+    names = tuple(doc["names"])
     try:
         t = np.asarray(doc["times"], dtype=np.float64).reshape(-1)
         w = np.asarray(doc["weights"], dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise FacebankError(f"{path}: 'times' and 'weights' must hold numbers, one row of "
                             f"{len(names)} per frame") from None
     if len(t) == 0:
@@ -137,6 +176,7 @@ def read_weights_json(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndar
     if w.shape != (len(t), len(names)):
         raise FacebankError(f"{path}: 'weights' has shape {w.shape}, expected ({len(t)}, {len(names)}) "
                             f"for {len(t)} times and {len(names)} names")
+    _check_values(path, names, t, w)
     return names, t, w
 
 

@@ -8,6 +8,8 @@ allocates per shape.
   ``/VMC/Ext/Blend/Val s name, f value`` per shape then ``/VMC/Ext/Blend/Apply``, sent as one UDP
   datagram (the VMC reference sender bundles the same way). ``bundle=False`` sends each message as its
   own datagram instead, for receivers that do not read bundles.
+* ``/facebank/confidence i frame, f seen, f residual, s held`` after each frame's weights: the share of
+  markers seen, the marker residual (model units) and the expressions held (``;``-separated).
 * ``/facebank/weights i frame, d time, f w_0 ... f w_{N-1}``: every weight in the bank's order; ``time``
   is the input frame's own time (the sender's clock), so a receiver can measure latency against it.
 
@@ -138,3 +140,11 @@ class WeightsOutput(_Udp):
         struct.pack_into(">id", self._packet, self._head, frame, time)
         self._vals[:] = weights
         self.send(self._packet)
+
+    _CONF = _pad(b"/facebank/confidence") + _pad(b",iffs")
+
+    def send_confidence(self, frame: int, seen: float, residual: float, held: Sequence[str]) -> None:
+        """``/facebank/confidence i frame, f seen, f residual, s held``: the share of markers seen, the
+        marker residual (model units; NaN without markers) and the held expressions, ``;``-separated."""
+        body = struct.pack(">iff", int(frame), float(seen), float(residual))
+        self.send(self._CONF + body + _pad(";".join(held).encode()))

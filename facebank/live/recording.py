@@ -13,8 +13,10 @@ File layout (all integers little-endian)::
 
 Chunks are only appended, and the writer flushes and fsyncs at least every ``flush_interval`` seconds
 (0.25 s by default; never more than 1 s), so a ``kill -9`` loses at most the frames of the last
-interval. The reader stops cleanly at the first incomplete or corrupt chunk (a torn tail) and says how
-many bytes it ignored. Tags:
+interval. The reader skips a corrupt chunk (a CRC mismatch, a length that runs off the file, a body that
+does not match its own counts) by scanning for the next good one, and reports what it lost
+(``Recording.damage``, ``frames_lost`` and a warning); an incomplete last chunk (a torn tail) is ignored and
+counted in ``torn_bytes``. Tags:
 
 ``FRMS``  F frames: u32 F, then int64 frame (F), float64 time (F, session clock), float64 sender time
           (F), float32 markers (F, K, D), float32 weights (F, N), float32 head (F, 16) row-major 4x4
@@ -29,6 +31,7 @@ Numbers are stored float32 (markers, weights, head) and float64 (times).
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 import threading
@@ -81,6 +84,9 @@ class Recording:
         The closing statistics (None when the session did not stop cleanly).
     torn_bytes : int
         Bytes after the last good chunk that were ignored (0 for a clean file).
+    damage : tuple of (offset, bytes, frames), one per skipped stretch
+        Corrupt chunks skipped before the last good one: where, how many bytes, and how many frames they
+        held (counted from the chunk's own header when it is legible, else estimated from its size).
     """
 
     path: Path
@@ -95,6 +101,12 @@ class Recording:
     meta: list = field(default_factory=list)
     end: dict | None = None
     torn_bytes: int = 0
+    damage: tuple = ()
+
+    @property
+    def frames_lost(self) -> int:
+        """Frames in the corrupt chunks that were skipped (0 for an undamaged file)."""
+        return int(sum(d[2] for d in self.damage))
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -128,8 +140,12 @@ class Recording:
             dt = dt[dt > 0]
             rate = 1.0 / float(np.median(dt)) if len(dt) else 60.0
         times = self.times
-        if len(times) > 1 and not np.all(np.diff(times) > 0):
-            times = None  # not strictly increasing (should not happen): fall back to frame / rate
+        if not np.isfinite(times).all() or (len(times) > 1 and not np.all(np.diff(times) > 0)):
+            import warnings
+
+            warnings.warn(f"{self.path}: the session clock is not finite and increasing; frame times are "
+                          f"taken as frame / {rate:g} Hz", stacklevel=2)
+            times = None
         return Take(names=self.marker_names, positions=self.markers, rate=rate,
                     units=str(self.header.get("units", "mm")), times=times, source=str(self.path))
 
@@ -463,9 +479,65 @@ def write_wav(path: str | os.PathLike, samples: np.ndarray, rate: int) -> Path:
 # reading
 # ---------------------------------------------------------------------------------------------------
 
+_TAGS = (b"FRMS", b"AUDI", b"META", b"ENDS")
+
+
+def _header(path: Path, js: bytes) -> dict:
+    """The header JSON, with the fields the reader relies on checked."""
+    try:
+        header = json.loads(js)
+    except (ValueError, RecursionError):
+        raise FacebankError(f"{path}: header: not valid JSON, expected the recorder's header object") from None
+    if not isinstance(header, dict):
+        raise FacebankError(f"{path}: header: a JSON {type(header).__name__}, expected an object")
+    for key in ("markers", "names"):
+        v = header.get(key)
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise FacebankError(f"{path}: header.{key}: expected a list of names, got {v!r:.60}")
+    dims = header.get("dims")
+    if isinstance(dims, bool) or dims not in (2, 3):
+        raise FacebankError(f"{path}: header.dims: expected 2 or 3, got {dims!r:.40}")
+    rate = header.get("rate", 0.0)
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not (math.isfinite(rate) and rate >= 0):
+        raise FacebankError(f"{path}: header.rate: expected a frame rate >= 0 (0 = unknown), got {rate!r:.40}")
+    if not isinstance(header.get("units", "mm"), str):
+        raise FacebankError(f"{path}: header.units: expected a string, got {header.get('units')!r:.40}")
+    return header
+
+
+def _good_chunk(data: bytes, pos: int) -> int | None:
+    """End of the chunk at ``pos`` when it is whole and its CRC matches, else None."""
+    if pos + _CHUNK.size > len(data):
+        return None
+    tag, length, crc = _CHUNK.unpack_from(data, pos)
+    body = pos + _CHUNK.size
+    if body + length > len(data):
+        return None
+    if zlib.crc32(data[body:body + length], zlib.crc32(tag)) != crc:
+        return None
+    return body + length
+
+
+def _next_good(data: bytes, pos: int) -> int | None:
+    """Offset of the next whole, CRC-checked chunk with a known tag after ``pos``, or None."""
+    while True:
+        hits = [i for i in (data.find(t, pos) for t in _TAGS) if i >= 0]
+        if not hits:
+            return None
+        i = min(hits)
+        if _good_chunk(data, i) is not None:
+            return i
+        pos = i + 1
+
+
 def read_recording(path: str | os.PathLike) -> Recording:
-    """Read a ``.fbrec`` session; a torn tail (a crash while writing) is ignored and reported in
+    """Read a ``.fbrec`` session.
+
+    A corrupt chunk is skipped up to the next good one, with a warning naming the byte offset and the
+    frames lost (``Recording.damage``); a torn tail (a crash while writing) is ignored and reported in
     ``Recording.torn_bytes``. Raises FacebankError when the header itself is unreadable."""
+    import warnings
+
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -481,53 +553,96 @@ def read_recording(path: str | os.PathLike) -> Recording:
     if version != VERSION:
         raise FacebankError(f"{path}: session format version {version}, this facebank reads {VERSION}")
     if len(data) < pos + hlen + 4:
-        raise FacebankError(f"{path}: the header is truncated")
+        raise FacebankError(f"{path}: the header is truncated (declares {hlen} bytes of JSON, the file has "
+                            f"{len(data)} bytes)")
     js = data[pos:pos + hlen]
     (crc,) = struct.unpack_from("<I", data, pos + hlen)
     if zlib.crc32(js) != crc:
         raise FacebankError(f"{path}: the header is corrupt (CRC mismatch)")
-    header = json.loads(js)
+    header = _header(path, js)
     pos += hlen + 4
     k, d, n = len(header["markers"]), int(header["dims"]), len(header["names"])
+    frame_bytes = 8 + 8 + 8 + 4 * k * d + 4 * n + 64
     blocks, audio, meta, end = [], [], [], None
+    damage: list[tuple[int, int, int]] = []
+    bad_audio = 0
+
+    def lost_frames(at: int, upto: int) -> int:
+        # the damaged chunk's own header, when it still reads as a frames chunk of a consistent size
+        if at + _CHUNK.size + 4 <= len(data) and data[at:at + 4] == b"FRMS":
+            _, length, _ = _CHUNK.unpack_from(data, at)
+            (f,) = struct.unpack_from("<I", data, at + _CHUNK.size)
+            if length == 4 + f * frame_bytes and at + _CHUNK.size + length <= upto:
+                return int(f)
+        return max(0, (upto - at - _CHUNK.size - 4) // frame_bytes)
+
     while pos + _CHUNK.size <= len(data):
-        tag, length, crc = _CHUNK.unpack_from(data, pos)
-        body = pos + _CHUNK.size
-        if body + length > len(data):
-            break
-        payload = data[body:body + length]
-        if zlib.crc32(payload, zlib.crc32(tag)) != crc:
-            break
-        try:
-            if tag == b"FRMS":
-                blocks.append(_frames_chunk(payload, k, d, n))
-            elif tag == b"AUDI":
-                start, rate, ch = struct.unpack_from("<dIH", payload, 0)
-                audio.append((start, rate, np.frombuffer(payload, "<i2", offset=14).reshape(-1, ch)))
+        stop = _good_chunk(data, pos)
+        if stop is None:
+            nxt = _next_good(data, pos + 1)
+            if nxt is None:
+                break  # a torn tail
+            damage.append((pos, nxt - pos, lost_frames(pos, nxt)))
+            pos = nxt
+            continue
+        tag, length, _ = _CHUNK.unpack_from(data, pos)
+        payload = data[pos + _CHUNK.size:stop]
+        if tag == b"FRMS":
+            chunk = _frames_chunk(payload, k, d, n)
+            if chunk is None:
+                damage.append((pos, stop - pos, lost_frames(pos, stop)))
+            else:
+                blocks.append(chunk)
+        elif tag == b"AUDI":
+            block = _audio_chunk(payload)
+            if block is None:
+                bad_audio += 1
+            else:
+                audio.append(block)
+        elif tag in (b"META", b"ENDS"):
+            try:
+                obj = json.loads(payload)
+            except (ValueError, RecursionError):
+                obj = None
+            if not isinstance(obj, dict):
+                damage.append((pos, stop - pos, 0))
             elif tag == b"META":
-                meta.append(json.loads(payload))
-            elif tag == b"ENDS":
-                end = json.loads(payload)
-        except (ValueError, struct.error):
-            break
-        pos = body + length
+                meta.append(obj)
+            else:
+                end = obj
+        pos = stop
     torn = len(data) - pos
+    if damage:
+        lost = sum(x[2] for x in damage)
+        warnings.warn(f"{path}: {len(damage)} corrupt chunk(s) skipped (first at byte {damage[0][0]}, "
+                      f"{sum(x[1] for x in damage)} bytes in all): {lost} frame(s) lost; the frames after "
+                      "them are read", stacklevel=2)
+    if bad_audio:
+        warnings.warn(f"{path}: {bad_audio} audio chunk(s) with an impossible start, rate or size skipped",
+                      stacklevel=2)
     cat = (lambda key, shape, dt: np.concatenate([b[key] for b in blocks]) if blocks
            else np.zeros((0,) + shape, dt))
+    times = cat("time", (), np.float64)
     head = cat("head", (16,), np.float32).astype(np.float64).reshape(-1, 4, 4)
     has_head = np.isfinite(head).all(axis=(1, 2))
     if has_head.any():
         head[~has_head] = np.eye(4)
     else:
         head = None
-    return Recording(path=path, header=header, frames=cat("frame", (), np.int64), times=cat("time", (), np.float64),
+    span = float(np.nanmax(times)) if len(times) and np.isfinite(times).any() else None
+    return Recording(path=path, header=header, frames=cat("frame", (), np.int64), times=times,
                      sender_times=cat("sender", (), np.float64), markers=cat("markers", (k, d), np.float32),
-                     weights=cat("weights", (n,), np.float32), head_pose=head, audio=_join_audio(audio),
-                     meta=meta, end=end, torn_bytes=torn)
+                     weights=cat("weights", (n,), np.float32), head_pose=head, audio=_join_audio(audio, span),
+                     meta=meta, end=end, torn_bytes=torn, damage=tuple(damage))
 
 
-def _frames_chunk(p: bytes, k: int, d: int, n: int) -> dict:
+def _frames_chunk(p: bytes, k: int, d: int, n: int) -> dict | None:
+    """A FRMS payload as arrays, or None when its size does not match its own frame count."""
+    if len(p) < 4:
+        return None
     (f,) = struct.unpack_from("<I", p, 0)
+    if len(p) != 4 + f * (8 + 8 + 8 + 4 * k * d + 4 * n + 64):
+        return None
     pos = 4
     out = {}
     for key, dt, shape in (("frame", "<i8", (f,)), ("time", "<f8", (f,)), ("sender", "<f8", (f,)),
@@ -535,22 +650,49 @@ def _frames_chunk(p: bytes, k: int, d: int, n: int) -> dict:
         count = int(np.prod(shape))
         out[key] = np.frombuffer(p, dt, count=count, offset=pos).reshape(shape)
         pos += count * np.dtype(dt).itemsize
-    if pos != len(p):
-        raise ValueError("FRMS chunk size does not match its frame count")
     return out
 
 
-def _join_audio(blocks: list) -> tuple | None:
-    """Audio blocks placed on the session clock: (samples (S, C) int16, rate, start)."""
+#: an audio block starting further than this from the session's start (seconds) is damage
+_AUDIO_SPAN = 7 * 24 * 3600.0
+
+
+def _audio_chunk(p: bytes) -> tuple | None:
+    """An AUDI payload as (start, rate, samples (S, C)), or None when a field is impossible."""
+    if len(p) < 14:
+        return None
+    start, rate, ch = struct.unpack_from("<dIH", p, 0)
+    if not (math.isfinite(start) and abs(start) <= _AUDIO_SPAN and 1 <= rate <= 1_000_000 and 1 <= ch <= 256):
+        return None
+    if (len(p) - 14) % (2 * ch):
+        return None
+    return start, rate, np.frombuffer(p, "<i2", offset=14).reshape(-1, ch)
+
+
+def _join_audio(blocks: list, duration: float | None = None) -> tuple | None:
+    """Audio blocks placed on the session clock: (samples (S, C) int16, rate, start).
+
+    Blocks of another rate or channel count than the first, or starting more than a minute outside the
+    frames' span (``duration`` s), are left out; gaps between blocks are silence, up to 10 minutes of
+    it in all, so a damaged start can never ask for more memory than the audio present justifies."""
     if not blocks:
         return None
     blocks.sort(key=lambda b: b[0])
+    if duration is not None:
+        inside = [b for b in blocks if -60.0 <= b[0] <= duration + 60.0]
+        blocks = inside or blocks[:1]
     start, rate, first = blocks[0]
     ch = first.shape[1]
     blocks = [b for b in blocks if b[1] == rate and b[2].shape[1] == ch]
-    end = max(int(round((s - start) * rate)) + len(x) for s, _, x in blocks)
+    budget = sum(len(x) for _, _, x in blocks) + 600 * rate
+    kept = []
+    for b in blocks:
+        if int(round((b[0] - start) * rate)) + len(b[2]) > budget:
+            break
+        kept.append(b)
+    end = max(int(round((s - start) * rate)) + len(x) for s, _, x in kept)
     out = np.zeros((end, ch), np.int16)
-    for s, _, x in blocks:
+    for s, _, x in kept:
         i = int(round((s - start) * rate))
         out[i:i + len(x)] = x
     return out, rate, start

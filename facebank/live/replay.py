@@ -38,7 +38,7 @@ import numpy as np
 
 from ..bank import Bank
 from ..binding import MarkerMap
-from ..errors import FacebankError
+from ..errors import FacebankError, did_you_mean
 from .recording import Recording, read_recording, write_wav
 
 __all__ = ["replay", "read_edits", "apply_edits", "Edits", "solve_session"]
@@ -125,11 +125,7 @@ def apply_edits(names: Sequence[str], times: np.ndarray, weights: np.ndarray, ed
     for table in (edits.scale, edits.offset, edits.keys):
         for n in table:
             if n not in pos and strict:
-                import difflib
-
-                near = difflib.get_close_matches(n, list(names), n=1)
-                hint = f" (did you mean {near[0]}?)" if near else ""
-                raise FacebankError(f"{edits.source}: unknown shape {n!r}{hint}")
+                raise FacebankError(f"{edits.source}: unknown shape {n!r}{did_you_mean(n, names)}")
     for n, s in edits.scale.items():
         if n in pos:
             w[:, pos[n]] *= s
@@ -151,37 +147,42 @@ def apply_edits(names: Sequence[str], times: np.ndarray, weights: np.ndarray, ed
 @dataclass(frozen=True, eq=False)
 class _Target:
     name: str
-    bank: Bank              # the bank whose weights are exported (the character's face bank)
-    solve_bank: Bank
-    marker_map: MarkerMap | None
+    pipeline: Any           # the character's FramePipeline
     character: Any          # a Character or None
     fingerprint: str
-    units: str
+
+    @property
+    def bank(self) -> Bank:  # the bank whose weights are exported (the character's face bank)
+        return self.pipeline.face_bank
 
 
 def _target(item, index: int) -> _Target:
+    from ..pipeline import FramePipeline
+
     if isinstance(item, (str, os.PathLike)):
         from ..character import load_character
 
         p = Path(item)
         ch = load_character(p)
         st = p.stat()
-        return _Target(ch.name, ch.rig().bank, ch.solve_bank(), ch.marker_map, ch,
-                       f"{p.resolve()}:{st.st_size}:{st.st_mtime_ns}", ch.marker_map.units)
+        return _Target(ch.name, FramePipeline.from_character(ch), ch, f"{p.resolve()}:{st.st_size}:{st.st_mtime_ns}")
     if isinstance(item, tuple) and len(item) in (2, 3):
         bank, mmap = item[-2], item[-1]
         name = item[0] if len(item) == 3 else f"character{index}"
-        return _Target(str(name), bank, bank, mmap, None, f"memory:{id(bank)}:{id(mmap)}",
-                       getattr(mmap, "units", "cm"))
+        return _Target(str(name), FramePipeline.from_map(bank, mmap), None, f"memory:{id(bank)}:{id(mmap)}")
     if hasattr(item, "solve_bank") and hasattr(item, "marker_map"):
-        return _Target(item.name, item.rig().bank, item.solve_bank(), item.marker_map, item,
-                       f"character:{item.path}", item.marker_map.units)
+        return _Target(item.name, FramePipeline.from_character(item), item, f"character:{item.path}")
     raise FacebankError(f"replay: character {index}: expected a character .toml path, a Character or "
                         f"(name, bank, marker_map), got {type(item).__name__}")
 
 
 def solve_session(rec: Recording, target) -> tuple[np.ndarray, np.ndarray | None, dict]:
-    """Solve a recorded session on one character: (weights (T, N_face), head_pose (T, 4, 4) or None, info)."""
+    """Solve a recorded session on one character: (weights (T, N_face), head_pose (T, 4, 4) or None, info).
+
+    The session's markers go through the character's pipeline with the neutral the live session used;
+    the head pose returned is the mesh's motion (``export.model_head_pose``). ``info["result"]`` is the
+    pipeline's ``TakeResult`` (status, confidence, rig output).
+    """
     tg = target if isinstance(target, _Target) else _target(target, 0)
     info: dict = {}
     if rec.markers.shape[1] == 0:  # a phone session: ARKit weights, mapped by name
@@ -192,7 +193,7 @@ def solve_session(rec: Recording, target) -> tuple[np.ndarray, np.ndarray | None
         return np.clip(w, tg.bank.lo, tg.bank.hi), rec.head_pose, info
     import warnings
 
-    from ..retarget import retarget
+    from ..export import model_head_pose
 
     take = rec.take
     neutral = rec.neutral_take() or 0
@@ -202,38 +203,13 @@ def solve_session(rec: Recording, target) -> tuple[np.ndarray, np.ndarray | None
         take = take.select(seen)
         if not isinstance(neutral, int):
             neutral = neutral.select(seen)
-    ch = tg.character
+    pipe = tg.pipeline
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if ch is None:
-            res = retarget(tg.bank, tg.marker_map, take, neutral=neutral)
-            weights, head = res.weights, res.head_pose
-        else:
-            res = retarget(ch.solve_bank(), ch.marker_map, take, neutral=neutral,
-                           stabilise=list(ch.stabilise) or None, lowpass_hz=ch.filter.lowpass_hz,
-                           smoothness=ch.solve.smoothness, method=ch.solve.method)
-            head = res.head_pose
-            disp = res.displacements  # (T, K', D): the markers present in the take, binding order
-            full = ch.binding()
-            if res.binding.names != full.names:
-                # markers the session lacks: NaN columns, so the character's prepared objects line up
-                d = np.full((len(disp), full.n_markers, disp.shape[2]), np.nan)
-                for j, n in enumerate(res.binding.names):
-                    d[:, full.names.index(n)] = disp[:, j]
-                disp = d
-            if ch.virtual is not None or ch.sub_banks() is not None:
-                ev = ch.solve_displacements(disp)
-                e2 = ev.reshape(len(ev), -1)
-                if ch.sub_banks() is not None:
-                    solved = ch.sub_banks().solve_take(e2, ch.solve_binding().names, dims=ch.solve.dims)
-                else:
-                    solved = ch.solver().solve_take(e2).weights
-            else:
-                solved = res.weights
-            d3 = disp if disp.shape[2] == 3 else np.concatenate([disp, np.zeros(disp.shape[:2] + (1,))], axis=2)
-            weights = ch.rig().evaluate(solved, d3).face
+        res = pipe.take(take, pipe.options.override(neutral=neutral, neutral_method="frame"))
     info["warnings"] = [str(w.message) for w in caught]
-    return weights, head, info
+    info["result"] = res
+    return res.weights, model_head_pose(res, pipe.face_bank), info
 
 
 def _fingerprint(path: Path | None, tg: _Target) -> str:
@@ -322,6 +298,7 @@ def replay(recording: Recording | str | os.PathLike, characters: Sequence, outdi
                 how = "reused"
             else:
                 weights, head, info = solve_session(rec, tg)
+                info.pop("result", None)
                 np.savez(cache, weights=weights, head=head if head is not None else np.zeros(0),
                          fingerprint=np.array(fp))
                 how = "solved"
@@ -334,7 +311,7 @@ def replay(recording: Recording | str | os.PathLike, characters: Sequence, outdi
 
             fmts = [f for f in formats if f != "glb" or _has_gltf()]
             written = export_take(folder, bank, edited, times, head_pose=head, formats=fmts, name=name,
-                                  units=tg.units)
+                                  units=tg.pipeline.units, rig=tg.pipeline.rig)
             paths.update(written)
         else:
             from ..formats.weights import write_weights_csv

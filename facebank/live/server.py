@@ -2,12 +2,14 @@
 
 One thread owns the path of a frame. It drains the socket (every datagram is decoded, so drops are
 counted), keeps only the newest frame -- late frames are never waited for, a frame older than the last
-one solved is dropped -- and runs it through the prepared objects built once at start-up:
+one solved is dropped -- and gives it to the pipeline's ``FrameStream`` (``facebank.pipeline``), which
+does the per-frame work once for every face of facebank:
 
-    packet -> decoder (protocol) -> units -> causal filter with prediction (bridges short gaps, then
-    leaves the marker out) -> head stabilisation (rigid, when the map names stable markers) ->
-    displacements e = gain * L (x - x_neutral) -> Solver.solve (NaN rows dropped, warm start)
-    -> rig (eyelids, accessories: with a character) -> /facebank/weights, VMC, WebSocket, recording
+    packet -> decoder (protocol) -> units -> FrameStream.step: neutral (median of the first complete
+    frames) -> causal filter with prediction -> head stabilisation -> displacements -> solve -> rig
+    -> /facebank/weights + /facebank/confidence, VMC, WebSocket, recording
+
+This module keeps only sockets, scheduling and publishing.
 
 Phone inputs (Live Link Face, Face Cap) carry 52 ARKit weights instead of markers: they are mapped
 onto the bank through the alias table (``facebank.names.alias_matrix``) or a user matrix, clipped to
@@ -32,18 +34,17 @@ import numpy as np
 from ..bank import Bank
 from ..binding import Binding, MarkerMap
 from ..errors import FacebankError
+from ..pipeline import NEUTRAL_FRAMES
 from .output import VmcOutput, WeightsOutput
 from .protocol import DROP_REASONS, MAX_PACKET, Control, MarkerFrame, WeightFrame, make_decoder
 
-__all__ = ["LiveServer", "LiveStats", "LiveKalman", "arkit_mapping", "read_arkit_mapping"]
+__all__ = ["LiveServer", "LiveStats", "arkit_mapping", "read_arkit_mapping"]
 
 Input = Literal["facebank", "livelink", "facecap"]
 #: datagrams drained per loop turn at most (then the newest frame among them is solved)
 MAX_DRAIN = 4096
 #: samples kept for the solve-time and latency percentiles (a ring: memory does not grow)
 RING = 4096
-#: incomplete frames waited for before the fullest one is taken as the neutral face
-NEUTRAL_WAIT = 30
 
 
 @dataclass(frozen=True)
@@ -160,115 +161,9 @@ class _Ring:
         return tuple(float(x) for x in np.percentile(self.a[:k], q))
 
 
-def _kalman_step_py(z, t, x, v, t_upd, alive, missed, p11, p12, p22, q, r, max_gap, out):  # pragma: no cover
-    """One frame of ``facebank.filter.ConstantVelocityKalman.step``, marker by marker, in place.
-
-    The same arithmetic as the library filter (the test suite checks they agree); compiled, it costs
-    a couple of microseconds a frame where the vectorised version costs about 100 (fancy indexing of
-    small arrays). z, x, v, p11, p12, p22, out: (K, D); t_upd (K,); alive (K,) bool; missed (K,) int.
-    """
-    k, d = z.shape
-    for i in range(k):
-        seen = True
-        for j in range(d):
-            if not math.isfinite(z[i, j]):
-                seen = False
-        if seen and not alive[i]:
-            for j in range(d):
-                x[i, j] = z[i, j]
-                v[i, j] = 0.0
-                p11[i, j] = r
-                p12[i, j] = 0.0
-                p22[i, j] = 1e6 * r
-            t_upd[i] = t
-            alive[i] = True
-        elif seen:
-            dt = t - t_upd[i]
-            for j in range(d):
-                a11 = p11[i, j] + dt * (2 * p12[i, j] + dt * p22[i, j]) + q * dt ** 3 / 3
-                a12 = p12[i, j] + dt * p22[i, j] + q * dt ** 2 / 2
-                a22 = p22[i, j] + q * dt
-                xp = x[i, j] + v[i, j] * dt
-                s = a11 + r
-                k1 = a11 / s
-                k2 = a12 / s
-                y = z[i, j] - xp
-                x[i, j] = xp + k1 * y
-                v[i, j] = v[i, j] + k2 * y
-                p11[i, j] = (1 - k1) * a11
-                p12[i, j] = (1 - k1) * a12
-                p22[i, j] = a22 - k2 * a12
-            t_upd[i] = t
-        if seen:
-            missed[i] = 0
-            for j in range(d):
-                out[i, j] = x[i, j]
-        else:
-            missed[i] += 1
-            if alive[i] and missed[i] <= max_gap:
-                dt = t - t_upd[i]
-                for j in range(d):
-                    out[i, j] = x[i, j] + v[i, j] * dt
-            else:
-                for j in range(d):
-                    out[i, j] = math.nan
-                if missed[i] > max_gap:
-                    alive[i] = False
-
-
-_kalman_kernel = None
-
-
-def _kernel():
-    global _kalman_kernel
-    if _kalman_kernel is None:
-        try:
-            import numba
-
-            _kalman_kernel = numba.njit(cache=True, nogil=True)(_kalman_step_py)
-        except Exception:  # noqa: BLE001 - numba missing or failing: the Python version is exact too
-            _kalman_kernel = _kalman_step_py
-    return _kalman_kernel
-
-
-class LiveKalman:
-    """``facebank.filter.ConstantVelocityKalman`` for the live path: the same filter (same parameters,
-    same output frame by frame), compiled, writing into a preallocated output.
-
-    Parameters as ``ConstantVelocityKalman``: shape (K, D), accel_std (units/s^2), noise_std (units),
-    max_gap (frames). ``step(x, t)`` returns the filter's own (K, D) output buffer: copy it to keep it.
-    """
-
-    def __init__(self, shape, *, accel_std: float = 500.0, noise_std: float = 0.5, max_gap: int = 10):
-        from ..filter import ConstantVelocityKalman
-
-        ConstantVelocityKalman(shape, accel_std=accel_std, noise_std=noise_std, max_gap=max_gap)  # validates
-        self.shape = tuple(int(s) for s in shape)
-        self.q, self.r, self.max_gap = float(accel_std) ** 2, float(noise_std) ** 2, int(max_gap)
-        self._step = _kernel()
-        self._out = np.zeros(self.shape)
-        self.reset()
-
-    def reset(self) -> None:
-        k, d = self.shape
-        self._x, self._v = np.zeros((k, d)), np.zeros((k, d))
-        self._p11, self._p12, self._p22 = np.zeros((k, d)), np.zeros((k, d)), np.zeros((k, d))
-        self._t_upd = np.full(k, np.nan)
-        self._alive = np.zeros(k, np.bool_)
-        self._missed = np.zeros(k, np.int64)
-        self._t = -math.inf
-
-    def step(self, x: np.ndarray, t: float) -> np.ndarray:
-        if not t > self._t:
-            raise FacebankError(f"causal filter: time {t} does not increase (last {self._t})")
-        self._t = t
-        self._step(np.asarray(x, dtype=np.float64), float(t), self._x, self._v, self._t_upd, self._alive,
-                   self._missed, self._p11, self._p12, self._p22, self.q, self.r, self.max_gap, self._out)
-        return self._out
-
-
 class LiveServer:
-    """A live retargeting session on one UDP port.
+    """A live retargeting session on one UDP port: sockets, scheduling and publishing around one
+    ``FrameStream`` of the pipeline (``facebank.pipeline``), which does the per-frame work.
 
     Parameters
     ----------
@@ -277,30 +172,28 @@ class LiveServer:
     marker_map : MarkerMap or Binding, optional
         The markers, in the order ``/facebank/frame`` carries them. Needed for marker input.
     character : Character, optional
-        Supplies the solver (virtual markers, sub-banks), the filter, stable markers and the rig
-        (eyelids, accessories) from its file.
+        Supplies the pipeline (virtual markers, sub-banks, rig, stable markers) and its file's options.
     input : {"facebank", "livelink", "facecap"}
     listen : (host, port)
         Where to listen; 127.0.0.1 unless told otherwise. Port 0 picks a free one (``address``).
-    dims : 2 or 3
+    dims : 2 or 3 (a character's ``[solve] dims`` wins)
     units : str, optional
         Units of the incoming markers (default: the map's units; "px" in 2D is taken as is).
     vmc, osc : (host, port) or None
-        Where VMC blendshapes and ``/facebank/weights`` go (None: not sent).
+        Where VMC blendshapes and ``/facebank/weights`` + ``/facebank/confidence`` go (None: not sent).
     vmc_names : sequence of N str, optional
         Names VMC receives (default: the output names, e.g. ARKit names through ``to_arkit``).
     feed : WeightFeed, optional
         The browser feed (started by the caller); frames are offered at most ``feed_hz`` times a second.
     recorder : Recorder, optional
         Records every solved frame.
-    filter : "kalman", "one-euro", "none", or an object with ``step(x, t)`` / ``reset()``
-    max_gap : int, frames a missing marker is bridged by prediction before being left out
-    filter_options : dict, keyword arguments of the filter
+    options : SolveOptions, optional
+        The run's options (default: the character's, else ``SolveOptions(causal="kalman")``); ``filter``,
+        ``max_gap``, ``filter_options`` and ``smoothness``, when given, are laid over them.
     neutral : ndarray of shape (K, D), optional
-        Neutral marker positions (incoming units). Default: the first frame with every marker present
-        (or after a ``/facebank/neutral`` message, the next complete frame).
-    smoothness : float, temporal term of the solver
-    arkit_matrix : ndarray of shape (N_out, 52), optional
+        Neutral marker positions (incoming units). Default: the per-marker median of the first
+        ``neutral_frames`` complete frames (again after a ``/facebank/neutral`` message).
+    arkit_matrix : ndarray of shape (N_solve, 52), optional
         ARKit -> bank weights for phone inputs (default: ``arkit_mapping``).
     status : bool or file
         Print a status line (to stderr, or this stream) every ``status_interval`` seconds.
@@ -316,12 +209,12 @@ class LiveServer:
                  input: Input = "facebank", listen: tuple[str, int] = ("127.0.0.1", 9000), dims: int = 3,
                  units: str | None = None, vmc: tuple[str, int] | None = ("127.0.0.1", 39539),
                  osc: tuple[str, int] | None = None, vmc_names: Sequence[str] | None = None,
-                 feed=None, feed_hz: float = 60.0, recorder=None,
-                 filter="kalman", max_gap: int = 8, filter_options: dict | None = None,
-                 neutral: np.ndarray | None = None, smoothness: float = 0.0,
-                 arkit_matrix: np.ndarray | None = None, status=False, status_interval: float = 0.5,
-                 max_packet: int = MAX_PACKET, clock=time.perf_counter, rate: float = 0.0,
-                 realtime: bool = False) -> None:
+                 feed=None, feed_hz: float = 60.0, recorder=None, options=None,
+                 filter: str | None = None, max_gap: int | None = None, filter_options: dict | None = None,
+                 neutral: np.ndarray | None = None, neutral_frames: int = NEUTRAL_FRAMES,
+                 smoothness: float | None = None, arkit_matrix: np.ndarray | None = None, status=False,
+                 status_interval: float = 0.5, max_packet: int = MAX_PACKET, clock=time.perf_counter,
+                 rate: float = 0.0, realtime: bool = False) -> None:
         if input not in ("facebank", "livelink", "facecap"):
             raise FacebankError(f"live: unknown input {input!r}, expected facebank, livelink or facecap")
         if dims not in (2, 3):
@@ -329,58 +222,23 @@ class LiveServer:
         self.bank = bank
         self.character = character
         self.input = input
-        self.dims = dims if character is None else int(character.solve.dims)
-        dims = self.dims
         self.clock = clock
         self.rate = float(rate)
         self._markers_mode = input == "facebank"
-
-        # ---- markers, binding, solver (prepared once)
-        self.linear = None
-        stable: Sequence[str] = ()
-        if character is not None:
-            self.binding = character.binding()
-            self._virtual = character.virtual_markers()
-            self._subbanks = character.sub_banks()
-            self.solver = None if self._subbanks is not None else character.solver()
-            self.rig = character.rig()
-            stable = character.stabilise
-            map_units = character.marker_map.units
-            extra = character.marker_map.extra
-            if filter == "kalman" and character.filter.causal != "none":
-                filter = character.filter.causal
-                filter_options = {**character.filter.options(), **(filter_options or {})}
-            self._acc = [(a.name, a.bank) for a in self.rig.graph.accessories]
-            self.out_names = self.rig.bank.names + tuple(f"{a}.{n}" for a, b in self._acc for n in b.names)
-            self._solve_names = tuple(self.rig.solve_names)
-        else:
-            self._virtual = self._subbanks = None
-            self.rig = None
-            if isinstance(marker_map, MarkerMap):
-                self.binding = marker_map.bind(bank)
-                map_units = marker_map.units
-                extra = marker_map.extra
-            elif isinstance(marker_map, Binding):
-                self.binding, map_units, extra = marker_map, (units or "mm"), {}
-            elif self._markers_mode:
-                raise FacebankError("live: marker input needs a marker map (--map MAP.toml) or a character")
-            else:
-                self.binding, map_units, extra = Binding.from_vertices(np.zeros(0, np.int32)), "cm", {}
-            if self._markers_mode:
-                from ..solve import Solver
-
-                self.solver = Solver.from_binding(bank, self.binding, dims=dims, smoothness=smoothness)
-            else:
-                self.solver = None
-            self._acc = []
-            self.out_names = bank.names
-            self._solve_names = bank.names
-            if isinstance(extra.get("stabilise"), dict):
-                stable = extra["stabilise"].get("markers") or ()
-        if isinstance(extra.get("registration"), dict) and "linear" in extra["registration"]:
-            self.linear = np.asarray(extra["registration"]["linear"], dtype=np.float64)[:dims, :dims]
+        if self._markers_mode and marker_map is None and character is None:
+            raise FacebankError("live: marker input needs a marker map (--map MAP.toml) or a character")
+        self.pipeline = p = _pipeline(bank, marker_map, character, dims)
+        self.dims = dims = p.dims if p is not None else dims
+        self.options = _options(options, character, filter, max_gap, filter_options, smoothness)
+        self.rig = p.rig if p is not None else (character.rig() if character is not None else None)
+        self.binding = p.binding if p is not None else Binding.from_vertices(np.zeros(0, np.int32))
         self.marker_names = self.binding.names
-        k = len(self.marker_names)
+        face = p.face_bank if p is not None else (self.rig.bank if self.rig is not None else bank)
+        acc = [(a.name, a.bank) for a in self.rig.graph.accessories] if self.rig is not None else []
+        self.out_names = face.names + tuple(f"{a}.{n}" for a, b in acc for n in b.names)
+        self._solve_names = (p.solve_names(self.options) if p is not None
+                             else self.rig.solve_names if self.rig is not None else bank.names)
+        map_units = p.units if p is not None else (character.marker_map.units if character is not None else "cm")
         self.units = units or map_units
         if self.units == "px" or map_units == "px":
             self._scale = 1.0
@@ -388,57 +246,36 @@ class LiveServer:
             from ..take import unit_scale
 
             self._scale = unit_scale(self.units, map_units, where="--units")
-        self._gains = self.binding.gains[:, :dims].copy()
-        self._bound = self.binding.points(self.rig.bank.neutral if self.rig is not None else bank.neutral) \
-            if k else np.zeros((0, 3))
-        self._stable = np.array([self.marker_names.index(m) for m in stable if m in self.marker_names], dtype=np.int64)
-        if len(stable) and len(self._stable) != len(stable):
-            absent = [m for m in stable if m not in self.marker_names]
-            raise FacebankError(f"live: stable markers {absent} are not in the map")
-        if dims == 2:
-            self._stable = np.zeros(0, np.int64)  # rigid stabilisation needs 3D markers
 
-        # ---- ARKit inputs: mapped onto the solved expressions, then the rig as for a solve
-        self._arkit = None
-        solve_bank = character.solve_bank() if character is not None else bank
-        if not self._markers_mode:
+        # ---- the stream (markers) or the ARKit mapping (phones), prepared once
+        self.stream = None
+        self._neutral_raw = None
+        if self._markers_mode:
+            n = None if neutral is None else np.asarray(neutral, dtype=np.float64)
+            k = len(self.marker_names)
+            if n is not None and n.shape != (k, dims):
+                raise FacebankError(f"live: neutral must have shape ({k}, {dims}), got {n.shape}")
+            self.stream = p.stream(neutral=None if n is None else n * self._scale, neutral_frames=neutral_frames,
+                                   options=self.options)
+            self._neutral_raw = n
+        else:
+            solve_bank = character.solve_bank() if character is not None else bank
             n_solve = len(self._solve_names)
             self._arkit = arkit_matrix if arkit_matrix is not None else arkit_mapping(self._solve_names)
             if self._arkit.shape != (n_solve, 52):
                 raise FacebankError(f"live: ARKit mapping must have shape ({n_solve}, 52), got {self._arkit.shape}")
-        self._solve_lo = solve_bank.lo if len(solve_bank.names) == len(self._solve_names) else None
-        self._solve_hi = solve_bank.hi if self._solve_lo is not None else None
-        out_banks = [self.rig.bank if self.rig is not None else bank] + [b for _, b in self._acc]
+            same = len(solve_bank.names) == n_solve
+            self._solve_lo, self._solve_hi = (solve_bank.lo, solve_bank.hi) if same else (None, None)
+            self._wsolve = np.zeros(n_solve)
+        out_banks = [face] + [b for _, b in acc]
         self._lo = np.concatenate([b.lo for b in out_banks])
         self._hi = np.concatenate([b.hi for b in out_banks])
-        rest = np.concatenate([b.rest for b in out_banks])
-
-        # ---- filter
-        self.filter = self._make_filter(filter, (k, dims), max_gap, filter_options or {}) if self._markers_mode else None
-
-        # ---- neutral
-        self.neutral = None
-        if neutral is not None:
-            n = np.asarray(neutral, dtype=np.float64)
-            if n.shape != (k, dims):
-                raise FacebankError(f"live: neutral must have shape ({k}, {dims}), got {n.shape}")
-            self.neutral = n * self._scale
-        self._want_neutral = self.neutral is None
-        self._neutral_tries = 0
-        self._neutral_missing = np.zeros(k, bool) if self.neutral is None else ~np.isfinite(self.neutral).all(axis=1)
-        self._neutral_raw = None if neutral is None else np.asarray(neutral, dtype=np.float64)
+        self._last_weights = np.concatenate([b.rest for b in out_banks])
+        self._bound = p.bound_points if p is not None else np.zeros((0, 3))
 
         # ---- socket and outputs
         self.decoder = make_decoder(input, self.marker_names, dims, max_packet=max_packet)
-        host, port = listen
-        try:
-            info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
-            self._sock = socket.socket(info[0], socket.SOCK_DGRAM)
-            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-            self._sock.bind(info[4])
-        except OSError as exc:
-            raise FacebankError(f"--listen {host}:{port}: cannot bind ({exc.strerror or exc})") from None
-        self._sock.setblocking(False)
+        self._sock = _bind(listen)
         self.address = self._sock.getsockname()[:2]
         self._buf = bytearray(65536)
         self._mv = memoryview(self._buf)
@@ -454,14 +291,6 @@ class LiveServer:
         self.realtime = bool(realtime)
         self.realtime_ok = False
 
-        # ---- preallocated per-frame buffers
-        self._e = np.zeros(k * dims)
-        self._ekd = self._e.reshape(k, dims)
-        self._out = np.zeros(len(self.out_names))
-        self._wsolve = np.zeros(len(self._solve_names))
-        self._head: np.ndarray | None = None
-        self._last_weights = rest.copy()
-
         # ---- counters
         self._extra_drops = collections.Counter({"no_neutral": 0, "bad_frame": 0})
         self.solved = 0
@@ -469,6 +298,7 @@ class LiveServer:
         self.last_status = 0
         self.missing = 0
         self.left_out = 0
+        self.last_frame = None
         self._solve_us = _Ring()
         self._latency_us = _Ring()
         self._rate_mark = (clock(), 0)
@@ -476,42 +306,36 @@ class LiveServer:
         self._restarts_seen = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._lock = threading.Lock()
         self._pending_controls: collections.deque = collections.deque(maxlen=64)
         self._warm_up()
         if self.feed is not None:
             self.feed.set_hello(self.hello())
 
+    @property
+    def neutral(self) -> np.ndarray | None:
+        """The neutral marker positions in use (map units), or None before it is captured."""
+        return None if self.stream is None else self.stream.neutral
+
+    @property
+    def filter(self):
+        """The causal filter of the running stream (None without one)."""
+        return None if self.stream is None else self.stream.filter
+
+    @property
+    def solver(self):
+        """The running solve stage (None for weight inputs)."""
+        return None if self.stream is None else self.stream.stage
+
     def _warm_up(self) -> None:
         """Run the per-frame path once on a neutral frame, so compiled kernels load before the first packet."""
-        if self.solver is not None:
-            self.solver.solve(np.zeros(self.solver.n_rows))
-            self.solver.reset()
-        elif self._subbanks is not None:
-            self._subbanks.solve(np.zeros(len(self.character.solve_binding().names) * self.dims),
-                                 self.character.solve_binding().names, dims=self.dims)
-        if self.filter is not None:
-            k = len(self.marker_names)
-            self.filter.step(np.zeros((k, self.dims)), 0.0)
-            self.filter.reset()
+        if self.stream is None:
+            return
+        from ..pipeline import FrameStream
 
-    # ---------------------------------------------------------------------------------------------
-    @staticmethod
-    def _make_filter(kind, shape, max_gap, options):
-        options = dict(options)
-        if "max_gap" in options:  # a character's [filter] may set it
-            max_gap = int(options.pop("max_gap"))
-        if kind is None or kind == "none":
-            return None
-        if not isinstance(kind, str):
-            return kind  # a filter object
-        from .. import filter as filt
-
-        if kind == "kalman":
-            return LiveKalman(shape, max_gap=max_gap, **options)
-        if kind in ("one-euro", "oneeuro", "one_euro"):
-            return filt.OneEuro(shape, max_gap=max_gap, **options)
-        raise FacebankError(f"live: unknown filter {kind!r}, expected kalman, one-euro or none")
+        p = self.pipeline
+        zero = np.zeros((p.binding.n_markers, p.dims))
+        FrameStream(p, neutral=zero, options=self.options).step(zero, 0.0)
+        self.stream.stage.reset()
 
     def hello(self) -> dict:
         """The WebSocket hello: names, bounds, markers, rate."""
@@ -524,21 +348,20 @@ class LiveServer:
         return {"markers": self.marker_names, "dims": self.dims, "names": self.out_names, "units": self.units}
 
     def request_neutral(self) -> None:
-        """Take the next complete frame as the neutral face (thread-safe)."""
+        """Take the neutral again from the next complete frames (thread-safe)."""
         self._pending_controls.append("neutral")
 
     def set_bounds(self, lo, hi) -> None:
-        """New per-expression bounds for the running solve (from the viewer's sliders); thread-safe swap."""
-        if self.solver is None:
+        """New per-expression bounds for the running solve (from the viewer's sliders)."""
+        if self.stream is None:
             raise FacebankError("live: this input carries weights, there is no marker solve to bound")
-        self.solver = self.solver.with_bounds(lo, hi)
+        self.stream.set_bounds(lo, hi)
 
     def set_gains(self, gains) -> None:
         """New per-marker gains (K, 3) for the running solve."""
-        g = np.asarray(gains, dtype=np.float64)
-        if g.shape[0] != len(self.marker_names):
-            raise FacebankError(f"live: gains for {g.shape[0]} markers, the map has {len(self.marker_names)}")
-        self._gains[:] = g[:, : self.dims]
+        if self.stream is None:
+            raise FacebankError("live: this input carries weights, there is no marker solve")
+        self.stream.set_gains(gains)
 
     def on_feed_message(self, msg: dict) -> dict | None:
         """Handler for the WebSocket feed's client messages (``{"type": "neutral"}``)."""
@@ -668,12 +491,12 @@ class LiveServer:
                     self.superseded += 1
                 newest, t_in = item, t
         while self._pending_controls:
-            if self._pending_controls.popleft() == "neutral":
-                self._want_neutral = True
+            if self._pending_controls.popleft() == "neutral" and self.stream is not None:
+                self.stream.request_neutral()
         if dec.restarts != self._restarts_seen:  # the sender restarted: its clock did too
             self._restarts_seen = dec.restarts
-            if self.filter is not None:
-                self.filter.reset()
+            if self.stream is not None:
+                self.stream.reset_filter()
         if newest is None:
             return
         try:
@@ -688,98 +511,30 @@ class LiveServer:
             self._latency_us.add((time.perf_counter_ns() - t_in) / 1000.0)
 
     # ---------------------------------------------------------------------------------------------
+    # ---------------------------------------------------------------------------------------------
     def _process_markers(self, fr: MarkerFrame) -> bool:
         raw = fr.positions
         x = raw * self._scale if self._scale != 1.0 else raw
         seen = np.isfinite(x).all(axis=1)
         self.missing = int(len(seen) - seen.sum())
-        if self._want_neutral:
-            # the first complete frame; for a tracker that never sees some markers (no irises, say), after
-            # NEUTRAL_WAIT incomplete frames the next with half of them, the rest taking their first sample later
-            k = len(seen)
-            if self.missing and not (self._neutral_tries >= NEUTRAL_WAIT and seen.sum() >= max(3, k // 2)):
-                self._neutral_tries += 1
-                self._extra_drops["no_neutral"] += 1
-                return False
-            self.neutral = x.copy()
-            self._neutral_raw = raw.copy()
-            self._neutral_missing = ~seen
-            self._want_neutral = False
-            self._neutral_tries = 0
-            if self.filter is not None:
-                self.filter.reset()
-            if self.solver is not None:
-                self.solver.reset()
+        t0 = time.perf_counter_ns()
+        res = self.stream.step(x, fr.time)
+        if self.stream.neutral_changed:
+            self._neutral_raw = self.stream.neutral / self._scale
             self._record_neutral(fr)
-        if self.neutral is None:
+        if res is None:
             self._extra_drops["no_neutral"] += 1
             return False
-        if self._neutral_missing.any():
-            fill = self._neutral_missing & seen
-            if fill.any():
-                self.neutral[fill] = x[fill]
-                self._neutral_raw[fill] = raw[fill]
-                self._neutral_missing &= ~fill
-                self._record_neutral(fr)
-        xf = self.filter.step(x, fr.time) if self.filter is not None else x
-        left = ~np.isfinite(xf).all(axis=1)
-        self.left_out = int(left.sum())
-        head = None
-        if len(self._stable):
-            head, xf = self._stabilise(xf)
-        e = self._ekd
-        np.subtract(xf, self.neutral, out=e)
-        if self.linear is not None:
-            e[:] = e @ self.linear.T
-        e *= self._gains
-        t0 = time.perf_counter_ns()
-        if self._subbanks is not None:
-            ev = self.character.solve_displacements(e) if self._virtual is not None else e
-            w, results = self._subbanks.solve(ev.ravel(), self.character.solve_binding().names, dims=self.dims)
-            status = max(r.status for r in results) if results else 0
-        else:
-            ev = self._e if self._virtual is None else self.character.solve_displacements(e).ravel()
-            res = self.solver.solve(ev)
-            w, status = res.weights, res.status
         self._solve_us.add((time.perf_counter_ns() - t0) / 1000.0)
-        self.last_status = status
-        if self.rig is not None:
-            w = self._rig(w, e if self.dims == 3 else np.concatenate([e, np.zeros((len(e), 1))], axis=1))
-        self._publish(fr, w, head, raw, e)
+        self.last_status = res.status
+        self.left_out = int((~np.isfinite(res.displacements).all(axis=1)).sum())
+        self.last_frame = res
+        self._publish(fr, res.outputs, res.head, raw, res.displacements, res)
         return True
-
-    def _rig(self, w: np.ndarray, disp: np.ndarray | None) -> np.ndarray:
-        """Solved weights -> face weights (eyelids applied) then each accessory's, in ``out_names`` order."""
-        out = self.rig.evaluate(w, disp)
-        buf = self._out
-        nf = len(out.face)
-        buf[:nf] = out.face
-        pos = nf
-        for name, b in self._acc:
-            buf[pos:pos + b.n_expressions] = out.accessories[name]
-            pos += b.n_expressions
-        return buf
 
     def _record_neutral(self, fr) -> None:
         if self.recorder is not None:
             self.recorder.append_meta({"neutral": self._neutral_raw, "frame": fr.frame, "time": self.recorder.now()})
-
-    def _stabilise(self, xf: np.ndarray):
-        from ..stabilise import kabsch
-
-        idx = self._stable
-        ok = np.isfinite(xf[idx]).all(axis=1) & np.isfinite(self.neutral[idx]).all(axis=1)
-        if ok.sum() < 3:
-            head = self._head  # hold the last pose
-        else:
-            R, t = kabsch(self.neutral[idx][ok], xf[idx][ok])
-            head = np.eye(4)
-            head[:3, :3], head[:3, 3] = R, t
-            self._head = head
-        if head is None:
-            return None, xf
-        R, t = head[:3, :3], head[:3, 3]
-        return head, (xf - t) @ R  # the inverse motion: back to the neutral head frame
 
     def _process_weights(self, fr: WeightFrame) -> bool:
         w = self._wsolve
@@ -787,17 +542,20 @@ class LiveServer:
         if self._solve_lo is not None:
             np.clip(w, self._solve_lo, self._solve_hi, out=w)
         if self.rig is not None:
-            w = self._rig(w, None)
+            out = self.rig.evaluate(w, None)
+            w = np.concatenate([out.face] + [out.accessories[a.name] for a in self.rig.graph.accessories])
         self.missing = self.left_out = 0
         self.last_status = 0
         self._publish(fr, w, fr.head, None, None)
         return True
 
-    def _publish(self, fr, w: np.ndarray, head, raw, e) -> None:
+    def _publish(self, fr, w: np.ndarray, head, raw, e, res=None) -> None:
         self.solved += 1  # counted first: a receiver that reads stats() on a reply sees this frame
         self._last_weights = w
         if self.osc is not None:
             self.osc.send_weights(fr.frame, fr.time, w)
+            if res is not None:
+                self.osc.send_confidence(fr.frame, res.seen, res.residual, res.held)
         if self.vmc is not None:
             self.vmc.send_weights(w)
         if self.recorder is not None:
@@ -816,9 +574,57 @@ class LiveServer:
                 self.feed.publish({"type": "frame", "frame": int(fr.frame), "time": float(fr.time),
                                    "weights": w.tolist(), "head": None if head is None else np.asarray(head).ravel().tolist(),
                                    "markers": markers, "solve_us": self._solve_us.a[(self._solve_us.n - 1) % RING]
-                                   if self._solve_us.n else 0.0})
+                                   if self._solve_us.n else 0.0,
+                                   "confidence": None if res is None else {
+                                       "seen": res.seen,
+                                       "residual": None if math.isnan(res.residual) else res.residual,
+                                       "held": list(res.held)}})
 
     @property
     def weights(self) -> np.ndarray:
         """The last published weights (N_out,), float64."""
         return np.array(self._last_weights)
+
+
+def _pipeline(bank, marker_map, character, dims):
+    """The server's pipeline: the character's, or one for the bank and the map (None for weight inputs)."""
+    from ..pipeline import FramePipeline
+
+    if character is not None:
+        return FramePipeline.from_character(character)
+    if marker_map is None:
+        return None
+    return FramePipeline.from_map(bank, marker_map, dims=dims)
+
+
+def _options(options, character, filter, max_gap, filter_options, smoothness):
+    """The run's options: given, or the character's, or a Kalman filter; explicit arguments laid over."""
+    from ..options import SolveOptions
+
+    if options is None:
+        options = character.options() if character is not None else SolveOptions(causal="kalman")
+    changes: dict = {"max_gap": max_gap, "smoothness": smoothness}
+    if filter is not None:
+        changes["causal"] = "one-euro" if filter in ("oneeuro", "one_euro") else filter
+        if changes["causal"] != options.causal:
+            changes["causal_params"] = ()
+    if filter_options:
+        fo = dict(filter_options)
+        if "max_gap" in fo:
+            changes["max_gap"] = int(fo.pop("max_gap"))
+        base = dict(options.causal_params) if changes.get("causal", options.causal) == options.causal else {}
+        changes["causal_params"] = tuple({**base, **fo}.items())
+    return options.override(**changes)
+
+
+def _bind(listen: tuple[str, int]) -> socket.socket:
+    host, port = listen
+    try:
+        info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
+        sock = socket.socket(info[0], socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.bind(info[4])
+    except OSError as exc:
+        raise FacebankError(f"--listen {host}:{port}: cannot bind ({exc.strerror or exc})") from None
+    sock.setblocking(False)
+    return sock

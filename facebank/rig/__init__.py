@@ -147,13 +147,21 @@ class Rig:
                     o = lid.factor(pt[:dd] + e[..., kt, :], pb[:dd] + e[..., kb, :])
                 openings[lid.name] = o
                 face = lid.apply(face, self.bank.names, o)
+        return self.drive(face, openings)
+
+    __call__ = evaluate
+
+    def drive(self, face: np.ndarray, openings: dict | None = None) -> RigOutput:
+        """What the face weights (..., N) drive: accessory weights and rigid transforms (no solve, no
+        eyelid override: for re-exporting edited face weights)."""
+        face = np.asarray(face, dtype=np.float64)
+        if face.shape[-1] != self.bank.n_expressions:
+            raise FacebankError(f"rig: expected {self.bank.n_expressions} face weights, got {face.shape[-1]}")
         ext = face if not len(self._alias_idx) else np.concatenate([face, face[..., self._alias_idx]], axis=-1)
         acc = self.graph.evaluate(ext) if self.graph.accessories else {}
         transforms = {item.name: item.transform(self.bank, face, data=d)
                       for item, d in zip(self.rigid, self._rigid_data)}
-        return RigOutput(face=face, accessories=acc, transforms=transforms, openings=openings)
-
-    __call__ = evaluate
+        return RigOutput(face=face, accessories=acc, transforms=transforms, openings=openings or {})
 
     def face_positions(self, out: RigOutput) -> np.ndarray:
         """The rebuilt face (..., V, 3), float32, with rigid items that belong to the mesh moved rigidly."""

@@ -13,14 +13,13 @@ The graph is checked once (unknown names, cycles) and evaluated in topological o
 
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from ..bank import Bank
-from ..errors import FacebankError
+from ..errors import FacebankError, did_you_mean
 
 __all__ = ["kabsch", "RigidItem", "Driver", "AccessoryBank", "DriverGraph"]
 
@@ -163,7 +162,7 @@ class DriverGraph:
             for d, drv in enumerate(acc.drivers):
                 where = f"accessories.{acc.name}.drivers[{d}]"
                 if drv.target not in acc.bank.names:
-                    raise FacebankError(f'{where}: unknown target "{drv.target}"{_hint(drv.target, acc.bank.names)}')
+                    raise FacebankError(f'{where}: unknown target "{drv.target}"{did_you_mean(drv.target, acc.bank.names)}')
                 if drv.target in seen:
                     raise FacebankError(f'{where}: target "{drv.target}" is driven twice')
                 seen.add(drv.target)
@@ -177,7 +176,7 @@ class DriverGraph:
                         lst.append(("acc", src, float(c)))
                     else:
                         pool = list(self.face_names) + list(nodes)
-                        raise FacebankError(f'{where}: unknown expression "{src}"{_hint(src, pool)}')
+                        raise FacebankError(f'{where}: unknown expression "{src}"{did_you_mean(src, pool)}')
                 edges[f"{acc.name}.{drv.target}"] = lst
         self._order = _toposort(edges)
         self._edges = edges
@@ -215,9 +214,6 @@ class DriverGraph:
         return out
 
 
-def _hint(name: str, pool) -> str:
-    near = difflib.get_close_matches(name, list(pool), n=1)
-    return f' (did you mean "{near[0]}"?)' if near else ""
 
 
 def _toposort(edges: Mapping[str, list]) -> list[str]:

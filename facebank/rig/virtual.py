@@ -29,7 +29,7 @@ import numpy as np
 
 from ..bank import Bank
 from ..binding import Binding
-from ..errors import FacebankError
+from ..errors import FacebankError, did_you_mean
 
 __all__ = ["Zone", "VirtualMarkers", "FALLOFFS", "falloff"]
 
@@ -161,11 +161,7 @@ class VirtualMarkers:
         kidx = []
         for z in zones:
             if z.marker not in binding.names:
-                import difflib
-
-                near = difflib.get_close_matches(z.marker, binding.names, n=1)
-                hint = f' (did you mean "{near[0]}"?)' if near else ""
-                raise FacebankError(f'virtual zone: unknown marker "{z.marker}"{hint}')
+                raise FacebankError(f'virtual zone: unknown marker "{z.marker}"{did_you_mean(z.marker, binding.names)}')
             kidx.append(binding.names.index(z.marker))
         chosen: list[int] = []
         if vertices is not None:

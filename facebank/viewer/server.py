@@ -179,28 +179,25 @@ def load_timeline(path: str | os.PathLike, bank: Bank, marker_map: MarkerMap | B
 
 def solve_timeline(bank: Bank, marker_map: MarkerMap | Binding, take, *, gains: np.ndarray | None = None,
                    ) -> Timeline:
-    """Solve ``take`` on ``bank`` (its bounds) into a Timeline; ``gains`` (K, 3) override the map's."""
+    """Solve ``take`` on ``bank`` (its bounds) through the pipeline into a Timeline; ``gains`` (K, 3)
+    override the map's."""
     import warnings
 
-    from ..retarget import retarget
+    from ..options import SolveOptions
+    from ..pipeline import FramePipeline
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        mm = marker_map
+        pipe = FramePipeline.from_map(bank, marker_map, dims=min(take.dims, 3),
+                                      options=SolveOptions(allow_partial=True))
         if gains is not None:
-            binding = marker_map.bind(bank) if isinstance(marker_map, MarkerMap) else marker_map
-            mm = dataclasses.replace(binding, gains=np.asarray(gains, dtype=np.float64))
-            stab = None
-            if isinstance(marker_map, MarkerMap) and isinstance(marker_map.extra.get("stabilise"), dict):
-                stab = marker_map.extra["stabilise"].get("markers")
-            res = retarget(bank, mm, take.to_units(marker_map.units) if take.units != "px" else take,
-                           stabilise=stab)
-        else:
-            res = retarget(bank, mm, take)
-    p0 = res.binding.points(bank.neutral)[:, : res.displacements.shape[2]]
+            pipe = pipe.with_gains(gains)
+        res = pipe.take(take)
+    p0 = pipe.bound_points[:, : res.displacements.shape[2]]
     markers = None
     if res.displacements.shape[2] == 3:
-        markers = p0[None] + res.displacements / np.where(res.binding.gains == 0, 1.0, res.binding.gains)[None]
+        g = pipe.binding.gains
+        markers = p0[None] + res.displacements / np.where(g == 0, 1.0, g)[None]
     return Timeline(np.asarray(res.times, dtype=np.float64), res.weights, markers, take.source)
 
 

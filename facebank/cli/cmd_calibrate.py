@@ -1,0 +1,93 @@
+"""``facebank calibrate map.toml TAKE [TAKE...] -o map.toml``: fit per-marker motion ratios on training takes."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..errors import FacebankError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("calibrate", help="fit per-marker performer/character motion ratios into a map",
+                       description="Alternate exact solves of the weights (L1 prior, rigid nuisance, bounds) "
+                                   "with closed-form per-marker motion ratios over the training takes; write "
+                                   "them into the map's [calibration] ratios.")
+    p.add_argument("map", metavar="MAP.toml", help="a registered marker map (facebank register)")
+    p.add_argument("takes", nargs="+", metavar="TAKE", help="training takes of the performer (3D)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bank", metavar="BANK", help="folder of OBJs or a .glb/.gltf")
+    src.add_argument("--character", metavar="CHARACTER.toml",
+                     help="a character file: its bank as solved (expressions left out, bounds)")
+    p.add_argument("--neutral", default="neutral", metavar="NAME", help="neutral OBJ stem of a bank folder")
+    p.add_argument("--leave-out", default="", metavar="A,B", help="expressions left out of the solve (with --bank)")
+    p.add_argument("--bound", action="append", default=[], metavar="NAME=LO:HI",
+                   help="a weight's bounds (with --bank), e.g. jawForward=-0.5:1; repeatable")
+    p.add_argument("--l1", type=float, default=0.03, metavar="BETA",
+                   help="L1 prior beta, model units squared (default 0.03: 3 mm^2 for a bank in cm)")
+    p.add_argument("--no-rigid", action="store_true", help="no rigid-motion nuisance columns")
+    p.add_argument("--lowpass", type=float, default=6.0, metavar="HZ", help="zero-phase low-pass (default 6; 0 = none)")
+    p.add_argument("--bandwidth", type=float, default=3.0, metavar="MM",
+                   help="density-neutral bandwidth, mm (default 3)")
+    p.add_argument("--ratio-bounds", default="0.5,2", metavar="LO,HI", help="bounds of the ratios (default 0.5,2)")
+    p.add_argument("--prior-mm", type=float, default=1.0, metavar="MM",
+                   help="pull of the ratios toward 1, millimetres of motion per frame (default 1)")
+    p.add_argument("-o", "--out", required=True, metavar="MAP.toml")
+    p.set_defaults(func=run)
+
+
+def _bank(args):
+    if args.character:
+        from ..character import load_character
+
+        return load_character(args.character).solve_bank()
+    from ._common import load_bank_any
+
+    bank = load_bank_any(args.bank, args.neutral)
+    drop = [n.strip() for n in args.leave_out.split(",") if n.strip()]
+    unknown = [n for n in drop if n not in bank.names]
+    if unknown:
+        raise FacebankError(f"--leave-out: {unknown} are not expressions of {args.bank}")
+    bank = bank.subset([n for n in bank.names if n not in drop]) if drop else bank
+    lo, hi = bank.lo.copy(), bank.hi.copy()
+    for spec in args.bound:
+        try:
+            name, rng = spec.split("=")
+            a, b = (float(x) for x in rng.split(":"))
+        except ValueError:
+            raise FacebankError(f"--bound: expected NAME=LO:HI, got {spec!r}") from None
+        if name not in bank.names:
+            raise FacebankError(f"--bound: {name!r} is not an expression of the bank")
+        if not a <= b:
+            raise FacebankError(f"--bound {spec}: lo must be <= hi")
+        lo[bank.index(name)], hi[bank.index(name)] = a, b
+    return bank.with_bounds(lo=lo, hi=hi)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..calibrate import fit_ratios
+    from ..formats import read_take
+    from ..formats.maptoml import read_map
+    from ..register import write_protocol_map
+
+    try:
+        rb = tuple(float(x) for x in args.ratio_bounds.split(","))
+        if len(rb) != 2:
+            raise ValueError
+    except ValueError:
+        raise FacebankError(f"--ratio-bounds: expected LO,HI, got {args.ratio_bounds!r}") from None
+    bank = _bank(args)
+    mmap = read_map(args.map)
+    takes = [read_take(t) for t in args.takes]
+    fit = fit_ratios(bank, mmap, takes, l1=args.l1, rigid=not args.no_rigid, bounds=rb,  # type: ignore[arg-type]
+                     prior_mm=args.prior_mm, lowpass_hz=args.lowpass or None, bandwidth_mm=args.bandwidth)
+    m = fit.ratios
+    print(f"ratios over {sum(t.n_frames for t in takes)} frames of {len(takes)} take(s): "
+          f"{m.min():.2f}..{m.max():.2f}, median {float(sorted(m)[len(m) // 2]):.2f}; "
+          f"{len(fit.history)} alternations ({'converged' if fit.converged else 'iteration limit'})")
+    for n, v in sorted(zip(fit.names, m), key=lambda x: -abs(x[1] - 1))[:8]:
+        print(f"  {n:<18} {v:.3f}")
+    out = write_protocol_map(args.out, fit.marker_map, header=(
+        f"made by: facebank calibrate {args.map} {' '.join(args.takes)}\n"
+        "([calibration] ratios scale the character's deltas per marker: A -> diag(m) A)"))
+    print(f"wrote the map to {out}")
+    return 0

@@ -1,0 +1,51 @@
+"""``facebank register TAKE --bank BANK --pairs pairs.toml -o map.toml``: bind a performer's markers."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("register", help="register a performer's take onto a bank: write a marker map",
+                       description="Find the take's neutral (stabilised, low-passed, density peak per marker), "
+                                   "fit a similarity from the marker-vertex pairs and bind every marker to the "
+                                   "closest point of the face surface. Writes an editable marker map.")
+    p.add_argument("take", metavar="TAKE", help="the performer's take (TRC, C3D, CSV, .fbrec), 3D markers")
+    p.add_argument("--bank", required=True, metavar="BANK", help="folder of OBJs or a .glb/.gltf")
+    p.add_argument("--neutral", default="neutral", metavar="NAME",
+                   help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
+    p.add_argument("--pairs", required=True, metavar="PAIRS.toml",
+                   help="marker -> vertex/landmark pairs (see facebank.register.read_pairs)")
+    p.add_argument("--units", default="cm", help="units of the bank model (default cm)")
+    p.add_argument("--lowpass", type=float, default=6.0, metavar="HZ",
+                   help="zero-phase low-pass before the neutral is found (default 6 Hz; 0 = none)")
+    p.add_argument("--neutral-method", choices=["density", "frame"], default="density",
+                   help="density: each marker's density peak nearest its start frame (default); frame: a frame")
+    p.add_argument("--bandwidth", type=float, default=3.0, metavar="MM",
+                   help="Gaussian bandwidth of the density neutral, millimetres (default 3)")
+    p.add_argument("--frame", type=int, default=0, help="start (density) or neutral (frame) frame (default 0)")
+    p.add_argument("-o", "--out", required=True, metavar="MAP.toml")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..formats import read_take
+    from ..register import read_pairs, register_take, write_protocol_map
+    from ._common import load_bank_any
+
+    bank = load_bank_any(args.bank, args.neutral)
+    pairs = read_pairs(args.pairs, bank_path=args.bank if Path(args.bank).is_dir() else None)
+    take = read_take(args.take)
+    reg = register_take(bank, take, pairs, units=args.units, lowpass_hz=args.lowpass or None,
+                        neutral_method=args.neutral_method, bandwidth_mm=args.bandwidth, frame=args.frame)
+    k = len(reg.distance)
+    print(f"similarity: scale {reg.scale:.4f} (character size / performer size), pair RMS "
+          f"{reg.correspondence_rms:.3f} {args.units}; {k} markers bound, distance to the surface RMS "
+          f"{reg.rms:.3f}, max {reg.distance.max():.3f} {args.units} "
+          f"({reg.marker_map.names[int(reg.distance.argmax())]})")
+    out = write_protocol_map(args.out, reg.marker_map, header=(
+        f"made by: facebank register {args.take} --bank {args.bank} --pairs {args.pairs}\n"
+        "(similarity from the pairs, each marker bound to its closest face-surface point; no gains)"))
+    print(f"wrote the map to {out}")
+    return 0

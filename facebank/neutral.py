@@ -1,0 +1,120 @@
+"""The neutral face of a take: the marker positions that displacements are measured from.
+
+Runs after stabilisation and low-pass, before displacements are formed. Frame 0 of a capture is rarely
+a rest face (the performer is already talking, or the jaw hangs a little), so by default each marker's
+neutral is the density peak of its own trajectory nearest its frame-0 position: where the marker sits
+most of the time. Computation in float64.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+import numpy as np
+
+from .errors import FacebankError
+from .take import Take, unit_scale
+
+__all__ = ["NeutralMethod", "estimate_neutral", "DEFAULT_BANDWIDTH_MM"]
+
+NeutralMethod = Literal["density", "frame"]
+_METHODS = get_args(NeutralMethod)
+
+#: Gaussian kernel bandwidth of the density neutral, millimetres: about the spread of a marker's
+#: position while the face rests (tracker noise, breathing, residual head-stabilisation error), and well
+#: under a typical gesture's displacement, so a gesture's poses do not merge with the rest pose.
+DEFAULT_BANDWIDTH_MM = 3.0
+
+
+def estimate_neutral(take: Take, *, method: NeutralMethod = "density", bandwidth: float = DEFAULT_BANDWIDTH_MM,
+                     bandwidth_units: str = "mm", frame: int = 0, refine: bool = False, tol: float = 1e-6,
+                     max_iter: int = 500) -> np.ndarray:
+    """Neutral position of every marker of ``take``: positions (K, D), float64, in the take's units.
+
+    ``method="density"`` (mean shift). For marker k with trajectory p_k(t) (valid frames only), the
+    kernel density of its positions is
+
+        f_k(x) = sum_t exp(-||p_k(t) - x||^2 / (2 h^2))
+
+    and the neutral is the local maximum of f_k reached by mean shift (a fixed-point gradient ascent of
+    f_k) started from p_k(frame): the densest place the marker visits that is connected to where it
+    starts. A marker that rests most of the take but starts mid-gesture ends at its rest position; one
+    whose frame 0 is already at rest stays there (to within h). Each marker is estimated on its own.
+    The 3 mm kernel's peak is pulled toward the gestures' flanks (about 0.5 mm when the face rests 70%
+    of the time). With ``refine`` the climb goes on with h/2 and then h/4, each from the previous peak,
+    which removes that pull. Off by default: on the AnimFace takes the refined peaks (a rest face is not
+    one sharp mode) gave worse solves (residual 1.60 -> 1.76 mm, frames at a bound 32% -> 39% on Cheeks).
+
+    ``method="frame"``: the positions of frame ``frame`` (a marker missing there takes its nearest valid
+    sample in time).
+
+    Give the take stabilised (head motion removed) and low-passed: the density is over positions in head
+    coordinates, and noise wider than h flattens the peak.
+
+    Parameters
+    ----------
+    take : Take, positions (T, K, D), NaN where missing
+    method : {"density", "frame"}
+    bandwidth : float
+        h, the Gaussian kernel's standard deviation, in ``bandwidth_units`` (default 3 mm).
+    bandwidth_units : str
+        Length units of ``bandwidth`` (a 2D take in "px" needs "px").
+    frame : int
+        Start frame of the mean shift, or the neutral frame for ``method="frame"``.
+    refine : bool
+        Continue with h/2 and h/4 (see above).
+    tol : float
+        Stop when every marker's step is below ``tol * h``.
+    max_iter : int
+
+    Returns
+    -------
+    ndarray of shape (K, D), float64, positions in ``take.units``.
+    """
+    if method not in _METHODS:
+        raise FacebankError(f"estimate_neutral: unknown method {method!r}, expected one of {', '.join(_METHODS)}")
+    n = take.n_frames
+    if n == 0:
+        raise FacebankError(f"{take.source}: the take has no frames")
+    if not -n <= int(frame) < n:
+        raise FacebankError(f"{take.source}: neutral frame {frame} is outside 0..{n - 1}")
+    frame = int(frame) % n
+    pos = take.positions.astype(np.float64)  # (T, K, D)
+    valid = np.isfinite(pos).all(axis=2)
+    start = pos[frame].copy()
+    for k in np.nonzero(~valid[frame])[0]:
+        ok = np.nonzero(valid[:, k])[0]
+        if len(ok) == 0:
+            raise FacebankError(f"{take.source}: marker {take.names[k]} has no valid sample in any frame")
+        start[k] = pos[ok[np.argmin(np.abs(ok - frame))], k]
+    if method == "frame":
+        return start
+    if take.units == "px" or bandwidth_units == "px":
+        if take.units != bandwidth_units:
+            raise FacebankError(f"estimate_neutral: bandwidth in {bandwidth_units!r} cannot be used on a take in "
+                                f"{take.units!r}; give bandwidth_units={take.units!r}")
+        h = float(bandwidth)
+    else:
+        h = float(bandwidth) * unit_scale(bandwidth_units, take.units, where="estimate_neutral: bandwidth_units")
+    if not (np.isfinite(h) and h > 0):
+        raise FacebankError(f"estimate_neutral: bandwidth must be a finite length > 0, got {bandwidth}")
+    P = np.where(valid[..., None], pos, 0.0)
+    x = start
+    for hs in ((h, h / 2, h / 4) if refine else (h,)):
+        x = _mean_shift(P, valid.astype(np.float64), x, hs, tol, int(max_iter))
+    return x
+
+
+def _mean_shift(P: np.ndarray, w_valid: np.ndarray, x: np.ndarray, h: float, tol: float, max_iter: int) -> np.ndarray:
+    """Gaussian mean shift of K points at once over their own samples P (T, K, D), weights (T, K)."""
+    for _ in range(max_iter):
+        d2 = ((P - x[None]) ** 2).sum(axis=2)  # (T, K)
+        w = np.exp(-0.5 * d2 / (h * h)) * w_valid
+        ws = w.sum(axis=0)
+        # a start far from every sample (not reached from a valid start) stays put
+        new = np.where(ws[:, None] > 0, np.einsum("tk,tkd->kd", w, P) / np.where(ws > 0, ws, 1.0)[:, None], x)
+        step = np.sqrt(((new - x) ** 2).sum(axis=1)).max()
+        x = new
+        if step < tol * h:
+            break
+    return x

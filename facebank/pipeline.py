@@ -1,0 +1,811 @@
+"""The one path of a frame, prepared once: markers -> stabilise -> filter -> displacements -> solve -> rig.
+
+``FramePipeline`` is built once from (bank, map) or from a character file and holds everything a frame
+passes through: the binding (with virtual markers), the displacement transfer (registration), the stable
+markers, the solver or sub-banks, and the rig. Every face calls it and none re-implements a stage:
+
+    pipeline = FramePipeline.from_character(load_character("hero.toml"))
+    result = pipeline.take(read_take("take.c3d"))         # offline, replay, batch, the viewer's timeline
+    stream = pipeline.stream()                            # live and the viewer: one frame at a time
+    frame = stream.step(positions, t)                     # -> FrameResult (None while the neutral is taken)
+
+Offline, per take (``take``)::
+
+    take (map units) -> coverage check -> head stabilisation (Kabsch on the stable markers; pose kept)
+      -> zero-phase low-pass -> neutral (a frame, a take, or each marker's density peak)
+      -> e = gain * L (x - x_neutral) for the real markers, then the virtual ones
+      -> Solver.solve_take (or per region) [-> temporal solve] -> hold the last pose where a frame has no
+         marker -> weight post-filter, seeded noise -> rig (eyelids, accessories, rigid items)
+      -> TakeResult: weights, rig output, head pose, per-frame confidence
+
+Live, per frame (``FrameStream.step``): the same stages, causal: the neutral is the median of the first
+complete frames, the filter predicts across short gaps, the solver warm-starts from the last frame.
+Solve in float64; results are float64 (stream and store them as float32).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from .bank import Bank
+from .binding import Binding, MarkerMap
+from .errors import FacebankError
+from .options import SolveOptions
+from .take import Take
+
+__all__ = ["FramePipeline", "FrameStream", "TakeResult", "FrameResult", "Confidence", "neutral_pose",
+           "NEUTRAL_FRAMES"]
+
+#: complete frames whose per-marker median is the live neutral (one packet is never the neutral)
+NEUTRAL_FRAMES = 10
+#: incomplete frames waited for before frames with half the markers may form the live neutral
+NEUTRAL_WAIT = 30
+#: a row of A supports an expression when its entry exceeds this fraction of the column's largest
+_SUPPORT = 1e-3
+
+
+# ------------------------------------------------------------------------------------------------
+# results
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Confidence:
+    """How much each frame's solve can be trusted.
+
+    Attributes
+    ----------
+    seen : ndarray of shape (T,), float64
+        Share of the map's real markers present in the frame (after the filter's bridging).
+    residual : ndarray of shape (T,), float64
+        RMS distance |A_k w - e_k| over the present real markers, map units; NaN with none present.
+    held : ndarray of shape (T, N_solve), bool
+        Expressions no present marker sees in that frame: held (at the last value), not solved.
+    names : tuple of str, length N_solve
+        The solved expressions, ``held``'s columns.
+    """
+
+    seen: np.ndarray
+    residual: np.ndarray
+    held: np.ndarray
+    names: tuple[str, ...]
+
+    def held_names(self, t: int) -> tuple[str, ...]:
+        """Names of the expressions held in frame ``t``."""
+        return tuple(n for n, h in zip(self.names, self.held[t]) if h)
+
+
+@dataclass(frozen=True, eq=False)
+class TakeResult:
+    """The result of one take through the pipeline.
+
+    Attributes
+    ----------
+    names : tuple of str, length N
+        The face's expression names (the character's face bank; the bank's for a plain map).
+    times : ndarray of shape (T,), seconds
+    weights : ndarray of shape (T, N), float64
+        Face weights: the solve after the weight filters, with the rig's eyelid overrides.
+    solve : TakeSolveResult
+        The solver's own per-frame status, objective and iterations (``solve.path``).
+    solve_names : tuple of str
+        Names of the solver's weights (``solve.weights`` columns; eyelid in-betweens are not solved).
+    binding : Binding
+        The map's K real markers, in solve order (markers absent from the take are NaN columns).
+    take : Take
+        The bound markers as solved: map units, stabilised and filtered where asked (NaN = absent).
+    displacements : ndarray of shape (T, K, D), float64
+        Real markers' displacements from the neutral, after gains and registration; NaN where missing.
+    head_pose : ndarray of shape (T, 4, 4) or None
+        Rigid head motion removed by stabilisation (reference head frame -> frame t), map units.
+    missing : tuple of str
+        Map markers the take lacks (left out).
+    unused : tuple of str
+        Take markers the map does not bind.
+    raw_take : Take
+        The bound markers present in the take before stabilisation and filtering (map units).
+    linear : ndarray of shape (D, D) or None
+        The take-axes -> model-axes map applied to the displacements (registration).
+    rig : RigOutput or None
+        Accessory weights, rigid transforms and eyelid openings (characters only).
+    confidence : Confidence
+    neutral : ndarray of shape (K, D)
+        The neutral marker positions used (solved-take coordinates).
+    options : SolveOptions
+        The options the take was solved with.
+    """
+
+    names: tuple[str, ...]
+    times: np.ndarray
+    weights: np.ndarray
+    solve: object
+    solve_names: tuple[str, ...]
+    binding: Binding
+    take: Take
+    displacements: np.ndarray
+    head_pose: np.ndarray | None
+    missing: tuple[str, ...]
+    unused: tuple[str, ...]
+    raw_take: Take | None
+    linear: np.ndarray | None
+    rig: object | None
+    confidence: Confidence
+    neutral: np.ndarray
+    options: SolveOptions
+    fit_bank: Bank | None = field(default=None, repr=False)
+
+    def marker_residuals(self, bank: Bank | None = None) -> np.ndarray:
+        """Per-marker residual distance |A_k w_t - e_k(t)|, shape (T, K), map units; NaN where missing.
+
+        ``bank`` is the face bank the weights index (default: the pipeline's).
+        """
+        bank = bank if bank is not None else self.fit_bank
+        d = self.displacements.shape[2]
+        a = self.binding.points(bank.deltas)[:, :, :d]  # (N, K, D)
+        fit = np.einsum("tn,nkd->tkd", self.weights, a)
+        return np.linalg.norm(fit - self.displacements, axis=2)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """One live frame through the pipeline.
+
+    Attributes
+    ----------
+    weights : ndarray of shape (N,), float64 — face weights (eyelid overrides applied)
+    outputs : ndarray of shape (N_out,), float64 — face then accessory weights, ``FramePipeline.out_names``
+    solve_weights : ndarray of shape (N_solve,), float64
+    status : int — the solve's status (regions: the worst)
+    rig : RigOutput or None
+    head : ndarray of shape (4, 4) or None — the head pose removed (map units)
+    displacements : ndarray of shape (K, D) — the real markers' displacements (NaN where left out)
+    seen : float — share of real markers present after bridging
+    residual : float — RMS marker residual over the present markers, map units
+    held : tuple of str — expressions no present marker sees (held at their last value)
+    """
+
+    weights: np.ndarray
+    outputs: np.ndarray
+    solve_weights: np.ndarray
+    status: int
+    rig: object | None
+    head: np.ndarray | None
+    displacements: np.ndarray
+    seen: float
+    residual: float
+    held: tuple[str, ...]
+
+
+# ------------------------------------------------------------------------------------------------
+# the solve stage: one bank, or one solver per region
+# ------------------------------------------------------------------------------------------------
+
+class _SolveStage:
+    """The prepared solve for the pipeline's solve binding: one ``Solver``, or one per sub-bank region."""
+
+    def __init__(self, bank: Bank, binding: Binding, dims: int, regions, options: SolveOptions,
+                 lo=None, hi=None) -> None:
+        from .solve import Solver
+
+        kw = {"dims": dims, "method": options.method, "smoothness": options.smoothness}
+        if options.l1:
+            kw["l1"] = options.l1
+        if options.rigid:
+            kw["rigid"] = True
+        self.dims = dims
+        self.regions = regions
+        with warnings.catch_warnings():
+            if lo is not None:
+                warnings.simplefilter("ignore")  # re-bounded: unidentifiable ones were reported already
+            if regions is None:
+                self.names = bank.names
+                self.lo = np.array(bank.lo if lo is None else lo, dtype=np.float64)
+                self.hi = np.array(bank.hi if hi is None else hi, dtype=np.float64)
+                self.solvers = [Solver.from_binding(bank, binding, lo=self.lo, hi=self.hi, **kw)]
+                self.rows = [np.arange(binding.n_markers * dims)]
+                self.cols = [np.arange(bank.n_expressions)]
+                designs = [binding.design(bank, dims)]
+            else:
+                sb = regions
+                self.names = sb.bank.names
+                self.lo = np.array(sb.bank.lo if lo is None else lo, dtype=np.float64)
+                self.hi = np.array(sb.bank.hi if hi is None else hi, dtype=np.float64)
+                self.solvers, self.rows, self.cols, designs = [], [], [], []
+                for g, (b, bd) in enumerate(zip(sb.banks, sb.bindings)):
+                    c = sb.columns[g]
+                    self.solvers.append(Solver.from_binding(b, bd, lo=self.lo[c], hi=self.hi[c], **kw))
+                    self.rows.append(sb._rows(binding.names, g, dims))
+                    self.cols.append(c)
+                    designs.append(bd.design(b, dims))
+        self.rest = np.zeros(len(self.names))
+        for s, c in zip(self.solvers, self.cols):
+            self.rest[c] = s.rest
+        # support[r, j]: row r of the solve binding sees expression j (for the per-frame "held" flags)
+        m = binding.n_markers * dims
+        self.support = np.zeros((m, len(self.names)), dtype=np.float64)
+        for a, r, c in zip(designs, self.rows, self.cols):
+            top = np.abs(a).max(axis=0)
+            self.support[np.ix_(r, c)] = np.abs(a) > _SUPPORT * np.where(top > 0, top, np.inf)
+        self._key = (dims, options.method, options.smoothness, options.l1, options.rigid)
+        self._bank, self._binding = bank, binding
+
+    def with_bounds(self, lo, hi, options: SolveOptions) -> "_SolveStage":
+        return _SolveStage(self._bank, self._binding, self.dims, self.regions, options, lo=lo, hi=hi)
+
+    @property
+    def path(self) -> str:
+        paths = {s.path for s in self.solvers}
+        return paths.pop() if len(paths) == 1 else "+".join(sorted(paths))
+
+    @property
+    def unidentifiable(self) -> tuple[str, ...]:
+        out = []
+        for s, c in zip(self.solvers, self.cols):
+            out += [self.names[c[j]] for j in s.unidentifiable]
+        return tuple(out)
+
+    def reset(self) -> None:
+        for s in self.solvers:
+            s.reset()
+
+    def frame(self, e: np.ndarray) -> tuple[np.ndarray, int]:
+        """One frame: e (M,) -> (weights (N_solve,), status)."""
+        if len(self.solvers) == 1:
+            r = self.solvers[0].solve(e)
+            return r.weights, r.status
+        out = np.empty(len(self.names))
+        status = 0
+        for s, r_, c in zip(self.solvers, self.rows, self.cols):
+            r = s.solve(e[r_])
+            out[c] = r.weights
+            status = max(status, r.status)
+        return out, status
+
+    def take(self, E: np.ndarray, *, progress: bool = False):
+        """T frames: E (T, M) -> TakeSolveResult over all regions (status the worst region's)."""
+        results = [s.solve_take(np.ascontiguousarray(E[:, r]), progress=progress)
+                   for s, r in zip(self.solvers, self.rows)]
+        if len(results) == 1:
+            return results[0]
+        w = np.empty((len(E), len(self.names)))
+        for res, c in zip(results, self.cols):
+            w[:, c] = res.weights
+        status = np.max([res.status for res in results], axis=0)
+        counts = np.bincount(status.astype(np.int64), minlength=3)
+        msg = (f"{len(E)} frames over {len(results)} regions: {counts[0]} optimal, {counts[1]} at the "
+               f"iteration limit, {counts[2]} without data")
+        return dataclasses.replace(
+            results[0], weights=w, status=status, objective=np.sum([r.objective for r in results], axis=0),
+            iterations=np.sum([r.iterations for r in results], axis=0), path=self.path,
+            unidentifiable=tuple(int(c[j]) for res, c in zip(results, self.cols) for j in res.unidentifiable),
+            message=msg)
+
+    def temporal(self, E: np.ndarray, first: float, second: float, x0: np.ndarray, where: str) -> np.ndarray:
+        """The whole take at once with difference penalties, per region; x0 (T, N_solve) the per-frame solve."""
+        from .temporal import temporal_solve
+
+        out = np.array(x0, dtype=np.float64)
+        for s, r, c in zip(self.solvers, self.rows, self.cols):
+            if getattr(s, "_rigid", False) or getattr(s, "_l1", 0.0):
+                raise FacebankError(f"{where}: the temporal solve does not take the l1 prior or rigid "
+                                    "columns; solve per frame (drop --temporal) or turn them off")
+            res = temporal_solve(s._A, E[:, r], row_weights=s._rw, lo=s.lo, hi=s.hi, rest=s.rest,
+                                 first=first, second=second, x0=x0[:, c])
+            if not res.success:
+                warnings.warn(f"{where}: temporal solve: {res.message}", UserWarning, stacklevel=3)
+            out[:, c] = res.weights
+        return out
+
+    def held(self, E: np.ndarray) -> np.ndarray:
+        """(T, N_solve) bool: expressions that no present row of each frame supports."""
+        present = np.isfinite(E).astype(np.float64)
+        return (present @ self.support) == 0
+
+
+# ------------------------------------------------------------------------------------------------
+# the pipeline
+# ------------------------------------------------------------------------------------------------
+
+class FramePipeline:
+    """Everything one frame passes through, prepared once for a bank and a marker map (or a character).
+
+    Parameters
+    ----------
+    bank : Bank
+        The bank the solver sees (a character's ``solve_bank()``).
+    binding : Binding
+        The real markers, K, in solve order.
+    dims : 2 or 3
+    units : str
+        The model's (the map's) units: takes and live frames are converted into them.
+    linear : ndarray of shape (D, D), optional
+        Registration: take axes -> model axes, applied to displacements.
+    stable : sequence of str
+        Rigid head markers (take names) for stabilisation; empty: none.
+    virtual : VirtualMarkers, optional
+    regions : SubBanks, optional
+        Regions solved on their own (the rig's face bank is then the blended bank).
+    rig : Rig, optional
+        Eyelids, accessories, rigid items (characters).
+    options : SolveOptions
+        The defaults of every run (a character's file; per-take overrides go to ``take``).
+    name : str
+    """
+
+    def __init__(self, bank: Bank, binding: Binding, *, dims: int = 3, units: str = "cm",
+                 linear: np.ndarray | None = None, stable: Sequence[str] = (), virtual=None, regions=None,
+                 rig=None, options: SolveOptions | None = None, name: str = "character") -> None:
+        if dims not in (2, 3):
+            raise FacebankError(f"pipeline: dims must be 2 or 3, got {dims}")
+        if binding.n_markers == 0:
+            raise FacebankError(f"{binding.source}: the map binds no marker")
+        self.bank = bank
+        self.binding = binding
+        self.dims = dims
+        self.units = units
+        self.linear = None if linear is None else np.asarray(linear, dtype=np.float64)[:dims, :dims]
+        self.stable = tuple(stable)
+        self.virtual = virtual
+        self.regions = regions
+        self.rig = rig
+        self.options = options or SolveOptions()
+        self.name = name
+        self.solve_binding = binding if virtual is None else virtual.extend(binding)
+        self._stages: dict = {}
+        face = self.face_bank
+        self.accessories = [] if rig is None else [(a.name, a.bank) for a in rig.graph.accessories]
+        self.out_names = face.names + tuple(f"{a}.{n}" for a, b in self.accessories for n in b.names)
+        # the fit of the face at the real markers, for residuals (blended bank with sub-banks)
+        fit_bank = regions.bank if regions is not None else bank
+        self._fit_bank = fit_bank
+        self._fit_A = binding.design(fit_bank, dims)  # (K*D, N_solve)
+        self.bound_points = binding.points(face.neutral)  # (K, 3) model units
+
+    # ---- construction
+    @classmethod
+    def from_map(cls, bank: Bank, marker_map: MarkerMap | Binding, *, dims: int = 3,
+                 options: SolveOptions | None = None) -> "FramePipeline":
+        """A pipeline for a bank and a marker map: its stable markers and registration come along."""
+        if isinstance(marker_map, MarkerMap):
+            binding = marker_map.bind(bank)
+            return cls(bank, binding, dims=dims, units=marker_map.units, linear=marker_map.linear,
+                       stable=marker_map.stabilise, options=options, name=bank.source)
+        return cls(bank, marker_map, dims=dims, units="cm", options=options, name=bank.source)
+
+    @classmethod
+    def from_character(cls, character, *, options: SolveOptions | None = None) -> "FramePipeline":
+        """A character's pipeline: virtual markers, sub-banks, the rig and the file's ``[solve]``/``[filter]``."""
+        mmap = character.marker_map
+        return cls(character.solve_bank(), character.binding(), dims=int(character.solve.dims),
+                   units=mmap.units, linear=mmap.linear, stable=character.stabilise,
+                   virtual=character.virtual_markers(), regions=character.sub_banks(), rig=character.rig(),
+                   options=options or character.options(), name=character.name)
+
+    def with_bounds(self, lo, hi) -> "FramePipeline":
+        """The same pipeline with other bounds on the solved expressions (the viewer's sliders)."""
+        new = self._copy()
+        stage = self._stage(self.options)
+        new._stages = {stage._key: stage.with_bounds(lo, hi, self.options)}
+        return new
+
+    def with_gains(self, gains) -> "FramePipeline":
+        """The same pipeline with other per-marker, per-axis gains (K, 3) on the displacements."""
+        g = np.asarray(gains, dtype=np.float64)
+        if g.shape != (self.binding.n_markers, 3):
+            raise FacebankError(f"gains: expected shape ({self.binding.n_markers}, 3), got {g.shape}")
+        new = self._copy()
+        new.binding = dataclasses.replace(self.binding, gains=g)
+        return new
+
+    def _copy(self) -> "FramePipeline":
+        new = object.__new__(FramePipeline)
+        new.__dict__.update(self.__dict__)
+        new._stages = dict(self._stages)
+        return new
+
+    # ---- properties
+    @property
+    def face_bank(self) -> Bank:
+        """The bank whose weights the face output holds (the rig's, else the solve bank)."""
+        if self.rig is not None:
+            return self.rig.bank
+        return self.bank if self.regions is None else self.regions.bank
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The face's expression names (``TakeResult.names``)."""
+        return self.face_bank.names
+
+    @property
+    def n_virtual(self) -> int:
+        return 0 if self.virtual is None else self.virtual.n_virtual
+
+    def _stage(self, options: SolveOptions) -> _SolveStage:
+        key = (self.dims, options.method, options.smoothness, options.l1, options.rigid)
+        st = self._stages.get(key)
+        if st is None:
+            st = self._stages[key] = _SolveStage(self.bank, self.solve_binding, self.dims, self.regions, options)
+        return st
+
+    def solve_names(self, options: SolveOptions | None = None) -> tuple[str, ...]:
+        return self._stage(options or self.options).names
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) of the solved expressions as the running solve uses them."""
+        st = self._stage(self.options)
+        return st.lo, st.hi
+
+    # ---- the stages shared by take and stream
+    def displacements(self, positions: np.ndarray, neutral: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
+        """e = gain * (L (x - x_neutral)) for the real markers: (..., K, D) float64, NaN where missing."""
+        d = np.asarray(positions, dtype=np.float64) - neutral
+        if self.linear is not None:
+            d = d @ self.linear.T
+        g = self.binding.gains if gains is None else gains
+        return d * g[:, : self.dims]
+
+    def solve_rows(self, e: np.ndarray) -> np.ndarray:
+        """Real displacements (..., K, D) -> the solver's rows (..., (K + J) * D), virtual markers added."""
+        if self.virtual is not None:
+            e = self.virtual.augment(e)
+        return e.reshape(e.shape[:-2] + (-1,))
+
+    def _rig(self, w: np.ndarray, e: np.ndarray):
+        if self.rig is None:
+            return None, w
+        e3 = e if e.shape[-1] == 3 else np.concatenate([e, np.zeros(e.shape[:-1] + (1,))], axis=-1)
+        out = self.rig.evaluate(w, e3)
+        return out, out.face
+
+    def _residual(self, w: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """RMS residual over present real markers and the share present: w (T, N_solve), e (T, K, D)."""
+        fit = (w @ self._fit_A.T).reshape(e.shape)
+        ok = np.isfinite(e).all(axis=-1)
+        r2 = np.where(ok, ((fit - np.where(ok[..., None], e, 0.0)) ** 2).sum(axis=-1), 0.0)
+        n = ok.sum(axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rms = np.where(n > 0, np.sqrt(r2.sum(axis=-1) / np.maximum(n, 1)), np.nan)
+        return rms, n / ok.shape[-1]
+
+    # ---- offline
+    def take(self, take: Take, options: SolveOptions | None = None, *, progress: bool = False) -> TakeResult:
+        """Solve a whole take (see the module docstring for the stages); ``options`` default to the pipeline's."""
+        from .filter import add_noise, lowpass, smooth_weights
+        from .stabilise import stabilise as _stabilise
+
+        opts = options or self.options
+        src = take.source
+        if take.units != "px":
+            take = take.to_units(self.units)
+        if take.dims < self.dims:
+            raise FacebankError(f"{src}: the take has {take.dims}D markers, the solve needs {self.dims}D")
+        names = self.binding.names
+        present = [n for n in names if n in take.names]
+        missing = tuple(n for n in names if n not in take.names)
+        self._check_coverage(src, take, present, missing, opts)
+        stable = self.stable if opts.stabilise is None else opts.stabilise
+        ref = opts.neutral if not isinstance(opts.neutral, Take) else 0
+        if not -take.n_frames <= ref < take.n_frames:
+            raise FacebankError(f"{src}: neutral frame {ref} is outside 0..{take.n_frames - 1}")
+        head = None
+        raw_take = take.select(present)
+        if stable:
+            if self.dims == 2 or take.dims == 2:
+                raise FacebankError(f"{src}: head stabilisation needs 3D markers; turn it off for a 2D solve")
+            absent = [n for n in stable if n not in take.names]
+            if absent:
+                raise FacebankError(f"{src}: stable markers {absent} are not in the take")
+            take, head = _stabilise(take, list(stable), reference=ref)
+        if opts.lowpass_hz:
+            take = lowpass(take, opts.lowpass_hz)
+        solved = _aligned(take, names, self.dims)
+        neutral = self._neutral(solved, opts, src)
+        e = self.displacements(solved.positions, neutral)
+        E = self.solve_rows(e)
+        stage = self._stage(opts)
+        res = stage.take(E, progress=progress)
+        w = res.weights
+        if opts.temporal is not None:
+            w = stage.temporal(E, opts.temporal[0], opts.temporal[1], w, src)
+        held = stage.held(E)
+        if opts.hold == "last":
+            w = _hold_last(w, np.asarray(res.status) == 2)
+        if opts.weight_filter is not None:
+            f = opts.weight_filter
+            if f.kind == "savgol" and len(w) < f.window:
+                raise FacebankError(f"{src}: {len(w)} frames, fewer than the savgol window of {f.window}")
+            w = smooth_weights(w, kernel=f.kind, sigma_frames=f.sigma, window=f.window, polyorder=f.order,
+                               lo=stage.lo, hi=stage.hi)
+        if opts.noise is not None:
+            nz = opts.noise
+            unknown = [s for s in nz.shapes if s not in stage.names]
+            if unknown:
+                raise FacebankError(f"noise: unknown expression {unknown[0]!r}")
+            cols = [stage.names.index(s) for s in nz.shapes] or None
+            w = add_noise(w, shapes=cols, amplitude=nz.std, cutoff=nz.cutoff_hz, rate=take.rate, seed=nz.seed,
+                          lo=stage.lo, hi=stage.hi)
+        rig_out, face = self._rig(w, e)
+        rms, seen = self._residual(w, e)
+        conf = Confidence(seen=seen, residual=rms, held=held, names=stage.names)
+        unused = tuple(n for n in take.names if n not in names)
+        return TakeResult(names=self.names, times=solved.times, weights=face, solve=res, solve_names=stage.names,
+                          binding=self.binding, take=solved, displacements=e, head_pose=head, missing=missing,
+                          unused=unused, raw_take=raw_take, linear=self.linear, rig=rig_out, confidence=conf,
+                          neutral=neutral, options=opts, fit_bank=self.face_bank)
+
+    def _check_coverage(self, src: str, take: Take, present: list, missing: tuple, opts: SolveOptions) -> None:
+        k = self.binding.n_markers
+        if not present:
+            raise FacebankError(f"{src}: none of the map's markers are in the take (the map has {k}: "
+                                f"{', '.join(self.binding.names[:5])}...; take has {', '.join(take.names[:5])}...)")
+        if not missing:
+            return
+        stage = self._stage(opts)
+        need = len(stage.names) - len(stage.unidentifiable)
+        few = len(present) < opts.min_coverage * k
+        under = len(present) * self.dims < need and self.virtual is None
+        listed = ", ".join(missing[:12]) + (f" and {len(missing) - 12} more" if len(missing) > 12 else "")
+        why = (f"carries {len(present)} of the map's {k} markers" if few else
+               f"carries {len(present)} markers ({len(present) * self.dims} rows) for {need} identifiable expressions")
+        if (few or under) and not opts.allow_partial:
+            raise FacebankError(f"{src}: the take {why}; missing: {listed} "
+                                "(check the map matches the take, or go on anyway with --allow-partial)")
+        warnings.warn(f"{src}: {len(missing)} map markers are not in the take and are left out: {listed}",
+                      UserWarning, stacklevel=3)
+
+    def _neutral(self, solved: Take, opts: SolveOptions, src: str) -> np.ndarray:
+        if opts.neutral_method == "density":
+            from .neutral import estimate_neutral
+
+            frame = opts.neutral if not isinstance(opts.neutral, Take) else 0
+            return estimate_neutral(solved, method="density", frame=frame,
+                                    bandwidth=opts.neutral_bandwidth * _mm(self.units))
+        neutral = opts.neutral
+        if isinstance(neutral, Take):
+            ref = neutral if neutral.units == "px" else neutral.to_units(self.units)
+            absent = [n for n in solved.names if n not in ref.names]
+            if absent:
+                raise FacebankError(f"{neutral.source}: the neutral take lacks markers {absent[:8]}")
+            neutral = _aligned(ref, solved.names, self.dims)
+            return neutral_pose(neutral, 0, allow_missing=True)
+        return neutral_pose(solved, int(neutral), allow_missing=True)
+
+    # ---- live
+    def stream(self, *, neutral: np.ndarray | None = None, neutral_frames: int = NEUTRAL_FRAMES,
+               options: SolveOptions | None = None) -> "FrameStream":
+        """A causal, frame-by-frame session on this pipeline (see ``FrameStream``)."""
+        return FrameStream(self, neutral=neutral, neutral_frames=neutral_frames, options=options)
+
+
+def _mm(units: str) -> float:
+    """Model units per millimetre."""
+    from .take import unit_scale
+
+    return 1.0 if units == "px" else unit_scale("mm", units)
+
+
+def _aligned(take: Take, names: Sequence[str], dims: int) -> Take:
+    """The take's markers in ``names`` order (NaN columns for absent ones), first ``dims`` axes."""
+    pos = np.full((take.n_frames, len(names), dims), np.nan, dtype=np.float32)
+    idx = {n: i for i, n in enumerate(take.names)}
+    for j, n in enumerate(names):
+        if n in idx:
+            pos[:, j] = take.positions[:, idx[n], :dims]
+    return Take(names=tuple(names), positions=pos, rate=take.rate, units=take.units, times=take.times,
+                source=take.source)
+
+
+def _hold_last(w: np.ndarray, empty: np.ndarray) -> np.ndarray:
+    """Frames without data (``empty``) take the last solved frame's weights (leading ones keep theirs)."""
+    if not empty.any():
+        return w
+    idx = np.where(~empty, np.arange(len(w)), -1)
+    idx = np.maximum.accumulate(idx)
+    idx = np.where(idx >= 0, idx, np.arange(len(w)))
+    return w[idx]
+
+
+def neutral_pose(take: Take, neutral: int | Take = 0, *, allow_missing: bool = False) -> np.ndarray:
+    """Neutral marker positions (K, D), float64: a frame of ``take``, or the first frame of another take.
+
+    A marker missing in the chosen frame takes its nearest valid sample in time; one never seen is an
+    error, or NaN with ``allow_missing`` (a marker absent from the whole take).
+    """
+    if isinstance(neutral, Take):
+        ref = neutral.to_units(take.units).select(take.names) if neutral.units != "px" else neutral.select(take.names)
+        frame = 0
+        pos = ref.positions.astype(np.float64)
+    else:
+        frame = int(neutral)
+        if not -take.n_frames <= frame < take.n_frames:
+            raise FacebankError(f"{take.source}: neutral frame {frame} is outside 0..{take.n_frames - 1}")
+        pos = take.positions.astype(np.float64)
+    out = pos[frame].copy()
+    mask = np.isfinite(pos).all(axis=2)
+    for k in np.nonzero(~mask[frame])[0]:
+        valid = np.nonzero(mask[:, k])[0]
+        if len(valid) == 0:
+            if allow_missing:
+                out[k] = np.nan
+                continue
+            raise FacebankError(f"{take.source}: marker {take.names[k]} has no valid sample in any frame")
+        out[k] = pos[valid[np.argmin(np.abs(valid - frame))], k]
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# the live stream
+# ------------------------------------------------------------------------------------------------
+
+class FrameStream:
+    """One causal session on a pipeline: ``step(positions, t)`` per frame.
+
+    The neutral face is the per-marker median of the first ``neutral_frames`` complete frames (or of the
+    frames after ``request_neutral()``), so no single packet can become the neutral; a tracker that
+    never sees some markers gets a neutral from frames with at least half of them after
+    ``NEUTRAL_WAIT`` incomplete ones, and those markers take their first sample later. The causal filter
+    (``options.causal``) predicts missing markers for ``options.max_gap`` frames, then leaves them out.
+
+    Parameters
+    ----------
+    pipeline : FramePipeline
+    neutral : ndarray of shape (K, D), optional
+        A given neutral (map units); default: captured from the stream.
+    neutral_frames : int
+    options : SolveOptions, optional (default the pipeline's)
+    """
+
+    def __init__(self, pipeline: FramePipeline, *, neutral: np.ndarray | None = None,
+                 neutral_frames: int = NEUTRAL_FRAMES, options: SolveOptions | None = None) -> None:
+        from .filter import make_causal
+
+        self.pipeline = pipeline
+        self.options = options or pipeline.options
+        if self.options.temporal is not None or self.options.weight_filter is not None or self.options.noise is not None:
+            raise FacebankError("live: temporal solves, weight post-filters and noise need the whole take; "
+                                "use a causal filter (options.causal) for a live stream")
+        if int(neutral_frames) < 1:
+            raise FacebankError(f"live: neutral_frames must be >= 1, got {neutral_frames}")
+        k, d = pipeline.binding.n_markers, pipeline.dims
+        self.shape = (k, d)
+        self.stage = pipeline._stage(self.options)
+        self.gains = pipeline.binding.gains[:, :d].copy()
+        self.filter = make_causal(self.options.causal, (k, d), max_gap=self.options.max_gap,
+                                  **dict(self.options.causal_params))
+        self.neutral_frames = int(neutral_frames)
+        stable = pipeline.stable if self.options.stabilise is None else self.options.stabilise
+        self._stable = np.array([pipeline.binding.names.index(m) for m in stable
+                                 if m in pipeline.binding.names], dtype=np.int64)
+        if len(stable) and len(self._stable) != len(stable):
+            absent = [m for m in stable if m not in pipeline.binding.names]
+            raise FacebankError(f"live: stable markers {absent} are not in the map")
+        if d == 2:
+            self._stable = np.zeros(0, np.int64)  # rigid stabilisation needs 3D markers
+        self.neutral: np.ndarray | None = None
+        self._neutral_missing = np.zeros(k, bool)
+        self._gather: list[np.ndarray] = []
+        self._tries = 0
+        self.want_neutral = neutral is None
+        if neutral is not None:
+            n = np.asarray(neutral, dtype=np.float64)
+            if n.shape != (k, d):
+                raise FacebankError(f"live: neutral must have shape ({k}, {d}), got {n.shape}")
+            self._set_neutral(n)
+        self._head: np.ndarray | None = None
+        self._last = self.stage.rest.copy()
+        self.neutral_changed = False
+
+    # ---- control
+    def request_neutral(self) -> None:
+        """Take the neutral again from the next complete frames."""
+        self.want_neutral = True
+        self._gather = []
+        self._tries = 0
+
+    def set_bounds(self, lo, hi) -> None:
+        """New bounds on the solved expressions for the running solve."""
+        self.stage = self.stage.with_bounds(lo, hi, self.options)
+
+    def set_gains(self, gains) -> None:
+        """New per-marker gains (K, >= D) for the running solve."""
+        g = np.asarray(gains, dtype=np.float64)
+        if g.ndim != 2 or g.shape[0] != self.shape[0] or g.shape[1] < self.shape[1]:
+            raise FacebankError(f"live: gains for {g.shape[0] if g.ndim else 0} markers, the map has {self.shape[0]}")
+        self.gains[:] = g[:, : self.shape[1]]
+
+    def reset_filter(self) -> None:
+        """Forget the filter's state (the sender restarted its clock)."""
+        if self.filter is not None:
+            self.filter.reset()
+
+    def _set_neutral(self, n: np.ndarray) -> None:
+        self.neutral = n.copy()
+        self._neutral_missing = ~np.isfinite(n).all(axis=1)
+        self.want_neutral = False
+        self.neutral_changed = True
+        self.reset_filter()
+        self.stage.reset()
+        self._head = None
+
+    def _capture(self, x: np.ndarray, seen: np.ndarray) -> bool:
+        """Gather frames for the neutral; True once it is set."""
+        k = len(seen)
+        complete = seen.all()
+        if not complete:
+            self._tries += 1
+            if not (self._tries >= NEUTRAL_WAIT and seen.sum() >= max(3, k // 2)):
+                return False
+        self._gather.append(np.where(seen[:, None], x, np.nan))
+        if len(self._gather) < self.neutral_frames:
+            return False
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN markers stay NaN
+            self._set_neutral(np.nanmedian(np.stack(self._gather), axis=0))
+        self._gather = []
+        self._tries = 0
+        return True
+
+    # ---- the frame
+    def step(self, positions: np.ndarray, t: float) -> FrameResult | None:
+        """One frame: positions (K, D) in map units (NaN = missing) at time ``t`` (s, increasing).
+
+        Returns None while the neutral is being captured.
+        """
+        x = np.asarray(positions, dtype=np.float64)
+        if x.shape != self.shape:
+            raise FacebankError(f"live: a frame must have shape {self.shape}, got {x.shape}")
+        seen = np.isfinite(x).all(axis=1)
+        self.neutral_changed = False
+        if self.want_neutral and not self._capture(x, seen):
+            return None
+        if self._neutral_missing.any():  # markers never seen at capture: their first sample is theirs
+            fill = self._neutral_missing & seen
+            if fill.any():
+                self.neutral[fill] = x[fill]
+                self._neutral_missing &= ~fill
+                self.neutral_changed = True
+        xf = self.filter.step(x, t) if self.filter is not None else x
+        head = None
+        if len(self._stable):
+            head, xf = self._stabilise(xf)
+        p = self.pipeline
+        e = p.displacements(xf, self.neutral, self.gains)
+        w, status = self.stage.frame(p.solve_rows(e))
+        if status == 2 and self.options.hold == "last":
+            w = self._last.copy()
+        self._last = w
+        rig_out, face = p._rig(w, e)
+        if rig_out is not None and p.accessories:
+            outputs = np.concatenate([face] + [rig_out.accessories[a] for a, _ in p.accessories])
+        else:
+            outputs = face
+        ok = np.isfinite(e).all(axis=1)
+        rms, share = p._residual(w[None], e[None])
+        held = ()
+        if not ok.all():
+            rows = np.repeat(ok, p.dims)
+            if p.virtual is not None:
+                rows = np.isfinite(p.solve_rows(e))
+            h = (rows.astype(np.float64) @ self.stage.support[: len(rows)]) == 0
+            held = tuple(n for n, f in zip(self.stage.names, h) if f)
+        return FrameResult(weights=face, outputs=outputs, solve_weights=w, status=int(status), rig=rig_out,
+                           head=head, displacements=e, seen=float(share[0]), residual=float(rms[0]), held=held)
+
+    def _stabilise(self, xf: np.ndarray):
+        from .stabilise import fit_pose
+
+        idx = self._stable
+        pose = fit_pose(self.neutral[idx], xf[idx])
+        if pose is None:
+            pose = self._head  # hold the last pose
+        else:
+            self._head = pose
+        if pose is None:
+            return None, xf
+        R, t = pose[:3, :3], pose[:3, 3]
+        return pose, (xf - t) @ R  # the inverse motion: back to the neutral head frame

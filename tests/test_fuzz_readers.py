@@ -1,0 +1,625 @@
+"""Mutation fuzzing of every reader: only ``FacebankError`` may escape, whatever the bytes.
+
+Each reader gets small seed files written here (by facebank's writers, ezc3d or pygltflib) and a seeded
+loop of mutations: byte flips, interesting integers over header words, cuts, splices, repeated and
+deleted stretches; for text, cells replaced by ``nan``/``1e999``/garbage, deleted cells and lines,
+non-UTF-8 bytes; for glTF, JSON values swapped for other types, huge or negative numbers, deep nesting.
+A case passes when the reader returns or raises FacebankError; any other exception fails the test with
+the case that caused it. The loops are bounded (``FUZZ_CASES`` per reader, about a second each);
+``python tests/test_fuzz_readers.py 10000`` runs more and prints the counts per reader.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import sys
+import time
+import traceback
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facebank.errors import FacebankError
+
+FUZZ_CASES = int(os.environ.get("FACEBANK_FUZZ_CASES", "300"))
+
+_INTERESTING16 = [0, 1, 2, 0x7F, 0x80, 0xFF, 0x100, 0x7FFF, 0x8000, 0xFFFF, 0xFFFE]
+_INTERESTING32 = [0, 1, 0x7FFFFFFF, 0x80000000, 0xFFFFFFFF, 0x10000, 0x7F7FFFFF, 0x7FC00000, 0x7F800000]
+_CELLS = ["", "nan", "NaN", "inf", "-inf", "1e999", "-1", "0", "abc", "9" * 30, "1.2.3", "\t", ",", "#",
+          "0x10", "1e-30", "-0", " ", "\x00", "v", "f", "[", "]", "{", "=", '"', "1/2/3", "-99999999999"]
+_NON_UTF8 = [b"\xff", b"\xc3\x28", b"\xe9", b"\x80\x80", b"\xf0\x28\x8c\x28"]
+
+
+# ---------------------------------------------------------------------------------------------------
+# mutations
+
+def mutate_bytes(rng: random.Random, data: bytes, hot: int = 0) -> bytes:
+    """1-4 binary mutations; ``hot`` bytes at the start (headers) get half of them."""
+    b = bytearray(data)
+    for _ in range(rng.randint(1, 4)):
+        if not b:
+            b = bytearray(rng.randbytes(rng.randint(1, 64)))
+            continue
+        n = len(b)
+        pos = rng.randrange(min(hot, n)) if hot and rng.random() < 0.5 else rng.randrange(n)
+        op = rng.randrange(9)
+        if op == 0:
+            b[pos] ^= 1 << rng.randrange(8)
+        elif op == 1:
+            b[pos] = rng.choice([0, 1, 0x7F, 0x80, 0xFF, rng.randrange(256)])
+        elif op == 2 and pos + 2 <= n:
+            b[pos:pos + 2] = rng.choice(_INTERESTING16).to_bytes(2, rng.choice(["little", "big"]))
+        elif op == 3 and pos + 4 <= n:
+            b[pos:pos + 4] = rng.choice(_INTERESTING32).to_bytes(4, rng.choice(["little", "big"]))
+        elif op == 4:
+            del b[rng.randrange(n):]
+        elif op == 5:
+            del b[pos:pos + rng.randint(1, 64)]
+        elif op == 6:
+            seg = b[pos:pos + rng.randint(1, 64)]
+            at = rng.randrange(n)
+            b[at:at] = seg
+        elif op == 7:
+            b[pos:pos] = rng.randbytes(rng.randint(1, 16))
+        else:
+            b[pos:pos + 8] = rng.randbytes(8)
+    return bytes(b)
+
+
+def mutate_text(rng: random.Random, data: bytes) -> bytes:
+    """1-3 mutations of a text file's cells and lines, or of its bytes."""
+    lines = data.split(b"\n")
+    for _ in range(rng.randint(1, 3)):
+        op = rng.randrange(8)
+        i = rng.randrange(len(lines))
+        line = lines[i]
+        import re
+
+        cells = re.split(rb"([\t, ]+)", line)
+        if op <= 1 and cells:
+            j = rng.randrange(len(cells))
+            cells[j] = rng.choice(_CELLS).encode()
+            lines[i] = b"".join(cells)
+        elif op == 2:  # a number inside a token (rate=60, vertex = 3): 60 -> 6.0.1, nan, ...
+            nums = list(re.finditer(rb"\d+(\.\d+)?", line))
+            if nums:
+                m = rng.choice(nums)
+                lines[i] = line[:m.start()] + rng.choice(_CELLS + ["6.0.1", "1e999", "-5"]).encode() + line[m.end():]
+        elif op == 3 and len(cells) > 1:
+            j = rng.randrange(len(cells))
+            del cells[j]
+            lines[i] = b"".join(cells)
+        elif op == 4:
+            del lines[i]
+            if not lines:
+                lines = [b""]
+        elif op == 5:
+            lines.insert(rng.randrange(len(lines) + 1), lines[rng.randrange(len(lines))])
+        elif op == 6:
+            at = rng.randrange(len(line) + 1)
+            lines[i] = line[:at] + rng.choice(_NON_UTF8) + line[at:]
+        else:
+            return mutate_bytes(rng, b"\n".join(lines))
+    return b"\n".join(lines)
+
+
+def _json_paths(obj, path=()):
+    yield path
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _json_paths(v, path + (k,))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _json_paths(v, path + (i,))
+
+
+_DEEP = "__deep__"
+
+
+def dump_json(doc) -> bytes:
+    """JSON text of a mutated document; ``_DEEP`` values become arrays nested 3,000 deep."""
+    return json.dumps(doc).replace(f'"{_DEEP}"', "[" * 3000 + "]" * 3000).encode()
+
+
+def mutate_json(rng: random.Random, doc):
+    """A copy of ``doc`` with 1-3 values replaced by other types or absurd numbers, or keys deleted."""
+    doc = json.loads(json.dumps(doc))
+    for _ in range(rng.randint(1, 3)):
+        paths = list(_json_paths(doc))
+        path = rng.choice(paths[1:]) if len(paths) > 1 else ()
+        if not path:
+            continue
+        parent = doc
+        for k in path[:-1]:
+            parent = parent[k]
+        key = path[-1]
+        if isinstance(parent, dict) and rng.random() < 0.2:
+            del parent[key]
+            continue
+        parent[key] = rng.choice([None, -1, 0, 1, 2, 3, 7, 2 ** 31, 2 ** 40, 2 ** 70, -2 ** 63, 1.5, 1e308,
+                                  "x", "", [], {}, [0], [1, 2], {"a": 1}, True, False, _DEEP, [[[[]]]],
+                                  [[1, 2]] * 3, [[3, 2 ** 40]], [-1, -1, -1]])
+    return doc
+
+
+# ---------------------------------------------------------------------------------------------------
+# seeds and readers: name -> (seed files, how to mutate, how to read)
+
+def _take(t=6, k=3, seed=0):
+    from facebank.take import Take
+
+    rng = np.random.default_rng(seed)
+    pos = (rng.normal(size=(t, k, 3)) * 20).astype(np.float32)
+    pos[2, k - 1] = np.nan
+    return Take(names=tuple(f"M{i}" for i in range(k)), positions=pos, rate=60.0, units="mm")
+
+
+def _seeds_c3d(d: Path) -> list[Path]:
+    from facebank.formats.c3d import write_c3d
+
+    return [write_c3d(d / "a.c3d", _take()), write_c3d(d / "b.c3d", _take(t=3, k=1, seed=1))]
+
+
+def _seeds_trc(d: Path) -> list[Path]:
+    from facebank.formats.trc import write_trc
+
+    return [write_trc(d / "a.trc", _take())]
+
+
+def _seeds_csv(d: Path) -> list[Path]:
+    from facebank.formats.csvtake import write_csv_take
+
+    return [write_csv_take(d / "a.csv", _take())]
+
+
+OBJ = b"""# a quad and a triangle
+v 0 0 0
+v 1 0 0
+v 1 1 0
+v 0 1 0
+v 2 0.5 0
+vt 0 0
+vt 1 0
+vt 1 1
+vt 0 1
+vt 1 0.5
+f 1/1 2/2 3/3 4/4
+f 2/2 5/5 3/3
+"""
+
+
+def _seeds_obj(d: Path) -> list[Path]:
+    p = d / "a.obj"
+    p.write_bytes(OBJ)
+    return [p]
+
+
+def _grid_bank():
+    from facebank.bank import Bank
+
+    ys, xs = np.mgrid[0:3, 0:3]
+    neutral = np.stack([xs.ravel(), ys.ravel(), np.zeros(9)], 1).astype(np.float32)
+    polys = [[j * 3 + i, j * 3 + i + 1, (j + 1) * 3 + i + 1, (j + 1) * 3 + i] for j in range(2) for i in range(2)]
+    deltas = np.zeros((2, 9, 3), np.float32)
+    deltas[0, 4, 2] = 1.0
+    deltas[1, :, 0] = 0.1
+    return Bank(names=("smile", "blink"), neutral=neutral, deltas=deltas, face_sizes=[4] * 4,
+                face_vertices=np.ravel(polys), hi=[1.0, 0.5])
+
+
+def _seeds_gltf(d: Path) -> list[Path]:
+    from facebank.formats.gltf import write_gltf
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from avatars import build_avatar
+
+    build_avatar(d / "avatar.glb")
+    build_avatar(d / "avatar.vrm", vrm="0")
+    return [write_gltf(d / "face.glb", _grid_bank()), d / "avatar.glb", d / "avatar.vrm",
+            write_gltf(d / "face.gltf", _grid_bank(), sparse=True)]
+
+
+def _seeds_weights(d: Path) -> list[Path]:
+    from facebank.formats.weights import write_weights_csv, write_weights_json
+
+    w = np.random.default_rng(0).random((5, 3))
+    t = np.arange(5) / 60
+    return [write_weights_csv(d / "w.csv", ["a", "b", "c"], t, w), write_weights_json(d / "w.json", ["a", "b", "c"], t, w)]
+
+
+MAP = b"""units = "cm"
+[stabilise]
+markers = ["A", "B", "C"]
+[markers.A]
+vertex = 3
+weight = 2.0
+[markers.B]
+triangle = [0, 1, 2]
+barycentric = [0.2, 0.3, 0.5]
+gain = [1.0, 1.0, 0.5]
+[markers.C]
+face = 1
+"""
+
+
+def _seeds_map(d: Path) -> list[Path]:
+    p = d / "m.toml"
+    p.write_bytes(MAP)
+    return [p]
+
+
+def _seeds_fbrec(d: Path) -> list[Path]:
+    from facebank.live.recording import Recorder
+
+    rng = np.random.default_rng(0)
+    path = d / "s.fbrec"
+    with Recorder(path, markers=["a", "b"], dims=3, names=["x", "y"], rate=100.0) as rec:
+        rec.append_meta({"neutral": rng.normal(size=(2, 3))})
+        for i in range(12):
+            rec.append_frame(i, 0.01 * i, 0.01 * i, rng.normal(size=(2, 3)), rng.random(2), np.eye(4))
+            if i in (3, 7):
+                rec.flush()
+        rec.append_audio(np.arange(100, dtype=np.int16), 8000, 0.0)
+    return [path]
+
+
+def _read_take(path: Path):
+    from facebank.formats import read_take
+
+    return read_take(path)
+
+
+def _read_obj(path: Path):
+    from facebank.formats.obj import read_obj
+
+    return read_obj(path)
+
+
+def _read_gltf(path: Path):
+    from facebank.formats.gltf import read_bank_gltf
+
+    return read_bank_gltf(path)
+
+
+def _read_weights(path: Path):
+    from facebank.formats.weights import read_weights
+
+    return read_weights(path)
+
+
+def _read_map(path: Path):
+    from facebank.formats.maptoml import read_map
+
+    return read_map(path)
+
+
+def _read_fbrec(path: Path):
+    from facebank.live.recording import read_recording
+
+    rec = read_recording(path)
+    return rec.take if rec.n_frames else rec
+
+
+def _gltf_mutation(rng: random.Random, data: bytes, suffix: str) -> bytes:
+    """Half the cases mutate the JSON structure (re-packed as GLB or text), half the raw bytes."""
+    if rng.random() < 0.5:
+        return mutate_bytes(rng, data, hot=64)
+    import struct
+
+    if data[:4] == b"glTF":
+        jlen = struct.unpack_from("<I", data, 12)[0]
+        doc = json.loads(data[20:20 + jlen])
+        rest = data[20 + jlen:]
+        js = dump_json(mutate_json(rng, doc))
+        js += b" " * (-len(js) % 4)
+        body = struct.pack("<II", len(js), 0x4E4F534A) + js + rest
+        return b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body
+    return dump_json(mutate_json(rng, json.loads(data)))
+
+
+def _fbrec_mutation(rng: random.Random, data: bytes, suffix: str) -> bytes:
+    """A third mutate the header JSON, a third one chunk's payload (CRCs fixed, so that the field
+    checks behind them are reached), a third the raw bytes."""
+    import struct
+    import zlib
+
+    hlen = struct.unpack_from("<I", data, 8)[0]
+    head_end = 12 + hlen + 4
+    r = rng.random()
+    if r < 1 / 3:
+        js = dump_json(mutate_json(rng, json.loads(data[12:12 + hlen])))
+        return data[:8] + struct.pack("<I", len(js)) + js + struct.pack("<I", zlib.crc32(js)) + data[head_end:]
+    if r < 2 / 3:
+        chunks, pos = [], head_end
+        while pos + 12 <= len(data):
+            tag, length, _ = struct.unpack_from("<4sII", data, pos)
+            chunks.append((tag, data[pos + 12:pos + 12 + length]))
+            pos += 12 + length
+        i = rng.randrange(len(chunks))
+        tag, payload = chunks[i]
+        if tag in (b"META", b"ENDS") and rng.random() < 0.5:
+            payload = dump_json(mutate_json(rng, json.loads(payload)))
+        elif tag == b"AUDI" and rng.random() < 0.5:
+            payload = struct.pack("<dIH", rng.choice([float("nan"), float("inf"), 1e300, -1e9, 1e6, 0.0]),
+                                  rng.choice([0, 1, 8000, 2 ** 32 - 1]), rng.choice([0, 1, 3, 65535])) + payload[14:]
+        else:
+            payload = mutate_bytes(rng, payload, hot=16)
+        chunks[i] = (tag, payload)
+        return data[:head_end] + b"".join(struct.pack("<4sII", t, len(b), zlib.crc32(b, zlib.crc32(t))) + b
+                                          for t, b in chunks)
+    return mutate_bytes(rng, data, hot=400)
+
+
+READERS = {
+    "c3d": (_seeds_c3d, lambda rng, b, sfx: mutate_bytes(rng, b, hot=2048), _read_take),
+    "trc": (_seeds_trc, lambda rng, b, sfx: mutate_text(rng, b), _read_take),
+    "csv": (_seeds_csv, lambda rng, b, sfx: mutate_text(rng, b), _read_take),
+    "obj": (_seeds_obj, lambda rng, b, sfx: mutate_text(rng, b), _read_obj),
+    "gltf": (_seeds_gltf, _gltf_mutation, _read_gltf),
+    "weights": (_seeds_weights, lambda rng, b, sfx: (_json_text(rng, b) if sfx == ".json" else mutate_text(rng, b)),
+                _read_weights),
+    "map": (_seeds_map, lambda rng, b, sfx: mutate_text(rng, b), _read_map),
+    "fbrec": (_seeds_fbrec, _fbrec_mutation, _read_fbrec),
+}
+
+
+def _json_text(rng: random.Random, data: bytes) -> bytes:
+    if rng.random() < 0.5:
+        return dump_json(mutate_json(rng, json.loads(data)))
+    return mutate_text(rng, data)
+
+
+def fuzz(name: str, cases: int, workdir: Path, seed: int = 0) -> dict:
+    """Run ``cases`` mutations of reader ``name``; counts of outcomes and the first escapes."""
+    make, mutate, read = READERS[name]
+    seeds = make(workdir)
+    for src in seeds:  # the seeds themselves read: the mutations start from good files
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            read(src)
+    rng = random.Random(f"{name}:{seed}")
+    out = {"cases": 0, "accepted": 0, "clean_errors": 0, "other": 0, "escapes": []}
+    for i in range(cases):
+        src = seeds[i % len(seeds)]
+        data = mutate(rng, src.read_bytes(), src.suffix)
+        case = workdir / f"case{src.suffix}"
+        case.write_bytes(data)
+        out["cases"] += 1
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                read(case)
+            out["accepted"] += 1
+        except FacebankError:
+            out["clean_errors"] += 1
+        except Exception:  # noqa: BLE001 - the point of the test: anything else is a bug
+            out["other"] += 1
+            if len(out["escapes"]) < 5:
+                keep = workdir / f"escape{out['other']}{src.suffix}"
+                keep.write_bytes(data)
+                out["escapes"].append((str(keep), traceback.format_exc(limit=3)))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# damage that must be noticed: each maker returns a damaged copy that no reader may take silently
+
+def _data_lines(data: bytes, first: int) -> tuple[list[bytes], list[int]]:
+    lines = data.split(b"\n")
+    return lines, [i for i in range(first, len(lines)) if lines[i].strip()]
+
+
+def _damage_text_cell(rng: random.Random, data: bytes, first: int, sep: bytes) -> bytes:
+    """One cell deleted from a data row (not the last three cells: that reads as trailing gaps)."""
+    lines, rows = _data_lines(data, first)
+    i = rng.choice(rows)
+    cells = lines[i].split(sep)
+    del cells[rng.randrange(1, len(cells) - 3)]
+    lines[i] = sep.join(cells)
+    return b"\n".join(lines)
+
+
+def _damage_text_order(rng: random.Random, data: bytes, first: int) -> bytes:
+    """Two data rows swapped: the times are no longer increasing."""
+    lines, rows = _data_lines(data, first)
+    a, b = rng.sample(rows, 2)
+    lines[a], lines[b] = lines[b], lines[a]
+    return b"\n".join(lines)
+
+
+def _damage_text_drop_row(rng: random.Random, data: bytes, first: int) -> bytes:
+    lines, rows = _data_lines(data, first)
+    del lines[rng.choice(rows)]
+    return b"\n".join(lines)
+
+
+def _damage_obj(rng: random.Random, data: bytes) -> bytes:
+    """One number removed from a vertex line (once read by borrowing the next line's numbers)."""
+    lines = data.split(b"\n")
+    vs = [i for i, l in enumerate(lines) if l.startswith(b"v ")]
+    i, j = rng.sample(vs, 2)
+    parts = lines[i].split()
+    del parts[rng.randrange(1, len(parts))]
+    lines[i] = b" ".join(parts)
+    if rng.random() < 0.5:  # and one more on another line: the totals still add up (v 0 0 0 9 / v 1 0)
+        lines[j] += b" 9"
+    return b"\n".join(lines)
+
+
+def _damage_c3d(rng: random.Random, data: bytes, path: Path) -> bytes:
+    """A count of the layout off by one or two: POINT:USED, header word 2 or header word 3."""
+    import struct
+
+    from facebank.formats.c3d import read_c3d_parameters
+
+    raw = bytearray(data)
+    which = rng.randrange(3)
+    if which == 0:
+        off = read_c3d_parameters(path)[("POINT", "USED")].offset
+        k = struct.unpack_from("<h", raw, off)[0]
+        struct.pack_into("<h", raw, off, max(k + rng.choice([-1, 1, 2]), 0))
+    elif which == 1:
+        struct.pack_into("<H", raw, 2, max(struct.unpack_from("<H", raw, 2)[0] + rng.choice([-1, 1]), 0))
+    else:
+        struct.pack_into("<H", raw, 4, rng.choice([1, 2]))
+    return bytes(raw)
+
+
+def _damage_fbrec(rng: random.Random, data: bytes) -> bytes:
+    """A byte flipped inside a chunk that is not the last one."""
+    import struct
+
+    hlen = struct.unpack_from("<I", data, 8)[0]
+    pos, chunks = 12 + hlen + 4, []
+    while pos + 12 <= len(data):
+        length = struct.unpack_from("<I", data, pos + 4)[0]
+        chunks.append((pos, pos + 12 + length))
+        pos += 12 + length
+    start, end = rng.choice(chunks[:-1])
+    raw = bytearray(data)
+    raw[rng.randrange(start, end)] ^= 1 << rng.randrange(8)
+    return bytes(raw)
+
+
+def _damage_gltf(rng: random.Random, data: bytes) -> bytes:
+    """targetNames one short (once replaced by target_0... silently)."""
+    import struct
+
+    jlen = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + jlen])
+    names = doc["meshes"][0]["extras"]["targetNames"]
+    del names[rng.randrange(len(names))]
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js + data[20 + jlen:]
+    return b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body
+
+
+def _damage_weights(rng: random.Random, data: bytes) -> bytes:
+    lines = data.split(b"\n")
+    i = rng.randrange(1, len([l for l in lines if l]))
+    cells = lines[i].split(b",")
+    cells[rng.randrange(1, len(cells))] = rng.choice([b"nan", b"inf", b"-inf"])
+    lines[i] = b",".join(cells)
+    return b"\n".join(lines)
+
+
+DAMAGE = {
+    "trc": (_seeds_trc, lambda rng, b, p: rng.choice([
+        lambda: _damage_text_cell(rng, b, 6, b"\t"), lambda: _damage_text_order(rng, b, 6),
+        lambda: _damage_text_drop_row(rng, b, 6)])(), _read_take),
+    "csv": (_seeds_csv, lambda rng, b, p: rng.choice([
+        lambda: _damage_text_cell(rng, b, 2, b","), lambda: _damage_text_order(rng, b, 2)])(), _read_take),
+    "obj": (_seeds_obj, lambda rng, b, p: _damage_obj(rng, b), _read_obj),
+    "c3d": (lambda d: [_seeds_c3d(d)[0]], _damage_c3d, _read_take),
+    "fbrec": (_seeds_fbrec, lambda rng, b, p: _damage_fbrec(rng, b), _read_fbrec),
+    "gltf": (lambda d: [_seeds_gltf(d)[0]], lambda rng, b, p: _damage_gltf(rng, b), _read_gltf),
+    "weights": (lambda d: [_seeds_weights(d)[0]], lambda rng, b, p: _damage_weights(rng, b), _read_weights),
+}
+
+
+def damage(name: str, cases: int, workdir: Path, seed: int = 0) -> dict:
+    """Known damage per case: counts of refusals, warnings, equal reads and silent acceptances."""
+    make, hurt, read = DAMAGE[name]
+    seeds = make(workdir)
+    rng = random.Random(f"damage:{name}:{seed}")
+    out = {"cases": 0, "refused": 0, "warned": 0, "same": 0, "silent": 0, "other": 0, "examples": []}
+    for i in range(cases):
+        src = seeds[i % len(seeds)]
+        data = hurt(rng, src.read_bytes(), src)
+        case = workdir / f"damaged{src.suffix}"
+        case.write_bytes(data)
+        out["cases"] += 1
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                got = read(case)
+        except FacebankError:
+            out["refused"] += 1
+            continue
+        except Exception:  # noqa: BLE001
+            out["other"] += 1
+            continue
+        if caught:
+            out["warned"] += 1
+        elif name == "c3d" and _same_take(got, read(src)):
+            out["same"] += 1  # a count that damage made inconsistent, read to the same values anyway
+        else:
+            out["silent"] += 1
+            if len(out["examples"]) < 3:
+                keep = workdir / f"silent{out['silent']}{src.suffix}"
+                keep.write_bytes(data)
+                out["examples"].append(str(keep))
+    return out
+
+
+def _same_take(a, b) -> bool:
+    return (a.positions.shape == b.positions.shape and a.names == b.names
+            and np.array_equal(a.positions, b.positions, equal_nan=True))
+
+
+@pytest.mark.parametrize("name", sorted(DAMAGE))
+def test_damage_is_never_accepted_silently(name, tmp_path):
+    if name == "c3d":
+        pytest.importorskip("ezc3d")
+    res = damage(name, max(FUZZ_CASES // 3, 20), tmp_path)
+    assert res["silent"] == 0 and res["other"] == 0, res
+
+
+@pytest.mark.parametrize("name", sorted(READERS))
+def test_only_facebank_errors_escape(name, tmp_path):
+    if name == "c3d":
+        pytest.importorskip("ezc3d")
+    res = fuzz(name, FUZZ_CASES, tmp_path)
+    assert res["cases"] == FUZZ_CASES
+    assert res["other"] == 0, f"{res['other']} of {res['cases']} cases escaped: {res['escapes'][0]}"
+    # the mutations must reach the checks, not only bounce off the first one
+    assert res["clean_errors"] > FUZZ_CASES // 10, res
+
+
+def test_live_decoders_never_raise():
+    """The live input decoders drop what they cannot read; nothing raises, every packet is counted."""
+    from facebank.live.protocol import (FaceCapDecoder, FacebankDecoder, LiveLinkDecoder, encode_frame,
+                                        encode_livelink, encode_osc)
+
+    rng = random.Random("live")
+    seeds = [encode_frame(3, 0.05, np.arange(6, dtype=float).reshape(2, 3)),
+             encode_osc("/facebank/marker", "sfff", "a", 1.0, 2.0, 3.0),
+             encode_osc("/facebank/commit", "if", 4, 0.1), encode_osc("/facebank/neutral", ""),
+             encode_livelink(5, np.linspace(0, 1, 61)), encode_osc("/W", "if", 3, 0.5),
+             encode_osc("/HRQ", "ffff", 0.0, 0.0, 0.0, 1.0)]
+    decoders = [FacebankDecoder(["a", "b"], 3), LiveLinkDecoder(), FaceCapDecoder()]
+    n = 0
+    for i in range(FUZZ_CASES * 4):
+        data = mutate_bytes(rng, seeds[i % len(seeds)], hot=48)
+        for dec in decoders:
+            dec.decode(data, 0.01 * i)
+            n += 1
+    assert all(d.packets == FUZZ_CASES * 4 for d in decoders)
+    assert sum(d.dropped for d in decoders) > 0
+
+
+if __name__ == "__main__":  # the long run quoted in reports: python tests/test_fuzz_readers.py 10000
+    import tempfile
+
+    count = int(sys.argv[1]) if len(sys.argv) > 1 else 1000
+    only = sys.argv[2:] or sorted(READERS)
+    for name in only:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            r = fuzz(name, count, Path(tmp))
+            print(f"{name:8s} cases {r['cases']:6d}  accepted {r['accepted']:6d}  clean errors "
+                  f"{r['clean_errors']:6d}  other {r['other']:4d}  ({time.perf_counter() - t0:.1f} s)")
+            for where, tb in r["escapes"][:3]:
+                print("   ", tb.strip().splitlines()[-1], "|", tb.strip().splitlines()[-3].strip()[:120])
+    for name in only:
+        if name not in DAMAGE:
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            r = damage(name, max(count // 10, 20), Path(tmp))
+            print(f"damage {name:8s} cases {r['cases']:5d}  refused {r['refused']:5d}  warned {r['warned']:5d}  "
+                  f"read equal {r['same']:5d}  silent {r['silent']:5d}  other {r['other']:4d}")

@@ -1,0 +1,348 @@
+"""Expression transfer (facebank/transfer): exactness on known answers, rigid parts, openings, new ICT
+identities against ICT's own linear model, topology independence, semantics kept, the CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facebank import Bank, FacebankError
+from facebank.demo import demo_bank
+from facebank.transfer import read_pairs, transfer, transfer_map, triangle_quality, write_transfer
+from facebank.transfer._geometry import closest_points
+
+ICT_FACE = 9409  # ICT-FaceKit's face region is vertices 0..9408
+
+
+def _rotation(ax, ay, az):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("xyz", [ax, ay, az], degrees=True).as_matrix()
+
+
+def _mesh(bank: Bank, positions):
+    return (np.asarray(positions, np.float64), bank.face_sizes, bank.face_vertices)
+
+
+def _crop(bank: Bank, keep: np.ndarray) -> Bank:
+    """The sub-bank on vertices ``keep`` (faces with every corner kept)."""
+    mask = np.zeros(bank.n_vertices, bool)
+    mask[keep] = True
+    remap = -np.ones(bank.n_vertices, np.int64)
+    remap[keep] = np.arange(len(keep))
+    starts = np.r_[0, np.cumsum(bank.face_sizes)[:-1]]
+    sizes, verts = [], []
+    for s, n in zip(starts, bank.face_sizes):
+        f = bank.face_vertices[s:s + n]
+        if mask[f].all():
+            sizes.append(n)
+            verts.extend(remap[f])
+    return Bank(names=bank.names, neutral=bank.neutral[keep], deltas=bank.deltas[:, keep],
+                face_sizes=np.array(sizes), face_vertices=np.array(verts), source="ict-face-crop")
+
+
+# ------------------------------------------------------------------------------------------------
+# exactness: known answers
+# ------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def demo():
+    return demo_bank(resolution=(48, 40))
+
+
+def test_template_onto_itself_gives_its_deltas_back(demo):
+    res = transfer(demo, demo)
+    assert res.correspondence.same_topology
+    err = np.abs(res.bank.deltas.astype(np.float64) - demo.deltas).max()
+    assert err <= 1e-6, err
+    assert res.bank.names == demo.names
+    np.testing.assert_array_equal(res.bank.hi, demo.hi)
+
+
+def test_similarity_of_the_template_gives_the_transformed_deltas(demo):
+    r, s, t = _rotation(25, -40, 12), 2.3, np.array([5.0, -30.0, 11.0])
+    y = s * demo.neutral.astype(np.float64) @ r.T + t
+    res = transfer(demo, _mesh(demo, y))
+    assert res.correspondence.scale == pytest.approx(s, rel=1e-9)
+    want = s * demo.deltas.astype(np.float64) @ r.T
+    rel = np.linalg.norm(res.bank.deltas - want) / np.linalg.norm(want)
+    assert rel <= 1e-6, rel
+    # a plain copy of the deltas would be wrong here: the check can fail
+    assert np.linalg.norm(demo.deltas - want) / np.linalg.norm(want) > 0.1
+
+
+def test_a_stylised_target_changes_the_deltas_but_keeps_them_close(demo):
+    x = demo.neutral.astype(np.float64)
+    c = x.mean(0)
+    y = x + 0.15 * (x - c) * np.exp(-((x[:, 1] - c[1]) / 5.0) ** 2)[:, None]  # a smooth bulge
+    res = transfer(demo, _mesh(demo, y))
+    d = np.linalg.norm(res.bank.deltas - demo.deltas, axis=2)
+    mag = np.linalg.norm(demo.deltas, axis=2)
+    assert 0 < d.mean() < 0.25 * mag.mean()
+    q = triangle_quality(res.bank)
+    q0 = triangle_quality(demo)
+    assert q["flipped"].sum() <= q0["flipped"].sum() and q["collapsed"].sum() <= q0["collapsed"].sum()
+
+
+# ------------------------------------------------------------------------------------------------
+# rigid parts and openings
+# ------------------------------------------------------------------------------------------------
+
+def _uv_sphere(cols: int, rows: int):
+    """A closed unit sphere: two poles and (rows - 1) rings of ``cols`` vertices, triangles (F, 3)."""
+    th = np.linspace(0, np.pi, rows + 1)[1:-1]
+    ph = np.linspace(0, 2 * np.pi, cols, endpoint=False)
+    ring = np.stack([np.sin(th)[:, None] * np.cos(ph), np.sin(th)[:, None] * np.sin(ph),
+                     np.cos(th)[:, None] * np.ones_like(ph)], axis=2).reshape(-1, 3)
+    pos = np.r_[[[0, 0, 1.0]], ring, [[0, 0, -1.0]]]
+    vid = lambda i, j: 1 + i * cols + j % cols  # noqa: E731
+    south = len(pos) - 1
+    tris = [[0, vid(0, j + 1), vid(0, j)] for j in range(cols)]
+    for i in range(rows - 2):
+        for j in range(cols):
+            tris += [[vid(i, j), vid(i, j + 1), vid(i + 1, j)], [vid(i, j + 1), vid(i + 1, j + 1), vid(i + 1, j)]]
+    tris += [[south, vid(rows - 2, j), vid(rows - 2, j + 1)] for j in range(cols)]
+    return pos, np.asarray(tris)
+
+
+def _with_ball(bank: Bank) -> Bank:
+    """The demo head plus a separate sphere (an 'eyeball') that one expression rotates by 20 degrees."""
+    pos, tris = _uv_sphere(12, 10)
+    sizes, verts = np.full(len(tris), 3), tris.ravel()
+    pos = pos * 1.2 + bank.neutral.mean(0)
+    r = _rotation(0, 20, 0)
+    c = pos.mean(0)
+    ball_delta = np.zeros((bank.n_expressions, len(pos), 3))
+    ball_delta[0] = (pos - c) @ r.T + c - pos
+    v = bank.n_vertices
+    return Bank(names=bank.names, neutral=np.r_[bank.neutral, pos],
+                deltas=np.concatenate([bank.deltas, ball_delta], axis=1),
+                face_sizes=np.r_[bank.face_sizes, sizes], face_vertices=np.r_[bank.face_vertices, np.asarray(verts) + v])
+
+
+def test_rigid_parts_are_found_and_moved_rigidly(demo):
+    bank = _with_ball(demo)
+    ball = np.arange(demo.n_vertices, bank.n_vertices)
+    x = bank.neutral.astype(np.float64)
+    y = x * [1.0, 1.15, 1.0] + 0.3 * np.sin(x / 4.0)  # a non-rigid warp of head and ball alike
+    res = transfer(bank, _mesh(bank, y))
+    assert any(np.array_equal(p.target, ball) for p in res.rigid)
+    moved = y[ball] + res.bank.deltas[0, ball]
+    c = y[ball].mean(0)
+    # the template's 20 degrees about the target ball's centre, the axis fixed to the head (the warped head
+    # sits slightly turned against the template: transfer works in the template's frame)
+    ra = res.correspondence.rotation
+    want = (y[ball] - c) @ (ra @ _rotation(0, 20, 0) @ ra.T).T + c
+    assert np.abs(moved - want).max() < 1e-5
+    assert np.abs(moved - y[ball]).max() > 0.2  # it did turn
+    assert np.abs(res.bank.deltas[1:, ball]).max() < 1e-6  # and stays put where the template's does
+
+
+def _ict_crop(ict_bank):
+    return _crop(ict_bank, np.arange(ICT_FACE))
+
+
+def _big_eyes(x: np.ndarray, centres: np.ndarray, gain: float = 0.35, radius: float = 2.2) -> np.ndarray:
+    y = x.copy()
+    for c in centres:
+        r = np.linalg.norm(x - c, axis=1)
+        y += gain * (x - c) * np.exp(-(r / radius) ** 2)[:, None]
+    return y
+
+
+def _closing_gaps(res, template: Bank):
+    cp = res.contacts
+    x, xi = template.neutral.astype(np.float64), template.deltas.astype(np.float64)
+    p0 = x[cp.template[:, 0]] - x[cp.template[:, 1]]
+    pe = p0[None] + xi[:, cp.template[:, 0]] - xi[:, cp.template[:, 1]]
+    closing = (np.linalg.norm(p0, axis=1)[None] >= 2 * cp.threshold) & (np.linalg.norm(pe, axis=2) < cp.threshold)
+    y, d = res.bank.neutral.astype(np.float64), res.bank.deltas.astype(np.float64)
+    gap = np.linalg.norm(y[cp.target[:, 0]] - y[cp.target[:, 1]] + d[:, cp.target[:, 0]] - d[:, cp.target[:, 1]], axis=2)
+    return gap[closing], closing
+
+
+def test_eyelids_close_on_a_big_eyed_target(ict_bank, ict_landmarks):
+    crop = _ict_crop(ict_bank)
+    lm = np.asarray(ict_landmarks["idx_to_landmark_verts"])
+    x = crop.neutral.astype(np.float64)
+    eyes = np.stack([x[lm[36:42]].mean(0), x[lm[42:48]].mean(0)])
+    y = _big_eyes(x, eyes, gain=0.6)
+    res = transfer(crop, _mesh(crop, y))
+    blink = [crop.index("eyeBlink_L"), crop.index("eyeBlink_R")]
+    gaps, closing = _closing_gaps(res, crop)
+    assert closing[blink].sum() > 20  # the lid rims are among the contact pairs
+    cp = res.contacts
+    p0 = x[cp.template[:, 0]] - x[cp.template[:, 1]]
+    xi = crop.deltas.astype(np.float64)
+    template_gap = np.linalg.norm(p0[None] + xi[:, cp.template[:, 0]] - xi[:, cp.template[:, 1]], axis=2)[closing]
+    rest = np.linalg.norm(y[cp.target[:, 0]] - y[cp.target[:, 1]], axis=1).mean()
+    assert rest > 1.04 * np.linalg.norm(p0, axis=1).mean()  # the target's openings are wider
+    # closed where the template closes, to the template's own gap (~0.45 mm)
+    dev = np.abs(gaps - template_gap).mean()
+    assert dev < 0.002, dev  # cm
+    off = transfer(crop, _mesh(crop, y), contacts=False)
+    y_t, d_off = off.bank.neutral.astype(np.float64), off.bank.deltas.astype(np.float64)
+    g_off = np.linalg.norm(y_t[cp.target[:, 0]] - y_t[cp.target[:, 1]]
+                           + d_off[:, cp.target[:, 0]] - d_off[:, cp.target[:, 1]], axis=2)[closing]
+    assert np.abs(g_off - template_gap).mean() > 5 * dev  # without the contact term the lids stay ajar
+
+
+# ------------------------------------------------------------------------------------------------
+# real data: new ICT identities, remeshed targets, semantics
+# ------------------------------------------------------------------------------------------------
+
+def _identity(ict_bank, seed: int):
+    from conftest import SHARED
+
+    from facebank.formats.obj import read_obj
+
+    folder = SHARED / "ict-identities"
+    if not folder.is_dir():
+        pytest.skip(f"real data not found at {folder}")
+    g = ict_bank.neutral.astype(np.float64)
+    c = np.random.default_rng(seed).uniform(-3, 3, 8)
+    return g + sum(ci * (read_obj(folder / f"identity00{i}.obj").vertices - g) for i, ci in enumerate(c))
+
+
+def test_new_identity_against_icts_linear_model(ict_bank):
+    """ICT's own rule for a new person: neutral_new + the template's deltas (a reference, not a truth)."""
+    y = _identity(ict_bank, 0)
+    res = transfer(ict_bank, _mesh(ict_bank, y))
+    assert len(res.rigid) == 36  # eyeballs (2), their blend shells (2), upper and lower teeth (16 + 16)
+    d = np.linalg.norm(res.bank.deltas[:, :ICT_FACE].astype(np.float64) - ict_bank.deltas[:, :ICT_FACE], axis=2) * 10
+    mean, p99 = d.mean(axis=1), np.percentile(d, 99, axis=1)
+    assert mean.max() < 1.0 and np.median(mean) < 0.15, (mean.max(), np.median(mean))
+    assert np.median(p99) < 1.5
+    face = np.arange(ICT_FACE)
+    q, q0 = triangle_quality(res.bank, region=face), triangle_quality(ict_bank, region=face)
+    assert (q["collapsed"] <= q0["collapsed"] + 2).all()
+    # rigid parts: a lower tooth moves as rigidly as the template's does (ICT's own: 0.4 % of its size)
+    lower = next(p for p in res.rigid if p.target.min() == 19247)
+    jaw = ict_bank.index("jawOpen")
+
+    def bend(rest, moved):
+        d0 = np.linalg.norm(rest[:, None] - rest[None], axis=2)
+        return np.abs(np.linalg.norm(moved[:, None] - moved[None], axis=2) - d0).max()
+
+    tooth = lower.target
+    x = ict_bank.neutral.astype(np.float64)
+    own = bend(x[tooth], x[tooth] + ict_bank.deltas[jaw, tooth])
+    assert bend(y[tooth], y[tooth] + res.bank.deltas[jaw, tooth]) < 1.2 * own + 1e-5
+
+
+def test_remeshed_target_matches_the_same_topology_transfer(ict_bank, ict_landmarks):
+    """Topology independence on the face region: the same identity decimated by a mesh library."""
+    fs = pytest.importorskip("fast_simplification", reason="pip install fast-simplification (the test extra)")
+    from scipy.spatial import cKDTree
+
+    crop = _ict_crop(ict_bank)
+    y = _identity(ict_bank, 1)[:ICT_FACE]
+    pts, faces = fs.simplify(np.array(y), np.array(crop.triangles, np.int32), target_reduction=0.3)
+    assert len(pts) < 0.8 * len(y)
+    lm = np.asarray(ict_landmarks["idx_to_landmark_verts"])
+    _, tl = cKDTree(pts).query(y[lm])
+    same = transfer(crop, _mesh(crop, y), contacts=False)
+    res = transfer(crop, (pts, np.full(len(faces), 3), faces.ravel()), pairs=np.stack([lm, tl], 1), contacts=False)
+    assert not res.correspondence.same_topology
+    tri, bary, dist = closest_points(y, pts, faces)
+    assert dist.mean() * 10 < 0.05  # the remesh is the same surface
+    sampled = np.einsum("qj,nqjd->nqd", bary, res.bank.deltas.astype(np.float64)[:, faces[tri]])
+    d = np.linalg.norm(sampled - same.bank.deltas, axis=2) * 10
+    assert d.mean() <= 0.1, d.mean()
+
+
+def _synthetic_take(bank: Bank, vertices: np.ndarray, weights: np.ndarray):
+    from facebank import Take
+
+    pos = bank.neutral[vertices][None].astype(np.float64) + np.einsum("tn,nkd->tkd", weights,
+                                                                        bank.deltas[:, vertices].astype(np.float64))
+    pos = np.concatenate([bank.neutral[vertices][None], pos])
+    names = tuple(f"m{k}" for k in range(len(vertices)))
+    return Take(names=names, times=np.arange(len(pos)) / 60.0, positions=pos, rate=60.0, units="cm")
+
+
+def test_semantics_kept_weights_of_a_take(ict_bank):
+    """A take made from the template (markers at template vertices under known weights) retargeted
+    onto the new bank gives the same weights."""
+    from facebank import MarkerEntry, MarkerMap, retarget
+    from facebank.advisor import advise  # noqa: F401  (import check only; placement below is fixed)
+
+    y = _identity(ict_bank, 2)
+    res = transfer(ict_bank, _mesh(ict_bank, y))
+    rng = np.random.default_rng(3)
+    verts = np.unique(np.r_[np.asarray(range(0, ICT_FACE, 97))])
+    w = np.clip(rng.uniform(-0.3, 1.0, (120, ict_bank.n_expressions)), 0, 1)
+    take = _synthetic_take(ict_bank, verts, w)
+    mmap = MarkerMap(markers=tuple(MarkerEntry(name=f"m{k}", vertex=int(v)) for k, v in enumerate(verts)))
+    new_map = transfer_map(mmap, ict_bank, res)
+    w_template = retarget(ict_bank, mmap, take).weights[1:]
+    w_new = retarget(res.bank, new_map, take).weights[1:]
+    assert np.sqrt(np.mean((w_template - w) ** 2)) < 0.02  # the template recovers its own weights
+    rms = np.sqrt(np.mean((w_new - w_template) ** 2))
+    assert rms <= 0.05, rms
+
+
+# ------------------------------------------------------------------------------------------------
+# errors, files, CLI
+# ------------------------------------------------------------------------------------------------
+
+def test_other_topology_without_pairs_is_refused(demo):
+    other = demo_bank(resolution=(40, 32))
+    with pytest.raises(FacebankError, match=r"topology differs .* give at least 4 landmark pairs \(got 0\)"):
+        transfer(demo, other)
+    with pytest.raises(FacebankError, match=r"pair 1: target vertex 999999 is outside"):
+        transfer(demo, other, pairs=[[0, 0], [1, 999999], [2, 2], [3, 3]])
+    with pytest.raises(FacebankError, match=r"rigid must be 'auto', 'none'"):
+        transfer(demo, demo, rigid="maybe")
+
+
+def test_read_pairs(tmp_path):
+    p = tmp_path / "pairs.toml"
+    p.write_text("pairs = [[1, 10], [2, 20]]\n")
+    np.testing.assert_array_equal(read_pairs(p), [[1, 10], [2, 20]])
+    p.write_text("template = [1, 2]\ntarget = [10, 20]\n")
+    np.testing.assert_array_equal(read_pairs(p), [[1, 10], [2, 20]])
+    p.write_text("template = [1, 2]\ntarget = [10]\n")
+    with pytest.raises(FacebankError, match="same length"):
+        read_pairs(p)
+    p.write_text("vertices = [1]\n")
+    with pytest.raises(FacebankError, match=r"expected pairs = \[\[template, target\]"):
+        read_pairs(p)
+
+
+def test_cli_transfer_writes_a_bank_a_character_and_a_glb(tmp_path, demo, capsys):
+    from facebank.cli import main
+    from facebank.demo import demo_map
+    from facebank.formats.maptoml import write_map
+    from facebank.formats.obj import load_bank, write_obj
+
+    src = tmp_path / "template"
+    src.mkdir()
+    write_obj(src / "neutral.obj", demo.neutral, demo.face_sizes, demo.face_vertices)
+    for i, n in enumerate(demo.names):
+        write_obj(src / f"{n}.obj", demo.neutral + demo.deltas[i], demo.face_sizes, demo.face_vertices)
+    write_map(tmp_path / "map.toml", demo_map(demo))
+    x = demo.neutral.astype(np.float64)
+    target = tmp_path / "target.obj"
+    write_obj(target, x * [1.1, 0.95, 1.0] + 0.2 * np.sin(x / 3.0), demo.face_sizes, demo.face_vertices)
+    out = tmp_path / "new"
+    rc = main(["transfer", str(src), "--to", str(target), "-o", str(out), "--map", str(tmp_path / "map.toml"),
+               "--glb"])
+    text = capsys.readouterr().out
+    assert rc == 0
+    assert f"wrote the bank (neutral + {demo.n_expressions} OBJs) to {out}" in text
+    assert (out / "new.glb").is_file()
+    new = load_bank(out, neutral="neutral", use_cache=False)
+    assert new.names == tuple(sorted(demo.names)) or set(new.names) == set(demo.names)
+    from facebank import load_character
+
+    ch = load_character(out / "new.toml")
+    assert ch.bank.n_vertices == demo.n_vertices
+    assert ch.marker_map.names == demo_map(demo).names
+    rc = main(["check", str(out / "new.toml")])
+    assert rc == 0
+    assert "character 'new'" in capsys.readouterr().out
+    # the user error path: one line, exit 2
+    rc = main(["transfer", str(src), "--to", str(tmp_path / "nope.obj"), "-o", str(out)])
+    assert rc == 2
+    assert "nope.obj: no such target mesh" in capsys.readouterr().err
