@@ -92,6 +92,9 @@ class Solved:
     marker_names: tuple
     displacements: np.ndarray | None = None  # (T, K, 3) the performer's, model units
     points: np.ndarray | None = None         # (K, 3) bound points on the neutral
+    design: np.ndarray | None = None         # (3K, N) diag(m) A as solved
+    row_weights: np.ndarray | None = None
+    objective: np.ndarray | None = None      # (T,) the solve's objective
 
 
 def solve_protocol(bank, mmap, take, *, l1=L1, rigid=True, bandwidth_mm=BANDWIDTH_MM, neutral="density") -> Solved:
@@ -109,7 +112,39 @@ def solve_protocol(bank, mmap, take, *, l1=L1, rigid=True, bandwidth_mm=BANDWIDT
     res_w = np.linalg.norm((sol.weights @ A.T - E.reshape(T, -1)).reshape(T, K, 3), axis=2)
     chin = -E[:, binding.names.index("Chin"), 1]
     return Solved(sol.weights, res, res_w, chin, bank.lo, bank.hi, bank.names, binding.names, E,
-                  binding.points(bank.neutral))
+                  binding.points(bank.neutral), A, binding.row_weights(3), sol.objective)
+
+
+def verify(s: Solved, *, l1: float = L1, every: int = 25) -> float:
+    """The peer: every ``every``-th frame re-solved with scipy's lsq_linear (bvls, tol 1e-12) on the
+    equivalent problem (the L1 term of a one-signed weight is a shift of e; a weight with lo < 0 < hi
+    is solved on both sides of 0). Returns the largest relative excess of facebank's objective over
+    scipy's (<= ~1e-9 when the solve is exact)."""
+    from scipy.optimize import lsq_linear
+
+    from facebank.solve import rigid_columns
+
+    B = np.hstack([s.design, rigid_columns(s.points, 3)]) * s.row_weights[:, None]
+    n, nr = s.design.shape[1], 6
+    lo = np.r_[s.lo, np.full(nr, -np.inf)]
+    hi = np.r_[s.hi, np.full(nr, np.inf)]
+    both = [j for j in range(n) if lo[j] < 0 < hi[j]]
+    H = B.T @ B
+    worst = 0.0
+    for t in range(0, len(s.weights), every):
+        e = s.displacements[t].ravel() * s.row_weights
+        best = np.inf
+        for signs in np.array(np.meshgrid(*[[1.0, -1.0]] * len(both))).reshape(len(both), -1).T:
+            blo, bhi = lo.copy(), hi.copy()
+            slope = np.r_[np.where(s.lo >= 0, 1.0, -1.0), np.zeros(nr)]
+            for j, sg in zip(both, signs):
+                slope[j] = sg
+                (blo if sg > 0 else bhi)[j] = 0.0
+            shift = B @ np.linalg.solve(H, l1 * slope / 2)
+            x = lsq_linear(B, e - shift, bounds=(blo, bhi), method="bvls", tol=1e-12).x
+            best = min(best, float(np.sum((B @ x - e) ** 2) + l1 * np.abs(x[:n]).sum()))
+        worst = max(worst, (s.objective[t] - best) / best)
+    return worst
 
 
 def solve_baseline(ict: Path, map_path: Path, take) -> Solved:
@@ -258,13 +293,14 @@ def render(shared: Path, results: dict, out_dir: Path, n_frames: int = 4) -> lis
             ax.set_aspect("equal")
             ax.axis("off")
             if f is None:
-                ax.set_title("neutral\n(red: performer, blue: face)", fontsize=8)
+                ax.set_title(f"{take}, calibrated on the other take\nneutral (red: performer, blue: face)",
+                             fontsize=8)
             else:
                 top = np.argsort(np.abs(s.weights[f]))[::-1][:4]
                 lab = "\n".join(f"{s.names[i]} {s.weights[f, i]:.2f}" for i in top)
                 ax.set_title(f"frame {f} ({score[f] * 10:.1f} mm RMS)\n{lab}", fontsize=8)
-        fig.suptitle(f"{take}, calibrated on the other take", fontsize=10, y=0.995)
-        fig.tight_layout(rect=(0, 0, 1, 0.96))
+        fig.tight_layout()
+        fig.subplots_adjust(top=0.80)
         p = out_dir / f"{take}.png"
         fig.savefig(p, dpi=90)
         plt.close(fig)
@@ -288,6 +324,9 @@ def main() -> None:
     print("protocol (registration + ratios fitted on the other take; density neutral; L1 + rigid solve)")
     res = run_protocol(args.shared)
     _print("", {k: v[0] for k, v in res.items()})
+    for take, (_, s, _) in res.items():
+        print(f"  {take}: objective vs scipy lsq_linear on every 25th frame: worst relative excess "
+              f"{verify(s):.2e}")
     print("targets: " + "; ".join(f"{t}: " + ", ".join(f"{k} <= {v}" for k, v in d.items())
                                   for t, d in TARGETS.items()))
     for take, d in TARGETS.items():

@@ -1,7 +1,8 @@
 """facebank: performance-driven facial animation on an artist's expression bank.
 
 The path of one frame: a take (markers) -> binding (marker -> model point) -> solve (bounded least
-squares for the expression weights) -> rebuild (E0 + sum w_i xi_i) -> export / publish.
+squares for the expression weights) -> rebuild (E0 + sum w_i xi_i) -> export / publish, run by one
+prepared ``FramePipeline`` (``facebank.pipeline``) for every face: offline, replay, viewer and live.
 
 >>> import facebank
 >>> bank = facebank.load_bank("ict-facekit", neutral="generic_neutral_mesh")
@@ -21,11 +22,14 @@ from .formats import read_take
 from .formats.maptoml import read_map, write_map
 from .formats.obj import load_bank, read_obj, write_obj
 from .formats.weights import read_weights_csv, write_weights_csv
+from .options import SolveOptions
+from .pipeline import FramePipeline, FrameResult, TakeResult
 from .retarget import Retarget, retarget, retarget_character
 from .take import Take
 
 __all__ = [
-    "Bank", "Binding", "MarkerEntry", "MarkerMap", "FacebankError", "Take", "Retarget",
+    "Bank", "Binding", "MarkerEntry", "MarkerMap", "FacebankError", "Take", "Retarget", "TakeResult",
+    "FrameResult", "FramePipeline", "SolveOptions",
     "load_bank", "read_obj", "write_obj", "read_map", "write_map", "read_take",
     "read_weights_csv", "write_weights_csv", "retarget", "retarget_character", "__version__",
     # loaded on first use

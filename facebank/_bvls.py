@@ -13,7 +13,7 @@ a weight with lo < 0 < hi a sign state sigma (its box is [0, hi] or [lo, 0], its
 split lambda = p - q without the singular p/q pair. The kernels work on these *effective* bounds.
 The kernels trust their inputs: ``facebank.solve.Solver`` validates and packs them.
 
-Memory layout (float64 / int64, C order): ``S``/``SI`` hold the read-only problem, ``fw``/``iw``/``eb``
+Memory layout (float64 / int64, C order): ``S``/``SI`` hold the read-only problem, ``fw``/``iw``
 the per-thread state (warm start, factors, masked H, L1 sign states, effective bounds) and workspace; the offsets are written out in ``frame``.
 Few array arguments and helpers inlined on purpose: numba's dispatcher costs ~0.1 us per array
 argument, and a non-inlined helper taking arrays costs as much per call inside a loop.
@@ -33,7 +33,8 @@ NODATA = 2
 NEED_LSQ = -1  # the caller must solve this frame on the lsq path
 BADINPUT = -2  # an infinite displacement
 
-_SH = 4  # S header: mu2, hscale (|H| * |bounds|), xscale (bound range), L1 of the fixed weights
+_SH = 6  # S header: mu2, hscale (|H| * |bounds|), xscale (bound range), L1 of the fixed weights,
+#          1 if an L1 prior is on, 1 if a variable has an L1 kink (lo < 0 < hi)
 _IH = 8  # SI header: M, m, n, N, nfixed, nnz, sparse, nl (weights first, then nuisance columns)
 _MISC = 16
 # misc slots: 0 |S1|, 1 key of H the S1 factor belongs to (-1 invalid), 2 masked H valid, 3 mask version,
@@ -47,15 +48,16 @@ def s_size(M, m, n, N, nf, nnz):
 
 
 def fw_size(M, m, n):
-    return 7 * n + 4 * n * n + m
+    return 9 * n + 4 * n * n + m
 
 
 def iw_size(M, m, n):
     return 7 * n + m + _MISC
 
 
-def eb_size(n):
-    return 2 * n
+def eb_offset(m, n):
+    """Offset in fw of the effective bounds (lo (n,), then hi (n,))."""
+    return 7 * n + 4 * n * n + m
 
 
 def iw_offsets(m, n):
@@ -135,9 +137,9 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
         for j in range(n):
             insel[j] = 0
             if flag[j] == 0:
-                d = hi[j] - lo[j]
-                d = 0.05 * d if d < np.inf else 0.0  # a nuisance column (unbounded) is always stable
-                if x[j] > lo[j] + d and x[j] < hi[j] - d:
+                d = 0.05 * (hi[j] - lo[j])
+                # (a nuisance column, unbounded, is always stable)
+                if (x[j] > lo[j] + d and x[j] < hi[j] - d) or d == np.inf:
                     sidx[p] = j
                     insel[j] = 1
                     p += 1
@@ -254,52 +256,27 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     return True
 
 
-@njit(cache=True, fastmath=_FM)
-def _flip(j, sg, lo, hi, blo, bhi, g, bk):
-    """Move an L1 kink variable sitting at 0 to the other side: its box and its linear term change."""
-    s = sg[j]
-    g[j] += 2.0 * s * bk[j]
-    sg[j] = -s
-    if s > 0:
-        lo[j] = blo[j]
-        hi[j] = 0.0
-    else:
-        lo[j] = 0.0
-        hi[j] = bhi[j]
+@njit(cache=True, fastmath=_FM, inline="always")
+def _kink_flip(j, t, g, bk, sg, ytol):
+    """An L1 kink variable at 0 whose subgradient leaves [-beta/2, beta/2] (it belongs on the other side)."""
+    if bk[j] > 0.0:
+        y = t[j] - g[j]
+        if sg[j] > 0:
+            return y > 2.0 * bk[j] + ytol
+        return y < -2.0 * bk[j] - ytol
+    return False
 
 
 @njit(cache=True, fastmath=_FM, inline="always")
-def _violation(j, fl, x, t, g, lo, hi, bk, sg, xtol, ytol):
-    """0 none; 1 free below lo; 2 free above hi; 3 bound with a wrong-sign multiplier; 4 an L1 kink
-    variable at 0 whose subgradient leaves [-beta/2, beta/2] (it moves to the other side of 0)."""
-    if fl == 0:
-        if x[j] < lo[j] - xtol:
-            return 1
-        if x[j] > hi[j] + xtol:
-            return 2
-        return 0
-    if fl == 1:
-        y = t[j] - g[j]
-        if y < -ytol:
-            return 3
-        if bk[j] > 0.0 and sg[j] > 0 and y > 2.0 * bk[j] + ytol:
-            return 4
-        return 0
-    if fl == 2:
-        y = t[j] - g[j]
-        if y > ytol:
-            return 3
-        if bk[j] > 0.0 and sg[j] < 0 and y < -2.0 * bk[j] - ytol:
-            return 4
-        return 0
-    return 0
+def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol,
+         ytol, maxit):
+    """Block principal pivoting with Kim & Park's backup rule on the effective bounds (lo, hi). Returns
+    (status, iterations); status -1: singular block, 1: no convergence within maxit.
 
-
-@njit(cache=True, fastmath=_FM, inline="always")
-def _bpp(H, g, lo, hi, blo, bhi, bk, sg, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol, ytol,
-         maxit):
-    """Block principal pivoting with Kim & Park's backup rule on the effective bounds (lo, hi).
-    Returns (status, iterations); status -1: singular block, 1: no convergence within maxit."""
+    ``kinks``: some variable has an L1 kink at 0; one sitting at 0 whose subgradient leaves
+    [-beta/2, beta/2] is a violation too, fixed by moving it to the other side of 0 (free there). The
+    kink passes are kept apart from the plain loops: folded into them they cost the plain solve ~5%.
+    """
     best = n + 1
     ninf = 3
     for it in range(1, maxit + 1):
@@ -308,13 +285,26 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, hold, flag, x, t, rhs, Fk, ib, tmp, mis
         # violations: a free variable outside its bounds, a bound one whose multiplier has the wrong sign
         cnt = 0
         last = -1
-        lastv = 0
         for j in range(n):
-            v = _violation(j, flag[j], x, t, g, lo, hi, bk, sg, xtol, ytol)
-            if v != 0:
+            fl = flag[j]
+            if fl == 0:
+                bad = x[j] < lo[j] - xtol or x[j] > hi[j] + xtol
+            elif fl == 1:
+                bad = t[j] - g[j] < -ytol
+            elif fl == 2:
+                bad = t[j] - g[j] > ytol
+            else:
+                bad = False
+            if bad:
                 cnt += 1
                 last = j
-                lastv = v
+        if kinks:
+            # at 0 on the positive side the box is [0, hi] (flag 1), on the negative side [lo, 0] (flag 2)
+            for j in range(n):
+                fl = flag[j]
+                if ((fl == 1 and sg[j] > 0) or (fl == 2 and sg[j] < 0)) and _kink_flip(j, t, g, bk, sg, ytol):
+                    cnt += 1
+                    last = j
         if cnt == 0:
             return 0, it
         if cnt < best:
@@ -327,27 +317,52 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, hold, flag, x, t, rhs, Fk, ib, tmp, mis
         else:
             full = False
         if full:
+            if kinks:  # first: the plain pass below must not see a variable it has just bound
+                for j in range(n):
+                    fl = flag[j]
+                    if ((fl == 1 and sg[j] > 0) or (fl == 2 and sg[j] < 0)) and _kink_flip(j, t, g, bk, sg,
+                                                                                             ytol):
+                        _to_other_side(j, g, lo, hi, blo, bhi, bk, sg)
+                        flag[j] = 0
             for j in range(n):
-                v = _violation(j, flag[j], x, t, g, lo, hi, bk, sg, xtol, ytol)
-                if v == 1 or v == 2:
-                    flag[j] = v
-                elif v == 3:
-                    flag[j] = 0
-                elif v == 4:
-                    _flip(j, sg, lo, hi, blo, bhi, g, bk)
-                    flag[j] = 0
-        elif lastv == 1 or lastv == 2:
-            flag[last] = lastv
-        elif lastv == 3:
-            flag[last] = 0
+                fl = flag[j]
+                if fl == 0:
+                    if x[j] < lo[j] - xtol:
+                        flag[j] = 1
+                    elif x[j] > hi[j] + xtol:
+                        flag[j] = 2
+                elif fl == 1:
+                    if t[j] - g[j] < -ytol:
+                        flag[j] = 0
+                elif fl == 2:
+                    if t[j] - g[j] > ytol:
+                        flag[j] = 0
+        elif flag[last] == 0:
+            flag[last] = 1 if x[last] < lo[last] else 2
         else:
-            _flip(last, sg, lo, hi, blo, bhi, g, bk)
+            if kinks and _kink_flip(last, t, g, bk, sg, ytol) and ((flag[last] == 1) == (sg[last] > 0)):
+                _to_other_side(last, g, lo, hi, blo, bhi, bk, sg)
             flag[last] = 0
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM)
-def _primal(H, g, lo, hi, blo, bhi, bk, sg, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
+@njit(cache=True, fastmath=_FM, inline="always")
+def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
+    """Move an L1 kink variable at 0 to the other side: its box and its linear term -sigma*beta/2 change."""
+    if sg[j] > 0:
+        g[j] += 2.0 * bk[j]
+        sg[j] = -1
+        lo[j] = blo[j]
+        hi[j] = 0.0
+    else:
+        g[j] -= 2.0 * bk[j]
+        sg[j] = 1
+        lo[j] = 0.0
+        hi[j] = bhi[j]
+
+
+@njit(cache=True, fastmath=_FM, inline="always")
+def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
             maxit):
     """Primal active-set method from the feasible x (the guaranteed finish). Returns (status, iterations)."""
     for j in range(n):
@@ -398,13 +413,13 @@ def _primal(H, g, lo, hi, blo, bhi, bk, sg, hold, flag, x, t, z, rhs, Fk, ib, tm
             if fl == 1:
                 v = g[j] - t[j]
                 f = False
-                if bk[j] > 0.0 and sg[j] > 0 and (t[j] - g[j]) - 2.0 * bk[j] > v:
+                if kinks and bk[j] > 0.0 and sg[j] > 0 and (t[j] - g[j]) - 2.0 * bk[j] > v:
                     v = (t[j] - g[j]) - 2.0 * bk[j]
                     f = True
             elif fl == 2:
                 v = t[j] - g[j]
                 f = False
-                if bk[j] > 0.0 and sg[j] < 0 and (g[j] - t[j]) - 2.0 * bk[j] > v:
+                if kinks and bk[j] > 0.0 and sg[j] < 0 and (g[j] - t[j]) - 2.0 * bk[j] > v:
                     v = (g[j] - t[j]) - 2.0 * bk[j]
                     f = True
             else:
@@ -416,7 +431,7 @@ def _primal(H, g, lo, hi, blo, bhi, bk, sg, hold, flag, x, t, z, rhs, Fk, ib, tm
         if wj < 0:
             return 0, it
         if wflip:
-            _flip(wj, sg, lo, hi, blo, bhi, g, bk)
+            _to_other_side(wj, g, lo, hi, blo, bhi, bk, sg)
         flag[wj] = 0
     return 1, maxit
 
@@ -432,8 +447,8 @@ def _matvec(H, x, t, n):
                 t[i] += v * H[j, i]
 
 
-@njit(cache=True)
-def _kkt_ok(x, t, g, lo, hi, bk, sg, flag, n, tol):
+@njit(cache=True, inline="always")
+def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
     for j in range(n):
         if flag[j] == 3:
             continue
@@ -444,12 +459,12 @@ def _kkt_ok(x, t, g, lo, hi, bk, sg, flag, n, tol):
         elif x[j] <= lo[j]:
             if y < -tol:
                 return False
-            if bk[j] > 0.0 and sg[j] > 0 and y > 2.0 * bk[j] + tol:
+            if kinks and bk[j] > 0.0 and sg[j] > 0 and y > 2.0 * bk[j] + tol:
                 return False
         else:
             if y > tol:
                 return False
-            if bk[j] > 0.0 and sg[j] < 0 and y < -2.0 * bk[j] - tol:
+            if kinks and bk[j] > 0.0 and sg[j] < 0 and y < -2.0 * bk[j] - tol:
                 return False
     return True
 
@@ -457,7 +472,7 @@ def _kkt_ok(x, t, g, lo, hi, bk, sg, flag, n, tol):
 # ---------------------------------------------------------------- one frame
 
 @njit(cache=True, fastmath=_FM)
-def frame(e, out, S, SI, fw, iw, eb):
+def frame(e, out, S, SI, fw, iw):
     """Solve one frame: e (M,) displacements (NaN = missing row) -> out (N + nuisance,) full weights, then
     the nuisance coefficients. Returns (status, iterations, objective); status NEED_LSQ asks the caller
     for the lsq path. ``misc[7]`` and ``hl`` say which variables were held at their previous value.
@@ -517,10 +532,8 @@ def frame(e, out, S, SI, fw, iw, eb):
     o += n * n
     we = fw[o:o + m]
     o += m
-    # effective bounds: (blo, bhi), or one side of 0 for an L1 kink variable. Their own array: as a
-    # slice of fw (written in every loop) LLVM could not keep them apart from x and t (half the speed)
-    lo = eb[0:n]
-    hi = eb[n:2 * n]
+    lo = fw[o:o + n]  # effective bounds: (blo, bhi), or one side of 0 for an L1 kink variable
+    hi = fw[o + n:o + 2 * n]
 
     flag = iw[0:n]
     ib = iw[n:5 * n].reshape((4, n))
@@ -564,8 +577,16 @@ def frame(e, out, S, SI, fw, iw, eb):
             q += 2.0 * (abs(gsh[j]) + bk[j]) * abs(rest[j])
         return NODATA, 0, q
 
-    for j in range(n):
-        g[j] = gsh[j] - sg[j] * bk[j]
+    kinks = S[5] != 0.0
+    if kinks:
+        for j in range(n):
+            g[j] = gsh[j] - sg[j] * bk[j]
+    elif S[4] != 0.0:
+        for j in range(n):
+            g[j] = gsh[j]
+    else:
+        for j in range(n):
+            g[j] = 0.0
     if mu2 != 0.0:
         for j in range(nl):
             g[j] += mu2 * wprev[j]
@@ -630,8 +651,17 @@ def frame(e, out, S, SI, fw, iw, eb):
             if not (Hm[i, i] > 1e-10 * H[i, i]):
                 flag[i] = 3
                 x[i] = wprev[i]
-                if bk[i] > 0.0 and ((sg[i] > 0 and wprev[i] < 0.0) or (sg[i] < 0 and wprev[i] > 0.0)):
-                    _flip(i, sg, lo, hi, blo, bhi, g, bk)
+                if bk[i] > 0.0:
+                    if sg[i] > 0 and wprev[i] < 0.0:
+                        g[i] += 2.0 * bk[i]
+                        sg[i] = -1
+                        lo[i] = blo[i]
+                        hi[i] = 0.0
+                    elif sg[i] < 0 and wprev[i] > 0.0:
+                        g[i] -= 2.0 * bk[i]
+                        sg[i] = 1
+                        lo[i] = 0.0
+                        hi[i] = bhi[i]
                 hl[i] = 1
                 nheld += 1
             else:
@@ -648,8 +678,8 @@ def frame(e, out, S, SI, fw, iw, eb):
             gmax = a
     ytol = 1e-11 * (gmax + S[1])
     xtol = 1e-11 * S[2]
-    status, iters = _bpp(Hs, g, lo, hi, blo, bhi, bk, sg, wprev, flag, x, t, rhs, Fk, ib, tmp, misc, n,
-                         hkey, xtol, ytol, 3 * n + 10)
+    status, iters = _bpp(Hs, g, lo, hi, blo, bhi, bk, sg, kinks, wprev, flag, x, t, rhs, Fk, ib, tmp, misc,
+                         n, hkey, xtol, ytol, 3 * n + 10)
     if status == -1:
         _unhold(x, lo, hi, flag, n)
         return NEED_LSQ, iters, 0.0
@@ -666,7 +696,7 @@ def frame(e, out, S, SI, fw, iw, eb):
                 moved = True
         if moved:
             _matvec(Hs, x, t, n)
-            ok = _kkt_ok(x, t, g, lo, hi, bk, sg, flag, n, 10.0 * ytol)
+            ok = _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, 10.0 * ytol)
         else:
             for j in range(n):
                 if flag[j] == 0:
@@ -677,7 +707,7 @@ def frame(e, out, S, SI, fw, iw, eb):
         misc[1] = -1
         for j in range(n):
             x[j] = min(max(x[j], lo[j]), hi[j])
-        status, it2 = _primal(Hs, g, lo, hi, blo, bhi, bk, sg, wprev, flag, x, t, z, rhs, Fk, ib, tmp, misc,
+        status, it2 = _primal(Hs, g, lo, hi, blo, bhi, bk, sg, kinks, wprev, flag, x, t, z, rhs, Fk, ib, tmp, misc,
                               n, hkey, ytol, 20 * n + 50)
         iters += it2
         if status == -1:
@@ -748,7 +778,7 @@ def _unhold(x, lo, hi, flag, n):
 
 
 @njit(cache=True, parallel=True)
-def take(E, W, status, obj, iters, nh, held, S, SI, fw0, iw0, eb0, nchunk, fw_last, iw_last, eb_last):
+def take(E, W, status, obj, iters, nh, held, S, SI, fw0, iw0, nchunk, fw_last, iw_last):
     """Solve T frames in ``nchunk`` chunks in parallel; each chunk warm-starts sequentially from
     (fw0, iw0). The state after the last frame is copied to (fw_last, iw_last).
 
@@ -762,11 +792,10 @@ def take(E, W, status, obj, iters, nh, held, S, SI, fw0, iw0, eb0, nchunk, fw_la
     for ch in prange(nchunk):
         fw = fw0.copy()
         iw = iw0.copy()
-        eb = eb0.copy()
         t0 = ch * T // nchunk
         t1 = (ch + 1) * T // nchunk
         for f in range(t0, t1):
-            st, it, ob = frame(E[f], W[f], S, SI, fw, iw, eb)
+            st, it, ob = frame(E[f], W[f], S, SI, fw, iw)
             status[f] = st
             iters[f] = it
             obj[f] = ob
@@ -778,7 +807,6 @@ def take(E, W, status, obj, iters, nh, held, S, SI, fw0, iw0, eb0, nchunk, fw_la
         if ch == nchunk - 1:
             fw_last[:] = fw
             iw_last[:] = iw
-            eb_last[:] = eb
 
 
 @njit(cache=True)

@@ -338,7 +338,7 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
                rigid: bool = True, bounds: tuple[float, float] = (0.5, 2.0), prior_mm: float = 1.0,
                lowpass_hz: float | None = 6.0, neutral: str = "density", bandwidth_mm: float = 3.0,
                max_iter: int = 60, tol: float = 1e-3, stride: int | None = None,
-               fixed: Sequence[str] = (), prior_centre: str = "one") -> Ratios:
+               fixed: Sequence[str] = ()) -> Ratios:
     """Per-marker motion ratios m_k over training takes, by alternating exact solves.
 
     With a_k(t) = A_k w_t (the character's displacement of marker k's bound point, model units, A the
@@ -354,7 +354,10 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
        a marker whose bank motion is well above ``prior_mm`` is fitted by its data, one that barely
        moves stays near 1.
     Each step minimises the joint objective over its block, so the objective never increases; it stops
-    when no ratio moves by more than ``tol``.
+    when no ratio moves by more than ``tol``. The pull toward 1 is what fixes the scale shared by m and
+    w (m -> c m, w -> w / c leaves the data term unchanged while the L1 term falls): a prior centred on
+    a fitted common ratio instead runs away to the upper bound (measured: 19 of 41 markers at 2.0 when
+    fitted on EyebrowsMoCap), a face that moves half as much as the performer.
 
     Parameters
     ----------
@@ -411,14 +414,11 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     T_k = valid.reshape(len(E), K, 3).all(axis=2).sum(axis=0)  # frames per marker
     gamma = T_k * (prior_mm * unit_scale("mm", marker_map.units, where="fit_ratios: map units")) ** 2
     wk2 = binding.weights ** 2
-    if prior_centre not in ("one", "performer"):
-        raise FacebankError(f"fit_ratios: prior_centre must be 'one' or 'performer', got {prior_centre!r}")
     unknown = [n for n in fixed if n not in names]
     if unknown:
         raise FacebankError(f"fit_ratios: fixed names markers {unknown} that the map does not have")
     keep = np.isin(np.asarray(names), list(fixed))
     m = np.ones(K)
-    centre = 1.0
     history, objective = [], []
     converged = False
     for _ in range(int(max_iter)):
@@ -432,18 +432,14 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         num = np.where(ok, a * (e - rig), 0.0).sum(axis=(0, 2))
         den = np.where(ok, a * a, 0.0).sum(axis=(0, 2))
         with np.errstate(divide="ignore", invalid="ignore"):
-            new = np.where(den + gamma > 0, (num + gamma * centre) / (den + gamma), 1.0)
+            new = np.where(den + gamma > 0, (num + gamma) / (den + gamma), 1.0)
         new = np.clip(new, m_lo, m_hi)
         new[keep] = 1.0
         step = float(np.abs(new - m).max())
-        if prior_centre == "performer":
-            dom = (den > gamma) & ~keep
-            c_new = float(np.median(new[dom])) if dom.any() else 1.0
-            step, centre = max(step, abs(c_new - centre)), c_new
         m = new
         r = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig - e, 0.0)
         obj = float(((r ** 2).sum(axis=2) * wk2).sum() + l1 * np.abs(sol.weights).sum()
-                    + (wk2 * gamma * (m - centre) ** 2).sum())
+                    + (wk2 * gamma * (m - 1) ** 2).sum())
         history.append(m.copy())
         objective.append(obj)
         if step < tol:

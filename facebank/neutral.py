@@ -15,7 +15,7 @@ import numpy as np
 from .errors import FacebankError
 from .take import Take, unit_scale
 
-__all__ = ["NeutralMethod", "estimate_neutral", "DEFAULT_BANDWIDTH_MM"]
+__all__ = ["NeutralMethod", "estimate_neutral", "carry_neutral", "DEFAULT_BANDWIDTH_MM"]
 
 NeutralMethod = Literal["density", "frame"]
 _METHODS = get_args(NeutralMethod)
@@ -118,3 +118,38 @@ def _mean_shift(P: np.ndarray, w_valid: np.ndarray, x: np.ndarray, h: float, tol
         if step < tol * h:
             break
     return x
+
+
+def carry_neutral(neutral: np.ndarray, names, take: Take, stable) -> np.ndarray:
+    """A neutral found on another take (a rest take), carried into ``take``'s head frame.
+
+    Each take is stabilised in its own frame 0's head coordinates, so a neutral from a separate rest
+    take sits in other coordinates. The rigid motion G of
+
+        minimize sum_s ||G n_s - q_s||^2   over rotations and translations, s over the stable markers
+
+    with n_s the rest take's neutral and q_s the median position of each stable marker in ``take``
+    (stabilised: they barely move), maps the neutral over: returns G n (K, 3) in ``take``'s units
+    (both must be in the same units).
+
+    Parameters
+    ----------
+    neutral : ndarray of shape (K, 3), the rest take's neutral positions
+    names : sequence of K str, their marker names
+    take : Take, stabilised on ``stable``
+    stable : sequence of str, at least 3 stable markers present in both
+    """
+    from .stabilise import kabsch
+
+    names = list(names)
+    n = np.asarray(neutral, dtype=np.float64)
+    if n.shape != (len(names), 3):
+        raise FacebankError(f"carry_neutral: neutral must have shape ({len(names)}, 3), got {n.shape}")
+    use = [m for m in stable if m in names and m in take.names]
+    if len(use) < 3:
+        raise FacebankError(f"carry_neutral: need 3 stable markers in both takes, got {use}")
+    q = np.nanmedian(take.positions[:, [take.names.index(m) for m in use]].astype(np.float64), axis=0)
+    if not np.isfinite(q).all():
+        raise FacebankError(f"{take.source}: a stable marker of {use} has no valid sample")
+    R, t = kabsch(n[[names.index(m) for m in use]], q)
+    return n @ R.T + t

@@ -58,10 +58,10 @@ class WeightFilter:
             if kind == "savgol" and len(nums) <= 2:
                 vals = [int(n) for n in nums]
                 return cls("savgol", window=vals[0] if vals else 9, order=vals[1] if len(vals) > 1 else 3)
+        except FacebankError as exc:  # before ValueError, its base
+            raise FacebankError(f"{where}: {exc}") from None
         except ValueError:
             pass
-        except FacebankError as exc:
-            raise FacebankError(f"{where}: {exc}") from None
         raise FacebankError(f"{where}: expected gaussian[:SIGMA] or savgol[:WINDOW[,ORDER]], got {text!r}")
 
 

@@ -26,7 +26,6 @@ Solve in float64; results are float64 (stream and store them as float32).
 from __future__ import annotations
 
 import dataclasses
-import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -46,8 +45,9 @@ __all__ = ["FramePipeline", "FrameStream", "TakeResult", "FrameResult", "Confide
 NEUTRAL_FRAMES = 10
 #: incomplete frames waited for before frames with half the markers may form the live neutral
 NEUTRAL_WAIT = 30
-#: a row of A supports an expression when its entry exceeds this fraction of the column's largest
-_SUPPORT = 1e-3
+#: an expression is flagged in a frame when the present markers see less than this share of its energy
+#: ||A_j||^2 at the markers (the solver itself holds it only when they see none of it)
+VISIBLE = 0.1
 
 
 # ------------------------------------------------------------------------------------------------
@@ -65,7 +65,9 @@ class Confidence:
     residual : ndarray of shape (T,), float64
         RMS distance |A_k w - e_k| over the present real markers, map units; NaN with none present.
     held : ndarray of shape (T, N_solve), bool
-        Expressions no present marker sees in that frame: held (at the last value), not solved.
+        Expressions whose markers are (almost) all gone in that frame: the present ones see less than
+        ``VISIBLE`` of their motion at the markers. With none left the solver holds the last value; with a
+        little left the value is poorly determined. Either way: flagged.
     names : tuple of str, length N_solve
         The solved expressions, ``held``'s columns.
     """
@@ -166,7 +168,7 @@ class FrameResult:
     displacements : ndarray of shape (K, D) — the real markers' displacements (NaN where left out)
     seen : float — share of real markers present after bridging
     residual : float — RMS marker residual over the present markers, map units
-    held : tuple of str — expressions no present marker sees (held at their last value)
+    held : tuple of str — expressions whose markers are (almost) all gone (``Confidence.held``)
     """
 
     weights: np.ndarray
@@ -225,12 +227,13 @@ class _SolveStage:
         self.rest = np.zeros(len(self.names))
         for s, c in zip(self.solvers, self.cols):
             self.rest[c] = s.rest
-        # support[r, j]: row r of the solve binding sees expression j (for the per-frame "held" flags)
+        # support[r, j]: the share of expression j's energy at the markers that row r carries ("held" flags)
         m = binding.n_markers * dims
         self.support = np.zeros((m, len(self.names)), dtype=np.float64)
         for a, r, c in zip(designs, self.rows, self.cols):
-            top = np.abs(a).max(axis=0)
-            self.support[np.ix_(r, c)] = np.abs(a) > _SUPPORT * np.where(top > 0, top, np.inf)
+            e2 = a * a
+            tot = e2.sum(axis=0)
+            self.support[np.ix_(r, c)] = e2 / np.where(tot > 0, tot, np.inf)
         self._key = (dims, options.method, options.smoothness, options.l1, options.rigid)
         self._bank, self._binding = bank, binding
 
@@ -302,9 +305,9 @@ class _SolveStage:
         return out
 
     def held(self, E: np.ndarray) -> np.ndarray:
-        """(T, N_solve) bool: expressions that no present row of each frame supports."""
+        """(T, N_solve) bool: expressions the present rows of each frame see less than ``VISIBLE`` of."""
         present = np.isfinite(E).astype(np.float64)
-        return (present @ self.support) == 0
+        return (present @ self.support) < VISIBLE
 
 
 # ------------------------------------------------------------------------------------------------
@@ -791,7 +794,7 @@ class FrameStream:
             rows = np.repeat(ok, p.dims)
             if p.virtual is not None:
                 rows = np.isfinite(p.solve_rows(e))
-            h = (rows.astype(np.float64) @ self.stage.support[: len(rows)]) == 0
+            h = (rows.astype(np.float64) @ self.stage.support[: len(rows)]) < VISIBLE
             held = tuple(n for n, f in zip(self.stage.names, h) if f)
         return FrameResult(weights=face, outputs=outputs, solve_weights=w, status=int(status), rig=rig_out,
                            head=head, displacements=e, seen=float(share[0]), residual=float(rms[0]), held=held)

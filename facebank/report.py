@@ -4,6 +4,8 @@ After ``retarget`` (or the demo), ``write_report`` draws the weight curves, a pe
 heatmap over time and the markers before/after filtering, and writes the numbers an animator checks
 first (residual RMS in mm, jitter, missing markers, top shapes) as ``summary.json`` and ``summary.txt``.
 Matplotlib runs on the Agg backend: no display is needed. ``summarise`` computes the numbers alone.
+``write_contact_sheet`` renders the solved face (a NumPy z-buffer, shaded) at the frames of largest marker
+motion (``pick_frames``) beside the performer's markers and the fitted points, to judge the solve by eye.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import numpy as np
 from .errors import FacebankError
 from .take import Take, unit_scale
 
-__all__ = ["write_report", "summarise", "plot_true_vs_solved"]
+__all__ = ["write_report", "summarise", "plot_true_vs_solved", "write_contact_sheet", "write_take_contact_sheet",
+           "pick_frames", "sheet_points"]
 
 _TOP_CURVES = 8      # weight curves drawn
 _FILTER_MARKERS = 4  # markers drawn before/after filtering
@@ -267,3 +270,462 @@ def write_report(outdir: str | os.PathLike, *, names: Sequence[str], times: np.n
     paths["summary_txt"] = out / "summary.txt"
     paths["summary_txt"].write_text(_summary_text(summary))
     return paths
+
+
+# ------------------------------------------------------------------------------------------------
+# contact sheet: the solved face at the frames of largest motion, beside the markers
+# ------------------------------------------------------------------------------------------------
+# Model convention: +y up, the face looks along +z (ICT-FaceKit, ARKit, glTF). Views are orthographic.
+
+#: view rotations, rows (screen right, screen up, toward the camera)
+_VIEWS = {"front": np.eye(3),
+          "side": np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])}  # from the face's right
+_CLAY = np.array([0.84, 0.76, 0.70])
+_BACKGROUND = 0.96
+_TARGET_COLOR = "#d62728"   # the performer's markers
+_FIT_COLOR = "#1f57b4"      # the fitted points on the face
+
+
+def pick_frames(displacements: np.ndarray, n: int = 8, *, min_gap: int | None = None,
+                distinct: float = 0.5) -> np.ndarray:
+    """The frames of largest marker motion, one per distinct gesture where the take has enough.
+
+    The motion of frame t is m(t) = sqrt(mean_k |d_k(t)|^2) over the markers present. Candidates are the
+    peaks of m at least ``min_gap`` frames apart (default T / (4 n)). They are taken greedily from the
+    highest; a peak whose pose is within ``distinct`` of one already taken (|d_p - d_q| <
+    distinct * max(|d_p|, |d_q|) over the markers both have: the same gesture again) waits, as does one
+    under a fifth of the largest motion. Waiting peaks then fill what is left, by height, then the
+    remaining frames by motion.
+
+    Parameters
+    ----------
+    displacements : ndarray of shape (T, K, D)
+        Marker displacements from the neutral (any units), NaN where missing.
+    n : int
+        Frames wanted (all T frames when T <= n).
+    min_gap : int, optional
+    distinct : float
+        Relative pose distance under which two peaks count as one gesture; 0 turns the test off.
+
+    Returns
+    -------
+    ndarray of shape (min(n, T),), int64, increasing.
+    """
+    d = np.asarray(displacements, dtype=np.float64)
+    if d.ndim != 3 or d.shape[0] == 0:
+        raise FacebankError(f"pick_frames: displacements must have shape (T, K, D) with T >= 1, got {d.shape}")
+    if int(n) < 1:
+        raise FacebankError(f"pick_frames: n must be >= 1, got {n}")
+    n, t_count = int(n), d.shape[0]
+    if t_count <= n:
+        return np.arange(t_count, dtype=np.int64)
+    gap = max(1, t_count // (4 * n)) if min_gap is None else max(1, int(min_gap))
+    ok = np.isfinite(d).all(axis=2)                                       # (T, K)
+    sq = np.where(ok, np.nansum(d * d, axis=2), 0.0)
+    cnt = ok.sum(axis=1)
+    motion = np.sqrt(sq.sum(axis=1) / np.maximum(cnt, 1))
+    from scipy.signal import find_peaks
+
+    # the ends count as peaks too (a take may start or stop mid-gesture)
+    peaks, _ = find_peaks(np.concatenate([[-1.0], motion, [-1.0]]), distance=gap)
+    peaks = peaks - 1
+    peaks = peaks[np.argsort(-motion[peaks], kind="stable")]
+    floor = 0.2 * motion.max()
+    dz = np.where(ok[..., None], d, 0.0)
+
+    def repeat(p: int, chosen: list[int]) -> bool:
+        for q in chosen:
+            both = ok[p] & ok[q]
+            a, b = dz[p][both], dz[q][both]
+            scale = max(np.linalg.norm(a), np.linalg.norm(b))
+            if scale > 0 and np.linalg.norm(a - b) < distinct * scale:
+                return True
+        return False
+
+    chosen: list[int] = []
+    waiting: list[int] = []
+    for p in peaks:
+        if len(chosen) == n:
+            break
+        if motion[p] < floor or (distinct > 0 and repeat(int(p), chosen)):
+            waiting.append(int(p))
+        else:
+            chosen.append(int(p))
+    chosen += waiting[: n - len(chosen)]
+    if len(chosen) < n:
+        taken = np.zeros(t_count, bool)
+        taken[chosen] = True
+        rest = [int(f) for f in np.argsort(-motion, kind="stable") if not taken[f]]
+        chosen += rest[: n - len(chosen)]
+    return np.sort(np.asarray(chosen, dtype=np.int64))
+
+
+def sheet_points(result, pipeline) -> tuple[np.ndarray, np.ndarray]:
+    """The contact sheet's markers from a solved take: (targets, fitted), each (T, K, 3) float64, model units.
+
+    targets = bound point + displacement (what the solve tried to fit; NaN where the marker is missing;
+    a 2D take's z displacement is 0); fitted = bound point + A w (the face's point under each marker).
+    ``result`` is a ``TakeResult`` of ``pipeline`` (a ``FramePipeline``); the bound points are
+    ``pipeline.bound_points``.
+    """
+    bound = np.asarray(pipeline.bound_points, dtype=np.float64)
+    e = np.asarray(result.displacements, dtype=np.float64)
+    if e.shape[2] < 3:
+        e = np.concatenate([e, np.zeros(e.shape[:2] + (3 - e.shape[2],))], axis=2)
+    bank = result.fit_bank if result.fit_bank is not None else pipeline.face_bank
+    a = result.binding.points(bank.deltas)                              # (N, K, 3)
+    fitted = bound + np.einsum("tn,nkd->tkd", np.asarray(result.weights, dtype=np.float64), a)
+    return bound + e, fitted
+
+
+def write_take_contact_sheet(path: str | os.PathLike, result, pipeline, *, frames: Sequence[int] | None = None,
+                             n: int = 8) -> Path:
+    """``write_contact_sheet`` for a ``TakeResult`` of a ``FramePipeline``: everything taken from the two."""
+    targets, fitted = sheet_points(result, pipeline)
+    return write_contact_sheet(path, pipeline.face_bank, result.weights, frames=frames, n=n, targets=targets,
+                               fitted=fitted, neutral=pipeline.bound_points, times=result.times,
+                               names=result.names, units=pipeline.units,
+                               title=f"{pipeline.name}: {Path(str(result.take.source)).name}")
+
+
+def _markers(value, where: str, t: int, k: int | None) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim != 3 or a.shape[0] != t or a.shape[2] != 3 or (k is not None and a.shape[1] != k):
+        raise FacebankError(f"{where}: expected shape ({t}, {'K' if k is None else k}, 3) for {t} frames, "
+                            f"got {a.shape}")
+    return a
+
+
+def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
+                        frames: Sequence[int] | None = None, n: int = 8, targets: np.ndarray | None = None,
+                        fitted: np.ndarray | None = None, neutral: np.ndarray | None = None,
+                        times: np.ndarray | None = None, names: Sequence[str] | None = None,
+                        residual: np.ndarray | None = None, units: str = "cm", columns: int = 2,
+                        title: str = "") -> Path:
+    """PNG of the solved face at a few frames, each beside the markers it was solved from.
+
+    Per frame: the face rebuilt from ``weights`` and rendered shaded from the front and from its right
+    side, the targets (red rings) and fitted points (blue dots) drawn on it at their positions, and two
+    panels of the markers' motion from ``neutral``, magnified (red: the performer, blue: the face), with
+    the frame number and time, the three largest weights and the residual. A strip on top shows the
+    marker motion over the take and where the frames are. Model convention: +y up, the face looks
+    along +z.
+
+    Parameters
+    ----------
+    path : output PNG
+    bank : Bank
+        The face bank the weights index: V vertices, N expressions, its triangles.
+    weights : ndarray of shape (T, N)
+    frames : sequence of int, optional
+        Frames to show; default ``pick_frames(targets - neutral, n)`` (without targets: the face's own
+        motion at a sample of its vertices).
+    n : int
+        Frames picked when ``frames`` is not given.
+    targets : ndarray of shape (T, K, 3), optional
+        The performer's stabilised markers in model space (bound point + displacement), model units;
+        NaN where missing.
+    fitted : ndarray of shape (T, K, 3), optional
+        The face's points under the markers (bound point + A w), model units.
+    neutral : ndarray of shape (K, 3), optional
+        The bound points on the neutral face (``FramePipeline.bound_points``): needed for the motion
+        panels and for picking by marker motion.
+    times : ndarray of shape (T,), seconds, optional
+    names : sequence of str, length N, optional (default ``bank.names``)
+    residual : ndarray of shape (T,) or (T, K), model units, optional
+        Per-frame RMS (or per-marker) residual; default: RMS |fitted - targets| over the present markers.
+    units : str
+        The model's units (residuals are shown in mm).
+    columns : int
+        Frames per row of the sheet.
+    title : str
+
+    Returns the path written. ``sheet_points`` / ``write_take_contact_sheet`` build the marker inputs
+    from a ``TakeResult``.
+    """
+    import time as _time
+
+    w = np.asarray(weights, dtype=np.float64)
+    nx = bank.n_expressions
+    if w.ndim != 2 or w.shape[1] != nx or w.shape[0] == 0:
+        raise FacebankError(f"weights: expected shape (T, {nx}) for the bank's {nx} expressions with T >= 1, "
+                            f"got {w.shape}")
+    t_count = w.shape[0]
+    names = tuple(bank.names if names is None else names)
+    if len(names) != nx:
+        raise FacebankError(f"names: expected {nx} names for the bank's expressions, got {len(names)}")
+    tg = None if targets is None else _markers(targets, "targets", t_count, None)
+    k = None if tg is None else tg.shape[1]
+    ft = None if fitted is None else _markers(fitted, "fitted", t_count, k)
+    k = k if k is not None else (None if ft is None else ft.shape[1])
+    nu = None
+    if neutral is not None:
+        nu = np.asarray(neutral, dtype=np.float64)
+        if k is None or nu.shape != (k, 3):
+            raise FacebankError(f"neutral: expected shape ({'K' if k is None else k}, 3) for the markers' bound "
+                                f"points{' (and targets or fitted with it)' if k is None else ''}, got {nu.shape}")
+    tm = None
+    if times is not None:
+        tm = np.asarray(times, dtype=np.float64).reshape(-1)
+        if len(tm) != t_count:
+            raise FacebankError(f"times: expected {t_count} times for {t_count} frames, got {len(tm)}")
+    mm = unit_scale(units, "mm", where="contact sheet: units")
+    if residual is not None:
+        r = np.asarray(residual, dtype=np.float64)
+        if r.ndim == 2 and r.shape[0] == t_count and (k is None or r.shape[1] == k):
+            with np.errstate(invalid="ignore"), _quiet():
+                r = np.sqrt(np.nanmean(r * r, axis=1))
+        elif r.shape != (t_count,):
+            raise FacebankError(f"residual: expected shape ({t_count},) or ({t_count}, K), got {r.shape}")
+    elif tg is not None and ft is not None:
+        with np.errstate(invalid="ignore"), _quiet():
+            r = np.sqrt(np.nanmean(np.sum((ft - tg) ** 2, axis=2), axis=1))
+    else:
+        r = None
+    if int(columns) < 1:
+        raise FacebankError(f"columns: must be >= 1, got {columns}")
+
+    # the motion the frames are picked on, and shown in the strip
+    if tg is not None and nu is not None:
+        motion_src, motion_label = tg - nu, "marker motion"
+    else:
+        step = max(1, bank.n_vertices // 2000)
+        sub = bank.deltas[:, ::step].astype(np.float64)                  # (N, Vs, 3)
+        motion_src = np.einsum("tn,nvd->tvd", w, sub)
+        motion_label = "face motion"
+    if frames is None:
+        picked = pick_frames(motion_src, n)
+    else:
+        picked = np.asarray(list(frames), dtype=np.int64).reshape(-1)
+        if picked.size == 0:
+            raise FacebankError("frames: no frame given")
+        bad = picked[(picked < 0) | (picked >= t_count)]
+        if bad.size:
+            raise FacebankError(f"frames: frame {int(bad[0])} is outside 0..{t_count - 1}")
+    ok = np.isfinite(motion_src).all(axis=2)
+    motion = np.sqrt(np.where(ok, np.nansum(motion_src ** 2, axis=2), 0).sum(1) / np.maximum(ok.sum(1), 1))
+
+    # the faces, and the boxes both views frame (the markers' region with a margin, else the mesh)
+    faces = bank.neutral.astype(np.float64) + np.tensordot(w[picked], bank.deltas.astype(np.float32),
+                                                           axes=1).astype(np.float64)
+    ref = nu if nu is not None else bank.neutral.astype(np.float64)
+    lo_, hi_ = np.nanmin(ref, axis=0), np.nanmax(ref, axis=0)
+    size = float(max(hi_[0] - lo_[0], hi_[1] - lo_[1])) * (1.45 if nu is not None else 1.05)
+    cx, cy = (lo_[:2] + hi_[:2]) / 2
+    cy -= 0.06 * size                                                  # room for an open jaw
+    boxes = {"front": (cx - size / 2, cx + size / 2, cy - 0.55 * size, cy + 0.5 * size),
+             "side": (hi_[2] + 0.16 * size - 0.8 * size, hi_[2] + 0.16 * size, cy - 0.55 * size, cy + 0.5 * size)}
+    px_per_unit = 330.0 / size
+    tris = np.asarray(bank.triangles, dtype=np.int64)
+
+    # magnification of the motion panels: the largest shown motion about a tenth of the box
+    gain = 1.0
+    if nu is not None:
+        parts = [np.linalg.norm(a[picked] - nu, axis=2) for a in (tg, ft) if a is not None]
+        big = np.nanpercentile(np.concatenate([p.ravel() for p in parts]), 98) if parts else np.nan
+        if np.isfinite(big) and big > 0:
+            raw = 0.1 * size / big
+            gain = float(max([1.0] + [g for g in (1, 2, 3, 5, 10, 20, 30, 50, 100) if g <= raw]))
+
+    plt = _plt()
+    n_show = len(picked)
+    cols = min(int(columns), n_show)
+    rows = -(-n_show // cols)
+    panel = 2.25
+    ratios = [1.0, 0.8] + ([1.0, 0.8] if nu is not None else [])
+    cell_w = panel * sum(ratios) + 0.3
+    cell_h = panel * 1.05 + 0.75
+    fig = plt.figure(figsize=(cell_w * cols, cell_h * rows + 1.9), dpi=100)
+    top, grid = fig.subfigures(2, 1, height_ratios=[1.9, cell_h * rows])
+    _sheet_header(top, motion, tm, picked, motion_label, title, gain, nu is not None, units)
+    cells = grid.subfigures(rows, cols, squeeze=False)
+    for c in cells.ravel()[n_show:]:
+        c.set_visible(False)
+    neutral_imgs = {}
+    if nu is not None:
+        for v in ("front", "side"):
+            neutral_imgs[v] = _render(bank.neutral.astype(np.float64), tris, _VIEWS[v], boxes[v], px_per_unit)
+    for j, f in enumerate(picked):
+        cell = cells.ravel()[j]
+        axes = cell.subplots(1, len(ratios), gridspec_kw={"width_ratios": ratios, "wspace": 0.04})
+        for ax, v in zip(axes[:2], ("front", "side")):
+            img = _render(faces[j], tris, _VIEWS[v], boxes[v], px_per_unit)
+            _show(ax, img, boxes[v])
+            rot = _VIEWS[v]
+            if tg is not None:
+                q = tg[f] @ rot.T
+                ax.scatter(q[:, 0], q[:, 1], s=14, facecolors="none", edgecolors=_TARGET_COLOR, lw=0.8)
+            if ft is not None:
+                q = ft[f] @ rot.T
+                ax.scatter(q[:, 0], q[:, 1], s=4, color=_FIT_COLOR, lw=0)
+        if nu is not None:
+            for ax, v in zip(axes[2:], ("front", "side")):
+                _show(ax, _fade(neutral_imgs[v]), boxes[v])
+                rot = _VIEWS[v]
+                base = nu @ rot.T
+                ax.scatter(base[:, 0], base[:, 1], s=3, color="0.35", lw=0)
+                for a, col, lw in ((tg, _TARGET_COLOR, 1.3), (ft, _FIT_COLOR, 0.9)):
+                    if a is None:
+                        continue
+                    dv = (a[f] - nu) @ rot.T * gain
+                    good = np.isfinite(dv).all(axis=1)
+                    ax.quiver(base[good, 0], base[good, 1], dv[good, 0], dv[good, 1], angles="xy",
+                              scale_units="xy", scale=1, color=col, width=0.011 if lw > 1 else 0.007,
+                              headwidth=3, headlength=3.5, headaxislength=3)
+        axes[0].set_title("front", fontsize=7, pad=2)
+        axes[1].set_title("side", fontsize=7, pad=2)
+        if nu is not None:
+            axes[2].set_title(f"motion x{gain:g}, front", fontsize=7, pad=2)
+            axes[3].set_title("side", fontsize=7, pad=2)
+        when = f"frame {int(f)}" + (f"  ·  {tm[f]:.2f} s" if tm is not None else "")
+        res_txt = "" if r is None or not np.isfinite(r[f]) else f"  ·  residual {r[f] * mm:.2f} mm"
+        order = np.argsort(-w[f], kind="stable")[:3]
+        tops = ",  ".join(f"{names[i]} {w[f, i]:.2f}" for i in order)
+        cell.suptitle(f"{when}{res_txt}\n{tops}", fontsize=8.5, y=0.985, va="top")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+class _quiet:
+    """Silence numpy's 'mean of empty slice' for frames with every marker missing (they read NaN)."""
+
+    def __enter__(self):
+        import warnings
+
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        return self._w.__exit__(*exc)
+
+
+def _sheet_header(fig, motion, times, picked, label, title, gain, have_motion, units) -> None:
+    ax = fig.add_axes([0.05, 0.22, 0.9, 0.45])
+    x = times if times is not None else np.arange(len(motion))
+    mm = 1.0 if units == "px" else unit_scale(units, "mm")
+    ax.plot(x, motion * mm, color="0.3", lw=0.9)
+    ax.scatter(x[picked], motion[picked] * mm, color=_TARGET_COLOR, s=16, zorder=3)
+    for f in picked:
+        ax.annotate(str(int(f)), (x[f], motion[f] * mm), textcoords="offset points", xytext=(0, 4),
+                    ha="center", fontsize=6.5, color=_TARGET_COLOR)
+    ax.set_xlim(x[0], x[-1] if len(x) > 1 else x[0] + 1)
+    ax.set_ylabel(f"RMS {label}\n({'px' if units == 'px' else 'mm'})", fontsize=7)
+    ax.set_xlabel("time (s)" if times is not None else "frame", fontsize=7, labelpad=1)
+    ax.tick_params(labelsize=6.5)
+    ax.grid(alpha=0.3)
+    key = ("red rings: the performer's stabilised markers (bound point + displacement); blue dots: the fitted "
+           "points on the face (bound point + A w)")
+    if have_motion:
+        key += f"; motion panels: from the neutral bound points (grey), magnified x{gain:g}"
+    fig.suptitle((title + " — " if title else "") + f"the solved face at {len(picked)} frames of largest "
+                 f"{label} (peaks, one per distinct gesture)\n" + key, fontsize=8.5, y=0.98, va="top")
+
+
+def _show(ax, img, box) -> None:
+    u0, u1, v0, v1 = box
+    ax.imshow(img, extent=(u0, u1, v0, v1), origin="upper", interpolation="antialiased")
+    ax.set_xlim(u0, u1)
+    ax.set_ylim(v0, v1)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+
+
+def _fade(img: np.ndarray) -> np.ndarray:
+    return 1.0 - 0.35 * (1.0 - img)
+
+
+def _render(positions: np.ndarray, tris: np.ndarray, rot: np.ndarray, box, px_per_unit: float) -> np.ndarray:
+    """Orthographic z-buffered render with per-pixel (Phong-interpolated) normals: (H, W, 3) floats in [0, 1].
+
+    positions (V, 3) model units; tris (F, 3) counter-clockwise seen from outside (back faces culled);
+    rot the view rows (screen right, up, toward the camera); box (u0, u1, v0, v1) the framed area.
+    """
+    u0, u1, v0, v1 = box
+    width = max(1, int(round((u1 - u0) * px_per_unit)))
+    height = max(1, int(round((v1 - v0) * px_per_unit)))
+    p = positions @ rot.T                                                # view space: u, v, toward camera
+    a, b, c = p[tris[:, 0]], p[tris[:, 1]], p[tris[:, 2]]
+    fn = np.cross(b - a, c - a)
+    # vertex normals: area-weighted face normals, summed per vertex
+    vn = np.zeros_like(p)
+    for corner in range(3):
+        for d in range(3):
+            vn[:, d] += np.bincount(tris[:, corner], fn[:, d], minlength=len(p))
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+    xs = (p[:, 0] - u0) * px_per_unit
+    ys = (v1 - p[:, 1]) * px_per_unit
+    tx, ty = xs[tris], ys[tris]                                          # (F, 3) pixel coordinates
+    x0 = np.maximum(np.ceil(tx.min(1) - 0.5), 0).astype(np.int64)
+    x1 = np.minimum(np.floor(tx.max(1) - 0.5), width - 1).astype(np.int64)
+    y0 = np.maximum(np.ceil(ty.min(1) - 0.5), 0).astype(np.int64)
+    y1 = np.minimum(np.floor(ty.max(1) - 0.5), height - 1).astype(np.int64)
+    nxp, nyp = x1 - x0 + 1, y1 - y0 + 1
+    den = (ty[:, 1] - ty[:, 2]) * (tx[:, 0] - tx[:, 2]) + (tx[:, 2] - tx[:, 1]) * (ty[:, 0] - ty[:, 2])
+    keep = (fn[:, 2] > 0) & (nxp > 0) & (nyp > 0) & (np.abs(den) > 1e-12)
+    img = np.full((height, width, 3), _BACKGROUND)
+    if not keep.any():
+        return img
+    # barycentrics and depth are affine in the pixel centre (X, Y): l = a X + b Y + c per triangle
+    dinv = np.where(keep, 1.0 / np.where(keep, den, 1.0), 0.0)
+    a0 = (ty[:, 1] - ty[:, 2]) * dinv
+    b0 = (tx[:, 2] - tx[:, 1]) * dinv
+    c0 = -a0 * tx[:, 2] - b0 * ty[:, 2]
+    a1 = (ty[:, 2] - ty[:, 0]) * dinv
+    b1 = (tx[:, 0] - tx[:, 2]) * dinv
+    c1 = -a1 * tx[:, 2] - b1 * ty[:, 2]
+    z = p[:, 2][tris]
+    az = a0 * (z[:, 0] - z[:, 2]) + a1 * (z[:, 1] - z[:, 2])
+    bz = b0 * (z[:, 0] - z[:, 2]) + b1 * (z[:, 1] - z[:, 2])
+    cz = c0 * (z[:, 0] - z[:, 2]) + c1 * (z[:, 1] - z[:, 2]) + z[:, 2]
+    coef = np.stack([a0, b0, c0, a1, b1, c1, az, bz, cz], axis=1).astype(np.float32)
+    # triangles grouped by the power-of-two size of their pixel box, each group tested on a fixed grid
+    sx = np.where(keep, np.ceil(np.log2(np.maximum(nxp, 1))).astype(np.int64), -1)
+    sy = np.where(keep, np.ceil(np.log2(np.maximum(nyp, 1))).astype(np.int64), -1)
+    pix_l, dep_l, tri_l = [], [], []
+    for kx, ky in set(zip(sx[keep].tolist(), sy[keep].tolist())):
+        sel = np.nonzero((sx == kx) & (sy == ky))[0]
+        ox, oy = np.meshgrid(np.arange(1 << kx), np.arange(1 << ky))
+        ox, oy = ox.ravel(), oy.ravel()
+        X = (x0[sel, None] + ox).astype(np.float32) + np.float32(0.5)
+        Y = (y0[sel, None] + oy).astype(np.float32) + np.float32(0.5)
+        cf = coef[sel]
+        l0 = cf[:, 0:1] * X + cf[:, 1:2] * Y + cf[:, 2:3]
+        l1 = cf[:, 3:4] * X + cf[:, 4:5] * Y + cf[:, 5:6]
+        tol = np.float32(-1e-5)
+        inside = (l0 >= tol) & (l1 >= tol) & (l0 + l1 <= 1 - tol)
+        inside &= (ox < nxp[sel, None]) & (oy < nyp[sel, None])
+        r, c = np.nonzero(inside)
+        pix_l.append((y0[sel[r]] + oy[c]) * width + x0[sel[r]] + ox[c])
+        dep_l.append(cf[r, 6] * X[r, c] + cf[r, 7] * Y[r, c] + cf[r, 8])
+        tri_l.append(sel[r])
+    pix = np.concatenate(pix_l)
+    depth = np.concatenate(dep_l)
+    g = np.concatenate(tri_l)
+    zbuf = np.full(width * height, -np.inf, dtype=np.float32)
+    np.maximum.at(zbuf, pix, depth)
+    win = depth >= zbuf[pix]
+    pix, g = pix[win], g[win]
+    X = (pix % width).astype(np.float64) + 0.5
+    Y = (pix // width).astype(np.float64) + 0.5
+    l0 = (a0[g] * X + b0[g] * Y + c0[g])[:, None]
+    l1 = (a1[g] * X + b1[g] * Y + c1[g])[:, None]
+    l2 = 1.0 - l0 - l1
+    t3 = tris[g]
+    nrm = l0 * vn[t3[:, 0]] + l1 * vn[t3[:, 1]] + l2 * vn[t3[:, 2]]
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    # a key light from the upper left front (lit from above, lips, brows and the jaw line cast their
+    # gradients down), a soft fill from the right, a little specular to show the curvature
+    key = np.array([-0.45, 0.6, 0.66]); key /= np.linalg.norm(key)
+    fill = np.array([0.7, -0.1, 0.7]); fill /= np.linalg.norm(fill)
+    half = key + np.array([0.0, 0.0, 1.0]); half /= np.linalg.norm(half)
+    lam = np.clip(nrm @ key, 0, None)
+    shade = 0.16 + 0.72 * lam + 0.22 * np.clip(nrm @ fill, 0, None)
+    spec = 0.12 * np.clip(nrm @ half, 0, None) ** 30
+    col = np.clip(shade[:, None] * _CLAY + spec[:, None], 0, 1)
+    flat = img.reshape(-1, 3)
+    flat[pix] = col
+    return img

@@ -391,6 +391,8 @@ class Solver:
         S[1] = (np.abs(H).max() if n else 0.0) * finite.max()
         S[2] = max(1.0, rng.max() if len(rng) else 1.0)
         S[3] = self._l1const
+        S[4] = float(np.any(beta_r > 0))
+        S[5] = float(np.any(kink))
         S[_bvls._SH:] = np.concatenate([Aw.ravel(), H.ravel(), rw, c, lo_r, hi_r, rest_r, gsh, bk,
                                         self._fvals, vals])
         SI = np.concatenate([[M, m, n, N, len(fixed_idx), len(vals), int(sparse), nl], rows, idc_all,
@@ -398,7 +400,8 @@ class Solver:
         self._S, self._SI = S, SI
         self._fw = np.zeros(_bvls.fw_size(M, m, n))
         self._iw = np.zeros(_bvls.iw_size(M, m, n), dtype=np.int64)
-        self._eb = np.zeros(_bvls.eb_size(n))
+        o = _bvls.eb_offset(m, n)
+        self._eb = self._fw[o:o + 2 * n]  # a view: the L1 kink variables' effective bounds
         _, self._o_misc, self._o_sg, self._o_hl = _bvls.iw_offsets(m, n)
         self.reset()
         if self._unid:
@@ -510,7 +513,7 @@ class Solver:
             self._set_state(x_r)
         out = np.empty(self._N + self._nr)
         if self._path == "normal":
-            status, iters, obj = _bvls.frame(e, out, self._S, self._SI, self._fw, self._iw, self._eb)
+            status, iters, obj = _bvls.frame(e, out, self._S, self._SI, self._fw, self._iw)
             if status >= 0:
                 if self._nr:
                     w, rig = self._split(out)
@@ -649,11 +652,10 @@ class Solver:
             for b0 in range(0, T, block):
                 b1 = min(T, b0 + block)
                 nchunk = max(1, min((b1 - b0) // 64, 4 * numba.get_num_threads()))
-                fw_last, iw_last, eb_last = self._fw.copy(), self._iw.copy(), self._eb.copy()
+                fw_last, iw_last = self._fw.copy(), self._iw.copy()
                 _bvls.take(E[b0:b1], W[b0:b1], status[b0:b1], obj[b0:b1], iters[b0:b1], nh[b0:b1],
-                           held_r[b0:b1], self._S, self._SI, self._fw, self._iw, self._eb, nchunk, fw_last,
-                           iw_last, eb_last)
-                self._fw[:], self._iw[:], self._eb[:] = fw_last, iw_last, eb_last
+                           held_r[b0:b1], self._S, self._SI, self._fw, self._iw, nchunk, fw_last, iw_last)
+                self._fw[:], self._iw[:] = fw_last, iw_last
                 if progress:
                     sys.stderr.write(f"\rsolve: {b1}/{T} frames")
             # held values and lsq frames in take order; everything else is each frame's own optimum

@@ -40,7 +40,8 @@ def test_default_joins_the_meshes_that_share_target_names(tmp_path):
     # the eye's targets only move eye vertices, the teeth lack eyeBlinkLeft
     assert not bank.deltas[bank.index("eyeLookUpLeft"), :20].any()
     assert not bank.deltas[bank.index("eyeBlinkLeft"), 16:20].any()
-    cm = read_bank_gltf(tmp_path / "rpm.glb", units="cm")
+    with pytest.warns(UserWarning, match="left out"):
+        cm = read_bank_gltf(tmp_path / "rpm.glb", units="cm")
     np.testing.assert_allclose(cm.neutral, bank.neutral * 100, rtol=1e-6)
 
 
@@ -202,3 +203,9 @@ def test_skinned_mesh_is_read_in_its_rest_pose(tmp_path):
     bank = read_bank_gltf(path, units="m")
     np.testing.assert_allclose(bank.neutral, parts[0].positions + [0.5, -1.0, 0], atol=1e-6)
     np.testing.assert_allclose(bank.deltas[0], parts[0].targets["jawOpen"], atol=1e-7)
+
+
+def test_vrm_mesh_choice_without_expressions_uses_its_targets(tmp_path):
+    parts = build_avatar(tmp_path / "avatar.vrm", vrm="0")
+    bank = read_bank_gltf(tmp_path / "avatar.vrm", units="m", mesh="EyeLeft")  # no VRM group binds the eye
+    _check(bank, parts, [2], ["eyeLookUpLeft", "eyeBlinkLeft"])

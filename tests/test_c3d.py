@@ -324,9 +324,11 @@ def test_point_counts_that_fit_no_reading_are_refused(tmp_path):
     raw = bytearray(path.read_bytes())
     struct.pack_into("<H", raw, 2, 7)
     path.write_bytes(bytes(raw))
-    with pytest.raises(FacebankError, match=r"used\.c3d: POINT:USED: the file's counts disagree \(POINT:USED 9 vs "
-                                            r"header word 2 7\) and neither fits the \d+ bytes of data for 40 frames"):
-        read_c3d(path)
+    with pytest.warns(UserWarning, match=r"used\.c3d: the file's counts disagree \(POINT:USED 9 vs header word 2 7\) "
+                                         r"and no reading fits the \d+ bytes of data for 40 frames; reading 9 points"):
+        with pytest.raises(FacebankError, match=r"used\.c3d: POINT:FRAMES: declares 40 frames of 144 bytes, the file "
+                                                r"holds only \d+ complete frames"):
+            read_c3d(path)
 
 
 @pytest.mark.parametrize("off", [1, 2])

@@ -255,5 +255,9 @@ def test_fit_ratios_prior_and_bounds():
     assert fit.ratios[4:].max() <= 2.0 and fit.ratios[4:].min() > 1.5
     strong = fit_ratios(bank, mmap, take, l1=0.0, prior_mm=50.0, lowpass_hz=None)
     assert np.abs(strong.ratios - 1).max() < np.abs(fit.ratios - 1).max() / 2  # pulled toward 1
+    pinned = fit_ratios(bank, mmap, take, l1=0.0, prior_mm=0.0, lowpass_hz=None, fixed=["m4", "m5"])
+    assert pinned.ratios[4] == 1.0 and pinned.ratios[5] == 1.0 and pinned.ratios[6:].min() > 1.5
     with pytest.raises(FacebankError, match="bounds must satisfy 0 < lo <= 1 <= hi"):
         fit_ratios(bank, mmap, take, bounds=(1.2, 2.0))
+    with pytest.raises(FacebankError, match=r"fixed names markers \['zz'\]"):
+        fit_ratios(bank, mmap, take, fixed=["zz"])

@@ -253,7 +253,7 @@ def _seeds_map(d: Path) -> list[Path]:
 
 
 def _seeds_fbrec(d: Path) -> list[Path]:
-    from facebank.live.recording import Recorder
+    from facebank.formats.fbrec import Recorder
 
     rng = np.random.default_rng(0)
     path = d / "s.fbrec"
@@ -298,7 +298,7 @@ def _read_map(path: Path):
 
 
 def _read_fbrec(path: Path):
-    from facebank.live.recording import read_recording
+    from facebank.formats.fbrec import read_recording
 
     rec = read_recording(path)
     return rec.take if rec.n_frames else rec

@@ -307,7 +307,7 @@ def test_status_line_and_bind_errors():
 
 def test_recording_during_a_session(tmp_path, rx):
     from facebank.formats import read_take
-    from facebank.live.recording import Recorder, read_recording
+    from facebank.formats.fbrec import Recorder, read_recording
 
     bank, mmap = small_bank(), small_map()
     srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=rx.address, filter="none")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from facebank.errors import FacebankError
-from facebank.neutral import estimate_neutral
+from facebank.neutral import carry_neutral, estimate_neutral
 from facebank.take import Take
 
 
@@ -97,3 +97,19 @@ def test_errors_name_the_problem():
     pos[:, 1] = np.nan
     with pytest.raises(FacebankError, match="marker brow has no valid sample"):
         estimate_neutral(take.with_positions(pos))
+
+
+def test_carry_neutral_maps_a_rest_take_into_another_head_frame():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    rest = rng.uniform(-50, 50, (6, 3))
+    names = [f"m{i}" for i in range(6)]
+    R = Rotation.from_euler("xyz", [3, -5, 8], degrees=True).as_matrix()
+    other = rest @ R.T + [4.0, -2.0, 7.0]  # the same face in the other take's head frame
+    pos = np.repeat(other[None], 50, axis=0)
+    pos[10:30, 4:] += [0.0, -6.0, 0.0]  # expressions on the non-stable markers
+    take = Take(names=tuple(names), positions=pos, rate=60.0, units="mm")
+    np.testing.assert_allclose(carry_neutral(rest, names, take, names[:4]), other, atol=1e-4)
+    with pytest.raises(FacebankError, match="need 3 stable markers in both takes"):
+        carry_neutral(rest, names, take, ["m0", "zz"])

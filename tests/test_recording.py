@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from facebank.errors import FacebankError
-from facebank.live.recording import Recorder, WavFeeder, read_recording, read_wav, write_wav
+from facebank.formats.fbrec import Recorder, read_recording, read_wav, write_wav
+from facebank.live.recording import WavFeeder
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -196,7 +197,7 @@ _CHILD = textwrap.dedent("""
     import sys, time
     import numpy as np
     sys.path.insert(0, sys.argv[2])
-    from facebank.live.recording import Recorder
+    from facebank.formats.fbrec import Recorder
     rate = 200.0
     rec = Recorder(sys.argv[1], markers=["a", "b", "c"], dims=3, names=["w0", "w1"], units="mm", rate=rate,
                    flush_interval=0.25)

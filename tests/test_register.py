@@ -256,7 +256,8 @@ def test_shipped_animface_map_is_reproducible(ict_dir, animface_dir, tmp_path):
         assert (a.vertex, a.triangle) == (b.vertex, b.triangle), a.name
         np.testing.assert_allclose(a.barycentric or (1, 0, 0), b.barycentric or (1, 0, 0), atol=1e-6)
         assert a.gain == (1.0, 1.0, 1.0)  # the protocol leaves gains at 1
-    np.testing.assert_allclose(ratio_vector(mmap), ratio_vector(again), rtol=1e-4)
+    # the alternation stops when no ratio moves by 1e-3: ratios agree to a few times that
+    np.testing.assert_allclose(ratio_vector(mmap), ratio_vector(again), atol=5e-3)
     take = read_c3d(animface_dir / "CheeksMoCap.c3d")
     assert set(mmap.names) == set(take.names) and len(mmap.names) == 41
     assert mmap.extra["stabilise"]["markers"] == ["ForeHead_L", "ForeHead_M", "ForeHead_R", "NoseTop"]

@@ -10,7 +10,7 @@ import pytest
 
 from facebank.errors import FacebankError
 from facebank.formats.weights import read_weights_csv
-from facebank.live.recording import Recorder, read_recording, read_wav
+from facebank.formats.fbrec import Recorder, read_recording, read_wav
 from facebank.live.replay import apply_edits, read_edits, replay
 from facebank.names import arkit_names
 from facebank.retarget import retarget

@@ -249,22 +249,31 @@ class TestSubBanks:
         truth[self.bank.index("blink_L")] = 0.4
         e = self.binding.design(self.bank) @ truth
         e[12:] = 0.0  # the lower face does not move
+        from facebank import Take
+        from facebank.options import SolveOptions
+        from facebank.pipeline import FramePipeline
+
+        pipe = FramePipeline(self.bank, self.binding, regions=sb)  # each region solved on its own
+        p0 = self.binding.points(self.bank.neutral)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            w, results = sb.solve(e, self.binding.names)
-        assert all(r.status == 0 for r in results)
+            fr = pipe.stream(neutral=p0).step(p0 + e.reshape(-1, 3), 0.0)
+        assert fr.status == 0
+        w = fr.solve_weights
         np.testing.assert_allclose(sb.region_weights_of(w, "lower"), 0.0, atol=1e-9)
         np.testing.assert_allclose(sb.region_weights_of(w, "upper"), [0.7, 0.0, 0.4], atol=1e-6)
         pos = sb.bank.neutral + np.tensordot(w, sb.bank.deltas, axes=1)
         only_lower = sb.blend[1] == 1.0
         assert only_lower.any()
         np.testing.assert_array_equal(pos[only_lower], self.bank.neutral[only_lower])
-        # the take path agrees with the frame path
+        # the take path agrees with the frame path, and keeps every frame's status
+        take = Take(names=self.binding.names, positions=np.stack([p0 + e.reshape(-1, 3), p0]), rate=30, units="cm")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            wt = sb.solve_take(np.stack([e, 0 * e]), self.binding.names)
-        np.testing.assert_allclose(wt[0], w, atol=1e-9)
-        np.testing.assert_allclose(wt[1], 0, atol=1e-12)
+            res = pipe.take(take, SolveOptions(neutral=1))
+        assert res.solve.status.tolist() == [0, 0]
+        np.testing.assert_allclose(res.weights[0], w, atol=1e-5)  # float32 take samples
+        np.testing.assert_allclose(res.weights[1], 0, atol=1e-12)
 
     def test_errors(self):
         with pytest.raises(FacebankError, match="unknown marker 'nose'"):

@@ -185,3 +185,9 @@ def test_latin1_marker_names_keep_their_letters(tmp_path):
     with pytest.warns(UserWarning, match=r"x\.trc: byte \d+ is not UTF-8; the file is read as Latin-1"):
         take = read_trc(p)
     assert take.names == ("M\u00e2choire", "B")
+
+
+def test_a_folder_is_not_a_take(tmp_path):
+    (tmp_path / "dir.trc").mkdir()
+    with pytest.raises(FacebankError, match=r"dir\.trc: not a regular file"):
+        read_take(tmp_path / "dir.trc")

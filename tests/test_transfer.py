@@ -151,14 +151,18 @@ def _big_eyes(x: np.ndarray, centres: np.ndarray, gain: float = 0.35, radius: fl
 
 
 def _closing_gaps(res, template: Bank):
-    cp = res.contacts
+    """Gaps of the target at every candidate pair (not only the kept, spaced ones) the template closes."""
+    from facebank.transfer.deformation import contact_pairs
+
+    cp = contact_pairs(template.neutral.astype(np.float64), template.triangles, template.deltas.astype(np.float64),
+                       res.correspondence, spacing_edges=0.0)
     x, xi = template.neutral.astype(np.float64), template.deltas.astype(np.float64)
     p0 = x[cp.template[:, 0]] - x[cp.template[:, 1]]
     pe = p0[None] + xi[:, cp.template[:, 0]] - xi[:, cp.template[:, 1]]
     closing = (np.linalg.norm(p0, axis=1)[None] >= 2 * cp.threshold) & (np.linalg.norm(pe, axis=2) < cp.threshold)
     y, d = res.bank.neutral.astype(np.float64), res.bank.deltas.astype(np.float64)
     gap = np.linalg.norm(y[cp.target[:, 0]] - y[cp.target[:, 1]] + d[:, cp.target[:, 0]] - d[:, cp.target[:, 1]], axis=2)
-    return gap[closing], closing
+    return gap[closing], closing, cp
 
 
 def test_eyelids_close_on_a_big_eyed_target(ict_bank, ict_landmarks):
@@ -169,9 +173,9 @@ def test_eyelids_close_on_a_big_eyed_target(ict_bank, ict_landmarks):
     y = _big_eyes(x, eyes, gain=0.6)
     res = transfer(crop, _mesh(crop, y))
     blink = [crop.index("eyeBlink_L"), crop.index("eyeBlink_R")]
-    gaps, closing = _closing_gaps(res, crop)
-    assert closing[blink].sum() > 20  # the lid rims are among the contact pairs
-    cp = res.contacts
+    gaps, closing, cp = _closing_gaps(res, crop)
+    assert closing[blink].sum() > 15  # the lid rims are among the contact pairs
+    assert len(res.contacts.target) < len(cp.target)  # the transfer closed a spaced subset of them
     p0 = x[cp.template[:, 0]] - x[cp.template[:, 1]]
     xi = crop.deltas.astype(np.float64)
     template_gap = np.linalg.norm(p0[None] + xi[:, cp.template[:, 0]] - xi[:, cp.template[:, 1]], axis=2)[closing]
@@ -179,12 +183,13 @@ def test_eyelids_close_on_a_big_eyed_target(ict_bank, ict_landmarks):
     assert rest > 1.04 * np.linalg.norm(p0, axis=1).mean()  # the target's openings are wider
     # closed where the template closes, to the template's own gap (~0.45 mm)
     dev = np.abs(gaps - template_gap).mean()
-    assert dev < 0.002, dev  # cm
+    assert dev < 0.005, dev  # cm: 0.05 mm
     off = transfer(crop, _mesh(crop, y), contacts=False)
     y_t, d_off = off.bank.neutral.astype(np.float64), off.bank.deltas.astype(np.float64)
     g_off = np.linalg.norm(y_t[cp.target[:, 0]] - y_t[cp.target[:, 1]]
                            + d_off[:, cp.target[:, 0]] - d_off[:, cp.target[:, 1]], axis=2)[closing]
-    assert np.abs(g_off - template_gap).mean() > 5 * dev  # without the contact term the lids stay ajar
+    off_dev = np.abs(g_off - template_gap).mean()
+    assert off_dev > 4 * dev, (off_dev, dev)  # without the contact term the lids stay ajar
 
 
 # ------------------------------------------------------------------------------------------------

@@ -467,7 +467,7 @@ def test_live_server_publishes_through_the_viewer(demo):
 
 
 def test_timeline_from_a_recorded_session(demo, tmp_path):
-    from facebank.live.recording import Recorder
+    from facebank.formats.fbrec import Recorder
 
     names = demo.bank.names
     path = tmp_path / "s.fbrec"

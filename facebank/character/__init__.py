@@ -15,6 +15,8 @@ Schema (every table but the bank and the markers is optional)::
     [bank]
     source = "../data/ict-facekit"      # folder of OBJs (one expression a file) or a .glb/.gltf
     neutral = "generic_neutral_mesh"    # the neutral's file stem (OBJ folders; default "neutral")
+    # mesh = ["Head", "Teeth"]          # glTF/VRM avatars: the meshes to read (default: all that share
+                                        #   target names with the main one, joined into one bank)
     leave_out = ["PupilDilate_L", "PupilDilate_R"]   # expressions dropped from the character
 
     [markers.Chin]                      # inline map: the same schema as a map file

@@ -37,10 +37,13 @@ Bounds = tuple[tuple[str, float | None, float | None, float | None], ...]
 
 @dataclass(frozen=True)
 class BankSource:
-    """Where a bank comes from: ``path`` (folder of OBJs or .glb/.gltf) and the neutral's stem."""
+    """Where a bank comes from: ``path`` (folder of OBJs, .glb/.gltf/.vrm), the neutral's stem (OBJ folders)
+    and, for a glTF avatar, the meshes to read (names, node names or indices; default: every mesh with
+    morph targets that shares target names with the main one, joined into one bank)."""
 
     path: Path
     neutral: str = "neutral"
+    mesh: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -271,11 +274,13 @@ def load_source(src: BankSource, units: str, where: str, ctx: Ctx | None = None)
     if path.is_dir():
         from ..formats.obj import load_bank
 
+        if src.mesh:
+            fail(f"mesh = {list(src.mesh)!r} chooses meshes of a glTF file; {path} is a folder of OBJs")
         return load_bank(path, neutral=src.neutral)
     if path.suffix.lower() in (".glb", ".gltf", ".vrm") and path.is_file():
         from ..formats.gltf import read_bank_gltf
 
-        return read_bank_gltf(path, units=units)
+        return read_bank_gltf(path, units=units, mesh=list(src.mesh) or None)
     if not path.exists():
         fail(f"{path} does not exist (expected a folder of OBJs or a .glb/.gltf file)")
     fail(f"{path}: expected a folder of OBJs or a .glb/.gltf file")
@@ -292,8 +297,13 @@ def _raise(msg: str):
 def _bank_source(t: Mapping, where: str, ctx: Ctx) -> BankSource:
     if "source" not in t:
         ctx.fail(f"{where}.source", "missing: the bank's folder of OBJs or .glb file")
+    mesh = t.get("mesh", [])
+    if isinstance(mesh, (str, int)) and not isinstance(mesh, bool):
+        mesh = [mesh]
+    if not isinstance(mesh, list) or not all(isinstance(m, (str, int)) and not isinstance(m, bool) for m in mesh):
+        ctx.fail(f"{where}.mesh", f"expected a mesh name or index, or a list of them, got {mesh!r}")
     return BankSource(path=ctx.path(ctx.str_(t["source"], f"{where}.source")),
-                      neutral=ctx.str_(t.get("neutral", "neutral"), f"{where}.neutral"))
+                      neutral=ctx.str_(t.get("neutral", "neutral"), f"{where}.neutral"), mesh=tuple(mesh))
 
 
 def _map(data: Mapping, ctx: Ctx) -> MarkerMap:
@@ -646,7 +656,7 @@ def _accessories(t: Any, bank: Bank, units: str, driver_pool: Sequence[str], ctx
         if kind == "rigid":
             rigid.append(_rigid(a, w, aname, bank, ctx))
             continue
-        ctx.table(a, w, ("kind", "source", "neutral", "bounds", "drivers"))
+        ctx.table(a, w, ("kind", "source", "neutral", "mesh", "bounds", "drivers"))
         abank = load_source(_bank_source(a, w, ctx), units, f"{w}.source", ctx)
         ab = parse_bounds(a["bounds"], f"{w}.bounds", abank.names, ctx) if "bounds" in a else ()
         banks[aname] = apply_bounds(abank, ab)
@@ -696,7 +706,7 @@ def parse_spec(data: Mapping[str, Any], *, source: str = "<character>", base: st
     name = ctx.str_(data.get("name", path.stem if path else "character"), "name")
     if "bank" not in data:
         ctx.fail("bank", "missing: a [bank] table with source = folder of OBJs or .glb file")
-    bt = ctx.table(data["bank"], "bank", ("source", "neutral", "leave_out"))
+    bt = ctx.table(data["bank"], "bank", ("source", "neutral", "mesh", "leave_out"))
     bank_source = _bank_source(bt, "bank", ctx)
     mmap = _map(data, ctx)
     if bank is None:

@@ -22,10 +22,13 @@ def add_bank_arguments(p: argparse.ArgumentParser) -> None:
                    help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
     p.add_argument("--map", dest="map", metavar="MAP.toml",
                    help="marker map (TOML); not with a character file, which brings its own")
+    p.add_argument("--mesh", action="append", metavar="NAME",
+                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: every mesh that shares "
+                        "target names with the main one, joined)")
 
 
-def load_bank_any(path: str | Path, neutral: str = "neutral") -> Bank:
-    """A bank from a folder of OBJs or a glTF/GLB file (``facebank.character.load_source``)."""
+def load_bank_any(path: str | Path, neutral: str = "neutral", mesh=None) -> Bank:
+    """A bank from a folder of OBJs or a glTF/GLB/VRM file (``facebank.character.load_source``)."""
     from ..character.schema import BankSource, load_source
 
     path = Path(path)
@@ -33,7 +36,7 @@ def load_bank_any(path: str | Path, neutral: str = "neutral") -> Bank:
         raise FacebankError(f"{path}: no such file or folder")
     if path.is_file() and path.suffix.lower() == ".toml":
         raise FacebankError(f"{path}: a character file is not a bank here; pass its bank's folder or .glb")
-    return load_source(BankSource(path, neutral), "cm", str(path))
+    return load_source(BankSource(path, neutral, tuple(mesh or ())), "cm", str(path))
 
 
 def load_inputs(args: argparse.Namespace) -> tuple[Bank, MarkerMap | None, object | None]:
@@ -49,9 +52,11 @@ def load_inputs(args: argparse.Namespace) -> tuple[Bank, MarkerMap | None, objec
         if getattr(args, "map", None):
             raise FacebankError(f"--map: {path} is a character file and brings its own map; "
                                 "change its map = ... (or pass a bank folder with --map)")
+        if getattr(args, "mesh", None):
+            raise FacebankError(f"--mesh: {path} is a character file; choose meshes with its [bank] mesh = ...")
         character = load_character(path)
         return character.solve_bank(), character.marker_map, character
-    bank = load_bank_any(path, args.neutral)
+    bank = load_bank_any(path, args.neutral, getattr(args, "mesh", None))
     mmap = None
     if getattr(args, "map", None):
         from ..formats.maptoml import read_map
@@ -60,16 +65,18 @@ def load_inputs(args: argparse.Namespace) -> tuple[Bank, MarkerMap | None, objec
     return bank, mmap, None
 
 
-def load_face(path: str | Path, neutral: str = "neutral"):
+def load_face(path: str | Path, neutral: str = "neutral", mesh=None):
     """(face bank, character or None) for the commands that take weights: a bank, or a character file
     whose face bank (splits, sub-banks) the weights index."""
     p = Path(path)
     if p.suffix.lower() == ".toml" and p.is_file():
         from ..character import load_character
 
+        if mesh:
+            raise FacebankError(f"--mesh: {p} is a character file; choose meshes with its [bank] mesh = ...")
         ch = load_character(p)
         return ch.rig().bank, ch
-    return load_bank_any(p, neutral), None
+    return load_bank_any(p, neutral, mesh), None
 
 
 # ---------------------------------------------------------------------------------------------- options

@@ -38,6 +38,8 @@ def register(sub) -> None:
                        description="Greedy optimal-design marker placement; writes the markers as a map.")
     p.add_argument("bank", metavar="BANK", help="folder of OBJ expressions, .glb/.gltf, or a character .toml")
     p.add_argument("--neutral", default="neutral", metavar="NAME", help="neutral OBJ stem (ICT: generic_neutral_mesh)")
+    p.add_argument("--mesh", action="append", metavar="NAME",
+                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: all that share target names)")
     p.add_argument("-k", type=int, default=68, help="number of markers (default 68)")
     p.add_argument("-o", "--out", default="advised-map.toml", metavar="MAP.toml", help="map to write")
     p.add_argument("--criterion", choices=["D", "E"], default="D",
@@ -71,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         units = ch.marker_map.units
         compare = compare or ch.marker_map
     else:
-        bank = load_bank_any(path, args.neutral)
+        bank = load_bank_any(path, args.neutral, args.mesh)
     if args.k < 1:
         raise FacebankError(f"advise: -k must be >= 1, got {args.k}")
     cand = candidate_vertices(bank, allowed=_vertex_list(args.candidates, "candidates"),

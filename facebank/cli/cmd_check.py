@@ -16,6 +16,8 @@ def register(sub) -> None:
                    help="character .toml, or a bank (folder of OBJs, .glb) together with --map")
     p.add_argument("--map", metavar="MAP.toml", help="marker map, when CHARACTER is a bank")
     p.add_argument("--neutral", default="neutral", metavar="NAME", help="neutral OBJ stem of a bank folder")
+    p.add_argument("--mesh", action="append", metavar="NAME",
+                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: all that share target names)")
     p.add_argument("--dims", type=int, choices=[2, 3], help="axes per marker (default: the character's, else 3)")
     p.add_argument("--threshold", type=float, default=0.95,
                    help="|cos| above which two expressions count as nearly indistinguishable (default 0.95)")
@@ -63,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
             raise FacebankError(f"check: {path} is not a character .toml; give a bank with --map MAP.toml")
         from ..formats.maptoml import read_map
 
-        bank = load_bank_any(path, args.neutral)
+        bank = load_bank_any(path, args.neutral, args.mesh)
         binding = read_map(args.map).bind(bank)
         dims = args.dims or 3
         head = f"bank {path}: {bank.n_expressions} expressions, map {args.map}: {binding.n_markers} markers"

@@ -23,6 +23,8 @@ def register(sub) -> None:
                    help="head motion to animate (default: head.csv beside WEIGHTS when present)")
     p.add_argument("--neutral", default="neutral", metavar="NAME",
                    help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
+    p.add_argument("--mesh", action="append", metavar="NAME",
+                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: all that share target names)")
     p.add_argument("-o", "--out", default="facebank-out/export", metavar="OUTDIR", help="output folder")
     p.add_argument("--glb", action="store_true", help="the animated character as GLB (the default)")
     p.add_argument("--gltf", action="store_true", help="the animated character as .gltf + .bin")
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = check_output_dir(args.out)
     names, times, weights = read_weights(args.weights)
-    bank, character = load_face(args.bank, args.neutral)
+    bank, character = load_face(args.bank, args.neutral, args.mesh)
     w, dropped, undriven = conform_weights(names, weights, bank.names)
     if len(undriven) == bank.n_expressions:
         raise FacebankError(f"{args.weights}: none of its {len(names)} columns ({', '.join(names[:4])}...) "

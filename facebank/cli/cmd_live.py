@@ -125,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
         if feed is not None and viewer is None:
             feed.start()
         if args.record:
-            from ..live.recording import Microphone, Recorder, WavFeeder
+            from ..formats.fbrec import Recorder
+            from ..live.recording import Microphone, WavFeeder
 
             fields = server.recorder_fields()
             recorder = Recorder(args.record, markers=fields["markers"], dims=fields["dims"], names=fields["names"],

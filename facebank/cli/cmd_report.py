@@ -20,6 +20,8 @@ def register(sub) -> None:
     p.add_argument("--bank", metavar="BANK", help="folder of OBJ expressions, a .glb/.gltf or a character .toml "
                    "(for residuals)")
     p.add_argument("--neutral", default="neutral", metavar="NAME", help="stem of the neutral OBJ in BANK")
+    p.add_argument("--mesh", action="append", metavar="NAME",
+                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: all that share target names)")
     p.add_argument("--map", metavar="MAP.toml", help="marker map (for residuals)")
     p.add_argument("--neutral-frame", type=int, metavar="N", help="frame of TAKE holding the neutral face")
     p.add_argument("--stabilise", metavar="M1,M2,...", help="stable markers (default: the map's)")
@@ -62,7 +64,6 @@ def run(args: argparse.Namespace) -> int:
             kw["filtered_take"] = lowpass(take, args.lowpass)
         if args.bank:
             from ..names import conform_weights
-            from ..options import SolveOptions
             from ..pipeline import FramePipeline
             from ._common import load_bank_any
 
@@ -76,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
             else:
                 from ..formats.maptoml import read_map
 
-                pipe = FramePipeline.from_map(load_bank_any(args.bank, args.neutral), read_map(args.map),
+                pipe = FramePipeline.from_map(load_bank_any(args.bank, args.neutral, args.mesh), read_map(args.map),
                                               dims=min(take.dims, 3))
             opts = pipe.options.override(
                 neutral=args.neutral_frame, lowpass_hz=args.lowpass,

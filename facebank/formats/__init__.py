@@ -23,6 +23,8 @@ def read_take(path: str | os.PathLike, **options) -> Take:
     ext = path.suffix.lower()
     if not path.exists():
         raise FacebankError(f"{path}: no such file")
+    if not path.is_file():
+        raise FacebankError(f"{path}: not a regular file (a folder or a device), expected a take file")
     if ext == ".trc":
         from .trc import read_trc
 
@@ -36,7 +38,7 @@ def read_take(path: str | os.PathLike, **options) -> Take:
 
         return read_csv_take(path, **options)
     if ext == ".fbrec":
-        from ..live.recording import read_recording
+        from .fbrec import read_recording
 
         return read_recording(path).take
     raise FacebankError(f"{path}: unknown take format {ext!r}, expected one of {', '.join(TAKE_FORMATS)}")

@@ -271,6 +271,9 @@ def _labels(r: _Reader, k: int) -> tuple[str, ...]:
         warnings.warn(f"{r.src}: POINT:LABELS: {len(empty)} point(s) have an empty label (first: point "
                       f"{empty[0] + 1}); named point<index>", stacklevel=3)
     names = [n or f"point{i + 1}" for i, n in enumerate(names)]
+    if len(names) < k:
+        warnings.warn(f"{r.src}: POINT:LABELS names {len(names)} of the {k} points; the others are named "
+                      f"point<index> (point{len(names) + 1}...)", stacklevel=3)
     names += [f"point{i + 1}" for i in range(len(names), k)]
     taken = set(names)
     first_at: dict[str, int] = {}
@@ -425,8 +428,13 @@ def _layout(r: _Reader, rate: float, data_off: int, word: int) -> tuple[int, int
             f"header word 3 ({aw_head} analog words a frame) vs ANALOG:USED x ANALOG:RATE / POINT:RATE "
             f"({aws[0]})")
     if not fits:
-        raise FacebankError(f"{r.src}: POINT:USED: the file's counts disagree ({what}) and neither fits the "
-                            f"{avail} bytes of data for {n} frames")
+        # as ezc3d does: the parameters win; the frame count check that follows refuses a file whose
+        # data is then too short
+        k, aw = ks[0], aws[0]
+        warnings.warn(f"{r.src}: the file's counts disagree ({what}) and no reading fits the {avail} bytes "
+                      f"of data for {n} frames; reading {k} points and {aw} analog words a frame",
+                      stacklevel=3)
+        return k, aw
     k, aw = fits[0]
     warnings.warn(f"{r.src}: the file's counts disagree ({what}); reading {k} points and {aw} analog "
                   f"words a frame, which fit the {avail} bytes of data", stacklevel=3)

@@ -5,6 +5,12 @@ deltas (names in ``mesh.extras.targetNames``, the convention Blender, three.js a
 solved weights become one ``weights`` animation channel and the stabilised head pose a rotation +
 translation animation of the same node. glTF is in metres: positions are converted from the bank's
 units once, here. Everything is stored as float32, as glTF requires.
+
+The read end (``read_bank_gltf``) takes avatars from other tools as banks: every mesh with morph targets
+that shares target names with the main one (face, teeth, eyes), placed by its node transforms (and a
+skinned mesh by its skin's rest pose), ``KHR_mesh_quantization`` decoded, VRM expressions as the
+expressions. It checks every JSON field and count against the bytes present before allocating, so a
+damaged file is one FacebankError naming the field.
 """
 
 from __future__ import annotations
@@ -534,10 +540,13 @@ class _Doc:
             from urllib.parse import unquote
 
             src = self.path.parent / unquote(uri)
+            if not src.is_file():  # a device or a folder is no buffer (and /dev/zero never ends)
+                raise _fail(self.path, f"{w}.uri", f"{uri!r} not found next to the file")
             try:
-                data = src.read_bytes()
+                with open(src, "rb") as fh:
+                    data = fh.read(length)
             except OSError:
-                raise _fail(self.path, f"{w}.uri", f"{uri!r} not found next to the file") from None
+                raise _fail(self.path, f"{w}.uri", f"{uri!r} cannot be read") from None
         if len(data) < length:
             raise _fail(self.path, w, f"holds {len(data)} bytes, byteLength says {length}")
         self._buffers[i] = data
@@ -1105,7 +1114,7 @@ def read_bank_gltf(path: str | os.PathLike, *, units: str = "cm",
                 else:
                     names_out.append(name)
             exprs = [e for e in exprs if e[0] in names_out and names_out.index(e[0]) == exprs.index(e)]
-        elif mesh is None:
+        else:  # no expression binds these meshes: their morph targets are the expressions
             vrm = None
     total_v = sum(len(p.positions) for p in parts)
     if vrm:

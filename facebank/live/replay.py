@@ -37,9 +37,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..bank import Bank
-from ..binding import MarkerMap
 from ..errors import FacebankError, did_you_mean
-from .recording import Recording, read_recording, write_wav
+from ..formats.fbrec import Recording, read_recording, write_wav
 
 __all__ = ["replay", "read_edits", "apply_edits", "Edits", "solve_session"]
 

@@ -9,12 +9,13 @@ every vertex, soft across overlapping borders:
 
 which is an ordinary rebuild of the *blended bank*: one expression ``<region>.<expression>`` per region
 and expression, with deltas B_g ⊙ ξ_i. ``SubBanks.bank`` is that bank, so the rebuild, exports and
-accessories need nothing new.
+accessories need nothing new. The pipeline (``facebank.pipeline``) solves each region with its own
+prepared solver over its own rows.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -127,7 +128,6 @@ class SubBanks:
     columns: tuple[np.ndarray, ...]
     banks: tuple[Bank, ...]
     bindings: tuple[Binding, ...]
-    _solvers: list = field(default_factory=list, repr=False)
 
     @classmethod
     def build(cls, bank: Bank, binding: Binding, regions: Sequence[Region]) -> "SubBanks":
@@ -184,57 +184,14 @@ class SubBanks:
             out += [m for m in r.markers if m not in out]
         return tuple(out)
 
-    def _prepared(self, dims: int, **options):
-        from ..solve import Solver
-
-        key = (dims, tuple(sorted(options.items())))
-        for k, s in self._solvers:
-            if k == key:
-                return s
-        solvers = [Solver.from_binding(b, bd, dims=dims, **options) for b, bd in zip(self.banks, self.bindings)]
-        self._solvers.append((key, solvers))
-        return solvers
-
     def _rows(self, names: Sequence[str], g: int, dims: int) -> np.ndarray:
+        """Rows of region ``g``'s markers in a solve over the markers ``names`` (marker-major, D each)."""
         pos = {n: i for i, n in enumerate(names)}
         missing = [m for m in self.regions[g].markers if m not in pos]
         if missing:
             raise FacebankError(f"sub-bank {self.regions[g].name!r}: markers {missing} are not in the input")
         k = np.array([pos[m] for m in self.regions[g].markers])
         return (k[:, None] * dims + np.arange(dims)).ravel()
-
-    def solve(self, e: np.ndarray, names: Sequence[str], *, dims: int = 3, **options):
-        """Solve every region for one frame.
-
-        Parameters
-        ----------
-        e : ndarray of shape (K*D,)
-            Marker displacements, marker-major, for the markers ``names`` (NaN where missing).
-        names : sequence of str, length K
-
-        Returns
-        -------
-        weights : ndarray of shape (N_blended,), float64 — weights of ``self.bank``
-        results : list of SolveResult, one per region (status, message, path kept)
-        """
-        e = np.asarray(e, dtype=np.float64).ravel()
-        out = np.zeros(self.bank.n_expressions)
-        results = []
-        for g, s in enumerate(self._prepared(dims, **options)):
-            res = s.solve(e[self._rows(names, g, dims)])
-            out[self.columns[g]] = res.weights
-            results.append(res)
-        return out, results
-
-    def solve_take(self, e: np.ndarray, names: Sequence[str], *, dims: int = 3, **options) -> np.ndarray:
-        """Solve every region for T frames: e (T, K*D) -> weights (T, N_blended), float64."""
-        e = np.asarray(e, dtype=np.float64)
-        e = e.reshape(e.shape[0], -1)
-        out = np.zeros((e.shape[0], self.bank.n_expressions))
-        for g, s in enumerate(self._prepared(dims, **options)):
-            res = s.solve_take(e[:, self._rows(names, g, dims)])
-            out[:, self.columns[g]] = res.weights
-        return out
 
     def region_weights_of(self, weights: np.ndarray, region: str) -> np.ndarray:
         """The slice of blended-bank weights (..., N_blended) that belongs to ``region``."""

@@ -50,8 +50,11 @@ class TransferResult:
     contacts : ContactPairs or None
         Pairs across openings whose open/closed state was kept.
     timing : TransferTiming
-        Seconds: ``correspondence``, then the transfer's setup, factorisation and per-expression solves.
+        Seconds of the transfer: setup, factorisation, contact patch, per-expression solves.
     correspondence_seconds : float
+        Seconds finding the correspondence (similarity, registration, location on the template).
+    analysis_seconds : float
+        Seconds finding the rigid parts and the contact pairs in the template.
     """
 
     bank: Bank
@@ -60,11 +63,13 @@ class TransferResult:
     contacts: ContactPairs | None
     timing: TransferTiming
     correspondence_seconds: float
+    analysis_seconds: float = 0.0
 
     @property
     def total_seconds(self) -> float:
         t = self.timing
-        return self.correspondence_seconds + t.setup + t.factorisation + t.contacts + sum(t.per_expression)
+        return (self.correspondence_seconds + self.analysis_seconds + t.setup + t.factorisation + t.contacts
+                + sum(t.per_expression))
 
 
 def _target_mesh(target, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -84,7 +89,7 @@ def _target_mesh(target, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[int]] | None = None,
              rigid: str | Sequence[Sequence[int]] = "auto", contacts: bool = True,
-             region: np.ndarray | None = None, anchor: float = 1e-2,
+             region: np.ndarray | None = None, anchor: float = 0.1,
              registration: dict | None = None, source: str | None = None, progress=None) -> TransferResult:
     """Carry every expression of ``template`` onto the ``target`` neutral.
 
@@ -148,6 +153,7 @@ def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[in
     corr = correspond(x, stris, y, ttris, pairs=pr, registration=reg_opts,
                       region=None if region is None else np.asarray(region, dtype=np.int64))
     t_corr = time.perf_counter() - t0
+    t0 = time.perf_counter()
     if rigid == "auto":
         parts = rigid_parts(x, stris, xi, corr, ttris)
     elif rigid == "none" or rigid is None:
@@ -158,6 +164,7 @@ def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[in
     if contacts:
         excl = np.concatenate([p.template for p in parts]) if parts else None
         cps = contact_pairs(x, stris, xi, corr, exclude=excl)
+    t_analysis = time.perf_counter() - t0
     d_al, timing = deformation_transfer(x, stris, xi, corr, ttris, rigid=parts, contacts=cps, anchor=anchor,
                                         progress=progress)
     deltas = corr.to_target_frame(d_al)
@@ -165,7 +172,7 @@ def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[in
                 lo=template.lo, hi=template.hi, rest=template.rest, uvs=uvs,
                 source=source or f"transfer of {template.source}")
     return TransferResult(bank=bank, correspondence=corr, rigid=tuple(parts), contacts=cps, timing=timing,
-                          correspondence_seconds=t_corr)
+                          correspondence_seconds=t_corr, analysis_seconds=t_analysis)
 
 
 def _named_rigid(parts: list[np.ndarray], corr: Correspondence, ttris: np.ndarray) -> list[RigidPart]:

@@ -110,10 +110,10 @@ def _ring_neighbours(n: int, tris: np.ndarray, rings: int) -> sp.csr_matrix:
 
 def contact_pairs(template: np.ndarray, template_triangles: np.ndarray, deltas: np.ndarray,
                   corr: Correspondence, *, exclude: np.ndarray | None = None, threshold: float | None = None,
-                  rings: int = 4, max_pairs: int = 4000) -> ContactPairs:
+                  rings: int = 4, spacing_edges: float = 1.0, max_pairs: int = 4000) -> ContactPairs:
     """Pairs of template vertices, more than ``rings`` edges apart, that are closer than ``threshold``
     in some expression and more than twice as far in the neutral: the rims of the eyelids, and of the
-    lips where the neutral's mouth is open. Each vertex is in at most one pair. ``threshold`` defaults to a quarter of the
+    lips where the neutral's mouth is open. Pairs are kept ``spacing_edges`` median edges apart. ``threshold`` defaults to a quarter of the
     median edge length."""
     n = len(template)
     if threshold is None:
@@ -143,12 +143,18 @@ def contact_pairs(template: np.ndarray, template_triangles: np.ndarray, deltas: 
     # (ICT's lips) are left to the gradients, which open them as the template does
     changes = gaps[0] > 2 * threshold
     pairs, gmin = pairs[changes], gaps.min(axis=0)[changes]
-    used = np.zeros(n, bool)
+    # one pair per ``spacing`` along a rim: closing those closes the rim between them (the correction is
+    # smooth), and the closing solve costs in proportion to the pairs kept
+    e = edges_of(template_triangles)
+    spacing = spacing_edges * float(np.median(np.linalg.norm(template[e[:, 0]] - template[e[:, 1]], axis=1)))
+    tree = cKDTree(template)
+    blocked = np.zeros(n, bool)
     keep = []
     for k in np.argsort(gmin, kind="stable"):
         a, b = pairs[k]
-        if not used[a] and not used[b]:
-            used[a] = used[b] = True
+        if not blocked[a] and not blocked[b]:
+            for v in (a, b):
+                blocked[tree.query_ball_point(template[v], spacing)] = True
             keep.append(k)
         if len(keep) >= max_pairs:
             break
@@ -158,23 +164,30 @@ def contact_pairs(template: np.ndarray, template_triangles: np.ndarray, deltas: 
     return ContactPairs(template=tp[ok], target=tg[ok], threshold=threshold)
 
 
-def source_gradients(x: np.ndarray, xd: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """Deformation gradients S (F, 3, 3) taking each rest triangle of ``x`` to ``xd`` (Sumner's frame:
-    two edges and the scaled normal n / sqrt|n|); identity on degenerate triangles."""
+def _frames(p: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Sumner's triangle frames (F, 3, 3): columns = two edges and the scaled normal n / sqrt|n|."""
+    e1 = p[tris[:, 1]] - p[tris[:, 0]]
+    e2 = p[tris[:, 2]] - p[tris[:, 0]]
+    n = np.cross(e1, e2)
+    n = n / np.sqrt(np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300))
+    return np.stack([e1, e2, n], axis=2)
 
-    def frame(p):
-        e1 = p[tris[:, 1]] - p[tris[:, 0]]
-        e2 = p[tris[:, 2]] - p[tris[:, 0]]
-        n = np.cross(e1, e2)
-        n = n / np.sqrt(np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300))
-        return np.stack([e1, e2, n], axis=2)
 
-    v = frame(x)
+def _rest_inverse(x: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    v = _frames(x, tris)
     det = np.linalg.det(v)
     ok = np.abs(det) > 1e-18 * max(float(np.abs(x).max()), 1.0) ** 3
     vinv = np.zeros_like(v)
     vinv[ok] = np.linalg.inv(v[ok])
-    s = frame(xd) @ vinv
+    return vinv, ok
+
+
+def source_gradients(x: np.ndarray, xd: np.ndarray, tris: np.ndarray, rest=None) -> np.ndarray:
+    """Deformation gradients S (F, 3, 3) taking each rest triangle of ``x`` to ``xd`` (Sumner's frame:
+    two edges and the scaled normal n / sqrt|n|); identity on degenerate triangles. ``rest`` is
+    ``_rest_inverse(x, tris)``, computed once for every expression."""
+    vinv, ok = rest if rest is not None else _rest_inverse(x, tris)
+    s = _frames(xd, tris) @ vinv
     s[~ok] = np.eye(3)
     return s
 
@@ -182,7 +195,7 @@ def source_gradients(x: np.ndarray, xd: np.ndarray, tris: np.ndarray) -> np.ndar
 def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, deltas: np.ndarray,
                          corr: Correspondence, target_triangles: np.ndarray, *,
                          rigid: list[RigidPart] = (), contacts: ContactPairs | None = None,
-                         anchor: float = 1e-2, progress=None) -> tuple[np.ndarray, TransferTiming]:
+                         anchor: float = 0.1, patch_radius: float = 3.0, progress=None) -> tuple[np.ndarray, TransferTiming]:
     """Carry N template expressions onto the target; returns deltas (N, Vt, 3), template frame.
 
     For expression e, with G_t the target triangle t's gradient operator, J_t = G_t Y its rest
@@ -194,8 +207,9 @@ def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, d
                     template closes in expression e
 
     over the non-rigid target vertices (h: the target's mean edge length). The matrix K of the
-    objective is factorised once; the constraints are met by a P x P Schur-complement solve on
-    K^-1 B^T, computed once with the same factors. The anchor fixes each part's translation (the
+    objective is factorised once; the constraints are met by the smallest K-energy correction on a
+    patch of ``patch_radius`` x h around the pairs (its own small factorisation, also made once): a
+    P x P Schur-complement solve on K_pp^-1 B^T per expression. The anchor fixes each part's translation (the
     gradients alone leave it free); when the target is the template (or a similarity of it) every
     term is zero at the template's own deltas, so those come back exactly.
     """
@@ -233,29 +247,37 @@ def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, d
     lu = splu(kf, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     timing.factorisation = time.perf_counter() - t1
     if cp is not None:
-        # Z = K^-1 B^T for the pair-difference rows B (P, Vfree), with the same factorisation: closing an
-        # expression's pairs is then a P x P solve (the smallest change of the K-energy that closes them)
+        # the closing correction is local: it lives on a patch around the pairs (zero at its border), so
+        # Z = K_pp^-1 B^T is one small factorisation made once; closing an expression's pairs is then a
+        # P x P solve (the smallest change of the K-energy that closes them)
+        t2 = time.perf_counter()
+        ends = np.unique(cp.target.ravel())
+        near = cKDTree(y[fidx]).query_ball_point(y[ends], r=patch_radius * h)
+        patch = np.unique(np.concatenate([np.asarray(n, dtype=np.int64) for n in near]))  # into fidx
         pos = -np.ones(vt, np.int64)
-        pos[fidx] = np.arange(len(fidx))
+        pos[fidx[patch]] = np.arange(len(patch))
         m = len(cp.target)
         bmat = sp.csr_matrix((np.r_[np.ones(m), -np.ones(m)],
                               (np.r_[np.arange(m), np.arange(m)], np.r_[pos[cp.target[:, 0]], pos[cp.target[:, 1]]])),
-                             shape=(m, len(fidx)))
-        t2 = time.perf_counter()
-        z = lu.solve(np.ascontiguousarray(bmat.T.toarray()))
+                             shape=(m, len(patch)))
+        lu_p = splu(kf[patch][:, patch].tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                    options={"SymmetricMode": True})
+        z = lu_p.solve(np.ascontiguousarray(bmat.T.toarray()))
         schur = bmat @ z
+        patch_vertices = fidx[patch]
         timing.contacts = time.perf_counter() - t2
     out = np.zeros((n_expr, vt, 3))
     x = template
     rest_frame_tris = template_triangles[used]
     pos_in_used = np.searchsorted(used, fmap)
+    rest = _rest_inverse(x, rest_frame_tris)
     if cp is not None:
         p0 = x[cp.template[:, 0]] - x[cp.template[:, 1]]
         n0 = np.linalg.norm(p0, axis=1)
     for ei in range(n_expr):
         te = time.perf_counter()
         xi = deltas[ei]
-        s = source_gradients(x, x + xi, rest_frame_tris)[pos_in_used]
+        s = source_gradients(x, x + xi, rest_frame_tris, rest)[pos_in_used]
         s[:, [0, 1, 2], [0, 1, 2]] -= 1.0
         bt = np.einsum("tab,tcb->tac", jac, s).reshape(-1, 3)  # J_t (S_t - I)^T
         rhs = ga @ bt
@@ -271,7 +293,7 @@ def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, d
                 # where the template closes, the target's pair gets the template's (closed) offset
                 miss = (pe[closing] - (y[a] - y[b])) - (d[a] - d[b])
                 lam = np.linalg.solve(schur[np.ix_(closing, closing)], miss)
-                d[fidx] += z[:, closing] @ lam
+                d[patch_vertices] += z[:, closing] @ lam
         for part in rigid:
             p = x[part.template]
             q = p + xi[part.template]

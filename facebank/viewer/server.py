@@ -158,7 +158,7 @@ def load_timeline(path: str | os.PathLike, bank: Bank, marker_map: MarkerMap | B
         names, times, weights = read_weights_csv(path)
         return Timeline(times, _align_weights(bank, names, weights, str(path)), None, str(path))
     if kind == "session":
-        from ..live.recording import read_recording
+        from ..formats.fbrec import read_recording
 
         rec = read_recording(path)
         w = getattr(rec, "weights", None)

@@ -1,0 +1,309 @@
+"""The one frame pipeline (issue 9): every face runs the same stages, no option is silently ignored.
+
+Each test here failed before the pipeline existed (the bug it names), and passes through it now.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facebank import Take
+from facebank.errors import FacebankError
+from facebank.options import Noise, SolveOptions, WeightFilter
+from facebank.pipeline import FramePipeline
+
+
+def _write_character(root: Path, demo, extra: str = "", name: str = "char.toml") -> Path:
+    from facebank.formats.maptoml import write_map
+    from facebank.formats.obj import write_obj
+
+    bank = demo.bank
+    folder = root / "bank"
+    if not folder.exists():
+        folder.mkdir(parents=True)
+        write_obj(folder / "neutral.obj", bank.neutral, bank.face_sizes, bank.face_vertices)
+        for i, n in enumerate(bank.names):
+            write_obj(folder / f"{n}.obj", bank.neutral + bank.deltas[i], bank.face_sizes, bank.face_vertices)
+        write_map(root / "map.toml", demo.marker_map)
+    path = root / name
+    path.write_text(f'name = "{path.stem}"\nmap = "map.toml"\n[bank]\nsource = "bank"\n' + extra)
+    return path
+
+
+@pytest.fixture(scope="module")
+def demo():
+    from facebank.demo import build_demo
+
+    return build_demo(frames=90, occlusion=0.02, head_motion=True)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory, demo):
+    """The demo as files: a character with splits and head stabilisation, its take as TRC."""
+    from facebank.formats.trc import write_trc
+
+    root = tmp_path_factory.mktemp("pipe")
+    char = _write_character(root, demo, '[split]\nexpressions = ["mouthPucker"]\n'
+                                        '[stabilise]\nmarkers = ["Forehead_M", "Forehead_L", "Forehead_R", "Nose_Bridge"]\n')
+    take = write_trc(root / "take.trc", demo.take)
+    return root, char, take
+
+
+def _weights(out: Path) -> np.ndarray:
+    from facebank import read_weights_csv
+
+    return read_weights_csv(out / "weights.csv")[2]
+
+
+def test_character_solve_applies_every_option(scene, tmp_path):
+    """`solve CHARACTER --temporal/--smooth/--method/--stabilise/--post/--noise` each change the result
+    (before: the character path ignored them, byte-identical output, exit 0)."""
+    from facebank.cli import main
+
+    _, char, take = scene
+    assert main(["solve", str(char), str(take), "-o", str(tmp_path / "plain")]) == 0
+    plain = _weights(tmp_path / "plain")
+    for i, flags in enumerate([["--temporal", "1,3"], ["--smooth", "2"], ["--stabilise", "none"],
+                               ["--post", "gaussian:3"], ["--noise", "0.02,7"], ["--lowpass", "3"],
+                               ["--neutral-frame", "5"]]):
+        out = tmp_path / f"run{i}"
+        assert main(["solve", str(char), str(take), "-o", str(out), *flags]) == 0, flags
+        assert np.abs(_weights(out) - plain).max() > 1e-3, flags
+    # the lsq path is the same optimum by another route: equal within its tolerance, and it is the path used
+    assert main(["solve", str(char), str(take), "-o", str(tmp_path / "lsq"), "--method", "lsq"]) == 0
+    np.testing.assert_allclose(_weights(tmp_path / "lsq"), plain, atol=2e-4)
+
+
+def test_bad_options_are_refused_not_ignored(scene, tmp_path, capsys):
+    from facebank.cli import main
+
+    _, char, take = scene
+    for flags, message in [(["--temporal", "a"], "--temporal: expected MU1 or MU1,MU2"),
+                           (["--post", "median:3"], "--post: expected gaussian"),
+                           (["--post", "savgol:4"], "window must be an odd integer"),
+                           (["--noise", "x"], "--noise: expected STD"),
+                           (["--map", "m.toml"], "brings its own map"),
+                           (["--units", "mm"], "--units: only a CSV take may lack units"),
+                           (["--stabilise", "Forehead_M,Nope,Chin"], "stable markers ['Nope'] are not in the take")]:
+        assert main(["solve", str(char), str(take), "-o", str(tmp_path / "x"), *flags]) == 2, flags
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (flags, err)
+    assert not (tmp_path / "x").exists()  # nothing half-written
+    with pytest.raises(FacebankError, match="unknown option 'lowpas'"):
+        SolveOptions().override(lowpas=3)
+    with pytest.raises(FacebankError, match="temporal must be"):
+        SolveOptions(temporal=(1.0,))
+
+
+def test_a_character_take_is_solved_once_and_keeps_its_status(scene, demo, monkeypatch):
+    """Before: retarget_character solved twice, reported the first solve's status, exported the second's."""
+    from facebank.character import load_character
+    from facebank.solve import Solver
+
+    _, char, _ = scene
+    ch = load_character(char)
+    calls = []
+    real = Solver.solve_take
+    monkeypatch.setattr(Solver, "solve_take", lambda self, E, **kw: calls.append(len(E)) or real(self, E, **kw))
+    pipe = FramePipeline.from_character(ch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = pipe.take(demo.take, ch.options().override(lowpass_hz=None) if False else pipe.options)
+    assert calls == [demo.take.n_frames]
+    assert res.solve.status.shape == (demo.take.n_frames,) and res.solve.weights.shape[1] == len(res.solve_names)
+    # the exported face weights are the reported solve's, through the rig
+    e3 = res.displacements
+    np.testing.assert_allclose(ch.rig().evaluate(res.solve.weights, e3).face, res.weights, atol=1e-12)
+    assert res.names == ch.rig().bank.names and "mouthPucker_L" in res.names
+
+
+def test_subbank_character_keeps_the_status_and_the_stream_never_rebinds(tmp_path, demo, monkeypatch):
+    """Before: SubBanks.solve_take dropped the status; the live server re-bound the map every frame."""
+    from facebank.binding import Binding, MarkerMap
+    from facebank.character import load_character
+
+    upper = [n for n in demo.marker_map.names if n.startswith(("Brow", "Eyelid", "Forehead", "Temple", "Eye_"))]
+    lower = [n for n in demo.marker_map.names if n not in upper]
+    brows = [n for n in demo.bank.names if n.startswith(("brow", "eye"))]
+    mouth = [n for n in demo.bank.names if n not in brows]
+    char = _write_character(tmp_path, demo, f"""
+[subbanks.upper]
+markers = {upper!r}
+expressions = {brows!r}
+spheres = [{{ centre = [0, 4, 8], radius = 6 }}]
+[subbanks.lower]
+markers = {lower!r}
+expressions = {mouth!r}
+spheres = [{{ centre = [0, -4, 8], radius = 7 }}]
+""".replace("'", '"'))
+    ch = load_character(char)
+    pipe = ch.pipeline()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = pipe.take(demo.take)
+    assert res.solve.status.shape == (demo.take.n_frames,) and (res.solve.status == 0).all()
+    assert res.weights.shape == (demo.take.n_frames, ch.sub_banks().bank.n_expressions)
+    assert res.names[0].startswith("upper.")
+    p0 = pipe.bound_points
+    stream = pipe.stream(neutral=p0)
+
+    def refuse(*a, **k):
+        raise AssertionError("bound or designed again in the per-frame path")
+
+    monkeypatch.setattr(MarkerMap, "bind", refuse)
+    monkeypatch.setattr(Binding, "design", refuse)
+    monkeypatch.setattr(Binding, "points", refuse)
+    for i in range(3):
+        fr = stream.step(p0, i / 60)
+        assert fr.status == 0 and np.allclose(fr.weights, 0, atol=1e-9)
+
+
+def test_a_take_that_barely_matches_the_map_is_an_error(scene, demo, tmp_path, capsys):
+    """Before: `solve demo-character CheeksMoCap` ran "with 1 markers" and exited 0."""
+    from facebank.cli import main
+    from facebank.formats.trc import write_trc
+
+    _, char, _ = scene
+    one = demo.take.select(["Chin"])
+    path = write_trc(tmp_path / "one.trc", Take(names=("Chin", "Other"), positions=np.concatenate(
+        [one.positions, one.positions], axis=1), rate=one.rate, units=one.units))
+    assert main(["solve", str(char), str(path), "-o", str(tmp_path / "o"), "--stabilise", "none"]) == 2
+    err = capsys.readouterr().err
+    assert "carries 1 of the map's 44 markers; missing: Forehead_M" in err and "--allow-partial" in err
+    assert main(["solve", str(char), str(path), "-o", str(tmp_path / "o"), "--stabilise", "none",
+                 "--allow-partial"]) == 0
+    out = capsys.readouterr().out
+    assert "43 map markers are not in the take" in out and "with 1 markers" in out
+
+
+def test_export_of_a_character_keeps_split_shapes_accessories_and_head_motion(scene, tmp_path, capsys):
+    """Before: `export W.csv --bank CHARACTER.toml` was refused, and a split character's re-export lost
+    the split shapes and the head motion."""
+    import pygltflib
+
+    from facebank.cli import main
+    from facebank.formats.weights import read_weights_csv, write_weights_csv
+
+    _, char, take = scene
+    solved = tmp_path / "solved"
+    assert main(["solve", str(char), str(take), "-o", str(solved)]) == 0
+    names, times, w = read_weights_csv(solved / "weights.csv")
+    w[:, names.index("mouthPucker_L")] = 0.5  # an animator's edit
+    edited = write_weights_csv(solved / "edited.csv", names, times, w)
+    out = tmp_path / "re"
+    assert main(["export", str(edited), "--bank", str(char), "-o", str(out), "--glb", "--csv"]) == 0
+    text = capsys.readouterr().out
+    assert "with the head motion" in text
+    names2, _, w2 = read_weights_csv(out / "weights.csv")
+    assert names2 == names and np.allclose(w2[:, names.index("mouthPucker_L")], 0.5)
+    gltf = pygltflib.GLTF2().load(str(out / "face.glb"))
+    assert "mouthPucker_R" in gltf.meshes[0].extras["targetNames"]
+    paths = {c.target.path for a in gltf.animations for c in a.channels}
+    assert {"weights", "translation", "rotation"} <= paths
+    assert main(["report", str(edited), "--take", str(take), "--bank", str(char), "-o", str(tmp_path / "rep")]) == 0
+    assert "residuals.png" in capsys.readouterr().out
+
+
+def test_confidence_flags_lost_markers_and_an_empty_frame_holds_the_pose(demo):
+    """The seed's missing-marker case: per-frame confidence, and no snap to rest when every marker is gone."""
+    take = demo.take
+    pos = take.positions.copy()
+    pos[40:45] = np.nan  # every marker gone for 5 frames
+    brow = [demo.marker_map.names.index(n) for n in demo.marker_map.names if n.startswith("Brow_L")]
+    pos[60:70, brow] = np.nan
+    t2 = take.with_positions(pos)
+    pipe = FramePipeline.from_map(demo.bank, demo.marker_map)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        held = pipe.take(t2)
+        rest = pipe.take(t2, SolveOptions(hold="rest"))
+    c = held.confidence
+    assert c.seen[42] == 0 and np.isnan(c.residual[42]) and c.held[42].all()
+    np.testing.assert_array_equal(held.weights[42], held.weights[39])  # the last pose, not rest
+    np.testing.assert_array_equal(rest.weights[42], demo.bank.rest)
+    assert c.seen[65] == pytest.approx(1 - len(brow) / 44)
+    assert "browOuterUp_L" in c.held_names(65) and "jawOpen" not in c.held_names(65)
+    r = held.marker_residuals()  # (T, K), NaN where missing: the per-frame RMS is the confidence's residual
+    np.testing.assert_allclose(c.residual[[10, 65]], np.sqrt(np.nanmean(r[[10, 65]] ** 2, axis=1)), rtol=1e-9)
+
+
+def test_confidence_csv_and_the_live_stream_carry_it(scene, tmp_path):
+    from facebank.cli import main
+
+    _, char, take = scene
+    assert main(["solve", str(char), str(take), "-o", str(tmp_path / "o")]) == 0
+    lines = (tmp_path / "o" / "confidence.csv").read_text().splitlines()
+    assert lines[0] == "frame,time,seen,residual,held" and len(lines) == 91
+
+
+def test_live_neutral_is_a_median_never_one_packet(demo):
+    """One well-formed packet 50 cm off among the first frames does not become the neutral."""
+    pipe = FramePipeline.from_map(demo.bank, demo.marker_map)
+    stream = pipe.stream(neutral_frames=10)
+    p0 = pipe.bound_points
+    rng = np.random.default_rng(0)
+    for i in range(10):
+        x = p0 + rng.normal(0, 0.01, p0.shape)
+        if i == 3:
+            x = x + 50.0
+        assert (stream.step(x, i / 60) is None) == (i < 9)
+    np.testing.assert_allclose(stream.neutral, p0, atol=0.05)
+    fr = stream.step(p0, 10 / 60)
+    assert np.abs(fr.weights).max() < 0.05
+    stream.request_neutral()
+    assert stream.step(p0 + 1.0, 11 / 60) is None  # gathering again
+
+
+def test_live_refuses_offline_only_options(demo):
+    pipe = FramePipeline.from_map(demo.bank, demo.marker_map)
+    for opts in (SolveOptions(temporal=(1.0, 0.0)), SolveOptions(weight_filter=WeightFilter()),
+                 SolveOptions(noise=Noise())):
+        with pytest.raises(FacebankError, match="need the whole take"):
+            pipe.stream(options=opts)
+
+
+def test_solve_line_counts_virtual_markers(tmp_path, demo, capsys):
+    """Before: "with 34 markers" when virtual markers made it 50."""
+    from facebank.cli import main
+    from facebank.formats.trc import write_trc
+
+    char = _write_character(tmp_path, demo, """
+[virtual]
+per_zone = 3
+[[virtual.zones]]
+marker = "Mouth_L"
+radii = [1.5, 1.0, 1.0]
+""")
+    take = write_trc(tmp_path / "t.trc", demo.take)
+    assert main(["solve", str(char), str(take), "-o", str(tmp_path / "o")]) == 0
+    assert "with 44 markers (+3 virtual)" in capsys.readouterr().out
+
+
+def test_first_compile_notice_follows_numba_cache_dir(tmp_path, monkeypatch, capsys):
+    """Before: with NUMBA_CACHE_DIR set the notice printed on every run."""
+    import facebank
+    from facebank.cli._common import note_first_compile
+
+    pkg = Path(facebank.__file__).resolve().parent
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    note_first_compile()
+    assert "first run: compiling" in capsys.readouterr().out
+    mirrored = tmp_path / pkg.relative_to(pkg.anchor)
+    mirrored.mkdir(parents=True)
+    (mirrored / "_bvls.frame-1.py311.nbi").write_bytes(b"")
+    note_first_compile()
+    assert capsys.readouterr().out == ""
+
+
+def test_arkit_export_says_what_it_drops(tmp_path, capsys):
+    from facebank.bank import Bank
+    from facebank.export import export_take
+
+    bank = Bank(names=("jawOpen", "cheekRaiser_L"), neutral=np.zeros((3, 3)), deltas=np.ones((2, 3, 3)),
+                face_sizes=np.array([3]), face_vertices=np.array([0, 1, 2]))
+    with pytest.warns(UserWarning, match="1 expressions have no ARKit name .*cheekRaiser_L"):
+        export_take(tmp_path, bank, np.zeros((2, 2)), np.array([0.0, 0.1]), formats=["csv"], arkit=True)
