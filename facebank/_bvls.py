@@ -476,7 +476,21 @@ def frame(e, out, S, SI, fw, iw):
     """Solve one frame: e (M,) displacements (NaN = missing row) -> out (N + nuisance,) full weights, then
     the nuisance coefficients. Returns (status, iterations, objective); status NEED_LSQ asks the caller
     for the lsq path. ``misc[7]`` and ``hl`` say which variables were held at their previous value.
+
+    For problems without an L1 kink variable (S[5] == 0); ``frame_kinks`` for the others. Two
+    compiled copies of ``_frame`` so that the kink passes cost the plain solve nothing.
     """
+    return _frame(e, out, S, SI, fw, iw, False)
+
+
+@njit(cache=True, fastmath=_FM)
+def frame_kinks(e, out, S, SI, fw, iw):
+    """``frame`` for problems with L1 kink variables (a weight with lo < 0 < hi under an L1 prior)."""
+    return _frame(e, out, S, SI, fw, iw, True)
+
+
+@njit(cache=True, fastmath=_FM, inline="always")
+def _frame(e, out, S, SI, fw, iw, kinks):
     M = SI[0]
     m = SI[1]
     n = SI[2]
@@ -577,7 +591,6 @@ def frame(e, out, S, SI, fw, iw):
             q += 2.0 * (abs(gsh[j]) + bk[j]) * abs(rest[j])
         return NODATA, 0, q
 
-    kinks = S[5] != 0.0
     if kinks:
         for j in range(n):
             g[j] = gsh[j] - sg[j] * bk[j]
@@ -787,6 +800,7 @@ def take(E, W, status, obj, iters, nh, held, S, SI, fw0, iw0, nchunk, fw_last, i
     """
     T = E.shape[0]
     n = SI[2]
+    kinks = S[5] != 0.0
     om = 5 * n + SI[1]
     oh = om + _MISC + n
     for ch in prange(nchunk):
@@ -795,7 +809,10 @@ def take(E, W, status, obj, iters, nh, held, S, SI, fw0, iw0, nchunk, fw_last, i
         t0 = ch * T // nchunk
         t1 = (ch + 1) * T // nchunk
         for f in range(t0, t1):
-            st, it, ob = frame(E[f], W[f], S, SI, fw, iw)
+            if kinks:
+                st, it, ob = frame_kinks(E[f], W[f], S, SI, fw, iw)
+            else:
+                st, it, ob = frame(E[f], W[f], S, SI, fw, iw)
             status[f] = st
             iters[f] = it
             obj[f] = ob

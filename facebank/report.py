@@ -282,6 +282,7 @@ _VIEWS = {"front": np.eye(3),
           "side": np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])}  # from the face's right
 _CLAY = np.array([0.84, 0.76, 0.70])
 _BACKGROUND = 0.96
+_INTERP = "antialiased"
 _TARGET_COLOR = "#d62728"   # the performer's markers
 _FIT_COLOR = "#1f57b4"      # the fitted points on the face
 
@@ -294,7 +295,7 @@ def pick_frames(displacements: np.ndarray, n: int = 8, *, min_gap: int | None = 
     peaks of m at least ``min_gap`` frames apart (default T / (4 n)). They are taken greedily from the
     highest; a peak whose pose is within ``distinct`` of one already taken (|d_p - d_q| <
     distinct * max(|d_p|, |d_q|) over the markers both have: the same gesture again) waits, as does one
-    under a fifth of the largest motion. Waiting peaks then fill what is left, by height, then the
+    under a third of the largest motion. Waiting peaks then fill what is left, by height, then the
     remaining frames by motion.
 
     Parameters
@@ -324,13 +325,14 @@ def pick_frames(displacements: np.ndarray, n: int = 8, *, min_gap: int | None = 
     sq = np.where(ok, np.nansum(d * d, axis=2), 0.0)
     cnt = ok.sum(axis=1)
     motion = np.sqrt(sq.sum(axis=1) / np.maximum(cnt, 1))
-    from scipy.signal import find_peaks
-
-    # the ends count as peaks too (a take may start or stop mid-gesture)
-    peaks, _ = find_peaks(np.concatenate([[-1.0], motion, [-1.0]]), distance=gap)
-    peaks = peaks - 1
-    peaks = peaks[np.argsort(-motion[peaks], kind="stable")]
-    floor = 0.2 * motion.max()
+    # peaks: from the highest frame down, each frame not within ``gap`` of a higher peak
+    free = np.ones(t_count, bool)
+    peaks = []
+    for f in np.argsort(-motion, kind="stable"):
+        if free[f]:
+            peaks.append(int(f))
+            free[max(0, f - gap): f + gap + 1] = False
+    floor = motion.max() / 3
     dz = np.where(ok[..., None], d, 0.0)
 
     def repeat(p: int, chosen: list[int]) -> bool:
@@ -508,31 +510,35 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
     # the faces, and the boxes both views frame (the markers' region with a margin, else the mesh)
     faces = bank.neutral.astype(np.float64) + np.tensordot(w[picked], bank.deltas.astype(np.float32),
                                                            axes=1).astype(np.float64)
-    ref = nu if nu is not None else bank.neutral.astype(np.float64)
-    lo_, hi_ = np.nanmin(ref, axis=0), np.nanmax(ref, axis=0)
-    size = float(max(hi_[0] - lo_[0], hi_[1] - lo_[1])) * (1.45 if nu is not None else 1.05)
-    cx, cy = (lo_[:2] + hi_[:2]) / 2
-    cy -= 0.06 * size                                                  # room for an open jaw
-    boxes = {"front": (cx - size / 2, cx + size / 2, cy - 0.55 * size, cy + 0.5 * size),
-             "side": (hi_[2] + 0.16 * size - 0.8 * size, hi_[2] + 0.16 * size, cy - 0.55 * size, cy + 0.5 * size)}
-    px_per_unit = 330.0 / size
+    ref = nu[np.isfinite(nu).all(axis=1)] if nu is not None else bank.neutral.astype(np.float64)
+    if len(ref) < 2:
+        ref = bank.neutral.astype(np.float64)
+    lo_, hi_ = ref.min(axis=0), ref.max(axis=0)
+    m = 0.12 * float(max(hi_[0] - lo_[0], hi_[1] - lo_[1]))
+    v0, v1 = lo_[1] - 1.6 * m, hi_[1] + 0.6 * m                         # room below for an open jaw
+    side_w = max(hi_[2] - lo_[2] + 2.5 * m, 0.75 * (v1 - v0))
+    boxes = {"front": (lo_[0] - m, hi_[0] + m, v0, v1), "side": (hi_[2] + m - side_w, hi_[2] + m, v0, v1)}
+    size = v1 - v0
+    px_per_unit = 320.0 / size
     tris = np.asarray(bank.triangles, dtype=np.int64)
 
     # magnification of the motion panels: the largest shown motion about a tenth of the box
     gain = 1.0
     if nu is not None:
         parts = [np.linalg.norm(a[picked] - nu, axis=2) for a in (tg, ft) if a is not None]
-        big = np.nanpercentile(np.concatenate([p.ravel() for p in parts]), 98) if parts else np.nan
+        big = np.nanpercentile(np.concatenate([p.ravel() for p in parts]), 90) if parts else np.nan
         if np.isfinite(big) and big > 0:
             raw = 0.1 * size / big
-            gain = float(max([1.0] + [g for g in (1, 2, 3, 5, 10, 20, 30, 50, 100) if g <= raw]))
+            gain = float(max([1.0] + [g for g in (1.5, 2, 3, 5, 10, 20, 30, 50, 100) if g <= raw]))
 
     plt = _plt()
     n_show = len(picked)
     cols = min(int(columns), n_show)
     rows = -(-n_show // cols)
     panel = 2.25
-    ratios = [1.0, 0.8] + ([1.0, 0.8] if nu is not None else [])
+    fw = (boxes["front"][1] - boxes["front"][0]) / size
+    sw = (boxes["side"][1] - boxes["side"][0]) / size
+    ratios = [fw, sw] + ([fw, sw] if nu is not None else [])
     cell_w = panel * sum(ratios) + 0.3
     cell_h = panel * 1.05 + 0.75
     fig = plt.figure(figsize=(cell_w * cols, cell_h * rows + 1.9), dpi=100)
@@ -627,7 +633,7 @@ def _sheet_header(fig, motion, times, picked, label, title, gain, have_motion, u
 
 def _show(ax, img, box) -> None:
     u0, u1, v0, v1 = box
-    ax.imshow(img, extent=(u0, u1, v0, v1), origin="upper", interpolation="antialiased")
+    ax.imshow(img, extent=(u0, u1, v0, v1), origin="upper", interpolation=_INTERP)
     ax.set_xlim(u0, u1)
     ax.set_ylim(v0, v1)
     ax.set_aspect("equal")
@@ -658,17 +664,22 @@ def _render(positions: np.ndarray, tris: np.ndarray, rot: np.ndarray, box, px_pe
     vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
     xs = (p[:, 0] - u0) * px_per_unit
     ys = (v1 - p[:, 1]) * px_per_unit
+    img = np.full((height, width, 3), _BACKGROUND)
+    front = fn[:, 2] > 0                                                 # back faces culled
+    tris = tris[front]
     tx, ty = xs[tris], ys[tris]                                          # (F, 3) pixel coordinates
-    x0 = np.maximum(np.ceil(tx.min(1) - 0.5), 0).astype(np.int64)
-    x1 = np.minimum(np.floor(tx.max(1) - 0.5), width - 1).astype(np.int64)
-    y0 = np.maximum(np.ceil(ty.min(1) - 0.5), 0).astype(np.int64)
-    y1 = np.minimum(np.floor(ty.max(1) - 0.5), height - 1).astype(np.int64)
+    x0 = np.maximum(np.ceil(np.minimum(np.minimum(tx[:, 0], tx[:, 1]), tx[:, 2]) - 0.5), 0).astype(np.int64)
+    x1 = np.minimum(np.floor(np.maximum(np.maximum(tx[:, 0], tx[:, 1]), tx[:, 2]) - 0.5), width - 1).astype(np.int64)
+    y0 = np.maximum(np.ceil(np.minimum(np.minimum(ty[:, 0], ty[:, 1]), ty[:, 2]) - 0.5), 0).astype(np.int64)
+    y1 = np.minimum(np.floor(np.maximum(np.maximum(ty[:, 0], ty[:, 1]), ty[:, 2]) - 0.5), height - 1).astype(np.int64)
     nxp, nyp = x1 - x0 + 1, y1 - y0 + 1
     den = (ty[:, 1] - ty[:, 2]) * (tx[:, 0] - tx[:, 2]) + (tx[:, 2] - tx[:, 1]) * (ty[:, 0] - ty[:, 2])
-    keep = (fn[:, 2] > 0) & (nxp > 0) & (nyp > 0) & (np.abs(den) > 1e-12)
-    img = np.full((height, width, 3), _BACKGROUND)
+    keep = (nxp > 0) & (nyp > 0) & (np.abs(den) > 1e-12)
     if not keep.any():
         return img
+    idx = np.nonzero(keep)[0]
+    tris, tx, ty, x0, y0, nxp, nyp, den = (a[idx] for a in (tris, tx, ty, x0, y0, nxp, nyp, den))
+    keep = np.ones(len(idx), bool)
     # barycentrics and depth are affine in the pixel centre (X, Y): l = a X + b Y + c per triangle
     dinv = np.where(keep, 1.0 / np.where(keep, den, 1.0), 0.0)
     a0 = (ty[:, 1] - ty[:, 2]) * dinv

@@ -393,6 +393,7 @@ class Solver:
         S[3] = self._l1const
         S[4] = float(np.any(beta_r > 0))
         S[5] = float(np.any(kink))
+        self._frame = _bvls.frame_kinks if S[5] else _bvls.frame
         S[_bvls._SH:] = np.concatenate([Aw.ravel(), H.ravel(), rw, c, lo_r, hi_r, rest_r, gsh, bk,
                                         self._fvals, vals])
         SI = np.concatenate([[M, m, n, N, len(fixed_idx), len(vals), int(sparse), nl], rows, idc_all,
@@ -513,7 +514,7 @@ class Solver:
             self._set_state(x_r)
         out = np.empty(self._N + self._nr)
         if self._path == "normal":
-            status, iters, obj = _bvls.frame(e, out, self._S, self._SI, self._fw, self._iw)
+            status, iters, obj = self._frame(e, out, self._S, self._SI, self._fw, self._iw)
             if status >= 0:
                 if self._nr:
                     w, rig = self._split(out)

@@ -307,3 +307,38 @@ def test_arkit_export_says_what_it_drops(tmp_path, capsys):
                 face_sizes=np.array([3]), face_vertices=np.array([0, 1, 2]))
     with pytest.warns(UserWarning, match="1 expressions have no ARKit name .*cheekRaiser_L"):
         export_take(tmp_path, bank, np.zeros((2, 2)), np.array([0.0, 0.1]), formats=["csv"], arkit=True)
+
+
+def test_outputs_are_checked_first_and_never_half_written(scene, tmp_path, capsys, monkeypatch):
+    """`-o` naming a file or an uncreatable folder is one clean error before any work; an error during the
+    export leaves nothing behind (the outputs are staged and moved into place at the end)."""
+    from facebank.cli import main
+
+    _, char, take = scene
+    f = tmp_path / "file"
+    f.write_text("x")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    cases = [(["solve", str(char), str(take), "-o", str(f)], "exists and is not a folder"),
+             (["export", str(take), "--bank", str(char), "-o", str(f)], "exists and is not a folder"),
+             (["report", str(take), "-o", str(f)], "exists and is not a folder"),
+             (["replay", str(take), "-o", str(tmp_path / "r"), "--formats", "csv,fbx"], "--formats: unknown format 'fbx'"),
+             (["advise", str(char), "-k", "3", "-o", str(tmp_path)], "is a folder; expected a file name")]
+    import os
+    if os.geteuid() != 0:  # root may write anywhere
+        cases.append((["solve", str(char), str(take), "-o", str(ro / "sub")], "cannot write into"))
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (argv, err)
+    from facebank import export as export_mod
+
+    def broken(*a, **k):
+        raise FacebankError("disk full (simulated)")
+
+    out = tmp_path / "staged"
+    monkeypatch.setattr(export_mod, "write_confidence_csv", broken)
+    assert main(["solve", str(char), str(take), "-o", str(out), "--glb"]) == 2
+    assert "disk full" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob(".staged.partial-*"))

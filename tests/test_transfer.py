@@ -79,9 +79,8 @@ def test_a_stylised_target_changes_the_deltas_but_keeps_them_close(demo):
     d = np.linalg.norm(res.bank.deltas - demo.deltas, axis=2)
     mag = np.linalg.norm(demo.deltas, axis=2)
     assert 0 < d.mean() < 0.25 * mag.mean()
-    q = triangle_quality(res.bank)
-    q0 = triangle_quality(demo)
-    assert q["flipped"].sum() <= q0["flipped"].sum() and q["collapsed"].sum() <= q0["collapsed"].sum()
+    q = triangle_quality(res.bank, reference=demo)  # only what the template's own expression does not do
+    assert q["flipped"].sum() == 0 and q["collapsed"].sum() <= 3, (q["flipped"].sum(), q["collapsed"].sum())
 
 
 # ------------------------------------------------------------------------------------------------
@@ -266,23 +265,51 @@ def _synthetic_take(bank: Bank, vertices: np.ndarray, weights: np.ndarray):
     return Take(names=names, times=np.arange(len(pos)) / 60.0, positions=pos, rate=60.0, units="cm")
 
 
-def test_semantics_kept_weights_of_a_take(ict_bank):
-    """A take made from the template (markers at template vertices under known weights) retargeted
-    onto the new bank gives the same weights."""
+def test_semantics_kept_animface_take(ict_bank, animface_dir):
+    """The AnimFace Cheeks take (a real performer, 41 markers) through the example map, retargeted onto
+    the template and onto the new identity's bank with the carried map: the same weights."""
+    import warnings
+
+    import facebank
+
+    from conftest import REPO
+
+    y = _identity(ict_bank, 2)
+    res = transfer(ict_bank, _mesh(ict_bank, y))
+    ch = facebank.load_character(REPO / "examples" / "animface-ict-character.toml")
+    keep = [n for n in ict_bank.names if n not in ch.leave_out]
+    mmap = facebank.read_map(REPO / "examples" / "animface-ict.toml")
+    new_map = transfer_map(mmap, ict_bank, res)
+    assert new_map.names == mmap.names
+    take = facebank.read_take(animface_dir / "CheeksMoCap.c3d")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        w0 = facebank.retarget(ict_bank.subset(keep), mmap, take, lowpass_hz=6).weights
+        w1 = facebank.retarget(res.bank.subset(keep), new_map, take, lowpass_hz=6).weights
+    assert w0.std() > 0.05  # the take moves the face
+    rms = np.sqrt(np.mean((w1 - w0) ** 2))
+    assert rms <= 0.05, rms
+
+
+def test_semantics_kept_synthetic_take_from_the_template(ict_bank):
+    """A take made from the template (markers at template vertices, a few shapes active at a time under
+    known weights) onto the template and onto the new bank."""
     from facebank import MarkerEntry, MarkerMap, retarget
-    from facebank.advisor import advise  # noqa: F401  (import check only; placement below is fixed)
 
     y = _identity(ict_bank, 2)
     res = transfer(ict_bank, _mesh(ict_bank, y))
     rng = np.random.default_rng(3)
-    verts = np.unique(np.r_[np.asarray(range(0, ICT_FACE, 97))])
-    w = np.clip(rng.uniform(-0.3, 1.0, (120, ict_bank.n_expressions)), 0, 1)
-    take = _synthetic_take(ict_bank, verts, w)
+    verts = np.arange(0, ICT_FACE, 97)
+    keep = [n for n in ict_bank.names if not n.startswith(("eyeLook", "Pupil"))]  # the face markers see no gaze
+    tb, nb = ict_bank.subset(keep), res.bank.subset(keep)
+    w = np.zeros((120, len(keep)))
+    for t in range(len(w)):  # a performance: three shapes at a time
+        w[t, rng.choice(len(keep), 3, replace=False)] = rng.uniform(0.2, 1.0, 3)
+    take = _synthetic_take(tb, verts, w)
     mmap = MarkerMap(markers=tuple(MarkerEntry(name=f"m{k}", vertex=int(v)) for k, v in enumerate(verts)))
-    new_map = transfer_map(mmap, ict_bank, res)
-    w_template = retarget(ict_bank, mmap, take).weights[1:]
-    w_new = retarget(res.bank, new_map, take).weights[1:]
-    assert np.sqrt(np.mean((w_template - w) ** 2)) < 0.02  # the template recovers its own weights
+    w_template = retarget(tb, mmap, take).weights[1:]
+    w_new = retarget(nb, transfer_map(mmap, ict_bank, res), take).weights[1:]
+    assert np.sqrt(np.mean((w_template - w) ** 2)) < 1e-3  # the template recovers its own weights
     rms = np.sqrt(np.mean((w_new - w_template) ** 2))
     assert rms <= 0.05, rms
 

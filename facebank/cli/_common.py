@@ -163,6 +163,15 @@ def check_output_dir(path: str | Path, what: str = "-o") -> Path:
     return out
 
 
+def check_output_file(path: str | Path, what: str = "-o") -> Path:
+    """An output file, checked before anything runs: not a folder, in a folder that exists or can be made."""
+    out = Path(path)
+    if out.is_dir():
+        raise FacebankError(f"{what} {out}: is a folder; expected a file name")
+    check_output_dir(out.parent if str(out.parent) else Path("."), what)
+    return out
+
+
 @contextlib.contextmanager
 def staged_output(path: str | Path, what: str = "-o"):
     """Write into a staging folder beside ``path`` and move its contents into ``path`` when the block

@@ -60,8 +60,9 @@ def register(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..advisor import advise, candidate_vertices, evaluate
     from ..formats.maptoml import read_map, write_map
-    from ._common import load_bank_any
+    from ._common import check_output_file, load_bank_any
 
+    check_output_file(args.out)
     path = Path(args.bank)
     units = args.units
     compare = read_map(args.compare) if args.compare else None

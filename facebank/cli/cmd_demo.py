@@ -46,6 +46,9 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ._common import check_output_dir
+
+    check_output_dir(args.out)
     from .. import filter as _filter  # noqa: F401  (imported before the timing below)
     from ..demo import build_demo
     from ..export import write_obj_sequence

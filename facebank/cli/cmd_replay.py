@@ -25,9 +25,17 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..errors import FacebankError
+    from ..export import FORMATS
     from ..live.replay import replay
+    from ._common import check_output_dir
 
+    check_output_dir(args.out)
     formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise FacebankError(f"--formats: unknown format {bad[0]!r}" if bad else "--formats: none given"
+                            f"; expected some of {', '.join(FORMATS)}")
     results = replay(args.session, args.character, args.out, edits=args.edits, formats=formats,
                      resolve=args.resolve)
     for name, paths in results.items():
