@@ -102,7 +102,7 @@ def solve_protocol(bank, mmap, take, *, l1=L1, rigid=True, bandwidth_mm=BANDWIDT
     E, _, prep, _ = protocol_displacements(mmap, take, lowpass_hz=LOWPASS_HZ, bandwidth_mm=bandwidth_mm,
                                            neutral=neutral)
     binding = mmap.bind(bank, prep.names)
-    A = binding.design(bank, 3) * np.repeat(ratio_vector(mmap, binding.names), 3)[:, None]
+    A = binding.design(bank, 3)  # the map's [calibration] ratios applied by the binding
     T, K = E.shape[:2]
     sol = prior_solve(A, E.reshape(T, -1), lo=bank.lo, hi=bank.hi, row_weights=binding.row_weights(3), l1=l1,
                       rigid_points=binding.points(bank.neutral) if rigid else None)

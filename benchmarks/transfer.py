@@ -140,10 +140,9 @@ def main() -> int:
             take = facebank.read_take(anim / take_name)
             w0 = facebank.retarget(bank.subset(keep), mmap, take, lowpass_hz=6).weights
             w1 = facebank.retarget(res.bank.subset(keep), new_map, take, lowpass_hz=6).weights
-            lw = facebank.retarget(lin.subset(keep), mmap, take, lowpass_hz=6).weights
-            print(f"  semantics, AnimFace {take_name} ({take.n_frames if hasattr(take, 'n_frames') else len(take.times)} "
-                  f"frames, {len(keep)} shapes): weights RMS new vs template {np.sqrt(np.mean((w1 - w0) ** 2)):.4f}"
-                  f" (linear model vs template {np.sqrt(np.mean((lw - w0) ** 2)):.4f})")
+            print(f"  semantics, AnimFace {take_name} ({len(take.times)} frames, {len(keep)} shapes): weights RMS "
+                  f"new bank vs template {np.sqrt(np.mean((w1 - w0) ** 2)):.4f}, max per shape "
+                  f"{np.sqrt(np.mean((w1 - w0) ** 2, axis=0)).max():.4f} (ICT's linear model: 0 by construction)")
     if args.quick:
         return 0
 

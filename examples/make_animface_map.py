@@ -43,7 +43,8 @@ except ImportError:  # run from a checkout without installing
 from facebank import load_bank  # noqa: E402
 from facebank.calibrate import fit_ratios  # noqa: E402
 from facebank.formats.c3d import read_c3d  # noqa: E402
-from facebank.register import read_pairs, register_take, write_protocol_map  # noqa: E402
+from facebank.formats.maptoml import write_map  # noqa: E402
+from facebank.register import read_pairs, register_take  # noqa: E402
 
 EXAMPLES = REPO / "examples"
 L1 = 0.03            # cm^2 = 3 mm^2
@@ -106,7 +107,7 @@ def main() -> None:
         "(registration from the density neutral of CheeksMoCap, motion ratios fitted on CheeksMoCap +\n"
         "EyebrowsMoCap). Derived from the AnimFace motion capture (bigoMay/AnimFace, Miguel Ramos Carretero,\n"
         "Bournemouth University 2019), licensed CC BY-SA 4.0; this map carries the same license and attribution.")
-    path = write_protocol_map(args.out, fit.marker_map, header=header)
+    path = write_map(args.out, fit.marker_map, header=header)
     print(f"wrote {path}")
 
 

@@ -13,8 +13,9 @@ a weight with lo < 0 < hi a sign state sigma (its box is [0, hi] or [lo, 0], its
 split lambda = p - q without the singular p/q pair. The kernels work on these *effective* bounds.
 The kernels trust their inputs: ``facebank.solve.Solver`` validates and packs them.
 
-Memory layout (float64 / int64, C order): ``S``/``SI`` hold the read-only problem, ``fw``/``iw``
-the per-thread state (warm start, factors, masked H, L1 sign states, effective bounds) and workspace; the offsets are written out in ``frame``.
+Memory layout (float64 / int64, C order): ``S``/``SI`` hold the read-only problem, ``fw``/``iw`` the
+per-thread state (warm start, factors, masked H, L1 sign states, effective bounds) and workspace; the
+offsets are written out in ``_frame``.
 Few array arguments and helpers inlined on purpose: numba's dispatcher costs ~0.1 us per array
 argument, and a non-inlined helper taking arrays costs as much per call inside a loop.
 """
@@ -275,7 +276,9 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
 
     ``kinks``: some variable has an L1 kink at 0; one sitting at 0 whose subgradient leaves
     [-beta/2, beta/2] is a violation too, fixed by moving it to the other side of 0 (free there). The
-    kink passes are kept apart from the plain loops: folded into them they cost the plain solve ~5%.
+    kink passes are separate loops behind ``kinks``, a compile-time False in ``frame``: folded into the
+    plain loops, or tested at run time, they cost the plain solve 5-100% (LLVM then optimises the loop
+    worse).
     """
     best = n + 1
     ninf = 3

@@ -64,15 +64,45 @@ class Registration:
     rotation : ndarray of shape (3, 3) or None
     translation : ndarray of shape (3,) or None
         Positions: x_model = scale * rotation @ x_take + translation (model units).
+    neutral : dict of str -> ndarray of shape (3,), or None
+        The registered neutral of each marker in model units (``[registration] neutral``): each take's
+        head frame is aligned onto it (``take_linear``).
     fields : dict
-        Any further keys the registration wrote (reported, e.g. residuals), kept as written.
+        Any further keys the registration wrote (how it was made), kept as written.
     """
 
     linear: np.ndarray
     scale: float = 1.0
     rotation: np.ndarray | None = None
     translation: np.ndarray | None = None
+    neutral: dict | None = None
     fields: dict = field(default_factory=dict)
+
+    def take_linear(self, names, neutral: np.ndarray, stable=()) -> np.ndarray:
+        """The take-axes -> model-axes map (3, 3) for one take of the registered performer.
+
+        Each take is stabilised in its own neutral's head frame, which differs from the registration take's
+        by a rotation Q: ``minimize sum_k ||s Q x_k + t - n_k||^2`` over the stable markers (all markers
+        with a registered neutral when fewer than 3 stable ones have one), x_k this take's neutral (map
+        units), n_k the registered one, s the registration's scale; ``linear = s Q``. Without a registered
+        neutral, ``linear`` as written.
+        """
+        if not self.neutral:
+            return self.linear
+        from .stabilise import kabsch
+
+        names = list(names)
+        x = np.asarray(neutral, dtype=np.float64)
+        ok = {n for n, row in zip(names, x) if np.isfinite(row).all()}
+        use = [n for n in stable if n in self.neutral and n in ok]
+        if len(use) < 3:
+            use = [n for n in names if n in self.neutral and n in ok]
+        if len(use) < 3:
+            return self.linear
+        X = np.asarray([x[names.index(n)] for n in use])
+        Y = np.asarray([self.neutral[n] for n in use])
+        Q, _ = kabsch(self.scale * X, Y)
+        return self.scale * Q
 
     def to_dict(self) -> dict:
         out: dict[str, Any] = {"scale": float(self.scale)}
@@ -82,7 +112,10 @@ class Registration:
             out["translation"] = np.round(self.translation, 9).tolist()
         out["linear"] = np.round(self.linear, 9).tolist()
         out.update(self.fields)
+        if self.neutral:
+            out["neutral"] = {n: np.round(v, 9).tolist() for n, v in self.neutral.items()}
         return out
+
 
 
 def _matrix(value: Any, shape: tuple, where: str) -> np.ndarray:
@@ -113,8 +146,14 @@ def parse_registration(t: Any, where: str) -> Registration:
         raise FacebankError(f"{where}: needs linear = 3x3 matrix (or scale and rotation)")
     if abs(np.linalg.det(lin)) < 1e-12:
         raise FacebankError(f"{where}.linear: the matrix is singular (determinant {np.linalg.det(lin):.3g})")
-    rest = {k: v for k, v in t.items() if k not in ("scale", "rotation", "translation", "linear")}
-    return Registration(linear=lin, scale=float(scale), rotation=rot, translation=tr, fields=rest)
+    neutral = None
+    if "neutral" in t:
+        nt = t["neutral"]
+        if not isinstance(nt, Mapping):
+            raise FacebankError(f"{where}.neutral: expected a table of marker = [x, y, z], got {nt!r}")
+        neutral = {str(k): _matrix(v, (3,), f"{where}.neutral.{k}") for k, v in nt.items()}
+    rest = {k: v for k, v in t.items() if k not in ("scale", "rotation", "translation", "linear", "neutral")}
+    return Registration(linear=lin, scale=float(scale), rotation=rot, translation=tr, neutral=neutral, fields=rest)
 
 
 def parse_stabilise(t: Any, where: str) -> tuple[str, ...]:
@@ -178,6 +217,16 @@ class MarkerMap:
             if not isinstance(c, Mapping):
                 raise FacebankError(f"{self.source}: calibration: expected a table, got {c!r}")
             object.__setattr__(self, "calibration", dict(c))
+        ratios = self.calibration.get("ratios", {}) if self.calibration else {}
+        if not isinstance(ratios, Mapping):
+            raise FacebankError(f"{self.source}: calibration.ratios: expected a table of marker = ratio, got {ratios!r}")
+        names = set(self.names)
+        for k, v in ratios.items():
+            if k not in names:
+                raise FacebankError(f"{self.source}: calibration.ratios.{k}: not a marker of the map"
+                                    f"{did_you_mean(k, names)}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+                raise FacebankError(f"{self.source}: calibration.ratios.{k}: expected a number > 0, got {v!r}")
         if "track" in extra and not self.track:
             t = extra["track"]
             if not isinstance(t, Mapping) or not all(
@@ -205,6 +254,12 @@ class MarkerMap:
         """The registration's displacement map (3, 3), or None (identity)."""
         return None if self.registration is None else self.registration.linear
 
+    @property
+    def ratios(self) -> dict:
+        """``[calibration] ratios``: marker -> performer/character motion ratio m_k (absent: 1)."""
+        r = self.calibration.get("ratios", {}) if self.calibration else {}
+        return {str(k): float(v) for k, v in r.items()}
+
     def bind(self, bank: Bank, names: tuple[str, ...] | list[str] | None = None) -> "Binding":
         """Check the map against ``bank`` and build the arrays of the solve.
 
@@ -221,6 +276,7 @@ class MarkerMap:
         out_names = []
         weights = []
         gains = []
+        ratios = self.ratios
         seen: set[str] = set()
         for m in self.markers:
             where = f"{self.source}: markers.{m.name}"
@@ -263,6 +319,7 @@ class MarkerMap:
             weights=np.asarray(weights, dtype=np.float64),
             gains=np.asarray(gains, dtype=np.float64).reshape(-1, 3),
             source=self.source,
+            scales=np.asarray([ratios.get(n, 1.0) for n in out_names], dtype=np.float64),
         )
 
 
@@ -281,6 +338,10 @@ class Binding:
         Marker importance w_k (multiplies the marker's residual rows).
     gains : ndarray of shape (K, 3), float64
         Per-axis gain on the marker's displacement.
+    scales : ndarray of shape (K,), float64, or None
+        The performer/character motion ratio m_k of each marker (``[calibration] ratios``): the solve
+        explains the marker's displacement by m_k times the bank's motion there (``design``); the rebuilt
+        face uses the bank as it is. None: all 1.
     """
 
     names: tuple[str, ...]
@@ -289,6 +350,7 @@ class Binding:
     weights: np.ndarray
     gains: np.ndarray
     source: str = "<memory>"
+    scales: np.ndarray | None = None
 
     @property
     def n_markers(self) -> int:
@@ -316,11 +378,13 @@ class Binding:
         return np.einsum("...kcd,kc->...kd", p, self.barycentric)
 
     def design(self, bank: Bank, dims: int = 3) -> np.ndarray:
-        """The bank's deltas at the bound points: A of shape (K*D, N), float64.
+        """The bank's deltas at the bound points, times each marker's motion ratio: A of shape (K*D, N), float64.
 
         Row k*D + d is marker k, axis d (x, y, z; D = 2 keeps x and y).
         """
         a = self.points(bank.deltas)[:, :, :dims]  # (N, K, D)
+        if self.scales is not None:
+            a = a * self.scales[None, :, None]
         return np.ascontiguousarray(a.reshape(bank.n_expressions, -1).T)
 
     def row_weights(self, dims: int = 3) -> np.ndarray:
@@ -331,4 +395,5 @@ class Binding:
         """Only the named markers, in the given order."""
         idx = [self.names.index(n) for n in names]
         return Binding(tuple(self.names[i] for i in idx), self.triangles[idx], self.barycentric[idx],
-                       self.weights[idx], self.gains[idx], self.source)
+                       self.weights[idx], self.gains[idx], self.source,
+                       None if self.scales is None else self.scales[idx])

@@ -392,7 +392,7 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     if not takes:
         raise FacebankError("fit_ratios: no training take given")
     names = marker_map.names
-    binding = marker_map.bind(bank)
+    binding = dataclasses.replace(marker_map.bind(bank), scales=None)  # the bank's own motion: ratios refitted
     K = len(names)
     A = binding.design(bank, 3)  # (3K, N)
     rw = binding.row_weights(3)

@@ -120,6 +120,9 @@ class TakeResult:
         The neutral marker positions used (solved-take coordinates).
     options : SolveOptions
         The options the take was solved with.
+    rigid_motion : ndarray of shape (T, K, D) or None
+        With ``options.rigid``: the part of each displacement the rigid-motion columns explained (head
+        motion stabilisation left); ``displacements - rigid_motion`` is what the face explains.
     """
 
     names: tuple[str, ...]
@@ -139,7 +142,13 @@ class TakeResult:
     confidence: Confidence
     neutral: np.ndarray
     options: SolveOptions
+    rigid_motion: np.ndarray | None = None
     fit_bank: Bank | None = field(default=None, repr=False)
+
+    @property
+    def face_displacements(self) -> np.ndarray:
+        """The displacements the face explains (T, K, D): ``displacements`` less the rigid motion."""
+        return self.displacements if self.rigid_motion is None else self.displacements - self.rigid_motion
 
     def marker_residuals(self, bank: Bank | None = None) -> np.ndarray:
         """Per-marker residual distance |A_k w_t - e_k(t)|, shape (T, K), map units; NaN where missing.
@@ -149,8 +158,10 @@ class TakeResult:
         bank = bank if bank is not None else self.fit_bank
         d = self.displacements.shape[2]
         a = self.binding.points(bank.deltas)[:, :, :d]  # (N, K, D)
+        if self.binding.scales is not None:  # the performer's motion is m_k times the character's
+            a = a * self.binding.scales[None, :, None]
         fit = np.einsum("tn,nkd->tkd", self.weights, a)
-        return np.linalg.norm(fit - self.displacements, axis=2)
+        return np.linalg.norm(fit - self.face_displacements, axis=2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,18 +223,20 @@ class _SolveStage:
                 self.rows = [np.arange(binding.n_markers * dims)]
                 self.cols = [np.arange(bank.n_expressions)]
                 designs = [binding.design(bank, dims)]
+                self._points = [binding.points(bank.neutral)]
             else:
                 sb = regions
                 self.names = sb.bank.names
                 self.lo = np.array(sb.bank.lo if lo is None else lo, dtype=np.float64)
                 self.hi = np.array(sb.bank.hi if hi is None else hi, dtype=np.float64)
-                self.solvers, self.rows, self.cols, designs = [], [], [], []
+                self.solvers, self.rows, self.cols, designs, self._points = [], [], [], [], []
                 for g, (b, bd) in enumerate(zip(sb.banks, sb.bindings)):
                     c = sb.columns[g]
                     self.solvers.append(Solver.from_binding(b, bd, lo=self.lo[c], hi=self.hi[c], **kw))
                     self.rows.append(sb._rows(binding.names, g, dims))
                     self.cols.append(c)
                     designs.append(bd.design(b, dims))
+                    self._points.append(bd.points(b.neutral))
         self.rest = np.zeros(len(self.names))
         for s, c in zip(self.solvers, self.cols):
             self.rest[c] = s.rest
@@ -236,6 +249,13 @@ class _SolveStage:
             self.support[np.ix_(r, c)] = e2 / np.where(tot > 0, tot, np.inf)
         self._key = (dims, options.method, options.smoothness, options.l1, options.rigid)
         self._bank, self._binding = bank, binding
+        self._terms = bool(options.l1 or options.rigid)
+        self.rigid = bool(options.rigid)
+        self.n_rows = m
+        if self.rigid:
+            from .solve import rigid_columns
+
+            self._R = [rigid_columns(pts, dims) for pts in self._points]
 
     def with_bounds(self, lo, hi, options: SolveOptions) -> "_SolveStage":
         return _SolveStage(self._bank, self._binding, self.dims, self.regions, options, lo=lo, hi=hi)
@@ -256,25 +276,41 @@ class _SolveStage:
         for s in self.solvers:
             s.reset()
 
-    def frame(self, e: np.ndarray) -> tuple[np.ndarray, int]:
-        """One frame: e (M,) -> (weights (N_solve,), status)."""
+    def frame(self, e: np.ndarray) -> tuple[np.ndarray, int, np.ndarray | None]:
+        """One frame: e (M,) -> (weights (N_solve,), status, rigid motion fit R nu (M,) or None)."""
         if len(self.solvers) == 1:
             r = self.solvers[0].solve(e)
-            return r.weights, r.status
+            return r.weights, r.status, (self._R[0] @ r.rigid if self.rigid and r.rigid is not None else None)
         out = np.empty(len(self.names))
         status = 0
+        results = []
         for s, r_, c in zip(self.solvers, self.rows, self.cols):
             r = s.solve(e[r_])
             out[c] = r.weights
             status = max(status, r.status)
-        return out, status
+            results.append(r.rigid)
+        fit = self._rigid_fit([None if x is None else x[None] for x in results], 1)
+        return out, status, None if fit is None else fit[0]
+
+    def _rigid_fit(self, nus, t: int) -> np.ndarray | None:
+        """The rigid columns' fit R nu per row (T, M), averaged where regions share a marker; None without."""
+        if not self.rigid or any(nu is None for nu in nus):
+            return None
+        fit = np.zeros((t, self.n_rows))
+        count = np.zeros(self.n_rows)
+        for nu, R, r in zip(nus, self._R, self.rows):
+            fit[:, r] += nu @ R.T
+            count[r] += 1
+        return fit / np.maximum(count, 1)
 
     def take(self, E: np.ndarray, *, progress: bool = False):
-        """T frames: E (T, M) -> TakeSolveResult over all regions (status the worst region's)."""
+        """T frames: E (T, M) -> (TakeSolveResult over all regions (status the worst region's), the rigid
+        columns' fit R nu (T, M) or None)."""
         results = [s.solve_take(np.ascontiguousarray(E[:, r]), progress=progress)
                    for s, r in zip(self.solvers, self.rows)]
+        rfit = self._rigid_fit([getattr(res, "rigid", None) for res in results], len(E))
         if len(results) == 1:
-            return results[0]
+            return results[0], rfit
         w = np.empty((len(E), len(self.names)))
         for res, c in zip(results, self.cols):
             w[:, c] = res.weights
@@ -286,17 +322,17 @@ class _SolveStage:
             results[0], weights=w, status=status, objective=np.sum([r.objective for r in results], axis=0),
             iterations=np.sum([r.iterations for r in results], axis=0), path=self.path,
             unidentifiable=tuple(int(c[j]) for res, c in zip(results, self.cols) for j in res.unidentifiable),
-            message=msg)
+            message=msg, **({"rigid": None} if hasattr(results[0], "rigid") else {})), rfit
 
     def temporal(self, E: np.ndarray, first: float, second: float, x0: np.ndarray, where: str) -> np.ndarray:
         """The whole take at once with difference penalties, per region; x0 (T, N_solve) the per-frame solve."""
         from .temporal import temporal_solve
 
+        if self._terms:
+            raise FacebankError(f"{where}: the temporal solve does not take the l1 prior or rigid columns; "
+                                "solve per frame (drop --temporal) or turn them off (--l1 0 --no-rigid)")
         out = np.array(x0, dtype=np.float64)
         for s, r, c in zip(self.solvers, self.rows, self.cols):
-            if getattr(s, "_rigid", False) or getattr(s, "_l1", 0.0):
-                raise FacebankError(f"{where}: the temporal solve does not take the l1 prior or rigid "
-                                    "columns; solve per frame (drop --temporal) or turn them off")
             res = temporal_solve(s._A, E[:, r], row_weights=s._rw, lo=s.lo, hi=s.hi, rest=s.rest,
                                  first=first, second=second, x0=x0[:, c])
             if not res.success:
@@ -328,6 +364,9 @@ class FramePipeline:
         The model's (the map's) units: takes and live frames are converted into them.
     linear : ndarray of shape (D, D), optional
         Registration: take axes -> model axes, applied to displacements.
+    registration : Registration, optional
+        The map's registration; with a registered neutral, each take's (and stream's) own head frame is
+        aligned onto it (``Registration.take_linear``) instead of using ``linear`` as it is.
     stable : sequence of str
         Rigid head markers (take names) for stabilisation; empty: none.
     virtual : VirtualMarkers, optional
@@ -341,8 +380,8 @@ class FramePipeline:
     """
 
     def __init__(self, bank: Bank, binding: Binding, *, dims: int = 3, units: str = "cm",
-                 linear: np.ndarray | None = None, stable: Sequence[str] = (), virtual=None, regions=None,
-                 rig=None, options: SolveOptions | None = None, name: str = "character") -> None:
+                 linear: np.ndarray | None = None, registration=None, stable: Sequence[str] = (), virtual=None,
+                 regions=None, rig=None, options: SolveOptions | None = None, name: str = "character") -> None:
         if dims not in (2, 3):
             raise FacebankError(f"pipeline: dims must be 2 or 3, got {dims}")
         if binding.n_markers == 0:
@@ -351,7 +390,10 @@ class FramePipeline:
         self.binding = binding
         self.dims = dims
         self.units = units
+        if linear is None and registration is not None:
+            linear = registration.linear
         self.linear = None if linear is None else np.asarray(linear, dtype=np.float64)[:dims, :dims]
+        self.registration = registration
         self.stable = tuple(stable)
         self.virtual = virtual
         self.regions = regions
@@ -376,7 +418,7 @@ class FramePipeline:
         """A pipeline for a bank and a marker map: its stable markers and registration come along."""
         if isinstance(marker_map, MarkerMap):
             binding = marker_map.bind(bank)
-            return cls(bank, binding, dims=dims, units=marker_map.units, linear=marker_map.linear,
+            return cls(bank, binding, dims=dims, units=marker_map.units, registration=marker_map.registration,
                        stable=marker_map.stabilise, options=options, name=bank.source)
         return cls(bank, marker_map, dims=dims, units="cm", options=options, name=bank.source)
 
@@ -385,7 +427,7 @@ class FramePipeline:
         """A character's pipeline: virtual markers, sub-banks, the rig and the file's ``[solve]``/``[filter]``."""
         mmap = character.marker_map
         return cls(character.solve_bank(), character.binding(), dims=int(character.solve.dims),
-                   units=mmap.units, linear=mmap.linear, stable=character.stabilise,
+                   units=mmap.units, registration=mmap.registration, stable=character.stabilise,
                    virtual=character.virtual_markers(), regions=character.sub_banks(), rig=character.rig(),
                    options=options or character.options(), name=character.name)
 
@@ -444,11 +486,22 @@ class FramePipeline:
         return st.lo, st.hi
 
     # ---- the stages shared by take and stream
-    def displacements(self, positions: np.ndarray, neutral: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
-        """e = gain * (L (x - x_neutral)) for the real markers: (..., K, D) float64, NaN where missing."""
+    def linear_for(self, neutral: np.ndarray, stable: Sequence[str] | None = None) -> np.ndarray | None:
+        """The take-axes -> model-axes map for a take (or stream) with this neutral (K, D), map units."""
+        if self.registration is None or not self.registration.neutral or self.dims != 3:
+            return self.linear
+        st = self.stable if stable is None else stable
+        return self.registration.take_linear(self.binding.names, neutral, st)
+
+    def displacements(self, positions: np.ndarray, neutral: np.ndarray, gains: np.ndarray | None = None,
+                      linear: np.ndarray | None = None) -> np.ndarray:
+        """e = gain * (L (x - x_neutral)) for the real markers: (..., K, D) float64, NaN where missing.
+
+        ``linear`` (D, D) defaults to the pipeline's (the registration's)."""
         d = np.asarray(positions, dtype=np.float64) - neutral
-        if self.linear is not None:
-            d = d @ self.linear.T
+        lin = self.linear if linear is None else linear
+        if lin is not None:
+            d = d @ lin.T
         g = self.binding.gains if gains is None else gains
         return d * g[:, : self.dims]
 
@@ -508,10 +561,14 @@ class FramePipeline:
             take = lowpass(take, opts.lowpass_hz)
         solved = _aligned(take, names, self.dims)
         neutral = self._neutral(solved, opts, src)
-        e = self.displacements(solved.positions, neutral)
+        linear = self.linear_for(neutral, stable)
+        e = self.displacements(solved.positions, neutral, linear=linear)
         E = self.solve_rows(e)
         stage = self._stage(opts)
-        res = stage.take(E, progress=progress)
+        res, rfit = stage.take(E, progress=progress)
+        rigid_motion = None
+        if rfit is not None:  # the head motion the rigid columns took: not the face's
+            rigid_motion = rfit[:, : e.shape[1] * e.shape[2]].reshape(e.shape)
         w = res.weights
         if opts.temporal is not None:
             w = stage.temporal(E, opts.temporal[0], opts.temporal[1], w, src)
@@ -533,13 +590,13 @@ class FramePipeline:
             w = add_noise(w, shapes=cols, amplitude=nz.std, cutoff=nz.cutoff_hz, rate=take.rate, seed=nz.seed,
                           lo=stage.lo, hi=stage.hi)
         rig_out, face = self._rig(w, e)
-        rms, seen = self._residual(w, e)
+        rms, seen = self._residual(w, e if rigid_motion is None else e - rigid_motion)
         conf = Confidence(seen=seen, residual=rms, held=held, names=stage.names)
         unused = tuple(n for n in take.names if n not in names)
         return TakeResult(names=self.names, times=solved.times, weights=face, solve=res, solve_names=stage.names,
                           binding=self.binding, take=solved, displacements=e, head_pose=head, missing=missing,
-                          unused=unused, raw_take=raw_take, linear=self.linear, rig=rig_out, confidence=conf,
-                          neutral=neutral, options=opts, fit_bank=self.face_bank)
+                          unused=unused, raw_take=raw_take, linear=linear, rig=rig_out, confidence=conf,
+                          neutral=neutral, options=opts, rigid_motion=rigid_motion, fit_bank=self.face_bank)
 
     def _check_coverage(self, src: str, take: Take, present: list, missing: tuple, opts: SolveOptions) -> None:
         k = self.binding.n_markers
@@ -566,8 +623,8 @@ class FramePipeline:
             from .neutral import estimate_neutral
 
             frame = opts.neutral if not isinstance(opts.neutral, Take) else 0
-            return estimate_neutral(solved, method="density", frame=frame,
-                                    bandwidth=opts.neutral_bandwidth * _mm(self.units))
+            return estimate_neutral(solved, method="density", frame=frame, bandwidth=opts.neutral_bandwidth,
+                                    bandwidth_units="px" if solved.units == "px" else "mm")
         neutral = opts.neutral
         if isinstance(neutral, Take):
             ref = neutral if neutral.units == "px" else neutral.to_units(self.units)
@@ -583,13 +640,6 @@ class FramePipeline:
                options: SolveOptions | None = None) -> "FrameStream":
         """A causal, frame-by-frame session on this pipeline (see ``FrameStream``)."""
         return FrameStream(self, neutral=neutral, neutral_frames=neutral_frames, options=options)
-
-
-def _mm(units: str) -> float:
-    """Model units per millimetre."""
-    from .take import unit_scale
-
-    return 1.0 if units == "px" else unit_scale("mm", units)
 
 
 def _aligned(take: Take, names: Sequence[str], dims: int) -> Take:
@@ -682,6 +732,8 @@ class FrameStream:
                                   **dict(self.options.causal_params))
         self.neutral_frames = int(neutral_frames)
         stable = pipeline.stable if self.options.stabilise is None else self.options.stabilise
+        self._stable_names = tuple(stable)
+        self.linear = pipeline.linear
         self._stable = np.array([pipeline.binding.names.index(m) for m in stable
                                  if m in pipeline.binding.names], dtype=np.int64)
         if len(stable) and len(self._stable) != len(stable):
@@ -728,6 +780,7 @@ class FrameStream:
 
     def _set_neutral(self, n: np.ndarray) -> None:
         self.neutral = n.copy()
+        self.linear = self.pipeline.linear_for(self.neutral, self._stable_names)
         self._neutral_missing = ~np.isfinite(n).all(axis=1)
         self.want_neutral = False
         self.neutral_changed = True
@@ -777,8 +830,8 @@ class FrameStream:
         if len(self._stable):
             head, xf = self._stabilise(xf)
         p = self.pipeline
-        e = p.displacements(xf, self.neutral, self.gains)
-        w, status = self.stage.frame(p.solve_rows(e))
+        e = p.displacements(xf, self.neutral, self.gains, self.linear)
+        w, status, rfit = self.stage.frame(p.solve_rows(e))
         if status == 2 and self.options.hold == "last":
             w = self._last.copy()
         self._last = w
@@ -788,7 +841,8 @@ class FrameStream:
         else:
             outputs = face
         ok = np.isfinite(e).all(axis=1)
-        rms, share = p._residual(w[None], e[None])
+        ef = e if rfit is None else e - rfit.reshape(-1)[: e.size].reshape(e.shape)
+        rms, share = p._residual(w[None], ef[None])
         held = ()
         if not ok.all():
             rows = np.repeat(ok, p.dims)

@@ -26,8 +26,7 @@ from .errors import FacebankError
 from .take import UNITS, Take, unit_scale
 
 __all__ = ["umeyama", "closest_point_on_triangles", "closest_surface_points", "Registration", "register",
-           "Pairs", "read_pairs", "register_take", "prepare_take", "take_linear", "with_tables",
-           "write_protocol_map"]
+           "Pairs", "read_pairs", "register_take", "prepare_take", "take_linear", "with_tables"]
 
 
 def umeyama(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None
@@ -166,7 +165,7 @@ class Registration:
     ----------
     marker_map : MarkerMap
         One triangle + barycentric entry per marker, in the given order (edit it, write it with
-        ``write_protocol_map``).
+        ``formats.maptoml.write_map``).
     scale : float
         s of the similarity marker -> mesh (mesh units per marker unit).
     rotation : ndarray of shape (3, 3)
@@ -506,51 +505,13 @@ def take_linear(marker_map: MarkerMap, names: Sequence[str], neutral: np.ndarray
     names : sequence of K str, the take's marker names
     neutral : ndarray of shape (K, 3), the take's neutral positions, map units
     """
-    from .stabilise import kabsch
-
-    reg = (marker_map.extra or {}).get("registration")
-    if not isinstance(reg, Mapping) or "scale" not in reg:
+    reg = marker_map.registration
+    if reg is None:
         return np.eye(3)
-    ref = reg.get("neutral")
-    if not isinstance(ref, Mapping):
-        return np.asarray(reg.get("linear", np.eye(3) * float(reg["scale"])), dtype=np.float64)
-    s = float(reg["scale"])
-    st = (marker_map.extra.get("stabilise") or {}).get("markers") or []
-    use = [n for n in st if n in ref and n in names]
-    if len(use) < 3:
-        use = [n for n in names if n in ref]
-    if len(use) < 3:
-        raise FacebankError(f"{marker_map.source}: take_linear needs 3 markers with a registered neutral, got {use}")
-    X = np.asarray([neutral[list(names).index(n)] for n in use], dtype=np.float64)
-    Y = np.asarray([ref[n] for n in use], dtype=np.float64)
-    Q, _ = kabsch(s * X, Y)
-    return s * Q
-
-
-def _inline(v) -> str:
-    from .formats.maptoml import _fmt, _key
-
-    if isinstance(v, Mapping):
-        return "{ " + ", ".join(f"{_key(str(k))} = {_inline(x)}" for k, x in v.items()) + " }"
-    return _fmt(v)
-
-
-def write_protocol_map(path: str | os.PathLike, marker_map: MarkerMap, *, header: str = "") -> Path:
-    """``formats.maptoml.write_map``, plus the nested tables it leaves out (``[registration] neutral``,
-    ``[calibration] ratios``), written as inline tables under their table."""
-    from .formats.maptoml import write_map
-
-    path = write_map(path, marker_map, header=header)
-    lines = path.read_text().splitlines()
-    for table, body in (marker_map.extra or {}).items():
-        if not isinstance(body, Mapping):
-            continue
-        nested = [(k, v) for k, v in body.items() if isinstance(v, Mapping)]
-        if not nested:
-            continue
-        at = lines.index(f"[{table}]") + 1
-        while at < len(lines) and lines[at].strip() and not lines[at].startswith("["):
-            at += 1
-        lines[at:at] = [f"{k} = {_inline(v)}" for k, v in nested]
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    if reg.neutral:
+        x = np.asarray(neutral, dtype=np.float64)
+        have = [n for n in names if n in reg.neutral and np.isfinite(x[list(names).index(n)]).all()]
+        if len(have) < 3:
+            raise FacebankError(f"{marker_map.source}: take_linear needs 3 markers with a registered neutral, "
+                                f"got {have}")
+    return reg.take_linear(names, neutral, marker_map.stabilise)

@@ -282,21 +282,22 @@ _VIEWS = {"front": np.eye(3),
           "side": np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])}  # from the face's right
 _CLAY = np.array([0.84, 0.76, 0.70])
 _BACKGROUND = 0.96
-_INTERP = "antialiased"
 _TARGET_COLOR = "#d62728"   # the performer's markers
 _FIT_COLOR = "#1f57b4"      # the fitted points on the face
 
 
 def pick_frames(displacements: np.ndarray, n: int = 8, *, min_gap: int | None = None,
                 distinct: float = 0.5) -> np.ndarray:
-    """The frames of largest marker motion, one per distinct gesture where the take has enough.
+    """The frames of largest marker motion, distinct gestures first, spread over the take.
 
     The motion of frame t is m(t) = sqrt(mean_k |d_k(t)|^2) over the markers present. Candidates are the
-    peaks of m at least ``min_gap`` frames apart (default T / (4 n)). They are taken greedily from the
-    highest; a peak whose pose is within ``distinct`` of one already taken (|d_p - d_q| <
-    distinct * max(|d_p|, |d_q|) over the markers both have: the same gesture again) waits, as does one
-    under a third of the largest motion. Waiting peaks then fill what is left, by height, then the
-    remaining frames by motion.
+    apexes of movements (frames with the largest m within +-min_gap/2). Frames are chosen greedily by
+    m(t) * (0.4 + 0.6 novelty(t)), at least ``min_gap`` frames apart (default T / (4 n)), where novelty
+    is min(1, rho / distinct) and rho the smallest relative pose distance |d_t - d_q| / max(|d_t|, |d_q|)
+    (over the markers both have) to a frame q already chosen: an exact repeat of a chosen gesture counts
+    for 0.4 of its motion, so a new gesture of half its size comes first, and a small twitch does not
+    beat a large gesture held in a new way. With too few candidates the other frames fill in, apart
+    where possible.
 
     Parameters
     ----------
@@ -306,7 +307,7 @@ def pick_frames(displacements: np.ndarray, n: int = 8, *, min_gap: int | None = 
         Frames wanted (all T frames when T <= n).
     min_gap : int, optional
     distinct : float
-        Relative pose distance under which two peaks count as one gesture; 0 turns the test off.
+        Relative pose distance from which two frames count as different gestures; 0 turns it off.
 
     Returns
     -------
@@ -321,57 +322,65 @@ def pick_frames(displacements: np.ndarray, n: int = 8, *, min_gap: int | None = 
     if t_count <= n:
         return np.arange(t_count, dtype=np.int64)
     gap = max(1, t_count // (4 * n)) if min_gap is None else max(1, int(min_gap))
-    ok = np.isfinite(d).all(axis=2)                                       # (T, K)
-    sq = np.where(ok, np.nansum(d * d, axis=2), 0.0)
-    cnt = ok.sum(axis=1)
-    motion = np.sqrt(sq.sum(axis=1) / np.maximum(cnt, 1))
-    # peaks: from the highest frame down, each frame not within ``gap`` of a higher peak
-    free = np.ones(t_count, bool)
-    peaks = []
-    for f in np.argsort(-motion, kind="stable"):
-        if free[f]:
-            peaks.append(int(f))
-            free[max(0, f - gap): f + gap + 1] = False
-    floor = motion.max() / 3
-    dz = np.where(ok[..., None], d, 0.0)
-
-    def repeat(p: int, chosen: list[int]) -> bool:
-        for q in chosen:
-            both = ok[p] & ok[q]
-            a, b = dz[p][both], dz[q][both]
-            scale = max(np.linalg.norm(a), np.linalg.norm(b))
-            if scale > 0 and np.linalg.norm(a - b) < distinct * scale:
-                return True
-        return False
-
+    motion, ok = _motion(d)
+    flat = np.where(ok[..., None], d, 0.0).reshape(t_count, -1)            # (T, K*D), 0 where missing
+    okr = np.repeat(ok, d.shape[2], axis=1)
+    # candidates: the apex of each movement (the largest motion within +-gap/2 frames)
+    cand = (motion >= _running_max(motion, max(1, gap // 2))) & (motion > 0)
+    novelty = np.ones(t_count)      # min over the chosen of the relative pose distance, over distinct
+    free = np.ones(t_count, bool)   # not within gap frames of a chosen one
     chosen: list[int] = []
-    waiting: list[int] = []
-    for p in peaks:
-        if len(chosen) == n:
-            break
-        if motion[p] < floor or (distinct > 0 and repeat(int(p), chosen)):
-            waiting.append(int(p))
-        else:
-            chosen.append(int(p))
-    chosen += waiting[: n - len(chosen)]
-    if len(chosen) < n:
-        taken = np.zeros(t_count, bool)
-        taken[chosen] = True
-        rest = [int(f) for f in np.argsort(-motion, kind="stable") if not taken[f]]
-        chosen += rest[: n - len(chosen)]
+    while len(chosen) < n:
+        pool = free & cand
+        if not pool.any():
+            pool = free & (motion > 0)
+        if not pool.any():
+            pool = ~np.isin(np.arange(t_count), chosen)
+        score = np.where(pool, motion * (0.4 + 0.6 * novelty), -np.inf)
+        f = int(np.argmax(score))
+        chosen.append(f)
+        free[max(0, f - gap): f + gap + 1] = False
+        if distinct > 0:
+            both = okr & okr[f]
+            diff = np.linalg.norm(np.where(both, flat - flat[f], 0.0), axis=1)
+            scale = np.maximum(np.linalg.norm(np.where(both, flat, 0.0), axis=1),
+                               np.linalg.norm(np.where(both, flat[f], 0.0), axis=1))
+            rel = np.where(scale > 0, diff / np.where(scale > 0, scale, 1.0), 1.0)
+            novelty = np.minimum(novelty, np.minimum(1.0, rel / distinct))
     return np.sort(np.asarray(chosen, dtype=np.int64))
+
+
+def _motion(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """RMS displacement per frame over the present markers (0 with none): d (T, K, D) -> (T,), present (T, K)."""
+    ok = np.isfinite(d).all(axis=2)
+    sq = np.where(ok, np.sum(np.where(ok[..., None], d, 0.0) ** 2, axis=2), 0.0)
+    return np.sqrt(sq.sum(axis=1) / np.maximum(ok.sum(axis=1), 1)), ok
+
+
+def _running_max(x: np.ndarray, half: int) -> np.ndarray:
+    """max(x[i - half : i + half + 1]) for every i (a sparse table: O(T log half))."""
+    width = 2 * half + 1
+    pad = np.concatenate([np.full(half, -np.inf), x, np.full(half, -np.inf)])
+    m, span = pad.copy(), 1                       # m[i] = max(pad[i : i + span])
+    while 2 * span <= width:
+        m[: len(m) - span] = np.maximum(m[: len(m) - span], m[span:])
+        span *= 2
+    return np.maximum(m[: len(x)], m[width - span: width - span + len(x)])
 
 
 def sheet_points(result, pipeline) -> tuple[np.ndarray, np.ndarray]:
     """The contact sheet's markers from a solved take: (targets, fitted), each (T, K, 3) float64, model units.
 
-    targets = bound point + displacement (what the solve tried to fit; NaN where the marker is missing;
-    a 2D take's z displacement is 0); fitted = bound point + A w (the face's point under each marker).
-    ``result`` is a ``TakeResult`` of ``pipeline`` (a ``FramePipeline``); the bound points are
+    targets = bound point + the displacement the face explains, in the character's scale (the head motion
+    the rigid columns took removed, divided by the marker's motion ratio m_k; NaN where the marker is
+    missing; a 2D take's z displacement is 0); fitted = bound point + A w (the face's point under each
+    marker). ``result`` is a ``TakeResult`` of ``pipeline`` (a ``FramePipeline``); the bound points are
     ``pipeline.bound_points``.
     """
     bound = np.asarray(pipeline.bound_points, dtype=np.float64)
-    e = np.asarray(result.displacements, dtype=np.float64)
+    e = np.asarray(result.face_displacements, dtype=np.float64)
+    if result.binding.scales is not None:
+        e = e / result.binding.scales[None, :, None]
     if e.shape[2] < 3:
         e = np.concatenate([e, np.zeros(e.shape[:2] + (3 - e.shape[2],))], axis=2)
     bank = result.fit_bank if result.fit_bank is not None else pipeline.face_bank
@@ -445,8 +454,6 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
     Returns the path written. ``sheet_points`` / ``write_take_contact_sheet`` build the marker inputs
     from a ``TakeResult``.
     """
-    import time as _time
-
     w = np.asarray(weights, dtype=np.float64)
     nx = bank.n_expressions
     if w.ndim != 2 or w.shape[1] != nx or w.shape[0] == 0:
@@ -471,7 +478,8 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
         tm = np.asarray(times, dtype=np.float64).reshape(-1)
         if len(tm) != t_count:
             raise FacebankError(f"times: expected {t_count} times for {t_count} frames, got {len(tm)}")
-    mm = unit_scale(units, "mm", where="contact sheet: units")
+    mm = 1.0 if units == "px" else unit_scale(units, "mm", where="contact sheet: units")
+    res_unit = "px" if units == "px" else "mm"
     if residual is not None:
         r = np.asarray(residual, dtype=np.float64)
         if r.ndim == 2 and r.shape[0] == t_count and (k is None or r.shape[1] == k):
@@ -491,9 +499,10 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
     if tg is not None and nu is not None:
         motion_src, motion_label = tg - nu, "marker motion"
     else:
-        step = max(1, bank.n_vertices // 2000)
-        sub = bank.deltas[:, ::step].astype(np.float64)                  # (N, Vs, 3)
-        motion_src = np.einsum("tn,nvd->tvd", w, sub)
+        # the 256 vertices the bank moves most stand for the face
+        energy = np.einsum("nvd,nvd->v", bank.deltas, bank.deltas)
+        sub = bank.deltas[:, np.argsort(-energy, kind="stable")[:256]].astype(np.float32)   # (N, 256, 3)
+        motion_src = np.einsum("tn,nvd->tvd", w.astype(np.float32), sub)
         motion_label = "face motion"
     if frames is None:
         picked = pick_frames(motion_src, n)
@@ -504,8 +513,7 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
         bad = picked[(picked < 0) | (picked >= t_count)]
         if bad.size:
             raise FacebankError(f"frames: frame {int(bad[0])} is outside 0..{t_count - 1}")
-    ok = np.isfinite(motion_src).all(axis=2)
-    motion = np.sqrt(np.where(ok, np.nansum(motion_src ** 2, axis=2), 0).sum(1) / np.maximum(ok.sum(1), 1))
+    motion = _motion(motion_src)[0]
 
     # the faces, and the boxes both views frame (the markers' region with a margin, else the mesh)
     faces = bank.neutral.astype(np.float64) + np.tensordot(w[picked], bank.deltas.astype(np.float32),
@@ -535,59 +543,68 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
     n_show = len(picked)
     cols = min(int(columns), n_show)
     rows = -(-n_show // cols)
-    panel = 2.25
-    fw = (boxes["front"][1] - boxes["front"][0]) / size
-    sw = (boxes["side"][1] - boxes["side"][0]) / size
-    ratios = [fw, sw] + ([fw, sw] if nu is not None else [])
-    cell_w = panel * sum(ratios) + 0.3
-    cell_h = panel * 1.05 + 0.75
-    fig = plt.figure(figsize=(cell_w * cols, cell_h * rows + 1.9), dpi=100)
-    top, grid = fig.subfigures(2, 1, height_ratios=[1.9, cell_h * rows])
-    _sheet_header(top, motion, tm, picked, motion_label, title, gain, nu is not None, units)
-    cells = grid.subfigures(rows, cols, squeeze=False)
-    for c in cells.ravel()[n_show:]:
-        c.set_visible(False)
+    # the layout in inches: per frame a title, then the panels side by side at one scale
+    ph, gap, title_h, cell_gap, head_h, margin = 2.7, 0.04, 0.42, 0.3, 1.75, 0.15
+    views = ("front", "side") * (2 if nu is not None else 1)
+    widths = [ph * (boxes[v][1] - boxes[v][0]) / size for v in views]
+    cell_w = sum(widths) + gap * (len(widths) - 1)
+    cell_h = title_h + ph
+    fig_w = 2 * margin + cols * cell_w + (cols - 1) * cell_gap
+    fig_h = head_h + rows * (cell_h + cell_gap) + margin
+    fig = plt.figure(figsize=(fig_w, fig_h), dpi=100)
+    _sheet_header(fig, (margin, fig_h - head_h, fig_w - 2 * margin, head_h), (fig_w, fig_h), motion, tm, picked,
+                  motion_label, title, gain, nu is not None, units, (tg is not None, ft is not None))
+    # side views show the markers on the camera's side of the face (and the midline), not those behind it
+    near = np.ones(k or 0, bool)
+    if k:
+        xk = nu[:, 0] if nu is not None else np.nanmedian((tg if tg is not None else ft)[:, :, 0], axis=0)
+        mid = np.nanmedian(xk) if np.isfinite(xk).any() else 0.0
+        near = ~(xk > mid + 0.04 * size)
     neutral_imgs = {}
     if nu is not None:
         for v in ("front", "side"):
-            neutral_imgs[v] = _render(bank.neutral.astype(np.float64), tris, _VIEWS[v], boxes[v], px_per_unit)
+            neutral_imgs[v] = _fade(_render(bank.neutral.astype(np.float64), tris, _VIEWS[v], boxes[v],
+                                            px_per_unit))
     for j, f in enumerate(picked):
-        cell = cells.ravel()[j]
-        axes = cell.subplots(1, len(ratios), gridspec_kw={"width_ratios": ratios, "wspace": 0.04})
+        row, col = divmod(j, cols)
+        left = margin + col * (cell_w + cell_gap)
+        top = fig_h - head_h - row * (cell_h + cell_gap)
+        x = left
+        axes = []
+        for wd in widths:
+            axes.append(fig.add_axes([x / fig_w, (top - cell_h) / fig_h, wd / fig_w, ph / fig_h]))
+            x += wd + gap
         for ax, v in zip(axes[:2], ("front", "side")):
-            img = _render(faces[j], tris, _VIEWS[v], boxes[v], px_per_unit)
-            _show(ax, img, boxes[v])
+            _show(ax, _render(faces[j], tris, _VIEWS[v], boxes[v], px_per_unit), boxes[v])
             rot = _VIEWS[v]
-            if tg is not None:
-                q = tg[f] @ rot.T
-                ax.scatter(q[:, 0], q[:, 1], s=14, facecolors="none", edgecolors=_TARGET_COLOR, lw=0.8)
-            if ft is not None:
-                q = ft[f] @ rot.T
-                ax.scatter(q[:, 0], q[:, 1], s=4, color=_FIT_COLOR, lw=0)
-        if nu is not None:
-            for ax, v in zip(axes[2:], ("front", "side")):
-                _show(ax, _fade(neutral_imgs[v]), boxes[v])
-                rot = _VIEWS[v]
-                base = nu @ rot.T
-                ax.scatter(base[:, 0], base[:, 1], s=3, color="0.35", lw=0)
-                for a, col, lw in ((tg, _TARGET_COLOR, 1.3), (ft, _FIT_COLOR, 0.9)):
-                    if a is None:
-                        continue
-                    dv = (a[f] - nu) @ rot.T * gain
-                    good = np.isfinite(dv).all(axis=1)
-                    ax.quiver(base[good, 0], base[good, 1], dv[good, 0], dv[good, 1], angles="xy",
-                              scale_units="xy", scale=1, color=col, width=0.011 if lw > 1 else 0.007,
-                              headwidth=3, headlength=3.5, headaxislength=3)
-        axes[0].set_title("front", fontsize=7, pad=2)
-        axes[1].set_title("side", fontsize=7, pad=2)
-        if nu is not None:
-            axes[2].set_title(f"motion x{gain:g}, front", fontsize=7, pad=2)
-            axes[3].set_title("side", fontsize=7, pad=2)
+            for arr, style in ((tg, dict(s=16, facecolors="none", edgecolors=_TARGET_COLOR, lw=0.8)),
+                               (ft, dict(s=5, color=_FIT_COLOR, lw=0))):
+                if arr is not None:
+                    q = arr[f] @ rot.T
+                    shown = near if v == "side" else slice(None)
+                    ax.scatter(q[shown, 0], q[shown, 1], **style)
+        for ax, v in zip(axes[2:], ("front", "side")):
+            _show(ax, neutral_imgs[v], boxes[v])
+            rot = _VIEWS[v]
+            shown = near if v == "side" else np.ones(len(nu), bool)
+            base = nu @ rot.T
+            ax.scatter(base[shown, 0], base[shown, 1], s=3, color="0.35", lw=0)
+            for arr, colr, wdt in ((tg, _TARGET_COLOR, 0.012), (ft, _FIT_COLOR, 0.007)):
+                if arr is None:
+                    continue
+                dv = (arr[f] - nu) @ rot.T * gain
+                good = np.isfinite(dv).all(axis=1) & shown
+                ax.quiver(base[good, 0], base[good, 1], dv[good, 0], dv[good, 1], angles="xy", scale_units="xy",
+                          scale=1, color=colr, width=wdt, headwidth=3, headlength=3.5, headaxislength=3)
+        labels = ["front", "side"] + ([f"motion x{gain:g}: front", "side"] if nu is not None else [])
+        for ax, lab in zip(axes, labels):
+            ax.text(0.03, 0.98, lab, transform=ax.transAxes, fontsize=7, va="top", color="0.25")
         when = f"frame {int(f)}" + (f"  ·  {tm[f]:.2f} s" if tm is not None else "")
-        res_txt = "" if r is None or not np.isfinite(r[f]) else f"  ·  residual {r[f] * mm:.2f} mm"
+        res_txt = "" if r is None or not np.isfinite(r[f]) else f"  ·  residual {r[f] * mm:.2f} {res_unit}"
         order = np.argsort(-w[f], kind="stable")[:3]
         tops = ",  ".join(f"{names[i]} {w[f, i]:.2f}" for i in order)
-        cell.suptitle(f"{when}{res_txt}\n{tops}", fontsize=8.5, y=0.985, va="top")
+        fig.text((left + cell_w / 2) / fig_w, top / fig_h, f"{when}{res_txt}\n{tops}", ha="center", va="top",
+                 fontsize=8.5)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -609,8 +626,19 @@ class _quiet:
         return self._w.__exit__(*exc)
 
 
-def _sheet_header(fig, motion, times, picked, label, title, gain, have_motion, units) -> None:
-    ax = fig.add_axes([0.05, 0.22, 0.9, 0.45])
+def _sheet_header(fig, rect, fig_size, motion, times, picked, label, title, gain, have_motion, units,
+                  drawn=(True, True)) -> None:
+    """The sheet's title, key and the motion strip with the picked frames; rect (left, bottom, w, h) inches."""
+    left, bottom, width, height = rect
+    fw, fh = fig_size
+    key = "; ".join(part for part, shown in (
+        ("red rings: the performer's stabilised markers (bound point + displacement)", drawn[0]),
+        ("blue dots: the fitted points on the face (bound point + A w)", drawn[1]),
+        (f"motion panels: from the neutral bound points (grey), magnified x{gain:g}", have_motion)) if shown)
+    fig.text(0.5, (bottom + height - 0.05) / fh, (title + " — " if title else "") + f"the solved face at "
+             f"{len(picked)} frames of largest {label} (peaks, one per distinct gesture)\n" + key, ha="center",
+             va="top", fontsize=8.5)
+    ax = fig.add_axes([(left + 0.55) / fw, (bottom + 0.38) / fh, (width - 0.7) / fw, (height - 0.95) / fh])
     x = times if times is not None else np.arange(len(motion))
     mm = 1.0 if units == "px" else unit_scale(units, "mm")
     ax.plot(x, motion * mm, color="0.3", lw=0.9)
@@ -619,21 +647,16 @@ def _sheet_header(fig, motion, times, picked, label, title, gain, have_motion, u
         ax.annotate(str(int(f)), (x[f], motion[f] * mm), textcoords="offset points", xytext=(0, 4),
                     ha="center", fontsize=6.5, color=_TARGET_COLOR)
     ax.set_xlim(x[0], x[-1] if len(x) > 1 else x[0] + 1)
+    ax.set_ylim(0, max(float(np.max(motion * mm)) * 1.25, 1e-9))
     ax.set_ylabel(f"RMS {label}\n({'px' if units == 'px' else 'mm'})", fontsize=7)
     ax.set_xlabel("time (s)" if times is not None else "frame", fontsize=7, labelpad=1)
     ax.tick_params(labelsize=6.5)
     ax.grid(alpha=0.3)
-    key = ("red rings: the performer's stabilised markers (bound point + displacement); blue dots: the fitted "
-           "points on the face (bound point + A w)")
-    if have_motion:
-        key += f"; motion panels: from the neutral bound points (grey), magnified x{gain:g}"
-    fig.suptitle((title + " — " if title else "") + f"the solved face at {len(picked)} frames of largest "
-                 f"{label} (peaks, one per distinct gesture)\n" + key, fontsize=8.5, y=0.98, va="top")
 
 
 def _show(ax, img, box) -> None:
     u0, u1, v0, v1 = box
-    ax.imshow(img, extent=(u0, u1, v0, v1), origin="upper", interpolation=_INTERP)
+    ax.imshow(img, extent=(u0, u1, v0, v1), origin="upper", interpolation="antialiased")
     ax.set_xlim(u0, u1)
     ax.set_ylim(v0, v1)
     ax.set_aspect("equal")

@@ -555,7 +555,8 @@ class Solver:
             out[self._idc] = self._rest_r
             obj = (const + self._mu2 * float(np.sum((self._rest_r[:nl] - wprev[:nl]) ** 2))
                    + float(beta @ np.abs(self._rest_r)))
-            return _result(out, 2, "rest", 0, obj, self._unid, self._split(out)[1])
+            w, rig = self._split(out)
+            return _result(w, 2, "rest", 0, obj, self._unid, rig)
         Av = self._Aw[valid]
         bv = r[self._rows][valid]
         x = wprev.copy()
@@ -697,8 +698,10 @@ class Solver:
         if self._path == "normal":
             msg += f"; {int((pcode == 1).sum())} solved on the lsq path"
         held = np.zeros((T, N), dtype=bool)
-        lam = np.nonzero(idc < N)[0]
-        held[:, idc[lam]] = held_r[:, lam] != 0
+        some = np.nonzero(nh)[0]
+        if len(some):
+            lam = np.nonzero(idc < N)[0]
+            held[np.ix_(some, idc[lam])] = held_r[np.ix_(some, lam)] != 0
         if nr:
             rigid = W[:, N:] * self._rscale
             W = np.ascontiguousarray(W[:, :N])

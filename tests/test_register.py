@@ -221,14 +221,14 @@ def test_take_linear_aligns_another_take_of_the_performer():
 def test_protocol_map_roundtrips_nested_tables(tmp_path):
     from facebank.calibrate import ratio_vector, with_ratios
     from facebank.formats.maptoml import read_map
-    from facebank.register import write_protocol_map
+    from facebank.formats.maptoml import write_map
 
     bank = _grid_bank(bump=False)
     markers = np.array([[0, 0, 0.0], [10, 0, 0], [0, 10, 0], [10, 10, 0], [3.3, 4.4, 0.7]])
     reg = register(bank, list("abcde"), markers, {"a": 0, "b": 132, "c": 11, "d": 143}, units="mm",
                    stable=["a", "b", "c"])
     mm = with_ratios(reg.marker_map, {"e": 1.25, "a": 1.0}, l1=0.03)
-    back = read_map(write_protocol_map(tmp_path / "m.toml", mm))
+    back = read_map(write_map(tmp_path / "m.toml", mm))
     np.testing.assert_allclose(ratio_vector(back), [1, 1, 1, 1, 1.25])
     ref = back.extra["registration"]["neutral"]
     np.testing.assert_allclose(ref["e"], reg.transformed[4], atol=1e-8)

@@ -134,3 +134,201 @@ def test_cli_report(tmp_path, capsys):
         assert f"{out / name}" in text and (out / name).exists()
     assert main(["report", str(src), "--bank", "x", "-o", str(out)]) == 2
     assert "residuals need --take and --bank with --map (or a character file as --bank)" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------------
+# contact sheet
+# ------------------------------------------------------------------------------------------------
+
+def sphere_bank(n_lat=14, n_lon=20, radius=8.0):
+    """A closed UV sphere "head" (cm, +y up, looking along +z), outward counter-clockwise, 3 expressions."""
+    from facebank.bank import Bank
+
+    lat = np.linspace(0, np.pi, n_lat + 1)[1:-1]
+    lon = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
+    la, lo = np.meshgrid(lat, lon, indexing="ij")
+    ring = np.stack([np.sin(la) * np.sin(lo), np.cos(la), np.sin(la) * np.cos(lo)], axis=-1).reshape(-1, 3)
+    verts = np.concatenate([[[0, 1, 0]], ring, [[0, -1, 0]]]) * radius
+    idx = lambda i, j: 1 + i * n_lon + (j % n_lon)  # noqa: E731
+    tris = []
+    for j in range(n_lon):
+        tris.append((0, idx(0, j), idx(0, j + 1)))
+        tris.append((len(verts) - 1, idx(n_lat - 2, j + 1), idx(n_lat - 2, j)))
+    for i in range(n_lat - 2):
+        for j in range(n_lon):
+            a, b, c, d = idx(i, j), idx(i, j + 1), idx(i + 1, j + 1), idx(i + 1, j)
+            tris += [(a, d, c), (a, c, b)]
+    tris = np.array(tris)
+    p = verts[tris]
+    inward = np.einsum("fd,fd->f", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p.mean(1)) < 0
+    tris[inward] = tris[inward][:, ::-1]
+    front = verts[:, 2] > 0
+    deltas = np.zeros((3, len(verts), 3))
+    deltas[0, front & (verts[:, 1] < -2), 1] = -1.5          # "jawOpen": the lower front drops
+    deltas[1, front & (verts[:, 1] > 3), 1] = 0.8            # "browRaise": the upper front rises
+    deltas[2, front & (np.abs(verts[:, 0]) > 3), 0] = 0.6 * np.sign(verts[front & (np.abs(verts[:, 0]) > 3), 0])
+    return Bank(names=("jawOpen", "browRaise", "smile"), neutral=verts.astype(np.float32),
+                deltas=deltas.astype(np.float32), face_sizes=np.full(len(tris), 3),
+                face_vertices=tris.ravel())
+
+
+def gesture_take(t_count=300, k=6):
+    """Displacements (T, K, 3): gesture A at 50, A again at 150 (a repeat, a bit smaller), B at 230."""
+    rng = np.random.default_rng(3)
+    pa, pb = np.zeros((k, 3)), np.zeros((k, 3))
+    pa[: k // 2, 1] = -1.0
+    pb[k // 2:, 0] = 1.0
+    t = np.arange(t_count)[:, None, None]
+    bump = lambda c, s=8.0: np.exp(-0.5 * ((t - c) / s) ** 2)  # noqa: E731
+    d = bump(50) * pa + 0.95 * bump(150) * pa + 0.6 * bump(230) * pb
+    return d + rng.normal(scale=0.002, size=d.shape)
+
+
+def test_pick_frames_apexes_of_distinct_gestures():
+    from facebank.report import pick_frames
+
+    d = gesture_take()
+    two = pick_frames(d, 2)
+    assert two.tolist() == [50, 230]                # the new gesture B before A's repeat, though smaller
+    three = pick_frames(d, 3)
+    assert three.tolist() == [50, 150, 230]
+    four = pick_frames(d, 4)
+    assert set(three) <= set(four) and np.min(np.diff(four)) >= 300 // 16  # apart, not neighbours of a peak
+    # without the distinctness test the repeat of A comes first
+    assert pick_frames(d, 2, distinct=0).tolist() == [50, 150]
+    assert pick_frames(d[:5], 8).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_pick_frames_tolerates_missing_markers():
+    from facebank.report import pick_frames
+
+    d = gesture_take()
+    d[40:60, 0] = np.nan              # a marker lost over A's apex
+    d[230] = np.nan                   # every marker lost at B's apex: that frame has no motion
+    f = pick_frames(d, 3)
+    assert f[0] in range(48, 53) and 230 not in f and any(abs(x - 230) <= 3 for x in f)
+    assert np.isfinite(f).all() and len(set(f.tolist())) == 3
+
+
+def test_pick_frames_errors():
+    from facebank.report import pick_frames
+
+    with pytest.raises(FacebankError, match=r"pick_frames: displacements must have shape \(T, K, D\) with "
+                                             r"T >= 1, got \(10, 3\)"):
+        pick_frames(np.zeros((10, 3)))
+    with pytest.raises(FacebankError, match=r"pick_frames: n must be >= 1, got 0"):
+        pick_frames(np.zeros((10, 3, 3)), 0)
+
+
+def test_render_sphere_is_a_lit_disc():
+    from facebank.report import _BACKGROUND, _VIEWS, _render
+
+    bank = sphere_bank(n_lat=30, n_lon=40)
+    img = _render(bank.neutral.astype(np.float64), bank.triangles.astype(np.int64), _VIEWS["front"],
+                  (-10, 10, -10, 10), 10.0)
+    assert img.shape == (200, 200, 3)
+    gray = img.mean(axis=2)
+    yy, xx = np.mgrid[:200, :200]
+    r = np.hypot(xx + 0.5 - 100, yy + 0.5 - 100)
+    assert np.all(gray[r > 82] == _BACKGROUND)       # outside the 80 px radius: background
+    assert np.all(gray[r < 76] != _BACKGROUND)       # inside: the surface, no holes
+    # lit from the upper left: that quadrant brighter than the lower right
+    assert gray[50:80, 50:80].mean() > gray[120:150, 120:150].mean() + 0.2
+
+
+def _sheet_inputs(bank, t_count=60):
+    """Weights with a jaw gesture then a brow gesture; marker targets and fits at 5 vertices."""
+    w = np.zeros((t_count, 3))
+    t = np.arange(t_count)
+    w[:, 0] = np.exp(-0.5 * ((t - 15) / 4) ** 2)
+    w[:, 1] = np.exp(-0.5 * ((t - 45) / 4) ** 2)
+    v = bank.neutral.astype(np.float64)
+    front = np.nonzero(v[:, 2] > 5)[0]
+    verts = front[np.linspace(0, len(front) - 1, 5).astype(int)]
+    neutral = v[verts]
+    fitted = neutral + np.einsum("tn,nkd->tkd", w, bank.deltas[:, verts].astype(np.float64))
+    targets = fitted + 0.05
+    targets[10:20, 1] = np.nan                        # a marker lost during the jaw gesture
+    targets[30] = np.nan                              # a frame without markers
+    return w, targets, fitted, neutral
+
+
+def test_contact_sheet(tmp_path):
+    from facebank.report import write_contact_sheet
+
+    bank = sphere_bank()
+    w, targets, fitted, neutral = _sheet_inputs(bank)
+    p = write_contact_sheet(tmp_path / "sub" / "sheet.png", bank, w, n=4, targets=targets, fitted=fitted,
+                            neutral=neutral, times=np.arange(60) / 30.0, units="cm", title="sphere")
+    assert p == tmp_path / "sub" / "sheet.png"
+    _png_ok(p, min_bytes=20000)
+    # picked by marker motion: both gestures' apexes are on the sheet
+    from facebank.report import pick_frames
+
+    picked = pick_frames(targets - neutral, 4)
+    assert any(abs(f - 15) <= 1 for f in picked) and any(abs(f - 45) <= 1 for f in picked)
+    # chosen frames, a per-marker residual, no markers at all: all written
+    p2 = write_contact_sheet(tmp_path / "b.png", bank, w, frames=[15, 30, 45], targets=targets, fitted=fitted,
+                             neutral=neutral, residual=np.full((60, 5), 0.1), columns=3)
+    _png_ok(p2)
+    p3 = write_contact_sheet(tmp_path / "c.png", bank, w, n=2)
+    _png_ok(p3)
+
+
+def test_contact_sheet_bad_inputs(tmp_path):
+    from facebank.report import write_contact_sheet
+
+    bank = sphere_bank()
+    w, targets, fitted, neutral = _sheet_inputs(bank)
+    out = tmp_path / "x.png"
+    cases = [
+        (dict(weights=w[:, :2]), r"weights: expected shape \(T, 3\) for the bank's 3 expressions with T >= 1, "
+                                 r"got \(60, 2\)"),
+        (dict(targets=targets[:50]), r"targets: expected shape \(60, K, 3\) for 60 frames, got \(50, 5, 3\)"),
+        (dict(targets=targets, fitted=fitted[:, :4]), r"fitted: expected shape \(60, 5, 3\) for 60 frames, "
+                                                      r"got \(60, 4, 3\)"),
+        (dict(targets=targets, neutral=neutral[:3]), r"neutral: expected shape \(5, 3\) for the markers' bound "
+                                                     r"points, got \(3, 3\)"),
+        (dict(neutral=neutral), r"neutral: expected shape \(K, 3\) .*\(and targets or fitted with it\)"),
+        (dict(frames=[3, 60]), r"frames: frame 60 is outside 0..59"),
+        (dict(frames=[]), r"frames: no frame given"),
+        (dict(times=np.arange(59)), r"times: expected 60 times for 60 frames, got 59"),
+        (dict(names=("a", "b")), r"names: expected 3 names for the bank's expressions, got 2"),
+        (dict(targets=targets, residual=np.zeros((60, 2))), r"residual: expected shape \(60,\) or \(60, K\), "
+                                                            r"got \(60, 2\)"),
+        (dict(units="parsec"), r"contact sheet: units: unknown units 'parsec'"),
+    ]
+    for kw, msg in cases:
+        kw = {"weights": w, **kw}
+        with pytest.raises(FacebankError, match=msg):
+            write_contact_sheet(out, bank, kw.pop("weights"), **kw)
+    assert not out.exists()
+
+
+def test_sheet_points_from_a_pipeline(tmp_path):
+    from facebank.binding import Binding
+    from facebank.pipeline import FramePipeline
+    from facebank.report import sheet_points, write_take_contact_sheet
+
+    bank = sphere_bank()
+    w, _, fitted, neutral = _sheet_inputs(bank)
+    v = bank.neutral.astype(np.float64)
+    verts = np.nonzero(v[:, 2] > 5)[0][::3]
+    binding = Binding.from_vertices(verts, names=[f"m{i}" for i in range(len(verts))])
+    truth = v[verts] + np.einsum("tn,nkd->tkd", w, bank.deltas[:, verts].astype(np.float64))
+    pos = truth + np.random.default_rng(0).normal(scale=0.01, size=truth.shape)
+    pos[20:25, 2] = np.nan
+    take = Take(names=binding.names, positions=pos, rate=30.0, units="cm")
+    pipe = FramePipeline.from_map(bank, binding)
+    res = pipe.take(take)
+    targets, fit = sheet_points(res, pipe)
+    assert targets.shape == fit.shape == (60, len(verts), 3)
+    np.testing.assert_allclose(targets - pipe.bound_points, res.displacements, atol=1e-12)
+    assert np.isnan(targets[20:25, 2]).all() and np.isfinite(fit).all()
+    # the fit is the solve's: its distance to the targets is the pipeline's residual
+    with np.errstate(invalid="ignore"):
+        rms = np.sqrt(np.nanmean(np.sum((fit - targets) ** 2, axis=2), axis=1))
+    np.testing.assert_allclose(rms, res.confidence.residual, rtol=1e-9, atol=1e-12)
+    p = write_take_contact_sheet(tmp_path / "take.png", res, pipe, n=3)
+    _png_ok(p)
+

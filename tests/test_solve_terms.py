@@ -500,3 +500,8 @@ def test_take_reports_per_frame_status_and_path():
     s2 = Solver(P["A"], row_weights=P["rw"], smoothness=0.1, l1=0.05, rigid=True, points=P["pts"])
     r2 = s2.solve_take(P["E"][:300])
     assert r2.paths[260] == "rest" and r2.rigid.shape == (300, 6) and r2.held.shape == (300, 9)
+    s3 = Solver(P["A"], row_weights=P["rw"], method="lsq", l1=0.05, rigid=True, points=P["pts"])
+    r3 = s3.solve(np.full(P["A"].shape[0], np.nan))
+    assert r3.status == 2 and r3.weights.shape == (9,) and r3.rigid.shape == (6,)
+    r4 = s3.solve_take(P["E"][250:270])
+    assert r4.paths[10] == "rest" and (r4.paths[:10] == "lsq").all() and r4.held[0, 3]

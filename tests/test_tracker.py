@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from facebank.formats.maptoml import read_map
-from facebank.track import MAPS, SETUP, TRACKER, resolve_map, tracker_python
+from facebank.track import MAPS, SETUP, TRACKER, landmarks, resolve_map, tracker_python
 
 PY = tracker_python()
 needs_tracker = pytest.mark.skipif(PY is None, reason=f"no .venv-track with mediapipe; set it up with: {SETUP}")
@@ -39,18 +39,118 @@ def _tracker_module():
 
 # ------------------------------------------------------------------------------------ everywhere
 
-def test_tracker_imports_nothing_from_facebank():
-    tree = ast.parse(TRACKER.read_text())
+@pytest.mark.parametrize("path", [TRACKER, TRACKER.parent / "landmarks.py"], ids=["tracker", "landmarks"])
+def test_tracker_imports_nothing_from_facebank(path):
+    # both run in the tracker's interpreter (numpy < 2, no facebank)
+    tree = ast.parse(path.read_text())
     mods = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             mods |= {a.name.split(".")[0] for a in node.names}
         elif isinstance(node, ast.ImportFrom):
-            assert node.level == 0, "relative import in the tracker"
+            assert node.level == 0, f"relative import in {path.name}"
             mods.add(node.module.split(".")[0])
-    third_party = mods - {"__future__", "argparse", "math", "re", "sys", "time", "tomllib", "dataclasses",
-                          "pathlib"}
+    third_party = mods - {"__future__", "argparse", "importlib", "json", "math", "re", "sys", "time", "tomllib",
+                          "dataclasses", "pathlib"}
     assert third_party <= {"numpy", "cv2", "mediapipe", "pythonosc", "skimage"}, third_party
+
+
+def _random_similarity(rng, max_deg=12.0):
+    ax = rng.normal(size=3)
+    ax /= np.linalg.norm(ax)
+    a = np.radians(rng.uniform(-max_deg, max_deg))
+    k = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]])
+    r = np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+    return rng.uniform(5, 9), r, rng.normal(scale=50, size=3)
+
+
+def test_umeyama_known_answer():
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=(21, 3))
+    s, r, t = _random_similarity(rng)
+    dst = s * src @ r.T + t
+    s2, r2, t2 = landmarks.umeyama(src, dst)
+    np.testing.assert_allclose([s2], [s], rtol=1e-12)
+    np.testing.assert_allclose(r2, r, atol=1e-12)
+    np.testing.assert_allclose(t2, t, atol=1e-9)
+    # a zero-weight point does not count: move it anywhere
+    dst[4] += 100.0
+    w = np.ones(21)
+    w[4] = 0
+    np.testing.assert_allclose(landmarks.umeyama(src, dst, w)[1], r, atol=1e-12)
+    assert not np.allclose(landmarks.umeyama(src, dst)[1], r, atol=1e-3)
+
+
+def test_stabilise_landmarks_removes_similarity_keeps_expression():
+    rng = np.random.default_rng(5)
+    ref = landmarks.template(9.0)
+    chin = 152
+    frames, want = [], []
+    for f in range(6):
+        face = ref.copy()
+        face[chin, 1] -= 0.1 * f           # the chin drops: not a rigid landmark
+        s, r, t = _random_similarity(rng)
+        frames.append(s * face @ r.T + t)
+        want.append((s, r))
+    pts = np.array(frames)
+    pts[2] = np.nan                         # a frame without a face
+    stab, poses = landmarks.stabilise_landmarks(pts, ref)
+    ok = [0, 1, 3, 4, 5]
+    rigid = list(landmarks.RIGID)
+    np.testing.assert_allclose(stab[ok][:, rigid], np.broadcast_to(ref[rigid], (5, len(rigid), 3)), atol=1e-9)
+    np.testing.assert_allclose(stab[ok, chin, 1] - ref[chin, 1], -0.1 * np.array(ok), atol=1e-9)
+    for f in ok:
+        s, r = want[f]
+        np.testing.assert_allclose(poses[f, :3, :3], s * r, atol=1e-9)
+    assert np.isnan(stab[2]).all() and np.isnan(poses[2]).all()
+
+
+def _pixels(model, s=40.0, shift=(256.0, 200.0, 0.0)):
+    # the tracker's pixel frame from the model frame: y and z flip, a face ~360 px between the eye corners
+    return model * s * np.array([1.0, -1.0, -1.0]) + np.array(shift)
+
+
+def test_landmarks_take_is_head_stabilised_in_map_units():
+    from facebank.track.video import VIDEO_MAP, landmarks_take
+
+    mm = read_map(VIDEO_MAP)
+    eye = mm.extra["track"]["eye_corner_distance"]
+    ref = landmarks.template(1.0)
+    rng = np.random.default_rng(8)
+    lm = []
+    for f in range(4):
+        s, r, t = _random_similarity(rng, max_deg=10)
+        lm.append(_pixels(s * ref @ r.T + t / 50))
+    tt = landmarks_take(np.array(lm), rate=25.0)
+    tk = tt.take
+    assert tk.names == mm.names and tk.units == "cm" and tk.rate == 25.0 and tk.positions.shape == (4, 147, 3)
+    order = [int(n[2:]) for n in mm.names]
+    np.testing.assert_allclose(tk.positions, np.broadcast_to(ref[order] * eye, tk.positions.shape), atol=2e-5)
+    np.testing.assert_allclose(tk.times, np.arange(4) / 25.0)
+    assert tt.head_pose.shape == (4, 4, 4)
+
+
+def test_landmarks_take_errors(tmp_path):
+    from facebank.errors import FacebankError
+    from facebank.track.video import landmarks_take
+
+    with pytest.raises(FacebankError, match=r"landmarks must have shape \(T, 478 or 468, 3\), got \(3, 100, 3\)"):
+        landmarks_take(np.zeros((3, 100, 3)))
+    bad = tmp_path / "m.toml"
+    bad.write_text('units = "cm"\n[markers.mp001]\nvertex = 1\n')
+    with pytest.raises(FacebankError, match="eye_corner_distance must be a number > 0"):
+        landmarks_take(np.zeros((1, 478, 3)), marker_map=bad)
+    bad.write_text('units = "cm"\n[track]\neye_corner_distance = 9.0\n[markers.Chin]\nvertex = 1\n')
+    with pytest.raises(FacebankError, match="marker 'Chin' is not a MediaPipe landmark"):
+        landmarks_take(np.zeros((1, 478, 3)), marker_map=bad)
+
+
+def test_video_options_are_the_marker_protocol():
+    from facebank.track.video import VIDEO_L1, video_options
+
+    o = video_options()
+    assert o.stabilise == () and o.neutral_method == "density" and o.rigid and o.l1 == VIDEO_L1 > 0
+    assert video_options(lowpass_hz=None, causal="kalman").causal == "kalman"
 
 
 def test_to_model_frame_axes_and_scale():
@@ -85,15 +185,31 @@ def test_gaze_from_irises():
     assert g["eyeLookUp_R"] > 0.5 and g["eyeLookDown_L"] == 0
 
 
-@pytest.mark.parametrize("which", ["demo", "ict"])
+@pytest.mark.parametrize("which", ["demo", "ict", "ict-video"])
 def test_shipped_maps_name_landmarks(which):
     mm = read_map(MAPS[which])
     idx = [int(re.fullmatch(r"mp(\d{3})", n).group(1)) for n in mm.names]
     assert idx == sorted(idx) and idx[0] == 0 and max(idx) < 478
-    assert set(range(468)) <= set(idx)
-    assert (468 in idx and 473 in idx) == (which == "ict")  # iris centres drive gaze on ICT
-    assert set(mm.extra["stabilise"]["markers"]) <= set(mm.names)
+    assert (468 in idx and 473 in idx) == (which != "demo")  # iris centres drive gaze on ICT
     assert mm.extra["track"]["eye_corner_distance"] > 5  # cm: a human-sized face
+    if which == "ict-video":
+        # image-feature landmarks only, bound like the full map, no second stabilisation
+        assert len(idx) == 147 and "stabilise" not in mm.extra
+        full = {m.name: m for m in read_map(MAPS["ict"]).markers}
+        assert all(m == full[m.name] for m in mm.markers)
+        assert not {10, 151, 109, 338, 123, 352, 187, 411} & set(idx)  # forehead, cheek interior left out
+    else:
+        assert set(range(468)) <= set(idx)
+        assert set(mm.extra["stabilise"]["markers"]) <= set(mm.names)
+
+
+def test_video_bank_leaves_out_what_landmarks_cannot_see(ict_bank):
+    from facebank.track.video import video_bank, video_pipeline
+
+    vb = video_bank(ict_bank)
+    assert "PupilDilate_L" not in vb.names and "PupilDilate_R" not in vb.names
+    assert vb.n_expressions == ict_bank.n_expressions - 2 and "eyeLookIn_L" in vb.names
+    assert video_pipeline(ict_bank).names == vb.names
 
 
 def test_demo_map_binds_and_solves():
@@ -224,13 +340,20 @@ def test_video_streams_markers_over_osc(video):
                 return
             got.append(OscMessage(data))
 
+    def stream(*extra):
+        got.clear()
+        stop.clear()
+        th = threading.Thread(target=listen, daemon=True)
+        th.start()
+        out = _run(["--video", str(video), "--map", str(MAPS["demo"]), "--send",
+                    f"127.0.0.1:{sock.getsockname()[1]}", "--quiet", *extra])
+        stop.set()
+        th.join(5)
+        return out, list(got)
+
     stop = threading.Event()
-    th = threading.Thread(target=listen, daemon=True)
-    th.start()
-    out = _run(["--video", str(video), "--map", str(MAPS["demo"]), "--send", f"127.0.0.1:{sock.getsockname()[1]}",
-                "--quiet"])
-    stop.set()
-    th.join(5)
+    _, kept = stream("--keep-head")
+    out, got = stream()
     sock.close()
     assert "face found in 30" in out
     lps = float(re.search(r"= ([\d,]+) landmarks/s", out).group(1).replace(",", ""))
@@ -241,8 +364,17 @@ def test_video_streams_markers_over_osc(video):
     pts = np.array([m.params[2:] for m in got], dtype=np.float64)
     assert pts.shape == (30, 3 * k) and np.isfinite(pts).all()
     pts = pts.reshape(30, k, 3)
+    # the head's turn and drift are removed: the nose tip stays put, at the character's scale
     eye = np.linalg.norm(pts[:, mm.names.index("mp033")] - pts[:, mm.names.index("mp263")], axis=1)
-    np.testing.assert_allclose(eye, mm.extra["track"]["eye_corner_distance"], rtol=1e-5)
+    np.testing.assert_allclose(eye, mm.extra["track"]["eye_corner_distance"], rtol=0.03)
+    # against --keep-head (eye corners centred and scaled, the turn left in), the nose tip moves far less
+    nose = pts[:, mm.names.index("mp001")]
+    kept = np.array([m.params[2:] for m in kept], dtype=np.float64).reshape(30, k, 3)
+    eye_kept = np.linalg.norm(kept[:, mm.names.index("mp033")] - kept[:, mm.names.index("mp263")], axis=1)
+    np.testing.assert_allclose(eye_kept, mm.extra["track"]["eye_corner_distance"], rtol=1e-5)
+    raw = kept[:, mm.names.index("mp001")]
+    spread, spread_raw = (np.linalg.norm(p - p.mean(0), axis=1).mean() for p in (nose, raw))
+    assert spread < 0.5 * spread_raw, (spread, spread_raw)
     times = np.array([m.params[1] for m in got])
     np.testing.assert_allclose(np.diff(times), 1 / 30, rtol=1e-3)
 
@@ -273,3 +405,104 @@ def test_tracker_drives_facebank_live(video):
     assert sum(st.dropped.values()) == 0, st.dropped
     w = live.weights() if callable(getattr(live, "weights", None)) else live.weights
     assert np.all(np.isfinite(w))
+
+
+# ------------------------------------------------------------------- the video path, end to end
+
+MAKE_RIGID = """
+import sys, cv2, numpy as np
+from skimage import data
+img = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+path, n = sys.argv[1], int(sys.argv[2])
+out = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (512, 512))
+assert out.isOpened()
+for i in range(n):   # turns of +-10 deg, scalings of +-10 %, shifts of 15 and 10 px: no expression
+    ph = 2 * np.pi * i / n
+    m = cv2.getRotationMatrix2D((235.0, 140.0), 10 * np.sin(ph), 1 + 0.1 * np.sin(2 * ph + 1))
+    m[:, 2] += (15 * np.sin(3 * ph), 10 * np.cos(2 * ph))
+    out.write(cv2.warpAffine(img, m, (512, 512), borderMode=cv2.BORDER_REFLECT))
+out.release()
+"""
+
+MAKE_JAW = """
+import sys, cv2, numpy as np, mediapipe as mp
+from skimage import data
+img = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+path, n, amp = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, refine_landmarks=True) as fm:
+    lm = fm.process(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)).multi_face_landmarks[0].landmark
+p = np.array([(q.x * 512, q.y * 512) for q in lm])
+lips, chin, xc = (p[13, 1] + p[14, 1]) / 2, p[152, 1], p[152, 0]
+half = abs(p[291, 0] - p[61, 0])
+# the face below the lips moves down (full stretch from a little under the lip line to the chin, fading
+# out over the neck and sideways): the lips part and the chin drops, like a jaw opening
+yy, xx = np.mgrid[0:512, 0:512].astype(np.float32)
+u = np.clip((yy - lips) / (0.35 * (chin - lips)), 0, 1)
+v = np.clip((yy - chin) / (0.8 * (chin - lips)), 0, 1)
+g = u * u * (3 - 2 * u) * (1 - v * v * (3 - 2 * v)) * np.exp(-((xx - xc) / (1.6 * half)) ** 2)
+stretch = amp * 0.5 * (1 - np.cos(4 * np.pi * np.arange(n) / n))   # down and back, twice
+np.savetxt(path + ".stretch", stretch)
+out = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (512, 512))
+assert out.isOpened()
+for a in stretch:
+    out.write(cv2.remap(img, xx, yy - a * g, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
+out.release()
+"""
+
+
+def _track_video(tmp_path, script, *args):
+    """Make a test video in the tracker interpreter, track it: (TrackedTake from --save, take from --out)."""
+    from facebank.formats.csvtake import read_csv_take
+    from facebank.track.video import VIDEO_MAP, landmarks_take, read_landmarks
+
+    video = tmp_path / "clip.avi"
+    subprocess.run([str(PY), "-c", script, str(video), *map(str, args)], check=True, timeout=120,
+                   capture_output=True)
+    npz, csv = tmp_path / "clip.npz", tmp_path / "clip.csv"
+    out = _run(["--video", str(video), "--map", str(VIDEO_MAP), "--save", str(npz), "--out", str(csv), "--quiet"])
+    n = int(args[0])
+    assert f"face found in {n}" in out
+    lm, times, size = read_landmarks(npz)
+    tracked = landmarks_take(lm, times, source=str(video))
+    csv_take = read_csv_take(csv)
+    # the tracker's take file is the library's take: one stabilisation, in both processes
+    assert csv_take.names == tracked.take.names and csv_take.units == "cm" and csv_take.rate == 30.0
+    np.testing.assert_allclose(csv_take.positions, tracked.take.positions, atol=1e-5)
+    return tracked, csv_take, video
+
+
+@needs_tracker
+def test_video_of_a_moving_still_face_gives_no_expression(tmp_path, ict_bank):
+    from facebank.track.video import video_pipeline
+
+    tracked, take, _ = _track_video(tmp_path, MAKE_RIGID, 90)
+    # the head motion was there and was measured: scale +-10 %, in-plane turn +-10 deg
+    pose = tracked.head_pose
+    scale = np.linalg.norm(pose[:, :3, 0], axis=1)
+    turn = np.degrees(np.arctan2(pose[:, 1, 0], pose[:, 0, 0]))
+    assert 1.15 < scale.max() / scale.min() < 1.3 and 17 < np.ptp(turn) < 23
+    pipe = video_pipeline(ict_bank)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        w = pipe.take(take).weights
+    total = w.sum(axis=1)
+    print(f"moving still face: mean sum of weights {total.mean():.3f}, max {total.max():.3f}; top "
+          + ", ".join(f"{pipe.names[i]} {w[:, i].mean():.3f}" for i in np.argsort(-w.mean(0))[:3]))
+    assert total.mean() <= 0.2
+
+
+@needs_tracker
+def test_video_jaw_stretch_moves_jawOpen(tmp_path, ict_bank):
+    from facebank.track.video import video_pipeline
+
+    tracked, take, video = _track_video(tmp_path, MAKE_JAW, 60, 14.0)
+    stretch = np.loadtxt(str(video) + ".stretch")
+    pipe = video_pipeline(ict_bank)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        w = pipe.take(take).weights
+    jaw = w[:, pipe.names.index("jawOpen")]
+    r = float(np.corrcoef(jaw, stretch)[0, 1])
+    print(f"jaw stretch: jawOpen correlation {r:.3f}, jawOpen at the widest {jaw[np.argmax(stretch)]:.2f}")
+    assert r >= 0.9
+    assert jaw[np.argmax(stretch)] > 0.1 and jaw[np.argmin(stretch)] < 0.05

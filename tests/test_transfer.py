@@ -8,7 +8,7 @@ import pytest
 
 from facebank import Bank, FacebankError
 from facebank.demo import demo_bank
-from facebank.transfer import read_pairs, transfer, transfer_map, triangle_quality, write_transfer
+from facebank.transfer import read_pairs, transfer, transfer_map, triangle_quality
 from facebank.transfer._geometry import closest_points
 
 ICT_FACE = 9409  # ICT-FaceKit's face region is vertices 0..9408
@@ -208,10 +208,16 @@ def _identity(ict_bank, seed: int):
     return g + sum(ci * (read_obj(folder / f"identity00{i}.obj").vertices - g) for i, ci in enumerate(c))
 
 
-def test_new_identity_against_icts_linear_model(ict_bank):
+@pytest.fixture(scope="module")
+def ict_new(ict_bank):
+    """The one full-size run of the tests: ICT-FaceKit's 57 expressions onto a new ICT identity."""
+    y = _identity(ict_bank, 2)
+    return y, transfer(ict_bank, _mesh(ict_bank, y))
+
+
+def test_new_identity_against_icts_linear_model(ict_bank, ict_new):
     """ICT's own rule for a new person: neutral_new + the template's deltas (a reference, not a truth)."""
-    y = _identity(ict_bank, 0)
-    res = transfer(ict_bank, _mesh(ict_bank, y))
+    y, res = ict_new
     assert len(res.rigid) == 36  # eyeballs (2), their blend shells (2), upper and lower teeth (16 + 16)
     d = np.linalg.norm(res.bank.deltas[:, :ICT_FACE].astype(np.float64) - ict_bank.deltas[:, :ICT_FACE], axis=2) * 10
     mean, p99 = d.mean(axis=1), np.percentile(d, 99, axis=1)
@@ -253,6 +259,15 @@ def test_remeshed_target_matches_the_same_topology_transfer(ict_bank, ict_landma
     sampled = np.einsum("qj,nqjd->nqd", bary, res.bank.deltas.astype(np.float64)[:, faces[tri]])
     d = np.linalg.norm(sampled - same.bank.deltas, axis=2) * 10
     assert d.mean() <= 0.1, d.mean()
+    # a marker map carried over lands where the template's points are on this person
+    from facebank import MarkerEntry, MarkerMap
+
+    verts = lm[17:]  # brows, nose, eyes, mouth
+    mmap = MarkerMap(markers=tuple(MarkerEntry(name=f"m{k}", vertex=int(v)) for k, v in enumerate(verts)))
+    binding = transfer_map(mmap, crop, res).bind(res.bank)
+    placed = binding.points(res.bank.neutral.astype(np.float64))
+    miss = np.linalg.norm(placed - y[verts], axis=1) * 10
+    assert np.median(miss) < 1.0 and miss.max() < 3.0, (np.median(miss), miss.max())
 
 
 def _synthetic_take(bank: Bank, vertices: np.ndarray, weights: np.ndarray):
@@ -265,7 +280,7 @@ def _synthetic_take(bank: Bank, vertices: np.ndarray, weights: np.ndarray):
     return Take(names=names, times=np.arange(len(pos)) / 60.0, positions=pos, rate=60.0, units="cm")
 
 
-def test_semantics_kept_animface_take(ict_bank, animface_dir):
+def test_semantics_kept_animface_take(ict_bank, ict_new, animface_dir):
     """The AnimFace Cheeks take (a real performer, 41 markers) through the example map, retargeted onto
     the template and onto the new identity's bank with the carried map: the same weights."""
     import warnings
@@ -274,8 +289,7 @@ def test_semantics_kept_animface_take(ict_bank, animface_dir):
 
     from conftest import REPO
 
-    y = _identity(ict_bank, 2)
-    res = transfer(ict_bank, _mesh(ict_bank, y))
+    y, res = ict_new
     ch = facebank.load_character(REPO / "examples" / "animface-ict-character.toml")
     keep = [n for n in ict_bank.names if n not in ch.leave_out]
     mmap = facebank.read_map(REPO / "examples" / "animface-ict.toml")
@@ -291,13 +305,12 @@ def test_semantics_kept_animface_take(ict_bank, animface_dir):
     assert rms <= 0.05, rms
 
 
-def test_semantics_kept_synthetic_take_from_the_template(ict_bank):
+def test_semantics_kept_synthetic_take_from_the_template(ict_bank, ict_new):
     """A take made from the template (markers at template vertices, a few shapes active at a time under
     known weights) onto the template and onto the new bank."""
     from facebank import MarkerEntry, MarkerMap, retarget
 
-    y = _identity(ict_bank, 2)
-    res = transfer(ict_bank, _mesh(ict_bank, y))
+    y, res = ict_new
     rng = np.random.default_rng(3)
     verts = np.arange(0, ICT_FACE, 97)
     keep = [n for n in ict_bank.names if not n.startswith(("eyeLook", "Pupil"))]  # the face markers see no gaze
@@ -374,7 +387,54 @@ def test_cli_transfer_writes_a_bank_a_character_and_a_glb(tmp_path, demo, capsys
     rc = main(["check", str(out / "new.toml")])
     assert rc == 0
     assert "character 'new'" in capsys.readouterr().out
+    rc = main(["view", str(out / "new.toml"), "--no-browser", "--seconds", "0.3", "--port", "0"])
+    assert rc == 0
+    assert f"viewer: {demo.n_vertices} vertices, {demo.n_expressions} expressions" in capsys.readouterr().out
     # the user error path: one line, exit 2
     rc = main(["transfer", str(src), "--to", str(tmp_path / "nope.obj"), "-o", str(out)])
     assert rc == 2
     assert "nope.obj: no such target mesh" in capsys.readouterr().err
+
+
+def test_cli_other_topology_with_the_templates_landmarks(tmp_path, demo, capsys):
+    """A remeshed head (the demo head sampled on another grid) through --pairs with ``target`` alone: the
+    template's landmarks come from its vertex_indices.json, as ICT-FaceKit ships them."""
+    import json
+
+    from scipy.spatial import cKDTree
+
+    from facebank.cli import main
+    from facebank.formats.obj import load_bank, write_obj
+
+    src = tmp_path / "template"
+    src.mkdir()
+    write_obj(src / "neutral.obj", demo.neutral, demo.face_sizes, demo.face_vertices)
+    for i, n in enumerate(demo.names):
+        write_obj(src / f"{n}.obj", demo.neutral + demo.deltas[i], demo.face_sizes, demo.face_vertices)
+    other = demo_bank(resolution=(40, 32))
+    lm = np.linspace(0, demo.n_vertices - 1, 16).astype(int)
+    (src / "vertex_indices.json").write_text(json.dumps({"idx_to_landmark_verts": lm.tolist()}))
+    _, tl = cKDTree(other.neutral).query(demo.neutral[lm])
+    write_obj(tmp_path / "other.obj", other.neutral, other.face_sizes, other.face_vertices)
+    (tmp_path / "pairs.toml").write_text(f"target = {tl.tolist()}\n")
+    out = tmp_path / "new"
+    rc = main(["transfer", str(src), "--to", str(tmp_path / "other.obj"), "-o", str(out),
+               "--pairs", str(tmp_path / "pairs.toml")])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "16 landmark pairs + non-rigid registration" in text
+    new = load_bank(out, neutral="neutral", use_cache=False)
+    assert new.n_vertices == other.n_vertices
+    # the demo bank's own expressions at the other resolution are the reference: the same functions of
+    # the surface, sampled on the other grid
+    jaw_new, jaw_ref = new.deltas[new.index("jawOpen")], other.deltas[other.index("jawOpen")]
+    err = np.linalg.norm(jaw_new - jaw_ref, axis=1).mean()
+    assert err < 0.1 * np.linalg.norm(jaw_ref, axis=1).mean(), err
+    (tmp_path / "bad.toml").write_text("target = [1, 2]\n")
+    rc = main(["transfer", str(src), "--to", str(tmp_path / "other.obj"), "-o", str(out),
+               "--pairs", str(tmp_path / "bad.toml")])
+    assert rc == 2
+    assert "target: expected 16 vertices (the template's landmarks), got 2" in capsys.readouterr().err
+    rc = main(["transfer", str(src), "--to", str(tmp_path / "other.obj"), "-o", str(out), "--region", "9:3"])
+    assert rc == 2
+    assert "--region: range '9:3' must have 0 <= START < STOP" in capsys.readouterr().err

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from ..calibrate import fit_ratios
     from ..formats import read_take
     from ..formats.maptoml import read_map
-    from ..register import write_protocol_map
+    from ..formats.maptoml import write_map
 
     try:
         rb = tuple(float(x) for x in args.ratio_bounds.split(","))
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
           f"{len(fit.history)} alternations ({'converged' if fit.converged else 'iteration limit'})")
     for n, v in sorted(zip(fit.names, m), key=lambda x: -abs(x[1] - 1))[:8]:
         print(f"  {n:<18} {v:.3f}")
-    out = write_protocol_map(args.out, fit.marker_map, header=(
+    out = write_map(args.out, fit.marker_map, header=(
         f"made by: facebank calibrate {args.map} {' '.join(args.takes)}\n"
         "([calibration] ratios scale the character's deltas per marker: A -> diag(m) A)"))
     print(f"wrote the map to {out}")

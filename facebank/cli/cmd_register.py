@@ -31,7 +31,8 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..formats import read_take
-    from ..register import read_pairs, register_take, write_protocol_map
+    from ..formats.maptoml import write_map
+    from ..register import read_pairs, register_take
     from ._common import load_bank_any
 
     bank = load_bank_any(args.bank, args.neutral)
@@ -44,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
           f"{reg.correspondence_rms:.3f} {args.units}; {k} markers bound, distance to the surface RMS "
           f"{reg.rms:.3f}, max {reg.distance.max():.3f} {args.units} "
           f"({reg.marker_map.names[int(reg.distance.argmax())]})")
-    out = write_protocol_map(args.out, reg.marker_map, header=(
+    out = write_map(args.out, reg.marker_map, header=(
         f"made by: facebank register {args.take} --bank {args.bank} --pairs {args.pairs}\n"
         "(similarity from the pairs, each marker bound to its closest face-surface point; no gains)"))
     print(f"wrote the map to {out}")

@@ -39,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from ..report import write_report
 
     names, times, weights = read_weights(args.weights)
+    sheet = None
     kw: dict = {"residual_per_marker": None, "marker_names": (), "units": "mm"}
     if args.truth:
         tn, _, tw = read_weights(args.truth)
@@ -88,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
                 warnings.simplefilter("ignore")
                 res = pipe.take(take, opts)
             res = dataclasses.replace(res, weights=w)
+            sheet = (res, pipe)
             kw.update(residual_per_marker=res.marker_residuals(), marker_names=res.binding.names,
                       units=pipe.units)
             names = pipe.names
@@ -98,6 +100,10 @@ def run(args: argparse.Namespace) -> int:
 
     with staged_output(args.out) as stage:
         paths = write_report(stage, names=names, times=times, weights=weights, **kw)
+        if sheet is not None:  # the face at the frames of largest motion beside the performer's markers
+            from ..report import write_take_contact_sheet
+
+            paths["contact_sheet"] = write_take_contact_sheet(Path(stage) / "contact_sheet.png", *sheet)
         print(Path(paths["summary_txt"]).read_text(), end="")
     for label, p in final_paths(paths, stage, Path(args.out)).items():
         print(f"{label}: {p}")

@@ -78,9 +78,12 @@ def run(args: argparse.Namespace) -> int:
         if args.report:
             from ..report import write_report
 
+            from ..report import write_take_contact_sheet
+
             rep = write_report(stage / "report", names=res.names, times=res.times, weights=res.weights,
                                residual_per_marker=res.marker_residuals(), marker_names=res.binding.names,
                                raw_take=res.raw_take, filtered_take=res.take, units=pipe.units)
+            rep["contact_sheet"] = write_take_contact_sheet(stage / "report" / "contact_sheet.png", res, pipe)
             paths.update({f"report {k}": v for k, v in rep.items()})
     labels = {"csv": "weights", "glb": "glb", "obj": "obj"}
     for label, p in final_paths(paths, stage, out).items():

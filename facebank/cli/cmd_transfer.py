@@ -115,10 +115,17 @@ def run(args: argparse.Namespace) -> int:
     new_map = transfer_map(mmap, template, result) if mmap is not None else None
     name = args.name or Path(args.out).name
     paths = write_transfer(result, args.out, marker_map=new_map, glb=args.glb, name=name,
-                           units=mmap.units if mmap else "cm", leave_out=leave_out)
+                           units=mmap.units if mmap else "cm", leave_out=leave_out, template=str(tpath))
     corr = result.correspondence
     t = result.timing
-    q = triangle_quality(result.bank)
+    if corr.same_topology:
+        q = triangle_quality(result.bank, reference=template)
+        qual = (f"flipped / collapsed triangles where the template's own expression has none: "
+                f"{int(q['flipped'].sum())} / {int(q['collapsed'].sum())}")
+    else:
+        q, q0 = triangle_quality(result.bank), triangle_quality(template)
+        qual = (f"flipped / collapsed triangle-expressions {int(q['flipped'].sum())} / {int(q['collapsed'].sum())} "
+                f"(the template's own: {int(q0['flipped'].sum())} / {int(q0['collapsed'].sum())})")
     how = "vertex to vertex (same topology)" if corr.same_topology else \
         f"{len(pairs)} landmark pairs + non-rigid registration " \
         f"(mean distance {corr.registration.distance.mean():.4g} {mmap.units if mmap else 'units'})"
@@ -127,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
           f"{0 if result.contacts is None else len(result.contacts.target)} contact pairs")
     print(f"time {result.total_seconds:.2f} s: correspondence {result.correspondence_seconds:.2f} s, "
           f"factorisation {t.factorisation:.3f} s, {np.mean(t.per_expression) * 1e3:.1f} ms per expression; "
-          f"flipped triangles {int(q['flipped'].sum())}, collapsed {int(q['collapsed'].sum())} (all expressions)")
+          + qual)
     print(f"wrote the bank (neutral + {result.bank.n_expressions} OBJs) to {paths['bank']}")
     print(f"wrote the character file to {paths['character']}"
           + ("" if new_map is not None else " (no marker map: give --map or a character template to bind one)"))

@@ -22,6 +22,8 @@ import tomllib
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
+
 from ..binding import MarkerEntry, MarkerMap
 from ..errors import FacebankError
 from ..take import UNITS
@@ -125,8 +127,14 @@ def _fmt(v: Any) -> str:
         return "true" if v else "false"
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_fmt(x) for x in v) + "]"
-    if isinstance(v, float):
-        return repr(round(v, 9))
+    if isinstance(v, Mapping):  # an inline table: [registration] neutral, [calibration] ratios
+        return "{ " + ", ".join(f"{_key(str(k))} = {_fmt(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, (float, np.floating)):
+        return repr(round(float(v), 9))
+    if isinstance(v, np.integer):
+        return str(int(v))
+    if isinstance(v, np.ndarray):
+        return _fmt(v.tolist())
     return str(v)
 
 
@@ -166,7 +174,7 @@ def write_map(path: str | os.PathLike, marker_map: MarkerMap, *, header: str = "
             continue
         if isinstance(body, Mapping):
             lines.append(f"\n[{_key(table)}]")
-            lines += [f"{_key(k)} = {_fmt(v)}" for k, v in body.items() if not isinstance(v, Mapping)]
+            lines += [f"{_key(k)} = {_fmt(v)}" for k, v in body.items()]
         else:
             lines.insert(1, f"{_key(table)} = {_fmt(body)}")
     for name, d in data["markers"].items():

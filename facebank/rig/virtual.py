@@ -241,6 +241,7 @@ class VirtualMarkers:
             weights=np.concatenate([binding.weights, self.weights]),
             gains=np.vstack([binding.gains, np.ones((j, 3))]),
             source=binding.source,
+            scales=None if binding.scales is None else np.concatenate([binding.scales, np.ones(j)]),
         )
 
     def augment(self, real: np.ndarray) -> np.ndarray:

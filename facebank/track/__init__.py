@@ -1,5 +1,8 @@
 """Trackers that feed ``facebank live``: MediaPipe's face mesh on video or a webcam (``mediapipe_tracker``).
 
+``landmarks`` removes the head's motion from landmarks (numpy only: shared with the tracker process);
+``video`` turns tracked landmarks into a take and gives the video path's solve (map, bank, options).
+
 The tracker runs in its own process and virtual environment (mediapipe 0.10.21 needs numpy < 2);
 this package only finds that interpreter and the shipped maps (MediaPipe landmark -> character vertex)
 and starts it. Set it up once::
@@ -25,7 +28,9 @@ HERE = Path(__file__).resolve().parent
 #: the tracker script, run by path in the tracker's interpreter (it imports nothing from facebank)
 TRACKER = HERE / "mediapipe_tracker.py"
 #: shipped maps: MediaPipe landmarks (mpNNN) -> the demo head and ICT-FaceKit
-MAPS = {"demo": HERE / "maps" / "mediapipe-demo.toml", "ict": HERE / "maps" / "mediapipe-ict.toml"}
+#: "ict-video": the video map (image-feature landmarks, head removed before the solve: ``track.video``)
+MAPS = {"demo": HERE / "maps" / "mediapipe-demo.toml", "ict": HERE / "maps" / "mediapipe-ict.toml",
+        "ict-video": HERE / "maps" / "mediapipe-ict-video.toml"}
 SETUP = ("python3 -m venv .venv-track && .venv-track/bin/pip install --no-deps mediapipe==0.10.21 && "
          ".venv-track/bin/pip install absl-py attrs flatbuffers 'protobuf<5' opencv-contrib-python-headless "
          "matplotlib 'numpy<2' python-osc scikit-image")

@@ -7,17 +7,21 @@ facebank: only numpy, cv2, mediapipe and python-osc. Run it as a script
 (``.venv-track/bin/python facebank/track/mediapipe_tracker.py --video FILE``) or through
 ``facebank track``, which finds that interpreter.
 
-Coordinates sent: MediaPipe's image-normalised landmarks (x right, y down, z towards the camera
-negative, scaled like x) turned into the model frame facebank uses (+x the subject's left as seen by a
-camera facing them, +y up, +z out of the face) and scaled so that the outer eye corners (landmarks 33
-and 263) lie ``eye_corner_distance`` apart: the character's distance, in the map's units, which the map
-stores under ``[track]``. Head motion is left in; ``facebank live`` removes it with the map's
-``[stabilise]`` markers. Landmarks are float64 here and float32 on the wire (OSC floats).
+Coordinates sent (and written by ``--out`` as a facebank CSV take): MediaPipe's landmarks (x right,
+y down in pixels, z towards the camera negative, scaled like x) turned into the model frame facebank
+uses (+x the subject's left as seen by a camera facing them, +y up, +z out of the face), with the head's
+motion removed: a similarity (scale, rotation, translation) fitted per frame on the rigid landmarks
+onto MediaPipe's template face scaled to the map's ``[track] eye_corner_distance`` (``landmarks.py``,
+beside this file, shared with ``facebank.track.video``), so the markers arrive in the character's
+units and head frame whatever the distance to the camera. ``--keep-head`` sends the old way instead:
+centred on the eye corners, scaled by their distance, head motion left in for ``facebank live``'s
+``[stabilise]``. Landmarks are float64 here and float32 on the wire (OSC floats).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import re
 import sys
@@ -28,14 +32,28 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FaceMeshTracker", "TrackResult", "read_track_map", "to_model_frame", "gaze", "main",
-           "N_LANDMARKS", "EYE_CORNERS"]
+__all__ = ["FaceMeshTracker", "TrackResult", "read_track_map", "to_model_frame", "to_markers", "gaze",
+           "write_csv_take", "main", "N_LANDMARKS", "EYE_CORNERS"]
 
-#: landmarks with irises (refine_landmarks=True): 468 face + 2 x 5 iris
-N_LANDMARKS = 478
-#: outer eye corners used for scale: subject's right (image left) and subject's left
-EYE_CORNERS = (33, 263)
 _NAME = re.compile(r"^mp(\d{3})$")
+
+
+def _load_landmarks():
+    # landmarks.py is shared with facebank; loaded by path, as this script imports nothing from facebank
+    name = "facebank_track_landmarks"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parent / "landmarks.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+_lm = _load_landmarks()
+#: landmarks with irises (refine_landmarks=True): 468 face + 2 x 5 iris
+N_LANDMARKS = _lm.N_LANDMARKS
+#: outer eye corners: subject's right (image left) and subject's left
+EYE_CORNERS = _lm.EYE_CORNERS
 
 
 @dataclass
@@ -84,6 +102,38 @@ def to_model_frame(points: np.ndarray, eye_corner_distance: float | None) -> np.
         if d > 0:
             q *= eye_corner_distance / d
     return q
+
+
+def to_markers(points: np.ndarray | None, order: np.ndarray, eye_corner_distance: float, *,
+               keep_head: bool = False) -> np.ndarray:
+    """Pixel landmarks (L, 3) of one frame -> markers (K, 3) in map order (``order``: landmark index per
+    marker, -1 for none), map units; NaN rows for markers the frame lacks (no face: all NaN).
+
+    Default: the head's similarity motion removed (``landmarks.stabilise_landmarks`` onto the template at
+    ``eye_corner_distance``). ``keep_head``: ``to_model_frame`` (eye corners centred and scaled)."""
+    out = np.full((len(order), 3), np.nan)
+    if points is None:
+        return out
+    if keep_head:
+        model = to_model_frame(points, eye_corner_distance)
+    else:
+        full = np.full((N_LANDMARKS, 3), np.nan)
+        full[:len(points)] = points
+        model = _lm.stabilise_landmarks(_lm.image_to_model(full)[None], _lm.template(eye_corner_distance))[0][0]
+    ok = (order >= 0) & (order < len(points))
+    out[ok] = model[order[ok]]
+    return out
+
+
+def write_csv_take(path, names, times: np.ndarray, markers: np.ndarray, rate: float, units: str) -> None:
+    """The facebank CSV take layout (``facebank.formats.csvtake``): markers (T, K, 3), NaN -> empty cells."""
+    with open(path, "w", newline="") as f:
+        f.write(f"# units={units} rate={rate:g} source=facebank track (MediaPipe face mesh, head motion "
+                "removed)\n")
+        f.write(",".join(["frame", "time"] + [f"{n}_{a}" for n in names for a in "xyz"]) + "\n")
+        for i, (t, row) in enumerate(zip(times, markers)):
+            cells = ["" if not np.isfinite(v) else f"{v:.6f}" for v in row.reshape(-1)]
+            f.write(f"{i},{t:.6f}," + ",".join(cells) + "\n")
 
 
 def gaze(points: np.ndarray) -> dict[str, float]:
@@ -166,6 +216,19 @@ def _frames(args):
         cap.release()
 
 
+def _map_names(path) -> list[str]:
+    return list(tomllib.loads(Path(path).read_text())["markers"])
+
+
+def _video_rate(path) -> float:
+    import cv2
+
+    cap = cv2.VideoCapture(path)
+    rate = cap.get(cv2.CAP_PROP_FPS)
+    cap.release()
+    return float(rate) if rate and rate > 0 else 0.0
+
+
 def _astronaut():
     import cv2
     from skimage import data
@@ -190,6 +253,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", metavar="MAP.toml", help="marker map with mpNNN markers (default: all 478 landmarks)")
     p.add_argument("--send", metavar="HOST:PORT", help="stream /facebank/frame over OSC to facebank live")
     p.add_argument("--save", metavar="FILE.npz", help="save landmarks (T, 478, 3) pixels, times and image size")
+    p.add_argument("--out", metavar="TAKE.csv", help="write the markers (map order, map units, head motion removed) "
+                                                   "as a facebank CSV take, for facebank solve")
+    p.add_argument("--keep-head", action="store_true",
+                   help="send/write markers with head motion left in (centred and scaled on the eye corners)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--rate", type=float, default=30.0, help="frame rate of --image / a video without one")
     p.add_argument("--realtime", action="store_true", help="pace a video at its frame rate (default: as fast as possible)")
@@ -201,10 +268,12 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.map:
         order, eye_dist, units = read_track_map(args.map)
+        names = list(_map_names(args.map))
     else:
         order, eye_dist, units = list(range(N_LANDMARKS)), 9.0, "cm"
+        names = [f"mp{i:03d}" for i in order]
     order_arr = np.array(order)
-    valid = order_arr >= 0
+    written = []
     client = None
     if args.send:
         from pythonosc.udp_client import SimpleUDPClient
@@ -217,7 +286,6 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     t_track = 0.0
     last_status = t_start
-    nan_row = np.full((len(order), 3), np.nan)
     for i, t, img in _frames(args):
         if args.realtime and args.video:
             delay = t - (time.perf_counter() - t_start)
@@ -233,15 +301,12 @@ def main(argv=None) -> int:
         if args.save:
             saved_pts.append(pts if pts is not None else np.full((N_LANDMARKS, 3), np.nan))
             saved_t.append(t)
+        if client is not None or args.out:
+            # 468 landmarks (no irises): the iris markers stay NaN
+            out = to_markers(pts, order_arr, eye_dist, keep_head=args.keep_head)
+            if args.out:
+                written.append((t, out))
         if client is not None:
-            out = nan_row.copy()
-            if pts is not None and len(pts) >= N_LANDMARKS:
-                model = to_model_frame(pts, eye_dist)
-                out[valid] = model[order_arr[valid]]
-            elif pts is not None:  # 468 landmarks (no irises): iris markers stay NaN
-                model = to_model_frame(pts, eye_dist)
-                ok = valid & (order_arr < len(pts))
-                out[ok] = model[order_arr[ok]]
             client.send_message("/facebank/frame", [int(i), float(t), *map(float, out.reshape(-1))])
         now = time.perf_counter()
         if not args.quiet and now - last_status >= 1.0:
@@ -253,11 +318,15 @@ def main(argv=None) -> int:
     if args.save:
         np.savez(args.save, landmarks=np.array(saved_pts, dtype=np.float64).reshape(-1, N_LANDMARKS, 3),
                  times=np.array(saved_t), size=np.array(size))
+    if args.out:
+        rate = args.rate if not args.video else (_video_rate(args.video) or args.rate)
+        write_csv_take(args.out, names, np.array([t for t, _ in written]),
+                       np.array([m for _, m in written]).reshape(len(written), len(names), 3), rate, units)
     fps = n_frames / t_track if t_track > 0 else math.nan
     print(f"track: {n_frames} frames, face found in {n_found}; tracking {fps:.1f} frames/s = "
           f"{fps * N_LANDMARKS:,.0f} landmarks/s ({t_track / max(n_frames, 1) * 1e3:.1f} ms a frame, "
           f"{wall:.2f} s wall)" + (f"; sent {len(order)} markers in {units} to {args.send}" if client else "")
-          + (f"; saved {args.save}" if args.save else ""), flush=True)
+          + (f"; saved {args.save}" if args.save else "") + (f"; wrote {args.out}" if args.out else ""), flush=True)
     return 0 if n_found else 1
 
 

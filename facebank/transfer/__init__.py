@@ -24,7 +24,7 @@ from typing import Sequence
 import numpy as np
 
 from ..bank import Bank, triangulate
-from ..binding import MarkerEntry, MarkerMap
+from ..binding import MarkerMap
 from ..errors import FacebankError
 from ._geometry import TriangleLocator, triangle_normals
 from .correspondence import Correspondence, Registration, correspond, register_nonrigid
@@ -233,8 +233,8 @@ def triangle_quality(bank: Bank, *, region: np.ndarray | None = None, collapse: 
 
 def read_pairs(path: str | os.PathLike) -> np.ndarray:
     """A pairs file (TOML): ``pairs = [[template_vertex, target_vertex], ...]``, or ``template = [...]``
-    and ``target = [...]`` of the same length, or ``target = [...]`` alone (then ``template`` defaults
-    to ICT-FaceKit's 68 landmarks, given as ``template = "ict-68"``). Returns (L, 2) int64."""
+    and ``target = [...]`` of the same length. Returns (L, 2) int64. (``target = [...]`` alone, for a
+    template with ICT-FaceKit's ``vertex_indices.json`` landmarks, is resolved by ``facebank transfer``.)"""
     from ..formats.maptoml import read_toml
 
     path = Path(path)
@@ -321,7 +321,8 @@ def transfer_map(marker_map: MarkerMap, template: Bank, result: TransferResult) 
 
 def write_transfer(result: TransferResult, out: str | os.PathLike, *, marker_map: MarkerMap | None = None,
                    neutral: str = "neutral", glb: bool = False, name: str | None = None,
-                   units: str = "cm", leave_out: Sequence[str] = ()) -> dict[str, Path]:
+                   units: str = "cm", leave_out: Sequence[str] = (), template: str | None = None
+                   ) -> dict[str, Path]:
     """Write the new bank as a folder of OBJs (``<neutral>.obj`` + one per expression), a character
     file ``<name>.toml`` binding ``marker_map`` (when given) onto it, and optionally ``<name>.glb``.
     Returns the written paths by kind."""
@@ -338,7 +339,7 @@ def write_transfer(result: TransferResult, out: str | os.PathLike, *, marker_map
         write_obj(out / f"{n}.obj", bank.neutral.astype(np.float64) + bank.deltas[i], bank.face_sizes,
                   bank.face_vertices)
     paths["bank"] = out
-    lines = [f"# made by facebank transfer from {result.bank.source}",
+    lines = [f"# made by facebank transfer: the expressions of {template or 'a template bank'} on {result.bank.source}",
              f"name = {_fmt(name)}", f"units = {_fmt(marker_map.units if marker_map else units)}"]
     if marker_map is not None and marker_map.extra:
         # registration / stabilise / calibration tables live in a map file, which the character names

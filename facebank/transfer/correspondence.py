@@ -84,13 +84,19 @@ class Correspondence:
 
 
 def _graph_laplacian(x: np.ndarray, tris: np.ndarray, k: int) -> sp.csr_matrix:
-    """Uniform graph Laplacian over mesh edges plus k nearest spatial neighbours: the spatial links
-    tie separate parts (eyeballs, teeth, shells) to the skin around them, so they follow it."""
+    """Uniform graph Laplacian over mesh edges plus links to the k nearest spatial neighbours that lie
+    on another connected part: those tie separate parts (eyeballs, teeth, shells) to the skin around
+    them, so they follow it, without widening the stencil (and the factorisation) within a part."""
+    from ._geometry import components
+
     e = [edges_of(tris)]
     if k > 0:
+        _, lab = components(len(x), tris)
         _, nn = cKDTree(x).query(x, k=k + 1)
         src = np.repeat(np.arange(len(x)), k)
-        e.append(np.sort(np.stack([src, nn[:, 1:].ravel()], 1), axis=1))
+        dst = nn[:, 1:].ravel()
+        other = lab[src] != lab[dst]
+        e.append(np.sort(np.stack([src[other], dst[other]], 1), axis=1))
     e = np.unique(np.concatenate(e), axis=0)
     e = e[e[:, 0] != e[:, 1]]
     n = len(x)
@@ -103,8 +109,8 @@ def _graph_laplacian(x: np.ndarray, tris: np.ndarray, k: int) -> sp.csr_matrix:
 def register_nonrigid(template: np.ndarray, template_triangles: np.ndarray, target: np.ndarray,
                       target_triangles: np.ndarray, *, template_landmarks: np.ndarray,
                       target_landmarks: np.ndarray,
-                      stiffness: tuple[float, ...] = (30.0, 15.0, 7.0, 3.0, 1.5, 0.7, 0.35),
-                      landmark_weight: tuple[float, ...] = (10.0, 5.0, 2.0, 1.0, 0.5, 0.2, 0.0),
+                      stiffness: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.35),
+                      landmark_weight: tuple[float, ...] = (10.0, 4.0, 1.5, 0.5, 0.0),
                       iterations: int = 3, neighbours: int = 6, min_cos: float = 0.5,
                       region: np.ndarray | None = None,
                       smoothness: str = "bilaplacian") -> Registration:
@@ -142,11 +148,13 @@ def register_nonrigid(template: np.ndarray, template_triangles: np.ndarray, targ
     n_fact = 0
     matched = np.zeros(n, bool)
     dist = np.zeros(n)
+    x = x0
+    vn = vertex_normals(x, template_triangles)
+    tri, bary, dist = loc.query(x, vn, min_cos)
     for level, (alpha, beta) in enumerate(zip(stiffness, landmark_weight)):
-        x = x0 + d
-        tri, bary, dist = loc.query(x, vertex_normals(x, template_triangles), min_cos)
+        # the closest points of the last iteration are those of the current positions: no new query
         far = max(10.0 * edge, 3.0 * float(np.median(dist)))
-        cos = np.einsum("ij,ij->i", loc.normals[tri], vertex_normals(x, template_triangles))
+        cos = np.einsum("ij,ij->i", loc.normals[tri], vn)
         matched = (dist < far) & (cos >= min_cos) & in_region
         m = matched.astype(float)
         k = (alpha ** 2 * lap + sp.diags(m + beta * lm_diag)).tocsc()
@@ -158,7 +166,8 @@ def register_nonrigid(template: np.ndarray, template_triangles: np.ndarray, targ
             rhs = m[:, None] * (c - x0) + beta * lm_rhs
             d = solve(rhs)
             x = x0 + d
-            tri, bary, dist = loc.query(x, vertex_normals(x, template_triangles), min_cos)
+            vn = vertex_normals(x, template_triangles)
+            tri, bary, dist = loc.query(x, vn, min_cos)
     return Registration(positions=x0 + d, distance=dist, matched=matched, factorisations=n_fact)
 
 

@@ -11,6 +11,13 @@ The iris centres (468, 473) of the ICT map are bound to the eye-surface vertices
 eyeLook* shapes, so the solve recovers gaze from them. The face-oval landmarks (silhouette, least reliable) get weight
 0.3; the rest 1. ``[stabilise]`` lists rigid landmarks (forehead, nose bridge, eye corners) for the live
 server; ``[track] eye_corner_distance`` (map units) is the scale the tracker sends in.
+
+``mediapipe-ict-video.toml``, the video map, binds only the landmarks on image features (lips, eyes,
+brows, nose, jaw line, a few cheek points, the iris centres: ``VIDEO_LANDMARKS``) to the same vertices.
+MediaPipe's other landmarks (cheek interior, forehead, temples) are interpolated by its regressor from
+the features, so they add no information but their error, which is correlated between neighbours and
+does not average out. It has no ``[stabilise]``: the tracker and ``facebank.track.video`` remove the
+head's similarity motion before the solve (``landmarks.py``).
 """
 
 from __future__ import annotations
@@ -33,6 +40,20 @@ FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365
              148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
 #: rigid landmarks for head stabilisation: forehead, nose bridge, outer/inner eye corners
 STABLE = (10, 151, 9, 8, 168, 6, 33, 133, 362, 263)
+#: the video map's landmarks: MediaPipe's FACEMESH_LIPS, _LEFT_EYE/_RIGHT_EYE, _LEFT_EYEBROW/_RIGHT_EYEBROW and
+#: _NOSE connection sets (mediapipe.solutions.face_mesh_connections), the lower face oval (jaw line and
+#: chin), cheek points over the zygomatic and buccal area (smile, cheek raiser), and the iris centres
+VIDEO_LANDMARKS = tuple(sorted(set(
+    (0, 13, 14, 17, 37, 39, 40, 61, 78, 80, 81, 82, 84, 87, 88, 91, 95, 146, 178, 181, 185, 191, 267, 269, 270,
+     291, 308, 310, 311, 312, 314, 317, 318, 321, 324, 375, 402, 405, 409, 415)                      # lips
+    + (249, 263, 362, 373, 374, 380, 381, 382, 384, 385, 386, 387, 388, 390, 398, 466,
+       7, 33, 133, 144, 145, 153, 154, 155, 157, 158, 159, 160, 161, 163, 173, 246)                 # eyes
+    + (276, 282, 283, 285, 293, 295, 296, 300, 334, 336, 46, 52, 53, 55, 63, 65, 66, 70, 105, 107)  # brows
+    + (1, 2, 4, 5, 6, 19, 45, 48, 64, 94, 97, 98, 115, 168, 195, 197, 220, 275, 278, 294, 326, 327, 344,
+       440)                                                                                           # nose
+    + (152, 148, 176, 149, 150, 136, 172, 58, 132, 377, 400, 378, 379, 365, 397, 288, 361)         # jaw line
+    + (50, 280, 205, 425, 207, 427, 117, 346, 101, 330, 36, 266)                                    # cheeks
+    + (468, 473))))                                                                                   # irises
 #: MediaPipe landmark for each of the 68 Multi-PIE landmarks (jaw 0-16, brows, nose, eyes, lips)
 MP_FOR_68 = (127, 234, 132, 58, 172, 150, 149, 148, 152, 377, 378, 379, 397, 288, 361, 454, 356,
              70, 63, 105, 66, 107, 336, 296, 334, 293, 300,
@@ -92,8 +113,9 @@ def fit_landmarks(template: np.ndarray, anchors_mp, anchors_pos: np.ndarray, tru
 
 def _write(path: Path, header: str, entries: list[tuple[str, dict]], stable, eye_dist: float) -> Path:
     lines = [f"# {line}" if line else "#" for line in header.splitlines()]
-    lines += ['units = "cm"', "", "[track]", f"eye_corner_distance = {eye_dist:.6f}", "",
-              "[stabilise]", "markers = [" + ", ".join(f'"{s}"' for s in stable) + "]", ""]
+    lines += ['units = "cm"', "", "[track]", f"eye_corner_distance = {eye_dist:.6f}", ""]
+    if stable:
+        lines += ["[stabilise]", "markers = [" + ", ".join(f'"{s}"' for s in stable) + "]", ""]
     for name, e in entries:
         lines.append(f"[markers.{name}]")
         lines += [f"{k} = {json.dumps(v)}" for k, v in e.items()]
@@ -135,7 +157,8 @@ def build_demo_map(template: np.ndarray) -> Path:
     return _write(HERE / "mediapipe-demo.toml", header, _entries(near, 468), [f"mp{i:03d}" for i in STABLE], eye)
 
 
-def build_ict_map(template: np.ndarray, ict: Path) -> Path:
+def build_ict_map(template: np.ndarray, ict: Path) -> tuple[Path, Path]:
+    """The full ICT map (every landmark) and the video map (``VIDEO_LANDMARKS``)."""
     from facebank.formats.obj import load_bank
 
     bank = load_bank(ict, neutral="generic_neutral_mesh")
@@ -164,7 +187,14 @@ def build_ict_map(template: np.ndarray, ict: Path) -> Path:
               "Made by facebank/track/maps/build_maps.py from mediapipe_template.json and the 68 landmark\n"
               "vertices of vertex_indices.json. The iris centres mp468/mp473 sit on the eye surface that\n"
               "ICT's eyeLook* shapes move, so they drive gaze; the other iris landmarks are not bound.")
-    return _write(HERE / "mediapipe-ict.toml", header, entries, [f"mp{i:03d}" for i in STABLE], eye)
+    full = _write(HERE / "mediapipe-ict.toml", header, entries, [f"mp{i:03d}" for i in STABLE], eye)
+    keep = {f"mp{i:03d}" for i in VIDEO_LANDMARKS}
+    header = ("MediaPipe face mesh -> ICT-FaceKit's head, the video map: the landmarks on image features only\n"
+              "(lips, eyes, brows, nose, jaw line, cheek points, iris centres), bound as in mediapipe-ict.toml.\n"
+              "Made by facebank/track/maps/build_maps.py. No [stabilise]: the tracker (and facebank.track.video)\n"
+              "sends landmarks with the head's similarity motion removed; solve with facebank.track.video's options.")
+    video = _write(HERE / "mediapipe-ict-video.toml", header, [e for e in entries if e[0] in keep], (), eye)
+    return full, video
 
 
 def main(argv=None) -> int:
@@ -178,7 +208,8 @@ def main(argv=None) -> int:
     template = np.asarray(json.loads(TEMPLATE.read_text())["landmarks"], dtype=np.float64)
     print(f"demo map: {build_demo_map(template)}")
     if args.ict.exists():
-        print(f"ICT map: {build_ict_map(template, args.ict)}")
+        full, video = build_ict_map(template, args.ict)
+        print(f"ICT map: {full}\nICT video map: {video}")
     else:
         print(f"ICT map: skipped, {args.ict} not found")
     return 0
