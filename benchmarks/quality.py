@@ -97,22 +97,33 @@ class Solved:
     objective: np.ndarray | None = None      # (T,) the solve's objective
 
 
-def solve_protocol(bank, mmap, take, *, l1=L1, rigid=True, bandwidth_mm=BANDWIDTH_MM, neutral="density") -> Solved:
-    """Solve one take with the protocol's map (ratios applied to A)."""
-    E, _, prep, _ = protocol_displacements(mmap, take, lowpass_hz=LOWPASS_HZ, bandwidth_mm=bandwidth_mm,
-                                           neutral=neutral)
-    binding = mmap.bind(bank, prep.names)
-    A = binding.design(bank, 3)  # the map's [calibration] ratios applied by the binding
-    T, K = E.shape[:2]
-    sol = prior_solve(A, E.reshape(T, -1), lo=bank.lo, hi=bank.hi, row_weights=binding.row_weights(3), l1=l1,
-                      rigid_points=binding.points(bank.neutral) if rigid else None)
-    if not sol.success:
-        print(f"  warning: {int((sol.status != 0).sum())} frames did not reach the optimum")
-    res = np.linalg.norm((sol.fit - E.reshape(T, -1)).reshape(T, K, 3), axis=2)
-    res_w = np.linalg.norm((sol.weights @ A.T - E.reshape(T, -1)).reshape(T, K, 3), axis=2)
-    chin = -E[:, binding.names.index("Chin"), 1]
-    return Solved(sol.weights, res, res_w, chin, bank.lo, bank.hi, bank.names, binding.names, E,
-                  binding.points(bank.neutral), A, binding.row_weights(3), sol.objective)
+def character_options(ict: Path):
+    """The example character's solve options ([solve], [filter], [neutral] of its file): what
+    ``facebank solve examples/animface-ict-character.toml`` runs."""
+    from facebank.character import load_character
+
+    return load_character(CHARACTER, bank=load_bank(ict, neutral="generic_neutral_mesh")).options()
+
+
+def solve_protocol(bank, mmap, take, options) -> Solved:
+    """Solve one take through the one frame pipeline (``FramePipeline.from_map(bank, map).take``) with
+    the character's options; the map's ratios are applied by its binding."""
+    import warnings
+
+    from facebank.pipeline import FramePipeline
+
+    pipe = FramePipeline.from_map(bank, mmap, options=options)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = pipe.take(take)
+    if not res.solve.success:
+        print(f"  warning: {int((res.solve.status != 0).sum())} frames did not reach the optimum")
+    fit_w = np.einsum("tn,nkd->tkd", res.weights, res.binding.design(bank, 3).T.reshape(-1, res.binding.n_markers, 3))
+    res_w = np.linalg.norm(fit_w - res.displacements, axis=2)
+    chin = -res.displacements[:, res.binding.names.index("Chin"), 1]
+    return Solved(res.weights, res.marker_residuals(), res_w, chin, bank.lo, bank.hi, bank.names, res.binding.names,
+                  res.displacements, pipe.bound_points, res.binding.design(bank, 3), res.binding.row_weights(3),
+                  np.asarray(res.solve.objective))
 
 
 def verify(s: Solved, *, l1: float = L1, every: int = 25) -> float:
@@ -199,10 +210,12 @@ def metrics(s: Solved, units: str = "cm") -> dict:
 
 def run_protocol(shared: Path, *, l1: float = L1, rigid: bool = True, prior_mm: float = 1.0,
                  bandwidth_mm: float = BANDWIDTH_MM, neutral: str = "density", calibrate: bool = True,
-                 verbose: bool = True):
-    """Cross-validated protocol: {test take name: (metrics, Solved, trained map)}."""
+                 verbose: bool = True, options=None):
+    """Cross-validated protocol: {test take name: (metrics, Solved, trained map)}; the test take is solved
+    with ``options`` (default: the example character's)."""
     ict, anim = shared / "ict-facekit", shared / "animface"
     bank = character_bank(ict)
+    options = options if options is not None else character_options(ict)
     pairs = read_pairs(REPO / "examples" / "animface-ict-pairs.toml", bank_path=ict)
     takes = {n: read_c3d(anim / f"{n}.c3d") for n in TAKES}
     out = {}
@@ -214,8 +227,7 @@ def run_protocol(shared: Path, *, l1: float = L1, rigid: bool = True, prior_mm: 
         fit = fit_ratios(bank, reg.marker_map, takes[train], l1=l1, rigid=rigid, lowpass_hz=LOWPASS_HZ,
                          bandwidth_mm=bandwidth_mm, prior_mm=prior_mm, neutral=neutral,
                          max_iter=60 if calibrate else 0)
-        s = solve_protocol(bank, fit.marker_map, takes[test], l1=l1, rigid=rigid, bandwidth_mm=bandwidth_mm,
-                           neutral=neutral)
+        s = solve_protocol(bank, fit.marker_map, takes[test], options)
         m = metrics(s)
         if verbose:
             lo_r, hi_r = fit.ratios.min(), fit.ratios.max()
@@ -324,9 +336,14 @@ def main() -> None:
     print("protocol (registration + ratios fitted on the other take; density neutral; L1 + rigid solve)")
     res = run_protocol(args.shared)
     _print("", {k: v[0] for k, v in res.items()})
-    for take, (_, s, _) in res.items():
-        print(f"  {take}: objective vs scipy lsq_linear on every 25th frame: worst relative excess "
-              f"{verify(s):.2e}")
+    opts = character_options(args.shared / "ict-facekit")
+    bank = character_bank(args.shared / "ict-facekit")
+    for take, (_, s, mmap) in res.items():
+        # scipy solves frames on their own: compare with the per-frame solve (no smoothness term)
+        per_frame = solve_protocol(bank, mmap, read_c3d(args.shared / "animface" / f"{take}.c3d"),
+                                   opts.override(smoothness=0.0) if opts.smoothness else opts)
+        print(f"  {take}: objective vs scipy lsq_linear on every 25th frame (per-frame solve): worst relative "
+              f"excess {verify(per_frame, l1=opts.l1):.2e}")
     print("targets: " + "; ".join(f"{t}: " + ", ".join(f"{k} <= {v}" for k, v in d.items())
                                   for t, d in TARGETS.items()))
     for take, d in TARGETS.items():

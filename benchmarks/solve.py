@@ -239,7 +239,8 @@ def run_case(label, A, rw, Ec, T_scipy, T_batch, lo=None, hi=None, *, l1=0.0, po
             warnings.simplefilter("ignore")
             b = before(A, row_weights=rw, lo=lo, hi=hi)
         bmed, _, _, bcpu, bbfps = _time_solver(b, Ec, T_batch)
-        row += f"{bmed:>10.2f}{bcpu:>8.2f}{bbfps:>11,.0f}{med / bmed:>7.2f}{cpu / bcpu:>7.2f}{bfps / bbfps:>7.2f}"
+        row += (f"{bmed:>10.2f}{bcpu:>8.2f}{bbfps:>11,.0f}{med / bmed:>7.2f}{cpu / bcpu:>7.2f}"
+                f"{bfps / bbfps:>7.2f}")
     print(row, flush=True)
     return (label, med, p99, fps, bfps)
 
@@ -313,8 +314,8 @@ def main(argv=None) -> int:
     print("\nmedian/p99/frames/s: wall clock per Solver.solve call (Python call included); 'cpu us': median "
           "thread CPU time per call, the cost without other processes' share of the core.")
     print("'x DAQP' / 'x scipy': peer median / facebank median, wall clock (higher is better for facebank).")
-    print("'max rel obj': worst relative excess of facebank's objective over scipy's, and of facebank's reported "
-          "objective over that of its weights, on the scipy frames.")
+    print("'max rel obj': worst relative excess of facebank's objective over scipy's, and of facebank's "
+          "reported objective over that of its weights, on the scipy frames.")
     if before is not None:
         print(f"'before': the solver of {args.baseline} on the same case in the same run; 'med/b', 'cpu/b': "
               "after / before (lower is better), 'bat/b': batch frames/s after / before (higher is better).")

@@ -723,8 +723,8 @@ def _frame(e, out, S, SI, fw, iw, kinks):
         misc[1] = -1
         for j in range(n):
             x[j] = min(max(x[j], lo[j]), hi[j])
-        status, it2 = _primal(Hs, g, lo, hi, blo, bhi, bk, sg, kinks, wprev, flag, x, t, z, rhs, Fk, ib, tmp, misc,
-                              n, hkey, ytol, 20 * n + 50)
+        status, it2 = _primal(Hs, g, lo, hi, blo, bhi, bk, sg, kinks, wprev, flag, x, t, z, rhs, Fk, ib, tmp,
+                              misc, n, hkey, ytol, 20 * n + 50)
         iters += it2
         if status == -1:
             _unhold(x, lo, hi, flag, n)

@@ -57,8 +57,8 @@ import numpy as np
 from . import _bvls
 from .errors import FacebankError
 
-__all__ = ["Method", "SolveResult", "TakeSolveResult", "Solver", "solve_bounded", "rigid_columns", "COND_LIMIT",
-           "RIGID_COLUMNS"]
+__all__ = ["Method", "SolveResult", "TakeSolveResult", "Solver", "solve_bounded", "rigid_columns",
+           "COND_LIMIT", "RIGID_COLUMNS"]
 
 Method = Literal["auto", "normal", "lsq"]
 _METHODS = get_args(Method)
@@ -736,7 +736,8 @@ def _lsq_l1(B, b, beta, lo, hi, x0, maxit):
     z = np.clip(z, lz, uz)
     span = np.where(np.isfinite(uz - lz), uz - lz, 1.0)
     xtol = 1e-12 * span
-    gscale = 1e-10 * max(1.0, float(np.abs(2.0 * (Bz.T @ b)).max(initial=0.0)), float(np.abs(c).max(initial=0.0)),
+    gscale = 1e-10 * max(1.0, float(np.abs(2.0 * (Bz.T @ b)).max(initial=0.0)),
+                         float(np.abs(c).max(initial=0.0)),
                          2.0 * float(np.abs(Bz).max(initial=0.0)) ** 2 * Bz.shape[0]
                          * max(1.0, float(np.abs(z).max(initial=0.0))))
     free = (z > lz) & (z < uz)
@@ -748,7 +749,8 @@ def _lsq_l1(B, b, beta, lo, hi, x0, maxit):
             BF = Bz[:, F]
             r = b - Bz[:, ~free] @ z[~free]
             U, s, Vt = np.linalg.svd(BF, full_matrices=True)
-            k = int(np.sum(s > (s[0] * max(BF.shape) * np.finfo(float).eps if len(s) and s[0] > 0 else np.inf)))
+            rtol = s[0] * max(BF.shape) * np.finfo(float).eps if len(s) and s[0] > 0 else np.inf
+            k = int(np.sum(s > rtol))
             Vr, Vn = Vt[:k].T, Vt[k:].T
             cF = c[F]
             cn = Vn @ (Vn.T @ cF)
@@ -770,7 +772,8 @@ def _lsq_l1(B, b, beta, lo, hi, x0, maxit):
             if out.any():
                 d = target - zF
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    a = np.where(target < lo_F, (lo_F - zF) / d, np.where(target > hi_F, (hi_F - zF) / d, np.inf))
+                    a = np.where(target < lo_F, (lo_F - zF) / d,
+                                 np.where(target > hi_F, (hi_F - zF) / d, np.inf))
                 j = int(np.argmin(a))
                 z[F] = np.clip(zF + max(min(a[j], 1.0), 0.0) * d, lo_F, hi_F)
                 z[F[j]] = lo_F[j] if target[j] < lo_F[j] else hi_F[j]

@@ -60,8 +60,8 @@ def reference(A, e, rw, lo, hi, beta, R=None, held=None):
             else:
                 hh[j] = 0.0
         u = B @ (G @ np.concatenate([bf * sg, np.zeros(nr)])) / 2.0
-        res = lsq_linear(B, b - u, bounds=(np.concatenate([ll, np.full(nr, -np.inf)]),
-                                           np.concatenate([hh, np.full(nr, np.inf)])), method="bvls", tol=1e-13)
+        bounds = (np.concatenate([ll, np.full(nr, -np.inf)]), np.concatenate([hh, np.full(nr, np.inf)]))
+        res = lsq_linear(B, b - u, bounds=bounds, method="bvls", tol=1e-13)
         r = B @ res.x - b
         f = float(r @ r + bf @ np.abs(res.x[:len(free)]))
         if best is None or f < best[0]:
@@ -363,7 +363,8 @@ def test_term_errors():
         Solver(A, l1=[0.1, 0.2, 0.3])
     with pytest.raises(FacebankError, match=r"rigid=True needs points"):
         Solver(A, rigid=True)
-    with pytest.raises(FacebankError, match=r"points must have shape \(K, 3\) with K\*D = 90 rows.*got \(7, 3\)"):
+    with pytest.raises(FacebankError,
+                       match=r"points must have shape \(K, 3\) with K\*D = 90 rows.*got \(7, 3\)"):
         Solver(A, rigid=True, points=np.zeros((7, 3)))
     with pytest.raises(FacebankError, match=r"rigid must be True or False, got 'yes'"):
         Solver(A, rigid="yes")

@@ -203,6 +203,36 @@ def test_shipped_maps_name_landmarks(which):
         assert set(mm.extra["stabilise"]["markers"]) <= set(mm.names)
 
 
+VIDEO_CHARACTER = MAPS["ict-video"].with_name("mediapipe-ict-video-character.toml")
+
+
+def _video_character(ict_dir, tmp_path):
+    import shutil
+
+    from facebank.character import load_character
+
+    # the shipped file points at ../shared/data from the repository; the test's data may sit elsewhere
+    text = VIDEO_CHARACTER.read_text()
+    assert '"../../../../shared/data/ict-facekit"' in text
+    path = tmp_path / VIDEO_CHARACTER.name
+    path.write_text(text.replace('"../../../../shared/data/ict-facekit"', f'"{ict_dir}"'))
+    shutil.copy(MAPS["ict-video"], tmp_path)
+    return load_character(path)
+
+
+def test_video_character_file_is_the_video_path(ict_dir, tmp_path):
+    from facebank.track.video import VIDEO_LEAVE_OUT, video_options
+
+    ch = _video_character(ict_dir, tmp_path)
+    o, v = ch.options(), video_options()
+    assert (o.neutral_method, o.neutral_bandwidth, o.l1, o.rigid, o.lowpass_hz) == \
+        (v.neutral_method, v.neutral_bandwidth, v.l1, v.rigid, v.lowpass_hz)
+    assert o.causal == "kalman" and not ch.stabilise  # the head is removed before the solve
+    names = ch.solve_bank().names
+    assert not set(VIDEO_LEAVE_OUT) & set(names) and "eyeLookIn_L" in names
+    assert ch.marker_map.names == read_map(MAPS["ict-video"]).names
+
+
 def test_video_bank_leaves_out_what_landmarks_cannot_see(ict_bank):
     from facebank.track.video import video_bank, video_pipeline
 
@@ -506,3 +536,46 @@ def test_video_jaw_stretch_moves_jawOpen(tmp_path, ict_bank):
     print(f"jaw stretch: jawOpen correlation {r:.3f}, jawOpen at the widest {jaw[np.argmax(stretch)]:.2f}")
     assert r >= 0.9
     assert jaw[np.argmax(stretch)] > 0.1 and jaw[np.argmin(stretch)] < 0.05
+
+
+@needs_tracker
+def test_video_character_live_and_offline(tmp_path, ict_dir):
+    """facebank track --send into facebank live with the video character, and facebank solve of --out."""
+    import time
+
+    from facebank.live.server import LiveServer
+    from facebank.pipeline import FramePipeline
+
+    ch = _video_character(ict_dir, tmp_path)
+    _, take, video = _track_video(tmp_path, MAKE_RIGID, 60)
+    offline = FramePipeline.from_character(ch).take(take).weights
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        live = LiveServer(ch.solve_bank(), ch.marker_map, character=ch, listen=("127.0.0.1", 0), neutral_frames=10,
+                          vmc=None, osc=None)
+    live.start()
+    got = []
+    try:
+        host, port = live.address[:2]
+        proc = subprocess.Popen([str(PY), str(TRACKER), "--video", str(video), "--map", str(MAPS["ict-video"]),
+                                 "--send", f"{host}:{port}", "--quiet", "--realtime"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        seen = -1
+        while proc.poll() is None:      # sample the published pose as the frames arrive (30 Hz, --realtime)
+            if live.solved > seen and live.solved > 10:
+                seen = live.solved
+                got.append(np.array(live.weights, dtype=np.float64))
+            time.sleep(0.01)
+        assert proc.returncode == 0, proc.stderr.read()[-2000:]
+        time.sleep(0.2)
+        st = live.stats()
+    finally:
+        live.stop()
+    # the first 9 frames go into the neutral (the median of 10), the rest are solved
+    assert st.frames == 60 and st.solved == 51 and st.dropped.pop("no_neutral") == 9, st
+    assert sum(st.dropped.values()) == 0, st
+    w = np.array(got)
+    assert len(w) > 20 and np.isfinite(w).all()
+    print(f"live, video character: mean sum of weights {w.sum(1).mean():.3f} over {len(w)} published poses; "
+          f"offline {offline.sum(1).mean():.3f}")
+    assert w.sum(1).mean() <= 0.3 and offline.sum(1).mean() <= 0.2

@@ -191,6 +191,34 @@ def test_eyelids_close_on_a_big_eyed_target(ict_bank, ict_landmarks):
     assert off_dev > 4 * dev, (off_dev, dev)  # without the contact term the lids stay ajar
 
 
+@pytest.mark.parametrize("style", ["nose", "jaw"])
+def test_stylised_ict_targets_keep_their_triangles(ict_bank, ict_landmarks, style):
+    """An exaggerated nose and a longer jaw (smooth warps of the face crop): no collapsed triangle, and
+    flips only where ICT's linear model (neutral + the template's deltas) has them too, or a handful."""
+    crop = _ict_crop(ict_bank)
+    lm = np.asarray(ict_landmarks["idx_to_landmark_verts"])
+    x = crop.neutral.astype(np.float64)
+    if style == "nose":
+        tip = x[lm[30]]
+        w = np.exp(-(np.linalg.norm(x - tip, axis=1) / 1.8) ** 2)
+        y = x + 0.6 * w[:, None] * (x - x[lm[27]])  # the nose grows out from its bridge
+    else:
+        chin, mouth = x[lm[8]], x[lm[62]]
+        t = np.clip((mouth[1] - x[:, 1]) / (mouth[1] - chin[1]), 0, None)
+        y = x.copy()
+        y[:, 1] -= 0.25 * (mouth[1] - chin[1]) * (t ** 2 / (1 + t))  # the lower face stretches down
+    assert np.abs(y - x).max() > 0.8  # cm: a visible change
+    res = transfer(crop, _mesh(crop, y))
+    lin = Bank(names=crop.names, neutral=y, deltas=crop.deltas, face_sizes=crop.face_sizes,
+               face_vertices=crop.face_vertices)
+    q = triangle_quality(res.bank, reference=crop)
+    ql = triangle_quality(lin, reference=crop)
+    assert q["collapsed"].sum() == 0, q["collapsed"].sum()
+    # a handful at most (the jaw: 2 of 1.05 M triangle-expressions, where the linear model has none)
+    budget = max(ql["flipped"].sum(), 1e-5 * q["triangles"] * crop.n_expressions)
+    assert q["flipped"].sum() <= budget, (q["flipped"].sum(), ql["flipped"].sum())
+
+
 # ------------------------------------------------------------------------------------------------
 # real data: new ICT identities, remeshed targets, semantics
 # ------------------------------------------------------------------------------------------------
@@ -226,6 +254,13 @@ def test_new_identity_against_icts_linear_model(ict_bank, ict_new):
     face = np.arange(ICT_FACE)
     q, q0 = triangle_quality(res.bank, region=face), triangle_quality(ict_bank, region=face)
     assert (q["collapsed"] <= q0["collapsed"] + 2).all()
+    # flips the template's own expression does not have: fewer than ICT's linear model makes on this person
+    lin = Bank(names=ict_bank.names, neutral=y, deltas=ict_bank.deltas, face_sizes=ict_bank.face_sizes,
+               face_vertices=ict_bank.face_vertices)
+    new_flips = triangle_quality(res.bank, region=face, reference=ict_bank)["flipped"].sum()
+    lin_flips = triangle_quality(lin, region=face, reference=ict_bank)["flipped"].sum()
+    assert new_flips < lin_flips, (new_flips, lin_flips)
+    assert new_flips < 2e-4 * len(face) * 2 * ict_bank.n_expressions
     # rigid parts: a lower tooth moves as rigidly as the template's does (ICT's own: 0.4 % of its size)
     lower = next(p for p in res.rigid if p.target.min() == 19247)
     jaw = ict_bank.index("jawOpen")
