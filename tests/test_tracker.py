@@ -547,7 +547,7 @@ def test_video_character_live_and_offline(tmp_path, ict_dir):
     from facebank.pipeline import FramePipeline
 
     ch = _video_character(ict_dir, tmp_path)
-    _, take, video = _track_video(tmp_path, MAKE_RIGID, 60)
+    _, take, video = _track_video(tmp_path, MAKE_RIGID, 90)
     offline = FramePipeline.from_character(ch).take(take).weights
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -572,7 +572,7 @@ def test_video_character_live_and_offline(tmp_path, ict_dir):
     finally:
         live.stop()
     # the first 9 frames go into the neutral (the median of 10), the rest are solved
-    assert st.frames == 60 and st.solved == 51 and st.dropped.pop("no_neutral") == 9, st
+    assert st.frames == 90 and st.solved == 81 and st.dropped.pop("no_neutral") == 9, st
     assert sum(st.dropped.values()) == 0, st
     w = np.array(got)
     assert len(w) > 20 and np.isfinite(w).all()
