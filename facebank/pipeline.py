@@ -743,6 +743,7 @@ class FrameStream:
             self._stable = np.zeros(0, np.int64)  # rigid stabilisation needs 3D markers
         self.neutral: np.ndarray | None = None
         self._neutral_missing = np.zeros(k, bool)
+        self._any_neutral_missing = False
         self._gather: list[np.ndarray] = []
         self._tries = 0
         self.want_neutral = neutral is None
@@ -782,6 +783,7 @@ class FrameStream:
         self.neutral = n.copy()
         self.linear = self.pipeline.linear_for(self.neutral, self._stable_names)
         self._neutral_missing = ~np.isfinite(n).all(axis=1)
+        self._any_neutral_missing = bool(self._neutral_missing.any())
         self.want_neutral = False
         self.neutral_changed = True
         self.reset_filter()
@@ -815,15 +817,15 @@ class FrameStream:
         x = np.asarray(positions, dtype=np.float64)
         if x.shape != self.shape:
             raise FacebankError(f"live: a frame must have shape {self.shape}, got {x.shape}")
-        seen = np.isfinite(x).all(axis=1)
         self.neutral_changed = False
-        if self.want_neutral and not self._capture(x, seen):
+        if self.want_neutral and not self._capture(x, np.isfinite(x).all(axis=1)):
             return None
-        if self._neutral_missing.any():  # markers never seen at capture: their first sample is theirs
-            fill = self._neutral_missing & seen
+        if self._any_neutral_missing:  # markers never seen at capture: their first sample is theirs
+            fill = self._neutral_missing & np.isfinite(x).all(axis=1)
             if fill.any():
                 self.neutral[fill] = x[fill]
                 self._neutral_missing &= ~fill
+                self._any_neutral_missing = bool(self._neutral_missing.any())
                 self.neutral_changed = True
         xf = self.filter.step(x, t) if self.filter is not None else x
         head = None
@@ -840,18 +842,27 @@ class FrameStream:
             outputs = np.concatenate([face] + [rig_out.accessories[a] for a, _ in p.accessories])
         else:
             outputs = face
-        ok = np.isfinite(e).all(axis=1)
-        ef = e if rfit is None else e - rfit.reshape(-1)[: e.size].reshape(e.shape)
-        rms, share = p._residual(w[None], ef[None])
+        # the residual of the present markers, lean: this runs every frame
+        d = (p._fit_A @ w).reshape(e.shape) - e
+        if rfit is not None:
+            d += rfit[: e.size].reshape(e.shape)
+        r2 = (d * d).sum(axis=1)
+        ok = ~np.isnan(r2)
+        n_ok = int(ok.sum())
+        rms = float(np.sqrt(r2[ok].sum() / n_ok)) if n_ok else float("nan")
+        share = n_ok / len(ok)
         held = ()
-        if not ok.all():
+        if n_ok < len(ok):
             rows = np.repeat(ok, p.dims)
             if p.virtual is not None:
                 rows = np.isfinite(p.solve_rows(e))
             h = (rows.astype(np.float64) @ self.stage.support[: len(rows)]) < VISIBLE
             held = tuple(n for n, f in zip(self.stage.names, h) if f)
-        return FrameResult(weights=face, outputs=outputs, solve_weights=w, status=int(status), rig=rig_out,
-                           head=head, displacements=e, seen=float(share[0]), residual=float(rms[0]), held=held)
+        # a frozen dataclass's __init__ costs microseconds through object.__setattr__: this is the hot path
+        fr = object.__new__(FrameResult)
+        fr.__dict__.update(weights=face, outputs=outputs, solve_weights=w, status=int(status), rig=rig_out,
+                           head=head, displacements=e, seen=share, residual=rms, held=held)
+        return fr
 
     def _stabilise(self, xf: np.ndarray):
         from .stabilise import fit_pose

@@ -185,7 +185,7 @@ def test_handle_messages(session):
     r = session.handle({"type": "bounds", "index": 0, "lo": 0.0, "hi": 0.2})
     assert r["type"] == "bounds" and r["hi"][0] == 0.2
     r = session.handle({"type": "key", "time": 1.5})
-    assert r == {"type": "keys", "keys": [{"time": 1.5}], "added": 1.5}
+    assert r == {"type": "keys", "keys": [{"time": 1.5, "kind": "weights"}], "added": 1.5}
     r = session.handle({"type": "seek", "frame": 0})
     assert r["type"] == "error" and "no timeline" in r["message"]
     assert session.handle({"type": "state"})["weights"][0] == pytest.approx(0.2)

@@ -2,10 +2,11 @@
 
 The page (``static/``) loads the character once as a GLB with morph targets and blends on the browser's
 GPU; per frame it receives only weights (and the mask's positions) over the WebSocket feed
-(``facebank.live.wsfeed.WeightFeed``). ``ViewerSession`` owns what the page edits: a ``Solver`` for
-the mask (dragging a control point re-solves the face from the mask's positions), per-expression bounds
-and per-marker gains (applied to the running solve at once, saved back to the character on request),
-keys of poses that interpolate into a sequence, and a timeline (a recorded session or an offline take).
+(``facebank.live.wsfeed.WeightFeed``). ``ViewerSession`` owns what the page edits: the mask (dragging a
+control point re-solves the face through the frame pipeline, ``facebank.viewer.mask``), per-expression
+bounds and per-marker gains (applied to the running solve at once, saved back to the character on
+request), keys of poses or of mask positions that interpolate into a sequence, and a timeline (a
+recorded session or an offline take).
 
 Wire conventions: positions are in the bank's model units (``hello.units``); ``hello.scale`` is metres
 per model unit, the scale the GLB was written with (glTF is metres). Weights follow ``hello.names``,
@@ -35,9 +36,10 @@ from ..bank import Bank
 from ..binding import Binding, MarkerMap
 from ..errors import FacebankError
 from ..take import unit_scale
+from .mask import MaskOptions, MaskSolver
 
 __all__ = ["MESSAGE_TYPES", "Timeline", "Key", "ViewerSession", "ViewerServer", "start_viewer", "mask_edges",
-           "load_timeline", "interpolate_keys", "STATIC"]
+           "load_timeline", "interpolate_keys", "sample_keys", "STATIC"]
 
 #: the page, its script and the vendored three.js modules
 STATIC = Path(__file__).resolve().parent / "static"
@@ -45,7 +47,8 @@ STATIC = Path(__file__).resolve().parent / "static"
 Interpolation = Literal["linear", "smooth"]
 #: client -> server message types the viewer session answers (see ``ViewerSession.handle``)
 MESSAGE_TYPES = frozenset({"mask", "weights", "bounds", "gain", "key", "delete_key", "export", "save", "seek",
-                           "state"})
+                           "state", "drag_strength"})
+KeyKind = Literal["weights", "mask"]
 
 
 # --------------------------------------------------------------------------------------------- mask
@@ -205,10 +208,21 @@ def solve_timeline(bank: Bank, marker_map: MarkerMap | Binding, take, *, gains: 
 
 @dataclass(frozen=True)
 class Key:
-    """A stored pose: weights (N,) float64 at ``time`` seconds."""
+    """A stored pose at ``time`` seconds: weights (N,) float64, and for a mask key the mask's positions.
+
+    mask : ndarray of shape (K, 3), float64, or None
+        A *mask key* stores the control points (model units): the sequence interpolates the positions
+        between two mask keys and re-solves every frame from them (``ViewerSession.key_sequence``);
+        ``weights`` is then the pose the key was stored from. None: a weights key.
+    """
 
     time: float
     weights: np.ndarray
+    mask: np.ndarray | None = None
+
+    @property
+    def kind(self) -> KeyKind:
+        return "weights" if self.mask is None else "mask"
 
 
 def interpolate_keys(keys: Sequence[Key], rate: float = 30.0, *,
@@ -217,8 +231,19 @@ def interpolate_keys(keys: Sequence[Key], rate: float = 30.0, *,
 
     ``"linear"`` blends neighbouring keys linearly; ``"smooth"`` eases in and out of each key
     (smoothstep), so the curve is flat at every key. Weights stay within the keys' range, hence
-    within the bounds the keys obeyed.
+    within the bounds the keys obeyed. (The keys' weights only; see ``sample_keys`` for the positions
+    of mask keys.)
     """
+    t, ks, seg, u = sample_keys(keys, rate, interpolation=interpolation)
+    kw = np.stack([np.asarray(k.weights, dtype=np.float64) for k in ks])
+    return t, kw[seg] * (1.0 - u)[:, None] + kw[seg + 1] * u[:, None]
+
+
+def sample_keys(keys: Sequence[Key], rate: float = 30.0, *, interpolation: Interpolation = "smooth"):
+    """Where each sample of the key sequence falls: (times (T,), keys sorted by time, seg (T,), u (T,)).
+
+    Sample i blends ``keys[seg[i]]`` (share 1 - u[i]) with ``keys[seg[i] + 1]`` (share u[i]); u is eased
+    for ``"smooth"``. A single key gives one sample (seg 0, u 0, the key listed twice)."""
     if not keys:
         raise FacebankError("keys: no keys to interpolate; store a pose as a key first")
     if interpolation not in ("linear", "smooth"):
@@ -227,9 +252,8 @@ def interpolate_keys(keys: Sequence[Key], rate: float = 30.0, *,
         raise FacebankError(f"keys: rate must be > 0, got {rate}")
     ks = sorted(keys, key=lambda k: k.time)
     kt = np.array([k.time for k in ks], dtype=np.float64)
-    kw = np.stack([np.asarray(k.weights, dtype=np.float64) for k in ks])
     if len(ks) == 1:
-        return kt.copy(), kw.copy()
+        return kt.copy(), [ks[0], ks[0]], np.zeros(1, np.int64), np.zeros(1)
     n = int(np.floor((kt[-1] - kt[0]) * rate + 1e-9)) + 1
     t = kt[0] + np.arange(n) / rate
     if t[-1] < kt[-1] - 1e-9:
@@ -240,14 +264,13 @@ def interpolate_keys(keys: Sequence[Key], rate: float = 30.0, *,
     u = np.clip(u, 0.0, 1.0)
     if interpolation == "smooth":
         u = u * u * (3.0 - 2.0 * u)
-    w = kw[seg] * (1.0 - u)[:, None] + kw[seg + 1] * u[:, None]
-    return t, w
+    return t, ks, seg, u
 
 
 # ------------------------------------------------------------------------------------------- session
 
 class ViewerSession:
-    """What the viewer page edits, and the Solver that answers it.
+    """What the viewer page edits, and the mask solve that answers it (``facebank.viewer.mask``).
 
     Parameters
     ----------
@@ -267,9 +290,11 @@ class ViewerSession:
     units : str
         Model units of the bank.
     drag_weight : float
-        Importance of the dragged control point relative to the others (which hold the mask where
-        it is): the mask solve is ``minimize sum_k w_k^2 |P0_k + A_k w - m_k|^2  s.t.  lo <= w <= hi``
-        with w_dragged multiplied by ``drag_weight``.
+        The drag strength: the dragged control point's weight relative to the far points, which are
+        held softly where they are (``MaskOptions.strength``; the page's slider, ``set_drag_strength``).
+    mask_options : MaskOptions, optional
+        The rest of the drag's solve (L1 prior, small-change prior, reach, locality); its strength is
+        ``drag_weight``.
     publish : callable, optional
         Called with every frame message the session produces (``WeightFeed.publish``).
 
@@ -281,9 +306,8 @@ class ViewerSession:
     def __init__(self, bank: Bank, binding: Binding, *, character=None, character_path=None,
                  marker_map: MarkerMap | None = None, timeline: Timeline | None = None, take=None,
                  units: str = "cm", drag_weight: float = 10.0, rate: float = 30.0,
+                 mask_options: MaskOptions | None = None,
                  publish: Callable[[dict], None] | None = None) -> None:
-        from ..solve import Solver
-
         if binding.n_markers == 0:
             raise FacebankError(f"{binding.source}: the viewer needs at least one marker for the mask")
         if not (np.isfinite(drag_weight) and drag_weight > 0):
@@ -295,18 +319,19 @@ class ViewerSession:
         self.marker_map = marker_map
         self.units = units
         self.scale = unit_scale(units, "m", where="viewer: units")
-        self.drag_weight = float(drag_weight)
+        self.mask_options = dataclasses.replace(mask_options or MaskOptions(), strength=float(drag_weight))
         self.rate = float(rate)
         self.publish = publish
-        self._Solver = Solver
         self._lock = threading.RLock()
         self.lo = np.array(bank.lo, dtype=np.float64)
         self.hi = np.array(bank.hi, dtype=np.float64)
         self.gains = np.array(binding.gains, dtype=np.float64)
         # neutral bound points P0 (K, 3) and the bank's deltas there A (K, 3, N), model units
-        self.p0 = binding.points(bank.neutral)
-        self.A = np.ascontiguousarray(np.moveaxis(binding.points(bank.deltas), 0, -1))
+        self.masker = MaskSolver(bank, binding, units=units)
+        self.p0 = self.masker.p0
+        self.A = self.masker.A
         self.edges = mask_edges(self.p0)
+        self._drag = None  # the drag in progress (MaskDrag), made at its first pointer move
         self.weights = np.array(bank.rest, dtype=np.float64)
         self.mask = self.fit()
         self.keys: list[Key] = []
@@ -316,7 +341,8 @@ class ViewerSession:
         if take is not None and timeline is None and marker_map is not None:
             self.timeline = solve_timeline(bank, marker_map, take)
         self.last: dict = {}
-        self._solvers: dict[int, object] = {}
+        self._last_status = (0, "", "")
+        self._solve_us = 0.0
         self._cb: dict[str, list[Callable]] = {"bounds": [], "gains": [], "weights": [], "saved": []}
 
     # ---- callbacks
@@ -350,52 +376,59 @@ class ViewerSession:
         w = self.weights if weights is None else np.asarray(weights, dtype=np.float64)
         return self.p0 + self.A @ w
 
-    def _solver(self, dragged: int):
-        s = self._solvers.get(dragged)
-        if s is None:
-            rw = self.binding.weights.copy()
-            if dragged >= 0:
-                rw[dragged] *= self.drag_weight
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # unidentifiable shapes are listed in hello instead
-                s = self._Solver(self.binding.design(self.bank, 3), row_weights=np.repeat(rw, 3),
-                                 lo=self.lo, hi=self.hi, rest=np.clip(self.bank.rest, self.lo, self.hi),
-                                 names=self.bank.names)
-            self._solvers[dragged] = s
-        return s
-
-    def solve_mask(self, dragged: int = -1):
-        """Solve the face from the mask's positions: e = mask - P0 (deltas, model units).
-
-        Returns the ``SolveResult``; the session's weights take its weights."""
-        e = (self.mask - self.p0).reshape(-1)
+    def solve_mask(self) -> np.ndarray:
+        """Solve the face from the mask's positions as one frame through the pipeline (neutral P0, the
+        session's bounds); the session's weights take the result, weights (N,)."""
         t0 = time.perf_counter()
-        res = self._solver(dragged).solve(e, x0=self.weights)
+        w = self.masker.positions(self.mask[None], self.lo, self.hi, l1=self.mask_options.l1)[0]
         self._solve_us = (time.perf_counter() - t0) * 1e6
-        self.weights = res.weights.copy()
-        self._last_status = (res.status, res.message, res.path)
-        return res
+        self.weights = w
+        self._last_status = (0, "mask frame solved", "pipeline")
+        return w
 
     # ---- operations (each validates its input; the handlers below only parse the wire)
-    def drag(self, index: int, position: Sequence[float], *, release: bool = False) -> dict:
+    def drag(self, index: int, position: Sequence[float], *, release: bool = False, view=None) -> dict:
         """Move control point ``index`` to ``position`` (3,) model units and re-solve the whole face.
 
-        While dragging, the point stays where the pointer put it and the others at the solved face;
-        on ``release`` every point snaps onto the solved face."""
+        The first move of a drag fixes where it starts: the pose then, the other points' positions (their
+        soft targets for the whole drag) and the view. ``view`` (3,) is the camera's viewing direction in
+        model space (default: the front view, -z); the point is fitted in the plane facing it. While
+        dragging, the point stays where the pointer put it and the others at the solved face; on
+        ``release`` every point snaps onto the solved face and the drag ends."""
         k = self._marker_index(index)
         p = np.asarray(position, dtype=np.float64)
         if p.shape != (3,) or not np.isfinite(p).all():
             raise FacebankError(f"mask: position must be 3 finite numbers, got {list(np.ravel(p))}")
+        v = None if view is None else np.asarray(view, dtype=np.float64)
         with self._lock:
-            self.mask[k] = p
-            self.solve_mask(k)
-            fit = self.fit()
-            self.mask = fit.copy()
-            if not release:
+            d = self._drag
+            same_view = d is not None and (d.view is None if v is None else
+                                           d.view is not None and d.view.shape == v.shape and np.allclose(d.view, v))
+            if d is None or d.index != k or not same_view:
+                d = self.masker.drag_start(k, self.weights, self.lo, self.hi, view=v, options=self.mask_options)
+                self._drag = d
+            t0 = time.perf_counter()
+            self.weights = d.solve(p)
+            self._solve_us = (time.perf_counter() - t0) * 1e6
+            self._last_status = (d.status, "drag solved", "pipeline")
+            self.mask = self.fit()
+            if release:
+                self._drag = None
+            else:
                 self.mask[k] = p
             return self._frame_message()
+
+    @property
+    def drag_strength(self) -> float:
+        """The dragged point's weight relative to the far held points (``MaskOptions.strength``)."""
+        return self.mask_options.strength
+
+    def set_drag_strength(self, strength: float) -> float:
+        """A new drag strength (> 0); a drag in progress goes on from where it is with it."""
+        with self._lock:
+            self.mask_options = dataclasses.replace(self.mask_options, strength=_number(strength, "drag_strength"))
+            self._drag = None
+            return self.mask_options.strength
 
     def set_weights(self, values: dict[str, float] | np.ndarray) -> dict:
         """Pose by hand: set some weights (clipped to the bounds); the mask follows the face."""
@@ -414,6 +447,7 @@ class ViewerSession:
             self.weights = np.clip(w, self.lo, self.hi)
             self.mask = self.fit()
             self._solve_us = 0.0
+            self._drag = None
             return self._frame_message()
 
     def set_bounds(self, index: int | str, lo: float | None = None, hi: float | None = None) -> dict:
@@ -425,7 +459,8 @@ class ViewerSession:
             if not (np.isfinite(nlo) and np.isfinite(nhi)) or nlo > nhi:
                 raise FacebankError(f"bounds: {self.bank.names[j]} needs finite lo <= hi, got lo {nlo}, hi {nhi}")
             self.lo[j], self.hi[j] = nlo, nhi
-            self._solvers.clear()
+            self._drag = None
+            self.weights = np.clip(self.weights, self.lo, self.hi)
             self.solve_mask()
             self.mask = self.fit()
             self._resolve_timeline()
@@ -448,8 +483,13 @@ class ViewerSession:
             self._emit("gains", self.gains.copy())
             return self._frame_message()
 
-    def add_key(self, t: float | None = None) -> Key:
-        """Store the current pose as a key at time ``t`` (default: one second after the last key)."""
+    def add_key(self, t: float | None = None, *, kind: KeyKind = "weights") -> Key:
+        """Store the current pose as a key at time ``t`` (default: one second after the last key).
+
+        ``kind="weights"`` stores the weights; ``kind="mask"`` stores the mask's positions too, and the
+        sequence between two mask keys is re-solved from the interpolated positions (``key_sequence``)."""
+        if kind not in ("weights", "mask"):
+            raise FacebankError(f"key: unknown kind {kind!r}, expected weights or mask")
         with self._lock:
             if t is None:
                 t = (max(k.time for k in self.keys) + 1.0) if self.keys else 0.0
@@ -457,7 +497,7 @@ class ViewerSession:
             if not np.isfinite(t):
                 raise FacebankError(f"key: time must be a finite number of seconds, got {t}")
             self.keys = [k for k in self.keys if abs(k.time - t) > 1e-9]
-            key = Key(t, self.weights.copy())
+            key = Key(t, self.weights.copy(), self.fit() if kind == "mask" else None)
             self.keys.append(key)
             self.keys.sort(key=lambda k: k.time)
             return key
@@ -469,9 +509,24 @@ class ViewerSession:
             del self.keys[int(index)]
 
     def key_sequence(self, rate: float | None = None, interpolation: Interpolation = "smooth"):
-        """The keys interpolated: (times (T,), weights (T, N)); see ``interpolate_keys``."""
+        """The keys interpolated: (times (T,), weights (T, N)).
+
+        Between weights keys (or a weights key and a mask key) the weights are interpolated
+        (``interpolate_keys``); between two mask keys the mask's positions are, and every frame is
+        solved from them through the pipeline (``MaskSolver.positions``, the session's bounds)."""
         with self._lock:
-            return interpolate_keys(self.keys, self.rate if rate is None else rate, interpolation=interpolation)
+            keys, lo, hi = list(self.keys), self.lo.copy(), self.hi.copy()
+        t, ks, seg, u = sample_keys(keys, self.rate if rate is None else rate, interpolation=interpolation)
+        kw = np.stack([k.weights for k in ks])
+        w = kw[seg] * (1.0 - u)[:, None] + kw[seg + 1] * u[:, None]
+        is_mask = np.array([k.mask is not None for k in ks])
+        from_mask = is_mask[seg] & is_mask[seg + 1]
+        if from_mask.any():
+            km = np.stack([k.mask if k.mask is not None else self.fit(k.weights) for k in ks])
+            m = km[seg] * (1.0 - u)[:, None, None] + km[seg + 1] * u[:, None, None]
+            w[from_mask] = self.masker.positions(m[from_mask], lo, hi, l1=self.mask_options.l1,
+                                                 times=t[from_mask])
+        return t, w
 
     def export_keys(self, path: str | os.PathLike, *, rate: float | None = None,
                     interpolation: Interpolation = "smooth") -> Path:
@@ -500,6 +555,7 @@ class ViewerSession:
             self.frame = f
             self.weights = np.clip(self.timeline.weights[f], self.lo, self.hi)
             self.mask = self.fit()
+            self._drag = None
             self._solve_us = 0.0
             msg = self._frame_message()
             if self.timeline.markers is not None:
@@ -536,7 +592,8 @@ class ViewerSession:
                 "units": self.units, "scale": self.scale, "glb": "/character.glb",
                 "bound_points": self.p0, "bound_deltas": self.A, "mask_edges": self.edges,
                 "gains": self.gains, "weights": self.weights, "mask": self.mask,
-                "keys": [{"time": k.time} for k in self.keys],
+                "keys": [{"time": k.time, "kind": k.kind} for k in self.keys],
+                "drag_strength": self.mask_options.strength,
                 "timeline": None if self.timeline is None else {
                     "frames": self.timeline.n_frames, "url": "/api/timeline",
                     "source": self.timeline.source},
@@ -550,26 +607,32 @@ class ViewerSession:
             return {"type": "state", "names": list(self.bank.names), "weights": self.weights.tolist(),
                     "lo": self.lo.tolist(), "hi": self.hi.tolist(), "gains": self.gains.tolist(),
                     "mask": self.mask.tolist(), "frame": self.frame,
-                    "keys": [{"time": k.time, "weights": k.weights.tolist()} for k in self.keys],
-                    "status": list(getattr(self, "_last_status", (0, "", "")))}
+                    "keys": [{"time": k.time, "kind": k.kind, "weights": k.weights.tolist(),
+                              "mask": None if k.mask is None else k.mask.tolist()} for k in self.keys],
+                    "drag_strength": self.mask_options.strength,
+                    "status": list(self._last_status)}
 
     def handle(self, msg: dict) -> dict | None:
         """A client message -> the reply (sent back to that client); frames go to ``publish``.
 
         Messages (positions in model units, ``index`` a marker or expression index, or a name)::
 
-            {"type": "mask", "index": k, "position": [x, y, z], "release": bool}
+            {"type": "mask", "index": k, "position": [x, y, z], "release": bool, "view": [dx, dy, dz] | null}
+            {"type": "drag_strength", "value": s}                   # the dragged point's weight, > 0
             {"type": "weights", "weights": {name: value}}           # pose by hand
             {"type": "bounds", "index": j, "lo": float, "hi": float}
             {"type": "gain", "marker": k, "gain": g | [gx, gy, gz]}
-            {"type": "key", "time": t | null}  {"type": "delete_key", "index": i}
+            {"type": "key", "time": t | null, "kind": "weights" | "mask"}  {"type": "delete_key", "index": i}
             {"type": "export", "path": "keys.csv", "rate": 30, "interpolation": "smooth"}
             {"type": "save", "path": null}     {"type": "seek", "frame": f}    {"type": "state"}
         """
         kind = msg.get("type")
         try:
             if kind == "mask":
-                out = self.drag(msg["index"], msg["position"], release=bool(msg.get("release", False)))
+                out = self.drag(msg["index"], msg["position"], release=bool(msg.get("release", False)),
+                                view=msg.get("view"))
+            elif kind == "drag_strength":
+                return {"type": "drag_strength", "value": self.set_drag_strength(msg["value"])}
             elif kind == "weights":
                 out = self.set_weights(msg["weights"])
             elif kind == "bounds":
@@ -581,11 +644,11 @@ class ViewerSession:
                 self._publish(out)
                 return {"type": "gains", "gains": self.gains.tolist()}
             elif kind == "key":
-                key = self.add_key(msg.get("time"))
-                return {"type": "keys", "keys": [{"time": k.time} for k in self.keys], "added": key.time}
+                key = self.add_key(msg.get("time"), kind=msg.get("kind") or "weights")
+                return {"type": "keys", "keys": self._key_list(), "added": key.time}
             elif kind == "delete_key":
                 self.delete_key(msg["index"])
-                return {"type": "keys", "keys": [{"time": k.time} for k in self.keys]}
+                return {"type": "keys", "keys": self._key_list()}
             elif kind == "export":
                 p = self.export_keys(msg.get("path") or "facebank-out/view/keys.csv", rate=msg.get("rate"),
                                      interpolation=msg.get("interpolation", "smooth"))
@@ -618,6 +681,9 @@ class ViewerSession:
 
         return route
 
+    def _key_list(self) -> list[dict]:
+        return [{"time": k.time, "kind": k.kind} for k in self.keys]
+
     def _publish(self, msg: dict) -> None:
         self.last = msg
         self._emit("weights", self.weights.copy())
@@ -627,7 +693,7 @@ class ViewerSession:
     def _frame_message(self) -> dict:
         return {"type": "frame", "frame": self.frame, "time": 0.0, "weights": self.weights.copy(),
                 "head": None, "markers": None, "mask": self.mask.copy(),
-                "solve_us": float(getattr(self, "_solve_us", 0.0))}
+                "solve_us": float(self._solve_us)}
 
     def _resolve_timeline(self) -> None:
         if self.take is None or self.marker_map is None:
@@ -652,6 +718,17 @@ class ViewerSession:
         if not 0 <= k < self.binding.n_markers:
             raise FacebankError(f"marker index {k} is outside 0..{self.binding.n_markers - 1}")
         return k
+
+
+def _number(value, what: str) -> float:
+    """A finite number > 0 from the wire or the API, else an error naming ``what``."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise FacebankError(f"{what}: expected a number > 0, got {value!r}") from None
+    if not (np.isfinite(v) and v > 0) or isinstance(value, bool):
+        raise FacebankError(f"{what}: expected a number > 0, got {value!r}")
+    return v
 
 
 _HEADER = __import__("re").compile(r"^\s*\[(?!\[)\s*([^\]]+?)\s*\]\s*(#.*)?$")
@@ -987,6 +1064,7 @@ class ViewerServer:
         with s._lock:
             s.weights = np.clip(np.asarray(weights, dtype=np.float64), s.lo, s.hi)
             s.mask = s.fit()
+            s._drag = None
             s.frame = int(frame)
             mask = s.mask.copy()
         self.feed.publish({"type": "frame", "frame": int(frame), "time": float(t), "weights": weights,

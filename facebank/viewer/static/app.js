@@ -62,6 +62,7 @@ function onMessage(m) {
     case 'bounds': S.lo = m.lo; S.hi = m.hi; updateBounds(); break;
     case 'gains': S.gains = m.gains; break;
     case 'keys': showKeys(m.keys); break;
+    case 'drag_strength': showStrength(m.value); break;
     case 'saved': $('saved').textContent = `${m.what} saved: ${m.path}`; break;
     case 'state': break;
     case 'error': $('saved').textContent = `error: ${m.message}`; console.warn(m.message); break;
@@ -265,7 +266,7 @@ function screenOf(k) {
 
 function setupDrag() {
   const canvas = $('view'), ray = new THREE.Raycaster(), plane = new THREE.Plane(), hit = new THREE.Vector3();
-  let pending = null, inflight = false;
+  let pending = null, inflight = false, view = null;
   const flush = () => {
     if (!pending || inflight) return;
     const msg = pending; pending = null; inflight = true;
@@ -290,20 +291,23 @@ function setupDrag() {
     S.dragging = best; controls.enabled = false; canvas.setPointerCapture(ev.pointerId);
     const p = toScene(S.mask[best], new THREE.Vector3()).applyMatrix4(faceRoot.matrixWorld);
     plane.setFromNormalAndCoplanarPoint(camera.getWorldDirection(new THREE.Vector3()), p);
+    // the viewing direction in model space: the server fits the dragged point in the plane facing it
+    const dir = camera.getWorldDirection(new THREE.Vector3()).transformDirection(faceRoot.matrixWorld.clone().invert());
+    view = [dir.x, dir.y, dir.z];
     ev.preventDefault(); ev.stopPropagation();
   }, { capture: true });
   canvas.addEventListener('pointermove', (ev) => {
     if (S.dragging < 0) return;
     const p = toModel(ev); if (!p) return;
     S.mask[S.dragging] = p; updateOverlay();
-    pending = { type: 'mask', index: S.dragging, position: p }; flush();
+    pending = { type: 'mask', index: S.dragging, position: p, view }; flush();
   });
   const end = (ev) => {
     if (S.dragging < 0) return;
     const p = toModel(ev) || S.mask[S.dragging], k = S.dragging;
     S.dragging = -1; controls.enabled = true;
     pending = null;
-    const go = () => (inflight ? setTimeout(go, 10) : send({ type: 'mask', index: k, position: p, release: true }));
+    const go = () => (inflight ? setTimeout(go, 10) : send({ type: 'mask', index: k, position: p, release: true, view }));
     go();
   };
   canvas.addEventListener('pointerup', end);
@@ -346,7 +350,13 @@ function buildPanel() {
     gbox.appendChild(row);
   });
   updateBounds();
-  $('addkey').onclick = () => { const t = $('keytime').value; send({ type: 'key', time: t === '' ? null : parseFloat(t) }); };
+  const keyTime = () => { const t = $('keytime').value; return t === '' ? null : parseFloat(t); };
+  $('addkey').onclick = () => send({ type: 'key', time: keyTime(), kind: 'weights' });
+  $('addmaskkey').onclick = () => send({ type: 'key', time: keyTime(), kind: 'mask' });
+  // drag strength on a log scale, 1 to 100
+  $('strength').addEventListener('input', () => {
+    const v = 10 ** parseFloat($('strength').value); showStrength(v, true); send({ type: 'drag_strength', value: v });
+  });
   $('exportkeys').onclick = () => send({ type: 'export' });
   $('save').onclick = () => send({ type: 'save' });
   $('reset').onclick = () => send({ type: 'weights', weights: Object.fromEntries(S.names.map((n, j) => [n, S.hello.rest ? S.hello.rest[j] : 0])) });
@@ -372,11 +382,20 @@ function updateBounds() {
   }
 }
 
+function showStrength(v, fromSlider) {
+  S.dragStrength = v;
+  $('strengthval').textContent = v >= 10 ? v.toFixed(0) : v.toFixed(1);
+  if (!fromSlider && document.activeElement !== $('strength')) $('strength').value = Math.log10(v);
+}
+
 function showKeys(keys) {
   const box = $('keys'); box.textContent = '';
+  S.keys = keys;
   keys.forEach((k, i) => {
-    const el = document.createElement('span'); el.className = 'key'; el.textContent = `${k.time.toFixed(2)} s`;
-    el.title = 'click to delete'; el.onclick = () => send({ type: 'delete_key', index: i });
+    const el = document.createElement('span'); el.className = k.kind === 'mask' ? 'key mask' : 'key';
+    el.textContent = `${k.kind === 'mask' ? '◇ ' : ''}${k.time.toFixed(2)} s`;
+    el.title = `${k.kind === 'mask' ? 'mask key (positions, re-solved every frame)' : 'pose key (weights)'}; click to delete`;
+    el.onclick = () => send({ type: 'delete_key', index: i });
     box.appendChild(el);
   });
 }
@@ -468,6 +487,7 @@ async function main() {
     await setupScene();
     setupDrag();
     showKeys(hello.keys || []);
+    if (hello.drag_strength) showStrength(hello.drag_strength);
     setWeightsLocal(S.weights); updateOverlay();
     await setupTimeline();
     if (hello.ws) connect(hello.ws);
