@@ -701,8 +701,10 @@ class FrameStream:
     The neutral face is the per-marker median of the first ``neutral_frames`` complete frames (or of the
     frames after ``request_neutral()``), so no single packet can become the neutral; a tracker that
     never sees some markers gets a neutral from frames with at least half of them after
-    ``NEUTRAL_WAIT`` incomplete ones, and those markers take their first sample later. The causal filter
-    (``options.causal``) predicts missing markers for ``options.max_gap`` frames, then leaves them out.
+    ``NEUTRAL_WAIT`` incomplete ones, and those markers take their first sample later. (A "density"
+    neutral needs the whole take; live, this median of the first frames is its counterpart.) The causal
+    filter (``options.causal``) predicts missing markers for ``options.max_gap`` frames, then leaves them
+    out. ``options.lowpass_hz`` is the offline filter and does not apply to a stream.
 
     Parameters
     ----------

@@ -46,6 +46,10 @@ def register(sub) -> None:
     p.add_argument("--smooth", type=float, metavar="MU", help="temporal smoothness of the solve")
     p.add_argument("--neutral-frames", type=int, default=10, metavar="N",
                    help="complete frames whose per-marker median is the neutral face (default 10)")
+    p.add_argument("--l1", type=float, metavar="BETA", help="sparsity prior beta * sum|w| (model units squared)")
+    p.add_argument("--rigid", action=argparse.BooleanOptionalAction, default=None,
+                   help="free rigid-motion columns absorb head motion stabilisation left")
+    p.add_argument("--hold", choices=["last", "rest"], help="a frame with no marker: hold the last pose or rest")
     p.add_argument("--arkit-map", metavar="FILE", help="phone inputs: TOML/JSON mapping {bank_expr = {arkitName = c}}")
     p.add_argument("--rate", type=float, default=0.0, metavar="HZ", help="nominal input rate (recorded)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -108,10 +112,14 @@ def run(args: argparse.Namespace) -> int:
                               character_path=args.bank if character is not None else None,
                               on_message=lambda msg: box[0].on_feed_message(msg) if box else None)
         feed = viewer
+    from ..options import SolveOptions
+
+    base = character.options() if character is not None else SolveOptions(causal="kalman")
+    options = base.override(l1=args.l1, rigid=args.rigid, hold=args.hold)
     interactive = sys.stderr.isatty()
     server = LiveServer(bank, mmap, character=character, input=args.input, listen=listen,
                         dims=2 if args.two_d else 3, units=args.units, vmc=vmc, osc=osc, vmc_names=vmc_names,
-                        feed=feed, filter=args.filter, max_gap=args.max_gap, neutral=neutral,
+                        feed=feed, options=options, filter=args.filter, max_gap=args.max_gap, neutral=neutral,
                         neutral_frames=args.neutral_frames, smoothness=args.smooth, arkit_matrix=arkit_matrix, status=not args.quiet,
                         status_interval=0.5 if interactive else 5.0, rate=args.rate, realtime=args.realtime)
     box.append(server)

@@ -178,6 +178,19 @@ class MaskDrag:
         self.status = r.status
         return self.w0 + r.solve_weights
 
+    def _against(self, d: np.ndarray) -> tuple[int, ...]:
+        """Shapes of opposite pairs that may not grow for an in-plane drag ``d`` (2,): the one of each pair
+        less along the drag, both on a tie (a drag along neither moves neither)."""
+        if not len(self._pairs):
+            return ()
+        proj = d @ self._a2  # (N,)
+        i, j = self._pairs[:, 0], self._pairs[:, 1]
+        tol = 1e-6 * np.linalg.norm(d) * (np.linalg.norm(self._a2[:, i], axis=0) + np.linalg.norm(self._a2[:, j], axis=0))
+        out = set(j[proj[i] > proj[j] + tol]) | set(i[proj[j] > proj[i] + tol])
+        tie = np.abs(proj[i] - proj[j]) <= tol
+        out |= set(i[tie]) | set(j[tie])
+        return tuple(sorted(int(x) for x in out))
+
 
 def _triangles(points: np.ndarray) -> np.ndarray:
     """The mask as a mesh: a Delaunay triangulation of the points seen from the front, (F, 3) int32
@@ -192,20 +205,6 @@ def _triangles(points: np.ndarray) -> np.ndarray:
         except Exception:  # noqa: BLE001 - qhull refuses degenerate sets: fall back to one triangle
             pass
     return np.array([[0, min(1, k - 1), min(2, k - 1)]], dtype=np.int32)
-
-
-    def _against(self, d: np.ndarray) -> tuple[int, ...]:
-        """Shapes of opposite pairs that may not grow for an in-plane drag ``d`` (2,): the one of each pair
-        less along the drag, both on a tie (a drag along neither moves neither)."""
-        if not len(self._pairs):
-            return ()
-        proj = d @ self._a2  # (N,)
-        i, j = self._pairs[:, 0], self._pairs[:, 1]
-        tol = 1e-6 * np.linalg.norm(d) * (np.linalg.norm(self._a2[:, i], axis=0) + np.linalg.norm(self._a2[:, j], axis=0))
-        out = set(j[proj[i] > proj[j] + tol]) | set(i[proj[j] > proj[i] + tol])
-        tie = np.abs(proj[i] - proj[j]) <= tol
-        out |= set(i[tie]) | set(j[tie])
-        return tuple(sorted(int(x) for x in out))
 
 
 class MaskSolver:
