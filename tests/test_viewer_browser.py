@@ -171,7 +171,7 @@ def test_a_bound_slider_changes_the_solve(page, viewer):
     w2 = np.array(st["weights"])
     assert w2[j] <= 0.05 + 1e-9
     assert np.abs(w2 - w).max() > 0.05
-    assert viewer.session.solve_mask().weights[j] <= 0.05 + 1e-9  # the running solver has the bound
+    assert viewer.session.solve_mask()[j] <= 0.05 + 1e-9  # the running solve has the bound
     page.locator(f'.expr[data-name="{names[j]}"] .hi').fill("1")
     assert _wait(lambda: _state(viewer)["hi"][j] == 1.0)
 
@@ -184,3 +184,17 @@ def test_timeline_scrub_poses_the_face(page, viewer):
     np.testing.assert_allclose(st["weights"], np.clip(tl.weights[60], viewer.session.lo, viewer.session.hi),
                                atol=1e-9)
     assert page.evaluate("window.facebank.state.frame") == 60
+
+
+def test_drag_strength_slider_and_mask_keys(page, viewer):
+    page.locator("#strength").fill("1.5")  # a log scale: 10 ** 1.5
+    st = _wait(lambda: (s := _state(viewer))["drag_strength"] == pytest.approx(10 ** 1.5) and s)
+    assert st, "the drag-strength slider did not reach the server"
+    assert page.locator("#strengthval").text_content() == "32"
+    n = len(_state(viewer)["keys"])
+    page.locator("#keytime").fill("")
+    page.click("#addmaskkey")
+    st = _wait(lambda: len((s := _state(viewer))["keys"]) == n + 1 and s)
+    assert st, "the mask-key button did not store a key"
+    assert st["keys"][-1]["kind"] == "mask" and len(st["keys"][-1]["mask"]) == viewer.session.binding.n_markers
+    assert _wait(lambda: page.locator("#keys .key.mask").count() == 1), "the page does not show the mask key"

@@ -489,3 +489,240 @@ def test_cli_view_a_character_file(tmp_path, capsys):
     path = _tiny_character(tmp_path)
     assert main(["view", str(path), "--no-browser", "--port", "0", "--seconds", "0"]) == 0
     assert "3 expressions, 3 markers" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------- the mask's drag, meant as meant
+
+def _toy():
+    """A toy face of 6 control points and shapes with known roles (model units cm), bound vertex = point."""
+    from facebank.bank import Bank
+    from facebank.binding import Binding
+
+    names = ["Mouth_L", "Mouth_R", "Chin", "Brow_L", "Brow_R", "Nose"]
+    p0 = np.array([[2, 0, 0], [-2, 0, 0], [0, -2, 0.5], [2, 3, 0], [-2, 3, 0], [0, 1.5, 1]], float)
+    shapes = {  # name: {point: delta}
+        "smile_L": {0: (0.6, 0.7, -0.5)},
+        "smile_R": {1: (-0.6, 0.7, -0.5)},
+        "lowerDown_R": {1: (0.0, -0.1, 0.0), 2: (0.0, -0.2, 0.0)},  # hardly moves the left corner
+        "mouthLeft": {0: (0.5, 0.1, 0), 1: (0.8, 0.1, 0), 2: (0.3, 0, 0)},  # the whole mouth, most at the right
+        "jawOpen": {2: (0, -1.2, -1.0), 0: (0, -0.3, -0.2), 1: (0, -0.3, -0.2)},
+        "jawLeft": {2: (0.6, -0.1, 0)},
+        "jawRight": {2: (-0.6, -0.1, 0)},
+        "browUp_L": {3: (0.1, 0.6, 0)},
+        "browDown_L": {3: (-0.2, -0.5, 0.1)},
+        "browUp_R": {4: (-0.1, 0.6, 0)},
+    }
+    deltas = np.zeros((len(shapes), len(p0), 3))
+    for j, d in enumerate(shapes.values()):
+        for k, v in d.items():
+            deltas[j, k] = v
+    bank = Bank(names=tuple(shapes), neutral=p0, deltas=deltas, face_sizes=np.array([3, 3]),
+                face_vertices=np.array([0, 2, 1, 3, 4, 5]), source="toy")
+    return bank, Binding.from_vertices(np.arange(len(p0)), names=names)
+
+
+def _drag(session, name, delta, **kw):
+    k = session.binding.names.index(name)
+    session.drag(k, session.mask[k] + np.asarray(delta, float), **kw)
+    return session.weights.copy()
+
+
+def _top(session, w):
+    return session.bank.names[int(np.argmax(w))]
+
+
+def test_drag_moves_the_shapes_of_that_point_and_side_only():
+    bank, binding = _toy()
+    s = ViewerSession(bank, binding)
+    w = _drag(s, "Mouth_L", [0.3, 0.3, 0.0])
+    assert _top(s, w) == "smile_L"
+    # the other side's shapes and those that hardly move the corner are held: exactly unchanged
+    for n in ("smile_R", "lowerDown_R", "browUp_R", "jawOpen"):
+        assert w[bank.index(n)] == 0.0, n
+    # the pointer moves in the plane facing the camera: the corner's depth is the smile's to choose
+    k = binding.names.index("Mouth_L")
+    np.testing.assert_allclose(s.fit()[k, :2], s.mask[k, :2], atol=0.03)
+    assert s.fit()[k, 2] < -0.1
+
+
+def test_drag_chin_and_brow_and_opposites_stay_off():
+    bank, binding = _toy()
+    s = ViewerSession(bank, binding)
+    w = _drag(s, "Chin", [0, -0.5, 0], release=True)
+    assert _top(s, w) == "jawOpen" and w[bank.index("jawOpen")] > 0.3
+    # far past jawOpen's bound: jawLeft + jawRight together would pull it lower, but they oppose at the chin
+    s = ViewerSession(bank, binding)
+    w = _drag(s, "Chin", [0, -3.0, 0])
+    assert w[bank.index("jawOpen")] == pytest.approx(1.0)
+    assert w[bank.index("jawLeft")] == 0.0 and w[bank.index("jawRight")] == 0.0
+    s = ViewerSession(bank, binding)
+    w = _drag(s, "Brow_L", [0, 0.3, 0])
+    assert _top(s, w) == "browUp_L" and w[bank.index("browDown_L")] == 0.0
+    assert w[bank.index("browUp_R")] == 0.0
+
+
+def test_drag_starts_from_the_current_pose_and_depends_on_the_pointer_only():
+    bank, binding = _toy()
+    s = ViewerSession(bank, binding)
+    s.set_weights({"jawOpen": 0.5, "browUp_R": 0.4})
+    k = binding.names.index("Mouth_L")
+    start = s.mask[k].copy()
+    for step in np.linspace(0, 1, 7)[1:]:  # a wandering path ...
+        s.drag(k, start + step * np.array([0.6, -0.2, 0.0]))
+    w_path = _drag(s, "Mouth_L", start + [0.3, 0.3, 0] - s.mask[k])  # ... ending at one place
+    s2 = ViewerSession(bank, binding)
+    s2.set_weights({"jawOpen": 0.5, "browUp_R": 0.4})
+    w_direct = _drag(s2, "Mouth_L", [0.3, 0.3, 0])
+    np.testing.assert_allclose(w_path, w_direct, atol=1e-9)
+    assert w_direct[bank.index("browUp_R")] == pytest.approx(0.4)  # far and on the other side: kept
+    assert w_direct[bank.index("smile_L")] > 0.2
+
+
+def test_drag_view_plane():
+    bank, binding = _toy()
+    s = ViewerSession(bank, binding)
+    w = _drag(s, "Chin", [0, 0, 0.8], release=True)  # seen from the front, a pure depth move is no move
+    np.testing.assert_allclose(w, 0.0, atol=1e-12)
+    side = [-1.0, 0.0, 0.0]  # seen from the +x side the same move is a move in the view plane
+    w = _drag(s, "Chin", [0, -0.4, -0.4], view=side)
+    assert _top(s, w) == "jawOpen"
+    with pytest.raises(FacebankError, match="view must be 3 finite numbers"):
+        s.drag(0, s.mask[0], view=[0, 0, 0])
+
+
+def test_drag_strength_control(demo):
+    k = demo.binding.names.index("Mouth_L")
+    miss, moved = [], []
+    for strength in (1.0, 10.0, 100.0):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            s = ViewerSession(demo.bank, demo.binding)
+        s.set_drag_strength(strength)
+        target = s.mask[k] + [0.8, 0.6, 0.0]
+        s.drag(k, target)
+        fit = s.fit()
+        miss.append(np.linalg.norm(fit[k, :2] - target[:2]))
+        moved.append(np.linalg.norm(np.delete(fit - s.p0, k, axis=0)))
+    assert miss[0] > miss[1] > miss[2]  # a stronger drag follows the pointer closer ...
+    assert moved[0] < moved[1] < moved[2]  # ... and the rest of the face gives way more
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = ViewerSession(demo.bank, demo.binding)
+    assert s.handle({"type": "drag_strength", "value": 30}) == {"type": "drag_strength", "value": 30.0}
+    assert s.state()["drag_strength"] == 30.0 and s.hello()["drag_strength"] == 30.0
+    assert s.handle({"type": "drag_strength", "value": 0})["message"] == \
+        "drag_strength: expected a number > 0, got 0"
+    assert "expected a number > 0, got 'x'" in s.handle({"type": "drag_strength", "value": "x"})["message"]
+
+
+def _px(bank, n_px=45.0, canvas_px=760.0):
+    """Model units per ``n_px`` CSS pixels at the page's start camera (28° vertical field of view, at
+    1.62 bounding-box diagonals from the box centre) on a canvas ``canvas_px`` tall, at the box centre."""
+    import math
+
+    diag = float(np.linalg.norm(bank.neutral.max(0) - bank.neutral.min(0)))
+    dist = diag * math.sqrt(0.25 ** 2 + 0.08 ** 2 + 1.6 ** 2)
+    return n_px * 2 * dist * math.tan(math.radians(14)) / canvas_px
+
+
+# The gestures on the real ICT-FaceKit bank, through the AnimFace map and through ICT's own 68 landmarks.
+GESTURES = {  # gesture: (AnimFace marker, 68-landmark index, direction (x away from the midline), expected top)
+    "corner_L": ("Mouth_Lend", 54, (1, 1, 0), {"mouthSmile_L"}),
+    "corner_R": ("Mouth_Rend", 48, (1, 1, 0), {"mouthSmile_R"}),
+    "chin": ("Chin", 8, (0, -1, 0), {"jawOpen"}),
+    "brow_L": ("Leyebrow_M", 24, (0, 1, 0), {"browInnerUp_L", "browOuterUp_L"}),
+    "brow_R": ("Reyebrow_M", 19, (0, 1, 0), {"browInnerUp_R", "browOuterUp_R"}),
+}
+
+
+@pytest.fixture(scope="module", params=["animface-map", "landmarks68"])
+def ict_mask(request, ict_bank, ict_landmarks):
+    from pathlib import Path
+
+    from facebank.binding import Binding
+    from facebank import read_map
+
+    if request.param == "animface-map":
+        mmap = read_map(Path(__file__).resolve().parents[1] / "examples" / "animface-ict.toml")
+        binding = mmap.bind(ict_bank)
+        pick = 0
+    else:
+        lm = ict_landmarks["idx_to_landmark_verts"]
+        binding = Binding.from_vertices(lm, names=[f"lm{i}" for i in range(len(lm))])
+        pick = 1
+    return ict_bank, binding, pick
+
+
+@pytest.mark.parametrize("gesture", list(GESTURES))
+def test_ict_drag_gestures(ict_mask, gesture):
+    bank, binding, pick = ict_mask
+    marker, landmark, direction, want = GESTURES[gesture]
+    name = marker if pick == 0 else f"lm{landmark}"
+    for size in (0.3, _px(bank)):  # 3 mm, and a 45 px drag at the page's start view (about 23 mm)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            s = ViewerSession(bank, binding)
+        k = binding.names.index(name)
+        d = np.array(direction, float) / np.linalg.norm(direction) * size
+        d[0] *= np.sign(s.p0[k, 0])
+        w = _drag(s, name, d)
+        top = bank.names[int(np.argmax(w))]
+        assert top in want, (gesture, size, top, w.max())
+        at_bounds = int(np.sum(w >= s.hi - 1e-9))
+        assert at_bounds <= 2, (gesture, size, [bank.names[j] for j in np.nonzero(w >= s.hi - 1e-9)[0]])
+        side = "_R" if "_L" in next(iter(want)) else "_L" if "_R" in next(iter(want)) else None
+        if side is not None:  # a one-sided gesture moves no shape of the other side
+            other = [j for j, n in enumerate(bank.names) if n.endswith(side)]
+            assert np.all(w[other] == 0.0), [bank.names[j] for j in other if w[j] != 0]
+
+
+# ------------------------------------------------------------------------------------------ mask keys
+
+def test_mask_keys_interpolate_positions_and_resolve_every_frame(demo, tmp_path):
+    from facebank.viewer import sample_keys
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = ViewerSession(demo.bank, demo.binding, rate=10)
+    k = demo.binding.names.index("Mouth_L")
+    s.add_key(0.0, kind="mask")
+    s.drag(k, s.mask[k] + [0.8, 0.6, 0.0], release=True)
+    j = demo.bank.index("mouthSmile_L")
+    assert s.weights[j] > 0.5
+    key = s.add_key(1.0, kind="mask")
+    assert key.kind == "mask" and key.mask.shape == (demo.binding.n_markers, 3)
+    np.testing.assert_allclose(key.mask, s.fit())
+    assert s.state()["keys"][1]["kind"] == "mask"
+    # a lower bound set after the keys: every frame of the sequence is solved again, within it
+    s.set_bounds("mouthSmile_L", hi=0.3)
+    t, w = s.key_sequence(interpolation="linear")
+    assert len(t) == 11 and w[:, j].max() <= 0.3 + 1e-12
+    assert w[-1, j] == pytest.approx(0.3)  # the weights interpolated would end at the stored > 0.5
+    # each frame is the pipeline's solve of the positions interpolated between the two keys
+    _, ks, seg, u = sample_keys(s.keys, 10, interpolation="linear")
+    m = ks[0].mask[None] * (1 - u)[:, None, None] + ks[1].mask[None] * u[:, None, None]
+    np.testing.assert_allclose(w, s.masker.positions(m, s.lo, s.hi, l1=s.mask_options.l1), atol=1e-12)
+    # and export writes that sequence
+    names, times, weights = read_weights_csv(s.export_keys(tmp_path / "keys.csv", rate=10, interpolation="linear"))
+    np.testing.assert_allclose(weights, w, atol=1e-5)
+
+
+def test_mixed_keys_blend_weights_where_a_weights_key_is_involved(demo):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = ViewerSession(demo.bank, demo.binding, rate=4)
+    s.set_weights({"jawOpen": 0.8})
+    s.add_key(0.0)  # a weights key
+    s.set_weights({"jawOpen": 0.0, "mouthSmile_L": 0.6})
+    s.add_key(1.0, kind="mask")
+    s.set_weights({"mouthSmile_L": 0.0})
+    s.add_key(2.0, kind="mask")
+    r = s.handle({"type": "key", "time": 3.0, "kind": "pose"})
+    assert r == {"type": "error", "message": "key: unknown kind 'pose', expected weights or mask"}
+    t, w = s.key_sequence(interpolation="linear")
+    jaw, smile = demo.bank.index("jawOpen"), demo.bank.index("mouthSmile_L")
+    half = np.argmin(np.abs(t - 0.5))
+    assert w[half, jaw] == pytest.approx(0.4) and w[half, smile] == pytest.approx(0.3)  # weights blended
+    late = np.argmin(np.abs(t - 1.5))
+    mid_mask = 0.5 * (s.keys[1].mask + s.keys[2].mask)
+    np.testing.assert_allclose(w[late], s.masker.positions(mid_mask[None], s.lo, s.hi)[0], atol=1e-12)

@@ -3,21 +3,22 @@
 The mask's control points are the map's markers at their bound points P0. Two kinds of mask frame go
 through ``facebank.pipeline.FramePipeline``:
 
-* a *drag* (``MaskSolver.drag``): one point moved by the pointer, the others held softly where they are.
+* a *drag* (``MaskSolver.drag_start``, then ``MaskDrag.solve`` per pointer move): one point moved by the pointer, the others held softly where they are.
   It is a frame whose neutral is the face when the drag began (P0 + A w0; P0 itself from the rest pose),
   solved for the change dw = w - w0 in the view plane (the pointer moves in the plane facing the camera,
   so depth is the face's to choose)::
 
-      minimize  sum_k h_k^2 |P_view (A_k dw - (m_k - a_k))|^2 + mu^2 ||dw||^2 + beta ||dw||_1
+      minimize  sum_k h_k^2 |P_view (A_k dw - (m_k - c_k))|^2 + mu^2 ||dw||^2 + beta ||dw||_1
       subject to  lo - w0 <= dw <= hi - w0,  dw_j = 0 for shapes that hardly move the dragged point
 
-  with h_dragged = 1 and the others held with 1/strength, looser near the dragged point (they may go with
+  with m_k the targets (the pointer for the dragged point, c_k for the others), c_k = P0_k + A_k w0 the
+  points when the drag began, h_dragged = 1 and the others held with 1/strength, looser near the dragged point (they may go with
   it: the jaw line with the chin) and firmer far away. mu (the pipeline's smoothness term against the
   rest value 0 of dw) keeps the change small (Lewis and Anjyo's direct-manipulation prior), beta (the
   pipeline's L1 prior) keeps it to few shapes; both scale with the bank's typical motion at the points,
   so the options are unit-free. Shapes that move the dragged point less than ``locality`` times their
-  own largest motion at the points are held: a drag changes what is near it, and one side's point
-  never moves the other side's shapes. Of two shapes that move the dragged point in opposite
+  own largest motion at the points are held: a drag changes what is near it, and a point on one side
+  leaves the other side's shapes alone (they hardly move it). Of two shapes that move the dragged point in opposite
   directions (cosine < ``OPPOSITE``) only the one along the drag may grow.
 * a *mask frame* (``MaskSolver.positions``): every point given (mask keys, interpolated), solved as any
   tracked frame with neutral P0 and the binding's marker weights, with the same L1 prior.
@@ -158,7 +159,7 @@ class MaskDrag:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # shapes the points cannot see are held at 0 change
             self.pipeline = FramePipeline(bank, binding, dims=2, units=s.units, options=opts)
-        self.stream = self.pipeline.stream(neutral=(self.anchor @ self.R.T)[:, :2])
+            self.stream = self.pipeline.stream(neutral=(self.anchor @ self.R.T)[:, :2])
         self._frames = 0
         self.status = 0
 
@@ -185,7 +186,8 @@ class MaskDrag:
             return ()
         proj = d @ self._a2  # (N,)
         i, j = self._pairs[:, 0], self._pairs[:, 1]
-        tol = 1e-6 * np.linalg.norm(d) * (np.linalg.norm(self._a2[:, i], axis=0) + np.linalg.norm(self._a2[:, j], axis=0))
+        size = np.linalg.norm(self._a2, axis=0)
+        tol = 1e-6 * np.linalg.norm(d) * (size[i] + size[j])
         out = set(j[proj[i] > proj[j] + tol]) | set(i[proj[j] > proj[i] + tol])
         tie = np.abs(proj[i] - proj[j]) <= tol
         out |= set(i[tie]) | set(j[tie])

@@ -514,19 +514,18 @@ class ViewerSession:
         Between weights keys (or a weights key and a mask key) the weights are interpolated
         (``interpolate_keys``); between two mask keys the mask's positions are, and every frame is
         solved from them through the pipeline (``MaskSolver.positions``, the session's bounds)."""
-        with self._lock:
-            keys, lo, hi = list(self.keys), self.lo.copy(), self.hi.copy()
-        t, ks, seg, u = sample_keys(keys, self.rate if rate is None else rate, interpolation=interpolation)
-        kw = np.stack([k.weights for k in ks])
-        w = kw[seg] * (1.0 - u)[:, None] + kw[seg + 1] * u[:, None]
-        is_mask = np.array([k.mask is not None for k in ks])
-        from_mask = is_mask[seg] & is_mask[seg + 1]
-        if from_mask.any():
-            km = np.stack([k.mask if k.mask is not None else self.fit(k.weights) for k in ks])
-            m = km[seg] * (1.0 - u)[:, None, None] + km[seg + 1] * u[:, None, None]
-            w[from_mask] = self.masker.positions(m[from_mask], lo, hi, l1=self.mask_options.l1,
-                                                 times=t[from_mask])
-        return t, w
+        with self._lock:  # the mask's solver keeps a warm start: one sequence at a time
+            t, ks, seg, u = sample_keys(self.keys, self.rate if rate is None else rate, interpolation=interpolation)
+            kw = np.stack([k.weights for k in ks])
+            w = kw[seg] * (1.0 - u)[:, None] + kw[seg + 1] * u[:, None]
+            is_mask = np.array([k.mask is not None for k in ks])
+            from_mask = is_mask[seg] & is_mask[seg + 1]
+            if from_mask.any():
+                km = np.stack([k.mask if k.mask is not None else self.fit(k.weights) for k in ks])
+                m = km[seg] * (1.0 - u)[:, None, None] + km[seg + 1] * u[:, None, None]
+                w[from_mask] = self.masker.positions(m[from_mask], self.lo, self.hi, l1=self.mask_options.l1,
+                                                     times=t[from_mask])
+            return t, w
 
     def export_keys(self, path: str | os.PathLike, *, rate: float | None = None,
                     interpolation: Interpolation = "smooth") -> Path:
