@@ -16,11 +16,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..bank import Bank
-from ..binding import Binding, MarkerMap
+from ..binding import Binding
 from ..errors import FacebankError
 from ..options import SolveOptions
-from .schema import (BankSource, CharacterSpec, FilterSpec, NeutralSpec, SolveSpec, SplitSpec, SubBankSpec,
-                     VirtualSpec, parse_spec, prefix)
+from .schema import CharacterSpec, parse_spec, prefix
 
 __all__ = ["Character", "build_character", "load_character", "parse_character", "apply_bounds"]
 
@@ -45,52 +44,15 @@ def apply_bounds(bank: Bank, bounds, *, skip_missing: bool = False) -> Bank:
 
 
 @dataclass(frozen=True, eq=False)
-class Character:
-    """One performable character, as read from its TOML file and built.
+class Character(CharacterSpec):
+    """One performable character: its checked file (every ``CharacterSpec`` field: name, path, bank as
+    loaded, bank_source, marker_map, leave_out, bounds, split, solve, filter, neutral, stabilise, virtual,
+    subbanks, rigid, accessories) and what ``build_character`` prepared from it, once.
 
-    Attributes
-    ----------
-    name : str
-    path : Path or None
-        The file (None when parsed from memory).
-    bank : Bank
-        The source bank, as loaded (all expressions, their own bounds).
-    bank_source : BankSource
-    marker_map : MarkerMap
-    leave_out : tuple of str
-    bounds : tuple of (name, lo, hi, rest)
-        ``[bounds]``, None where a value is not given.
-    split : SplitSpec
-    solve : SolveSpec
-    filter : FilterSpec
-    neutral : NeutralSpec
-    stabilise : tuple of str
-    virtual : VirtualSpec or None
-    subbanks : tuple of SubBankSpec
-    rigid : tuple of RigidItem
-    accessories : tuple of AccessoryBank
-    eyelids : tuple of Eyelid
-        Calibrated (open/closed filled in from the bank where the file leaves them out).
+    ``eyelids`` here are the calibrated ``rig.Eyelid`` controls (open/closed filled in from the bank
+    where the file leaves them out).
     """
 
-    name: str
-    path: Path | None
-    bank: Bank
-    bank_source: BankSource
-    marker_map: MarkerMap
-    leave_out: tuple[str, ...] = ()
-    bounds: tuple = ()
-    split: SplitSpec = field(default_factory=SplitSpec)
-    solve: SolveSpec = field(default_factory=SolveSpec)
-    filter: FilterSpec = field(default_factory=FilterSpec)
-    neutral: NeutralSpec = field(default_factory=NeutralSpec)
-    stabilise: tuple[str, ...] = ()
-    virtual: VirtualSpec | None = None
-    subbanks: tuple[SubBankSpec, ...] = ()
-    rigid: tuple = ()
-    accessories: tuple = ()
-    eyelids: tuple = ()
-    # prepared by build_character
     _character_bank: Bank | None = field(default=None, repr=False)
     _solve_bank: Bank | None = field(default=None, repr=False)
     _binding: Binding | None = field(default=None, repr=False)
@@ -255,19 +217,14 @@ def build_character(spec: CharacterSpec) -> Character:
                                            per_zone=spec.virtual.per_zone)
         subbanks = None
         if spec.subbanks:
-            from ..rig.subbank import Region, SubBanks
+            from ..rig.subbank import SubBanks
 
-            regions = [Region(name=s.name, markers=s.markers, expressions=s.expressions, vertices=s.vertices,
-                              paint=s.paint, border=s.border) for s in spec.subbanks]
             sb_binding = binding if virtual is None else virtual.extend(binding)
-            subbanks = SubBanks.build(solve_bank, sb_binding, regions)
+            subbanks = SubBanks.build(solve_bank, sb_binding, spec.subbanks)
         rig = _rig(cbank, solve_bank, binding, subbanks, eyelids, spec)
-    return Character(name=spec.name, path=spec.path, bank=spec.bank, bank_source=spec.bank_source,
-                     marker_map=spec.marker_map, leave_out=spec.leave_out, bounds=spec.bounds, split=spec.split,
-                     solve=spec.solve, filter=spec.filter, neutral=spec.neutral, stabilise=spec.stabilise,
-                     virtual=spec.virtual, subbanks=spec.subbanks, rigid=spec.rigid, accessories=spec.accessories,
-                     eyelids=eyelids, _character_bank=cbank, _solve_bank=solve_bank, _binding=binding,
-                     _virtual=virtual, _subbanks=subbanks, _rig=rig)
+    given = {f.name: getattr(spec, f.name) for f in dataclasses.fields(CharacterSpec)}
+    return Character(**{**given, "eyelids": eyelids}, _character_bank=cbank, _solve_bank=solve_bank,
+                     _binding=binding, _virtual=virtual, _subbanks=subbanks, _rig=rig)
 
 
 def load_character(path: str | os.PathLike, *, bank: Bank | None = None) -> Character:

@@ -20,6 +20,7 @@ from ..bank import Bank
 from ..binding import MarkerMap
 from ..errors import FacebankError, did_you_mean
 from ..options import Noise, WeightFilter
+from ..rig.subbank import Region
 
 __all__ = ["CharacterSpec", "BankSource", "SplitSpec", "SubBankSpec", "VirtualSpec", "SolveSpec",
            "FilterSpec", "NeutralSpec", "EyelidSpec", "parse_spec", "load_source", "TABLES"]
@@ -57,16 +58,8 @@ class SplitSpec:
     normal: tuple[float, float, float] | None = None
 
 
-@dataclass(frozen=True, eq=False)
-class SubBankSpec:
-    """``[subbanks.NAME]``: a region's markers, expressions and vertex selection."""
-
-    name: str
-    markers: tuple[str, ...]
-    expressions: tuple[str, ...]
-    vertices: np.ndarray | None = None
-    paint: np.ndarray | None = None
-    border: float = 1.0
+#: ``[subbanks.NAME]``: a region's markers, expressions and vertex selection (``rig.subbank.Region``)
+SubBankSpec = Region
 
 
 @dataclass(frozen=True)

@@ -15,16 +15,22 @@ from ..errors import FacebankError
 from ..options import Noise, SolveOptions, WeightFilter
 
 
+def add_source_arguments(p: argparse.ArgumentParser, *, mesh: bool = True) -> None:
+    """``--neutral NAME`` (an OBJ folder's neutral) and ``--mesh NAME`` (a glTF avatar's meshes)."""
+    p.add_argument("--neutral", default="neutral", metavar="NAME",
+                   help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
+    if mesh:
+        p.add_argument("--mesh", action="append", metavar="NAME",
+                       help="glTF/VRM avatar: a mesh to read (repeat for several; default: every mesh that shares "
+                            "target names with the main one, joined)")
+
+
 def add_bank_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("bank", metavar="BANK",
                    help="folder of OBJ expressions, a .glb/.gltf with morph targets, or a character .toml")
-    p.add_argument("--neutral", default="neutral", metavar="NAME",
-                   help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
+    add_source_arguments(p)
     p.add_argument("--map", dest="map", metavar="MAP.toml",
                    help="marker map (TOML); not with a character file, which brings its own")
-    p.add_argument("--mesh", action="append", metavar="NAME",
-                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: every mesh that shares "
-                        "target names with the main one, joined)")
 
 
 def load_bank_any(path: str | Path, neutral: str = "neutral", mesh=None) -> Bank:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FacebankError
+from ._common import add_source_arguments
 
 
 def _vertex_list(text: str | None, what: str) -> np.ndarray | None:
@@ -37,9 +38,7 @@ def register(sub) -> None:
     p = sub.add_parser("advise", help="choose K marker vertices that make the solve best conditioned",
                        description="Greedy optimal-design marker placement; writes the markers as a map.")
     p.add_argument("bank", metavar="BANK", help="folder of OBJ expressions, .glb/.gltf, or a character .toml")
-    p.add_argument("--neutral", default="neutral", metavar="NAME", help="neutral OBJ stem (ICT: generic_neutral_mesh)")
-    p.add_argument("--mesh", action="append", metavar="NAME",
-                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: all that share target names)")
+    add_source_arguments(p)
     p.add_argument("-k", type=int, default=68, help="number of markers (default 68)")
     p.add_argument("-o", "--out", default="advised-map.toml", metavar="MAP.toml", help="map to write")
     p.add_argument("--criterion", choices=["D", "E"], default="D",

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from ..errors import FacebankError
 
+from ._common import add_source_arguments
+
 
 def register(sub) -> None:
     p = sub.add_parser("check", help="validate a character file and print the bank diagnostics",
@@ -15,9 +17,7 @@ def register(sub) -> None:
     p.add_argument("character", metavar="CHARACTER",
                    help="character .toml, or a bank (folder of OBJs, .glb) together with --map")
     p.add_argument("--map", metavar="MAP.toml", help="marker map, when CHARACTER is a bank")
-    p.add_argument("--neutral", default="neutral", metavar="NAME", help="neutral OBJ stem of a bank folder")
-    p.add_argument("--mesh", action="append", metavar="NAME",
-                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: all that share target names)")
+    add_source_arguments(p)
     p.add_argument("--dims", type=int, choices=[2, 3], help="axes per marker (default: the character's, else 3)")
     p.add_argument("--threshold", type=float, default=0.95,
                    help="|cos| above which two expressions count as nearly indistinguishable (default 0.95)")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FacebankError
-from ._common import parse_frames
+from ._common import add_source_arguments, parse_frames
 
 
 def register(sub) -> None:
@@ -21,10 +21,7 @@ def register(sub) -> None:
                         "sub-banks and accessories are exported too)")
     p.add_argument("--head", metavar="HEAD.csv",
                    help="head motion to animate (default: head.csv beside WEIGHTS when present)")
-    p.add_argument("--neutral", default="neutral", metavar="NAME",
-                   help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
-    p.add_argument("--mesh", action="append", metavar="NAME",
-                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: all that share target names)")
+    add_source_arguments(p)
     p.add_argument("-o", "--out", default="facebank-out/export", metavar="OUTDIR", help="output folder")
     p.add_argument("--glb", action="store_true", help="the animated character as GLB (the default)")
     p.add_argument("--gltf", action="store_true", help="the animated character as .gltf + .bin")

@@ -9,6 +9,8 @@ from pathlib import Path
 
 from ..errors import FacebankError
 
+from ._common import add_source_arguments
+
 
 def register(sub) -> None:
     p = sub.add_parser("report", help="plots and a summary of a weights file (and of its take's fit)",
@@ -19,9 +21,7 @@ def register(sub) -> None:
     p.add_argument("--take", metavar="TAKE", help="the take the weights were solved from (.trc, .c3d, .csv)")
     p.add_argument("--bank", metavar="BANK", help="folder of OBJ expressions, a .glb/.gltf or a character .toml "
                    "(for residuals)")
-    p.add_argument("--neutral", default="neutral", metavar="NAME", help="stem of the neutral OBJ in BANK")
-    p.add_argument("--mesh", action="append", metavar="NAME",
-                   help="glTF/VRM avatar: a mesh to read (repeat for several; default: all that share target names)")
+    add_source_arguments(p)
     p.add_argument("--map", metavar="MAP.toml", help="marker map (for residuals)")
     p.add_argument("--neutral-frame", type=int, metavar="N", help="frame of TAKE holding the neutral face")
     p.add_argument("--stabilise", metavar="M1,M2,...", help="stable markers (default: the map's)")
