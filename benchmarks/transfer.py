@@ -97,6 +97,10 @@ def main() -> int:
           f"expressions {sum(tm.per_expression):.2f} s ({np.mean(tm.per_expression) * 1e3:.1f} ms mean, "
           f"{np.max(tm.per_expression) * 1e3:.1f} ms max)")
     print(f"  {len(res.rigid)} rigid parts, {len(res.contacts.target)} contact pairs")
+    rp = res.repair
+    print(f"  triangle repair: {int(rp.flagged.sum())} triangle-expressions flipped or collapsed by the solve where "
+          f"the template's are not, in {int((rp.flagged > 0).sum())} expressions; {int(rp.remaining.sum())} left "
+          f"after it ({int(rp.rounds.max())} rounds at most); {tm.repair:.2f} s")
     from scipy.sparse.linalg import splu
 
     # peer: one factorisation per expression instead of one for all (the same matrix, timed once)
@@ -119,13 +123,18 @@ def main() -> int:
         print(f"    {bank.names[i]:18s} mean {mean[i]:.3f}  p99 {p99[i]:.3f}")
     lin = facebank.Bank(names=bank.names, neutral=y, deltas=bank.deltas, face_sizes=bank.face_sizes,
                         face_vertices=bank.face_vertices)
-    for label, b in (("transfer", res.bank), ("linear model", lin)):
+    raw = transfer(bank, mesh, repair=False)
+    for label, b in (("transfer", res.bank), ("without repair", raw.bank), ("linear model", lin)):
         q_all = triangle_quality(b, region=FACE)
         q_new = triangle_quality(b, region=FACE, reference=bank)
         print(f"  {label:13s}: flipped {int(q_all['flipped'].sum())} / collapsed {int(q_all['collapsed'].sum())} "
               f"triangle-expressions in the face region; not flipped / collapsed in the template's own "
               f"expression: {int(q_new['flipped'].sum())} / {int(q_new['collapsed'].sum())} "
               f"(of {q_all['triangles']} x {bank.n_expressions})")
+        q_head = triangle_quality(b, reference=bank)
+        q_tiny = triangle_quality(b, reference=bank, collapse=1e-3)
+        print(f"  {'':13s}  whole head, new: flipped {int(q_head['flipped'].sum())}, collapsed "
+              f"{int(q_head['collapsed'].sum())} (area < 1/20 of neutral), {int(q_tiny['collapsed'].sum())} (< 1e-3)")
     q0 = triangle_quality(bank, region=FACE)
     print(f"  (the template itself: flipped {int(q0['flipped'].sum())}, collapsed {int(q0['collapsed'].sum())})")
 
@@ -175,7 +184,9 @@ def main() -> int:
               f"p99 median {np.median(p99):.3f} max {p99.max():.3f} mm")
         q = triangle_quality(rr.bank)
         print(f"  flipped {int(q['flipped'].sum())}, collapsed {int(q['collapsed'].sum())} triangle-expressions "
-              f"(whole head, of {q['triangles']} x {bank.n_expressions})")
+              f"(whole head, of {q['triangles']} x {bank.n_expressions}); repair: "
+              f"{int(rr.repair.flagged.sum())} flagged (against the template triangle each stands on), "
+              f"{int(rr.repair.remaining.sum())} left, {tm.repair:.2f} s")
     return 0
 
 

@@ -334,11 +334,35 @@ def with_ratios(marker_map: MarkerMap, ratios: Mapping[str, float], **record) ->
     return with_tables(marker_map, extra)
 
 
+def mirror_groups(points: np.ndarray, *, tol: float | None = None) -> np.ndarray:
+    """Group ids (K,) pairing each bound point with its mirror image across the face's midplane.
+
+    points : ndarray of shape (K, 3), model units, x across the face. The midplane is x = the median x
+    of the points; k and j pair when each is the other's nearest mirrored point and they lie within
+    ``tol`` (default: half the median nearest-neighbour spacing of the points... ) of it.
+    """
+    P = np.asarray(points, dtype=np.float64)
+    x0 = float(np.median(P[:, 0]))
+    Mi = P.copy()
+    Mi[:, 0] = 2 * x0 - Mi[:, 0]
+    d = np.linalg.norm(P[:, None] - Mi[None], axis=2)  # d[k, j]: k to j's mirror image
+    nn = np.linalg.norm(P[:, None] - P[None], axis=2) + np.eye(len(P)) * 1e9
+    if tol is None:
+        tol = 0.5 * float(np.median(nn.min(axis=1)))
+    g = np.arange(len(P))
+    for k in range(len(P)):
+        j = int(np.argmin(d[k]))
+        if j != k and int(np.argmin(d[j])) == k and d[k, j] <= tol:
+            g[max(k, j)] = min(k, j)
+    _, g = np.unique(g, return_inverse=True)
+    return g
+
+
 def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], *, l1: float = 0.03,
                rigid: bool = True, bounds: tuple[float, float] = (0.5, 2.0), prior_mm: float = 1.0,
                lowpass_hz: float | None = 6.0, neutral: str = "density", bandwidth_mm: float = 3.0,
                max_iter: int = 60, tol: float = 1e-3, stride: int | None = None,
-               fixed: Sequence[str] = ()) -> Ratios:
+               fixed: Sequence[str] = (), symmetric: bool = False) -> Ratios:
     """Per-marker motion ratios m_k over training takes, by alternating exact solves.
 
     With a_k(t) = A_k w_t (the character's displacement of marker k's bound point, model units, A the
@@ -418,6 +442,7 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     if unknown:
         raise FacebankError(f"fit_ratios: fixed names markers {unknown} that the map does not have")
     keep = np.isin(np.asarray(names), list(fixed))
+    groups = mirror_groups(pts) if symmetric else None
     m = np.ones(K)
     history, objective = [], []
     converged = False
@@ -431,8 +456,14 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         ok = valid.reshape(len(E), K, 3)
         num = np.where(ok, a * (e - rig), 0.0).sum(axis=(0, 2))
         den = np.where(ok, a * a, 0.0).sum(axis=(0, 2))
+        if groups is not None:  # mirror pairs share one ratio: pooled sums
+            num = np.bincount(groups, num)[groups]
+            den = np.bincount(groups, den)[groups]
+            gam = np.bincount(groups, gamma)[groups]
+        else:
+            gam = gamma
         with np.errstate(divide="ignore", invalid="ignore"):
-            new = np.where(den + gamma > 0, (num + gamma) / (den + gamma), 1.0)
+            new = np.where(den + gam > 0, (num + gam) / (den + gam), 1.0)
         new = np.clip(new, m_lo, m_hi)
         new[keep] = 1.0
         step = float(np.abs(new - m).max())

@@ -776,6 +776,13 @@ class FrameStream:
             raise FacebankError(f"live: gains for {g.shape[0] if g.ndim else 0} markers, the map has {self.shape[0]}")
         self.gains[:] = g[:, : self.shape[1]]
 
+    def reset(self) -> None:
+        """Forget the solve's warm start and previous weights (the next frame starts from rest) and the
+        filter's state; the neutral is kept."""
+        self.stage.reset()
+        self.reset_filter()
+        self._last = self.stage.rest.copy()
+
     def reset_filter(self) -> None:
         """Forget the filter's state (the sender restarted its clock)."""
         if self.filter is not None:

@@ -57,6 +57,7 @@ def test_template_onto_itself_gives_its_deltas_back(demo):
     assert err <= 1e-6, err
     assert res.bank.names == demo.names
     np.testing.assert_array_equal(res.bank.hi, demo.hi)
+    assert res.repair.success and res.repair.flagged.sum() == 0  # the repair touches nothing here
 
 
 def test_similarity_of_the_template_gives_the_transformed_deltas(demo):
@@ -67,6 +68,7 @@ def test_similarity_of_the_template_gives_the_transformed_deltas(demo):
     want = s * demo.deltas.astype(np.float64) @ r.T
     rel = np.linalg.norm(res.bank.deltas - want) / np.linalg.norm(want)
     assert rel <= 1e-6, rel
+    assert res.repair.flagged.sum() == 0
     # a plain copy of the deltas would be wrong here: the check can fail
     assert np.linalg.norm(demo.deltas - want) / np.linalg.norm(want) > 0.1
 
@@ -214,14 +216,46 @@ def test_stylised_ict_targets_keep_their_triangles(ict_bank, ict_landmarks, styl
     q = triangle_quality(res.bank, reference=crop)
     ql = triangle_quality(lin, reference=crop)
     assert q["collapsed"].sum() == 0, q["collapsed"].sum()
-    # a handful at most (the jaw: 2 of 1.05 M triangle-expressions, where the linear model has none)
-    budget = max(ql["flipped"].sum(), 1e-5 * q["triangles"] * crop.n_expressions)
-    assert q["flipped"].sum() <= budget, (q["flipped"].sum(), ql["flipped"].sum())
+    # none the template's own expression does not flip (before the repair: nose 4, jaw 2)
+    assert q["flipped"].sum() == 0, (q["flipped"].sum(), ql["flipped"].sum())
+    assert res.repair.success
 
 
 # ------------------------------------------------------------------------------------------------
 # real data: new ICT identities, remeshed targets, semantics
 # ------------------------------------------------------------------------------------------------
+
+# the expressions whose transfer flipped or collapsed triangles of the face before the repair
+# (eyelids, lip corners, the jaw: where the template's own slivers turn by more than 45 degrees)
+_FLIPPY = ["eyeBlink_L", "eyeBlink_R", "jawOpen", "mouthClose", "mouthLeft", "mouthRollLower"]
+
+
+def test_new_identity_face_has_no_flipped_or_collapsed_triangles(ict_bank):
+    """A new ICT identity (seed 0), face region, the expressions that flipped: none flipped or collapsed
+    where the template's own expression is not, and the repair is what makes it so."""
+    face = _crop(ict_bank.subset(_FLIPPY), np.arange(ICT_FACE))
+    y = _identity(ict_bank, 0)[:ICT_FACE]
+    res = transfer(face, _mesh(face, y))
+    q = triangle_quality(res.bank, reference=face)
+    assert q["flipped"].sum() == 0 and q["collapsed"].sum() == 0, (q["flipped"], q["collapsed"])
+    assert res.repair.success and res.repair.flagged.sum() > 0
+    # stricter than the benchmark's 1/20: the area never falls below 1e-3 of its neutral's either
+    assert triangle_quality(res.bank, reference=face, collapse=1e-3)["collapsed"].sum() == 0
+    raw = transfer(face, _mesh(face, y), repair=False)
+    assert raw.repair is None
+    q_raw = triangle_quality(raw.bank, reference=face)
+    assert q_raw["flipped"].sum() + q_raw["collapsed"].sum() > 0  # without it the same target flips
+    # the repair is local: a few triangles' worth of vertices move, by little
+    moved = np.abs(res.bank.deltas - raw.bank.deltas).max(axis=(0, 2)) > 0
+    assert moved.sum() < 0.05 * len(y), moved.sum()
+    d = np.linalg.norm(res.bank.deltas.astype(np.float64) - face.deltas, axis=2) * 10
+    d_raw = np.linalg.norm(raw.bank.deltas.astype(np.float64) - face.deltas, axis=2) * 10
+    assert d.mean() < d_raw.mean() + 0.01, (d.mean(), d_raw.mean())  # mm
+
+
+def test_collapse_fraction_is_checked(demo):
+    with pytest.raises(FacebankError, match=r"collapse must be an area fraction in \(0, 1\), got 1.5"):
+        transfer(demo, demo, collapse=1.5)
 
 def _identity(ict_bank, seed: int):
     from conftest import SHARED
@@ -259,8 +293,9 @@ def test_new_identity_against_icts_linear_model(ict_bank, ict_new):
                face_vertices=ict_bank.face_vertices)
     new_flips = triangle_quality(res.bank, region=face, reference=ict_bank)["flipped"].sum()
     lin_flips = triangle_quality(lin, region=face, reference=ict_bank)["flipped"].sum()
-    assert new_flips < lin_flips, (new_flips, lin_flips)
-    assert new_flips < 2e-4 * len(face) * 2 * ict_bank.n_expressions
+    assert new_flips == 0 and lin_flips > 0, (new_flips, lin_flips)
+    assert triangle_quality(res.bank, reference=ict_bank)["collapsed"].sum() == 0
+    assert res.repair.success
     # rigid parts: a lower tooth moves as rigidly as the template's does (ICT's own: 0.4 % of its size)
     lower = next(p for p in res.rigid if p.target.min() == 19247)
     jaw = ict_bank.index("jawOpen")

@@ -28,12 +28,12 @@ from ..binding import MarkerMap
 from ..errors import FacebankError
 from ._geometry import TriangleLocator, triangle_normals
 from .correspondence import Correspondence, Registration, correspond, register_nonrigid
-from .deformation import (ContactPairs, RigidPart, TransferTiming, contact_pairs, deformation_transfer,
-                          rigid_parts)
+from .deformation import (ContactPairs, RigidPart, TransferTiming, TriangleRepair, contact_pairs,
+                          deformation_transfer, rigid_parts)
 
 __all__ = ["transfer", "TransferResult", "transfer_map", "write_transfer", "read_pairs", "ict_landmarks",
            "triangle_quality", "Correspondence", "Registration", "RigidPart", "ContactPairs",
-           "TransferTiming", "correspond", "register_nonrigid"]
+           "TransferTiming", "TriangleRepair", "correspond", "register_nonrigid"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,7 +50,12 @@ class TransferResult:
     contacts : ContactPairs or None
         Pairs across openings whose open/closed state was kept.
     timing : TransferTiming
-        Seconds of the transfer: setup, factorisation, contact patch, per-expression solves.
+        Seconds of the transfer: setup, factorisation, contact patch, per-expression solves (the
+        triangle repair included, and also given alone).
+    repair : TriangleRepair or None
+        Per expression, the target triangles flipped or collapsed by the solve where the template's are
+        not, and how many of them the local repair left (``repair.success``: none); None when the
+        repair was turned off.
     correspondence_seconds : float
         Seconds finding the correspondence (similarity, registration, location on the template).
     analysis_seconds : float
@@ -64,6 +69,7 @@ class TransferResult:
     timing: TransferTiming
     correspondence_seconds: float
     analysis_seconds: float = 0.0
+    repair: TriangleRepair | None = None
 
     @property
     def total_seconds(self) -> float:
@@ -90,7 +96,8 @@ def _target_mesh(target, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray
 def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[int]] | None = None,
              rigid: str | Sequence[Sequence[int]] = "auto", contacts: bool = True,
              region: np.ndarray | None = None, anchor: float = 0.1,
-             registration: dict | None = None, source: str | None = None, progress=None) -> TransferResult:
+             registration: dict | None = None, repair: bool = True, collapse: float = 0.05,
+             source: str | None = None, progress=None) -> TransferResult:
     """Carry every expression of ``template`` onto the ``target`` neutral.
 
     Parameters
@@ -112,6 +119,12 @@ def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[in
         Weight of the anchor term of ``deformation_transfer`` (dimensionless).
     registration : dict, optional
         Options of ``register_nonrigid`` (stiffness schedule, iterations...).
+    repair : bool
+        Re-solve, locally, the target triangles that an expression flips (normal turned past 90
+        degrees) or collapses (area below ``collapse`` x the neutral's) where the template's own
+        expression does not; ``TransferResult.repair`` says what was done.
+    collapse : float
+        The area fraction, in (0, 1), below which a triangle counts as collapsed.
     """
     where = source or "transfer"
     y, sizes, fverts, uvs = _target_mesh(target, where)
@@ -122,6 +135,8 @@ def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[in
     ttris, _ = triangulate(sizes, fverts)
     if len(ttris) == 0:
         raise FacebankError(f"{where}: target has no faces")
+    if not 0.0 < collapse < 1.0:
+        raise FacebankError(f"{where}: collapse must be an area fraction in (0, 1), got {collapse!r}")
     if not isinstance(rigid, str) and rigid is not None:
         rigid_list = [np.asarray(r, dtype=np.int64) for r in rigid]
         for i, r in enumerate(rigid_list):
@@ -165,14 +180,15 @@ def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[in
         excl = np.concatenate([p.template for p in parts]) if parts else None
         cps = contact_pairs(x, stris, xi, corr, exclude=excl)
     t_analysis = time.perf_counter() - t0
-    d_al, timing = deformation_transfer(x, stris, xi, corr, ttris, rigid=parts, contacts=cps, anchor=anchor,
-                                        progress=progress)
+    d_al, timing, rep = deformation_transfer(x, stris, xi, corr, ttris, rigid=parts, contacts=cps, anchor=anchor,
+                                             repair=repair, collapse=collapse, progress=progress)
     deltas = corr.to_target_frame(d_al)
     bank = Bank(names=template.names, neutral=y, deltas=deltas, face_sizes=sizes, face_vertices=fverts,
                 lo=template.lo, hi=template.hi, rest=template.rest, uvs=uvs,
                 source=source or f"transfer of {template.source}")
     return TransferResult(bank=bank, correspondence=corr, rigid=tuple(parts), contacts=cps, timing=timing,
-                          correspondence_seconds=t_corr, analysis_seconds=t_analysis)
+                          correspondence_seconds=t_corr, analysis_seconds=t_analysis,
+                          repair=rep if repair else None)
 
 
 def _named_rigid(parts: list[np.ndarray], corr: Correspondence, ttris: np.ndarray) -> list[RigidPart]:

@@ -14,14 +14,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import splu
+from scipy.sparse.linalg import splu, spsolve
 from scipy.spatial import cKDTree
 
-from ._geometry import components, edges_of, gradient_operator, kabsch, triangle_areas, vertex_areas
+from ._geometry import (components, edges_of, gradient_operator, kabsch, triangle_areas, triangle_normals,
+                        vertex_areas)
 from .correspondence import Correspondence
 
 __all__ = ["RigidPart", "ContactPairs", "rigid_parts", "contact_pairs", "deformation_transfer",
-           "TransferTiming", "source_gradients"]
+           "TransferTiming", "TriangleRepair", "source_gradients"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,6 +55,27 @@ class TransferTiming:
     factorisation: float = 0.0
     contacts: float = 0.0
     per_expression: list[float] = field(default_factory=list)
+    repair: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class TriangleRepair:
+    """What the triangle repair of ``deformation_transfer`` did, per expression.
+
+    ``flagged`` (N,) int: target triangles that came out of the solve flipped or collapsed while the
+    template's own triangle is not; ``remaining`` (N,) int: those still flipped or collapsed after the
+    repair (0 is success); ``rounds`` (N,) int: local re-solves made. ``collapse``: the area fraction below
+    which a triangle counts as collapsed.
+    """
+
+    flagged: np.ndarray
+    remaining: np.ndarray
+    rounds: np.ndarray
+    collapse: float
+
+    @property
+    def success(self) -> bool:
+        return not self.remaining.any()
 
 
 def rigid_parts(template: np.ndarray, template_triangles: np.ndarray, deltas: np.ndarray,
@@ -192,10 +214,185 @@ def source_gradients(x: np.ndarray, xd: np.ndarray, tris: np.ndarray, rest=None)
     return s
 
 
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotations (M, 3, 3) taking unit vectors a (M, 3) to b (M, 3) (Rodrigues)."""
+    v = np.cross(a, b)
+    c = np.einsum("ij,ij->i", a, b)
+    # opposite vectors: a half turn about any axis normal to a
+    anti = c < -1 + 1e-9
+    if anti.any():
+        axis = np.cross(a[anti], np.where(np.abs(a[anti, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    k = np.zeros((len(a), 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    k[:, 1, 0], k[:, 2, 0], k[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    r = np.eye(3) + k + (k @ k) / np.maximum(1 + c, 1e-12)[:, None, None]
+    if anti.any():
+        r[anti] = 2 * axis[:, :, None] * axis[:, None, :] - np.eye(3)
+    return r
+
+
+def _rigid_targets(x: np.ndarray, xd: np.ndarray, stris: np.ndarray, y: np.ndarray, ttris: np.ndarray) -> np.ndarray:
+    """Rotation-only deformation gradients (M, 3, 3) for target triangles ``ttris`` from their template
+    triangles ``stris`` (rest ``x``, deformed ``xd``).
+
+    R is the rotation of the template triangle: it takes the rest normal to the deformed one exactly and
+    best aligns the edges about it (Procrustes with the normal weighted heavily), so it turns the normal
+    as far as the template does, never further (a polar factor of S can: S's shear). It is carried into
+    the target triangle's own plane, Q R Q^T with Q the smallest rotation from the template's rest normal
+    to the target's, so the target triangle, moved by it, turns its normal exactly as the template's."""
+    e = np.stack([x[stris[:, 1]] - x[stris[:, 0]], x[stris[:, 2]] - x[stris[:, 0]]], axis=1)
+    f = np.stack([xd[stris[:, 1]] - xd[stris[:, 0]], xd[stris[:, 2]] - xd[stris[:, 0]]], axis=1)
+    n0 = np.cross(e[:, 0], e[:, 1])
+    n1 = np.cross(f[:, 0], f[:, 1])
+    n0 /= np.maximum(np.linalg.norm(n0, axis=1, keepdims=True), 1e-300)
+    n1 /= np.maximum(np.linalg.norm(n1, axis=1, keepdims=True), 1e-300)
+    scale = np.linalg.norm(e, axis=2).sum(axis=1) + np.linalg.norm(f, axis=2).sum(axis=1)
+    wn = 1e3 * scale[:, None]
+    m = np.einsum("tki,tkj->tij", f, e) + np.einsum("ti,tj->tij", wn * n1, wn * n0)
+    u, _, vt = np.linalg.svd(m)
+    dd = np.ones((len(m), 3))
+    dd[:, 2] = np.sign(np.linalg.det(u @ vt))
+    r = (u * dd[:, None, :]) @ vt
+    nt = np.cross(y[ttris[:, 1]] - y[ttris[:, 0]], y[ttris[:, 2]] - y[ttris[:, 0]])
+    nt /= np.maximum(np.linalg.norm(nt, axis=1, keepdims=True), 1e-300)
+    q = _rotation_between(n0, nt)
+    return q @ r @ np.transpose(q, (0, 2, 1))
+
+
+class _TriangleCheck:
+    """Flipped / collapsed triangles of a deformed mesh against its rest shape.
+
+    A triangle is flipped when its normal turns by more than 90 degrees, collapsed when its area falls
+    below ``collapse`` x its rest area (``triangle_quality``'s definitions). ``bad`` flags the target
+    triangles that are flipped or collapsed while the template triangle standing for them is not, with a
+    small margin (``cos_margin``, ``area_margin``) so that a triangle just past the line does not tip over
+    when the bank is stored in float32; a triangle no worse than its template triangle is never flagged,
+    so a target equal to the template (or a similarity of it) is never touched.
+    """
+
+    def __init__(self, rest: np.ndarray, tris: np.ndarray, collapse: float,
+                 cos_margin: float = 0.02, area_margin: float = 1.05):
+        self.tris = tris
+        self.n0 = triangle_normals(rest, tris, unit=False)
+        self.a0 = np.linalg.norm(self.n0, axis=1)
+        self.ok = self.a0 > 0
+        self.a0s = np.where(self.ok, self.a0, 1.0)
+        self.collapse, self.cos_margin, self.area_margin = collapse, cos_margin, area_margin
+
+    def measure(self, pos: np.ndarray, idx: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(cosine of the normal's turn, area / rest area) of triangles ``idx`` (default all)."""
+        sl = slice(None) if idx is None else idx
+        n1 = triangle_normals(pos, self.tris[sl], unit=False)
+        a1 = np.linalg.norm(n1, axis=1)
+        cos = np.einsum("ij,ij->i", self.n0[sl], n1) / (self.a0s[sl] * np.maximum(a1, 1e-300))
+        return np.where(a1 > 0, cos, -1.0), a1 / self.a0s[sl]
+
+    def bad(self, cos, ratio, ok, ref_cos, ref_ratio):
+        # a target triangle turning as the template's does (or moved rigidly as it turns) is on the
+        # safe side of both lines
+        flip_line = np.minimum(self.cos_margin, 0.5 * ref_cos)
+        area_line = np.minimum(self.area_margin * self.collapse, np.maximum(self.collapse, ref_ratio * (1 - 1e-6)))
+        flips = (ref_cos >= 0) & (cos < flip_line)
+        collapses = (ref_ratio >= self.collapse) & (ratio < area_line)
+        return ok & (flips | collapses)
+
+
+def _repair(d, y, g, area, jac, bt, x, xi, stris, bad0, check, ref_cos, ref_ratio, ring_adj, tri_of_vertex,
+            w_anchor, mass, dhat, *, rings: int = 2, max_rounds: int = 12):
+    """Re-solve the deformation locally around the ``bad0`` target triangles until none is flipped or
+    collapsed; returns (d, rounds, remaining).
+
+    On the patch P (the free vertices within ``rings`` edges of a flagged triangle), with every other
+    vertex held where the global solve put it, one Gauss-Newton step a round of::
+
+        minimize  sum_{t touching P} w_t ||G_t D - J_t (S'_t - I)^T||^2 + (anchor / h^2) sum_{i in P} m_i ||D_i - D_hat_i||^2
+                  + (boost / a_med) sum_{t flagged} (n_t . n'_t(D) - g_t)^2
+
+    where S'_t = S_t and w_t = a_t except on the flagged triangles, which get the template triangle's
+    rotation R_t (``_rigid_targets``: it keeps their area and turns their normal as far as the
+    template's, no further) and at least the median triangle area a_med as weight. The last term is the
+    flip itself, linearised at the current solution: n_t the target triangle's rest unit normal, n'_t
+    its deformed (area-weighted) normal, g_t a goal a little past the flip and collapse lines (and never
+    below where the triangle already is). A gradient target alone cannot hold a sliver: its normal
+    turns with a tiny change of its vertices, so the normal is constrained directly. Each round that
+    leaves a triangle bad adds it to the flagged ones, grows the patch by a ring and multiplies the boost
+    by 10; the patch system is small (3 x |P| unknowns) and solved afresh each round.
+    """
+    med = float(np.median(area))
+    flagged = bad0.copy()
+    boost = 1.0
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):
+        ft = np.nonzero(flagged)[0]
+        verts = np.zeros(len(y), bool)
+        verts[check.tris[ft].ravel()] = True
+        for _ in range(rings):
+            verts = (ring_adj @ verts.astype(np.float64)) > 0
+        pv = np.nonzero(verts)[0]
+        pt = np.unique(tri_of_vertex[pv].indices)  # triangles touching the patch
+        w = area[pt].copy()
+        b = bt[pt].copy()  # (T, 3, 3): J_t (S_t - I)^T
+        fl = flagged[pt]
+        ft_ = pt[fl]
+        rot = _rigid_targets(x, x + xi, stris[ft_], y, check.tris[ft_])
+        rot[:, [0, 1, 2], [0, 1, 2]] -= 1.0
+        b[fl] = np.einsum("tab,tcb->tac", jac[ft_], rot)
+        w[fl] = np.maximum(w[fl], med)
+        rows = (3 * pt[:, None] + np.arange(3)).ravel()
+        gp = g[rows]
+        inside = np.zeros(len(y), bool)
+        inside[pv] = True
+        col = -np.ones(len(y), np.int64)  # vertex -> its place in the patch
+        col[pv] = np.arange(len(pv))
+        gpp = gp[:, pv]
+        rhs_t = b.reshape(-1, 3) - gp[:, ~inside] @ d[~inside]
+        wr = sp.diags(np.repeat(w, 3))
+        kp = (gpp.T @ wr @ gpp + sp.diags(w_anchor * mass[pv])).tocsr()
+        rhs = gpp.T @ (wr @ rhs_t) + (w_anchor * mass[pv])[:, None] * dhat[pv]
+        # the flagged triangles' normals, linearised at the current solution: n_r . n'(D) >= goal
+        p = y + d
+        tv = check.tris[ft_]
+        e1, e2 = p[tv[:, 1]] - p[tv[:, 0]], p[tv[:, 2]] - p[tv[:, 0]]
+        nr = check.n0[ft_] / check.a0s[ft_, None]
+        nc = np.cross(e1, e2)
+        cur = np.einsum("ij,ij->i", nr, nc)
+        lc = np.minimum(check.cos_margin, 0.5 * ref_cos[ft_])
+        al = np.where(ref_ratio[ft_] >= check.collapse,
+                      1.5 * np.minimum(check.area_margin * check.collapse, np.maximum(check.collapse, ref_ratio[ft_])),
+                      0.5 * ref_ratio[ft_])
+        goal = np.maximum.reduce([cur, 1.5 * lc * np.linalg.norm(nc, axis=1), al * check.a0[ft_]])
+        cb, cc = np.cross(e2, nr), np.cross(nr, e1)
+        coef = np.stack([-cb - cc, cb, cc], axis=1)  # (M, 3 corners, 3)
+        m = len(ft_)
+        crow = np.repeat(np.arange(m), 9)
+        ccol = (3 * col[tv][:, :, None] + np.arange(3)).reshape(m, 9)
+        okc = (ccol >= 0).ravel()
+        cm = sp.csr_matrix((coef.ravel()[okc], (crow[okc], ccol.ravel()[okc])), shape=(m, 3 * len(pv)))
+        d0 = d[pv].ravel()
+        target = goal - cur + cm @ d0
+        wc = boost / med
+        big = sp.kron(kp, sp.identity(3), format="csr") + wc * (cm.T @ cm)
+        rb = rhs.ravel() + wc * (cm.T @ target)
+        d = d.copy()
+        d[pv] = spsolve(big.tocsc(), rb).reshape(-1, 3)
+        cos, ratio = check.measure(y + d, pt)
+        now = check.bad(cos, ratio, check.ok[pt], ref_cos[pt], ref_ratio[pt])
+        if not now.any():
+            return d, rounds, 0
+        flagged[pt[now]] = True
+        boost *= 10.0
+        rings += 1
+    cos, ratio = check.measure(y + d)
+    return d, rounds, int(check.bad(cos, ratio, check.ok, ref_cos, ref_ratio).sum())
+
+
 def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, deltas: np.ndarray,
                          corr: Correspondence, target_triangles: np.ndarray, *,
                          rigid: list[RigidPart] = (), contacts: ContactPairs | None = None,
-                         anchor: float = 0.1, patch_radius: float = 3.0, progress=None) -> tuple[np.ndarray, TransferTiming]:
+                         anchor: float = 0.1, patch_radius: float = 3.0, repair: bool = True,
+                         collapse: float = 0.05, progress=None
+                         ) -> tuple[np.ndarray, TransferTiming, TriangleRepair]:
     """Carry N template expressions onto the target; returns deltas (N, Vt, 3), template frame.
 
     For expression e, with G_t the target triangle t's gradient operator, J_t = G_t Y its rest
@@ -212,6 +409,13 @@ def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, d
     P x P Schur-complement solve on K_pp^-1 B^T per expression. The anchor fixes each part's translation (the
     gradients alone leave it free); when the target is the template (or a similarity of it) every
     term is zero at the template's own deltas, so those come back exactly.
+
+    With ``repair``, every solved expression is checked for target triangles that are flipped (normal
+    turned past 90 degrees) or collapsed (area below ``collapse`` x the neutral's) where the template's
+    own triangle is not, and those are re-solved locally (``_repair``: rotation-only gradients on the
+    offending triangles, more weight, a growing patch) until none remains. A triangle no worse than its
+    template triangle is never flagged, so the exact cases above stay exact; what was flagged and what
+    remains is in the returned ``TriangleRepair``.
     """
     t0 = time.perf_counter()
     timing = TransferTiming()
@@ -274,13 +478,23 @@ def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, d
     if cp is not None:
         p0 = x[cp.template[:, 0]] - x[cp.template[:, 1]]
         n0 = np.linalg.norm(p0, axis=1)
+    flagged, remaining, rounds = (np.zeros(n_expr, np.int64) for _ in range(3))
+    if repair:
+        t3 = time.perf_counter()
+        check_t = _TriangleCheck(y, tris, collapse)
+        check_s = _TriangleCheck(x, rest_frame_tris, collapse)
+        nf = len(tris)
+        tri_of_vertex = sp.csr_matrix((np.ones(3 * nf), (tris.ravel(), np.repeat(np.arange(nf), 3))),
+                                      shape=(vt, nf))
+        ring_adj = _ring_neighbours(vt, tris, 1)
+        timing.repair += time.perf_counter() - t3
     for ei in range(n_expr):
         te = time.perf_counter()
         xi = deltas[ei]
         s = source_gradients(x, x + xi, rest_frame_tris, rest)[pos_in_used]
         s[:, [0, 1, 2], [0, 1, 2]] -= 1.0
-        bt = np.einsum("tab,tcb->tac", jac, s).reshape(-1, 3)  # J_t (S_t - I)^T
-        rhs = ga @ bt
+        bt3 = np.einsum("tab,tcb->tac", jac, s)  # J_t (S_t - I)^T
+        rhs = ga @ bt3.reshape(-1, 3)
         dhat = corr.vertex_map @ xi
         rhs += (w_anchor * mass)[:, None] * dhat
         d = np.zeros((vt, 3))
@@ -309,8 +523,20 @@ def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, d
             full = np.zeros_like(x)
             full[part.template] = q - (p @ rot.T + tr)
             d[part.target] = (ys - ct) @ rot.T + ct + (rot @ cs + tr - cs) - ys + corr.vertex_map[part.target] @ full
+        if repair:
+            t3 = time.perf_counter()
+            ref_cos, ref_ratio = check_s.measure(x + xi)
+            ref_cos, ref_ratio = ref_cos[pos_in_used], ref_ratio[pos_in_used]
+            cos, ratio = check_t.measure(y + d)
+            bad = check_t.bad(cos, ratio, check_t.ok, ref_cos, ref_ratio)
+            flagged[ei] = int(bad.sum())
+            if flagged[ei]:
+                d, rounds[ei], remaining[ei] = _repair(d, y, g, area, jac, bt3, x, xi, rest_frame_tris[pos_in_used],
+                                                       bad, check_t, ref_cos,
+                                                       ref_ratio, ring_adj, tri_of_vertex, w_anchor, mass, dhat)
+            timing.repair += time.perf_counter() - t3
         out[ei] = d
         timing.per_expression.append(time.perf_counter() - te)
         if progress is not None:
             progress(ei)
-    return out, timing
+    return out, timing, TriangleRepair(flagged=flagged, remaining=remaining, rounds=rounds, collapse=collapse)

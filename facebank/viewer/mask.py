@@ -173,7 +173,7 @@ class MaskDrag:
             hi[list(capped)] = np.minimum(hi[list(capped)], 0.0)
             self.stream.set_bounds(self._dlo, hi)
             self._capped = capped
-        self.stream.stage.reset()  # each pointer position is its own frame: w_prev is the drag's start
+        self.stream.reset()  # each pointer position is its own frame: w_prev is the drag's start
         r = self.stream.step((target @ self.R.T)[:, :2], float(self._frames))
         self._frames += 1
         self.status = r.status
