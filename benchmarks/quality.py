@@ -18,7 +18,12 @@ beside it), share of frames with any weight at a bound (hi, or lo where lo < 0),
 Cheeks (mean per frame of sum |w| over eye*/brow* shapes), jaw mass on Eyebrows (jaw* shapes), mean
 eyeWide_L/R on Eyebrows, jawOpen's correlation with the chin marker's drop (both takes).
 
-    python benchmarks/quality.py [--shared ../shared/data] [--baseline-map OLD.toml] [--render DIR]
+    python benchmarks/quality.py [--shared ../shared/data] [--baseline-map OLD.toml] [--render DIR] [--symmetric]
+
+The floor lines: the same design (binding, ratios, rigid columns) with no L1 term and no upper bounds,
+per frame. No solve knob (beta, bounds, smoothness, low-pass) can take the residual below it: measured
+1.558 mm (Cheeks) and 1.156 mm (Eyebrows), so the knobs only trade pegging against residual above that
+wall; only a better design (binding, ratios) or bank moves it.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from facebank import load_bank  # noqa: E402
-from facebank.calibrate import fit_ratios, prior_solve, protocol_displacements, ratio_vector  # noqa: E402
+from facebank.calibrate import fit_ratios, prior_solve  # noqa: E402
 from facebank.formats.c3d import read_c3d  # noqa: E402
 from facebank.register import read_pairs, register_take  # noqa: E402
 
@@ -158,6 +163,25 @@ def verify(s: Solved, *, l1: float = L1, every: int = 25) -> float:
     return worst
 
 
+def floor(s: Solved) -> tuple[float, float]:
+    """The least any per-frame solve of this design can leave (mm RMS over the markers): the take's
+    frames fitted with the same diag(m) A and rigid columns but no L1 term and no upper bounds (w >= lo
+    only), and with no bounds at all (least squares). No choice of beta, bounds, smoothness or low-pass
+    gets the marker residual below the first; only the design (binding, ratios) or the bank moves it."""
+    from facebank.solve import rigid_columns
+
+    T, K, _ = s.displacements.shape
+    E = s.displacements.reshape(T, -1)
+    sol = prior_solve(s.design, E, lo=s.lo, hi=np.full_like(s.hi, np.inf), row_weights=s.row_weights,
+                      l1=0.0, rigid_points=s.points)
+    lo_only = float(np.sqrt(np.nanmean(((sol.fit - E).reshape(T, K, 3) ** 2).sum(axis=2)))) * 10
+    B = np.hstack([s.design, rigid_columns(s.points, 3)]) * s.row_weights[:, None]
+    ok = np.isfinite(E).all(axis=1)
+    X, *_ = np.linalg.lstsq(B, (E[ok] * s.row_weights).T, rcond=None)
+    free = float(np.sqrt(np.mean((((B @ X).T / s.row_weights - E[ok]).reshape(-1, K, 3) ** 2).sum(axis=2)))) * 10
+    return lo_only, free
+
+
 def solve_baseline(ict: Path, map_path: Path, take) -> Solved:
     """The shipped example as it was: its map (gains, warped registration), stabilised, 6 Hz low-pass,
     frame-0 neutral, displacements carried by the map's ``linear`` and its gains, the plain bounded solve
@@ -210,7 +234,7 @@ def metrics(s: Solved, units: str = "cm") -> dict:
 
 def run_protocol(shared: Path, *, l1: float = L1, rigid: bool = True, prior_mm: float = 1.0,
                  bandwidth_mm: float = BANDWIDTH_MM, neutral: str = "density", calibrate: bool = True,
-                 verbose: bool = True, options=None):
+                 verbose: bool = True, options=None, symmetric: bool = False):
     """Cross-validated protocol: {test take name: (metrics, Solved, trained map)}; the test take is solved
     with ``options`` (default: the example character's)."""
     ict, anim = shared / "ict-facekit", shared / "animface"
@@ -226,7 +250,7 @@ def run_protocol(shared: Path, *, l1: float = L1, rigid: bool = True, prior_mm: 
                             neutral_method=neutral)
         fit = fit_ratios(bank, reg.marker_map, takes[train], l1=l1, rigid=rigid, lowpass_hz=LOWPASS_HZ,
                          bandwidth_mm=bandwidth_mm, prior_mm=prior_mm, neutral=neutral,
-                         max_iter=60 if calibrate else 0)
+                         max_iter=60 if calibrate else 0, symmetric=symmetric)
         s = solve_protocol(bank, fit.marker_map, takes[test], options)
         m = metrics(s)
         if verbose:
@@ -326,6 +350,8 @@ def main() -> None:
     ap.add_argument("--shared", type=Path, default=default_shared)
     ap.add_argument("--baseline-map", type=Path, help="the old shipped map, solved the old way as the peer")
     ap.add_argument("--render", type=Path, metavar="DIR", help="write front-view PNGs of the key frames here")
+    ap.add_argument("--symmetric", action="store_true",
+                    help="mirror pairs of markers share one motion ratio (calibrate.fit_ratios symmetric=True)")
     args = ap.parse_args()
     if args.baseline_map:
         anim = args.shared / "animface"
@@ -334,8 +360,12 @@ def main() -> None:
         _print(f"baseline ({args.baseline_map}: warped + snapped registration, gains, frame-0 neutral, plain solve)",
                base)
     print("protocol (registration + ratios fitted on the other take; density neutral; L1 + rigid solve)")
-    res = run_protocol(args.shared)
+    res = run_protocol(args.shared, symmetric=args.symmetric)
     _print("", {k: v[0] for k, v in res.items()})
+    for take, (m, s, _) in res.items():
+        lo_only, free = floor(s)
+        print(f"  {take}: residual floor of this design: {lo_only:.3f} mm with w >= lo only (no L1, no upper "
+              f"bound, per frame), {free:.3f} mm unbounded least squares; the protocol's {m['residual_mm']:.3f}")
     opts = character_options(args.shared / "ict-facekit")
     bank = character_bank(args.shared / "ict-facekit")
     for take, (_, s, mmap) in res.items():

@@ -184,9 +184,7 @@ def main() -> int:
               f"p99 median {np.median(p99):.3f} max {p99.max():.3f} mm")
         q = triangle_quality(rr.bank)
         print(f"  flipped {int(q['flipped'].sum())}, collapsed {int(q['collapsed'].sum())} triangle-expressions "
-              f"(whole head, of {q['triangles']} x {bank.n_expressions}); repair: "
-              f"{int(rr.repair.flagged.sum())} flagged (against the template triangle each stands on), "
-              f"{int(rr.repair.remaining.sum())} left, {tm.repair:.2f} s")
+              f"(whole head, of {q['triangles']} x {bank.n_expressions}; another topology: no repair by default)")
     return 0
 
 

@@ -26,7 +26,7 @@ from .binding import MarkerMap
 from .errors import FacebankError
 from .take import Take, unit_scale
 
-__all__ = ["calibrate", "calibration_table", "PriorSolve", "prior_solve", "Ratios",
+__all__ = ["calibrate", "calibration_table", "PriorSolve", "prior_solve", "Ratios", "mirror_groups",
            "fit_ratios", "ratio_vector", "with_ratios", "protocol_displacements"]
 
 
@@ -335,27 +335,37 @@ def with_ratios(marker_map: MarkerMap, ratios: Mapping[str, float], **record) ->
 
 
 def mirror_groups(points: np.ndarray, *, tol: float | None = None) -> np.ndarray:
-    """Group ids (K,) pairing each bound point with its mirror image across the face's midplane.
+    """Group ids (K,) that pair each bound point with its mirror image across the face's midplane.
 
-    points : ndarray of shape (K, 3), model units, x across the face. The midplane is x = the median x
-    of the points; k and j pair when each is the other's nearest mirrored point and they lie within
-    ``tol`` (default: half the median nearest-neighbour spacing of the points... ) of it.
+    Parameters
+    ----------
+    points : ndarray of shape (K, 3), positions, model units, with x across the face (the character's
+        left-right axis). The midplane is x = the median x of the points.
+    tol : float, optional
+        Largest distance (model units) from a point to its partner's mirror image. Default: half the
+        median distance from a point to its nearest other point, so a partner is unambiguous.
+
+    Returns
+    -------
+    ndarray of shape (K,), int: k and j share an id when each is the other's nearest mirror image and
+    within ``tol`` of it; a point on the midline, or one whose mirror has no marker, has an id of its own.
     """
     P = np.asarray(points, dtype=np.float64)
-    x0 = float(np.median(P[:, 0]))
+    K = len(P)
+    if K < 2:
+        return np.arange(K)
     Mi = P.copy()
-    Mi[:, 0] = 2 * x0 - Mi[:, 0]
+    Mi[:, 0] = 2 * float(np.median(P[:, 0])) - Mi[:, 0]
     d = np.linalg.norm(P[:, None] - Mi[None], axis=2)  # d[k, j]: k to j's mirror image
-    nn = np.linalg.norm(P[:, None] - P[None], axis=2) + np.eye(len(P)) * 1e9
     if tol is None:
+        nn = np.linalg.norm(P[:, None] - P[None], axis=2) + np.diag(np.full(K, np.inf))
         tol = 0.5 * float(np.median(nn.min(axis=1)))
-    g = np.arange(len(P))
-    for k in range(len(P)):
+    g = np.arange(K)
+    for k in range(K):
         j = int(np.argmin(d[k]))
         if j != k and int(np.argmin(d[j])) == k and d[k, j] <= tol:
             g[max(k, j)] = min(k, j)
-    _, g = np.unique(g, return_inverse=True)
-    return g
+    return np.unique(g, return_inverse=True)[1]
 
 
 def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], *, l1: float = 0.03,
@@ -374,6 +384,7 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     1. w, nu: ``prior_solve`` of every frame with diag(m) A (exact).
     2. m: each m_k in closed form, clipped to ``bounds``:
        m_k = (sum_t a_k . (e_k - r_k) + gamma) / (sum_t |a_k|^2 + gamma),  gamma = T (prior_mm)^2.
+       (With ``symmetric``, a mirror pair's sums, each times w_k^2, are pooled into one ratio.)
        The prior acts as one extra observation per frame of ``prior_mm`` of motion matched at ratio 1:
        a marker whose bank motion is well above ``prior_mm`` is fitted by its data, one that barely
        moves stays near 1.
@@ -402,6 +413,13 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     lowpass_hz, neutral, bandwidth_mm : how displacements are formed (``protocol_displacements``).
     fixed : sequence of str
         Markers whose ratio stays 1.
+    symmetric : bool
+        Mirror pairs of markers (``mirror_groups`` of the bound points: Mouth_Lend/Mouth_Rend, ...) share
+        one ratio, fitted from both sides' sums: how much skin moves per unit of the character's motion is
+        a property of the tissue, not of the side, so a pair halves each ratio's variance. Measured on the
+        shared takes (cross-trained, benchmarks/quality.py --symmetric): residual 1.614 -> 1.606 mm and
+        frames at a bound 26.8% -> 25.4% (Cheeks), 1.199 -> 1.197 mm and 24.6% -> 24.7% (Eyebrows). Needs
+        the bank's x axis across the face (the same assumption as the mirror splits). Off by default.
     stride : int, optional
         Fit on every ``stride``-th frame. Default: after a low-pass at f Hz the trajectories carry
         nothing above f, so sampling at 2.5 f loses no information: stride = floor(rate / (2.5 f))
@@ -443,6 +461,8 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         raise FacebankError(f"fit_ratios: fixed names markers {unknown} that the map does not have")
     keep = np.isin(np.asarray(names), list(fixed))
     groups = mirror_groups(pts) if symmetric else None
+    if groups is not None and keep.any():  # a fixed marker pins its partner too
+        keep = np.isin(groups, groups[keep])
     m = np.ones(K)
     history, objective = [], []
     converged = False
@@ -456,10 +476,10 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         ok = valid.reshape(len(E), K, 3)
         num = np.where(ok, a * (e - rig), 0.0).sum(axis=(0, 2))
         den = np.where(ok, a * a, 0.0).sum(axis=(0, 2))
-        if groups is not None:  # mirror pairs share one ratio: pooled sums
-            num = np.bincount(groups, num)[groups]
-            den = np.bincount(groups, den)[groups]
-            gam = np.bincount(groups, gamma)[groups]
+        if groups is not None:  # a mirror pair shares one ratio: the block minimiser pools both sides' sums
+            num = np.bincount(groups, wk2 * num)[groups]
+            den = np.bincount(groups, wk2 * den)[groups]
+            gam = np.bincount(groups, wk2 * gamma)[groups]
         else:
             gam = gamma
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -477,7 +497,7 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
             converged = True
             break
     out = with_ratios(marker_map, dict(zip(names, m)), l1=float(l1), rigid=bool(rigid),
-                      bounds=[float(m_lo), float(m_hi)], prior_mm=float(prior_mm),
+                      bounds=[float(m_lo), float(m_hi)], prior_mm=float(prior_mm), symmetric=bool(symmetric),
                       takes=[str(t.source).split("/")[-1] for t in takes], iterations=len(history))
     return Ratios(marker_map=out, names=names, ratios=m, history=np.asarray(history),
                   objective=np.asarray(objective), converged=converged)

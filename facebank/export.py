@@ -207,7 +207,8 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
                 formats: Sequence[Format] = ("csv", "json", "glb", "obj"),
                 rig=None, rig_out=None, confidence=None,
                 arkit: bool = False, obj_frames: Sequence[int] | None = None, name: str = "face",
-                stem: str | None = None, units: str = "cm", progress: bool = False) -> dict[str, Path]:
+                stem: str | None = None, units: str = "cm", progress: bool = False,
+                head_node: str | None = None) -> dict[str, Path]:
     """Write a solved take in every requested format: the one export of solve, export and replay.
 
     Parameters
@@ -241,11 +242,16 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
         The glTF file's stem (default ``name``).
     units : str
         The bank's units, for the glTF (metres).
+    head_node : str, optional
+        For a bank read from an avatar: the node (neck or head bone) that carries the head pose.
 
     Returns
     -------
     dict label -> path: "csv" ``weights.csv``, "json", "glb"/"gltf" ``<name>.glb``, "obj" the folder
-    ``obj/``, "head" ``head.csv``, "confidence" ``confidence.csv``, "csv <accessory>" per accessory bank.
+    ``obj/``, "head" ``head.csv``, "confidence" ``confidence.csv``, "csv <accessory>" per accessory bank;
+    for a bank read from a glTF/GLB/VRM avatar, "glb" is the avatar itself with the take appended
+    (``facebank.formats.avatar``) and "avatar json" ``<name>_animation.json`` the same animation keyed by
+    node and target names ("gltf" is refused there: the avatar is written whole, as a GLB).
     """
     fmts = list(dict.fromkeys(formats))
     bad = [f for f in fmts if f not in FORMATS]
@@ -273,6 +279,15 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
             warnings.warn(f"--arkit: {len(lost)} expressions have no ARKit name and are not in the weights "
                           f"files: {', '.join(lost[:8])}{' ...' if len(lost) > 8 else ''} (they stay in the glTF)",
                           UserWarning, stacklevel=2)
+    from .formats.avatar import avatar_source
+
+    avatar = avatar_source(bank) if ("glb" in fmts or "gltf" in fmts) else None
+    if avatar is None and head_node is not None:
+        raise FacebankError(f"head_node: {head_node!r} applies to a bank read from an avatar file; "
+                            f"{bank.source} is not one")
+    if avatar is not None and "gltf" in fmts:
+        raise FacebankError(f"formats: 'gltf' for the avatar {avatar.name}: the avatar is written whole as a "
+                            "GLB, use 'glb'")
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     paths: dict[str, Path] = {}
@@ -291,8 +306,11 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
         paths["head"] = write_head_csv(out / "head.csv", t, head_pose)
     if confidence is not None:
         paths["confidence"] = write_confidence_csv(out / "confidence.csv", t, confidence)
+    if avatar is not None:
+        paths.update(_export_avatar(out, avatar, bank, w, t, head_pose=head_pose, rig=rig, rig_out=rig_out,
+                                    name=name, stem=stem, units=units, head_node=head_node))
     for kind in ("glb", "gltf"):
-        if kind in fmts:
+        if kind in fmts and avatar is None:
             from .formats.gltf import write_gltf
 
             paths[kind] = write_gltf(out / f"{stem or name}.{kind}", bank, weights=w, times=t, head_pose=head_pose,
@@ -304,6 +322,34 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
             write_obj_sequence(out / "obj", bank, w, frames=obj_idx, progress=progress)
         paths["obj"] = out / "obj"
     return paths
+
+
+def _export_avatar(out: Path, avatar: Path, bank: Bank, w: np.ndarray, t: np.ndarray, *, head_pose, rig, rig_out,
+                   name: str, stem: str | None, units: str, head_node: str | None) -> dict[str, Path]:
+    """The avatar with the take appended (``<stem>.glb``) and the animation by name (``<stem>_animation.json``)."""
+    from .formats.avatar import avatar_animation, write_avatar_glb, write_avatar_json
+
+    names, cols = list(bank.names), [w]
+    if rig is not None:
+        accessories, rigid = rig_export_parts(rig, rig_out)
+        if rigid:
+            raise FacebankError(f"export: rigid items with their own mesh ({', '.join(r[0] for r in rigid)}) "
+                                f"have no node in the avatar {avatar.name}; export them with an OBJ bank")
+        for _, acc_bank, w_acc in accessories:  # accessory banks drive the avatar's targets of their names
+            new = [i for i, n in enumerate(acc_bank.names) if n not in names]
+            names += [acc_bank.names[i] for i in new]
+            cols.append(np.asarray(w_acc, dtype=np.float64)[:, new])
+    anim = avatar_animation(avatar, names, np.concatenate(cols, axis=1), t, head_pose=head_pose, units=units,
+                            head_node=head_node)
+    lost = [n for n in bank.names if n not in anim.driven]
+    if lost:
+        import warnings
+
+        warnings.warn(f"{avatar.name}: {len(lost)} expressions match no target of the avatar and are not "
+                      f"animated: {', '.join(lost[:8])}{' ...' if len(lost) > 8 else ''}", UserWarning, stacklevel=3)
+    base = stem or name
+    return {"glb": write_avatar_glb(out / f"{base}.glb", avatar, anim, name=f"{name}_take"),
+            "avatar json": write_avatar_json(out / f"{base}_animation.json", avatar, anim)}
 
 
 def write_confidence_csv(path: str | os.PathLike, times: np.ndarray, confidence) -> Path:

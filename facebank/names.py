@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import FacebankError, did_you_mean
 
-__all__ = ["arkit_names", "to_arkit", "from_arkit", "canonical", "alias_matrix", "map_weights",
+__all__ = ["arkit_names", "to_arkit", "arkit_send_names", "merge_matrix", "from_arkit", "canonical", "alias_matrix", "map_weights",
            "unmapped", "conform_weights"]
 
 # Apple's order (ARFaceAnchor.BlendShapeLocation as listed by ARKit and Unreal's EARFaceBlendShape,
@@ -211,3 +211,55 @@ def conform_weights(src_names: Sequence[str], weights: np.ndarray, dst_names: Se
     dropped = tuple(s for j, s in enumerate(src_names) if not m[:, j].any())
     undriven = tuple(d for i, d in enumerate(dst_names) if not m[i].any())
     return map_weights(src_names, w, dst_names), dropped, undriven
+
+
+def arkit_send_names(names: Sequence[str], *, keep_other: bool = False) -> tuple[tuple[str | None, ...], tuple[str, ...]]:
+    """What a receiver of ARKit names gets for each of ``names``: its ARKit name, or for a name outside
+    the table (``cheekRaiser_L``, ``PupilDilate_R``) None — not sent — or, with ``keep_other``, its own name.
+
+    Returns ``(per-name send names, left out)``. Several names can share one ARKit name (``browInnerUp_L``
+    and ``_R``): ``merge_matrix`` combines them.
+    """
+    out, lost = [], []
+    for n in names:
+        a = to_arkit(n)
+        if a is None:
+            lost.append(n)
+            out.append(n if keep_other else None)
+        else:
+            out.append(a)
+    return tuple(out), (() if keep_other else tuple(lost))
+
+
+def merge_matrix(names: Sequence[str | None]) -> tuple[tuple[str, ...], np.ndarray]:
+    """One value per distinct name: the rule every ARKit output follows.
+
+    Parameters
+    ----------
+    names : sequence of N str or None
+        The name each input weight is sent under (None: not sent); a name may repeat.
+
+    Returns
+    -------
+    out : tuple of Nd distinct names, in first-appearance order
+    M : ndarray of shape (Nd, N), float64
+        ``v = M @ w``. A name's value is the mean of its ``c`` channels, ``c`` = max(its canonical channel
+        count, the inputs sent under it): ARKit ``browInnerUp`` = (browInnerUp_L + browInnerUp_R) / 2
+        — and half of one side when the bank has only that side, as in the weights files
+        (``alias_matrix``) — and two inputs under one plain name give their mean. Never the last one
+        sent: a receiver keeps one value per name.
+    """
+    order: list[str] = []
+    cols: dict[str, list[int]] = {}
+    for j, n in enumerate(names):
+        if n is None:
+            continue
+        if n not in cols:
+            order.append(n)
+            cols[n] = []
+        cols[n].append(j)
+    m = np.zeros((len(order), len(names)))
+    for i, n in enumerate(order):
+        c = max(len(canonical(n)), len(cols[n]))
+        m[i, cols[n]] = 1.0 / c
+    return tuple(order), m

@@ -121,7 +121,7 @@ def test_missing_reference_marker_is_reported():
 
 from scipy.optimize import lsq_linear  # noqa: E402
 
-from facebank.calibrate import fit_ratios, prior_solve  # noqa: E402
+from facebank.calibrate import fit_ratios, mirror_groups, prior_solve  # noqa: E402
 from facebank.solve import rigid_columns  # noqa: E402
 
 
@@ -201,13 +201,17 @@ def test_prior_solve_errors():
         prior_solve(A, np.zeros((1, 6)), lo=np.zeros(2), hi=np.ones(2), l1=-1.0)
 
 
-def _performer(m_true, seed=0):
+def _performer(m_true, seed=0, mirror=False):
     """A bank of 3 shapes over 10 moving vertices + 4 still skull vertices, a map bound to them, and a
-    take of a performer whose markers move m_true times the character's, resting 60% of the time."""
+    take of a performer whose markers move m_true times the character's, resting 60% of the time.
+    ``mirror``: vertices 9..13 are 4..8 mirrored across x = 0 (a symmetric marker layout)."""
     rng = np.random.default_rng(seed)
     V = 14
     verts = rng.uniform(-5, 5, (V, 3))
     verts[:4] = [[0, 6, 0], [4, 6, 1], [-4, 6, 1], [0, 8, 3]]  # skull
+    if mirror:
+        verts[4:9, 0] = np.abs(verts[4:9, 0]) + 0.5
+        verts[9:] = verts[4:9] * [-1, 1, 1]
     deltas = np.zeros((3, V, 3))
     deltas[:, 4:] = rng.normal(0, 0.5, (3, 10, 3))
     bank = Bank(names=("a", "b", "c"), neutral=verts, deltas=deltas, face_sizes=[3], face_vertices=[0, 1, 2])
@@ -261,3 +265,40 @@ def test_fit_ratios_prior_and_bounds():
         fit_ratios(bank, mmap, take, bounds=(1.2, 2.0))
     with pytest.raises(FacebankError, match=r"fixed names markers \['zz'\]"):
         fit_ratios(bank, mmap, take, fixed=["zz"])
+
+
+def test_mirror_groups_pairs_mirror_images_only():
+    rng = np.random.default_rng(3)
+    right = rng.uniform([0.8, -5, -1], [5, 5, 1], (6, 3))
+    left = right * [-1, 1, 1] + rng.normal(0, 0.01, (6, 3))  # placed by hand: not exactly mirrored
+    mid = np.array([[0.0, 3.0, 0.5], [0.02, -2.0, 1.0]])
+    lone = np.array([[3.0, 9.0, 0.0]])  # its mirror has no marker
+    P = np.vstack([right, left, mid, lone]) + [1.5, 0.0, 0.0]  # midplane away from x = 0
+    g = mirror_groups(P)
+    for k in range(6):
+        assert g[k] == g[6 + k] and np.sum(g == g[k]) == 2
+    for k in (12, 13, 14):
+        assert np.sum(g == g[k]) == 1
+    assert len(np.unique(g)) == 9
+    np.testing.assert_array_equal(mirror_groups(P, tol=1e-4), np.arange(15))  # nothing that close
+
+
+def test_fit_ratios_symmetric_ties_mirror_pairs():
+    m_true = np.ones(14)
+    m_true[4:9] = m_true[9:] = np.linspace(0.8, 1.6, 5)  # the same tissue on both sides
+    bank, mmap, take = _performer(m_true, seed=4, mirror=True)
+    kw = dict(l1=0.0, rigid=True, prior_mm=0.0, lowpass_hz=None, bounds=(0.5, 2.0), neutral="frame")
+    fit = fit_ratios(bank, mmap, take, symmetric=True, **kw)
+    assert fit.converged and fit.marker_map.extra["calibration"]["symmetric"] is True
+    np.testing.assert_array_equal(fit.ratios[4:9], fit.ratios[9:])  # one ratio a pair
+    r = fit.ratios[4:] / m_true[4:]
+    np.testing.assert_allclose(r / np.median(r), 1.0, atol=0.01)
+    assert np.all(np.diff(fit.objective) <= 1e-9 * fit.objective[0])  # still a block descent
+    # sides that disagree still get one ratio a pair, by a descent; a fixed marker pins its partner
+    m_true[9:] = m_true[4:9] * 1.3
+    bank, mmap, take = _performer(m_true, seed=4, mirror=True)
+    tied = fit_ratios(bank, mmap, take, symmetric=True, **kw)
+    np.testing.assert_array_equal(tied.ratios[4:9], tied.ratios[9:])
+    assert np.all(np.diff(tied.objective) <= 1e-9 * tied.objective[0])
+    pinned = fit_ratios(bank, mmap, take, symmetric=True, fixed=["m4"], **kw)
+    assert pinned.ratios[4] == 1.0 and pinned.ratios[9] == 1.0 and pinned.ratios[5] != 1.0

@@ -246,3 +246,11 @@ def test_read_foreign_gltf(tmp_path):
     with pytest.raises(FacebankError, match=r"foreign\.gltf: extensionsRequired \['KHR_draco_mesh_compression'\]"):
         read_bank_gltf(_foreign_gltf(tmp_path, extensionsRequired=["KHR_draco_mesh_compression"],
                                      extensionsUsed=["KHR_draco_mesh_compression"]))
+
+
+def test_animation_carries_the_sample_rate(tmp_path):
+    """``extras.facebank``: the take's rate and frame count, for an importer's scene rate and range."""
+    times, weights, pose = take(t=12)
+    path = write_gltf(tmp_path / "a.glb", grid_bank(), weights=weights, times=times * 0.5, head_pose=pose)
+    doc, _ = read_glb(path)
+    assert doc["animations"][0]["extras"]["facebank"] == {"frames": 12, "fps": pytest.approx(60.0)}

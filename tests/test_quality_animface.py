@@ -53,3 +53,14 @@ def test_the_right_shape_families(protocol):
         fam = sum(v for n, v in zip(s.names, mass) if n.startswith(family))
         oth = sum(v for n, v in zip(s.names, mass) if n.startswith(other))
         assert fam > 3 * oth, (take, fam, oth)
+
+
+def test_residual_floor_of_the_design(protocol):
+    """The least-constrained per-frame fit of the same design (w >= lo only, no L1, no upper bound) is a
+    floor no solve option goes under: the protocol sits within 0.06 mm of it (benchmarks/quality.py)."""
+    quality = sys.modules["facebank_benchmark_quality"]
+    for take in ("CheeksMoCap", "EyebrowsMoCap"):
+        m, s, _ = protocol[take]
+        lo_only, free = quality.floor(s)
+        assert free <= lo_only <= m["residual_mm"]
+        assert m["residual_mm"] - lo_only < 0.1

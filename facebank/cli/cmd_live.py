@@ -24,8 +24,14 @@ def register(sub) -> None:
     p.add_argument("--vmc", default="127.0.0.1:39539", metavar="HOST:PORT",
                    help="VMC receiver of /VMC/Ext/Blend/Val (default 127.0.0.1:39539)")
     p.add_argument("--no-vmc", action="store_true", help="send no VMC")
-    p.add_argument("--osc", metavar="HOST:PORT", help="receiver of /facebank/weights (default: the --vmc address)")
-    p.add_argument("--arkit", action="store_true", help="send ARKit names over VMC (\"perfect sync\")")
+    p.add_argument("--osc", default="127.0.0.1:39541", metavar="HOST:PORT",
+                   help="receiver of /facebank/weights, on its own port (default 127.0.0.1:39541)")
+    p.add_argument("--no-osc", action="store_true", help="send no /facebank/weights")
+    p.add_argument("--arkit", action="store_true",
+                   help="send ARKit names over VMC (\"perfect sync\"): one value per ARKit name (L/R pairs ARKit "
+                        "merges, browInnerUp and cheekPuff, as their mean); shapes without an ARKit name are left out")
+    p.add_argument("--arkit-keep", action="store_true",
+                   help="with --arkit: send the shapes without an ARKit name under their own names")
     p.add_argument("--ws", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
                    help="serve the WebSocket feed for the browser viewer (default address 127.0.0.1:8765)")
     p.add_argument("--ws-origin", action="append", metavar="ORIGIN",
@@ -59,6 +65,14 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _out_names(character, bank) -> tuple[str, ...]:
+    """The names of the weights the server publishes: the face's, then each accessory's as ``acc.name``."""
+    if character is None:
+        return tuple(bank.names)
+    rig = character.rig()
+    return tuple(rig.bank.names) + tuple(f"{a.name}.{n}" for a in rig.graph.accessories for n in a.bank.names)
+
+
 def run(args: argparse.Namespace) -> int:
     from ..live.output import parse_hostport
     from ..live.server import LiveServer, read_arkit_mapping
@@ -68,13 +82,21 @@ def run(args: argparse.Namespace) -> int:
         raise FacebankError("live: marker input needs a marker map: pass --map MAP.toml or a character file")
     listen = parse_hostport(args.listen or f"127.0.0.1:{_DEFAULT_PORT[args.input]}", what="--listen")
     vmc = None if args.no_vmc else parse_hostport(args.vmc, what="--vmc")
-    osc = parse_hostport(args.osc, what="--osc") if args.osc else vmc
-    out_bank = character.rig().bank if character is not None else bank
+    osc = None if args.no_osc else parse_hostport(args.osc, what="--osc")
+    if osc is not None and osc == vmc:
+        print(f"warning: --osc and --vmc are both {osc[0]}:{osc[1]}: the VMC receiver gets /facebank/weights too",
+              file=sys.stderr)
+    out_names = _out_names(character, bank)
     vmc_names = None
+    if args.arkit_keep and not args.arkit:
+        raise FacebankError("--arkit-keep: applies to --arkit (ARKit names over VMC); add --arkit")
     if args.arkit:
-        from ..names import to_arkit
+        from ..names import arkit_send_names
 
-        vmc_names = [to_arkit(n) or n for n in out_bank.names]
+        vmc_names, lost = arkit_send_names(out_names, keep_other=args.arkit_keep)
+        if lost:
+            print(f"note: --arkit: {len(lost)} shapes have no ARKit name and are not sent over VMC: "
+                  f"{', '.join(lost[:8])}{' ...' if len(lost) > 8 else ''} (--arkit-keep sends them by their names)")
     neutral = None
     if args.neutral_take:
         from ..formats import read_take
@@ -88,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
         neutral = neutral_pose(nt.select(list(names)), 0)[:, : (2 if args.two_d else 3)]
         if args.units is None and nt.units != "px":
             args.units = nt.units
-    arkit_matrix = read_arkit_mapping(args.arkit_map, out_bank.names) if args.arkit_map else None
+    arkit_matrix = (read_arkit_mapping(args.arkit_map, (character.rig().bank if character is not None else bank).names)
+                    if args.arkit_map else None)
 
     feed = None
     box: list = []  # the server, once built, answers the feed's client messages

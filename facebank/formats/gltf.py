@@ -3,7 +3,8 @@
 The export end of the offline path: the bank becomes one mesh whose morph targets are the expression
 deltas (names in ``mesh.extras.targetNames``, the convention Blender, three.js and Babylon read), the
 solved weights become one ``weights`` animation channel and the stabilised head pose a rotation +
-translation animation of the same node. glTF is in metres: positions are converted from the bank's
+translation animation of the same node; the animation's ``extras.facebank`` gives the take's ``fps`` and
+``frames`` (an importer sets its scene rate and range from them, so keys land on whole frames). glTF is in metres: positions are converted from the bank's
 units once, here. Everything is stored as float32, as glTF requires.
 
 The read end (``read_bank_gltf``) takes avatars from other tools as banks: every mesh with morph targets
@@ -349,7 +350,10 @@ def write_gltf(path: str | os.PathLike, bank: Bank, *, weights: np.ndarray | Non
     has_channel = ((w is not None and n > 0) or pose is not None or bool(rig_items)
                    or any(aw is not None and ab.n_expressions for (_, ab, _), aw in zip(accs, acc_w)))
     if animated and has_channel:
-        anim = g.Animation(name=f"{name}_take", samplers=[], channels=[])
+        hint: dict[str, Any] = {"frames": int(len(tt))}
+        if len(tt) > 1:  # the take's rate, so an importer can set its scene rate and range to whole frames
+            hint["fps"] = float(1.0 / np.median(np.diff(tt)))
+        anim = g.Animation(name=f"{name}_take", samplers=[], channels=[], extras={"facebank": hint})
         t_acc = blob.accessor(tt.astype(np.float32), "SCALAR", minmax=True, name="times")
 
         def channel(node: int, target_path: str, values: np.ndarray, kind: str) -> None:

@@ -10,14 +10,19 @@ allocates per shape.
   own datagram instead, for receivers that do not read bundles.
 * ``/facebank/confidence i frame, f seen, f residual, s held`` after each frame's weights: the share of
   markers seen, the marker residual (model units) and the expressions held (``;``-separated).
-* ``/facebank/weights i frame, d time, f w_0 ... f w_{N-1}``: every weight in the bank's order; ``time``
-  is the input frame's own time (the sender's clock), so a receiver can measure latency against it.
+* ``/facebank/weights i frame, d time, f w_0 ... f w_{N-1}`` (default 127.0.0.1:39541, its own port):
+  every weight in the bank's order; ``time`` is the input frame's own time (the sender's clock), so a
+  receiver can measure latency against it.
+* Live Link Face (``LiveLinkOutput``, Unreal's Live Link default port 11111): the phone app's packet
+  (``facebank.live.protocol.encode_livelink``): 52 ARKit weights in Apple's order, head yaw/pitch/roll
+  and the eyes' (from the eyeLook* weights), so Unreal receives facebank as if from an iPhone.
 
 Values go out as float32 (OSC ``f``).
 """
 
 from __future__ import annotations
 
+import math
 import socket
 import struct
 from typing import Sequence
@@ -26,7 +31,7 @@ import numpy as np
 
 from ..errors import FacebankError
 
-__all__ = ["VmcOutput", "WeightsOutput", "parse_hostport"]
+__all__ = ["VmcOutput", "WeightsOutput", "LiveLinkOutput", "parse_hostport", "WEIGHTS_PORT"]
 
 
 def parse_hostport(text: str, default_host: str = "127.0.0.1", *, what: str = "address") -> tuple[str, int]:
@@ -78,17 +83,27 @@ class VmcOutput(_Udp):
 
     Parameters
     ----------
-    names : sequence of N str
-        Blendshape names as the receiver knows them (``facebank.names.to_arkit`` for "perfect sync").
+    names : sequence of N str or None
+        The name each weight goes out under, as the receiver knows it (``facebank.names.arkit_send_names``
+        for "perfect sync"). None: the weight is not sent. A name given several times (``browInnerUp`` for
+        browInnerUp_L and _R) is sent once, its value combined by ``facebank.names.merge_matrix`` (the
+        mean): a receiver keeps one value per name.
     host, port : where to send (default 127.0.0.1:39539)
     bundle : bool
-        One bundle datagram a frame (default), or N + 1 datagrams.
+        One bundle datagram a frame (default), or one datagram per sent name + 1.
+
+    ``names`` (after the merge) holds the names sent, in order.
     """
 
-    def __init__(self, names: Sequence[str], host: str = "127.0.0.1", port: int = 39539, *,
+    def __init__(self, names: Sequence[str | None], host: str = "127.0.0.1", port: int = 39539, *,
                  bundle: bool = True) -> None:
+        from ..names import merge_matrix
+
         super().__init__(host, port)
-        self.names = tuple(names)
+        given = tuple(names)
+        self.names, m = merge_matrix(given)
+        identity = len(self.names) == len(given) and self.names == given
+        self._merge = None if identity else m
         self.bundle = bool(bundle)
         addr = _pad(b"/VMC/Ext/Blend/Val") + _pad(b",sf")
         msgs = [addr + _pad(n.encode("utf-8")) + b"\0\0\0\0" for n in self.names]
@@ -112,8 +127,8 @@ class VmcOutput(_Udp):
         self._vals = np.zeros(len(self.names), dtype=">f4")
 
     def send_weights(self, weights: np.ndarray) -> None:
-        """Send one frame: weights (N,) in ``names`` order."""
-        self._vals[:] = weights
+        """Send one frame: weights (N,) in the order of the ``names`` given."""
+        self._vals[:] = weights if self._merge is None else self._merge @ weights
         if self.bundle:
             self._u8[self._idx] = self._vals.view(np.uint8)
             self.send(self._packet)
@@ -125,10 +140,14 @@ class VmcOutput(_Udp):
             self.send(self._apply)
 
 
-class WeightsOutput(_Udp):
-    """``/facebank/weights i frame, d time, f * N`` to ``host:port``."""
+#: the default port of ``/facebank/weights``: its own, so a VMC receiver never gets both streams
+WEIGHTS_PORT = 39541
 
-    def __init__(self, n: int, host: str = "127.0.0.1", port: int = 39539) -> None:
+
+class WeightsOutput(_Udp):
+    """``/facebank/weights i frame, d time, f * N`` to ``host:port`` (default 127.0.0.1:39541)."""
+
+    def __init__(self, n: int, host: str = "127.0.0.1", port: int = WEIGHTS_PORT) -> None:
         super().__init__(host, port)
         head = _pad(b"/facebank/weights") + _pad(b",id" + b"f" * int(n))
         self._head = len(head)
@@ -148,3 +167,55 @@ class WeightsOutput(_Udp):
         marker residual (model units; NaN without markers) and the held expressions, ``;``-separated."""
         body = struct.pack(">iff", int(frame), float(seen), float(residual))
         self.send(self._CONF + body + _pad(";".join(held).encode()))
+
+
+class LiveLinkOutput(_Udp):
+    """Live Link Face packets to ``host:port`` (Unreal's Live Link Face source listens on 11111).
+
+    The packet ``--input livelink`` reads (``facebank.live.protocol``): version 6, device id, subject,
+    i32 frame, f32 sub-frame, i32 fps numerator, i32 denominator 1, u8 61, then 61 float32: the 52 ARKit
+    weights in Apple's order, head yaw, pitch, roll and both eyes' yaw, pitch, roll (radians; the eyes
+    are sent as 0: their motion is in the eyeLook* weights).
+
+    Parameters
+    ----------
+    names : sequence of N str
+        The published weights' names (the bank's); each ARKit name gets the mean of the names that map
+        onto it (``facebank.names.alias_matrix``: browInnerUp = mean of browInnerUp_L and _R); an ARKit
+        name no bank name drives is 0.
+    host, port : where to send
+    fps : int
+        The nominal rate written in the packet; a frame at time t (seconds) goes out as frame
+        floor(t * fps) + sub-frame, so the receiver's time (frame + sub) / fps is t.
+    subject : str
+        The Live Link subject name Unreal shows.
+    """
+
+    def __init__(self, names: Sequence[str], host: str = "127.0.0.1", port: int = 11111, *, fps: int = 60,
+                 subject: str = "facebank") -> None:
+        from ..names import alias_matrix, arkit_names
+        from .protocol import livelink_header
+
+        if isinstance(fps, bool) or int(fps) != fps or fps <= 0:
+            raise FacebankError(f"livelink output: fps must be a positive integer, got {fps!r}")
+        super().__init__(host, port)
+        self.fps = int(fps)
+        self._m = alias_matrix(list(names), list(arkit_names()))
+        self.unused = tuple(n for j, n in enumerate(names) if not self._m[:, j].any())
+        head = livelink_header(subject=subject)
+        self._at = len(head)
+        self._packet = bytearray(head + bytes(17 + 61 * 4))
+        struct.pack_into(">iiB", self._packet, self._at + 8, self.fps, 1, 61)
+        self._vals = np.frombuffer(self._packet, dtype=">f4", count=61, offset=self._at + 17)
+
+    def send_frame(self, time: float, weights: np.ndarray, head: np.ndarray | None = None) -> None:
+        """Send one frame: its time (seconds), the weights (N,) in ``names`` order and the head pose
+        (4, 4) or (3, 3) (its rotation part is sent; None: no rotation)."""
+        from .protocol import livelink_angles
+
+        x = float(time) * self.fps
+        frame = math.floor(x)
+        struct.pack_into(">if", self._packet, self._at, frame, x - frame)
+        self._vals[:52] = self._m @ weights
+        self._vals[52:55] = (0.0, 0.0, 0.0) if head is None else livelink_angles(np.asarray(head)[:3, :3])
+        self.send(self._packet)

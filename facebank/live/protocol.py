@@ -42,7 +42,7 @@ from ..names import arkit_names
 
 __all__ = ["MarkerFrame", "WeightFrame", "Control", "FacebankDecoder", "LiveLinkDecoder", "FaceCapDecoder",
            "make_decoder", "DROP_REASONS", "FACECAP_NAMES", "MAX_PACKET", "encode_osc", "encode_frame",
-           "encode_livelink", "osc_messages"]
+           "encode_livelink", "livelink_header", "livelink_angles", "osc_messages"]
 
 #: why a packet was dropped (keys of ``decoder.drops``)
 DROP_REASONS = ("oversized", "malformed", "foreign", "duplicate", "out_of_order", "unknown_marker")
@@ -221,8 +221,7 @@ def encode_livelink(frame: int, values, *, subframe: float = 0.0, fps: int = 60,
                     subject: str = "iPhone", version: int = 6) -> bytes:
     """A Live Link Face packet holding 61 values (52 weights, head and eye yaw/pitch/roll)."""
     v = np.asarray(values, dtype=">f4").ravel()
-    dev, sub = device.encode(), subject.encode()
-    return (struct.pack(">B", version) + struct.pack(">i", len(dev)) + dev + struct.pack(">i", len(sub)) + sub
+    return (livelink_header(device=device, subject=subject, version=version)
             + struct.pack(">ifiiB", frame, subframe, fps, 1, len(v)) + v.tobytes())
 
 
@@ -377,6 +376,24 @@ def _rot(yaw: float, pitch: float, roll: float) -> np.ndarray:
     rx = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
     rz = np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1]])
     return ry @ rx @ rz
+
+
+def livelink_angles(rotation: np.ndarray) -> tuple[float, float, float]:
+    """The inverse of ``_rot``: a rotation (3, 3) -> (yaw, pitch, roll), radians, R = Ry(yaw) Rx(pitch) Rz(roll).
+
+    Pitch is taken in [-pi/2, pi/2]; at +-pi/2 (the head looking straight up or down) yaw and roll are
+    one angle and roll carries it."""
+    r = np.asarray(rotation, dtype=np.float64)
+    pitch = math.asin(max(-1.0, min(1.0, -r[1, 2])))
+    if abs(r[1, 2]) < 1.0 - 1e-12:
+        return math.atan2(r[0, 2], r[2, 2]), pitch, math.atan2(r[1, 0], r[1, 1])
+    return 0.0, pitch, math.atan2(-r[0, 1], r[0, 0])
+
+
+def livelink_header(*, device: str = "facebank", subject: str = "facebank", version: int = 6) -> bytes:
+    """The fixed start of a Live Link Face packet: version, device id and subject name (length-prefixed)."""
+    dev, sub = device.encode(), subject.encode()
+    return struct.pack(">B", version) + struct.pack(">i", len(dev)) + dev + struct.pack(">i", len(sub)) + sub
 
 
 class LiveLinkDecoder(_Decoder):

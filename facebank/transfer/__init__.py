@@ -55,7 +55,7 @@ class TransferResult:
     repair : TriangleRepair or None
         Per expression, the target triangles flipped or collapsed by the solve where the template's are
         not, and how many of them the local repair left (``repair.success``: none); None when the
-        repair was turned off.
+        repair did not run (``transfer(repair=...)``).
     correspondence_seconds : float
         Seconds finding the correspondence (similarity, registration, location on the template).
     analysis_seconds : float
@@ -96,7 +96,7 @@ def _target_mesh(target, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray
 def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[int]] | None = None,
              rigid: str | Sequence[Sequence[int]] = "auto", contacts: bool = True,
              region: np.ndarray | None = None, anchor: float = 0.1,
-             registration: dict | None = None, repair: bool = True, collapse: float = 0.05,
+             registration: dict | None = None, repair: bool | None = None, collapse: float = 0.05,
              source: str | None = None, progress=None) -> TransferResult:
     """Carry every expression of ``template`` onto the ``target`` neutral.
 
@@ -119,10 +119,14 @@ def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[in
         Weight of the anchor term of ``deformation_transfer`` (dimensionless).
     registration : dict, optional
         Options of ``register_nonrigid`` (stiffness schedule, iterations...).
-    repair : bool
+    repair : bool, optional
         Re-solve, locally, the target triangles that an expression flips (normal turned past 90
         degrees) or collapses (area below ``collapse`` x the neutral's) where the template's own
-        expression does not; ``TransferResult.repair`` says what was done.
+        expression does not; ``TransferResult.repair`` says what was done. Default (None): on for a
+        target of the template's topology, off for another one, where a remesher's slivers make it
+        slow (ICT onto a decimated 26k head: ~500 triangles an expression, ~3 s each) and it is judged
+        against the template triangles near each target triangle rather than its own one; pass True
+        to have it there too.
     collapse : float
         The area fraction, in (0, 1), below which a triangle counts as collapsed.
     """
@@ -180,15 +184,16 @@ def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[in
         excl = np.concatenate([p.template for p in parts]) if parts else None
         cps = contact_pairs(x, stris, xi, corr, exclude=excl)
     t_analysis = time.perf_counter() - t0
+    do_repair = corr.same_topology if repair is None else bool(repair)
     d_al, timing, rep = deformation_transfer(x, stris, xi, corr, ttris, rigid=parts, contacts=cps, anchor=anchor,
-                                             repair=repair, collapse=collapse, progress=progress)
+                                             repair=do_repair, collapse=collapse, progress=progress)
     deltas = corr.to_target_frame(d_al)
     bank = Bank(names=template.names, neutral=y, deltas=deltas, face_sizes=sizes, face_vertices=fverts,
                 lo=template.lo, hi=template.hi, rest=template.rest, uvs=uvs,
                 source=source or f"transfer of {template.source}")
     return TransferResult(bank=bank, correspondence=corr, rigid=tuple(parts), contacts=cps, timing=timing,
                           correspondence_seconds=t_corr, analysis_seconds=t_analysis,
-                          repair=rep if repair else None)
+                          repair=rep if do_repair else None)
 
 
 def _named_rigid(parts: list[np.ndarray], corr: Correspondence, ttris: np.ndarray) -> list[RigidPart]:

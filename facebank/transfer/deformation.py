@@ -4,7 +4,8 @@ Second stage of transfer, after ``correspondence``. For every expression the tar
 (Vt, 3) solve one sparse SPD system whose matrix depends only on the target neutral, so it is factorised
 once and reused for every expression (Sumner & Popovic 2004, in the gradient-domain form of Botsch et
 al. 2006). Rigid parts (eyeballs, teeth) are moved by the template part's rigid motion; contact pairs
-across openings (eyelids, lips) keep the template's open/closed state. Float64, template frame.
+across openings (eyelids, lips) keep the template's open/closed state; triangles an expression flips or
+collapses where the template's does not are re-solved locally (``_repair``). Float64, template frame.
 """
 
 from __future__ import annotations
@@ -298,6 +299,22 @@ class _TriangleCheck:
         return ok & (flips | collapses)
 
 
+def _reference_near(ref_cos, ref_ratio, pos_in_used, stris, near_s, ttris):
+    """For a target of another topology: the template's worst (cos, area ratio) near each target
+    triangle, over the template triangle under it and those around the template points its corners stand
+    on (``near_s`` (Vt, Vs): the pattern of the vertex map). A target triangle straddling a fold the
+    template makes is no worse than the template there, even where its own template triangle is fine."""
+    nv = near_s.shape[1]
+    out = []
+    for r in (ref_cos, ref_ratio):
+        top = float(r.max()) + 1.0
+        per_v = np.full(nv, top)
+        np.minimum.at(per_v, stris.ravel(), np.repeat(r, 3))
+        per_t = top - np.asarray(near_s.multiply((top - per_v)[None, :]).max(axis=1).toarray()).ravel()
+        out.append(np.minimum(r[pos_in_used], per_t[ttris].min(axis=1)))
+    return out
+
+
 def _repair(d, y, g, area, jac, bt, x, xi, stris, bad0, check, ref_cos, ref_ratio, ring_adj, tri_of_vertex,
             w_anchor, mass, dhat, *, rings: int = 2, max_rounds: int = 12):
     """Re-solve the deformation locally around the ``bad0`` target triangles until none is flipped or
@@ -348,8 +365,11 @@ def _repair(d, y, g, area, jac, bt, x, xi, stris, bad0, check, ref_cos, ref_rati
         gpp = gp[:, pv]
         rhs_t = b.reshape(-1, 3) - gp[:, ~inside] @ d[~inside]
         wr = sp.diags(np.repeat(w, 3))
-        kp = (gpp.T @ wr @ gpp + sp.diags(w_anchor * mass[pv])).tocsr()
-        rhs = gpp.T @ (wr @ rhs_t) + (w_anchor * mass[pv])[:, None] * dhat[pv]
+        # a vertex whose triangles are all degenerate (a remesher's) is held by its anchor alone: a floor
+        # on its mass keeps the patch system well posed next to the boosted terms
+        wm = w_anchor * np.maximum(mass[pv], 1e-2 * med)
+        kp = (gpp.T @ wr @ gpp + sp.diags(wm)).tocsr()
+        rhs = gpp.T @ (wr @ rhs_t) + wm[:, None] * dhat[pv]
         # the flagged triangles' normals, linearised at the current solution: n_r . n'(D) >= goal
         p = y + d
         tv = check.tris[ft_]
@@ -487,6 +507,9 @@ def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, d
         tri_of_vertex = sp.csr_matrix((np.ones(3 * nf), (tris.ravel(), np.repeat(np.arange(nf), 3))),
                                       shape=(vt, nf))
         ring_adj = _ring_neighbours(vt, tris, 1)
+        if not corr.same_topology:
+            near_s = corr.vertex_map.tocsr(copy=True)
+            near_s.data[:] = 1.0
         timing.repair += time.perf_counter() - t3
     for ei in range(n_expr):
         te = time.perf_counter()
@@ -526,7 +549,10 @@ def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, d
         if repair:
             t3 = time.perf_counter()
             ref_cos, ref_ratio = check_s.measure(x + xi)
-            ref_cos, ref_ratio = ref_cos[pos_in_used], ref_ratio[pos_in_used]
+            if corr.same_topology:
+                ref_cos, ref_ratio = ref_cos[pos_in_used], ref_ratio[pos_in_used]
+            else:
+                ref_cos, ref_ratio = _reference_near(ref_cos, ref_ratio, pos_in_used, rest_frame_tris, near_s, tris)
             cos, ratio = check_t.measure(y + d)
             bad = check_t.bad(cos, ratio, check_t.ok, ref_cos, ref_ratio)
             flagged[ei] = int(bad.sum())

@@ -1,0 +1,143 @@
+"""Live outputs a receiver can trust: one value per ARKit name over VMC, /facebank/weights on its own
+port, and Live Link Face packets read back by facebank's own Live Link reader, every value checked."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+from pythonosc.osc_bundle import OscBundle
+from scipy.spatial.transform import Rotation
+
+from facebank.cli import build_parser
+from facebank.errors import FacebankError
+from facebank.live.output import WEIGHTS_PORT, LiveLinkOutput, VmcOutput
+from facebank.live.protocol import LiveLinkDecoder, _rot, livelink_angles
+from facebank.live.server import LiveServer
+from facebank.names import arkit_names, arkit_send_names, merge_matrix
+from test_live_server import Receiver, small_bank
+
+NAMES = ("browInnerUp_L", "browInnerUp_R", "cheekPuff_L", "cheekRaiser_L", "eyeBlink_L", "jawOpen",
+         "mouthSmile_R", "cheekRaiser_R")
+
+
+def test_arkit_send_names_and_merge_rule():
+    send, lost = arkit_send_names(NAMES)
+    assert send == ("browInnerUp", "browInnerUp", "cheekPuff", None, "eyeBlinkLeft", "jawOpen",
+                    "mouthSmileRight", None)
+    assert lost == ("cheekRaiser_L", "cheekRaiser_R")
+    out, m = merge_matrix(send)
+    assert out == ("browInnerUp", "cheekPuff", "eyeBlinkLeft", "jawOpen", "mouthSmileRight")
+    w = np.array([0.2, 0.6, 0.8, 0.9, 0.3, 0.4, 0.5, 0.7])
+    # browInnerUp: the mean of both sides; cheekPuff: one side only, half of it (as the weights files)
+    np.testing.assert_allclose(m @ w, [0.4, 0.4, 0.3, 0.4, 0.5])
+    keep, none_lost = arkit_send_names(NAMES, keep_other=True)
+    assert none_lost == () and keep[3] == "cheekRaiser_L" and keep[7] == "cheekRaiser_R"
+    # two inputs under one plain name give their mean, never the last one
+    out, m = merge_matrix(["a", "b", "a", None])
+    assert out == ("a", "b")
+    np.testing.assert_allclose(m @ [1.0, 2.0, 3.0, 9.0], [2.0, 2.0])
+
+
+def _vmc_values(r: Receiver) -> dict:
+    msgs = list(OscBundle(r.sock.recv(65536)))
+    assert msgs[-1].address == "/VMC/Ext/Blend/Apply"
+    names = [m.params[0] for m in msgs[:-1]]
+    assert len(names) == len(set(names)), f"a name sent twice: {names}"
+    return {m.params[0]: m.params[1] for m in msgs[:-1]}
+
+
+@pytest.mark.parametrize("bundle", [True, False])
+def test_vmc_sends_one_value_per_arkit_name(bundle):
+    r = Receiver()
+    out = VmcOutput(arkit_send_names(NAMES)[0], *r.address, bundle=bundle)
+    out.send_weights(np.array([0.2, 0.6, 0.8, 0.9, 0.3, 0.4, 0.5, 0.7]))
+    if bundle:
+        got = _vmc_values(r)
+    else:
+        from pythonosc.osc_message import OscMessage
+
+        msgs = [OscMessage(r.sock.recv(1024)) for _ in range(6)]
+        assert msgs[-1].address == "/VMC/Ext/Blend/Apply"
+        got = {m.params[0]: m.params[1] for m in msgs[:-1]}
+    assert list(got) == ["browInnerUp", "cheekPuff", "eyeBlinkLeft", "jawOpen", "mouthSmileRight"]
+    np.testing.assert_allclose(list(got.values()), [0.4, 0.4, 0.3, 0.4, 0.5], atol=1e-7)
+    r.close()
+    out.close()
+
+
+def test_live_defaults_keep_the_streams_apart():
+    args = build_parser().parse_args(["live", "bank"])
+    assert args.vmc == "127.0.0.1:39539" and args.osc == f"127.0.0.1:{WEIGHTS_PORT}"
+    assert WEIGHTS_PORT != 39539 and not args.no_osc
+
+
+def test_livelink_angles_invert_the_reader():
+    rng = np.random.default_rng(5)
+    for yaw, pitch, roll in rng.uniform([-3, -1.5, -3], [3, 1.5, 3], (50, 3)):
+        got = livelink_angles(_rot(yaw, pitch, roll))
+        np.testing.assert_allclose(got, (yaw, pitch, roll), atol=1e-9)
+
+
+def _recv_socket():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(10.0)
+    return s
+
+
+def test_livelink_output_round_trips_through_the_reader():
+    """Every one of the 61 values: 52 ARKit weights (L/R pairs merged by the mean), head yaw, pitch and
+    roll (the reader's head rotation equals the one sent), eyes 0; the frame time comes back."""
+    rx = _recv_socket()
+    out = LiveLinkOutput(NAMES, *rx.getsockname(), fps=60, subject="face1")
+    assert out.unused == ("cheekRaiser_L", "cheekRaiser_R")
+    dec = LiveLinkDecoder()
+    ark = arkit_names()
+    rng = np.random.default_rng(2)
+    for k in range(5):
+        t = 0.5 + k / 60.0 + 0.003 * k
+        w = rng.random(len(NAMES))
+        head = np.eye(4)
+        head[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.3, size=3)).as_matrix()
+        out.send_frame(t, w, head)
+        data = rx.recv(65536)
+        (fr,) = dec.decode(data, 0.0)
+        assert fr.time == pytest.approx(t, abs=1e-6)
+        expect = np.zeros(52)
+        expect[ark.index("browInnerUp")] = (w[0] + w[1]) / 2
+        expect[ark.index("cheekPuff")] = w[2] / 2
+        expect[ark.index("eyeBlinkLeft")] = w[4]
+        expect[ark.index("jawOpen")] = w[5]
+        expect[ark.index("mouthSmileRight")] = w[6]
+        np.testing.assert_allclose(fr.weights, expect, atol=1e-7)
+        np.testing.assert_allclose(fr.head[:3, :3], head[:3, :3], atol=1e-6)
+        raw = np.frombuffer(data, ">f4", count=61, offset=len(data) - 61 * 4)
+        np.testing.assert_array_equal(raw[55:], 0.0)
+    out.send_frame(1.0, np.zeros(len(NAMES)), None)
+    (fr,) = dec.decode(rx.recv(65536), 0.0)
+    np.testing.assert_allclose(fr.head[:3, :3], np.eye(3), atol=1e-12)
+    assert sum(dec.drops.values()) == 0
+    rx.close()
+    out.close()
+    with pytest.raises(FacebankError, match="livelink output: fps must be a positive integer, got 0"):
+        LiveLinkOutput(NAMES, fps=0)
+
+
+def test_livelink_output_drives_a_live_server_as_a_phone():
+    """facebank -> Live Link packets -> ``LiveServer(input="livelink")`` -> /facebank/weights: the bank's
+    weights come back (browInnerUp_L alone: ARKit browInnerUp is half of it, and drives it back as such)."""
+    bank = small_bank()
+    r = Receiver()
+    srv = LiveServer(bank, None, input="livelink", listen=("127.0.0.1", 0), neutral_frames=1, vmc=None,
+                     osc=r.address)
+    with srv:
+        out = LiveLinkOutput(bank.names, *srv.address)
+        w = np.array([0.6, 0.3, 0.1, 0.8, 0.2, 0.5])
+        out.send_frame(0.25, w)
+        frame, t, got = r.weights()
+        out.close()
+    assert frame == 15 and t == pytest.approx(0.25, abs=1e-6)
+    np.testing.assert_allclose(got, [0.6, 0.3, 0.1, 0.8, 0.2, 0.25], atol=1e-6)
+    r.close()
