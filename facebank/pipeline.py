@@ -803,10 +803,9 @@ class FrameStream:
         """Gather frames for the neutral; True once it is set."""
         k = len(seen)
         complete = seen.all()
-        if not complete:
-            self._tries += 1
-            if not (self._tries >= NEUTRAL_WAIT and seen.sum() >= max(3, k // 2)):
-                return False
+        if not complete and not (self._tries >= NEUTRAL_WAIT and seen.sum() >= max(3, k // 2)):
+            self._tries += 1  # NEUTRAL_WAIT incomplete frames are waited for, then half a face will do
+            return False
         self._gather.append(np.where(seen[:, None], x, np.nan))
         if len(self._gather) < self.neutral_frames:
             return False

@@ -343,3 +343,27 @@ def test_cli_solve_onto_the_avatar(tmp_path, capsys):
     for n in ("jawOpen", "mouthSmileLeft", "viseme_aa"):
         np.testing.assert_allclose(w[:, names.index(n)], truth[:, bank.names.index(n)], atol=1e-3)
     assert errors(validate(glb)) == []
+
+
+def test_cli_head_node_reaches_the_avatar(tmp_path, capsys):
+    """``facebank export W --bank AVATAR.glb --head-node NAME``: the head motion (head.csv beside the
+    weights) lands on that node; a misspelt node is one clean error."""
+    from facebank.cli import main
+    from facebank.formats.headpose import write_head_csv
+
+    src = rich_avatar(tmp_path / "avatar.glb")
+    bank = _read_bank(src)
+    times, w, _ = _take(bank)
+    csv = export_take(tmp_path / "w", bank, w, times, formats=("csv",))["csv"]
+    pose = np.tile(np.eye(4), (len(times), 1, 1))
+    pose[:, 0, 3] = np.linspace(0, 1, len(times))
+    write_head_csv(csv.with_name("head.csv"), times, pose)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["export", str(csv), "--bank", str(src), "-o", str(tmp_path / "out"), "--head-node", "Neck"]) == 0
+        doc, _ = read_glb(tmp_path / "out" / "face.glb")
+        moved = {doc["nodes"][c["target"]["node"]]["name"] for c in doc["animations"][0]["channels"]
+                 if c["target"]["path"] in ("translation", "rotation")}
+        assert moved == {"Neck"}
+        assert main(["export", str(csv), "--bank", str(src), "-o", str(tmp_path / "o2"), "--head-node", "Nek"]) == 2
+    assert """no node named 'Nek' (did you mean "Neck"?)""" in capsys.readouterr().err

@@ -141,3 +141,33 @@ def test_livelink_output_drives_a_live_server_as_a_phone():
     assert frame == 15 and t == pytest.approx(0.25, abs=1e-6)
     np.testing.assert_allclose(got, [0.6, 0.3, 0.1, 0.8, 0.2, 0.25], atol=1e-6)
     r.close()
+
+
+def test_a_marker_session_feeds_live_link_through_the_server():
+    """`facebank live --livelink-out`: every solved frame goes out as a Live Link Face packet too, with
+    the published weights (merged onto ARKit names) and the head pose the stabilisation removed."""
+    from test_live_server import _sender, markers_for, small_map
+
+    from facebank.live.protocol import encode_frame
+
+    bank, mmap = small_bank(), small_map()
+    rx = _recv_socket()
+    out = LiveLinkOutput(bank.names, *rx.getsockname())
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None, osc=None, filter="none",
+                     outputs=[out])
+    w = np.zeros((2, bank.n_expressions))
+    w[1, bank.index("jawOpen")] = 0.5
+    pos = markers_for(bank, mmap, w)
+    dec = LiveLinkDecoder()
+    tx = _sender()
+    with srv:
+        got = []
+        for i in range(2):
+            tx.sendto(encode_frame(i, i / 60, pos[i]), srv.address)
+            (fr,) = dec.decode(rx.recv(65536), 0.0)
+            got.append(fr.weights)
+    ark = arkit_names()
+    assert got[0][ark.index("jawOpen")] == pytest.approx(0.0, abs=1e-6)
+    assert got[1][ark.index("jawOpen")] == pytest.approx(0.5, abs=1e-4)
+    rx.close()
+    tx.close()

@@ -23,7 +23,9 @@ def register(sub) -> None:
                    help="head motion to animate (default: head.csv beside WEIGHTS when present)")
     add_source_arguments(p)
     p.add_argument("-o", "--out", default="facebank-out/export", metavar="OUTDIR", help="output folder")
-    p.add_argument("--glb", action="store_true", help="the animated character as GLB (the default)")
+    p.add_argument("--glb", action="store_true", help="the animated character as GLB (the default; an avatar "
+                   "bank: the avatar itself with the animation added)")
+    p.add_argument("--head-node", metavar="NAME", help="avatar: the node (or neck bone) that carries the head motion")
     p.add_argument("--gltf", action="store_true", help="the animated character as .gltf + .bin")
     p.add_argument("--obj", action="store_true", help="a rebuilt OBJ per frame (see --obj-frames)")
     p.add_argument("--obj-frames", metavar="LIST", help="OBJ frames only, e.g. 0,10,20 or 0:100:5 (implies --obj)")
@@ -69,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     with staged_output(out) as stage:
         paths = export_take(stage, bank, w, times, head_pose=head, formats=formats, arkit=args.arkit,
                             obj_frames=frames, name=args.name, units=units, progress=True,
-                            rig=None if character is None else character.rig())
+                            rig=None if character is None else character.rig(), head_node=args.head_node)
     print(f"exported {len(w)} frames x {bank.n_expressions} expressions from {args.weights}"
           + ("" if head is None else " with the head motion"))
     for label, p in final_paths(paths, stage, out).items():

@@ -27,6 +27,9 @@ def register(sub) -> None:
     p.add_argument("--osc", default="127.0.0.1:39541", metavar="HOST:PORT",
                    help="receiver of /facebank/weights, on its own port (default 127.0.0.1:39541)")
     p.add_argument("--no-osc", action="store_true", help="send no /facebank/weights")
+    p.add_argument("--livelink-out", metavar="HOST:PORT",
+                   help="also send Live Link Face packets (52 ARKit weights + head rotation) to Unreal's Live Link, "
+                        "e.g. 127.0.0.1:11111")
     p.add_argument("--arkit", action="store_true",
                    help="send ARKit names over VMC (\"perfect sync\"): one value per ARKit name (L/R pairs ARKit "
                         "merges, browInnerUp and cheekPuff, as their mean); shapes without an ARKit name are left out")
@@ -139,10 +142,20 @@ def run(args: argparse.Namespace) -> int:
 
     base = character.options() if character is not None else SolveOptions(causal="kalman")
     options = base.override(l1=args.l1, rigid=args.rigid, hold=args.hold)
+    outputs = []
+    if args.livelink_out:
+        from ..live.output import LiveLinkOutput
+
+        host, port = parse_hostport(args.livelink_out, what="--livelink-out")
+        out_names = (character.rig().bank.names if character is not None else bank.names)
+        if character is not None:
+            out_names = out_names + tuple(f"{a.name}.{n}" for a in character.rig().graph.accessories
+                                          for n in a.bank.names)
+        outputs.append(LiveLinkOutput(out_names, host, port, fps=int(args.rate) if args.rate else 60))
     interactive = sys.stderr.isatty()
     server = LiveServer(bank, mmap, character=character, input=args.input, listen=listen,
                         dims=2 if args.two_d else 3, units=args.units, vmc=vmc, osc=osc, vmc_names=vmc_names,
-                        feed=feed, options=options, filter=args.filter, max_gap=args.max_gap, neutral=neutral,
+                        feed=feed, outputs=outputs, options=options, filter=args.filter, max_gap=args.max_gap, neutral=neutral,
                         neutral_frames=args.neutral_frames, smoothness=args.smooth, arkit_matrix=arkit_matrix, status=not args.quiet,
                         status_interval=0.5 if interactive else 5.0, rate=args.rate, realtime=args.realtime)
     box.append(server)
@@ -179,6 +192,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"VMC: {vmc[0]}:{vmc[1]} (/VMC/Ext/Blend/Val + /VMC/Ext/Blend/Apply)")
         if osc:
             print(f"/facebank/weights: {osc[0]}:{osc[1]}")
+        if args.livelink_out:
+            print(f"Live Link Face: {args.livelink_out}")
         if viewer is not None:
             print(f"viewer: {viewer.url} (WebSocket feed {viewer.feed.url})")
         elif feed is not None:

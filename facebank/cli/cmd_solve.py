@@ -21,7 +21,9 @@ def register(sub) -> None:
     add_solve_options(p)
     p.add_argument("--obj", action="store_true", help="also write a rebuilt OBJ for every frame")
     p.add_argument("--obj-frames", metavar="LIST", help="write rebuilt OBJs for these frames only, e.g. 0,10,20 or 0:100:5")
-    p.add_argument("--glb", action="store_true", help="also write the animated character as GLB")
+    p.add_argument("--glb", action="store_true", help="also write the animated character as GLB (for an avatar "
+                   "bank: the avatar itself, unchanged, with the animation added)")
+    p.add_argument("--head-node", metavar="NAME", help="avatar: the node (or neck bone) that carries the head motion")
     p.add_argument("--arkit", action="store_true", help="write ARKit-52 names in the weights files")
     p.add_argument("--report", action="store_true", help="also write plots and a summary of the solve")
     p.add_argument("--units", help="units of a CSV take that does not declare them")
@@ -74,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         paths = export_take(stage, face, res.weights, res.times, head_pose=model_head_pose(res, face),
                             formats=formats, rig=pipe.rig, rig_out=res.rig, confidence=res.confidence,
                             arkit=args.arkit, obj_frames=frames or None, stem="character", units=pipe.units,
-                            progress=len(frames) > 10)
+                            progress=len(frames) > 10, head_node=args.head_node)
         if args.report:
             from ..report import write_report
 

@@ -187,6 +187,9 @@ class LiveServer:
         The browser feed (started by the caller); frames are offered at most ``feed_hz`` times a second.
     recorder : Recorder, optional
         Records every solved frame.
+    outputs : sequence of objects with ``send_frame(time, weights (N_out,), head (4, 4) or None)`` and
+        ``close()``, optional
+        Further outputs fed every published frame (``LiveLinkOutput`` for Unreal's Live Link).
     options : SolveOptions, optional
         The run's options (default: the character's, else ``SolveOptions(causal="kalman")``); ``filter``,
         ``max_gap``, ``filter_options`` and ``smoothness``, when given, are laid over them.
@@ -209,7 +212,7 @@ class LiveServer:
                  input: Input = "facebank", listen: tuple[str, int] = ("127.0.0.1", 9000), dims: int = 3,
                  units: str | None = None, vmc: tuple[str, int] | None = ("127.0.0.1", 39539),
                  osc: tuple[str, int] | None = None, vmc_names: Sequence[str] | None = None,
-                 feed=None, feed_hz: float = 60.0, recorder=None, options=None,
+                 feed=None, feed_hz: float = 60.0, recorder=None, outputs: Sequence = (), options=None,
                  filter: str | None = None, max_gap: int | None = None, filter_options: dict | None = None,
                  neutral: np.ndarray | None = None, neutral_frames: int = NEUTRAL_FRAMES,
                  smoothness: float | None = None, arkit_matrix: np.ndarray | None = None, status=False,
@@ -282,6 +285,7 @@ class LiveServer:
         self.vmc_names = tuple(vmc_names) if vmc_names is not None else self.out_names
         self.vmc = VmcOutput(self.vmc_names, *vmc) if vmc else None
         self.osc = WeightsOutput(len(self.out_names), *osc) if osc else None
+        self.outputs = tuple(outputs)
         self.feed = feed
         self._feed_dt = 1.0 / feed_hz if feed_hz > 0 else 0.0
         self._feed_next = 0.0
@@ -410,7 +414,7 @@ class LiveServer:
             self._sock.close()
         except OSError:
             pass
-        for out in (self.vmc, self.osc):
+        for out in (self.vmc, self.osc, *self.outputs):
             if out is not None:
                 out.close()
 
@@ -558,6 +562,8 @@ class LiveServer:
                 self.osc.send_confidence(fr.frame, res.seen, res.residual, res.held)
         if self.vmc is not None:
             self.vmc.send_weights(w)
+        for out in self.outputs:
+            out.send_frame(fr.time, w, head)
         if self.recorder is not None:
             self.recorder.append_frame(fr.frame, self.recorder.now(), fr.time, raw, w, head)
         if self.feed is not None:
