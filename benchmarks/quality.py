@@ -7,7 +7,7 @@ train Eyebrows -> test Cheeks):
    marker bound to its closest face-surface point (``register.register_take``);
 2. per-marker motion ratios fitted on the training take (``calibrate.fit_ratios``);
 3. the test take: stabilised, 6 Hz zero-phase low-pass, its own density neutral, displacements carried
-   by s Q (``calibrate.protocol_displacements``), solved with the L1 prior and six rigid nuisance
+   by s Q (``FramePipeline.prepare``), solved with the L1 prior and six rigid nuisance
    columns (``calibrate.prior_solve``; ``facebank.Solver`` once it has ``l1``/``rigid``).
 
 The peer in the same run is the shipped example as it was before (warped, snapped registration,

@@ -267,38 +267,23 @@ def ratio_vector(marker_map: MarkerMap, names: Sequence[str] | None = None) -> n
     return out
 
 
-def protocol_displacements(marker_map: MarkerMap, take: Take, *, lowpass_hz: float | None = 6.0,
-                           neutral: str = "density", bandwidth_mm: float = 3.0, frame: int = 0
-                           ) -> tuple[np.ndarray, np.ndarray, Take, np.ndarray | None]:
-    """A take's marker displacements as the protocol forms them, for the map's markers the take has.
+def protocol_displacements(bank: Bank, marker_map: MarkerMap, take: Take, *, lowpass_hz: float | None = 6.0,
+                           neutral: str = "density", bandwidth_mm: float = 3.0, frame: int = 0):
+    """A take's marker displacements as the solve forms them: the one frame pipeline's front half
+    (``FramePipeline.prepare``: units -> stabilise on the map's ``[stabilise] markers`` -> zero-phase
+    low-pass -> neutral -> e_k(t) = L (x_k(t) - n_k), L this take's head frame aligned to the
+    registration's). Returns the pipeline's ``Prepared`` (``displacements`` (T, K, 3) in map order, model
+    units, NaN where missing; ``take``, ``neutral``, ``linear``, ``head_pose``)."""
+    from .options import SolveOptions
+    from .pipeline import FramePipeline
 
-    Units -> stabilise on the map's ``[stabilise] markers`` -> zero-phase low-pass -> neutral
-    (``neutral.estimate_neutral``) -> e_k(t) = L (x_k(t) - n_k), with L = ``register.take_linear``
-    (s Q: the registration's scale, this take's head frame aligned to the registration's).
-
-    Returns
-    -------
-    E : ndarray of shape (T, K, 3), model units, NaN where missing
-    linear : ndarray of shape (3, 3)
-    prepared : Take, the stabilised, filtered take (map units) with the K markers in map order
-    poses : ndarray of shape (T, 4, 4) or None, the removed head motion
-    """
-    from .neutral import estimate_neutral
-    from .register import prepare_take, take_linear
-
-    extra = marker_map.extra or {}
-    stable = (extra.get("stabilise") or {}).get("markers") if isinstance(extra.get("stabilise"), Mapping) else None
     if take.dims != 3:
         raise FacebankError(f"{take.source}: calibration needs 3D markers, the take has D = {take.dims}")
-    present = [n for n in marker_map.names if n in take.names]
-    if not present:
-        raise FacebankError(f"{take.source}: none of the map's markers are in the take")
-    prepared, poses = prepare_take(take, units=marker_map.units, stable=stable, lowpass_hz=lowpass_hz)
-    prepared = prepared.select(present)
-    n0 = estimate_neutral(prepared, method=neutral, bandwidth=bandwidth_mm, frame=frame)  # type: ignore[arg-type]
-    L = take_linear(marker_map, prepared.names, n0)
-    E = (prepared.positions.astype(np.float64) - n0[None]) @ L.T
-    return E, L, prepared, poses
+    opts = SolveOptions(lowpass_hz=lowpass_hz or None, neutral=frame, neutral_method=neutral,  # type: ignore[arg-type]
+                        neutral_bandwidth=bandwidth_mm, allow_partial=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # markers the take lacks are NaN rows here
+        return FramePipeline.from_map(bank, marker_map, options=opts).prepare(take)
 
 
 @dataclass(frozen=True, eq=False)
@@ -442,11 +427,9 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     # every take's displacements over the full marker list (absent markers: NaN rows)
     Es = []
     for take in takes:
-        E, _, prep, _ = protocol_displacements(marker_map, take, lowpass_hz=lowpass_hz, neutral=neutral,
-                                               bandwidth_mm=bandwidth_mm)
-        full = np.full((len(E), K, 3), np.nan)
-        for j, n in enumerate(prep.names):
-            full[:, names.index(n)] = E[:, j]
+        full = protocol_displacements(bank, marker_map, take, lowpass_hz=lowpass_hz, neutral=neutral,
+                                      bandwidth_mm=bandwidth_mm).displacements  # (T, K, 3), map order
+        E = full
         step = stride if stride is not None else (max(1, int(take.rate // (2.5 * lowpass_hz))) if lowpass_hz else 1)
         if int(step) != step or step < 1:
             raise FacebankError(f"fit_ratios: stride must be an integer >= 1, got {stride}")

@@ -38,7 +38,7 @@ from .errors import FacebankError
 from .options import SolveOptions
 from .take import Take
 
-__all__ = ["FramePipeline", "FrameStream", "TakeResult", "FrameResult", "Confidence", "neutral_pose",
+__all__ = ["FramePipeline", "FrameStream", "TakeResult", "FrameResult", "Prepared", "Confidence", "neutral_pose",
            "NEUTRAL_FRAMES"]
 
 #: complete frames whose per-marker median is the live neutral (one packet is never the neutral)
@@ -162,6 +162,23 @@ class TakeResult:
             a = a * self.binding.scales[None, :, None]
         fit = np.einsum("tn,nkd->tkd", self.weights, a)
         return np.linalg.norm(fit - self.face_displacements, axis=2)
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """A take made ready for the solve (``FramePipeline.prepare``): ``take`` the bound markers stabilised and
+    filtered in map units (NaN columns for absent ones), ``raw_take`` the present ones as read,
+    ``neutral`` (K, D), ``linear`` (D, D) or None, ``displacements`` (T, K, D) float64, ``head_pose``
+    (T, 4, 4) or None, ``missing`` and ``unused`` marker names."""
+
+    take: Take
+    raw_take: Take
+    neutral: np.ndarray
+    linear: np.ndarray | None
+    displacements: np.ndarray
+    head_pose: np.ndarray | None
+    missing: tuple[str, ...]
+    unused: tuple[str, ...]
 
 
 @dataclass(frozen=True, eq=False)
@@ -529,9 +546,10 @@ class FramePipeline:
         return rms, n / ok.shape[-1]
 
     # ---- offline
-    def take(self, take: Take, options: SolveOptions | None = None, *, progress: bool = False) -> TakeResult:
-        """Solve a whole take (see the module docstring for the stages); ``options`` default to the pipeline's."""
-        from .filter import add_noise, lowpass, smooth_weights
+    def prepare(self, take: Take, options: SolveOptions | None = None) -> Prepared:
+        """The front half of ``take``: units, coverage, stabilisation, low-pass, neutral, registration and the
+        real markers' displacements, everything the solve is given (calibration fits on this too)."""
+        from .filter import lowpass
         from .stabilise import stabilise as _stabilise
 
         opts = options or self.options
@@ -563,6 +581,18 @@ class FramePipeline:
         neutral = self._neutral(solved, opts, src)
         linear = self.linear_for(neutral, stable)
         e = self.displacements(solved.positions, neutral, linear=linear)
+        return Prepared(take=solved, raw_take=raw_take, neutral=neutral, linear=linear, displacements=e,
+                        head_pose=head, missing=missing, unused=tuple(n for n in take.names if n not in names))
+
+    def take(self, take: Take, options: SolveOptions | None = None, *, progress: bool = False) -> TakeResult:
+        """Solve a whole take (see the module docstring for the stages); ``options`` default to the pipeline's."""
+        from .filter import add_noise, smooth_weights
+
+        opts = options or self.options
+        src = take.source
+        prep = self.prepare(take, opts)
+        solved, e, neutral, linear = prep.take, prep.displacements, prep.neutral, prep.linear
+        take = solved
         E = self.solve_rows(e)
         stage = self._stage(opts)
         res, rfit = stage.take(E, progress=progress)
@@ -592,10 +622,10 @@ class FramePipeline:
         rig_out, face = self._rig(w, e)
         rms, seen = self._residual(w, e if rigid_motion is None else e - rigid_motion)
         conf = Confidence(seen=seen, residual=rms, held=held, names=stage.names)
-        unused = tuple(n for n in take.names if n not in names)
         return TakeResult(names=self.names, times=solved.times, weights=face, solve=res, solve_names=stage.names,
-                          binding=self.binding, take=solved, displacements=e, head_pose=head, missing=missing,
-                          unused=unused, raw_take=raw_take, linear=linear, rig=rig_out, confidence=conf,
+                          binding=self.binding, take=solved, displacements=e, head_pose=prep.head_pose,
+                          missing=prep.missing, unused=prep.unused, raw_take=prep.raw_take, linear=linear,
+                          rig=rig_out, confidence=conf,
                           neutral=neutral, options=opts, rigid_motion=rigid_motion, fit_bank=self.face_bank)
 
     def _check_coverage(self, src: str, take: Take, present: list, missing: tuple, opts: SolveOptions) -> None:

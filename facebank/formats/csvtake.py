@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import FacebankError
 from ..take import UNITS, Take
+from ._text import decode_text
 
 __all__ = ["read_csv_take", "write_csv_take"]
 
@@ -39,18 +40,6 @@ def _rate_value(text: str, path: Path) -> float:
     return rate
 
 
-def _decode(raw: bytes, path: Path) -> str:
-    """UTF-8 text; other bytes (an exporter's Latin-1 or cp1252 marker names) read as Latin-1, with a
-    warning, so that a name keeps its letters instead of a replacement character."""
-    try:
-        return raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        import warnings
-
-        warnings.warn(f"{path}: byte {exc.start} is not UTF-8; the file is read as Latin-1", stacklevel=3)
-        return raw.decode("latin-1")
-
-
 def read_csv_take(path: str | os.PathLike, *, units: str | None = None, rate: float | None = None) -> Take:
     """Read the facebank CSV take layout (see module docstring).
 
@@ -62,7 +51,7 @@ def read_csv_take(path: str | os.PathLike, *, units: str | None = None, rate: fl
         raw = path.read_bytes()
     except OSError as exc:
         raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
-    text = _decode(raw, path)
+    text = decode_text(raw, path)
     lines = text.splitlines()
     meta_units, meta_rate = None, None
     skipped = 0

@@ -22,6 +22,7 @@ import numpy as np
 
 from ..errors import FacebankError
 from ..take import UNITS, Take
+from ._text import decode_text
 
 __all__ = ["read_trc", "write_trc"]
 
@@ -45,18 +46,6 @@ def _header(path: Path, keys_line: str, vals_line: str) -> dict[str, str]:
     return dict(zip(keys, vals))
 
 
-def _decode(raw: bytes, path: Path) -> str:
-    """UTF-8 text; other bytes (an exporter's Latin-1 or cp1252 marker names) read as Latin-1, with a
-    warning, so that a name keeps its letters instead of a replacement character."""
-    try:
-        return raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        import warnings
-
-        warnings.warn(f"{path}: byte {exc.start} is not UTF-8; the file is read as Latin-1", stacklevel=3)
-        return raw.decode("latin-1")
-
-
 def read_trc(path: str | os.PathLike) -> Take:
     """Read a TRC file into a Take (positions in the file's units, gaps as NaN).
 
@@ -67,7 +56,7 @@ def read_trc(path: str | os.PathLike) -> Take:
         raw = path.read_bytes()
     except OSError as exc:
         raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
-    lines = _decode(raw, path).splitlines()
+    lines = decode_text(raw, path).splitlines()
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
         raise FacebankError(f"{path}: not a TRC file (expected a first line starting with 'PathFileType' "
                             "and at least 5 lines)")
