@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import lsq_linear
 
-from facebank import Bank, Binding, FacebankError
+from facebank import Binding, FacebankError
 from facebank.solve import RIGID_COLUMNS, Solver, rigid_columns
 
 RTOL = 1e-9  # objective, relative (the exactness bar)
@@ -293,13 +293,7 @@ def test_warm_start_equals_cold_with_terms():
         np.testing.assert_allclose(a.rigid, b.rigid, atol=1e-9)
 
 
-def tiny_bank(seed, V=40, N=6, sparsity=0.5):
-    rng = np.random.default_rng(seed)
-    neutral = rng.normal(size=(V, 3))
-    deltas = rng.normal(scale=0.3, size=(N, V, 3)) * (rng.random((N, V, 1)) > sparsity)
-    faces = np.array([[i, i + 1, i + 2] for i in range(V - 2)])
-    return Bank(names=tuple(f"e{j}" for j in range(N)), neutral=neutral, deltas=deltas,
-                face_sizes=np.full(len(faces), 3), face_vertices=faces.ravel())
+from test_solve import tiny_bank  # noqa: E402  (the same random bank as the plain solve's tests)
 
 
 @pytest.mark.parametrize("dims", [2, 3])
