@@ -234,7 +234,7 @@ def metrics(s: Solved, units: str = "cm") -> dict:
 
 def run_protocol(shared: Path, *, l1: float = L1, rigid: bool = True, prior_mm: float = 1.0,
                  bandwidth_mm: float = BANDWIDTH_MM, neutral: str = "density", calibrate: bool = True,
-                 verbose: bool = True, options=None, symmetric: bool = False):
+                 verbose: bool = True, options=None, symmetric: bool = False, pitch: bool = False):
     """Cross-validated protocol: {test take name: (metrics, Solved, trained map)}; the test take is solved
     with ``options`` (default: the example character's)."""
     ict, anim = shared / "ict-facekit", shared / "animface"
@@ -250,14 +250,15 @@ def run_protocol(shared: Path, *, l1: float = L1, rigid: bool = True, prior_mm: 
                             neutral_method=neutral)
         fit = fit_ratios(bank, reg.marker_map, takes[train], l1=l1, rigid=rigid, lowpass_hz=LOWPASS_HZ,
                          bandwidth_mm=bandwidth_mm, prior_mm=prior_mm, neutral=neutral,
-                         max_iter=60 if calibrate else 0, symmetric=symmetric)
+                         max_iter=60 if calibrate else 0, symmetric=symmetric, pitch=pitch)
         s = solve_protocol(bank, fit.marker_map, takes[test], options)
         m = metrics(s)
         if verbose:
             lo_r, hi_r = fit.ratios.min(), fit.ratios.max()
             print(f"  train {train} -> test {test}: registration surface RMS {reg.rms * 10:.2f} mm, "
                   f"ratios {lo_r:.2f}..{hi_r:.2f} in {len(fit.history)} alternations "
-                  f"({'converged' if fit.converged else 'not converged'}), {time.perf_counter() - t0:.1f} s")
+                  f"({'converged' if fit.converged else 'not converged'})"
+                  + (f", motion pitch {fit.pitch_deg:+.1f} deg" if pitch else "") + f", {time.perf_counter() - t0:.1f} s")
         out[test] = (m, s, fit.marker_map)
     return out
 
@@ -352,6 +353,8 @@ def main() -> None:
     ap.add_argument("--render", type=Path, metavar="DIR", help="write front-view PNGs of the key frames here")
     ap.add_argument("--symmetric", action="store_true",
                     help="mirror pairs of markers share one motion ratio (calibrate.fit_ratios symmetric=True)")
+    ap.add_argument("--pitch", action="store_true",
+                    help="calibration also fits the motion pitch (calibrate.fit_ratios pitch=True)")
     args = ap.parse_args()
     if args.baseline_map:
         anim = args.shared / "animface"
@@ -360,7 +363,7 @@ def main() -> None:
         _print(f"baseline ({args.baseline_map}: warped + snapped registration, gains, frame-0 neutral, plain solve)",
                base)
     print("protocol (registration + ratios fitted on the other take; density neutral; L1 + rigid solve)")
-    res = run_protocol(args.shared, symmetric=args.symmetric)
+    res = run_protocol(args.shared, symmetric=args.symmetric, pitch=args.pitch)
     _print("", {k: v[0] for k, v in res.items()})
     for take, (m, s, _) in res.items():
         lo_only, free = floor(s)

@@ -67,6 +67,11 @@ class Registration:
     neutral : dict of str -> ndarray of shape (3,), or None
         The registered neutral of each marker in model units (``[registration] neutral``): each take's
         head frame is aligned onto it (``take_linear``).
+    motion_pitch_deg : float
+        ``[registration] motion_pitch_deg``: a rotation of the performer's displacements about the model's
+        left-right (x) axis, in degrees, fitted by calibration (``calibrate.fit_ratios``): the direction
+        in which the performer's skin moves for a gesture differs from the character's by a pitch that the
+        landmark similarity does not see. Displacements only; the head frame (``linear``) keeps its own.
     fields : dict
         Any further keys the registration wrote (how it was made), kept as written.
     """
@@ -76,7 +81,15 @@ class Registration:
     rotation: np.ndarray | None = None
     translation: np.ndarray | None = None
     neutral: dict | None = None
+    motion_pitch_deg: float = 0.0
     fields: dict = field(default_factory=dict)
+
+    @property
+    def motion(self) -> np.ndarray | None:
+        """The displacement rotation (3, 3) of ``motion_pitch_deg`` about the model's x axis, None at 0."""
+        if not self.motion_pitch_deg:
+            return None
+        return pitch_rotation(self.motion_pitch_deg)
 
     def take_linear(self, names, neutral: np.ndarray, stable=()) -> np.ndarray:
         """The take-axes -> model-axes map (3, 3) for one take of the registered performer.
@@ -111,11 +124,20 @@ class Registration:
         if self.translation is not None:
             out["translation"] = np.round(self.translation, 9).tolist()
         out["linear"] = np.round(self.linear, 9).tolist()
+        if self.motion_pitch_deg:
+            out["motion_pitch_deg"] = round(float(self.motion_pitch_deg), 6)
         out.update(self.fields)
         if self.neutral:
             out["neutral"] = {n: np.round(v, 9).tolist() for n, v in self.neutral.items()}
         return out
 
+
+
+def pitch_rotation(degrees: float) -> np.ndarray:
+    """The rotation (3, 3) by ``degrees`` about the x axis (y toward z for a positive angle)."""
+    a = np.deg2rad(float(degrees))
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
 def _matrix(value: Any, shape: tuple, where: str) -> np.ndarray:
@@ -152,8 +174,13 @@ def parse_registration(t: Any, where: str) -> Registration:
         if not isinstance(nt, Mapping):
             raise FacebankError(f"{where}.neutral: expected a table of marker = [x, y, z], got {nt!r}")
         neutral = {str(k): _matrix(v, (3,), f"{where}.neutral.{k}") for k, v in nt.items()}
-    rest = {k: v for k, v in t.items() if k not in ("scale", "rotation", "translation", "linear", "neutral")}
-    return Registration(linear=lin, scale=float(scale), rotation=rot, translation=tr, neutral=neutral, fields=rest)
+    pitch = t.get("motion_pitch_deg", 0.0)
+    if isinstance(pitch, bool) or not isinstance(pitch, (int, float)) or not np.isfinite(pitch) or abs(pitch) > 45:
+        raise FacebankError(f"{where}.motion_pitch_deg: expected a number of degrees within [-45, 45], got {pitch!r}")
+    rest = {k: v for k, v in t.items()
+            if k not in ("scale", "rotation", "translation", "linear", "neutral", "motion_pitch_deg")}
+    return Registration(linear=lin, scale=float(scale), rotation=rot, translation=tr, neutral=neutral,
+                        motion_pitch_deg=float(pitch), fields=rest)
 
 
 def parse_stabilise(t: Any, where: str) -> tuple[str, ...]:

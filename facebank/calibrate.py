@@ -22,7 +22,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .bank import Bank
-from .binding import MarkerMap
+from .binding import MarkerMap, pitch_rotation
 from .errors import FacebankError
 from .take import Take, unit_scale
 
@@ -299,6 +299,8 @@ class Ratios:
     history : ndarray of shape (I, K), the ratios after each alternation
     objective : ndarray of shape (I,), the joint objective after each alternation
     converged : bool
+    pitch_deg : float, the map's motion pitch after the fit (``[registration] motion_pitch_deg``)
+    pitch_history : ndarray of shape (I,), the fitted increment after each alternation, degrees
     """
 
     marker_map: MarkerMap
@@ -307,6 +309,8 @@ class Ratios:
     history: np.ndarray
     objective: np.ndarray
     converged: bool
+    pitch_deg: float = 0.0
+    pitch_history: np.ndarray | None = None
 
 
 def with_ratios(marker_map: MarkerMap, ratios: Mapping[str, float], **record) -> MarkerMap:
@@ -357,7 +361,8 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
                rigid: bool = True, bounds: tuple[float, float] = (0.5, 2.0), prior_mm: float = 1.0,
                lowpass_hz: float | None = 6.0, neutral: str = "density", bandwidth_mm: float = 3.0,
                max_iter: int = 60, tol: float = 1e-3, stride: int | None = None,
-               fixed: Sequence[str] = (), symmetric: bool = False) -> Ratios:
+               fixed: Sequence[str] = (), symmetric: bool = False, pitch: bool = False,
+               max_pitch_deg: float = 30.0) -> Ratios:
     """Per-marker motion ratios m_k over training takes, by alternating exact solves.
 
     With a_k(t) = A_k w_t (the character's displacement of marker k's bound point, model units, A the
@@ -373,6 +378,20 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
        The prior acts as one extra observation per frame of ``prior_mm`` of motion matched at ratio 1:
        a marker whose bank motion is well above ``prior_mm`` is fitted by its data, one that barely
        moves stays near 1.
+    3. (``pitch``) theta: the rotation P of the performer's displacements about the model's left-right (x)
+       axis, e_t -> P e_t, in closed form: with f the model's fit diag(m) A w + R nu,
+       theta = atan2(sum w_k^2 (f_z e_y - f_y e_z), sum w_k^2 (f_y e_y + f_z e_z)), clipped to
+       ``max_pitch_deg``. The landmark similarity places the performer's face, but not the direction in
+       which its skin moves for a gesture (the character's cheeks rise up and forward, the performer's
+       straight up): one angle for the whole face, the only rotation that keeps the face's left-right
+       symmetry, so it carries from the training takes to any other take. Written as
+       ``[registration] motion_pitch_deg`` (added to the map's own); the head frame is untouched.
+       Measured on the shared takes (cross-trained, benchmarks/quality.py --pitch): fitted +20 deg on
+       EyebrowsMoCap and +15 deg on CheeksMoCap; on the other take the residual falls 1.614 -> 1.541 mm
+       (Cheeks) and 1.199 -> 1.109 mm (Eyebrows), but the frames with a weight at a bound rise
+       26.8% -> 40.0% and 24.6% -> 38.1%: once the directions agree, more of the performer's motion lands
+       on shapes the character cannot take as far (browInnerUp, mouthFrown, eyeSquint), which the ratios,
+       fitted on a take that does not exercise those markers, cannot scale. Off by default for that.
     Each step minimises the joint objective over its block, so the objective never increases; it stops
     when no ratio moves by more than ``tol``. The pull toward 1 is what fixes the scale shared by m and
     w (m -> c m, w -> w / c leaves the data term unchanged while the L1 term falls): a prior centred on
@@ -398,6 +417,8 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     lowpass_hz, neutral, bandwidth_mm : how displacements are formed (``protocol_displacements``).
     fixed : sequence of str
         Markers whose ratio stays 1.
+    pitch : bool
+        Fit the motion pitch (step 3); off by default (see step 3). ``max_pitch_deg`` bounds it.
     symmetric : bool
         Mirror pairs of markers (``mirror_groups`` of the bound points: Mouth_Lend/Mouth_Rend, ...) share
         one ratio, fitted from both sides' sums: how much skin moves per unit of the character's motion is
@@ -446,17 +467,22 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     groups = mirror_groups(pts) if symmetric else None
     if groups is not None and keep.any():  # a fixed marker pins its partner too
         keep = np.isin(groups, groups[keep])
+    if not (np.isfinite(max_pitch_deg) and 0 <= max_pitch_deg <= 45):
+        raise FacebankError(f"fit_ratios: max_pitch_deg must be within [0, 45], got {max_pitch_deg}")
     m = np.ones(K)
-    history, objective = [], []
+    theta = 0.0  # degrees, on top of the map's own motion pitch (already in E)
+    E0 = E.reshape(len(E), K, 3)
+    ok = valid.reshape(len(E), K, 3)
+    history, objective, pitches = [], [], []
     converged = False
     for _ in range(int(max_iter)):
+        e = E0 @ pitch_rotation(theta).T
+        Et = e.reshape(len(E), 3 * K)
         Am = A * np.repeat(m, 3)[:, None]
-        sol = prior_solve(Am, E, lo=bank.lo, hi=bank.hi, row_weights=rw, l1=l1,
+        sol = prior_solve(Am, Et, lo=bank.lo, hi=bank.hi, row_weights=rw, l1=l1,
                           rigid_points=pts if rigid else None)
         a = (sol.weights @ A.T).reshape(len(E), K, 3)
         rig = (sol.fit - sol.weights @ Am.T).reshape(len(E), K, 3)
-        e = E.reshape(len(E), K, 3)
-        ok = valid.reshape(len(E), K, 3)
         num = np.where(ok, a * (e - rig), 0.0).sum(axis=(0, 2))
         den = np.where(ok, a * a, 0.0).sum(axis=(0, 2))
         if groups is not None:  # a mirror pair shares one ratio: the block minimiser pools both sides' sums
@@ -471,16 +497,36 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         new[keep] = 1.0
         step = float(np.abs(new - m).max())
         m = new
+        if pitch:
+            f = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig, 0.0)
+            e0 = np.where(ok, E0, 0.0)
+            sin = (wk2 * (f[..., 2] * e0[..., 1] - f[..., 1] * e0[..., 2]).sum(axis=0)).sum()
+            cos = (wk2 * (f[..., 1] * e0[..., 1] + f[..., 2] * e0[..., 2]).sum(axis=0)).sum()
+            new_theta = float(np.clip(np.degrees(np.arctan2(sin, cos)), -max_pitch_deg, max_pitch_deg))
+            # a degree of pitch moves a 1 cm displacement by ~0.17 mm: compare it with tol like a ratio
+            step = max(step, abs(np.radians(new_theta - theta)))
+            theta = new_theta
+            e = E0 @ pitch_rotation(theta).T
         r = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig - e, 0.0)
         obj = float(((r ** 2).sum(axis=2) * wk2).sum() + l1 * np.abs(sol.weights).sum()
                     + (wk2 * gamma * (m - 1) ** 2).sum())
         history.append(m.copy())
         objective.append(obj)
+        pitches.append(theta)
         if step < tol:
             converged = True
             break
     out = with_ratios(marker_map, dict(zip(names, m)), l1=float(l1), rigid=bool(rigid),
                       bounds=[float(m_lo), float(m_hi)], prior_mm=float(prior_mm), symmetric=bool(symmetric),
-                      takes=[str(t.source).split("/")[-1] for t in takes], iterations=len(history))
+                      pitch=bool(pitch), takes=[str(t.source).split("/")[-1] for t in takes],
+                      iterations=len(history))
+    total = 0.0 if marker_map.registration is None else marker_map.registration.motion_pitch_deg
+    total += theta
+    if theta and marker_map.registration is not None:
+        from .register import with_tables
+
+        reg = dataclasses.replace(out.registration, motion_pitch_deg=float(total))
+        out = with_tables(out, {**out.extra, "registration": reg.to_dict()})
     return Ratios(marker_map=out, names=names, ratios=m, history=np.asarray(history),
-                  objective=np.asarray(objective), converged=converged)
+                  objective=np.asarray(objective), converged=converged, pitch_deg=float(total),
+                  pitch_history=np.asarray(pitches))

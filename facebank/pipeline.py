@@ -410,6 +410,8 @@ class FramePipeline:
         if linear is None and registration is not None:
             linear = registration.linear
         self.linear = None if linear is None else np.asarray(linear, dtype=np.float64)[:dims, :dims]
+        # calibration's rotation of the performer's displacements onto the character's (3D only)
+        self.motion = None if registration is None or dims != 3 else registration.motion
         self.registration = registration
         self.stable = tuple(stable)
         self.virtual = virtual
@@ -512,13 +514,16 @@ class FramePipeline:
 
     def displacements(self, positions: np.ndarray, neutral: np.ndarray, gains: np.ndarray | None = None,
                       linear: np.ndarray | None = None) -> np.ndarray:
-        """e = gain * (L (x - x_neutral)) for the real markers: (..., K, D) float64, NaN where missing.
+        """e = gain * (M L (x - x_neutral)) for the real markers: (..., K, D) float64, NaN where missing.
 
-        ``linear`` (D, D) defaults to the pipeline's (the registration's)."""
+        ``linear`` L (D, D) defaults to the pipeline's (the registration's); M is the registration's
+        motion rotation (``Registration.motion``), identity when calibration fitted none."""
         d = np.asarray(positions, dtype=np.float64) - neutral
         lin = self.linear if linear is None else linear
         if lin is not None:
             d = d @ lin.T
+        if self.motion is not None:
+            d = d @ self.motion.T
         g = self.binding.gains if gains is None else gains
         return d * g[:, : self.dims]
 

@@ -201,10 +201,12 @@ def test_prior_solve_errors():
         prior_solve(A, np.zeros((1, 6)), lo=np.zeros(2), hi=np.ones(2), l1=-1.0)
 
 
-def _performer(m_true, seed=0, mirror=False):
+def _performer(m_true, seed=0, mirror=False, pitch_deg=0.0):
     """A bank of 3 shapes over 10 moving vertices + 4 still skull vertices, a map bound to them, and a
     take of a performer whose markers move m_true times the character's, resting 60% of the time.
-    ``mirror``: vertices 9..13 are 4..8 mirrored across x = 0 (a symmetric marker layout)."""
+    ``mirror``: vertices 9..13 are 4..8 mirrored across x = 0 (a symmetric marker layout).
+    ``pitch_deg``: the performer's skin moves in directions turned by -pitch_deg about x from the
+    character's (the map needs motion_pitch_deg = pitch_deg to carry them back)."""
     rng = np.random.default_rng(seed)
     V = 14
     verts = rng.uniform(-5, 5, (V, 3))
@@ -228,6 +230,7 @@ def _performer(m_true, seed=0, mirror=False):
     w[on] = rng.uniform(0, 0.9, (on.sum(), 3)) * (rng.random((on.sum(), 3)) < 0.6)
     w[0] = 0.0  # frame 0 at rest: the known neutral
     disp = np.einsum("tn,nvd->tvd", w, deltas) * np.asarray(m_true)[None, :, None]
+    disp = disp @ Rotation.from_euler("x", -pitch_deg, degrees=True).as_matrix().T
     pos = verts[None] + disp
     head = Rotation.from_euler("xyz", rng.normal(0, 2, (T, 3)), degrees=True).as_matrix()
     pos = np.einsum("tij,tvj->tvi", head, pos) + rng.normal(0, 1, (T, 1, 3))  # head moves
@@ -302,3 +305,36 @@ def test_fit_ratios_symmetric_ties_mirror_pairs():
     assert np.all(np.diff(tied.objective) <= 1e-9 * tied.objective[0])
     pinned = fit_ratios(bank, mmap, take, symmetric=True, fixed=["m4"], **kw)
     assert pinned.ratios[4] == 1.0 and pinned.ratios[9] == 1.0 and pinned.ratios[5] != 1.0
+
+
+def test_fit_ratios_recovers_the_motion_pitch(tmp_path):
+    from facebank.formats.maptoml import read_map, write_map
+    from facebank.pipeline import FramePipeline
+
+    m_true = np.ones(14)
+    m_true[4:] = np.linspace(0.8, 1.4, 10)
+    bank, mmap, take = _performer(m_true, seed=5, pitch_deg=12.0)
+    kw = dict(l1=0.0, rigid=True, prior_mm=0.0, lowpass_hz=None, bounds=(0.5, 2.0), neutral="frame")
+    plain = fit_ratios(bank, mmap, take, **kw)
+    fit = fit_ratios(bank, mmap, take, pitch=True, **kw)
+    assert fit.converged and abs(fit.pitch_deg - 12.0) < 0.2, fit.pitch_deg
+    assert plain.pitch_deg == 0.0 and "motion_pitch_deg" not in plain.marker_map.extra["registration"]
+    r = fit.ratios[4:] / m_true[4:]
+    np.testing.assert_allclose(r / np.median(r), 1.0, atol=0.01)
+    assert np.all(np.diff(fit.objective) <= 1e-9 * fit.objective[0])  # the pitch step is a block descent too
+    assert fit.objective[-1] < 0.01 * plain.objective[-1]
+    # the map carries it (written, read back, applied by the pipeline to displacements only)
+    path = write_map(tmp_path / "m.toml", fit.marker_map)
+    back = read_map(path)
+    assert back.registration.motion_pitch_deg == pytest.approx(fit.pitch_deg, abs=1e-5)
+    res_fit = FramePipeline.from_map(bank, back).take(take)
+    res_plain = FramePipeline.from_map(bank, plain.marker_map).take(take)
+    assert np.nanmean(res_fit.marker_residuals()) < 0.2 * np.nanmean(res_plain.marker_residuals())
+    np.testing.assert_allclose(res_fit.linear, res_plain.linear)  # the head frame is not turned
+    # a second fit on the carrying map finds nothing more to turn
+    again = fit_ratios(bank, back, take, pitch=True, **kw)
+    assert abs(again.pitch_deg - fit.pitch_deg) < 0.05
+    bad = dict(back.extra)
+    bad["registration"] = {**bad["registration"], "motion_pitch_deg": 90}
+    with pytest.raises(FacebankError, match=r"registration.motion_pitch_deg: expected a number of degrees within \[-45, 45\]"):
+        MarkerMap(markers=back.markers, units="cm", source="m.toml", extra=bad)
