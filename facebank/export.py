@@ -17,11 +17,11 @@ from .bank import Bank
 from .errors import FacebankError
 
 __all__ = ["write_obj_sequence", "write_rig_obj_sequence", "rig_export_parts", "export_take", "write_confidence_csv",
-           "head_pose_in_model", "model_head_pose", "FORMATS"]
+           "head_pose_in_model", "model_head_pose", "require_formats", "FORMATS"]
 
-Format = Literal["csv", "json", "glb", "gltf", "obj"]
+Format = Literal["csv", "json", "glb", "gltf", "obj", "fbx", "usd", "usda"]
 #: The formats ``export_take`` writes.
-FORMATS: tuple[str, ...] = ("csv", "json", "glb", "gltf", "obj")
+FORMATS: tuple[str, ...] = ("csv", "json", "glb", "gltf", "obj", "fbx", "usd", "usda")
 
 
 def _weights(bank: Bank, weights, where: str = "weights") -> np.ndarray:
@@ -224,7 +224,10 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
         Rigid motion of the mesh per frame, bank units (``model_head_pose(result, bank)``, not the raw
         ``TakeResult.head_pose``, whose pivot is the tracker's origin); animates the glTF node and is
         written as ``head.csv`` so a re-export of edited weights keeps it.
-    formats : sequence of {"csv", "json", "glb", "gltf", "obj"}
+    formats : sequence of {"csv", "json", "glb", "gltf", "obj", "fbx", "usd", "usda"}
+        "fbx" through Blender (``facebank.formats.fbx``, the ``fbx`` extra), "usd" a binary ``.usdc`` and
+        "usda" a text ``.usda`` stage (``facebank.formats.usd``, the ``usd`` extra). These key whole
+        frames: a take off whole frames is resampled onto them, with a warning saying so.
     rig, rig_out : Rig and its RigOutput for the T frames, optional
         A character's accessories: their weights CSVs, their meshes in the glTF (accessory banks with
         morph targets, rigid items with a mesh as animated child nodes) and per-frame OBJs. With ``rig``
@@ -247,7 +250,8 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
 
     Returns
     -------
-    dict label -> path: "csv" ``weights.csv``, "json", "glb"/"gltf" ``<name>.glb``, "obj" the folder
+    dict label -> path: "csv" ``weights.csv``, "json", "glb"/"gltf" ``<name>.glb``, "fbx" ``<name>.fbx``,
+    "usd" ``<name>.usdc``, "usda" ``<name>.usda``, "obj" the folder
     ``obj/``, "head" ``head.csv``, "confidence" ``confidence.csv``, "csv <accessory>" per accessory bank;
     for a bank read from a glTF/GLB/VRM avatar, "glb" is the avatar itself with the take appended
     (``facebank.formats.avatar``) and "avatar json" ``<name>_animation.json`` the same animation keyed by
@@ -257,6 +261,7 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
     bad = [f for f in fmts if f not in FORMATS]
     if bad:
         raise FacebankError(f"formats: unknown format {bad[0]!r}, expected some of {', '.join(FORMATS)}")
+    require_formats(fmts)
     w = _weights(bank, weights)
     t = np.asarray(times, dtype=np.float64).reshape(-1)
     if t.shape != (len(w),):
@@ -315,12 +320,57 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
 
             paths[kind] = write_gltf(out / f"{stem or name}.{kind}", bank, weights=w, times=t, head_pose=head_pose,
                                      name=name, units=units, accessories=accessories, rigid=rigid)
+    paths.update(_export_interchange(out, fmts, bank, w, t, head_pose=head_pose, accessories=accessories,
+                                     rigid=rigid, name=name, stem=stem, units=units))
     if "obj" in fmts:
         if rig is not None:
             write_rig_obj_sequence(out / "obj", rig, rig_out, frames=obj_idx, progress=progress)
         else:
             write_obj_sequence(out / "obj", bank, w, frames=obj_idx, progress=progress)
         paths["obj"] = out / "obj"
+    return paths
+
+
+def require_formats(formats: Sequence[str]) -> None:
+    """Check that the optional writers of ``formats`` can run (Blender for "fbx", usd-core for "usd" and
+    "usda") before anything is solved or written; raises the one-line error naming the extra."""
+    if "fbx" in formats:
+        from .formats.fbx import blender_command
+
+        blender_command()
+    if "usd" in formats or "usda" in formats:
+        from .formats.usd import require_usd
+
+        require_usd()
+
+
+def _export_interchange(out: Path, fmts: list[str], bank: Bank, w: np.ndarray, t: np.ndarray, *, head_pose,
+                        accessories, rigid, name: str, stem: str | None, units: str) -> dict[str, Path]:
+    """FBX and USD (``<stem>.fbx``, ``.usdc``, ``.usda``): the character, its accessories and rigid items."""
+    kinds = [k for k in ("fbx", "usd", "usda") if k in fmts]
+    if not kinds:
+        return {}
+    from .formats.timing import frame_timing
+
+    timing = frame_timing(t)
+    if timing.resampled:
+        import warnings
+
+        warnings.warn(f"{'/'.join(k.upper() for k in kinds)}: {timing.note}", UserWarning, stacklevel=3)
+    base = stem or name
+    paths: dict[str, Path] = {}
+    if "usd" in kinds or "usda" in kinds:
+        from .formats.usd import write_usd
+
+        for kind, ext in (("usd", "usdc"), ("usda", "usda")):
+            if kind in kinds:
+                paths[kind] = write_usd(out / f"{base}.{ext}", bank, w, t, head_pose=head_pose,
+                                        accessories=accessories, rigid=rigid, name=name, units=units)
+    if "fbx" in kinds:
+        from .formats.fbx import write_fbx
+
+        paths["fbx"] = write_fbx(out / f"{base}.fbx", bank, w, t, head_pose=head_pose, accessories=accessories,
+                                 rigid=rigid, name=name, units=units)
     return paths
 
 

@@ -122,8 +122,8 @@ def test_export_take_arkit(tmp_path):
 def test_export_take_bad_arguments(tmp_path):
     bank = small_bank()
     times, w = take()
-    with pytest.raises(FacebankError, match=r"formats: unknown format 'fbx', expected some of csv, json"):
-        export_take(tmp_path, bank, w, times, formats=["csv", "fbx"])
+    with pytest.raises(FacebankError, match=r"formats: unknown format 'stl', expected some of csv, json"):
+        export_take(tmp_path, bank, w, times, formats=["csv", "stl"])
     with pytest.raises(FacebankError, match=r"weights: expected shape \(T, 4\) for the bank's 4 expressions"):
         export_take(tmp_path, bank, w[:, :3], times)
     with pytest.raises(FacebankError, match=r"times: expected 5 values \(one per frame\), got 4"):

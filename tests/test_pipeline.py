@@ -323,7 +323,7 @@ def test_outputs_are_checked_first_and_never_half_written(scene, tmp_path, capsy
     cases = [(["solve", str(char), str(take), "-o", str(f)], "exists and is not a folder"),
              (["export", str(take), "--bank", str(char), "-o", str(f)], "exists and is not a folder"),
              (["report", str(take), "-o", str(f)], "exists and is not a folder"),
-             (["replay", str(take), "-o", str(tmp_path / "r"), "--formats", "csv,fbx"], "--formats: unknown format 'fbx'"),
+             (["replay", str(take), "-o", str(tmp_path / "r"), "--formats", "csv,stl"], "--formats: unknown format 'stl'"),
              (["advise", str(char), "-k", "3", "-o", str(tmp_path)], "is a folder; expected a file name")]
     import os
     if os.geteuid() != 0:  # root may write anywhere

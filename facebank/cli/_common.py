@@ -158,6 +158,26 @@ def _temporal(text: str | None) -> tuple[float, float] | None:
 
 # ---------------------------------------------------------------------------------------------- outputs
 
+def add_interchange_arguments(p: argparse.ArgumentParser) -> None:
+    """``--fbx``, ``--usd``, ``--usda``: the character and the take for Maya/Unreal/Unity and USD pipelines."""
+    p.add_argument("--fbx", action="store_true",
+                   help="also write the character with its blend shapes and the take as FBX (through Blender: "
+                        "pip install 'facebank[fbx]', or FACEBANK_BLENDER_PYTHON)")
+    p.add_argument("--usd", action="store_true",
+                   help="also write a USD stage (.usdc): UsdSkel blend shapes and a SkelAnimation "
+                        "(pip install 'facebank[usd]')")
+    p.add_argument("--usda", action="store_true", help="the same USD stage as text (.usda)")
+
+
+def interchange_formats(args: argparse.Namespace) -> list[str]:
+    """The formats of ``--fbx/--usd/--usda``, checked before anything runs (a missing extra is named)."""
+    from ..export import require_formats
+
+    fmts = [f for f in ("fbx", "usd", "usda") if getattr(args, f, False)]
+    require_formats(fmts)
+    return fmts
+
+
 def check_output_dir(path: str | Path, what: str = "-o") -> Path:
     """The output folder, checked before anything runs: not a file, and creatable."""
     out = Path(path)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FacebankError
-from ._common import add_source_arguments, parse_frames
+from ._common import add_interchange_arguments, add_source_arguments, interchange_formats, parse_frames
 
 
 def register(sub) -> None:
@@ -27,6 +27,7 @@ def register(sub) -> None:
                    "bank: the avatar itself with the animation added)")
     p.add_argument("--head-node", metavar="NAME", help="avatar: the node (or neck bone) that carries the head motion")
     p.add_argument("--gltf", action="store_true", help="the animated character as .gltf + .bin")
+    add_interchange_arguments(p)
     p.add_argument("--obj", action="store_true", help="a rebuilt OBJ per frame (see --obj-frames)")
     p.add_argument("--obj-frames", metavar="LIST", help="OBJ frames only, e.g. 0,10,20 or 0:100:5 (implies --obj)")
     p.add_argument("--json", action="store_true", help="the weights as JSON")
@@ -49,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from ._common import check_output_dir, final_paths, load_face, staged_output
 
     out = check_output_dir(args.out)
+    interchange = interchange_formats(args)
     names, times, weights = read_weights(args.weights)
     bank, character = load_face(args.bank, args.neutral, args.mesh)
     w, dropped, undriven = conform_weights(names, weights, bank.names)
@@ -61,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     if undriven:
         print(f"warning: {len(undriven)} expressions have no column and stay at 0: {_some(undriven)}")
     head = _head(args, times)
-    formats = [f for f in ("csv", "json", "glb", "gltf") if getattr(args, f)]
+    formats = [f for f in ("csv", "json", "glb", "gltf") if getattr(args, f)] + interchange
     frames = parse_frames(args.obj_frames, len(w)) if args.obj_frames else None
     if args.obj or frames:
         formats.append("obj")

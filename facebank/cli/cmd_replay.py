@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from ._common import add_interchange_arguments
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -19,16 +21,18 @@ def register(sub) -> None:
                    help="a character file (repeatable)")
     p.add_argument("-o", "--out", default="facebank-replay", metavar="OUTDIR", help="output folder")
     p.add_argument("--edits", metavar="FILE", help="curve edits (TOML or JSON: [scale], [offset], [keys])")
-    p.add_argument("--formats", default="csv,glb", help="comma-separated: csv,json,glb,gltf,obj (default csv,glb)")
+    p.add_argument("--formats", default="csv,glb",
+                   help="comma-separated: csv,json,glb,gltf,obj,fbx,usd,usda (default csv,glb)")
+    add_interchange_arguments(p)
     p.add_argument("--resolve", action="store_true", help="solve again even if a cached solve matches")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from ..errors import FacebankError
-    from ..export import FORMATS
+    from ..export import FORMATS, require_formats
     from ..live.replay import replay
-    from ._common import check_output_dir
+    from ._common import check_output_dir, interchange_formats
 
     check_output_dir(args.out)
     formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
@@ -36,6 +40,8 @@ def run(args: argparse.Namespace) -> int:
     if bad or not formats:
         raise FacebankError(f"--formats: unknown format {bad[0]!r}" if bad else "--formats: none given"
                             f"; expected some of {', '.join(FORMATS)}")
+    formats = tuple(dict.fromkeys(formats + tuple(interchange_formats(args))))
+    require_formats(formats)  # a missing extra is named before anything is solved
     results = replay(args.session, args.character, args.out, edits=args.edits, formats=formats,
                      resolve=args.resolve)
     for name, paths in results.items():

@@ -7,8 +7,8 @@ import argparse
 import numpy as np
 
 from ..errors import FacebankError
-from ._common import (add_bank_arguments, add_solve_options, check_output_dir, final_paths, load_inputs,
-                      parse_frames, solve_options, staged_output)
+from ._common import (add_bank_arguments, add_interchange_arguments, add_solve_options, check_output_dir,
+                      final_paths, interchange_formats, load_inputs, parse_frames, solve_options, staged_output)
 
 
 def register(sub) -> None:
@@ -24,6 +24,7 @@ def register(sub) -> None:
     p.add_argument("--glb", action="store_true", help="also write the animated character as GLB (for an avatar "
                    "bank: the avatar itself, unchanged, with the animation added)")
     p.add_argument("--head-node", metavar="NAME", help="avatar: the node (or neck bone) that carries the head motion")
+    add_interchange_arguments(p)
     p.add_argument("--arkit", action="store_true", help="write ARKit-52 names in the weights files")
     p.add_argument("--report", action="store_true", help="also write plots and a summary of the solve")
     p.add_argument("--units", help="units of a CSV take that does not declare them")
@@ -37,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from ._common import note_first_compile
 
     out = check_output_dir(args.out)
+    interchange = interchange_formats(args)
     bank, mmap, character = load_inputs(args)
     if mmap is None:
         raise FacebankError("solve: a marker map is needed: pass --map MAP.toml or a character file")
@@ -70,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     if held.any():
         print(f"note: {int(held.sum())} frames hold expressions no present marker sees (confidence.csv)")
 
-    formats = ["csv"] + (["glb"] if args.glb else []) + (["obj"] if frames else [])
+    formats = ["csv"] + (["glb"] if args.glb else []) + interchange + (["obj"] if frames else [])
     face = pipe.face_bank
     with staged_output(out) as stage:
         paths = export_take(stage, face, res.weights, res.times, head_pose=model_head_pose(res, face),
