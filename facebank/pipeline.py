@@ -600,6 +600,7 @@ class FramePipeline:
         take = solved
         E = self.solve_rows(e)
         stage = self._stage(opts)
+        stage.reset()  # a take starts cold from rest: its result never depends on a take solved before it
         res, rfit = stage.take(E, progress=progress)
         rigid_motion = None
         if rfit is not None:  # the head motion the rigid columns took: not the face's
