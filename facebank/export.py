@@ -286,7 +286,7 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
                           UserWarning, stacklevel=2)
     from .formats.avatar import avatar_source
 
-    avatar = avatar_source(bank) if ("glb" in fmts or "gltf" in fmts) else None
+    avatar = avatar_source(bank) if ("glb" in fmts or "gltf" in fmts or "fbx" in fmts) else None
     if avatar is None and head_node is not None:
         raise FacebankError(f"head_node: {head_node!r} applies to a bank read from an avatar file; "
                             f"{bank.source} is not one")
@@ -311,7 +311,7 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
         paths["head"] = write_head_csv(out / "head.csv", t, head_pose)
     if confidence is not None:
         paths["confidence"] = write_confidence_csv(out / "confidence.csv", t, confidence)
-    if avatar is not None:
+    if avatar is not None and ("glb" in fmts or "gltf" in fmts):
         paths.update(_export_avatar(out, avatar, bank, w, t, head_pose=head_pose, rig=rig, rig_out=rig_out,
                                     name=name, stem=stem, units=units, head_node=head_node))
     for kind in ("glb", "gltf"):
@@ -321,7 +321,9 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
             paths[kind] = write_gltf(out / f"{stem or name}.{kind}", bank, weights=w, times=t, head_pose=head_pose,
                                      name=name, units=units, accessories=accessories, rigid=rigid)
     paths.update(_export_interchange(out, fmts, bank, w, t, head_pose=head_pose, accessories=accessories,
-                                     rigid=rigid, name=name, stem=stem, units=units))
+                                     rigid=rigid, name=name, stem=stem, units=units, avatar=avatar,
+                                     avatar_glb=paths.get("glb") if avatar is not None else None,
+                                     rig=rig, rig_out=rig_out, head_node=head_node))
     if "obj" in fmts:
         if rig is not None:
             write_rig_obj_sequence(out / "obj", rig, rig_out, frames=obj_idx, progress=progress)
@@ -345,8 +347,14 @@ def require_formats(formats: Sequence[str]) -> None:
 
 
 def _export_interchange(out: Path, fmts: list[str], bank: Bank, w: np.ndarray, t: np.ndarray, *, head_pose,
-                        accessories, rigid, name: str, stem: str | None, units: str) -> dict[str, Path]:
-    """FBX and USD (``<stem>.fbx``, ``.usdc``, ``.usda``): the character, its accessories and rigid items."""
+                        accessories, rigid, name: str, stem: str | None, units: str, avatar: Path | None = None,
+                        avatar_glb: Path | None = None, rig=None, rig_out=None,
+                        head_node: str | None = None) -> dict[str, Path]:
+    """FBX and USD (``<stem>.fbx``, ``.usdc``, ``.usda``): the character, its accessories and rigid items.
+
+    For a bank read from an avatar the FBX is the avatar itself with the take (its GLB with the take
+    appended, ``avatar_glb`` or written here, through Blender's glTF importer); the USD is the bank (the
+    avatar's morphing meshes joined), as there is no glTF reader for USD here."""
     kinds = [k for k in ("fbx", "usd", "usda") if k in fmts]
     if not kinds:
         return {}
@@ -366,7 +374,18 @@ def _export_interchange(out: Path, fmts: list[str], bank: Bank, w: np.ndarray, t
             if kind in kinds:
                 paths[kind] = write_usd(out / f"{base}.{ext}", bank, w, t, head_pose=head_pose,
                                         accessories=accessories, rigid=rigid, name=name, units=units)
-    if "fbx" in kinds:
+    if "fbx" in kinds and avatar is not None:
+        import tempfile
+
+        from .formats.fbx import write_fbx_avatar
+
+        with tempfile.TemporaryDirectory(prefix="facebank-avatar-") as td:
+            glb = avatar_glb
+            if glb is None:
+                glb = _export_avatar(Path(td), avatar, bank, w, t, head_pose=head_pose, rig=rig, rig_out=rig_out,
+                                     name=name, stem=stem, units=units, head_node=head_node)["glb"]
+            paths["fbx"] = write_fbx_avatar(out / f"{base}.fbx", glb, t, take=f"{name}_take")
+    elif "fbx" in kinds:
         from .formats.fbx import write_fbx
 
         paths["fbx"] = write_fbx(out / f"{base}.fbx", bank, w, t, head_pose=head_pose, accessories=accessories,

@@ -1,9 +1,13 @@
 """Run by Blender's Python (``bpy``), not by pytest: import an FBX with Blender's importer in a fresh
-scene and write what it made of it to OUT.npz: per mesh object its shape-key names, every shape key's
-fcurve keys, the world positions of its basis and of each shape key at chosen frames, its world matrix
-at every frame of the scene, and the scene's rate and range.
+scene and write what it made of it to OUT.npz: per object its world matrix at every frame of the
+scene; per mesh object its shape-key names and positions, every shape key's fcurve keys and evaluated
+value at every frame, and its evaluated world positions at chosen frames; the scene's rate and range,
+and the file's own settings and take (read with the importer's parser).
 
-    python fbx_probe.py FILE.fbx OUT.npz FRAME[,FRAME...]
+    python fbx_probe.py -- FILE.fbx OUT.npz FRAME[,FRAME...]
+
+A ``.glb`` is imported with Blender's glTF importer instead (the scene rate and range set from the
+animation's ``extras.facebank``, as the README says), for comparing an FBX with the GLB it came from.
 """
 
 import json
@@ -57,14 +61,33 @@ def _file_settings(path) -> tuple[dict, list]:
     return _props(gs), stacks
 
 
+def _import_glb(path, scene) -> None:
+    with open(path, "rb") as fh:
+        data = fh.read()
+    n = int.from_bytes(data[12:16], "little")
+    hint = json.loads(data[20:20 + n])["animations"][-1]["extras"]["facebank"]
+    fps = hint["fps"]
+    scene.render.fps, scene.render.fps_base = max(1, round(fps)), max(1, round(fps)) / fps
+    bpy.ops.import_scene.gltf(filepath=path, disable_bone_shape=True)  # as facebank's FBX writer imports it
+    scene.frame_start, scene.frame_end = 0, hint["frames"] - 1
+    for key in bpy.data.shape_keys:  # the importer's sliders clamp to 0..1; the reference plays the take
+        for kb in key.key_blocks:
+            kb.slider_min, kb.slider_max = -10.0, 10.0
+
+
 def main(path, out, probe):
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    bpy.ops.import_scene.fbx(filepath=path, anim_offset=0.0)  # keys where the file has them
     scene = bpy.context.scene
-    settings, stacks = _file_settings(path)
-    # the importer keeps Blender's default range: set it from the take's (the animation stack's) span
-    rate = scene.render.fps / scene.render.fps_base
-    scene.frame_start, scene.frame_end = (round(stacks[0][1] / _KTIME * rate), round(stacks[0][2] / _KTIME * rate))
+    settings, stacks = {}, []
+    if path.lower().endswith(".glb"):
+        _import_glb(path, scene)
+    else:
+        bpy.ops.import_scene.fbx(filepath=path, anim_offset=0.0)  # keys where the file has them
+        settings, stacks = _file_settings(path)
+        # the importer keeps Blender's default range: set it from the take's (the animation stack's) span
+        rate = scene.render.fps / scene.render.fps_base
+        scene.frame_start, scene.frame_end = (round(stacks[0][1] / _KTIME * rate),
+                                              round(stacks[0][2] / _KTIME * rate))
     meta = {"fps": scene.render.fps, "fps_base": scene.render.fps_base, "settings": settings, "stacks": stacks,
             "range": [scene.frame_start, scene.frame_end], "objects": {}}
     arrays = {}

@@ -129,23 +129,31 @@ def fbx_probe(py: str, fbx: Path, frames=()) -> tuple[dict, dict]:
 
 
 def _shape_curves(meta: dict, arrays: dict, obj: str) -> dict[str, np.ndarray]:
+    """Shape-key name -> its fcurve's keys (frame, value), from the data paths ``key_blocks["NAME"].value``."""
     o = meta["objects"][obj]
-    return {dp.split('"')[1]: arrays[f"o{o['index']}_curve{j}"] for j, dp in enumerate(o["shape_fcurves"])}
+    out = {}
+    for j, dp in enumerate(o.get("shape_fcurves", [])):
+        assert dp.startswith('key_blocks["') and dp.endswith('"].value'), dp
+        name = dp[len('key_blocks["'):-len('"].value')].replace('\\"', '"').replace("\\\\", "\\")
+        out[name] = arrays[f"o{o['index']}_curve{j}"]
+    return out
 
 
 def test_fbx_reads_back_in_blender(tmp_path, blender_env):
-    from facebank.formats.fbx import write_fbx
-    from facebank.formats.weights import write_weights_csv
+    import dataclasses
 
-    bank = grid_bank()
+    from facebank.formats.fbx import write_fbx
+
+    # names as an artist types them: a space, a quote (Blender's data paths must escape it)
+    bank = dataclasses.replace(grid_bank(), names=("eyeBlink_L", "jaw Open", 'say "O"'))
+    names = list(bank.names)
     times, w, pose = _take(bank)
     acc, rigid = _parts(len(times))
     t0 = time.perf_counter()
     fbx = write_fbx(tmp_path / "face.fbx", bank, w, times, head_pose=pose, accessories=acc, rigid=rigid)
     print(f"fbx: {fbx.stat().st_size} bytes in {time.perf_counter() - t0:.2f} s")
     assert not list(tmp_path.glob(".*partial*"))
-    csv = write_weights_csv(tmp_path / "weights.csv", bank.names, times, w)
-    names, _, wc = read_weights_csv(csv)
+    wc = w
     probe = [0, 13, len(times) - 1]
     meta, a = fbx_probe(blender_env, fbx, probe)
     n = len(times)
@@ -158,7 +166,7 @@ def test_fbx_reads_back_in_blender(tmp_path, blender_env):
     assert meta["stacks"] == [["face_take", 0, round((n - 1) / 60 * KTIME)]]
     assert meta["range"] == [0, n - 1]
 
-    # shape keys by name, keyed on every whole frame with the CSV's values; what plays is the same
+    # shape keys by name, keyed on every whole frame with the take's values; what plays is the same
     face = meta["objects"]["face"]
     assert face["keys"] == ["Basis"] + names
     curves = _shape_curves(meta, a, "face")
@@ -222,6 +230,56 @@ def test_fbx_off_whole_frames_is_resampled_and_said(tmp_path, blender_env):
     rot = Rotation.from_matrix(ph[[k, k + 1], :3, :3])
     r_mid = (rot[0] * Rotation.from_rotvec(u * (rot[0].inv() * rot[1]).as_rotvec())).as_matrix()
     np.testing.assert_allclose(world[mid][:3, :3] / 0.01, TO_BLENDER @ r_mid, atol=1e-5)
+
+
+def test_fbx_of_an_avatar_is_the_avatar_as_blender_reads_it(tmp_path, blender_env):
+    """A bank read from a user's avatar: the FBX is the avatar (meshes, skeleton, the head on its node or
+    bone) with the take, equal to what Blender's glTF importer makes of the avatar GLB at every frame."""
+    from test_avatar_export import _read_bank, build_avatar, rich_avatar
+
+    for kind in ("plain", "rich"):
+        src = tmp_path / kind / "avatar.glb"
+        src.parent.mkdir()
+        rich_avatar(src) if kind == "rich" else build_avatar(src)
+        bank = _read_bank(src)
+        times, w, pose = _take(bank)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the prop's own target is not the bank's
+            paths = export_take(src.parent / "out", bank, w, times, head_pose=pose, formats=("csv", "glb", "fbx"))
+        names, _, wc = read_weights_csv(paths["csv"])
+        probe = [0, 17]
+        fb, fa = fbx_probe(blender_env, paths["fbx"], probe)
+        gb, ga = fbx_probe(blender_env, paths["glb"], probe)
+        assert fb["range"] == gb["range"] == [0, len(times) - 1] and fb["fps"] == 60
+        assert {n: o["type"] for n, o in fb["objects"].items()} == {n: o["type"] for n, o in gb["objects"].items()}
+        driven = 0
+        for n, o in gb["objects"].items():
+            f, g = fb["objects"][n], o
+            assert f["parent"] == g["parent"], n
+            gw = ga[f"o{g['index']}_world"]  # float32 in both: tolerance relative to the node's scale
+            np.testing.assert_allclose(fa[f"o{f['index']}_world"], gw, atol=2e-6 * max(1.0, np.abs(gw).max()),
+                                       err_msg=n)
+            if o["type"] != "MESH":
+                continue
+            assert f["keys"] == g["keys"], n
+            curves = _shape_curves(fb, fa, n)
+            played = _shape_curves(gb, ga, n)
+            for tn in set(curves) - set(played):  # Blender bakes every key of a baked mesh: unplayed ones stay 0
+                assert tn not in names and np.all(curves.pop(tn)[:, 1] == 0), (n, tn)
+            assert sorted(curves) == sorted(played), n
+            for tn, pts in curves.items():
+                np.testing.assert_array_equal(pts[:, 0], np.arange(len(times)))
+                np.testing.assert_allclose(pts[:, 1], wc[:, names.index(tn)], atol=1e-5, err_msg=f"{n} {tn}")
+                driven += 1
+            for fr in probe:  # shape keys, skinning and the head together
+                np.testing.assert_allclose(fa[f"eval_{n}_{fr}"], ga[f"eval_{n}_{fr}"], atol=1e-5, err_msg=f"{n} {fr}")
+        assert driven == 8, driven
+        if kind == "rich":  # the head bone carries the head pose
+            arm = next(o for o in fb["objects"].values() if o["type"] == "ARMATURE")
+            assert {'pose.bones["J_Bip_C_Head"].location[0]', 'pose.bones["J_Bip_C_Head"].rotation_euler[0]'} <= \
+                set(arm["fcurves"]) or 'pose.bones["J_Bip_C_Head"].rotation_quaternion[0]' in arm["fcurves"]
+        else:
+            assert "location[0]" in fb["objects"]["Head_node"]["fcurves"]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -326,9 +384,12 @@ def test_usd_reads_back_with_pxr(tmp_path, kind):
 
 def test_usd_accessories_and_rigid_items(tmp_path):
     pytest.importorskip("pxr", reason="usd-core is not installed: pip install 'facebank[usd]'")
+    import dataclasses
+
     from facebank.formats.usd import write_usd
 
-    bank = grid_bank()
+    # prim names are made valid identifiers; the blend-shape tokens keep the names as they are
+    bank = dataclasses.replace(grid_bank(), names=("eyeBlink_L", "jaw Open", 'say "O"'))
     times, w, pose = _take(bank, t=12)
     acc, rigid = _parts(len(times))
     u = usd_read(write_usd(tmp_path / "c.usda", bank, w, times, head_pose=pose, accessories=acc, rigid=rigid))
@@ -336,6 +397,11 @@ def test_usd_accessories_and_rigid_items(tmp_path):
     assert u["joints"] == ["head", "head/glasses"]
     assert u["order"] == list(bank.names) + ["teeth_open", "teeth_smile"]
     assert u["meshes"]["teeth"]["order"] == ["teeth_open", "teeth_smile"]
+    assert [p.GetName() for p in u["stage"].GetPrimAtPath("/face_root/face").GetChildren()] == \
+        ["eyeBlink_L", "jaw_Open", "say__O_"]
+    np.testing.assert_allclose(u["weights"][:, :3], w, atol=1e-6)
+    for f in range(len(times)):
+        np.testing.assert_allclose(u["meshes"]["face"]["posed"][f], _posed(bank, w[f], pose[f]), atol=2e-5)
     np.testing.assert_allclose(u["weights"][:, -2:], acc[0][2], atol=1e-6)
     teeth, glasses = acc[0][1], rigid[0][1]
     for f in range(len(times)):

@@ -128,7 +128,8 @@ def build(data, meta: dict) -> None:
             if len(w):
                 act = _action(key, f"{o['name']}_shapes")
                 for j, n in enumerate(names):
-                    _keys(_fcurve(act, key, f'key_blocks["{n}"].value'), frames, w[:, j])
+                    path = f'key_blocks["{bpy.utils.escape_identifier(n)}"].value'
+                    _keys(_fcurve(act, key, path), frames, w[:, j])
         pose = data[f"o{i}_pose"]
         if len(pose):
             ob.rotation_mode = "QUATERNION"
@@ -140,12 +141,60 @@ def build(data, meta: dict) -> None:
                 _keys(_fcurve(act, ob, "rotation_quaternion", k), frames, q[:, k])
 
 
-def export(path: str) -> None:
+def _fcurves_of(ad) -> list:
+    """The fcurves an id plays: its action's slot (Blender >= 4.4) or the action's own list."""
+    if ad is None or ad.action is None:
+        return []
+    act = ad.action
+    if getattr(act, "layers", None):
+        slot = getattr(ad, "action_slot", None)
+        return [fc for layer in act.layers for strip in layer.strips
+                for cb in ([strip.channelbag(slot)] if slot is not None else []) if cb is not None
+                for fc in cb.fcurves]
+    return list(act.fcurves)
+
+
+def import_gltf(meta: dict) -> None:
+    """A user's avatar with the take appended: Blender's glTF importer at the take's rate, the take's
+    action only (the avatar's own animations and the importer's NLA tracks are dropped)."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps = int(meta["fps"])
+    scene.render.fps_base = float(meta["fps_base"])
+    bpy.ops.import_scene.gltf(filepath=meta["gltf"], disable_bone_shape=True)  # no display-shape mesh
+    scene.frame_start, scene.frame_end = int(meta["frame_start"]), int(meta["frame_end"])
+    scene.name = meta["take"]
+    take = bpy.data.actions.get(meta["take"])
+    ids = list(bpy.data.objects) + [k for k in bpy.data.shape_keys]
+    for idb in ids:
+        ad = idb.animation_data
+        if ad is None:
+            continue
+        for track in list(ad.nla_tracks):
+            ad.nla_tracks.remove(track)
+        if ad.action is not None and ad.action != take:
+            ad.action = None
+    for key in bpy.data.shape_keys:
+        # the exporter bakes each key's value, which its slider range clamps: widen it to the take's
+        for fc in _fcurves_of(key.animation_data):
+            if fc.data_path.startswith("key_blocks[") and fc.data_path.endswith("].value"):
+                kb = key.path_resolve(fc.data_path.rsplit(".", 1)[0])
+                vals = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+                fc.keyframe_points.foreach_get("co", vals)
+                kb.slider_min = float(np.clip(min(kb.slider_min, vals[1::2].min()), -10, 10))
+                kb.slider_max = float(np.clip(max(kb.slider_max, vals[1::2].max()), -10, 10))
+        for kb in key.key_blocks:
+            kb.mute = True  # see build(): the exporter never reads the mix
+
+
+def export(path: str, *, avatar: bool = False) -> None:
     # Z up, -Y forward in Blender -> Y up, Z forward in the file, baked into the data ("apply transform")
-    # so the file's mesh and transforms are the bank's own coordinates; every frame keyed, none simplified
-    bpy.ops.export_scene.fbx(filepath=path, use_selection=False, object_types={"MESH", "EMPTY"},
+    # so the file's mesh and transforms are the bank's own coordinates; every frame keyed, none simplified.
+    # An avatar's armature keeps the conversion on its root instead (Blender bakes it wrongly into bones).
+    types = {"MESH", "EMPTY", "ARMATURE"} if avatar else {"MESH", "EMPTY"}
+    bpy.ops.export_scene.fbx(filepath=path, use_selection=False, object_types=types,
                              apply_unit_scale=True, apply_scale_options="FBX_SCALE_NONE",
-                             axis_forward="-Z", axis_up="Y", bake_space_transform=True,
+                             axis_forward="-Z", axis_up="Y", bake_space_transform=not avatar,
                              use_mesh_modifiers=False, mesh_smooth_type="FACE", add_leaf_bones=False,
                              bake_anim=True, bake_anim_use_all_bones=False, bake_anim_use_nla_strips=False,
                              bake_anim_use_all_actions=False, bake_anim_force_startend_keying=True,
@@ -162,9 +211,12 @@ def main(argv: list[str]) -> int:
     with np.load(args[0], allow_pickle=False) as z:
         data = {k: z[k] for k in z.files}
     meta = json.loads(str(data["meta"]))
-    build(data, meta)
+    if meta["mode"] == "gltf":
+        import_gltf(meta)
+    else:
+        build(data, meta)
     t1 = time.perf_counter()
-    export(os.path.abspath(args[1]))
+    export(os.path.abspath(args[1]), avatar=meta["mode"] == "gltf")
     print(f"FBXOK build {t1 - t0:.3f} s, export {time.perf_counter() - t1:.3f} s", flush=True)
     return 0
 

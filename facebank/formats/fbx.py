@@ -24,7 +24,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Sequence
 
@@ -35,7 +34,7 @@ from ..errors import FacebankError
 from ..take import unit_scale
 from .timing import frame_timing, resample_poses, resample_weights
 
-__all__ = ["write_fbx", "blender_command", "BLENDER_ENV", "MISSING"]
+__all__ = ["write_fbx", "write_fbx_avatar", "blender_command", "BLENDER_ENV", "MISSING"]
 
 #: the environment variable naming a Python that can import bpy
 BLENDER_ENV = "FACEBANK_BLENDER_PYTHON"
@@ -167,9 +166,36 @@ def write_fbx(path: str | os.PathLike, bank: Bank, weights: np.ndarray, times: n
         arrays[f"o{i}_deltas"] = (d @ _TO_BLENDER.T.astype(d.dtype)).astype(np.float32)
         arrays[f"o{i}_weights"] = w if pb.n_expressions else np.zeros((0, 0))
         arrays[f"o{i}_pose"] = pose if pose is not None else np.zeros((0, 4, 4))
-    meta = {"scene": f"{name}_take", "fps": timing.fps, "fps_base": timing.fps_base,
+    meta = {"mode": "scene", "scene": f"{name}_take", "fps": timing.fps, "fps_base": timing.fps_base,
             "frame_start": int(timing.frames[0]), "frame_end": int(timing.frames[-1]),
             "scale_length": 0.01, "objects": meta_objects}
+    return _run_blender(path, meta, arrays, timeout)
+
+
+def write_fbx_avatar(path: str | os.PathLike, glb: str | os.PathLike, times: np.ndarray, *, take: str,
+                     timeout: float = 1800.0) -> Path:
+    """The avatar GLB ``glb`` (a user's avatar with the take appended, ``facebank.formats.avatar``) as FBX.
+
+    Blender imports the GLB with its glTF importer at the take's rate (so time t lands on frame
+    t x rate), keeps only the animation named ``take`` (the avatar's own animations are not baked), and
+    exports every mesh, armature and empty with the take baked on whole frames: the skeleton, skinning,
+    materials and shape keys of the avatar as Blender reads them, Y up, in centimetres as every FBX here.
+
+    times : ndarray of shape (T,), seconds: the take's times, as in the GLB.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".fbx":
+        raise FacebankError(f"{path}: expected a .fbx file name, got {path.suffix or 'no suffix'!r}")
+    timing = frame_timing(np.asarray(times, dtype=np.float64).reshape(-1))
+    meta = {"mode": "gltf", "gltf": str(Path(glb).resolve()), "take": take, "fps": timing.fps,
+            "fps_base": timing.fps_base, "frame_start": int(timing.frames[0]),
+            "frame_end": int(timing.frames[-1])}
+    return _run_blender(path, meta, {}, timeout)
+
+
+def _run_blender(path: Path, meta: dict, arrays: dict, timeout: float) -> Path:
+    """Run ``_fbx_blender.py`` on ``meta`` + ``arrays`` (through a temporary .npz); the FBX is written to
+    a temporary name beside ``path`` and renamed when Blender says it is done."""
     cmd = blender_command()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}.fbx")
@@ -177,7 +203,6 @@ def write_fbx(path: str | os.PathLike, bank: Bank, weights: np.ndarray, times: n
         npz = Path(td) / "scene.npz"
         np.savez(npz, meta=np.array(json.dumps(meta)), **arrays)
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
-        t0 = time.perf_counter()
         try:
             proc = subprocess.run(cmd + [str(_SCRIPT), "--", str(npz), str(tmp)], capture_output=True,
                                   text=True, timeout=timeout, env=env, cwd=td)
@@ -193,7 +218,4 @@ def write_fbx(path: str | os.PathLike, bank: Bank, weights: np.ndarray, times: n
         raise FacebankError(f"{path}: Blender ({cmd[0]}) could not write the FBX (exit {proc.returncode}): "
                             f"{last.strip()[:300]}")
     os.replace(tmp, path)
-    if os.environ.get("FACEBANK_FBX_VERBOSE"):
-        print(f"fbx: {proc.stdout.split('FBXOK', 1)[1].strip()} in Blender; {time.perf_counter() - t0:.2f} s "
-              "with start-up", file=sys.stderr)
     return path
