@@ -255,7 +255,8 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
     ``obj/``, "head" ``head.csv``, "confidence" ``confidence.csv``, "csv <accessory>" per accessory bank;
     for a bank read from a glTF/GLB/VRM avatar, "glb" is the avatar itself with the take appended
     (``facebank.formats.avatar``) and "avatar json" ``<name>_animation.json`` the same animation keyed by
-    node and target names ("gltf" is refused there: the avatar is written whole, as a GLB).
+    node and target names ("gltf" is refused there: the avatar is written whole, as a GLB); "fbx" is that
+    avatar through Blender's glTF importer, "usd"/"usda" the bank (its morphing meshes joined).
     """
     fmts = list(dict.fromkeys(formats))
     bad = [f for f in fmts if f not in FORMATS]
@@ -287,6 +288,9 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
     from .formats.avatar import avatar_source
 
     avatar = avatar_source(bank) if ("glb" in fmts or "gltf" in fmts or "fbx" in fmts) else None
+    if avatar is None and head_node is not None and avatar_source(bank) is not None:
+        raise FacebankError(f"head_node: {head_node!r} applies to the avatar's GLB or FBX; formats "
+                            f"{', '.join(fmts)} have neither")
     if avatar is None and head_node is not None:
         raise FacebankError(f"head_node: {head_node!r} applies to a bank read from an avatar file; "
                             f"{bank.source} is not one")

@@ -109,6 +109,16 @@ def main(path, out, probe):
             me.vertices.foreach_get("co", co)
             arrays[f"o{i}_mesh"] = co.reshape(n, 3)
             arrays[f"o{i}_polys"] = np.array([p.loop_total for p in me.polygons])
+            loops = np.empty(len(me.loops), dtype=np.int32)
+            me.loops.foreach_get("vertex_index", loops)
+            arrays[f"o{i}_loops"] = loops
+            if me.uv_layers.active is not None:
+                uv = np.empty(len(me.loops) * 2, dtype=np.float32)
+                me.uv_layers.active.data.foreach_get("uv", uv)
+                arrays[f"o{i}_uv"] = uv.reshape(-1, 2)
+            smooth = np.empty(len(me.polygons), dtype=bool)
+            me.polygons.foreach_get("use_smooth", smooth)
+            arrays[f"o{i}_smooth"] = smooth
             sk = me.shape_keys
             o["keys"] = [] if sk is None else [k.name for k in sk.key_blocks]
             if sk is not None:

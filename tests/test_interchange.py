@@ -182,6 +182,9 @@ def test_fbx_reads_back_in_blender(tmp_path, blender_env):
     for j in range(bank.n_expressions):
         np.testing.assert_allclose(a[f"o{i}_key{j + 1}"] - a[f"o{i}_key0"], bank.deltas[j], atol=1e-5)
     assert sorted(a[f"o{i}_polys"].tolist()) == sorted(bank.face_sizes.tolist())  # quads stay quads
+    loops = a[f"o{i}_loops"]
+    np.testing.assert_allclose(a[f"o{i}_uv"], bank.uvs[loops], atol=1e-6)  # texture coordinates per corner
+    assert a[f"o{i}_smooth"].all()
 
     # the head: location + rotation channels; the object's world matrix at every frame is head.csv's pose
     assert {"location[0]", "rotation_euler[0]"} <= set(face["fcurves"])

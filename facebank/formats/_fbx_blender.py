@@ -11,7 +11,9 @@ Blender's frame (Z up, Blender units); it prints one line ``FBXOK <seconds>`` wh
 The ``.npz`` holds ``meta`` (a JSON string: scene rate, frame range, unit scale, the objects) and per
 object ``o<i>_points`` (V, 3) float32, ``o<i>_sizes`` (F,) and ``o<i>_verts`` (sum of sizes,) int32
 polygons, ``o<i>_deltas`` (N, V, 3) float32 shape-key deltas, ``o<i>_weights`` (T, N) float64 and
-``o<i>_pose`` (T, 4, 4) float64 local transforms per frame (empty when the object does not move).
+``o<i>_pose`` (T, 4, 4) float64 local transforms per frame (empty when the object does not move), and
+``o<i>_uv`` (V, 2) float32 texture coordinates (OBJ's: v = 0 at the bottom, as Blender's) when the
+bank has them.
 """
 
 import json
@@ -105,6 +107,11 @@ def build(data, meta: dict) -> None:
         me.loops.foreach_set("vertex_index", verts)
         me.polygons.add(len(sizes))
         me.polygons.foreach_set("loop_start", np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32))
+        me.polygons.foreach_set("use_smooth", np.ones(len(sizes), dtype=bool))  # shaded smooth, as the glTF
+        uv = data.get(f"o{i}_uv")
+        if uv is not None and len(uv):
+            layer = me.uv_layers.new(name="UVMap")
+            layer.data.foreach_set("uv", uv[verts].astype(np.float32).ravel())  # per loop, from per vertex
         me.update(calc_edges=True)
         ob = bpy.data.objects.new(o["name"], me)
         scene.collection.objects.link(ob)

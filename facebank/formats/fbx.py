@@ -6,13 +6,18 @@ only for CPython 3.11 — found as (1) this interpreter when it can import ``bpy
 ``FACEBANK_BLENDER_PYTHON``, (3) a ``blender`` on PATH (``--background --factory-startup``). The scene
 goes to it as a temporary ``.npz`` read by ``facebank/formats/_fbx_blender.py``.
 
-What the file holds: one mesh object per part (the face, each accessory bank as a child of the face,
-each rigid item with a mesh as an animated child), one shape key per expression (names kept), the
-take's weights keyed on every whole frame (FBX blend-shape channels, ``DeformPercent`` = 100 x weight),
-the head pose as the face object's translation and rotation, the scene rate (``fps / fps_base``) and
-frame range (``facebank.formats.timing``: resampled, and said so, when the take is not on whole frames).
-Coordinates: the file is Y up in centimetres (``UnitScaleFactor`` 1, as Maya and Unreal expect), its
-mesh and transforms the bank's own coordinates converted to centimetres. Stored as float32.
+What the file holds (``write_fbx``): one mesh object per part (the face, each accessory bank as a child
+of the face, each rigid item with a mesh as an animated child), smooth-shaded, with its UVs, one shape key
+per expression (names kept, slider range widened to the take's values), the take's weights keyed on
+every whole frame (FBX blend-shape channels, ``DeformPercent`` = 100 x weight), the head pose as the
+face object's translation and rotation, the scene rate (``fps / fps_base``) and the take's frame range
+as the animation stack's span (``facebank.formats.timing``: resampled, and said so, when the take is not
+on whole frames). The file is Y up in centimetres (``UnitScaleFactor`` 1, as Maya and Unreal expect);
+its mesh and transforms are the bank's own coordinates converted to centimetres, float32.
+
+For a bank read from a user's avatar (``write_fbx_avatar``) the file is the avatar itself: Blender's
+glTF importer reads the avatar GLB with the take appended (``facebank.formats.avatar``) and the same
+exporter bakes it, skeleton, skinning and materials included.
 """
 
 from __future__ import annotations
@@ -166,6 +171,8 @@ def write_fbx(path: str | os.PathLike, bank: Bank, weights: np.ndarray, times: n
         arrays[f"o{i}_deltas"] = (d @ _TO_BLENDER.T.astype(d.dtype)).astype(np.float32)
         arrays[f"o{i}_weights"] = w if pb.n_expressions else np.zeros((0, 0))
         arrays[f"o{i}_pose"] = pose if pose is not None else np.zeros((0, 4, 4))
+        if pb.uvs is not None:
+            arrays[f"o{i}_uv"] = np.asarray(pb.uvs, dtype=np.float32)
     meta = {"mode": "scene", "scene": f"{name}_take", "fps": timing.fps, "fps_base": timing.fps_base,
             "frame_start": int(timing.frames[0]), "frame_end": int(timing.frames[-1]),
             "scale_length": 0.01, "objects": meta_objects}
