@@ -476,6 +476,60 @@ def test_solve_and_export_write_usd_and_fbx(tmp_path, capsys, blender_env):
     np.testing.assert_allclose(v["local"][:, 0], read_head_csv(edit / "head.csv")[1], atol=1e-6)
 
 
+def test_a_characters_accessories_reach_usd_and_fbx(tmp_path, blender_env, capsys):
+    """``facebank solve CHARACTER TAKE --usd --fbx`` on a character with a teeth bank (driven by the face
+    weights) and glasses (a rigid item with its own mesh): both files carry them, as the GLB does."""
+    from facebank import Take
+    from facebank.cli import main
+    from facebank.formats.trc import write_trc
+    from test_character import full_text, grid_bank as char_bank, write
+
+    root = tmp_path / "char"
+    (root / "face").mkdir(parents=True)
+    from facebank.formats.obj import write_obj
+
+    bank = char_bank()
+    write_obj(root / "face" / "neutral.obj", bank.neutral, bank.face_sizes, bank.face_vertices)
+    for i, nm in enumerate(bank.names):
+        write_obj(root / "face" / f"{nm}.obj", bank.neutral + bank.deltas[i], bank.face_sizes, bank.face_vertices)
+    (root / "teeth").mkdir()
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+    fs, fv = np.array([3, 3]), np.array([0, 1, 2, 0, 2, 3])
+    write_obj(root / "teeth" / "teeth_neutral.obj", tri, fs, fv)
+    for nm, off in (("open", [0, -0.1, 0]), ("smile", [0.05, 0, 0]), ("clench", [0, 0.01, 0])):
+        write_obj(root / "teeth" / f"{nm}.obj", tri + off, fs, fv)
+    write_obj(root / "glasses.obj", tri + [0, 0.5, 1.2], fs, fv)
+    from facebank.character import load_character
+
+    path = write(root, full_text(bank), "c.toml")
+    ch = load_character(path)
+    names = ch.solve_bank().names
+    truth = np.zeros((6, len(names)))
+    truth[:, names.index("jawOpen")] = np.linspace(0, 0.6, 6)
+    real = ch.binding()
+    pos = real.points(ch.solve_bank().neutral)[None] + (truth @ real.design(ch.solve_bank()).T).reshape(6, -1, 3)
+    head = np.repeat(np.array([[[0.0, 0, 5], [3, 0, 5], [0, 3, 5]]]), 6, axis=0)
+    take = write_trc(tmp_path / "t.trc", Take(names=real.names + ch.stabilise, positions=np.concatenate([pos, head], 1),
+                                              rate=30, units=ch.marker_map.units))
+    out = tmp_path / "out"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["solve", str(path), str(take), "-o", str(out), "--usd", "--fbx"]) == 0
+    capsys.readouterr()
+    tnames, _, tw = read_weights_csv(out / "weights_teeth.csv")
+    u = usd_read(out / "character.usdc")
+    assert u["joints"] == ["head", "head/glasses"]
+    assert sorted(u["meshes"]) == ["face", "glasses", "teeth"]
+    assert u["meshes"]["teeth"]["order"] == [f"teeth_{n}" for n in tnames]
+    np.testing.assert_allclose(u["weights"][:, -len(tnames):], tw, atol=1e-6)
+    assert tw[:, tnames.index("open")].max() > 0.5  # the teeth opened with the jaw
+    meta, a = fbx_probe(blender_env, out / "character.fbx")
+    assert meta["objects"]["teeth"]["parent"] == meta["objects"]["glasses"]["parent"] == "face"
+    curves = _shape_curves(meta, a, "teeth")
+    for j, nm in enumerate(tnames):
+        np.testing.assert_allclose(curves[nm][:, 1], tw[:, j], atol=1e-5)
+
+
 def test_replay_writes_usd(tmp_path, capsys):
     pytest.importorskip("pxr", reason="usd-core is not installed: pip install 'facebank[usd]'")
     from facebank.cli import main
