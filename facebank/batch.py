@@ -660,7 +660,19 @@ def _warm(pipe) -> None:
         pass
 
 
-def _limit_blas() -> None:
+def _one_thread() -> None:
+    """A task uses one core: BLAS held to one thread (process-wide) and numba's parallel loops to one
+    thread (numba's setting is per calling thread, so each task sets it). Parallelism is the workers'."""
+    try:
+        import numba
+
+        numba.set_num_threads(1)
+    except Exception:  # noqa: BLE001 - best effort
+        pass
+    global _BLAS_LIMITED
+    if _BLAS_LIMITED:
+        return
+    _BLAS_LIMITED = True
     try:
         from threadpoolctl import threadpool_limits
 
@@ -669,11 +681,14 @@ def _limit_blas() -> None:
         pass
 
 
+_BLAS_LIMITED = False
+
+
 def _warm_process() -> float:
     """Per worker process: BLAS to one thread, the solve's kernels loaded (the demo's pipeline on a few
     frames). Returns the seconds it took."""
     t0 = time.perf_counter()
-    _limit_blas()
+    _one_thread()
     try:
         from .demo import build_demo
         from .pipeline import FramePipeline
@@ -759,6 +774,7 @@ def _run_task(task: _Task) -> dict:
                  "worker": f"{socket.gethostname()}:{os.getpid()}", "facebank": __version__}
     final = Path(task.out_dir)
     stage = final.with_name(f".{final.name}.partial-{uuid.uuid4().hex[:8]}")
+    _one_thread()
     try:
         if task.version != __version__:
             raise FacebankError(f"this worker runs facebank {__version__}, the driver {task.version}; "
