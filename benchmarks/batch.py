@@ -12,7 +12,8 @@ shared data every take is a demo take. So ``takes`` x 2 tasks in all.
 
 Measured in one run, on one machine:
   * the serial loop: ``facebank solve CHARACTER TAKE -o DIR`` as one subprocess after another, over an even
-    sample of ``--serial`` tasks (each pays Python start-up, imports, the bank load, the kernels' cache);
+    sample of ``--serial`` tasks (each pays Python start-up, imports, the bank load, the kernels' cache),
+    half before the batch runs and half after them (the load of a shared machine drifts);
   * ``facebank.batch.run`` on a LocalCluster of 1 and of 2 worker processes (one thread each), every task;
     end to end (from the call to the summary, warm-up and character loads included) and steady (first to
     last task result);
@@ -22,7 +23,8 @@ Measured in one run, on one machine:
   * from those: the expected time for 10,000 takes x 10 characters on 1, 8 and 64 workers, as
     N x (task + worker-side overhead) / W, but never below N x the scheduler's per-task time.
 
-``--quick``: 40 takes, a serial sample of 6, 500 empty tasks.
+Each row carries the machine's 1-minute load average over its run. ``--quick``: 40 takes, a serial sample
+of 6, 500 empty tasks.
 """
 
 from __future__ import annotations
@@ -137,6 +139,14 @@ def _name(path: Path) -> str:
 
 # ------------------------------------------------------------------------------------------------ runs
 
+def _loaded(fn) -> dict:
+    """``fn()``'s dict with ``load``: the 1-minute load average over the call (the machine is shared)."""
+    before = os.getloadavg()[0]
+    out = fn()
+    out["load"] = (before + os.getloadavg()[0]) / 2
+    return out
+
+
 def serial_loop(tasks: list[tuple[Path, Path, int]], out: Path) -> dict:
     """``facebank solve`` for each (character, take, frames), one subprocess after another."""
     frames = 0
@@ -176,7 +186,7 @@ def noop_run(n: int) -> dict:
     from distributed import LocalCluster
 
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
-                      silence_logs=logging.ERROR) as cluster:
+                      silence_logs=logging.CRITICAL) as cluster:  # a heartbeat racing the close is not news
         return noop_tasks(cluster.scheduler_address, n)
 
 
@@ -257,12 +267,18 @@ def main(argv=None) -> int:
         pick = np.linspace(0, len(pairs) - 1, n_serial).round().astype(int)
         sample = [(pairs[i][0], pairs[i][1], read_take(pairs[i][1]).n_frames) for i in pick]
 
-        print(f"serial loop: facebank solve x {len(sample)} ...", flush=True)
-        serial = serial_loop(sample, root / "serial")
+        # the serial sample in two halves, before and after the batch runs: the machine's load drifts
+        half = len(sample) // 2
+        print(f"serial loop: facebank solve x {half} ...", flush=True)
+        first = _loaded(lambda: serial_loop(sample[:half], root / "serial-a"))
         print(f"batch, 1 worker: {archive['tasks']} tasks ...", flush=True)
-        one = batch_run(archive, root / "batch-1", 1)
+        one = _loaded(lambda: batch_run(archive, root / "batch-1", 1))
         print(f"batch, 2 workers: {archive['tasks']} tasks ...", flush=True)
-        two = batch_run(archive, root / "batch-2", 2)
+        two = _loaded(lambda: batch_run(archive, root / "batch-2", 2))
+        print(f"serial loop: facebank solve x {len(sample) - half} ...", flush=True)
+        second = _loaded(lambda: serial_loop(sample[half:], root / "serial-b"))
+        serial = {k: first[k] + second[k] for k in ("tasks", "frames", "wall")}
+        serial["load"] = (first["load"] + second["load"]) / 2
         print(f"empty tasks: {n_noop} ...", flush=True)
         noop = noop_run(n_noop)
         ceiling = cpu_ceiling()
@@ -272,19 +288,20 @@ def main(argv=None) -> int:
 
     s_tps = serial["tasks"] / serial["wall"]
     s_fps = serial["frames"] / serial["wall"]
-    rows = [("serial `facebank solve` loop", serial["tasks"], serial["frames"], serial["wall"], s_tps, s_fps, None)]
+    rows = [("serial `facebank solve` loop", serial["tasks"], serial["frames"], serial["wall"], s_tps, s_fps,
+             serial["load"])]
     for label, r in (("batch, 1 worker", one), ("batch, 2 workers", two)):
         rows.append((f"{label}, end to end", r["done"], r["frames"], r["wall"], r["done"] / r["wall"],
-                     r["frames"] / r["wall"], None))
+                     r["frames"] / r["wall"], r["load"]))
         per = r["steady"] / r["steady_tasks"]
         rows.append((f"{label}, steady", r["steady_tasks"], None, r["steady"], 1 / per,
                      r["frames"] / r["done"] / per, None))
     print()
-    print("| run | tasks | frames | wall s | tasks/s | frames/s | x serial |")
-    print("|---|---|---|---|---|---|---|")
-    for label, n, fr, wall, tps, fps, _ in rows:
+    print("| run | tasks | frames | wall s | tasks/s | frames/s | x serial | load avg |")
+    print("|---|---|---|---|---|---|---|---|")
+    for label, n, fr, wall, tps, fps, load in rows:
         print(f"| {label} | {n} | {'' if fr is None else f'{fr:,}'} | {wall:.2f} | {tps:.2f} | {fps:,.0f} | "
-              f"{tps / s_tps:.1f}x |")
+              f"{tps / s_tps:.1f}x | {'' if load is None else f'{load:.1f}'} |")
     ratio_e2e = (two["done"] / two["wall"]) / (one["done"] / one["wall"])
     ratio_steady = (two["steady_tasks"] / two["steady"]) / (one["steady_tasks"] / one["steady"])
     print()

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import dataclasses
 import hashlib
 import io
 import json
@@ -985,8 +984,10 @@ def _cluster(scheduler: str | None, workers: int | None, dashboard: str | None, 
     (one thread each) bound to 127.0.0.1, closed at the end."""
     import logging
 
-    from distributed import Client, LocalCluster
-
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise FacebankError("batch needs Dask's distributed scheduler: pip install 'facebank[batch]'") from None
     if scheduler:
         try:
             client = Client(scheduler, timeout=timeout)

@@ -292,7 +292,7 @@ def test_manifest_errors_name_the_file_row_and_option(archive, tmp_path, text, m
 def test_input_errors_are_refused_before_anything_runs(archive, tmp_path, capsys):
     from facebank.cli import main
 
-    takes, (demo, sparse) = archive["takes"], archive["chars"]
+    takes, demo = archive["takes"], archive["chars"][0]
     csvm = tmp_path / "m.csv"
     csvm.write_text(f"take,lowpass,colour\n{takes / 'take0.trc'},4,red\n")
     empty = tmp_path / "empty"
