@@ -429,7 +429,10 @@ def collect_takes(inputs: Sequence[str | os.PathLike | TakeInput], *,
                 fr = f.resolve()
                 if any(fr == s or s in fr.parents for s in skip):
                     continue
-                if f.suffix.lower() in TAKE_FORMATS and not (f.suffix.lower() == ".csv" and _is_manifest_csv(f)):
+                if f.suffix.lower() == ".csv" and _is_manifest_csv(f):
+                    raise FacebankError(f"{f}: a manifest inside the searched folder {p}; pass it as an input "
+                                        "of its own, or move it out of the folder")
+                if f.suffix.lower() in TAKE_FORMATS:
                     found.append(TakeInput(path=fr, name=f.stem, source=str(p)))
             if not found:
                 raise FacebankError(f"{p}: the folder holds no take ({', '.join(TAKE_FORMATS)})")

@@ -334,6 +334,13 @@ def test_input_errors_are_refused_before_anything_runs(archive, tmp_path, capsys
     assert main(["batch", str(takes), "--character", str(demo), "--obj", "--obj-frames", "1", "-o",
                  str(tmp_path / "o3")]) == 2
     assert "--obj and --obj-frames: give one" in capsys.readouterr().err
+    assert main(["batch", str(takes), "--character", str(demo), "--scheduler", "tcp://127.0.0.1:9", "--dashboard",
+                 "127.0.0.1:0", "-o", str(tmp_path / "o4")]) == 2
+    assert "--dashboard: the cluster at tcp://127.0.0.1:9 has its own dashboard" in capsys.readouterr().err
+    # a manifest inside a searched folder is neither a take nor silently dropped
+    (tmp_path / "a" / "list.csv").write_text(f"take\n{takes / 'take0.trc'}\n")
+    with pytest.raises(FacebankError, match=r"list\.csv: a manifest inside the searched folder"):
+        batch.run([tmp_path / "a"], [demo], tmp_path / "out")
 
 
 def test_dask_scheduler_and_workers_survive_a_killed_worker_then_resume(archive, reference, tmp_path):

@@ -26,7 +26,7 @@ def register(sub) -> None:
     g.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="submit to a running Dask scheduler (dask scheduler / dask worker) instead; its workers must "
                         "see the inputs and OUTDIR at the same paths")
-    g.add_argument("--dashboard", default="127.0.0.1:8787", metavar="HOST:PORT",
+    g.add_argument("--dashboard", metavar="HOST:PORT",
                    help="LocalCluster dashboard address (default 127.0.0.1:8787, another port when taken)")
     g.add_argument("--no-dashboard", action="store_true", help="no LocalCluster dashboard")
     g.add_argument("--redo", action="store_true", help="run every task again, complete or not")
@@ -64,9 +64,14 @@ def run(args: argparse.Namespace) -> int:
     if args.obj and args.obj_frames:
         raise FacebankError("--obj and --obj-frames: give one (--obj writes every frame)")
     obj = True if args.obj else (args.obj_frames or False)
+    if args.scheduler and (args.dashboard or args.no_dashboard):
+        flag = "--dashboard" if args.dashboard else "--no-dashboard"
+        raise FacebankError(f"{flag}: the cluster at {args.scheduler} has its own dashboard (dask scheduler "
+                            "--dashboard-address)")
+    dashboard = None if args.no_dashboard else (args.dashboard or "127.0.0.1:8787")
     res = batch.run(args.inputs, args.character, out, options=_options(args), glb=args.glb, report=args.report,
                     obj=obj, arkit=args.arkit, head_node=args.head_node, workers=args.workers,
-                    scheduler=args.scheduler, dashboard=None if args.no_dashboard else args.dashboard,
+                    scheduler=args.scheduler, dashboard=dashboard,
                     redo=args.redo, progress=not args.no_progress, log=lambda m: print(m, flush=True))
     ran = len(res.ran)
     print(f"ran {ran} tasks on {res.workers} workers in {res.seconds:.1f} s "
