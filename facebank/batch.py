@@ -773,6 +773,8 @@ def _run_task(task: _Task) -> dict:
     t0 = time.perf_counter()
     rec: dict = {"key": task.key, "character": task.character_name, "take": task.take_name,
                  "take_path": task.take_path, "character_path": task.character_path, "digest": task.digest,
+                 "inputs": {"take": task.take_digest, "character": task.character_digest, "facebank": task.version,
+                            "options": dict(task.options), "outputs": dict(task.outputs)},
                  "worker": f"{socket.gethostname()}:{os.getpid()}", "facebank": __version__}
     final = Path(task.out_dir)
     stage = final.with_name(f".{final.name}.partial-{uuid.uuid4().hex[:8]}")
