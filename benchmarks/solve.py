@@ -1,7 +1,10 @@
 """Benchmark of the per-frame bounded least-squares solve against peers run in the same process.
 
-Peers: scipy ``lsq_linear(method="bvls")`` on W A, and DAQP as a QP on H = (WA)^T WA, f = -(WA)^T W e
-(its f and, with gaps, its H are computed per frame with single-threaded numpy, as a caller must).
+Peers: scipy ``lsq_linear(method="bvls")`` on W A; DAQP as a QP on H = (WA)^T WA, f = -(WA)^T W e, warm
+(one ``daqp.Model``: ``update`` + ``solve`` per frame) and cold (``daqp.solve`` per frame); proxsuite's
+dense ProxQP warm-started (``init`` once, ``update`` + ``solve``). The QP peers' f and, with gaps, their H
+are computed per frame with single-threaded numpy, as a caller must. facebank is timed per call (Python
+included) and kernel-only (its compiled frame kernel in a compiled loop over the frames).
 Problems are bank-like: each expression moves a region of the face (sparse deltas at the markers), the
 weights follow smooth animation curves with about half of them at 0 at any time, markers carry noise.
 
@@ -117,9 +120,9 @@ def scipy_peer(A, rw, lo, hi, beta=0.0, R=None):
     return solve
 
 
-def daqp_peer(A, rw, lo, hi, beta=0.0, R=None):
-    import daqp
-
+def _qp_data(A, rw, lo, hi, beta, R):
+    """H, the linear term's L1 part c, full bounds and the weighted design of the QP peers (None: an L1
+    kink variable, which makes the split QP only semi-definite)."""
     beta = np.broadcast_to(beta, A.shape[1]).astype(float)
     if np.any((beta > 0) & (lo < 0) & (hi > 0)):
         return None
@@ -127,24 +130,130 @@ def daqp_peer(A, rw, lo, hi, beta=0.0, R=None):
     A = A if R is None else np.hstack([A, R])
     WA = rw[:, None] * A
     H = WA.T @ WA
-    C = np.zeros((0, A.shape[1]))
-    sense = np.zeros(A.shape[1], dtype=np.int32)
-    w2 = rw * rw
     c = np.concatenate([np.where(lo >= 0, beta, -beta), np.zeros(nr)]) / 2
     lo = np.concatenate([lo, np.full(nr, -1e30)])
     hi = np.concatenate([hi, np.full(nr, 1e30)])
+    return A, WA, H, c, lo, hi
+
+
+def _qp_frame(A, WA, H, c, rw, e):
+    """(H, f) of one frame with single-threaded numpy, as a caller must: f = c - (WA)^T W e, and with gaps
+    the H of the present rows."""
+    ok = ~np.isnan(e)
+    if ok.all():
+        return H, c - (A.T @ (rw * rw * e)), True
+    Ak = WA[ok]
+    return Ak.T @ Ak, c - (Ak.T @ (rw * e)[ok]), False
+
+
+def daqp_peer(A, rw, lo, hi, beta=0.0, R=None):
+    """DAQP cold: ``daqp.solve(H, f, ...)`` every frame (a fresh workspace, no warm start)."""
+    import daqp
+
+    d = _qp_data(A, rw, lo, hi, beta, R)
+    if d is None:
+        return None
+    A, WA, H, c, lo, hi = d
+    C = np.zeros((0, A.shape[1]))
+    sense = np.zeros(A.shape[1], dtype=np.int32)
 
     def solve(e):
-        ok = ~np.isnan(e)
-        if ok.all():
-            Hk, f = H, c - (A.T @ (w2 * e))
-        else:
-            Ak = WA[ok]
-            Hk, f = Ak.T @ Ak, c - (Ak.T @ (rw * e)[ok])
+        Hk, f, _ = _qp_frame(A, WA, H, c, rw, e)
         x, fval, flag, info = daqp.solve(Hk, f, C, hi.copy(), lo.copy(), sense)
         return x
 
     return solve
+
+
+def daqp_warm_peer(A, rw, lo, hi, beta=0.0, R=None):
+    """DAQP warm, as its documentation shows for a sequence of problems: one ``daqp.Model`` set up once,
+    then per frame ``update(f=...)`` (and ``H`` when the frame has gaps) and ``solve()``; the model keeps
+    the previous frame's active set."""
+    import daqp
+
+    d = _qp_data(A, rw, lo, hi, beta, R)
+    if d is None:
+        return None
+    A, WA, H, c, lo, hi = d
+    C = np.zeros((0, A.shape[1]))
+    model = daqp.Model()
+    model.setup(H, c.copy(), C, hi.copy(), lo.copy(), np.zeros(A.shape[1], dtype=np.int32))
+    state = {"full": True}
+
+    def solve(e):
+        Hk, f, full = _qp_frame(A, WA, H, c, rw, e)
+        if full and state["full"]:
+            model.update(f=f)
+        else:
+            model.update(H=Hk, f=f)
+        state["full"] = full
+        x, fval, flag, info = model.solve()
+        return x
+
+    return solve
+
+
+def proxsuite_peer(A, rw, lo, hi, beta=0.0, R=None):
+    """proxsuite's dense ProxQP with box constraints: ``init`` once, then per frame ``update(g=...)`` (and
+    ``H`` with gaps) and ``solve()``, warm-started from the previous result; eps_abs 1e-9, eps_rel 0 (its
+    defaults, 1e-5 absolute, leave the objective visibly off)."""
+    from proxsuite import proxqp
+
+    d = _qp_data(A, rw, lo, hi, beta, R)
+    if d is None:
+        return None
+    A, WA, H, c, lo, hi = d
+    n = A.shape[1]
+    qp = proxqp.dense.QP(n, 0, 0, True)
+    qp.settings.eps_abs = 1e-9
+    qp.settings.eps_rel = 0.0
+    qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+    qp.init(H, c.copy(), None, None, None, None, None, lo.copy(), hi.copy())
+    qp.solve()  # (an update before the first solve crashes proxsuite 0.8.0)
+    state = {"full": True}
+
+    def solve(e):
+        Hk, f, full = _qp_frame(A, WA, H, c, rw, e)
+        if full and state["full"]:
+            qp.update(g=f)
+        else:
+            qp.update(H=Hk, g=f)
+        state["full"] = full
+        qp.solve()
+        return qp.results.x
+
+    return solve
+
+
+def kernel_only(s, Ec, reps: int = 3) -> float:
+    """Median us per frame of the solver's compiled frame kernel called from a compiled loop over the
+    frames (no Python per frame): what the kernel costs without the call from Python."""
+    loop = _kernel_loop()
+    W = np.empty((len(Ec), s._N + s._nr))
+    best = np.inf
+    for _ in range(reps + 1):
+        s.reset()
+        t0 = time.perf_counter()
+        loop(s._frame, Ec, W, s._S, s._SI, s._fw, s._iw)
+        best = min(best, time.perf_counter() - t0)
+    s.reset()
+    return best / len(Ec) * 1e6
+
+
+_LOOP = []
+
+
+def _kernel_loop():
+    if not _LOOP:
+        from numba import njit
+
+        @njit
+        def loop(frame, E, W, S, SI, fw, iw):
+            for f in range(E.shape[0]):
+                frame(E[f], W[f], S, SI, fw, iw)
+
+        _LOOP.append(loop)
+    return _LOOP[0]
 
 
 def baseline_solver(rev: str):
@@ -169,11 +278,12 @@ def stats(us: np.ndarray) -> tuple[float, float, float]:
 
 
 def _time_solver(s, Ec, T_batch):
-    """(median us, p99 us, frames/s, median cpu us, batch frames/s) of one solver on one case."""
+    """(kernel-only us, median us, p99 us, median cpu us, batch frames/s) of one solver on one case."""
     s.solve_take(Ec[:50])  # compile / warm caches
+    kern = kernel_only(s, Ec)
     s.reset()
     us = timed(s.solve, Ec)
-    med, p99, fps = stats(us)
+    med, p99, _ = stats(us)
     s.reset()
     cpu = float(np.median(cpu_timed(s.solve, Ec)))
     # batch: a long take, chunks in parallel
@@ -186,7 +296,14 @@ def _time_solver(s, Ec, T_batch):
     tk = s.solve_take(Eb)
     bfps = len(Eb) / (time.perf_counter() - t0)
     assert (tk.status == 0).all(), tk.message
-    return med, p99, fps, cpu, bfps
+    return kern, med, p99, cpu, bfps
+
+
+def _peer_us(peer, Ec):
+    if peer is None:
+        return float("nan")
+    timed(peer, Ec[:50])
+    return stats(timed(peer, Ec))[0]
 
 
 def run_case(label, A, rw, Ec, T_scipy, T_batch, lo=None, hi=None, *, l1=0.0, points=None, before=None):
@@ -195,21 +312,20 @@ def run_case(label, A, rw, Ec, T_scipy, T_batch, lo=None, hi=None, *, l1=0.0, po
     rigid = points is not None
     s = Solver(A, row_weights=rw, lo=lo, hi=hi, l1=l1, rigid=rigid, points=points)
     assert s.path == "normal", (label, s.path, s.condition)
-    med, p99, fps, cpu, bfps = _time_solver(s, Ec, T_batch)
+    kern, med, p99, cpu, bfps = _time_solver(s, Ec, T_batch)
     lo, hi = s.lo.copy(), s.hi.copy()
     beta = s.l1.copy()
     R = rigid_columns(points, A.shape[0] // len(points)) if rigid else None
-    dq = daqp_peer(A, rw, lo, hi, beta, R)
-    if dq is not None:
-        timed(dq, Ec[:50])
-        dq_med = stats(timed(dq, Ec))[0]
-        dq_cpu = float(np.median(cpu_timed(dq, Ec)))
-    else:
-        dq_med = dq_cpu = float("nan")
+    dqw = daqp_warm_peer(A, rw, lo, hi, beta, R)
+    dqw_us = _peer_us(dqw, Ec)
+    dq_us = _peer_us(daqp_peer(A, rw, lo, hi, beta, R), Ec)
+    px = proxsuite_peer(A, rw, lo, hi, beta, R)
+    px_us = _peer_us(px, Ec)
     sp = scipy_peer(A, rw, lo, hi, beta, R)
     sel = Ec[:: max(1, len(Ec) // T_scipy)][:T_scipy]
     sp_us = np.empty(len(sel))
     worst = 0.0
+    peer_worst = 0.0
     s.reset()
     N = A.shape[1]
 
@@ -218,6 +334,14 @@ def run_case(label, A, rw, Ec, T_scipy, T_batch, lo=None, hi=None, *, l1=0.0, po
         r = (rw * (A @ w + (R @ nu if rigid else 0.0) - e))[ok]
         return r @ r + beta @ np.abs(w)
 
+    # the warm peers' objective on the scipy frames, each having run the case's frames in order
+    # (their warm start follows the take): re-run them on the selected frames in order
+    peer_x = {}
+    for name, mk in (("daqp", daqp_warm_peer), ("prox", proxsuite_peer)):
+        pr = mk(A, rw, lo, hi, beta, R)
+        if pr is not None:
+            xs = [np.asarray(pr(e), dtype=float).copy() for e in sel]
+            peer_x[name] = [np.concatenate([np.clip(x[:N], lo, hi), x[N:]]) for x in xs]
     # frame 0 of a real take is the neutral, an exact fit: the floor keeps its 1e-18 off the ratio
     floor = 1e-12 * float(np.mean([np.nansum((rw * e) ** 2) for e in sel]))
     for i, e in enumerate(sel):
@@ -231,18 +355,21 @@ def run_case(label, A, rw, Ec, T_scipy, T_batch, lo=None, hi=None, *, l1=0.0, po
         # facebank above the optimum scipy found, or its reported objective off its own weights' (with the
         # L1 term scipy's answer carries cond(B) round-off from the absorbed rhs: being lower is no error)
         worst = max(worst, (got - ref) / den, abs(res.objective - got) / den)
+        for xs in peer_x.values():
+            peer_worst = max(peer_worst, (full_objective(e, xs[i][:N], xs[i][N:]) - ref) / den)
     sp_med = float(np.median(sp_us))
-    row = (f"{label:<26}{med:>10.2f}{p99:>9.2f}{fps:>11,.0f}{cpu:>8.2f}{dq_med:>9.2f}{dq_cpu:>9.2f}"
-           f"{sp_med:>10.0f}{dq_med / med:>8.1f}{sp_med / med:>9.0f}{bfps:>11,.0f}{worst:>13.1e}")
+    best_peer = np.nanmin([dqw_us, px_us, dq_us, sp_med])
+    row = (f"{label:<26}{kern:>8.2f}{med:>8.2f}{p99:>8.2f}{cpu:>8.2f}{dqw_us:>9.2f}{dq_us:>9.2f}{px_us:>9.2f}"
+           f"{sp_med:>9.0f}{best_peer / med:>7.1f}{bfps:>11,.0f}{worst:>10.1e}{peer_worst:>10.1e}")
     if before is not None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            b = before(A, row_weights=rw, lo=lo, hi=hi)
-        bmed, _, _, bcpu, bbfps = _time_solver(b, Ec, T_batch)
-        row += (f"{bmed:>10.2f}{bcpu:>8.2f}{bbfps:>11,.0f}{med / bmed:>7.2f}{cpu / bcpu:>7.2f}"
+            b = before(A, row_weights=rw, lo=lo, hi=hi, l1=beta, rigid=rigid, points=points)
+        bkern, bmed, _, bcpu, bbfps = _time_solver(b, Ec, T_batch)
+        row += (f"{bkern:>8.2f}{bmed:>8.2f}{bbfps:>11,.0f}{kern / bkern:>7.2f}{med / bmed:>7.2f}"
                 f"{bfps / bbfps:>7.2f}")
     print(row, flush=True)
-    return (label, med, p99, fps, bfps)
+    return (label, med, p99, kern, bfps)
 
 
 def real_case():
@@ -284,10 +411,10 @@ def main(argv=None) -> int:
 
     print(f"facebank solve benchmark: {T} frames per case, scipy on {T_scipy}, batch on {T_batch} frames, "
           f"numba threads {numba.get_num_threads()}")
-    head = (f"{'case':<26}{'median us':>10}{'p99 us':>9}{'frames/s':>11}{'cpu us':>8}{'DAQP us':>9}"
-            f"{'DAQP cpu':>9}{'scipy us':>10}{'x DAQP':>8}{'x scipy':>9}{'batch f/s':>11}{'max rel obj':>13}")
+    head = (f"{'case':<26}{'kern us':>8}{'call us':>8}{'p99 us':>8}{'cpu us':>8}{'DAQP-w':>9}{'DAQP-c':>9}"
+            f"{'prox-w':>9}{'scipy':>9}{'x peer':>7}{'batch f/s':>11}{'rel obj':>10}{'peer obj':>10}")
     if before is not None:
-        head += f"{'before us':>10}{'bef cpu':>8}{'bef batch':>11}{'med/b':>7}{'cpu/b':>7}{'bat/b':>7}"
+        head += f"{'bef kern':>8}{'bef call':>8}{'bef batch':>11}{'kern/b':>7}{'call/b':>7}{'bat/b':>7}"
     print(head)
     print("-" * len(head))
     rows = []
@@ -304,29 +431,40 @@ def main(argv=None) -> int:
         if real is not None:
             A, rw, E, pts, names = real
             rows.append(run_case("AnimFace->ICT K=41 N=55", A, rw, E, T_scipy, T_batch, before=before))
-            rows.append(run_case("  + L1 0.03", A, rw, E, T_scipy, T_batch, l1=0.03))
-            rows.append(run_case("  + rigid", A, rw, E, T_scipy, T_batch, points=pts))
-            rows.append(run_case("  + L1 0.03 + rigid", A, rw, E, T_scipy, T_batch, l1=0.03, points=pts))
+            rows.append(run_case("  + L1 0.03", A, rw, E, T_scipy, T_batch, l1=0.03, before=before))
+            rows.append(run_case("  + rigid", A, rw, E, T_scipy, T_batch, points=pts, before=before))
+            rows.append(run_case("  + L1 0.03 + rigid", A, rw, E, T_scipy, T_batch, l1=0.03, points=pts,
+                                 before=before))
             lo = np.zeros(A.shape[1])
             lo[names.index("jawForward")] = -0.5
             rows.append(run_case("  + L1 + rigid, jawFwd>=-.5", A, rw, E, T_scipy, T_batch, lo=lo, l1=0.03,
-                                 points=pts))
-    print("\nmedian/p99/frames/s: wall clock per Solver.solve call (Python call included); 'cpu us': median "
-          "thread CPU time per call, the cost without other processes' share of the core.")
-    print("'x DAQP' / 'x scipy': peer median / facebank median, wall clock (higher is better for facebank).")
-    print("'max rel obj': worst relative excess of facebank's objective over scipy's, and of facebank's "
-          "reported objective over that of its weights, on the scipy frames.")
+                                 points=pts, before=before))
+    print("\nAll times in us per frame. 'kern us': the compiled frame kernel called from a compiled loop over "
+          "the frames (best of 4 passes; no Python); 'call us', 'p99 us': wall clock per Solver.solve call "
+          "(median, 99th percentile; the Python call included); 'cpu us': median thread CPU time per call "
+          "(without other processes' share of the core).")
+    print("Peers, median wall clock per frame, each computing its f (and with gaps its H) with "
+          "single-threaded numpy: 'DAQP-w' one daqp.Model set up once, update(f) + solve() per frame "
+          "(warm: its active set carries over); 'DAQP-c' daqp.solve cold every frame; 'prox-w' proxsuite "
+          "dense ProxQP, init once, update(g) + solve() warm-started from the previous result (eps_abs "
+          "1e-9); 'scipy' lsq_linear bvls (cold). 'x peer': fastest peer / facebank call (higher is better "
+          "for facebank).")
+    print("'rel obj': worst relative excess of facebank's objective over scipy's, and of facebank's reported "
+          "objective over that of its weights, on the scipy frames; 'peer obj': the same excess for the "
+          "two warm QP peers (their stopping tolerances).")
     if before is not None:
-        print(f"'before': the solver of {args.baseline} on the same case in the same run; 'med/b', 'cpu/b': "
+        print(f"'bef': the solver of {args.baseline} on the same case in the same run; 'kern/b', 'call/b': "
               "after / before (lower is better), 'bat/b': batch frames/s after / before (higher is better).")
-    targets = {"K=100 N=52": ("median", 4.0), "K=100 N=52 occl 5/30f": ("median", 15.0),
-               "  + L1 0.03 + rigid": ("median", 10.0)}
-    for label, med, p99, fps, bfps in rows:
+    targets = {"K=100 N=52": ("median", 4.0), "K=100 N=52 occl 5/1f": ("median", 15.0),
+               "AnimFace->ICT K=41 N=55": ("median", 3.0), "  + L1 0.03 + rigid": ("median", 10.0)}
+    batch_targets = {"K=100 N=52": 400_000, "AnimFace->ICT K=41 N=55": 600_000}
+    for label, med, p99, kern, bfps in rows:
         if label in targets:
             print(f"target {label}: median {med:.2f} us <= {targets[label][1]} us: "
                   f"{'met' if med <= targets[label][1] else 'NOT met'}")
-        if label == "K=100 N=52":
-            print(f"target batch {label}: {bfps:,.0f} frames/s >= 400,000: {'met' if bfps >= 4e5 else 'NOT met'}")
+        if label in batch_targets:
+            print(f"target batch {label}: {bfps:,.0f} frames/s >= {batch_targets[label]:,}: "
+                  f"{'met' if bfps >= batch_targets[label] else 'NOT met'}")
     return 0
 
 

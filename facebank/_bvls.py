@@ -49,7 +49,7 @@ def s_size(M, m, n, N, nf, nnz):
 
 
 def fw_size(M, m, n):
-    return 9 * n + 4 * n * n + m
+    return 9 * n + 5 * n * n + m
 
 
 def iw_size(M, m, n):
@@ -58,7 +58,7 @@ def iw_size(M, m, n):
 
 def eb_offset(m, n):
     """Offset in fw of the effective bounds (lo (n,), then hi (n,))."""
-    return 7 * n + 4 * n * n + m
+    return 7 * n + 5 * n * n + m
 
 
 def iw_offsets(m, n):
@@ -119,6 +119,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     L11 = Fk[0]
     Wc = Fk[1]
     L22 = Fk[2]
+    Cs = Fk[3]  # Schur complement entries H_ij - W_i.W_j of the variables with a W row
     sidx = ib[0]
     f2 = ib[1]
     c2 = ib[2]
@@ -149,20 +150,27 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
             return False
         misc[0] = p
         misc[1] = hkey
-    # F2: the other free variables; W rows computed on first use (forward substitution, row dots)
+    # F2: the other free variables; W rows computed on first use (forward substitution, row dots), and
+    # with each its Schur complement entries against the variables that have one (cached with S1)
     q = 0
     for j in range(n):
         if flag[j] == 0 and insel[j] != 1:
             f2[q] = j
             q += 1
             if insel[j] == 0:
-                w = Wc[j]
                 for a in range(p):
                     s = H[sidx[a], j]
                     for k in range(a):
-                        s -= L11[a, k] * w[k]
-                    w[a] = s / L11[a, a]
+                        s -= L11[a, k] * Wc[j, k]
+                    Wc[j, a] = s / L11[a, a]
                 insel[j] = 2
+                for i in range(n):
+                    if insel[i] == 2:
+                        s = H[i, j]
+                        for k in range(p):
+                            s -= Wc[i, k] * Wc[j, k]
+                        Cs[i, j] = s
+                        Cs[j, i] = s
     same = misc[5] == misc[6] and misc[4] == q
     if same:
         for c in range(q):
@@ -173,14 +181,8 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
         misc[5] = -1
         for c in range(q):
             jc = f2[c]
-            wc = Wc[jc]
             for d in range(c + 1):
-                jd = f2[d]
-                wd = Wc[jd]
-                s = H[jc, jd]
-                for k in range(p):
-                    s -= wc[k] * wd[k]
-                L22[c, d] = s
+                L22[c, d] = Cs[jc, f2[d]]
         # Cholesky of the Schur complement in place (lower triangle of L22)
         for c in range(q):
             s = L22[c, c]
@@ -220,10 +222,9 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
         rhs[a] = s / L11[a, a]
     for c in range(q):
         jc = f2[c]
-        wc = Wc[jc]
         s = g[jc] - t[jc]
         for k in range(p):
-            s -= wc[k] * rhs[k]
+            s -= Wc[jc, k] * rhs[k]
         for k in range(c):
             s -= L22[c, k] * tmp[k]
         tmp[c] = s / L22[c, c]
@@ -237,9 +238,9 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
         v = tmp[c]
         x[f2[c]] = v
         if v != 0.0:
-            wc = Wc[f2[c]]
+            jc = f2[c]
             for k in range(p):
-                rhs[k] -= v * wc[k]
+                rhs[k] -= v * Wc[jc, k]
     for a in range(p - 1, -1, -1):
         v = rhs[a] / L11[a, a]
         rhs[a] = v
@@ -483,17 +484,30 @@ def frame(e, out, S, SI, fw, iw):
     For problems without an L1 kink variable (S[5] == 0); ``frame_kinks`` for the others. Two
     compiled copies of ``_frame`` so that the kink passes cost the plain solve nothing.
     """
-    return _frame(e, out, S, SI, fw, iw, False)
+    return _frame(e, out, S, SI, fw, iw, False, False, e)
 
 
 @njit(cache=True, fastmath=_FM)
 def frame_kinks(e, out, S, SI, fw, iw):
     """``frame`` for problems with L1 kink variables (a weight with lo < 0 < hi under an L1 prior)."""
-    return _frame(e, out, S, SI, fw, iw, True)
+    return _frame(e, out, S, SI, fw, iw, True, False, e)
+
+
+@njit(cache=True, fastmath=_FM)
+def frame_g(e, out, S, SI, fw, iw, ge):
+    """``frame`` with the data term of g given: ge (n,) = (WA)^T W (e - c) over the present rows (the batch
+    path forms it for a block of frames with one matrix product)."""
+    return _frame(e, out, S, SI, fw, iw, False, True, ge)
+
+
+@njit(cache=True, fastmath=_FM)
+def frame_kinks_g(e, out, S, SI, fw, iw, ge):
+    """``frame_kinks`` with the data term of g given (see ``frame_g``)."""
+    return _frame(e, out, S, SI, fw, iw, True, True, ge)
 
 
 @njit(cache=True, fastmath=_FM, inline="always")
-def _frame(e, out, S, SI, fw, iw, kinks):
+def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     M = SI[0]
     m = SI[1]
     n = SI[2]
@@ -534,6 +548,10 @@ def _frame(e, out, S, SI, fw, iw, kinks):
     colptr = SI[oi:oi + n + 1]
     oi += n + 1
     rowidx = SI[oi:oi + nnz]
+    oi += nnz
+    rptr = SI[oi:oi + m + 1]  # the nonzeros of Aw by rows: columns rcol[rptr[k]:rptr[k + 1]] of row k
+    oi += m + 1
+    rcol = SI[oi:oi + nnz]
 
     x = fw[0:n]
     wprev = fw[n:2 * n]
@@ -543,8 +561,8 @@ def _frame(e, out, S, SI, fw, iw, kinks):
     z = fw[5 * n:6 * n]
     tmp = fw[6 * n:7 * n]
     o = 7 * n
-    Fk = fw[o:o + 3 * n * n].reshape((3, n, n))
-    o += 3 * n * n
+    Fk = fw[o:o + 4 * n * n].reshape((4, n, n))
+    o += 4 * n * n
     Hm = fw[o:o + n * n].reshape((n, n))
     o += n * n
     we = fw[o:o + m]
@@ -606,7 +624,10 @@ def _frame(e, out, S, SI, fw, iw, kinks):
     if mu2 != 0.0:
         for j in range(nl):
             g[j] += mu2 * wprev[j]
-    if sparse:
+    if given:
+        for j in range(n):
+            g[j] += ge[j]
+    elif sparse:
         for j in range(n):
             s = g[j]
             for p in range(colptr[j], colptr[j + 1]):
@@ -639,13 +660,15 @@ def _frame(e, out, S, SI, fw, iw, kinks):
                 for i in range(n):
                     for j in range(n):
                         Hm[i, j] = H[i, j]
+                # a missing row's outer product touches only its nonzeros' rows and columns
                 for k in range(m):
                     if mask[k] == 0:
-                        for i in range(n):
+                        for pa in range(rptr[k], rptr[k + 1]):
+                            i = rcol[pa]
                             a = Aw[k, i]
-                            if a != 0.0:
-                                for j in range(n):
-                                    Hm[i, j] -= a * Aw[k, j]
+                            for pb in range(rptr[k], rptr[k + 1]):
+                                j = rcol[pb]
+                                Hm[i, j] -= a * Aw[k, j]
             else:
                 for i in range(n):
                     for j in range(n):
@@ -653,11 +676,12 @@ def _frame(e, out, S, SI, fw, iw, kinks):
                     Hm[i, i] = mu2 if i < nl else 0.0
                 for k in range(m):
                     if mask[k] == 1:
-                        for i in range(n):
+                        for pa in range(rptr[k], rptr[k + 1]):
+                            i = rcol[pa]
                             a = Aw[k, i]
-                            if a != 0.0:
-                                for j in range(n):
-                                    Hm[i, j] += a * Aw[k, j]
+                            for pb in range(rptr[k], rptr[k + 1]):
+                                j = rcol[pb]
+                                Hm[i, j] += a * Aw[k, j]
             misc[2] = 1
         Hs = Hm
         hkey = 1 + misc[3]
@@ -793,37 +817,62 @@ def _unhold(x, lo, hi, flag, n):
             flag[j] = 1 if x[j] <= lo[j] else (2 if x[j] >= hi[j] else 0)
 
 
+#: frames per block of the batch path's matrix product
+BLOCK = 64
+
+
 @njit(cache=True, parallel=True)
 def take(E, W, status, obj, iters, nh, held, S, SI, fw0, iw0, nchunk, fw_last, iw_last):
     """Solve T frames in ``nchunk`` chunks in parallel; each chunk warm-starts sequentially from
     (fw0, iw0). The state after the last frame is copied to (fw_last, iw_last).
 
+    Each chunk forms the data term of g for ``BLOCK`` frames at a time with one matrix product (the
+    present rows' W (e - c), missing ones 0, times W A), then pivots frame by frame.
     A frame that holds variables (no present row sees them) records them in nh[f], held[f]: their
     values are those of the chunk's own history, which ``fill_held`` then replaces by the take's.
     """
     T = E.shape[0]
+    M = SI[0]
+    m = SI[1]
     n = SI[2]
     kinks = S[5] != 0.0
-    om = 5 * n + SI[1]
+    om = 5 * n + m
     oh = om + _MISC + n
+    Aw = S[_SH:_SH + m * n].reshape((m, n))
+    rw = S[_SH + m * n + n * n:_SH + m * n + n * n + M]
+    c = S[_SH + m * n + n * n + M:_SH + m * n + n * n + 2 * M]
+    rows = SI[_IH:_IH + m]
     for ch in prange(nchunk):
         fw = fw0.copy()
         iw = iw0.copy()
+        Ew = np.empty((BLOCK, m))
+        G = np.empty((BLOCK, n))
         t0 = ch * T // nchunk
         t1 = (ch + 1) * T // nchunk
-        for f in range(t0, t1):
-            if kinks:
-                st, it, ob = frame_kinks(E[f], W[f], S, SI, fw, iw)
-            else:
-                st, it, ob = frame(E[f], W[f], S, SI, fw, iw)
-            status[f] = st
-            iters[f] = it
-            obj[f] = ob
-            k = iw[om + 7]
-            nh[f] = k
-            if k > 0:
-                for j in range(n):
-                    held[f, j] = iw[oh + j]
+        for b0 in range(t0, t1, BLOCK):
+            nb = min(t1, b0 + BLOCK) - b0
+            for f in range(nb):
+                e = E[b0 + f]
+                for k in range(m):
+                    r = rows[k]
+                    v = e[r]
+                    Ew[f, k] = rw[r] * (v - c[r]) if v == v else 0.0
+            if n > 0 and m > 0:
+                np.dot(Ew[:nb], Aw, G[:nb])
+            for i in range(nb):
+                f = b0 + i
+                if kinks:
+                    st, it, ob = frame_kinks_g(E[f], W[f], S, SI, fw, iw, G[i])
+                else:
+                    st, it, ob = frame_g(E[f], W[f], S, SI, fw, iw, G[i])
+                status[f] = st
+                iters[f] = it
+                obj[f] = ob
+                k = iw[om + 7]
+                nh[f] = k
+                if k > 0:
+                    for j in range(n):
+                        held[f, j] = iw[oh + j]
         if ch == nchunk - 1:
             fw_last[:] = fw
             iw_last[:] = iw

@@ -221,6 +221,20 @@ class OneEuro(_Causal):
         self._v[idx] = v
         self._t_upd[idx] = t
 
+    def step(self, x: np.ndarray, t: float) -> np.ndarray:
+        """Filter one frame (see ``_Causal.step``); compiled: a few microseconds for 100 markers (the
+        array expressions of ``step_numpy``, the same arithmetic, cost ~100 us a frame in numpy calls)."""
+        x = self._check(x, t)
+        out = np.empty(self.shape)
+        _one_euro_kernel()(x, float(t), self._x, self._v, self._t_upd, self._alive, self._missed,
+                           self.min_cutoff, self.beta, self.d_cutoff, self.max_gap, out)
+        self._t = t
+        return out
+
+    def step_numpy(self, x: np.ndarray, t: float) -> np.ndarray:
+        """``step`` as numpy array expressions over the markers (the reference the compiled step equals)."""
+        return _Causal.step(self, x, t)
+
     def lag_frames(self, rate: float) -> float:
         """Lag of the filtered position behind a slow signal, in frames at ``rate`` Hz.
 
@@ -331,6 +345,70 @@ def _kalman_step(z, t, x, v, t_upd, alive, missed, p11, p12, p22, q, r, max_gap,
                     out[i, j] = math.nan
                 if missed[i] > max_gap:
                     alive[i] = False
+
+
+def _one_euro_step(z, t, x, v, t_upd, alive, missed, min_cutoff, beta, d_cutoff, max_gap,
+                   out):  # pragma: no cover
+    """One frame of the One-Euro filter, marker by marker, in place (compiled); ``OneEuro.step_numpy``
+    term by term: alpha(c) = 1 / (1 + tau / dt), tau = 1 / (2 pi c); the velocity low-passed at d_cutoff,
+    the position at min_cutoff + beta |v|; a marker first seen starts at its sample with velocity 0."""
+    k, d = z.shape
+    tau_d = 1.0 / (2 * np.pi * d_cutoff)
+    for i in range(k):
+        seen = True
+        for j in range(d):
+            if not math.isfinite(z[i, j]):
+                seen = False
+        if seen and not alive[i]:
+            for j in range(d):
+                x[i, j] = z[i, j]
+                v[i, j] = 0.0
+            t_upd[i] = t
+            alive[i] = True
+        elif seen:
+            dt = t - t_upd[i]
+            a_d = 1.0 / (1.0 + tau_d / dt)
+            ss = 0.0
+            for j in range(d):
+                raw = (z[i, j] - x[i, j]) / dt
+                vj = v[i, j] + a_d * (raw - v[i, j])
+                v[i, j] = vj
+                ss += vj * vj
+            tau = 1.0 / (2 * np.pi * (min_cutoff + beta * np.sqrt(ss)))
+            a = 1.0 / (1.0 + tau / dt)
+            for j in range(d):
+                x[i, j] = x[i, j] + a * (z[i, j] - x[i, j])
+            t_upd[i] = t
+        if seen:
+            missed[i] = 0
+            for j in range(d):
+                out[i, j] = x[i, j]
+        else:
+            missed[i] += 1
+            if alive[i] and missed[i] <= max_gap:
+                dt = t - t_upd[i]
+                for j in range(d):
+                    out[i, j] = x[i, j] + v[i, j] * dt
+            else:
+                for j in range(d):
+                    out[i, j] = math.nan
+                if missed[i] > max_gap:
+                    alive[i] = False
+
+
+_ONE_EURO = None
+
+
+def _one_euro_kernel():
+    global _ONE_EURO
+    if _ONE_EURO is None:
+        try:
+            import numba
+
+            _ONE_EURO = numba.njit(cache=True, nogil=True)(_one_euro_step)
+        except Exception:  # noqa: BLE001 - numba missing or failing: the Python loop is exact too
+            _ONE_EURO = _one_euro_step
+    return _ONE_EURO
 
 
 _KALMAN = None

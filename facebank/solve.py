@@ -396,8 +396,10 @@ class Solver:
         self._frame = _bvls.frame_kinks if S[5] else _bvls.frame
         S[_bvls._SH:] = np.concatenate([Aw.ravel(), H.ravel(), rw, c, lo_r, hi_r, rest_r, gsh, bk,
                                         self._fvals, vals])
+        rptr = np.concatenate([[0], np.cumsum(nz.sum(axis=1))]).astype(np.int64)
+        rcol = np.nonzero(nz)[1]  # row-major: the columns of each row's nonzeros
         SI = np.concatenate([[M, m, n, N, len(fixed_idx), len(vals), int(sparse), nl], rows, idc_all,
-                             fixed_idx, colptr, rowidx]).astype(np.int64)
+                             fixed_idx, colptr, rowidx, rptr, rcol]).astype(np.int64)
         self._S, self._SI = S, SI
         self._fw = np.zeros(_bvls.fw_size(M, m, n))
         self._iw = np.zeros(_bvls.iw_size(M, m, n), dtype=np.int64)
@@ -648,6 +650,7 @@ class Solver:
         hl = slice(self._o_hl, self._o_hl + n)
         if self._path == "normal" and self._mu2 == 0.0:
             import numba
+            from threadpoolctl import threadpool_limits
 
             start = self._state()  # w_prev before the take
             block = T if not progress else max(1, min(T, 20000))
@@ -655,8 +658,10 @@ class Solver:
                 b1 = min(T, b0 + block)
                 nchunk = max(1, min((b1 - b0) // 64, 4 * numba.get_num_threads()))
                 fw_last, iw_last = self._fw.copy(), self._iw.copy()
-                _bvls.take(E[b0:b1], W[b0:b1], status[b0:b1], obj[b0:b1], iters[b0:b1], nh[b0:b1],
-                           held_r[b0:b1], self._S, self._SI, self._fw, self._iw, nchunk, fw_last, iw_last)
+                with threadpool_limits(1):  # the BLAS product inside each parallel chunk: one thread
+                    _bvls.take(E[b0:b1], W[b0:b1], status[b0:b1], obj[b0:b1], iters[b0:b1], nh[b0:b1],
+                               held_r[b0:b1], self._S, self._SI, self._fw, self._iw, nchunk, fw_last,
+                               iw_last)
                 self._fw[:], self._iw[:] = fw_last, iw_last
                 if progress:
                     sys.stderr.write(f"\rsolve: {b1}/{T} frames")

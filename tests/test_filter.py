@@ -169,3 +169,23 @@ def test_jitter_and_lag_known_answers():
     x = np.sin(2 * np.pi * 0.8 * t)
     assert lag(x, np.interp(t - 3.0 / RATE, t, x)) == pytest.approx(3.0, abs=0.1)
     assert lag(x, np.interp(t + 2.0 / RATE, t, x)) == pytest.approx(-2.0, abs=0.1)
+
+
+@pytest.mark.parametrize("dims, beta, max_gap", [(3, 0.0, 10), (3, 0.4, 3), (2, 1.5, 0)])
+def test_one_euro_compiled_step_equals_the_array_step(dims, beta, max_gap):
+    # the compiled step against the numpy expressions it replaced, through gaps longer and shorter than
+    # max_gap, markers that appear late, and an irregular clock
+    rng = np.random.default_rng(dims + max_gap)
+    t, k = 400, 12
+    pos = np.cumsum(rng.normal(scale=2.0, size=(t, k, dims)), axis=0)
+    pos[rng.random((t, k)) < 0.08] = np.nan
+    pos[50:70, 2] = np.nan
+    pos[:30, 5] = np.nan
+    times = np.cumsum(rng.uniform(0.5, 1.5, t)) / RATE
+    a = OneEuro((k, dims), min_cutoff=1.2, beta=beta, d_cutoff=2.0, max_gap=max_gap)
+    b = OneEuro((k, dims), min_cutoff=1.2, beta=beta, d_cutoff=2.0, max_gap=max_gap)
+    got = np.array([a.step(p, s) for p, s in zip(pos, times)])
+    ref = np.array([b.step_numpy(p, s) for p, s in zip(pos, times)])
+    assert np.isnan(ref).any() and np.isfinite(ref).any()
+    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=0)  # NaNs in the same places
+    np.testing.assert_allclose(a.predict(times[-1] + 0.01), b.predict(times[-1] + 0.01), rtol=1e-13)
