@@ -19,7 +19,8 @@ Measured in one run, on one machine:
     last task result);
   * Dask's own cost per task: ``--noop`` empty tasks through a 2-worker LocalCluster, and the steady wall
     time per task on 1 worker minus the task's own time (read, solve, write; measured in the worker);
-  * the machine's own ceiling for 2 processes over 1 under its present load (two CPU-bound loops);
+  * the machine's own ceiling for 2 processes over 1 under its present load (two CPU-bound loops), just
+    before and after the 2-worker run;
   * from those: the expected time for 10,000 takes x 10 characters on 1, 8 and 64 workers, as
     N x (task + worker-side overhead) / W, but never below N x the scheduler's per-task time.
 
@@ -273,15 +274,16 @@ def main(argv=None) -> int:
         first = _loaded(lambda: serial_loop(sample[:half], root / "serial-a"))
         print(f"batch, 1 worker: {archive['tasks']} tasks ...", flush=True)
         one = _loaded(lambda: batch_run(archive, root / "batch-1", 1))
+        ceiling = [cpu_ceiling()]
         print(f"batch, 2 workers: {archive['tasks']} tasks ...", flush=True)
         two = _loaded(lambda: batch_run(archive, root / "batch-2", 2))
+        ceiling.append(cpu_ceiling())
         print(f"serial loop: facebank solve x {len(sample) - half} ...", flush=True)
         second = _loaded(lambda: serial_loop(sample[half:], root / "serial-b"))
         serial = {k: first[k] + second[k] for k in ("tasks", "frames", "wall")}
         serial["load"] = (first["load"] + second["load"]) / 2
         print(f"empty tasks: {n_noop} ...", flush=True)
         noop = noop_run(n_noop)
-        ceiling = cpu_ceiling()
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
@@ -306,8 +308,8 @@ def main(argv=None) -> int:
     ratio_steady = (two["steady_tasks"] / two["steady"]) / (one["steady_tasks"] / one["steady"])
     print()
     print(f"2 workers / 1 worker: {ratio_e2e:.2f}x end to end, {ratio_steady:.2f}x steady "
-          f"(target: >= 1.6, within 20% of 2x); two plain CPU-bound processes against one on this machine "
-          f"now: {ceiling:.2f}x")
+          f"(target: >= 1.6, within 20% of 2x); the machine's own ceiling, two plain CPU-bound processes "
+          f"against one, just before and after the 2-worker run: {ceiling[0]:.2f}x, {ceiling[1]:.2f}x")
     print(f"2 workers / serial loop: {(two['done'] / two['wall']) / s_tps:.1f}x end to end, "
           f"{(two['steady_tasks'] / two['steady']) / s_tps:.1f}x steady (target: >= 10x)")
     task_s = one["in_task"]
