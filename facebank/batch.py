@@ -449,9 +449,12 @@ def collect_takes(inputs: Sequence[str | os.PathLike | TakeInput], *,
         if other is not None and other.path != t.path:
             raise FacebankError(f"take name {t.name!r}: both {other.path} and {t.path} would write "
                                 f"OUT/<character>/{t.name}/; name them apart in a manifest (name = ...)")
+        if other is not None and (other.options != t.options or other.characters != t.characters):
+            raise FacebankError(f"take {t.path}: listed twice ({other.source}; {t.source}) with other options or "
+                                "characters; list it once, or give each listing its own name")
         seen[t.name] = t
     unique, done = [], set()
-    for t in takes:  # the same file listed twice is one take (the first listing's options)
+    for t in takes:  # the same file listed twice alike is one take
         if t.name not in done:
             unique.append(t)
             done.add(t.name)

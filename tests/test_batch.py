@@ -295,6 +295,8 @@ def test_input_errors_are_refused_before_anything_runs(archive, tmp_path, capsys
     takes, demo = archive["takes"], archive["chars"][0]
     csvm = tmp_path / "m.csv"
     csvm.write_text(f"take,lowpass,colour\n{takes / 'take0.trc'},4,red\n")
+    twice = tmp_path / "twice.toml"
+    twice.write_text(f'[[take]]\npath = "{takes / "take0.trc"}"\nlowpass = 3\n')
     empty = tmp_path / "empty"
     empty.mkdir()
     (tmp_path / "a").mkdir()
@@ -310,6 +312,7 @@ def test_input_errors_are_refused_before_anything_runs(archive, tmp_path, capsys
         ([demo.parent / "bank" / "neutral.obj"], [demo], {}, r"neutral\.obj: not a take"),
         ([tmp_path / "a", tmp_path / "b"], [demo], {}, r"take name 'same': both .* name them apart in a manifest"),
         ([csvm], [demo], {}, r"m\.csv: line 1: unknown column 'colour'"),
+        ([takes / "take0.trc", twice], [demo], {}, r"take0\.trc: listed twice .* with other options or characters"),
         ([demo], [demo], {}, r"demo\.toml: not a batch manifest: no \[\[take\]\] tables \(a character file\? "
                              r"pass characters with --character\)"),
         ([takes], [], {}, r"no character: pass --character"),
