@@ -309,7 +309,8 @@ def main(argv=None) -> int:
     print()
     print(f"2 workers / 1 worker: {ratio_e2e:.2f}x end to end, {ratio_steady:.2f}x steady "
           f"(target: >= 1.6, within 20% of 2x); the machine's own ceiling, two plain CPU-bound processes "
-          f"against one, just before and after the 2-worker run: {ceiling[0]:.2f}x, {ceiling[1]:.2f}x")
+          f"against one, just before and after the 2-worker run: {ceiling[0]:.2f}x, {ceiling[1]:.2f}x "
+          f"(steady batch = {ratio_steady / max(np.mean(ceiling), 1e-9) * 100:.0f}% of it)")
     print(f"2 workers / serial loop: {(two['done'] / two['wall']) / s_tps:.1f}x end to end, "
           f"{(two['steady_tasks'] / two['steady']) / s_tps:.1f}x steady (target: >= 10x)")
     task_s = one["in_task"]
