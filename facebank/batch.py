@@ -14,9 +14,10 @@ written under ``OUT/<character>/<take>/``. What this module adds is the engine a
   reading its take, solving and writing -- not for start-up, bank loading or compilation.
 * **Resumable and safe**: a task writes into a hidden staging folder and renames it into place when
   complete, with ``task.json`` (its input hash and the hash's parts, outcome, the files' sizes) inside.
-  ``OUT/batch.json`` records every task's hash and outcome. A re-run skips a task whose folder is complete and whose hash --
-  of the take's bytes, the character file and every file it names (map, bank, accessories), the facebank
-  version, the options and the outputs asked for -- is unchanged, and runs the rest. A task that fails
+  ``OUT/batch.json`` records every task's hash and outcome. A re-run skips a task whose folder is
+  complete and whose hash -- of the take's bytes, the character file and every file it names (map, bank,
+  accessories), the facebank version, the options and the outputs asked for -- is unchanged, and runs
+  the rest. A task that fails
   (a damaged file, a solve error) is recorded with its error and the others go on; a task whose worker
   dies is rerun on another one by the scheduler (up to ``distributed.scheduler.allowed-failures`` times,
   then recorded as failed).
