@@ -1,7 +1,7 @@
 """Batch: an archive of takes through several characters on Dask, resumable, on one machine or a cluster.
 
 Every (take, character) pair is one task, and a task is what ``facebank solve`` does for one take: the
-character's ``FramePipeline.take`` and ``export.export_take`` (``solve_outputs`` below, the same calls),
+character's ``FramePipeline.take`` and ``export.write_solved_take`` (the same calls),
 written under ``OUT/<character>/<take>/``. What this module adds is the engine around it:
 
 * **Inputs** (``collect_takes``): take files, folders searched for TRC/C3D/CSV/.fbrec, and manifests --
@@ -55,7 +55,7 @@ from .formats import TAKE_FORMATS
 
 __all__ = ["run", "BatchResult", "TaskRecord", "TakeInput", "CharacterInput", "SummaryRow", "collect_takes",
            "read_manifest", "parse_options", "load_characters", "character_digest", "file_digest",
-           "summarise", "format_summary", "solve_outputs", "OPTIONS", "OUTPUTS", "STATE_FILE", "SUMMARY_FILE",
+           "summarise", "format_summary", "OPTIONS", "OUTPUTS", "STATE_FILE", "SUMMARY_FILE",
            "TASK_FILE"]
 
 STATE_FILE = "batch.json"
@@ -723,30 +723,6 @@ def _plugin():
     return FacebankWarm()
 
 
-def solve_outputs(stage: Path, pipe, res, *, glb: bool = False, report: bool = False,
-                  obj_frames: Sequence[int] | None = None, arkit: bool = False,
-                  head_node: str | None = None) -> dict[str, Path]:
-    """Write one solved take as ``facebank solve`` does: weights, head.csv, confidence.csv, and by option a
-    GLB, OBJ frames and the report with its contact sheet (``export.export_take``, ``report``)."""
-    from .export import export_take, model_head_pose
-
-    frames = list(obj_frames or [])
-    formats = ["csv"] + (["glb"] if glb else []) + (["obj"] if frames else [])
-    face = pipe.face_bank
-    paths = export_take(stage, face, res.weights, res.times, head_pose=model_head_pose(res, face),
-                        formats=formats, rig=pipe.rig, rig_out=res.rig, confidence=res.confidence, arkit=arkit,
-                        obj_frames=frames or None, stem="character", units=pipe.units, head_node=head_node)
-    if report:
-        from .report import write_report, write_take_contact_sheet
-
-        rep = write_report(stage / "report", names=res.names, times=res.times, weights=res.weights,
-                           residual_per_marker=res.marker_residuals(), marker_names=res.binding.names,
-                           raw_take=res.raw_take, filtered_take=res.take, units=pipe.units)
-        rep["contact_sheet"] = write_take_contact_sheet(stage / "report" / "contact_sheet.png", res, pipe)
-        paths.update({f"report {k}": v for k, v in rep.items()})
-    return paths
-
-
 def _files(folder: Path) -> dict[str, int]:
     return {f.relative_to(folder).as_posix(): f.stat().st_size for f in sorted(folder.rglob("*"))
             if f.is_file() and f.name != TASK_FILE}
@@ -809,13 +785,16 @@ def _run_task(task: _Task) -> dict:
         t2 = time.perf_counter()
         frames = None
         if task.outputs.get("obj"):
-            from .cli._common import parse_frames  # the CLI's frame-list syntax, one parser
+            from .export import parse_frames  # the CLI's frame-list syntax, one parser
 
             spec = task.outputs["obj"]
             frames = list(range(take.n_frames)) if spec is True else parse_frames(spec, take.n_frames)
         stage.mkdir(parents=True)
-        solve_outputs(stage, pipe, res, glb=bool(task.outputs.get("glb")), report=bool(task.outputs.get("report")),
-                      obj_frames=frames, arkit=bool(task.outputs.get("arkit")), head_node=task.outputs.get("head_node"))
+        from .export import write_solved_take
+
+        write_solved_take(stage, pipe, res, formats=["csv"] + (["glb"] if task.outputs.get("glb") else []),
+                          report=bool(task.outputs.get("report")), obj_frames=frames,
+                          arkit=bool(task.outputs.get("arkit")), head_node=task.outputs.get("head_node"))
         status = np.asarray(res.solve.status)
         resid = np.asarray(res.confidence.residual, dtype=np.float64)
         from .take import unit_scale
@@ -1069,7 +1048,7 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
         if not (obj is True or isinstance(obj, str)):
             raise FacebankError(f"obj: expected True or a frame list, got {obj!r}")
         if isinstance(obj, str):
-            from .cli._common import parse_frames
+            from .export import parse_frames
 
             parse_frames(obj, 1 << 30)  # the syntax now; the range against each take on its worker
         outputs["obj"] = obj

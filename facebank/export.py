@@ -16,7 +16,7 @@ import numpy as np
 from .bank import Bank
 from .errors import FacebankError
 
-__all__ = ["write_obj_sequence", "write_rig_obj_sequence", "rig_export_parts", "export_take", "write_confidence_csv",
+__all__ = ["write_solved_take", "parse_frames", "write_obj_sequence", "write_rig_obj_sequence", "rig_export_parts", "export_take", "write_confidence_csv",
            "head_pose_in_model", "model_head_pose", "require_formats", "FORMATS"]
 
 Format = Literal["csv", "json", "glb", "gltf", "obj", "fbx", "usd", "usda"]
@@ -423,6 +423,57 @@ def _export_avatar(out: Path, avatar: Path, bank: Bank, w: np.ndarray, t: np.nda
     base = stem or name
     return {"glb": write_avatar_glb(out / f"{base}.glb", avatar, anim, name=f"{name}_take"),
             "avatar json": write_avatar_json(out / f"{base}_animation.json", avatar, anim)}
+
+
+def write_solved_take(outdir: str | os.PathLike, pipe, result, *, formats: Sequence[Format] = ("csv",),
+                      report: bool = False, obj_frames: Sequence[int] | None = None, arkit: bool = False,
+                      head_node: str | None = None, progress: bool = False) -> dict[str, Path]:
+    """Write one take solved by ``pipe`` (a ``FramePipeline``; ``result`` its ``TakeResult``): what
+    ``facebank solve`` and every ``facebank batch`` task write.
+
+    ``export_take`` of the character's face with its head motion in model units, its rig's accessories
+    and the per-frame confidence, in ``formats`` ("obj" added for ``obj_frames``), the files named
+    ``character``; with ``report``, ``report.write_report`` and the contact sheet under ``report/``.
+    Returns {label: path}.
+    """
+    out = Path(outdir)
+    frames = list(obj_frames or [])
+    fmts = list(dict.fromkeys([*formats, *(["obj"] if frames else [])]))
+    face = pipe.face_bank
+    paths = export_take(out, face, result.weights, result.times, head_pose=model_head_pose(result, face),
+                        formats=fmts, rig=pipe.rig, rig_out=result.rig, confidence=result.confidence,
+                        arkit=arkit, obj_frames=frames or None, stem="character", units=pipe.units,
+                        progress=progress, head_node=head_node)
+    if report:
+        from .report import write_report, write_take_contact_sheet
+
+        rep = write_report(out / "report", names=result.names, times=result.times, weights=result.weights,
+                           residual_per_marker=result.marker_residuals(), marker_names=result.binding.names,
+                           raw_take=result.raw_take, filtered_take=result.take, units=pipe.units)
+        rep["contact_sheet"] = write_take_contact_sheet(out / "report" / "contact_sheet.png", result, pipe)
+        paths.update({f"report {k}": v for k, v in rep.items()})
+    return paths
+
+
+def parse_frames(text: str | None, n_frames: int, *, where: str = "--obj-frames") -> list[int]:
+    """'0,10,20' or '0:100:10' -> frame indices within a take of ``n_frames`` frames."""
+    if not text:
+        return []
+    out: list[int] = []
+    for part in str(text).split(","):
+        part = part.strip()
+        try:
+            if ":" in part:
+                bits = [int(b) if b else None for b in part.split(":")]
+                out.extend(range(*slice(*bits).indices(n_frames)))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise FacebankError(f"{where}: {part!r} is not a frame number or start:stop:step") from None
+    bad = [f for f in out if not 0 <= f < n_frames]
+    if bad:
+        raise FacebankError(f"{where}: frame {bad[0]} is outside 0..{n_frames - 1}")
+    return out
 
 
 def write_confidence_csv(path: str | os.PathLike, times: np.ndarray, confidence) -> Path:

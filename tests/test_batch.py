@@ -360,9 +360,10 @@ def test_dask_scheduler_and_workers_survive_a_killed_worker_then_resume(archive,
         out = tmp_path / "killed-worker"
         seen = []
 
-        def kill_after_first(rec):
+        def kill_after_first(rec):  # the victim dies right after its first result reaches the driver
             seen.append(rec)
-            if len(seen) == 1:
+            mine = [r for r in seen if r.data.get("worker", "").endswith(f":{victim.pid}")]
+            if len(mine) == 1 and rec is mine[0]:
                 os.kill(victim.pid, signal.SIGKILL)
 
         res = batch.run([archive["takes"]], archive["chars"], out, scheduler=address, on_result=kill_after_first)

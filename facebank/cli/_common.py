@@ -235,27 +235,6 @@ def final_paths(paths: dict, stage: Path, out: Path) -> dict:
     return res
 
 
-def parse_frames(text: str | None, n_frames: int) -> list[int]:
-    """'0,10,20' or '0:100:10' -> frame indices within the take."""
-    if not text:
-        return []
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        try:
-            if ":" in part:
-                bits = [int(b) if b else None for b in part.split(":")]
-                out.extend(range(*slice(*bits).indices(n_frames)))
-            else:
-                out.append(int(part))
-        except ValueError:
-            raise FacebankError(f"--obj-frames: {part!r} is not a frame number or start:stop:step") from None
-    bad = [f for f in out if not 0 <= f < n_frames]
-    if bad:
-        raise FacebankError(f"--obj-frames: frame {bad[0]} is outside 0..{n_frames - 1}")
-    return out
-
-
 def note_first_compile() -> None:
     """Say so when the compiled kernels have no cache yet (the first run compiles them for ~30 s).
 

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FacebankError
-from ._common import add_interchange_arguments, add_source_arguments, interchange_formats, parse_frames
+from ..export import parse_frames
+from ._common import add_interchange_arguments, add_source_arguments, interchange_formats
 
 
 def register(sub) -> None:

@@ -7,8 +7,9 @@ import argparse
 import numpy as np
 
 from ..errors import FacebankError
+from ..export import parse_frames
 from ._common import (add_bank_arguments, add_interchange_arguments, add_solve_options, check_output_dir,
-                      final_paths, interchange_formats, load_inputs, parse_frames, solve_options, staged_output)
+                      final_paths, interchange_formats, load_inputs, solve_options, staged_output)
 
 
 def register(sub) -> None:
@@ -32,7 +33,7 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..export import export_take, model_head_pose
+    from ..export import write_solved_take
     from ..formats import read_take
     from ..pipeline import FramePipeline
     from ._common import note_first_compile
@@ -72,23 +73,10 @@ def run(args: argparse.Namespace) -> int:
     if held.any():
         print(f"note: {int(held.sum())} frames hold expressions no present marker sees (confidence.csv)")
 
-    formats = ["csv"] + (["glb"] if args.glb else []) + interchange + (["obj"] if frames else [])
-    face = pipe.face_bank
+    formats = ["csv"] + (["glb"] if args.glb else []) + interchange
     with staged_output(out) as stage:
-        paths = export_take(stage, face, res.weights, res.times, head_pose=model_head_pose(res, face),
-                            formats=formats, rig=pipe.rig, rig_out=res.rig, confidence=res.confidence,
-                            arkit=args.arkit, obj_frames=frames or None, stem="character", units=pipe.units,
-                            progress=len(frames) > 10, head_node=args.head_node)
-        if args.report:
-            from ..report import write_report
-
-            from ..report import write_take_contact_sheet
-
-            rep = write_report(stage / "report", names=res.names, times=res.times, weights=res.weights,
-                               residual_per_marker=res.marker_residuals(), marker_names=res.binding.names,
-                               raw_take=res.raw_take, filtered_take=res.take, units=pipe.units)
-            rep["contact_sheet"] = write_take_contact_sheet(stage / "report" / "contact_sheet.png", res, pipe)
-            paths.update({f"report {k}": v for k, v in rep.items()})
+        paths = write_solved_take(stage, pipe, res, formats=formats, report=args.report, obj_frames=frames,
+                                  arkit=args.arkit, head_node=args.head_node, progress=len(frames) > 10)
     labels = {"csv": "weights", "glb": "glb", "obj": "obj"}
     for label, p in final_paths(paths, stage, out).items():
         label = labels.get(label, label.replace("csv ", "weights "))
