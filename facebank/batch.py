@@ -792,7 +792,8 @@ def _run_task(task: _Task) -> dict:
         stage.mkdir(parents=True)
         from .export import write_solved_take
 
-        write_solved_take(stage, pipe, res, formats=["csv"] + (["glb"] if task.outputs.get("glb") else []),
+        write_solved_take(stage, pipe, res, formats=["csv"] + (["glb"] if task.outputs.get("glb") else [])
+                          + list(task.outputs.get("interchange", [])),
                           report=bool(task.outputs.get("report")), obj_frames=frames,
                           arkit=bool(task.outputs.get("arkit")), head_node=task.outputs.get("head_node"))
         status = np.asarray(res.solve.status)
@@ -1004,7 +1005,7 @@ def _cluster(scheduler: str | None, workers: int | None, dashboard: str | None, 
 def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[str | os.PathLike], out: str | os.PathLike,
         *, options: Mapping[str, Any] | None = None, glb: bool = False, report: bool = False,
         obj: bool | str = False, arkit: bool = False, head_node: str | None = None,
-        workers: int | None = None, scheduler: str | None = None, dashboard: str | None = "127.0.0.1:8787",
+        interchange: Sequence[str] = (), workers: int | None = None, scheduler: str | None = None, dashboard: str | None = "127.0.0.1:8787",
         redo: bool = False, progress: bool = False, log: Callable[[str], None] | None = None,
         on_result: Callable[[TaskRecord], None] | None = None, timeout: float = 60.0) -> BatchResult:
     """Run every (take, character) pair of an archive on Dask and write ``OUT/<character>/<take>/``.
@@ -1017,6 +1018,8 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
     options : file-form solve options of every take (``OPTIONS``), laid over each character's file
     glb, report, obj, arkit, head_node : extra outputs, as ``facebank solve --glb/--report/--obj[-frames]/
         --arkit/--head-node`` (``obj``: True for every frame, or a frame list "0,10,20" / "0:100:5")
+    interchange : formats among "fbx", "usd", "usda", as ``facebank solve --fbx/--usd/--usda`` (their
+        extras are checked here, before any task runs)
     workers : LocalCluster size (default: the cores this process may use); not with ``scheduler``
     scheduler : address of a running Dask scheduler ("tcp://host:8786"); its workers must see the
         inputs and ``out`` at the same paths (a shared filesystem) and run this facebank version
@@ -1043,7 +1046,16 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
     if scheduler is not None and not (isinstance(scheduler, str) and "://" in scheduler):
         raise FacebankError(f"--scheduler: expected an address like tcp://HOST:8786, got {scheduler!r}")
     base_opts = parse_options(options or {}, "options")
-    outputs = {"glb": bool(glb), "report": bool(report), "arkit": bool(arkit)}
+    outputs: dict[str, Any] = {"glb": bool(glb), "report": bool(report), "arkit": bool(arkit)}
+    if interchange:
+        from .export import require_formats
+
+        fmts = list(dict.fromkeys(str(f) for f in interchange))
+        bad = [f for f in fmts if f not in ("fbx", "usd", "usda")]
+        if bad:
+            raise FacebankError(f"interchange: unknown format {bad[0]!r}; expected fbx, usd or usda")
+        require_formats(fmts)
+        outputs["interchange"] = fmts
     if obj:
         if not (obj is True or isinstance(obj, str)):
             raise FacebankError(f"obj: expected True or a frame list, got {obj!r}")

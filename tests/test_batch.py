@@ -230,7 +230,7 @@ def test_cli_starts_a_local_cluster_of_two_workers(archive, tmp_path, capsys):
     out = tmp_path / "cli"
     rc = main(["batch", str(archive["takes"] / "take0.trc"), str(archive["takes"] / "take1.trc"),
                "--character", str(archive["chars"][0]), "--character", str(archive["chars"][1]), "-o", str(out),
-               "--workers", "2", "--dashboard", "127.0.0.1:0", "--no-progress", "--glb", "--obj-frames", "0,5"])
+               "--workers", "2", "--dashboard", "127.0.0.1:0", "--no-progress", "--glb", "--usda", "--obj-frames", "0,5"])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "4 tasks (2 takes x 2 characters): 4 to run, 0 complete and unchanged" in text
@@ -242,7 +242,13 @@ def test_cli_starts_a_local_cluster_of_two_workers(archive, tmp_path, capsys):
     objs = sorted(p.name for p in (folder / "obj").iterdir())
     assert len(objs) == 2 and objs[0].startswith("frame_0") and objs[1].endswith("5.obj")
     data = json.loads((folder / batch.TASK_FILE).read_text())
-    assert set(data["files"]) >= {"weights.csv", "confidence.csv", "character.glb", f"obj/{objs[0]}"}
+    assert set(data["files"]) >= {"weights.csv", "confidence.csv", "character.glb", "character.usda", f"obj/{objs[0]}"}
+    from pxr import Usd, UsdSkel
+
+    stage = Usd.Stage.Open(str(folder / "character.usda"))
+    anim = next(UsdSkel.Animation(p) for p in stage.Traverse() if p.IsA(UsdSkel.Animation))
+    names = (folder / "weights.csv").read_text().splitlines()[0].split(",")[2:]
+    assert list(anim.GetBlendShapesAttr().Get()) == names
 
 
 def test_manifests_carry_names_characters_and_per_take_options(archive, cluster, reference, tmp_path):

@@ -11,8 +11,8 @@ def register(sub) -> None:
         "batch", help="retarget an archive of takes onto several characters on Dask (resumable)",
         description="Run every (take, character) pair as one task on a Dask cluster: a LocalCluster of worker "
                     "processes started here (one per core, --workers N) or an existing one (--scheduler). Each "
-                    "task writes OUT/<character>/<take>/ (weights, head.csv, confidence.csv; --glb, --report, "
-                    "--obj). OUT/batch.json records each task's input hash and outcome: a re-run skips the "
+                    "task writes OUT/<character>/<take>/ (weights, head.csv, confidence.csv; --glb, --fbx, "
+                    "--usd, --report, --obj). OUT/batch.json records each task's input hash and outcome: a re-run skips the "
                     "tasks that are complete and unchanged. OUT/summary.csv sums up each character. Exits 1 "
                     "when a task failed (its error is in the summary), 2 on a user error.")
     p.add_argument("inputs", nargs="+", metavar="INPUT",
@@ -40,6 +40,9 @@ def register(sub) -> None:
     o.add_argument("--report", action="store_true", help="plots and a summary of each solve")
     o.add_argument("--obj", action="store_true", help="a rebuilt OBJ for every frame")
     o.add_argument("--obj-frames", metavar="LIST", help="rebuilt OBJs for these frames only, e.g. 0,10,20 or 0:100:5")
+    from ._common import add_interchange_arguments
+
+    add_interchange_arguments(o)
     o.add_argument("--arkit", action="store_true", help="ARKit-52 names in the weights files")
     o.add_argument("--head-node", metavar="NAME", help="avatar: the node that carries the head motion")
     p.set_defaults(func=run)
@@ -58,9 +61,10 @@ def _options(args: argparse.Namespace) -> dict:
 def run(args: argparse.Namespace) -> int:
     from .. import batch
     from ..errors import FacebankError
-    from ._common import check_output_dir
+    from ._common import check_output_dir, interchange_formats
 
     out = check_output_dir(args.out)
+    interchange = interchange_formats(args)
     if args.obj and args.obj_frames:
         raise FacebankError("--obj and --obj-frames: give one (--obj writes every frame)")
     obj = True if args.obj else (args.obj_frames or False)
@@ -70,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
                             "--dashboard-address)")
     dashboard = None if args.no_dashboard else (args.dashboard or "127.0.0.1:8787")
     res = batch.run(args.inputs, args.character, out, options=_options(args), glb=args.glb, report=args.report,
-                    obj=obj, arkit=args.arkit, head_node=args.head_node, workers=args.workers,
+                    obj=obj, arkit=args.arkit, head_node=args.head_node, interchange=interchange,
+                    workers=args.workers,
                     scheduler=args.scheduler, dashboard=dashboard,
                     redo=args.redo, progress=not args.no_progress, log=lambda m: print(m, flush=True))
     ran = len(res.ran)
