@@ -45,7 +45,7 @@ import traceback
 import uuid
 import warnings
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -402,13 +402,35 @@ def read_manifest(path: str | os.PathLike) -> list[TakeInput]:
     raise FacebankError(f"{p}: expected a manifest .toml or .csv")
 
 
+def _distinct_names(found: list[TakeInput], root: Path) -> list[TakeInput]:
+    """Output names for the takes of one searched folder: each file's stem, and where stems repeat
+    (day1/take01.c3d, day2/take01.c3d; CheeksMoCap.c3d beside CheeksMoCap.trc) the sub-folders joined
+    with '-' before it, then its format after it: day1-take01, CheeksMoCap-c3d."""
+    def named(rule) -> list[str]:
+        return [rule(t) for t in found]
+
+    def rel(t: TakeInput) -> Path:
+        return Path(t.path).relative_to(root.resolve())
+
+    names = named(lambda t: t.name)
+    for rule in (lambda t: "-".join((*rel(t).parent.parts, t.name)),
+                 lambda t: "-".join((*rel(t).parent.parts, t.name, Path(t.path).suffix.lower().lstrip(".")))):
+        clash = {n for n in names if names.count(n) > 1}
+        if not clash:
+            break
+        better = named(rule)
+        names = [b if n in clash else n for n, b in zip(names, better)]
+    return [replace(t, name=n) for t, n in zip(found, names)]
+
+
 def collect_takes(inputs: Sequence[str | os.PathLike | TakeInput], *,
                   exclude: Sequence[str | os.PathLike] = ()) -> list[TakeInput]:
     """The archive's takes from take files, folders (searched for TRC/C3D/CSV/.fbrec, hidden folders and
     ``exclude`` skipped) and manifests (a ``.toml``, or a ``.csv`` whose header starts with ``take``).
 
+    A folder's takes are named by their stems, made distinct where they repeat (``_distinct_names``).
     Raises FacebankError for a missing input, an input of no known kind, a folder with no take, and two
-    takes that would share an output folder.
+    inputs whose takes would share an output folder.
     """
     if not inputs:
         raise FacebankError("batch: no inputs: pass take files, folders or a manifest")
@@ -437,7 +459,7 @@ def collect_takes(inputs: Sequence[str | os.PathLike | TakeInput], *,
                     found.append(TakeInput(path=fr, name=f.stem, source=str(p)))
             if not found:
                 raise FacebankError(f"{p}: the folder holds no take ({', '.join(TAKE_FORMATS)})")
-            takes.extend(found)
+            takes.extend(_distinct_names(found, p))
         elif p.suffix.lower() == ".toml" or (p.suffix.lower() == ".csv" and _is_manifest_csv(p)):
             takes.extend(read_manifest(p))
         elif p.suffix.lower() in TAKE_FORMATS:

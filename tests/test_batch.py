@@ -416,3 +416,24 @@ def test_character_that_differs_on_a_worker_is_refused(archive, tmp_path):
     rec = batch._run_task(task)
     assert rec["status"] == "failed" and "differs on this worker" in rec["error"]
     assert not (tmp_path / "demo").exists() or not any((tmp_path / "demo").iterdir())
+
+
+def test_a_folder_s_repeated_stems_get_distinct_names(archive, tmp_path):
+    """An archive of day folders with take01 in each, and one take in two formats, needs no manifest."""
+    import shutil
+
+    root = tmp_path / "archive"
+    for day in ("day1", "day2"):
+        (root / day).mkdir(parents=True)
+        shutil.copy(archive["takes"] / "take0.trc", root / day / "take01.trc")
+    shutil.copy(archive["takes"] / "take1.trc", root / "solo.trc")
+    shutil.copy(archive["takes"] / "take0.trc", root / "twice.trc")
+    shutil.copy(archive["takes"] / "take4.csv", root / "twice.csv")
+    names = {t.name: t.path.relative_to(root.resolve()).as_posix() for t in batch.collect_takes([root])}
+    assert names == {"day1-take01": "day1/take01.trc", "day2-take01": "day2/take01.trc", "solo": "solo.trc",
+                     "twice-csv": "twice.csv", "twice-trc": "twice.trc"}
+
+
+def test_the_shared_animface_folder_is_an_archive_as_it_is(animface_dir):
+    names = sorted(t.name for t in batch.collect_takes([animface_dir]))
+    assert names == ["CheeksMoCap-c3d", "CheeksMoCap-trc", "EyebrowsMoCap-c3d", "EyebrowsMoCap-trc"]
