@@ -402,6 +402,10 @@ def read_manifest(path: str | os.PathLike) -> list[TakeInput]:
     raise FacebankError(f"{p}: expected a manifest .toml or .csv")
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _distinct_names(found: list[TakeInput], root: Path) -> list[TakeInput]:
     """Output names for the takes of one searched folder: each file's stem, and where stems repeat
     (day1/take01.c3d, day2/take01.c3d; CheeksMoCap.c3d beside CheeksMoCap.trc) the sub-folders joined
@@ -1145,7 +1149,8 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
         raise FacebankError("batch: no task: no take goes through any of the characters (check 'characters')")
     for ch in chars:
         (out / ch.name).mkdir(parents=True, exist_ok=True)
-    say(f"{len(order)} tasks ({len(takes)} takes x {len(chars)} characters): {len(todo)} to run, "
+    say(f"{_count(len(order), 'task')} ({_count(len(takes), 'take')} x {_count(len(chars), 'character')}): "
+        f"{len(todo)} to run, "
         f"{len(order) - len(todo)} complete and unchanged")
     for key in order:
         if key in records and on_result is not None:
