@@ -17,13 +17,22 @@ Memory layout (float64 / int64, C order): ``S``/``SI`` hold the read-only proble
 per-thread state (warm start, factors, masked H, L1 sign states, effective bounds) and workspace; the
 offsets are written out in ``_frame``.
 Few array arguments and helpers inlined on purpose: numba's dispatcher costs ~0.1 us per array
-argument, and a non-inlined helper taking arrays costs as much per call inside a loop.
+argument, and a non-inlined helper taking arrays costs as much per call inside a loop. ``_subsolve``,
+called a few times a frame, is the exception: a real call measured no slower, and inlined into every
+caller it made each frame kernel take ~35 s (CPU) to compile instead of ~13 s.
+Each entry point compiles on first use (no eager signatures): a command compiles only the kernels it
+calls (the batch path: ``take`` and ``frame_g``; a live solve: ``frame``).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+
+from . import _setup_numba_cache
+
+_setup_numba_cache()  # before the decorators below: where their cache lives
+
+from numba import njit  # noqa: E402
 
 # LLVM fast-math without 'nnan'/'ninf': NaN tests on the input must survive.
 _FM = {"reassoc", "contract", "nsz", "arcp"}
@@ -77,7 +86,7 @@ def reset_state(iw, m, n):
 
 # ---------------------------------------------------------------- Cholesky factor of the free block
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM)
 def _chol(H, idx, f, L):
     """H[idx[:f], idx[:f]] = L L^T into L[:f, :f] (left-looking: row dot products vectorise).
 
@@ -104,7 +113,7 @@ def _chol(H, idx, f, L):
 # ---------------------------------------------------------------- active-set machinery
 # flag: 0 free, 1 at lo, 2 at hi, 3 held at hold[j] (a column no present row sees this frame)
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM)
 def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     """Fix the bound variables, solve exactly for the free ones into x. False if the free block is singular.
 
@@ -258,7 +267,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     return True
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM)
 def _kink_flip(j, t, g, bk, sg, ytol):
     """An L1 kink variable at 0 whose subgradient leaves [-beta/2, beta/2] (it belongs on the other side)."""
     if bk[j] > 0.0:
@@ -350,7 +359,7 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM)
 def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
     """Move an L1 kink variable at 0 to the other side: its box and its linear term -sigma*beta/2 change."""
     if sg[j] > 0:
@@ -365,7 +374,7 @@ def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
         hi[j] = bhi[j]
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM)
 def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
             maxit):
     """Primal active-set method from the feasible x (the guaranteed finish). Returns (status, iterations)."""
@@ -440,7 +449,7 @@ def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk,
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM)
 def _matvec(H, x, t, n):
     for i in range(n):
         t[i] = 0.0
@@ -451,7 +460,7 @@ def _matvec(H, x, t, n):
                 t[i] += v * H[j, i]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
     for j in range(n):
         if flag[j] == 3:
@@ -804,13 +813,13 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     return status, iters, obj
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def mask_ok(e, rows, k):
     v = e[rows[k]]
     return v == v
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _unhold(x, lo, hi, flag, n):
     for j in range(n):
         if flag[j] == 3:
@@ -821,61 +830,66 @@ def _unhold(x, lo, hi, flag, n):
 BLOCK = 64
 
 
-@njit(cache=True, parallel=True)
-def take(E, W, status, obj, iters, nh, held, S, SI, fw0, iw0, nchunk, fw_last, iw_last):
-    """Solve T frames in ``nchunk`` chunks in parallel; each chunk warm-starts sequentially from
-    (fw0, iw0). The state after the last frame is copied to (fw_last, iw_last).
-
-    Each chunk forms the data term of g for ``BLOCK`` frames at a time with one matrix product (the
-    present rows' W (e - c), missing ones 0, times W A), then pivots frame by frame.
-    A frame that holds variables (no present row sees them) records them in nh[f], held[f]: their
-    values are those of the chunk's own history, which ``fill_held`` then replaces by the take's.
-    """
-    T = E.shape[0]
+@njit(cache=True, fastmath=_FM, inline="always")
+def _take_chunk(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1, kinks):
+    """Frames t0..t1 in sequence on the state (fw, iw): the data term of g for ``BLOCK`` frames at a
+    time by one matrix product (the present rows' W (e - c), missing ones 0, times W A), then the
+    pivoting frame by frame."""
     M = SI[0]
     m = SI[1]
     n = SI[2]
-    kinks = S[5] != 0.0
     om = 5 * n + m
     oh = om + _MISC + n
     Aw = S[_SH:_SH + m * n].reshape((m, n))
     rw = S[_SH + m * n + n * n:_SH + m * n + n * n + M]
     c = S[_SH + m * n + n * n + M:_SH + m * n + n * n + 2 * M]
     rows = SI[_IH:_IH + m]
-    for ch in prange(nchunk):
-        fw = fw0.copy()
-        iw = iw0.copy()
-        Ew = np.empty((BLOCK, m))
-        G = np.empty((BLOCK, n))
-        t0 = ch * T // nchunk
-        t1 = (ch + 1) * T // nchunk
-        for b0 in range(t0, t1, BLOCK):
-            nb = min(t1, b0 + BLOCK) - b0
-            for f in range(nb):
-                e = E[b0 + f]
-                for k in range(m):
-                    r = rows[k]
-                    v = e[r]
-                    Ew[f, k] = rw[r] * (v - c[r]) if v == v else 0.0
-            if n > 0 and m > 0:
-                np.dot(Ew[:nb], Aw, G[:nb])
-            for i in range(nb):
-                f = b0 + i
-                if kinks:
-                    st, it, ob = frame_kinks_g(E[f], W[f], S, SI, fw, iw, G[i])
-                else:
-                    st, it, ob = frame_g(E[f], W[f], S, SI, fw, iw, G[i])
-                status[f] = st
-                iters[f] = it
-                obj[f] = ob
-                k = iw[om + 7]
-                nh[f] = k
-                if k > 0:
-                    for j in range(n):
-                        held[f, j] = iw[oh + j]
-        if ch == nchunk - 1:
-            fw_last[:] = fw
-            iw_last[:] = iw
+    Ew = np.empty((BLOCK, m))
+    G = np.empty((BLOCK, n))
+    for b0 in range(t0, t1, BLOCK):
+        nb = min(t1, b0 + BLOCK) - b0
+        for f in range(nb):
+            e = E[b0 + f]
+            for k in range(m):
+                r = rows[k]
+                v = e[r]
+                Ew[f, k] = rw[r] * (v - c[r]) if v == v else 0.0
+        if n > 0 and m > 0:
+            np.dot(Ew[:nb], Aw, G[:nb])
+        for i in range(nb):
+            f = b0 + i
+            if kinks:
+                st, it, ob = frame_kinks_g(E[f], W[f], S, SI, fw, iw, G[i])
+            else:
+                st, it, ob = frame_g(E[f], W[f], S, SI, fw, iw, G[i])
+            status[f] = st
+            iters[f] = it
+            obj[f] = ob
+            k = iw[om + 7]
+            nh[f] = k
+            if k > 0:
+                for j in range(n):
+                    held[f, j] = iw[oh + j]
+
+
+@njit(cache=True, nogil=True)
+def take(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1):
+    """Solve frames t0..t1 of E in sequence from the state (fw, iw) (updated in place), writing rows
+    t0..t1 of the outputs; without the GIL, so that threads run chunks of a take side by side. For
+    problems without an L1 kink variable; ``take_kinks`` for the others (each compiles only its own
+    frame kernel).
+
+    g's data term is formed ``BLOCK`` frames at a time by one matrix product (``_take_chunk``).
+    A frame that holds variables (no present row sees them) records them in nh[f], held[f]: their
+    values are those of the chunk's own history, which ``fill_held`` then replaces by the take's.
+    """
+    _take_chunk(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1, False)
+
+
+@njit(cache=True, nogil=True)
+def take_kinks(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1):
+    """``take`` for problems with L1 kink variables."""
+    _take_chunk(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1, True)
 
 
 @njit(cache=True)

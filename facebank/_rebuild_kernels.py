@@ -9,9 +9,14 @@ from __future__ import annotations
 
 import types
 
-import numba as nb
 import numpy as np
-from numba import prange
+
+from . import _setup_numba_cache
+
+_setup_numba_cache()  # before the decorators below: where their cache lives
+
+import numba as nb  # noqa: E402
+from numba import prange  # noqa: E402
 
 __all__ = ["frame_serial", "frame_parallel", "batch_serial", "batch_parallel"]
 

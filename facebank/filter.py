@@ -405,6 +405,9 @@ def _one_euro_kernel():
         try:
             import numba
 
+            from . import _setup_numba_cache
+
+            _setup_numba_cache()
             _ONE_EURO = numba.njit(cache=True, nogil=True)(_one_euro_step)
         except Exception:  # noqa: BLE001 - numba missing or failing: the Python loop is exact too
             _ONE_EURO = _one_euro_step
@@ -420,6 +423,9 @@ def _kalman_kernel():
         try:
             import numba
 
+            from . import _setup_numba_cache
+
+            _setup_numba_cache()
             _KALMAN = numba.njit(cache=True, nogil=True)(_kalman_step)
         except Exception:  # noqa: BLE001 - numba missing or failing: the Python loop is exact too
             _KALMAN = _kalman_step

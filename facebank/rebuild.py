@@ -47,6 +47,7 @@ _EMA = 0.25
 # the sparse kernel, which wins when few weights are zero. (SGEMM on per-chunk blocks of only the shapes
 # touching each chunk, 49% of the multiply-adds on ICT, measured no faster than the one dense SGEMM.)
 _GEMM_MIN_FRAMES = 64
+_GEMM_ROWS = 64   # frames per SGEMM call
 _GEMM_ADVANTAGE = 4.0
 
 
@@ -140,6 +141,7 @@ class Rebuilder:
         self.max_error = float(err.max()) if err.size else 0.0
         assert self.max_error <= tol * (1 + 1e-9) + 1e-300, (self.max_error, tol)
         self._stats: dict = {}
+        self._daug = None  # [deltas; neutral] (N+1, 3V) float32 for the dense batch path, on first use
         self.last_path = ""
         self.nbytes = int(sum(a.nbytes for a in (self._cs_ptr, self._run_start, self._run_len,
                                                  self._run_off, self._data)))
@@ -246,21 +248,31 @@ class Rebuilder:
 
     # -- private ------------------------------------------------------------------------------------
     def _batch_gemm(self, w, out2):
-        """out2 (T, 3V) = w (T, N) @ deltas (N, 3V) + neutral, by BLAS SGEMM on the bank's float32 deltas."""
+        """out2 (T, 3V) = [w 1] (T, N+1) @ [deltas; neutral] (N+1, 3V), by one BLAS SGEMM on the bank's
+        float32 deltas with the neutral as one more row of weight 1: the output is written once (adding
+        the neutral in a second pass read and wrote the whole (T, 3V) output again, which bounded this
+        path: it streams 12 bytes per vertex per frame). The neutral then enters the float32 sum inside
+        the product rather than last; the error stays that of float32 accumulation (tested against
+        ``max_error``)."""
         from concurrent.futures import ThreadPoolExecutor
 
         import numba
         from threadpoolctl import threadpool_limits
 
-        w32 = np.ascontiguousarray(w, dtype=np.float32)
-        d = self.bank.deltas.reshape(self.n_expressions, -1)
-        t = w32.shape[0]
+        n = self.n_expressions
+        t = w.shape[0]
+        w32 = np.empty((t, n + 1), np.float32)
+        w32[:, :n] = w
+        w32[:, n] = 1.0
+        if self._daug is None:
+            self._daug = np.ascontiguousarray(np.vstack([self.bank.deltas.reshape(n, -1),
+                                                         self._neutral[None]]), dtype=np.float32)
+        d = self._daug
 
         def run(rows):
-            for a in range(rows.start, rows.stop, 256):     # measured: 256 rows ~ one call, 64 rows 30% slower
-                b = min(a + 256, rows.stop)
+            for a in range(rows.start, rows.stop, _GEMM_ROWS):
+                b = min(a + _GEMM_ROWS, rows.stop)
                 np.matmul(w32[a:b], d, out=out2[a:b])
-                out2[a:b] += self._neutral
 
         nthreads = max(1, min(self.threads or numba.get_num_threads(), t // 32))
         # BLAS held to one thread, our threads over the frames: no nested pools, and no multi-threaded

@@ -653,16 +653,32 @@ class Solver:
             from threadpoolctl import threadpool_limits
 
             start = self._state()  # w_prev before the take
+            take = _bvls.take_kinks if self._S[5] else _bvls.take
             block = T if not progress else max(1, min(T, 20000))
+            nthreads = numba.get_num_threads()
+            S, SI = self._S, self._SI
+
+            def run(cut):
+                # one chunk in sequence from the state before the block (the kernel releases the GIL)
+                fw, iw = fw0.copy(), iw0.copy()
+                take(E, W, status, obj, iters, nh, held_r, S, SI, fw, iw, cut[0], cut[1])
+                return fw, iw
+
             for b0 in range(0, T, block):
                 b1 = min(T, b0 + block)
-                nchunk = max(1, min((b1 - b0) // 64, 4 * numba.get_num_threads()))
-                fw_last, iw_last = self._fw.copy(), self._iw.copy()
-                with threadpool_limits(1):  # the BLAS product inside each parallel chunk: one thread
-                    _bvls.take(E[b0:b1], W[b0:b1], status[b0:b1], obj[b0:b1], iters[b0:b1], nh[b0:b1],
-                               held_r[b0:b1], self._S, self._SI, self._fw, self._iw, nchunk, fw_last,
-                               iw_last)
-                self._fw[:], self._iw[:] = fw_last, iw_last
+                nchunk = max(1, min((b1 - b0) // 64, 4 * nthreads))
+                edges = [b0 + ch * (b1 - b0) // nchunk for ch in range(nchunk + 1)]
+                cuts = list(zip(edges[:-1], edges[1:]))
+                fw0, iw0 = self._fw.copy(), self._iw.copy()
+                with threadpool_limits(1):  # the BLAS product inside each chunk: one thread
+                    if nthreads == 1 or nchunk == 1:
+                        states = [run(cut) for cut in cuts]
+                    else:
+                        from concurrent.futures import ThreadPoolExecutor
+
+                        with ThreadPoolExecutor(min(nthreads, nchunk)) as ex:
+                            states = list(ex.map(run, cuts))
+                self._fw[:], self._iw[:] = states[-1]
                 if progress:
                     sys.stderr.write(f"\rsolve: {b1}/{T} frames")
             # held values and lsq frames in take order; everything else is each frame's own optimum

@@ -236,17 +236,25 @@ def final_paths(paths: dict, stage: Path, out: Path) -> dict:
 
 
 def note_first_compile() -> None:
-    """Say so when the compiled kernels have no cache yet (the first run compiles them for ~30 s).
+    """Say so when the compiled kernels have no cache yet (the first run compiles those it uses).
 
-    numba keeps its cache below ``NUMBA_CACHE_DIR`` when set (mirroring the package's path there), else in
-    the package's ``__pycache__``.
+    facebank keeps numba's cache of its kernels in ``facebank.numba_cache_dir()`` (``NUMBA_CACHE_DIR`` when
+    set, else the user cache folder), in a subfolder per package path; else numba's own rule put it in the
+    package's ``__pycache__``.
     """
-    root = os.environ.get("NUMBA_CACHE_DIR")
-    if root:
-        pkg = Path(root) / Path(__file__).resolve().parents[1].relative_to(Path(__file__).resolve().anchor)
-        found = pkg.is_dir() and any(pkg.rglob("_bvls*.nbi"))
-    else:
-        found = any((Path(__file__).resolve().parents[1] / "__pycache__").glob("_bvls*.nbi"))
+    from numba.core.caching import _CacheLocator
+
+    from .. import numba_cache_dir
+
+    pkg = Path(__file__).resolve().parents[1]
+    root = numba_cache_dir()
+    # numba names the folder of a source folder by its name and a hash of its path (older numba
+    # mirrored the path below the cache root)
+    places = [root / _CacheLocator.get_suitable_cache_subpath(str(pkg / "_bvls.py")),
+              root / pkg.relative_to(pkg.anchor)]
+    if not root.is_dir():  # the folder could not be made: numba's own rule
+        places.append(pkg / "__pycache__")
+    found = any(any(d.glob("_bvls*.nbi")) for d in places if d.is_dir())
     if not found:
-        print("first run: compiling the solver and rebuild kernels (about 30 s; cached for later runs)",
+        print("first run: compiling the solver and rebuild kernels it uses (about 15 s; cached for later runs)",
               flush=True)
