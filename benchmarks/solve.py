@@ -366,7 +366,7 @@ def run_case(label, A, rw, Ec, T_scipy, T_batch, lo=None, hi=None, *, l1=0.0, po
             warnings.simplefilter("ignore")
             b = before(A, row_weights=rw, lo=lo, hi=hi, l1=beta, rigid=rigid, points=points)
         bkern, bmed, _, bcpu, bbfps = _time_solver(b, Ec, T_batch)
-        row += (f"{bkern:>8.2f}{bmed:>8.2f}{bbfps:>11,.0f}{kern / bkern:>7.2f}{med / bmed:>7.2f}"
+        row += (f"{bkern:>9.2f}{bmed:>9.2f}{bbfps:>11,.0f}{kern / bkern:>7.2f}{med / bmed:>7.2f}"
                 f"{bfps / bbfps:>7.2f}")
     print(row, flush=True)
     return (label, med, p99, kern, bfps)
@@ -414,7 +414,7 @@ def main(argv=None) -> int:
     head = (f"{'case':<26}{'kern us':>8}{'call us':>8}{'p99 us':>8}{'cpu us':>8}{'DAQP-w':>9}{'DAQP-c':>9}"
             f"{'prox-w':>9}{'scipy':>9}{'x peer':>7}{'batch f/s':>11}{'rel obj':>10}{'peer obj':>10}")
     if before is not None:
-        head += f"{'bef kern':>8}{'bef call':>8}{'bef batch':>11}{'kern/b':>7}{'call/b':>7}{'bat/b':>7}"
+        head += f"{'bef kern':>9}{'bef call':>9}{'bef batch':>11}{'kern/b':>7}{'call/b':>7}{'bat/b':>7}"
     print(head)
     print("-" * len(head))
     rows = []

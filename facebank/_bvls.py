@@ -58,7 +58,7 @@ def s_size(M, m, n, N, nf, nnz):
 
 
 def fw_size(M, m, n):
-    return 9 * n + 5 * n * n + m
+    return 9 * n + 6 * n * n + m
 
 
 def iw_size(M, m, n):
@@ -67,7 +67,7 @@ def iw_size(M, m, n):
 
 def eb_offset(m, n):
     """Offset in fw of the effective bounds (lo (n,), then hi (n,))."""
-    return 7 * n + 5 * n * n + m
+    return 7 * n + 6 * n * n + m
 
 
 def iw_offsets(m, n):
@@ -128,7 +128,8 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     L11 = Fk[0]
     Wc = Fk[1]
     L22 = Fk[2]
-    Cs = Fk[3]  # Schur complement entries H_ij - W_i.W_j of the variables with a W row
+    Cs = Fk[3]  # Schur complement entries H_ij - W_i.W_j of the variables with a W row, computed on
+    Cv = Fk[4]  # first use: valid where Cv[i, j] == S1 version + 1 (a float holding a small integer)
     sidx = ib[0]
     f2 = ib[1]
     c2 = ib[2]
@@ -159,8 +160,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
             return False
         misc[0] = p
         misc[1] = hkey
-    # F2: the other free variables; W rows computed on first use (forward substitution, row dots), and
-    # with each its Schur complement entries against the variables that have one (cached with S1)
+    # F2: the other free variables; W rows computed on first use (forward substitution, row dots)
     q = 0
     for j in range(n):
         if flag[j] == 0 and insel[j] != 1:
@@ -173,13 +173,6 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
                         s -= L11[a, k] * Wc[j, k]
                     Wc[j, a] = s / L11[a, a]
                 insel[j] = 2
-                for i in range(n):
-                    if insel[i] == 2:
-                        s = H[i, j]
-                        for k in range(p):
-                            s -= Wc[i, k] * Wc[j, k]
-                        Cs[i, j] = s
-                        Cs[j, i] = s
     same = misc[5] == misc[6] and misc[4] == q
     if same:
         for c in range(q):
@@ -188,10 +181,21 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
                 break
     if not same:
         misc[5] = -1
+        # its entries from the cache, each pair computed once per S1 (the set F2 changes within a frame)
+        ver = float(misc[6] + 1)
         for c in range(q):
             jc = f2[c]
             for d in range(c + 1):
-                L22[c, d] = Cs[jc, f2[d]]
+                jd = f2[d]
+                if Cv[jc, jd] != ver:
+                    s = H[jc, jd]
+                    for k in range(p):
+                        s -= Wc[jc, k] * Wc[jd, k]
+                    Cs[jc, jd] = s
+                    Cs[jd, jc] = s
+                    Cv[jc, jd] = ver
+                    Cv[jd, jc] = ver
+                L22[c, d] = Cs[jc, jd]
         # Cholesky of the Schur complement in place (lower triangle of L22)
         for c in range(q):
             s = L22[c, c]
@@ -570,8 +574,8 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     z = fw[5 * n:6 * n]
     tmp = fw[6 * n:7 * n]
     o = 7 * n
-    Fk = fw[o:o + 4 * n * n].reshape((4, n, n))
-    o += 4 * n * n
+    Fk = fw[o:o + 5 * n * n].reshape((5, n, n))
+    o += 5 * n * n
     Hm = fw[o:o + n * n].reshape((n, n))
     o += n * n
     we = fw[o:o + m]

@@ -47,7 +47,7 @@ _EMA = 0.25
 # the sparse kernel, which wins when few weights are zero. (SGEMM on per-chunk blocks of only the shapes
 # touching each chunk, 49% of the multiply-adds on ICT, measured no faster than the one dense SGEMM.)
 _GEMM_MIN_FRAMES = 64
-_GEMM_ROWS = 64   # frames per SGEMM call
+_GEMM_ROWS = 256  # frames per SGEMM call (measured: 256 ~ one call; 64 slower)
 _GEMM_ADVANTAGE = 4.0
 
 

@@ -289,3 +289,28 @@ def test_dense_gemm_batch_path(bank, monkeypatch, threads):
     ref = r.batch(w)
     assert r.last_path in ("serial", "parallel")
     assert np.abs(ref - got).max() <= r.max_error + F32
+
+
+def test_dense_gemm_folds_the_neutral_in_within_float32_accumulation(monkeypatch):
+    # The GEMM path adds the neutral inside the float32 product (one more row of weight 1) instead of
+    # in a second pass: the error against float64 stays that of a float32 sum of N+1 terms, also far
+    # from the origin (a neutral 100 units away), and the output does not depend on the block size.
+    import facebank.rebuild as R
+
+    b = random_bank(5, n=12, v=900, sparse=0.3)
+    b = Bank(names=b.names, neutral=(b.neutral + 100.0).astype(np.float32), deltas=b.deltas,
+             face_sizes=b.face_sizes, face_vertices=b.face_vertices)
+    r = Rebuilder(b)
+    rng = np.random.default_rng(2)
+    w = rng.uniform(0, 1, (R._GEMM_MIN_FRAMES * 3 + 7, b.n_expressions))
+    monkeypatch.setattr(R, "_GEMM_ADVANTAGE", np.inf)
+    got = r.batch(w)
+    assert r.last_path == "gemm"
+    ref = exact(b, w)
+    terms = np.abs(b.neutral.astype(np.float64)) + np.tensordot(np.abs(w), np.abs(b.deltas.astype(np.float64)),
+                                                               axes=(-1, 0))
+    bound = (b.n_expressions + 2) * np.finfo(np.float32).eps * terms   # a float32 sum of N+1 terms, rounded
+    assert (np.abs(got - ref) <= bound).all()
+    assert np.abs(got - ref).max() <= r.max_error + 1e-4
+    monkeypatch.setattr(R, "_GEMM_ROWS", 16)
+    np.testing.assert_allclose(r.batch(w), got, rtol=0, atol=float(bound.max()))
