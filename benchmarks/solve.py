@@ -17,6 +17,7 @@ rank), DAQP on the QP (rows with a kink: '-', the split QP is only semi-definite
     python benchmarks/solve.py                    # full run
     python benchmarks/solve.py --quick            # a short run
     python benchmarks/solve.py --baseline HEAD    # also time the solver of a git revision, same run
+    python benchmarks/solve.py --profile          # where one frame's time goes
 """
 
 from __future__ import annotations
@@ -394,12 +395,103 @@ def real_case():
     return A[:, keep], res.binding.row_weights(), E, res.binding.points(bank.neutral), names
 
 
+def profile(label, A, rw, E, reps: int = 3) -> None:
+    """Where one frame's time goes: per-call wall time regressed on the pivoting rounds (subsolves) and
+    the refactorisations of the stable block of that frame, with the kernel-only time, the numba call
+    and the Python around it, and g's data term (WA)^T W e timed alone."""
+    from numba import njit
+
+    s = Solver(A, row_weights=rw)
+    s.solve_take(E[:50])
+    m, n = s._SI[1], s._SI[2]
+    om = 5 * n + m
+    T, I, R = [], [], []
+    for _ in range(reps):
+        s.reset()
+        for e in E:
+            v0 = s._iw[om + 6]
+            t0 = time.perf_counter()
+            r = s.solve(e)
+            T.append((time.perf_counter() - t0) * 1e6)
+            I.append(r.iterations)
+            R.append(s._iw[om + 6] - v0)
+    T, I, R = map(np.array, (T, I, R))
+    ok = T < np.percentile(T, 90)  # calls another process preempted
+    coef = np.linalg.lstsq(np.c_[np.ones(ok.sum()), I[ok], R[ok]], T[ok], rcond=None)[0]
+    kern = kernel_only(s, E)
+    out = np.empty(s._N)
+
+    @njit
+    def nothing(e, out, S, SI, fw, iw):
+        return 0, 0, 0.0
+
+    nothing(E[0], out, s._S, s._SI, s._fw, s._iw)
+
+    def best(fn):  # least thread CPU time per frame over 3 passes
+        us = np.inf
+        for _ in range(3):
+            s.reset()
+            t0 = time.thread_time()
+            for e in E:
+                fn(e, out, s._S, s._SI, s._fw, s._iw)
+            us = min(us, (time.thread_time() - t0) / len(E) * 1e6)
+        return us
+
+    disp = best(nothing)
+    direct = best(s._frame)
+    s.reset()
+    t0 = time.thread_time()
+    for e in E:
+        s.solve(e)
+    call = (time.thread_time() - t0) / len(E) * 1e6
+    rows = s._SI[8:8 + m]
+    Ew = np.ascontiguousarray(np.nan_to_num(E[:, rows] * rw[rows]))
+
+    @njit(fastmath=True)
+    def gloop(Ew, Aw, g):
+        for f in range(Ew.shape[0]):
+            for j in range(g.shape[0]):
+                g[j] = 0.0
+            for k in range(Ew.shape[1]):
+                v = Ew[f, k]
+                for j in range(g.shape[0]):
+                    g[j] += v * Aw[k, j]
+
+    g = np.empty(n)
+    gloop(Ew[:5], s._Aw, g)
+    t0 = time.thread_time()
+    gloop(Ew, s._Aw, g)
+    g_us = (time.thread_time() - t0) / len(E) * 1e6
+    t0 = time.thread_time()
+    Ew @ s._Aw
+    gemm_us = (time.thread_time() - t0) / len(E) * 1e6
+    print(f"{label}: m={m} n={n}; per call median {np.median(T):.2f} us = {coef[0]:.2f} fixed + {coef[1]:.2f} "
+          f"per pivoting round x {I.mean():.2f} rounds + {coef[2]:.2f} per refactorisation of the stable "
+          f"block x {R.mean():.2f}/frame")
+    print(f"  kernel-only {kern:.2f} us; numba call of an empty kernel with the same arguments {disp:.2f} us; "
+          f"kernel through the dispatcher {direct:.2f} us; Solver.solve {call:.2f} us (CPU time, mean)")
+    print(f"  g's data term alone: {g_us:.2f} us a frame frame by frame, {gemm_us:.2f} us a frame as one GEMM "
+          f"({2 * m * n / gemm_us / 1e3:.1f} GFlop/s; W A is {m * n * 8 / 1024:.0f} KB)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames and sizes")
     ap.add_argument("--baseline", metavar="REV", help="also time the solver of this git revision (e.g. HEAD)")
     ap.add_argument("--only-real", action="store_true", help="only the real-data rows")
+    ap.add_argument("--profile", action="store_true", help="where a frame's time goes (no peers)")
     args = ap.parse_args(argv)
+    if args.profile:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1):
+            A, rw, E, _ = bank_problem(100, 52, 5000)
+            profile("K=100 N=52", A, rw, E)
+            profile("K=100 N=52 occl 5/1f", A, rw, occlude(E, 100, 5, 1))
+            real = real_case()
+            if real is not None:
+                profile("AnimFace->ICT K=41 N=55", real[0], real[1], real[2])
+        return 0
     before = baseline_solver(args.baseline) if args.baseline else None
     from threadpoolctl import threadpool_limits
 

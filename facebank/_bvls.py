@@ -54,7 +54,7 @@ _PIV = 1e-11  # a pivot below _PIV * H_jj is singular
 
 
 def s_size(M, m, n, N, nf, nnz):
-    return _SH + m * n + n * n + 2 * M + 5 * n + nf + nnz
+    return _SH + 2 * m * n + n * n + 2 * M + 5 * n + nf + nnz
 
 
 def fw_size(M, m, n):
@@ -551,6 +551,8 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     fvals = S[o:o + nf]
     o += nf
     vals = S[o:o + nnz]
+    o += nnz
+    AwT = S[o:o + m * n].reshape((n, m))  # (W A)^T: g's data term as dot products of its rows
     oi = _IH
     rows = SI[oi:oi + m]
     oi += m
@@ -647,11 +649,31 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
                 s += vals[p] * we[rowidx[p]]
             g[j] = s
     else:
-        for k in range(m):
-            v = we[k]
-            if v != 0.0:
-                for j in range(n):
-                    g[j] += v * Aw[k, j]
+        # four rows of (W A)^T at a time against we: four sums held in registers (the column-axpy form
+        # stored g back every row: 2-3x slower)
+        j = 0
+        while j + 4 <= n:
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            s3 = 0.0
+            for k in range(m):
+                v = we[k]
+                s0 += AwT[j, k] * v
+                s1 += AwT[j + 1, k] * v
+                s2 += AwT[j + 2, k] * v
+                s3 += AwT[j + 3, k] * v
+            g[j] += s0
+            g[j + 1] += s1
+            g[j + 2] += s2
+            g[j + 3] += s3
+            j += 4
+        while j < n:
+            s0 = 0.0
+            for k in range(m):
+                s0 += AwT[j, k] * we[k]
+            g[j] += s0
+            j += 1
     nheld = 0
     if nvalid == m:
         Hs = H

@@ -382,7 +382,8 @@ class Solver:
         rng = rng[np.isfinite(rng)]
         # g = (WA)^T W e by columns of nonzeros when the deltas at the markers are sparse
         nz = Aw != 0
-        sparse = n > 0 and nz.mean() < 0.3
+        # (rows of (W A)^T as register-blocked dot products beat the gather of the nonzeros above ~10%)
+        sparse = n > 0 and nz.mean() < 0.1
         colptr = np.concatenate([[0], np.cumsum(nz.sum(axis=0))]).astype(np.int64)
         rowidx = np.concatenate([np.nonzero(nz[:, j])[0] for j in range(n)] + [np.zeros(0, int)])
         vals = np.concatenate([Aw[nz[:, j], j] for j in range(n)] + [np.zeros(0)])
@@ -395,7 +396,7 @@ class Solver:
         S[5] = float(np.any(kink))
         self._frame = _bvls.frame_kinks if S[5] else _bvls.frame
         S[_bvls._SH:] = np.concatenate([Aw.ravel(), H.ravel(), rw, c, lo_r, hi_r, rest_r, gsh, bk,
-                                        self._fvals, vals])
+                                        self._fvals, vals, Aw.T.ravel()])
         rptr = np.concatenate([[0], np.cumsum(nz.sum(axis=1))]).astype(np.int64)
         rcol = np.nonzero(nz)[1]  # row-major: the columns of each row's nonzeros
         SI = np.concatenate([[M, m, n, N, len(fixed_idx), len(vals), int(sparse), nl], rows, idc_all,
