@@ -338,3 +338,36 @@ def test_fit_ratios_recovers_the_motion_pitch(tmp_path):
     bad["registration"] = {**bad["registration"], "motion_pitch_deg": 90}
     with pytest.raises(FacebankError, match=r"registration.motion_pitch_deg: expected a number of degrees within \[-45, 45\]"):
         MarkerMap(markers=back.markers, units="cm", source="m.toml", extra=bad)
+
+
+def test_calibrate_command_fits_ratios_and_the_pitch(tmp_path, capsys):
+    """`facebank calibrate MAP TAKE --bank BANK --pitch --symmetric -o OUT`: the same fit as the library."""
+    from facebank.cli import main
+    from facebank.formats.maptoml import read_map, write_map
+    from facebank.formats.obj import write_obj
+    from facebank.formats.trc import write_trc
+
+    m_true = np.ones(14)
+    m_true[4:] = np.linspace(0.8, 1.4, 10)
+    bank, mmap, take = _performer(m_true, seed=5, pitch_deg=12.0)
+    folder = tmp_path / "bank"
+    folder.mkdir()
+    write_obj(folder / "neutral.obj", bank.neutral, bank.face_sizes, bank.face_vertices)
+    for i, n in enumerate(bank.names):
+        write_obj(folder / f"{n}.obj", bank.neutral + bank.deltas[i], bank.face_sizes, bank.face_vertices)
+    write_map(tmp_path / "map.toml", mmap)
+    write_trc(tmp_path / "take.trc", take)
+    args = ["calibrate", str(tmp_path / "map.toml"), str(tmp_path / "take.trc"), "--bank", str(folder),
+            "--l1", "0", "--lowpass", "0", "--prior-mm", "0"]
+    assert main(args + ["--pitch", "-o", str(tmp_path / "out.toml")]) == 0
+    text = capsys.readouterr().out
+    import re
+
+    said = re.search(r"motion pitch \+(\d+\.\d) deg", text)
+    assert said and f"wrote the map to {tmp_path / 'out.toml'}" in text, text
+    out = read_map(tmp_path / "out.toml")
+    assert out.registration.motion_pitch_deg == pytest.approx(12.0, abs=0.3)
+    assert float(said.group(1)) == pytest.approx(out.registration.motion_pitch_deg, abs=0.05)
+    assert main(args + ["--symmetric", "-o", str(tmp_path / "sym.toml")]) == 0
+    sym = read_map(tmp_path / "sym.toml")
+    assert sym.calibration["symmetric"] is True and sym.registration.motion_pitch_deg == 0.0
