@@ -297,6 +297,12 @@ def test_first_compile_notice_follows_numba_cache_dir(tmp_path, monkeypatch, cap
     (mirrored / "_bvls.frame-1.py311.nbi").write_bytes(b"")
     note_first_compile()
     assert capsys.readouterr().out == ""
+    # a user cache folder not made yet (a fresh machine) is an empty cache, whatever the package's
+    # __pycache__ holds (before: a dev checkout's old kernels there hid the notice)
+    monkeypatch.delenv("NUMBA_CACHE_DIR")
+    monkeypatch.setenv("FACEBANK_CACHE", str(tmp_path / "fresh"))
+    note_first_compile()
+    assert "first run: compiling" in capsys.readouterr().out
 
 
 def test_arkit_export_says_what_it_drops(tmp_path, capsys):

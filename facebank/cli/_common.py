@@ -252,9 +252,11 @@ def note_first_compile() -> None:
     # mirrored the path below the cache root)
     places = [root / _CacheLocator.get_suitable_cache_subpath(str(pkg / "_bvls.py")),
               root / pkg.relative_to(pkg.anchor)]
-    if not root.is_dir():  # the folder could not be made: numba's own rule
+    try:  # numba makes it on its first write; where it cannot be made, numba's own rule applies
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError:
         places.append(pkg / "__pycache__")
     found = any(any(d.glob("_bvls*.nbi")) for d in places if d.is_dir())
     if not found:
-        print("first run: compiling the solver and rebuild kernels it uses (about 15 s; cached for later runs)",
+        print("first run: compiling the solver and rebuild kernels it uses (about 20 s; cached for later runs)",
               flush=True)
