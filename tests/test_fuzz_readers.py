@@ -252,6 +252,26 @@ def _seeds_map(d: Path) -> list[Path]:
     return [p]
 
 
+def _seeds_manifest(d: Path) -> list[Path]:
+    """A batch manifest of each form, naming takes that exist beside it (read_manifest checks them)."""
+    for n in ("a", "b"):
+        (d / f"{n}.trc").write_bytes(b"")
+    toml = d / "m.toml"
+    toml.write_text('[options]\nlowpass = 6.0\nsmooth = 0.5\n\n[[take]]\npath = "a.trc"\nname = "day1-a"\n'
+                    'characters = ["hero", "villain"]\nl1 = 0.03\n\n[[take]]\npath = "b.trc"\n'
+                    'neutral_frame = 12\nstabilise = ["m1", "m2", "m3"]\n')
+    csv = d / "m.csv"
+    csv.write_text("take,name,characters,lowpass,l1,rigid,post\n# a comment\na.trc,one,hero;villain,6,0.03,true,"
+                   "gaussian:1.5\nb.trc,,,,,,\n")
+    return [toml, csv]
+
+
+def _read_manifest(path: Path) -> None:
+    from facebank import batch
+
+    batch.read_manifest(path)
+
+
 def _seeds_fbrec(d: Path) -> list[Path]:
     from facebank.formats.fbrec import Recorder
 
@@ -364,6 +384,7 @@ READERS = {
                 _read_weights),
     "map": (_seeds_map, lambda rng, b, sfx: mutate_text(rng, b), _read_map),
     "fbrec": (_seeds_fbrec, _fbrec_mutation, _read_fbrec),
+    "manifest": (_seeds_manifest, lambda rng, b, sfx: mutate_text(rng, b), _read_manifest),
 }
 
 
