@@ -249,6 +249,14 @@ def test_cli_starts_a_local_cluster_of_two_workers(archive, tmp_path, capsys):
     anim = next(UsdSkel.Animation(p) for p in stage.Traverse() if p.IsA(UsdSkel.Animation))
     names = (folder / "weights.csv").read_text().splitlines()[0].split(",")[2:]
     assert list(anim.GetBlendShapesAttr().Get()) == names
+    # the same command again: nothing to run, said so, no cluster started
+    args = ["batch", str(archive["takes"] / "take0.trc"), str(archive["takes"] / "take1.trc"), "--character",
+            str(archive["chars"][0]), "--character", str(archive["chars"][1]), "-o", str(out), "--no-progress",
+            "--glb", "--usda", "--obj-frames", "0,5"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "nothing to run: every task is complete and unchanged (0 done, 0 failed, 4 skipped)" in text, text
+    assert "dashboard" not in text
 
 
 def test_manifests_carry_names_characters_and_per_take_options(archive, cluster, reference, tmp_path):

@@ -58,6 +58,10 @@ def _options(args: argparse.Namespace) -> dict:
             "allow_partial": True if args.allow_partial else None, "units": args.units}
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def run(args: argparse.Namespace) -> int:
     from .. import batch
     from ..errors import FacebankError
@@ -79,8 +83,12 @@ def run(args: argparse.Namespace) -> int:
                     scheduler=args.scheduler, dashboard=dashboard,
                     redo=args.redo, progress=not args.no_progress, log=lambda m: print(m, flush=True))
     ran = len(res.ran)
-    print(f"ran {ran} tasks on {res.workers} workers in {res.seconds:.1f} s "
-          f"({res.count('done')} done, {res.count('failed')} failed, {res.count('skipped')} skipped)")
+    counts = f"({res.count('done')} done, {res.count('failed')} failed, {res.count('skipped')} skipped)"
+    if ran:
+        print(f"ran {_count(ran, 'task')} on {_count(res.workers, 'worker')} in {res.seconds:.1f} s "
+              f"{counts}")
+    else:
+        print(f"nothing to run: every task is complete and unchanged {counts}; --redo runs them again")
     print(batch.format_summary(res.summary))
     print(f"outputs: {res.out}/<character>/<take>/")
     print(f"manifest: {res.state_file}")
