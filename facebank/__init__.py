@@ -116,7 +116,9 @@ def __getattr__(name: str):
 
         return diagnose
     if name in ("Rebuilder", "rebuild"):
-        from . import rebuild as _rebuild
+        # by import_module: ``from . import rebuild`` asks this module for ``rebuild`` first, which lands
+        # here again before the submodule exists (an endless recursion)
+        import importlib
 
-        return getattr(_rebuild, name)
+        return getattr(importlib.import_module(f"{__name__}.rebuild"), name)
     raise AttributeError(f"module 'facebank' has no attribute {name!r}")
