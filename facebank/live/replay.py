@@ -245,7 +245,7 @@ def replay(recording: Recording | str | os.PathLike, characters: Sequence, outdi
         With none, the session's own live weights are exported (edits applied, nothing solved).
     outdir : folder; each character writes ``outdir/<name>/``
     edits : Edits, a TOML/JSON path or a dict, optional
-    formats : subset of ("csv", "json", "glb", "gltf", "obj"), as ``facebank.export.export_take``
+    formats : subset of ("csv", "json", "glb", "gltf", "obj", "fbx", "usd", "usda"), as ``facebank.export.export_take``
     resolve : bool, solve again even when a cached ``solved.npz`` matches
 
     Returns
