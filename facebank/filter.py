@@ -226,7 +226,7 @@ class OneEuro(_Causal):
         array expressions of ``step_numpy``, the same arithmetic, cost ~100 us a frame in numpy calls)."""
         x = self._check(x, t)
         out = np.empty(self.shape)
-        _one_euro_kernel()(x, float(t), self._x, self._v, self._t_upd, self._alive, self._missed,
+        _kernel(_one_euro_step)(x, float(t), self._x, self._v, self._t_upd, self._alive, self._missed,
                            self.min_cutoff, self.beta, self.d_cutoff, self.max_gap, out)
         self._t = t
         return out
@@ -281,7 +281,7 @@ class ConstantVelocityKalman(_Causal):
         """Filter one frame (see ``_Causal.step``); compiled: a few microseconds for 100 markers."""
         x = self._check(x, t)
         out = np.empty(self.shape)
-        _kalman_kernel()(x, float(t), self._x, self._v, self._t_upd, self._alive, self._missed, self._p11,
+        _kernel(_kalman_step)(x, float(t), self._x, self._v, self._t_upd, self._alive, self._missed, self._p11,
                          self._p12, self._p22, self.q, self.r, self.max_gap, out)
         self._t = t
         return out
@@ -396,40 +396,23 @@ def _one_euro_step(z, t, x, v, t_upd, alive, missed, min_cutoff, beta, d_cutoff,
                     alive[i] = False
 
 
-_ONE_EURO = None
+_KERNELS: dict = {}
 
 
-def _one_euro_kernel():
-    global _ONE_EURO
-    if _ONE_EURO is None:
+def _kernel(step):
+    """``step`` compiled on first use (numba, cached with facebank's kernels); the Python loop, exact
+    too, where numba is missing or fails."""
+    if step not in _KERNELS:
         try:
             import numba
 
             from . import _setup_numba_cache
 
             _setup_numba_cache()
-            _ONE_EURO = numba.njit(cache=True, nogil=True)(_one_euro_step)
+            _KERNELS[step] = numba.njit(cache=True, nogil=True)(step)
         except Exception:  # noqa: BLE001 - numba missing or failing: the Python loop is exact too
-            _ONE_EURO = _one_euro_step
-    return _ONE_EURO
-
-
-_KALMAN = None
-
-
-def _kalman_kernel():
-    global _KALMAN
-    if _KALMAN is None:
-        try:
-            import numba
-
-            from . import _setup_numba_cache
-
-            _setup_numba_cache()
-            _KALMAN = numba.njit(cache=True, nogil=True)(_kalman_step)
-        except Exception:  # noqa: BLE001 - numba missing or failing: the Python loop is exact too
-            _KALMAN = _kalman_step
-    return _KALMAN
+            _KERNELS[step] = step
+    return _KERNELS[step]
 
 
 def make_causal(kind: str | None, shape: tuple[int, int], *, max_gap: int = 8, **params: float):
