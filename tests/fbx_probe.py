@@ -17,23 +17,7 @@ import numpy as np
 
 import bpy
 
-
-def _fcurves(ad):
-    """The fcurves an id plays: its action's slot (Blender >= 4.4) or the action's own list."""
-    if ad is None or ad.action is None:
-        return []
-    action = ad.action
-    if getattr(action, "layers", None):
-        slot = getattr(ad, "action_slot", None)
-        out = []
-        for layer in action.layers:
-            for strip in layer.strips:
-                cb = strip.channelbag(slot) if slot is not None else None
-                if cb is not None:
-                    out += list(cb.fcurves)
-        return out
-    return list(action.fcurves)
-
+from blender_probe import _fcurves  # the same reading of an action (this folder is on sys.path)
 
 _KTIME = 46186158000  # FBX time units a second
 
