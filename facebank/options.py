@@ -91,7 +91,9 @@ class SolveOptions:
     Attributes
     ----------
     neutral : int or Take
-        The neutral face: a frame of the take (default 0), or a separate take (its first frame).
+        The neutral face: a frame of the take (default 0), or a separate rest take (its first frame, or
+        with "density" each marker's density peak from it), prepared like the take and, with head
+        stabilisation, carried into the take's head frame on the stable markers.
     neutral_method : {"frame", "density"}
         "frame" uses ``neutral`` as given; "density" moves each marker from that frame to the nearest
         density peak of its (stabilised, filtered) trajectory (``facebank.neutral``).

@@ -583,7 +583,7 @@ class FramePipeline:
         if opts.lowpass_hz:
             take = lowpass(take, opts.lowpass_hz)
         solved = _aligned(take, names, self.dims)
-        neutral = self._neutral(solved, opts, src)
+        neutral = self._neutral(solved, opts, src, stable)
         linear = self.linear_for(neutral, stable)
         e = self.displacements(solved.positions, neutral, linear=linear)
         return Prepared(take=solved, raw_take=raw_take, neutral=neutral, linear=linear, displacements=e,
@@ -654,22 +654,54 @@ class FramePipeline:
         warnings.warn(f"{src}: {len(missing)} map markers are not in the take and are left out: {listed}",
                       UserWarning, stacklevel=3)
 
-    def _neutral(self, solved: Take, opts: SolveOptions, src: str) -> np.ndarray:
+    def _neutral(self, solved: Take, opts: SolveOptions, src: str, stable: Sequence[str] | None = None) -> np.ndarray:
+        if isinstance(opts.neutral, Take):
+            return self._neutral_take(opts.neutral, solved, opts, stable)
         if opts.neutral_method == "density":
             from .neutral import estimate_neutral
 
-            frame = opts.neutral if not isinstance(opts.neutral, Take) else 0
-            return estimate_neutral(solved, method="density", frame=frame, bandwidth=opts.neutral_bandwidth,
+            return estimate_neutral(solved, method="density", frame=opts.neutral, bandwidth=opts.neutral_bandwidth,
                                     bandwidth_units="px" if solved.units == "px" else "mm")
-        neutral = opts.neutral
-        if isinstance(neutral, Take):
-            ref = neutral if neutral.units == "px" else neutral.to_units(self.units)
-            absent = [n for n in solved.names if n not in ref.names]
-            if absent:
-                raise FacebankError(f"{neutral.source}: the neutral take lacks markers {absent[:8]}")
-            neutral = _aligned(ref, solved.names, self.dims)
-            return neutral_pose(neutral, 0, allow_missing=True)
-        return neutral_pose(solved, int(neutral), allow_missing=True)
+        return neutral_pose(solved, int(opts.neutral), allow_missing=True)
+
+    def _neutral_take(self, neutral: Take, solved: Take, opts: SolveOptions,
+                      stable: Sequence[str] | None) -> np.ndarray:
+        """The neutral from a separate take of the performer's neutral face, in the solved take's frame.
+
+        The neutral take goes through the same front half as the solved take (units, stabilisation on the
+        stable markers in its own frame 0's head coordinates, the low-pass), then gives its frame 0 (the
+        "frame" method) or each marker's density peak from frame 0 ("density"). With head stabilisation
+        each take sits in its own frame 0's head coordinates, so the neutral is carried onto the solved
+        take's by the rigid motion of its stable markers (``neutral.carry_neutral``); without it the two
+        takes are taken to share one head frame (a live session's rest take, a head-mounted camera)."""
+        from .filter import lowpass
+        from .neutral import carry_neutral, estimate_neutral
+        from .stabilise import stabilise as _stabilise
+
+        ref = neutral if neutral.units == "px" else neutral.to_units(self.units)
+        seen = [n for j, n in enumerate(solved.names) if np.isfinite(solved.positions[:, j]).any()]
+        absent = [n for n in seen if n not in ref.names]
+        if absent:
+            raise FacebankError(f"{neutral.source}: the neutral take lacks markers {absent[:8]}")
+        three_d = self.dims == 3 and ref.dims == 3 and ref.units != "px"
+        if three_d and stable:
+            missing = [n for n in stable if n not in ref.names]
+            if missing:
+                raise FacebankError(f"{neutral.source}: the neutral take lacks the stable markers {missing}")
+            ref, _ = _stabilise(ref, list(stable), reference=0)
+        if opts.lowpass_hz and ref.n_frames > 1:
+            ref = lowpass(ref, opts.lowpass_hz)
+        ref = _aligned(ref, solved.names, self.dims)
+        if opts.neutral_method == "density":
+            n = estimate_neutral(ref, method="density", frame=0, bandwidth=opts.neutral_bandwidth,
+                                 bandwidth_units="px" if ref.units == "px" else "mm")
+        else:
+            n = neutral_pose(ref, 0, allow_missing=True)
+        seen_both = [m for j, m in enumerate(solved.names) if np.isfinite(n[j]).all() and m in seen]
+        carry = [m for m in (stable or ()) if m in seen_both]
+        if three_d and len(carry) >= 3:
+            return carry_neutral(n, solved.names, solved, carry)
+        return n  # no head stabilisation: the takes are taken to share one head frame already
 
     # ---- live
     def stream(self, *, neutral: np.ndarray | None = None, neutral_frames: int = NEUTRAL_FRAMES,

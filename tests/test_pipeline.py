@@ -348,3 +348,36 @@ def test_outputs_are_checked_first_and_never_half_written(scene, tmp_path, capsy
     assert main(["solve", str(char), str(take), "-o", str(out), "--glb"]) == 2
     assert "disk full" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.glob(".staged.partial-*"))
+
+
+@pytest.mark.parametrize("method", ["frame", "density"])
+def test_a_neutral_take_is_carried_into_the_take_head_frame(demo, method):
+    """A separate rest take, recorded with the head elsewhere, gives the neutral in the solved take's own
+    head frame, by either neutral method (the density method used to ignore the rest take, the frame method
+    to use its raw coordinates)."""
+    from scipy.spatial.transform import Rotation
+
+    stable = ["Forehead_M", "Forehead_L", "Forehead_R", "Nose_Bridge"]
+    take, pose = demo.take, demo.head_pose
+    rest = take.positions[0].astype(np.float64)  # the demo's frame 0 is the neutral face, head pose identity
+    moving = np.array([n not in stable for n in take.names])
+    # the take to solve moves the head as the demo's frames 30.. do and holds every other marker 3 mm up
+    # throughout: its own frames never show the rest
+    held_up = rest + np.where(moving[:, None], [0.0, 3.0, 0.0], 0.0)
+    pos = np.einsum("tij,kj->tki", pose[30:, :3, :3], held_up) + pose[30:, None, :3, 3]
+    solved = Take(names=take.names, positions=pos, rate=take.rate, units=take.units)
+    R = Rotation.from_euler("xyz", [4.0, 10.0, -3.0], degrees=True).as_matrix()
+    rng = np.random.default_rng(3)
+    held = rest @ R.T + [20.0, -5.0, 40.0] + rng.normal(0, 0.01, (20,) + rest.shape)
+    rest_take = Take(names=take.names, positions=held, rate=take.rate, units=take.units, source="rest.trc")
+    opts = SolveOptions(stabilise=stable, neutral=rest_take, neutral_method=method, lowpass_hz=None)
+    prep = FramePipeline.from_map(demo.bank, demo.marker_map, options=opts).prepare(solved)
+    want = rest @ pose[30, :3, :3].T + pose[30, :3, 3]  # the rest, in frame 30's head frame (mm)
+    got = prep.neutral * 10.0  # the map's cm
+    err = np.linalg.norm(got - want, axis=1)
+    assert err.max() < 0.05, err.max()
+    own = FramePipeline.from_map(demo.bank, demo.marker_map, options=opts.override(neutral=0)).prepare(solved)
+    assert np.linalg.norm(own.neutral * 10.0 - want, axis=1)[moving].min() > 2.5  # what the take alone gives
+    short = Take(names=take.names[1:], positions=held[:, 1:], rate=take.rate, units=take.units, source="rest.trc")
+    with pytest.raises(FacebankError, match=r"rest\.trc: the neutral take lacks markers"):
+        FramePipeline.from_map(demo.bank, demo.marker_map, options=opts.override(neutral=short)).prepare(solved)

@@ -91,7 +91,8 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
     """The flags of ``SolveOptions``: every one reaches the pipeline, with or without a character."""
     g = p.add_argument_group("solve options (a character file's [solve]/[filter]/[neutral] give defaults)")
     g.add_argument("--neutral-frame", type=int, metavar="N", help="frame of TAKE holding the neutral face")
-    g.add_argument("--neutral-take", metavar="FILE", help="a separate take whose first frame is the neutral face")
+    g.add_argument("--neutral-take", metavar="FILE", help="a separate take of the neutral face (its first frame, or with the density "
+                   "method each marker's density peak), carried into TAKE's head frame on the stable markers")
     g.add_argument("--neutral-method", choices=["frame", "density"],
                    help="density: each marker's nearest trajectory density peak to the neutral frame")
     g.add_argument("--stabilise", metavar="M1,M2,...|none",
