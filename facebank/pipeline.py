@@ -266,7 +266,6 @@ class _SolveStage:
             self.support[np.ix_(r, c)] = e2 / np.where(tot > 0, tot, np.inf)
         self._key = (dims, options.method, options.smoothness, options.l1, options.rigid)
         self._bank, self._binding = bank, binding
-        self._terms = bool(options.l1 or options.rigid)
         self.rigid = bool(options.rigid)
         self.n_rows = m
         if self.rigid:
@@ -341,21 +340,24 @@ class _SolveStage:
             unidentifiable=tuple(int(c[j]) for res, c in zip(results, self.cols) for j in res.unidentifiable),
             message=msg, **({"rigid": None} if hasattr(results[0], "rigid") else {})), rfit
 
-    def temporal(self, E: np.ndarray, first: float, second: float, x0: np.ndarray, where: str) -> np.ndarray:
-        """The whole take at once with difference penalties, per region; x0 (T, N_solve) the per-frame solve."""
+    def temporal(self, E: np.ndarray, first: float, second: float, x0: np.ndarray,
+                 where: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """The whole take at once with difference penalties on the weights, per region, with the solve's
+        L1 prior and rigid columns; x0 (T, N_solve) the per-frame solve. Returns the weights and the rigid
+        columns' fit R nu (T, M) or None."""
         from .temporal import temporal_solve
 
-        if self._terms:
-            raise FacebankError(f"{where}: the temporal solve does not take the l1 prior or rigid columns; "
-                                "solve per frame (drop --temporal) or turn them off (--l1 0 --no-rigid)")
         out = np.array(x0, dtype=np.float64)
-        for s, r, c in zip(self.solvers, self.rows, self.cols):
+        nus = []
+        for i, (s, r, c) in enumerate(zip(self.solvers, self.rows, self.cols)):
             res = temporal_solve(s._A, E[:, r], row_weights=s._rw, lo=s.lo, hi=s.hi, rest=s.rest,
-                                 first=first, second=second, x0=x0[:, c])
+                                 first=first, second=second, x0=x0[:, c], l1=s.l1,
+                                 rigid_points=self._points[i] if self.rigid else None)
             if not res.success:
                 warnings.warn(f"{where}: temporal solve: {res.message}", UserWarning, stacklevel=3)
             out[:, c] = res.weights
-        return out
+            nus.append(res.rigid)
+        return out, self._rigid_fit(nus, len(E))
 
     def held(self, E: np.ndarray) -> np.ndarray:
         """(T, N_solve) bool: expressions the present rows of each frame see less than ``VISIBLE`` of."""
@@ -602,12 +604,12 @@ class FramePipeline:
         stage = self._stage(opts)
         stage.reset()  # a take starts cold from rest: its result never depends on a take solved before it
         res, rfit = stage.take(E, progress=progress)
+        w = res.weights
+        if opts.temporal is not None:
+            w, rfit = stage.temporal(E, opts.temporal[0], opts.temporal[1], w, src)
         rigid_motion = None
         if rfit is not None:  # the head motion the rigid columns took: not the face's
             rigid_motion = rfit[:, : e.shape[1] * e.shape[2]].reshape(e.shape)
-        w = res.weights
-        if opts.temporal is not None:
-            w = stage.temporal(E, opts.temporal[0], opts.temporal[1], w, src)
         held = stage.held(E)
         if opts.hold == "last":
             w = _hold_last(w, np.asarray(res.status) == 2)

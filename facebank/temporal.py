@@ -3,14 +3,20 @@
 Where the per-frame solver treats frames independently (and a post-filter smooths afterwards, adding
 lag), this solves
 
-    minimize  sum_t ||W_t (A w_t - e_t)||^2
+    minimize  sum_t ||W_t (A w_t + R nu_t - e_t)||^2 + sum_t sum_i beta_i |w_ti|
               + mu1^2 sum_t ||w_t - w_{t-1}||^2 + mu2^2 sum_t ||w_{t+1} - 2 w_t + w_{t-1}||^2
-    subject to lo <= w_t <= hi  for every frame t
+    subject to lo <= w_t <= hi  for every frame t,  nu_t free
 
-exactly. The Hessian is block-banded in time (block size N, two blocks either side). A primal-dual
-active-set method (Hintermueller, Ito & Kunisch 2003) fixes the variables it finds at a bound and solves
-the rest with a banded Cholesky factorisation; it stops when the active set repeats, which is the KKT
-point. Missing markers (NaN in e_t) drop their rows for that frame. Float64 throughout.
+exactly: the per-frame solve's terms (the L1 prior, the free rigid-motion columns R of the bound points,
+``solve.rigid_columns``) with difference penalties on the weights across frames. The Hessian is
+block-banded in time (block size N + 6, two blocks either side). A primal-dual active-set method
+(Hintermueller, Ito & Kunisch 2003) fixes the variables it finds at a bound and solves the rest with a
+banded Cholesky factorisation; it stops when the active set repeats, which is the KKT point. The L1 term
+is linear on a weight whose box lies on one side of 0; a weight with lo < 0 < hi carries a sign state
+per frame (its box [0, hi] or [lo, 0], its linear term +-beta/2), flipped where it sits at 0 with a
+gradient outside [-beta/2, beta/2] and solved again, until none is: each flip lowers the convex
+objective, so this ends at its optimum. Missing markers (NaN in e_t) drop their rows for that frame.
+Float64 throughout.
 """
 
 from __future__ import annotations
@@ -50,6 +56,8 @@ class TemporalResult:
         Active-set iterations of the coupled solve.
     unidentifiable : ndarray of shape (N,), bool
         Shapes no marker sees in any frame: held at their rest value.
+    rigid : ndarray of shape (T, 6) (2D: (T, 4)) or None
+        The rigid nuisance nu_t (``solve.rigid_columns`` units) when the solve had rigid columns.
     """
 
     weights: np.ndarray
@@ -58,6 +66,7 @@ class TemporalResult:
     message: str
     iterations: int
     unidentifiable: np.ndarray
+    rigid: np.ndarray | None = None
 
     @property
     def success(self) -> bool:
@@ -86,8 +95,9 @@ def difference_bands(t: int, first: float, second: float) -> tuple[np.ndarray, n
 
 
 @numba.njit(cache=True)
-def _build_band(Gt, s0, s1, s2, free, ridge):  # pragma: no cover - compiled
-    """Upper banded storage of H restricted to the free variables (time-major order)."""
+def _build_band(Gt, s0, s1, s2, mask, free, ridge):  # pragma: no cover - compiled
+    """Upper banded storage of H restricted to the free variables (time-major order); the difference
+    bands act on the variables with ``mask`` 1 (the weights, not the rigid nuisance)."""
     T, N = free.shape
     idx = np.full((T, N), -1, np.int64)
     n = 0
@@ -106,6 +116,8 @@ def _build_band(Gt, s0, s1, s2, free, ridge):  # pragma: no cover - compiled
                 continue
             if last[t] - r > u:
                 u = last[t] - r
+            if mask[i] == 0.0:
+                continue
             if t + 1 < T and s1[t] != 0.0 and idx[t + 1, i] >= 0 and idx[t + 1, i] - r > u:
                 u = idx[t + 1, i] - r
             if t + 2 < T and s2[t] != 0.0 and idx[t + 2, i] >= 0 and idx[t + 2, i] - r > u:
@@ -122,8 +134,10 @@ def _build_band(Gt, s0, s1, s2, free, ridge):  # pragma: no cover - compiled
                     continue
                 v = Gt[t, i, j]
                 if j == i:
-                    v += s0[t] + ridge
+                    v += s0[t] * mask[i] + ridge
                 ab[u + r - c, c] = v
+            if mask[i] == 0.0:
+                continue
             if t + 1 < T and idx[t + 1, i] >= 0 and s1[t] != 0.0:
                 c = idx[t + 1, i]
                 ab[u + r - c, c] = s1[t]
@@ -136,7 +150,7 @@ def _build_band(Gt, s0, s1, s2, free, ridge):  # pragma: no cover - compiled
 class _Problem:
     """The quadratic 1/2 x^T H x - b^T x (+ const) of the objective, x of shape (T, N)."""
 
-    def __init__(self, A, E, row_weights, first, second, rest):
+    def __init__(self, A, E, row_weights, first, second, rest, mask=None):
         T, M = E.shape
         N = A.shape[1]
         valid = np.isfinite(E)
@@ -161,16 +175,18 @@ class _Problem:
         self.b = self.b + self.ridge * rest[None, :]
         self.scale = scale
         self.T, self.N = T, N
+        self.mask = np.ones(N) if mask is None else np.asarray(mask, dtype=np.float64)
 
     def hess(self, x, coupled=True):
         y = np.einsum("tij,tj->ti", self.Gt, x) + self.ridge * x
         if coupled:
-            y += self.s0[:, None] * x
-            y[:-1] += self.s1[:-1, None] * x[1:]
-            y[1:] += self.s1[:-1, None] * x[:-1]
+            xm = x * self.mask
+            y += self.s0[:, None] * xm
+            y[:-1] += self.s1[:-1, None] * xm[1:]
+            y[1:] += self.s1[:-1, None] * xm[:-1]
             if self.T >= 3:
-                y[:-2] += self.s2[:-2, None] * x[2:]
-                y[2:] += self.s2[:-2, None] * x[:-2]
+                y[:-2] += self.s2[:-2, None] * xm[2:]
+                y[2:] += self.s2[:-2, None] * xm[:-2]
         return y
 
     def solve_free(self, free, x, coupled=True):
@@ -181,7 +197,7 @@ class _Problem:
             return xf
         z = np.zeros(self.T)
         s0, s1, s2 = (self.s0, self.s1, self.s2) if coupled else (z, z, z)
-        ab, idx, n, u = _build_band(self.Gt, s0, s1, s2, free, self.ridge)
+        ab, idx, n, u = _build_band(self.Gt, s0, s1, s2, self.mask, free, self.ridge)
         cb = sla.cholesky_banded(ab, lower=False, check_finite=False)
         sol = sla.cho_solve_banded((cb, False), rhs, check_finite=False)
         out = xf.copy()
@@ -223,7 +239,7 @@ def _projected_newton(prob: _Problem, x, lo, hi, fixed, coupled, max_iter):
     """Bertsekas' projected Newton with an Armijo search along the projection arc: monotone, so it
     cannot cycle; used when the active-set iteration cycles. Returns (x, iterations)."""
     x = np.where(fixed, prob.rest[None, :], np.clip(x, lo, hi))
-    dH = np.einsum("tii->ti", prob.Gt) + prob.ridge + (prob.s0[:, None] if coupled else 0.0)
+    dH = np.einsum("tii->ti", prob.Gt) + prob.ridge + (prob.s0[:, None] * prob.mask if coupled else 0.0)
     f = _objective_q(prob, x, coupled)
     for it in range(1, max_iter + 1):
         g = prob.hess(x, coupled) - prob.b
@@ -270,36 +286,57 @@ def _solve_box(prob: _Problem, x, lo, hi, fixed, coupled, max_iter):
     return (x3, it1 + it2 + it3, 2) if ok else (x2, it1 + it2 + it3, 1)
 
 
-def _per_frame(A, E, w, lo, hi, rest, prob, fixed, max_iter):
-    """The per-frame bounded optimum (the start of the coupled solve): the prepared per-frame solver
-    when it is there (microseconds a frame), else the active-set method on the uncoupled problem."""
+def _per_frame(A, E, w, lo, hi, rest, prob, fixed, max_iter, l1, points):
+    """The per-frame optimum (the start of the coupled solve), weights then any rigid nuisance: the
+    prepared per-frame solver (microseconds a frame, the same terms), else the active-set method on the
+    uncoupled problem (no L1 or rigid columns then)."""
     try:
         from .solve import Solver
     except ImportError:  # pragma: no cover - the solver module ships with facebank
         Solver = None
+    n = A.shape[1]
     if Solver is not None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # unidentifiable shapes are reported by TemporalResult
-            res = Solver(A, row_weights=w, lo=lo, hi=hi, rest=rest).solve_take(E)
-        x = np.where(fixed, rest[None, :], np.asarray(res.weights, dtype=np.float64))
-        return x, (0 if res.success else 1)
+            res = Solver(A, row_weights=w, lo=lo[:n], hi=hi[:n], rest=rest[:n], l1=l1, rigid=points is not None,
+                         points=points).solve_take(E)
+        x = np.asarray(res.weights, dtype=np.float64)
+        if points is not None:
+            x = np.hstack([x, np.asarray(res.rigid, dtype=np.float64)])
+        return np.where(fixed, rest[None, :], x), (0 if res.success else 1)
     x, _, status = _solve_box(prob, np.broadcast_to(rest, E.shape[:1] + rest.shape).copy(), lo, hi, fixed,
                               False, max_iter)
     return x, status
 
 
-def temporal_objective(A, E, weights, *, row_weights=None, first=0.0, second=0.0) -> float:
-    """The objective of ``solve_temporal`` at ``weights`` (T, N); NaN rows of E are left out."""
+def temporal_objective(A, E, weights, *, row_weights=None, first=0.0, second=0.0, l1=0.0,
+                       rigid_points=None, rigid=None) -> float:
+    """The objective of ``temporal_solve`` at ``weights`` (T, N) (and the rigid nuisance ``rigid``
+    (T, 6) with ``rigid_points``); NaN rows of E are left out."""
     A = np.asarray(A, dtype=np.float64)
     E = np.asarray(E, dtype=np.float64)
     w = np.ones(A.shape[0]) if row_weights is None else np.asarray(row_weights, dtype=np.float64)
-    r = (weights @ A.T - E) * w[None]
+    fit = weights @ A.T
+    if rigid_points is not None and rigid is not None:
+        fit = fit + np.asarray(rigid) @ _rigid_columns(rigid_points, A.shape[0]).T
+    r = (fit - E) * w[None]
     val = float(np.nansum(r ** 2))
     if first:
         val += first ** 2 * float((np.diff(weights, axis=0) ** 2).sum())
     if second and len(weights) >= 3:
         val += second ** 2 * float((np.diff(weights, n=2, axis=0) ** 2).sum())
-    return val
+    beta = np.broadcast_to(np.asarray(l1, dtype=np.float64), (A.shape[1],))
+    return val + float((np.abs(weights) * beta[None, :]).sum())
+
+
+def _rigid_columns(points, m: int) -> np.ndarray:
+    from .solve import rigid_columns
+
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or len(P) == 0 or m % len(P) or m // len(P) not in (2, 3) or P.shape[1] < m // len(P):
+        raise FacebankError(f"solve_temporal: rigid_points must have shape (K, 3) with K * D = {m} rows of A, "
+                            f"got {P.shape}")
+    return rigid_columns(P, m // len(P))
 
 
 def _bounds(v, n, label):
@@ -311,7 +348,8 @@ def _bounds(v, n, label):
 
 
 def temporal_solve(A, E, *, row_weights=None, lo=0.0, hi=1.0, rest=None, first: float = 0.0,
-                   second: float = 0.0, x0=None, max_iter: int = 200) -> TemporalResult:
+                   second: float = 0.0, x0=None, max_iter: int = 200, l1=0.0,
+                   rigid_points=None) -> TemporalResult:
     """Solve a whole take at once (see the module docstring for the objective).
 
     Parameters
@@ -328,9 +366,13 @@ def temporal_solve(A, E, *, row_weights=None, lo=0.0, hi=1.0, rest=None, first: 
     first, second : float
         mu1, mu2 of the first- and second-difference terms (0 turns a term off).
     x0 : ndarray of shape (T, N), optional
-        A starting point (e.g. the per-frame solution); default: the per-frame bounded optimum.
+        A starting point for the weights (e.g. the per-frame solution); default: the per-frame optimum.
     max_iter : int
         Active-set iterations per stage.
+    l1 : float or ndarray of shape (N,)
+        beta of the L1 prior, (model units)^2, per shape or one for all.
+    rigid_points : ndarray of shape (K, 3), optional
+        Bound points of the markers: free rigid-motion columns (``solve.rigid_columns``) per frame.
 
     Returns
     -------
@@ -342,10 +384,11 @@ def temporal_solve(A, E, *, row_weights=None, lo=0.0, hi=1.0, rest=None, first: 
 
     with threadpool_limits(1):
         return _temporal_solve(A, E, row_weights=row_weights, lo=lo, hi=hi, rest=rest, first=first,
-                               second=second, x0=x0, max_iter=max_iter)
+                               second=second, x0=x0, max_iter=max_iter, l1=l1, rigid_points=rigid_points)
 
 
-def _temporal_solve(A, E, *, row_weights, lo, hi, rest, first, second, x0, max_iter) -> TemporalResult:
+def _temporal_solve(A, E, *, row_weights, lo, hi, rest, first, second, x0, max_iter, l1,
+                    rigid_points) -> TemporalResult:
     A = np.asarray(A, dtype=np.float64)
     E = np.asarray(E, dtype=np.float64)
     if A.ndim != 2:
@@ -370,33 +413,84 @@ def _temporal_solve(A, E, *, row_weights, lo, hi, rest, first, second, x0, max_i
     for label, v in (("first", first), ("second", second)):
         if not (np.isfinite(v) and v >= 0):
             raise FacebankError(f"solve_temporal: {label} must be a number >= 0, got {v}")
+    beta = _bounds(l1, n, "l1")
+    if not (np.isfinite(beta).all() and (beta >= 0).all()):
+        raise FacebankError("solve_temporal: l1 must be finite numbers >= 0")
+    points = None
+    Afull = A
+    if rigid_points is not None:
+        R = _rigid_columns(rigid_points, m)
+        points = np.asarray(rigid_points, dtype=np.float64)
+        Afull = np.hstack([A, R])
+    nr = Afull.shape[1] - n
+    inf = np.full(nr, np.inf)
+    lo_f, hi_f = np.r_[lo, -inf], np.r_[hi, inf]
 
-    prob = _Problem(A, E, w, float(first), float(second), rest)
+    prob = _Problem(Afull, E, w, float(first), float(second), np.r_[rest, np.zeros(nr)],
+                    mask=np.r_[np.ones(n), np.zeros(nr)])
     T = E.shape[0]
-    fixed = np.broadcast_to(prob.unseen[None, :] | (lo == hi)[None, :], (T, n)).copy()
-    rest_full = np.where(lo == hi, lo, rest)
+    fixed = np.broadcast_to(prob.unseen[None, :] | (lo_f == hi_f)[None, :], (T, n + nr)).copy()
+    rest_full = np.where(lo_f == hi_f, lo_f, prob.rest)
     prob.rest = rest_full
     coupled = bool(first or second)
     st0 = None
     if x0 is None:
-        start, st0 = _per_frame(A, E, w, lo, hi, rest_full, prob, fixed, max_iter)
+        start, st0 = _per_frame(A, E, w, lo_f, hi_f, rest_full, prob, fixed, max_iter, beta, points)
     else:
         start = np.asarray(x0, dtype=np.float64)
         if start.shape != (T, n):
             raise FacebankError(f"solve_temporal: x0 must have shape ({T}, {n}), got {start.shape}")
-        start = np.clip(np.nan_to_num(start), lo, hi)
+        start = np.c_[np.clip(np.nan_to_num(start), lo, hi), np.zeros((T, nr))]
     start = np.where(fixed, rest_full[None, :], start)
     if coupled or st0 is None:
-        x, iters, status = _solve_box(prob, start, lo, hi, fixed, coupled, max_iter)
+        x, iters, status = _solve_l1(prob, start, lo_f, hi_f, fixed, coupled, max_iter, np.r_[beta, np.zeros(nr)])
     else:
         x, iters, status = start, 0, st0
     message = {0: "converged: the active set repeated (KKT point)",
                2: "converged: projected Newton, then the active set repeated (KKT point)",
                1: "iteration limit reached; best iterate returned"}[status]
-    x = np.clip(x, lo, hi)
-    return TemporalResult(weights=x, objective=temporal_objective(A, E, x, row_weights=w, first=first,
-                                                                  second=second),
-                          status=status, message=message, iterations=iters, unidentifiable=prob.unseen.copy())
+    x = np.clip(x, lo_f, hi_f)
+    weights, nu = x[:, :n], (x[:, n:] if nr else None)
+    return TemporalResult(weights=weights, objective=temporal_objective(
+                              A, E, weights, row_weights=w, first=first, second=second, l1=beta,
+                              rigid_points=points, rigid=nu),
+                          status=status, message=message, iterations=iters, unidentifiable=prob.unseen[:n].copy(),
+                          rigid=nu)
+
+
+def _solve_l1(prob: _Problem, x, lo, hi, fixed, coupled, max_iter, beta):
+    """``_solve_box`` with the L1 term: a linear term on one-signed boxes, sign states (box [0, hi] or
+    [lo, 0]) for a weight with lo < 0 < hi, flipped where the weight rests at 0 with a gradient outside
+    [-beta/2, beta/2] (the half objective's subgradient), until no flip is due."""
+    if not beta.any():
+        return _solve_box(prob, x, lo, hi, fixed, coupled, max_iter)
+    kink = (beta > 0) & (lo < 0) & (hi > 0)
+    sign = np.where(kink[None, :], np.where(x >= 0, 1.0, -1.0), np.where(lo >= 0, 1.0, -1.0)[None, :])
+    sign = np.where(beta[None, :] > 0, sign, 0.0)
+    b0 = prob.b
+    iters, status = 0, 0
+    try:
+        for _ in range(100):
+            prob.b = b0 - 0.5 * beta[None, :] * sign
+            elo = np.where(kink & (sign > 0), 0.0, lo)
+            ehi = np.where(kink & (sign < 0), 0.0, hi)
+            x, it, st = _solve_box(prob, np.clip(x, elo, ehi), elo, ehi, fixed, coupled, max_iter)
+            iters, status = iters + it, max(status, st)
+            if not kink.any():
+                break
+            g0 = prob.hess(x, coupled) - b0  # gradient of the smooth half objective
+            tol = 1e-9 * (float(np.abs(b0).max(initial=0.0)) + prob.scale)
+            at0 = kink[None, :] & (np.abs(x) <= 1e-15) & ~fixed
+            up = at0 & (sign < 0) & (g0 < -0.5 * beta[None, :] - tol)
+            down = at0 & (sign > 0) & (g0 > 0.5 * beta[None, :] + tol)
+            if not (up.any() or down.any()):
+                break
+            sign = np.where(up, 1.0, np.where(down, -1.0, sign))
+        else:
+            status = 1
+    finally:
+        prob.b = b0
+    return x, iters, status
 
 
 def stacked_system(A, E, row_weights, first, second):

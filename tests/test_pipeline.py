@@ -381,3 +381,31 @@ def test_a_neutral_take_is_carried_into_the_take_head_frame(demo, method):
     short = Take(names=take.names[1:], positions=held[:, 1:], rate=take.rate, units=take.units, source="rest.trc")
     with pytest.raises(FacebankError, match=r"rest\.trc: the neutral take lacks markers"):
         FramePipeline.from_map(demo.bank, demo.marker_map, options=opts.override(neutral=short)).prepare(solved)
+
+
+def test_temporal_solve_takes_the_l1_prior_and_rigid_columns(demo):
+    """--temporal with a character's L1 prior and rigid columns (it used to be refused): the whole-take
+    optimum of the same terms plus the difference penalty, so its objective is below the per-frame
+    weights' and its weights move less from frame to frame; without penalties it is the per-frame solve."""
+    from facebank.temporal import temporal_objective
+
+    base = SolveOptions(l1=0.02, rigid=True, lowpass_hz=None)
+    pipe = FramePipeline.from_map(demo.bank, demo.marker_map, options=base)
+    per = pipe.take(demo.take)
+    flat = pipe.take(demo.take, base.override(temporal=(0.0, 0.0)))
+    np.testing.assert_allclose(flat.weights, per.weights, atol=1e-8)
+    smooth = pipe.take(demo.take, base.override(temporal=(3.0, 0.0)))
+    stage = pipe._stage(base)
+    s = stage.solvers[0]
+    E = pipe.solve_rows(per.displacements)
+
+    def objective(w, fit):
+        nu = np.linalg.lstsq(stage._R[0], (fit - w @ s._A.T).T, rcond=None)[0].T  # R nu back from the fit
+        return temporal_objective(s._A, E, w, row_weights=s._rw, first=3.0, l1=s.l1,
+                                  rigid_points=stage._points[0], rigid=nu)
+
+    def rigid_fit(res):
+        return res.weights @ s._A.T + res.rigid_motion.reshape(len(E), -1)
+
+    assert objective(smooth.weights, rigid_fit(smooth)) < objective(per.weights, rigid_fit(per))
+    assert np.abs(np.diff(smooth.weights, axis=0)).mean() < 0.8 * np.abs(np.diff(per.weights, axis=0)).mean()

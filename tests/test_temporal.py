@@ -165,3 +165,112 @@ def test_errors():
     bad[0, 0] = np.inf
     with pytest.raises(FacebankError, match="infinite"):
         temporal_solve(A, bad)
+
+
+# ---- the per-frame solve's terms: the L1 prior and free rigid-motion columns
+
+def _rigid_problem(seed, t=14, k=7, n=5):
+    rng = np.random.default_rng(seed)
+    points = rng.normal(0, 3.0, (k, 3))
+    A = rng.standard_normal((3 * k, n))
+    truth = np.clip(rng.normal(0.3, 0.4, (t, n)), 0, 1)
+    from facebank.solve import rigid_columns
+
+    R = rigid_columns(points, 3)
+    E = truth @ A.T + rng.normal(0, 0.02, (t, 6)) @ R.T + rng.normal(0, 0.2, (t, 3 * k))
+    E[4, :3] = np.nan
+    return A, E, rng.uniform(0.5, 2.0, 3 * k), points, R
+
+
+def _stacked_terms(A, R, E, w, first, second):
+    """The objective's smooth part as one dense least-squares system over x_t = (w_t, nu_t): data rows
+    W (A w_t + R nu_t - e_t), difference rows on the weights only."""
+    T, n, nr = len(E), A.shape[1], R.shape[1]
+    B = np.hstack([A, R]) * w[:, None]
+    rows, rhs = [], []
+    for t in range(T):
+        ok = np.isfinite(E[t])
+        blk = np.zeros((ok.sum(), T * (n + nr)))
+        blk[:, t * (n + nr):(t + 1) * (n + nr)] = B[ok]
+        rows.append(blk)
+        rhs.append(E[t, ok] * w[ok])
+    sel = np.hstack([np.eye(n), np.zeros((n, nr))])
+    for mu, D in ((first, np.diff(np.eye(T), axis=0)), (second, np.diff(np.eye(T), n=2, axis=0))):
+        if mu and len(D):
+            rows.append(mu * np.kron(D, sel))
+            rhs.append(np.zeros(len(D) * n))
+    return np.vstack(rows), np.concatenate(rhs)
+
+
+@pytest.mark.parametrize("first, second, beta", [(0.0, 0.0, 0.3), (1.0, 0.0, 0.3), (0.5, 2.0, 0.3),
+                                                 (2.0, 1.0, 0.0), (0.7, 0.7, 1.5)])
+def test_l1_and_rigid_columns_match_scipy(first, second, beta):
+    """One-signed boxes: the L1 term is linear, so ||C x - d||^2 + c.x is ||C x - d'||^2 + const with
+    d' = d - C (C^T C)^-1 c / 2, which scipy's bvls solves exactly."""
+    A, E, w, points, R = _rigid_problem(2)
+    T, n, nr = len(E), A.shape[1], R.shape[1]
+    res = temporal_solve(A, E, row_weights=w, first=first, second=second, l1=beta, rigid_points=points)
+    assert res.success, res.message
+    assert res.rigid.shape == (T, nr)
+    C, d = _stacked_terms(A, R, E, w, first, second)
+    c = np.tile(np.r_[np.full(n, beta), np.zeros(nr)], T)
+    dp = d - C @ np.linalg.solve(C.T @ C, c / 2)
+    lo = np.tile(np.r_[np.zeros(n), np.full(nr, -np.inf)], T)
+    hi = np.tile(np.r_[np.ones(n), np.full(nr, np.inf)], T)
+    x = lsq_linear(C, dp, bounds=(lo, hi), method="bvls", tol=1e-13, max_iter=5000).x
+    f_ref = float(np.sum((C @ x - d) ** 2) + c @ x)
+    assert res.objective == pytest.approx(f_ref, rel=1e-9)
+    assert res.objective <= f_ref * (1 + 1e-9)
+    xs = x.reshape(T, n + nr)
+    np.testing.assert_allclose(res.weights, xs[:, :n], atol=1e-6)
+    ours = np.c_[res.weights, res.rigid].ravel()
+    assert float(np.sum((C @ ours - d) ** 2) + c @ ours) == pytest.approx(res.objective, rel=1e-12)
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), first=st.sampled_from([0.0, 0.4, 2.0]),
+       beta=st.sampled_from([0.05, 0.5, 2.0]))
+def test_property_a_weight_below_zero_meets_the_kkt_conditions(seed, first, beta):
+    """A weight with lo < 0 < hi (the L1 kink at 0) on random problems: the result is a KKT point of the
+    convex objective (a certificate of the optimum): every free weight's gradient is -beta sign(w), one
+    resting at 0 has |gradient| <= beta, one at a bound pushes outward, the rigid nuisance has none."""
+    A, E, w, points, R = _rigid_problem(seed)
+    T, n, nr = len(E), A.shape[1], R.shape[1]
+    lo = np.zeros(n)
+    lo[[1, 3]] = -0.6
+    res = temporal_solve(A, E, row_weights=w, lo=lo, first=first, second=0.3, l1=beta, rigid_points=points)
+    assert res.success, res.message
+    C, d = _stacked_terms(A, R, E, w, first, 0.3)
+    x = np.c_[res.weights, res.rigid]
+    g = (2 * C.T @ (C @ x.ravel() - d)).reshape(T, n + nr)
+    gw, gn = g[:, :n], g[:, n:]
+    tol = 1e-7 * (np.abs(g).max() + beta)
+    assert np.abs(gn).max() < tol
+    W = res.weights
+    at_lo, at_hi, at0 = W <= lo + 1e-12, W >= 1 - 1e-12, np.abs(W) <= 1e-12
+    inside = ~(at_lo | at_hi | at0)
+    assert np.abs(gw + beta * np.sign(W))[inside].max(initial=0) < tol
+    kink0 = at0 & (lo < 0)[None, :]
+    assert (np.abs(gw[kink0]) <= beta + tol).all()
+    assert (gw[at0 & ~kink0] + beta >= -tol).all()           # at lo = 0: moving up must not help
+    assert (gw[at_lo & (lo < 0)[None, :]] - beta >= -tol).all()
+    assert (gw[at_hi] + beta <= tol).all()
+    assert (W[:, [1, 3]] < -1e-6).any() or (W >= -1e-12).all()  # the negative side is reachable
+
+
+def test_l1_rigid_without_smoothing_is_the_per_frame_solve():
+    from facebank.solve import Solver
+
+    A, E, w, points, _ = _rigid_problem(4)
+    lo = np.r_[-0.5, np.zeros(A.shape[1] - 1)]
+    res = temporal_solve(A, E, row_weights=w, lo=lo, l1=0.2, rigid_points=points)
+    ref = Solver(A, row_weights=w, lo=lo, l1=0.2, rigid=True, points=points).solve_take(E)
+    np.testing.assert_allclose(res.weights, ref.weights, atol=1e-9)
+    np.testing.assert_allclose(res.rigid, ref.rigid, atol=1e-9)
+    # started from elsewhere, the same optimum
+    res2 = temporal_solve(A, E, row_weights=w, lo=lo, l1=0.2, rigid_points=points, x0=np.zeros_like(ref.weights))
+    assert res2.objective == pytest.approx(res.objective, rel=1e-9)
+    with pytest.raises(FacebankError, match="rigid_points must have shape"):
+        temporal_solve(A, E, row_weights=w, rigid_points=points[:4])
+    with pytest.raises(FacebankError, match="l1 must be finite numbers >= 0"):
+        temporal_solve(A, E, row_weights=w, l1=-1.0)
