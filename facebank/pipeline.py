@@ -723,6 +723,13 @@ def _aligned(take: Take, names: Sequence[str], dims: int) -> Take:
                 source=take.source)
 
 
+def _mean_rotation(rotations: Sequence[np.ndarray]) -> np.ndarray:
+    """The chordal mean of rotations: the rotation nearest their sum (SVD projection)."""
+    U, _, Vt = np.linalg.svd(np.sum(rotations, axis=0))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ D @ Vt
+
+
 def _hold_last(w: np.ndarray, empty: np.ndarray) -> np.ndarray:
     """Frames without data (``empty``) take the last solved frame's weights (leading ones keep theirs)."""
     if not empty.any():
@@ -817,6 +824,8 @@ class FrameStream:
         self._neutral_missing = np.zeros(k, bool)
         self._any_neutral_missing = False
         self._gather: list[np.ndarray] = []
+        self._head_gather: list[np.ndarray] = []
+        self._head_ref: np.ndarray | None = None  # the given head rotation at the neutral
         self._tries = 0
         self.want_neutral = neutral is None
         if neutral is not None:
@@ -833,6 +842,7 @@ class FrameStream:
         """Take the neutral again from the next complete frames."""
         self.want_neutral = True
         self._gather = []
+        self._head_gather = []
         self._tries = 0
 
     def set_bounds(self, lo, hi) -> None:
@@ -868,6 +878,7 @@ class FrameStream:
         self.reset_filter()
         self.stage.reset()
         self._head = None
+        self._head_ref = None
 
     def _capture(self, x: np.ndarray, seen: np.ndarray) -> bool:
         """Gather frames for the neutral; True once it is set."""
@@ -887,17 +898,29 @@ class FrameStream:
         return True
 
     # ---- the frame
-    def step(self, positions: np.ndarray, t: float) -> FrameResult | None:
+    def step(self, positions: np.ndarray, t: float, head: np.ndarray | None = None) -> FrameResult | None:
         """One frame: positions (K, D) in map units (NaN = missing) at time ``t`` (s, increasing).
 
-        Returns None while the neutral is being captured.
+        ``head``: the rotation (3, 3) the sender already removed from the markers (``facebank track``): the
+        frame's head pose is then its rotation since the neutral, ``R_t R_n^T`` (R_n the rotations' chordal
+        mean over the neutral's frames, or the first one given after a neutral set from outside), composed
+        with what the stream's own stabilisation still finds. Returns None while the neutral is taken.
         """
         x = np.asarray(positions, dtype=np.float64)
         if x.shape != self.shape:
             raise FacebankError(f"live: a frame must have shape {self.shape}, got {x.shape}")
+        given = None if head is None else np.asarray(head, dtype=np.float64)
+        if given is not None and given.shape != (3, 3):
+            raise FacebankError(f"live: a head rotation must have shape (3, 3), got {given.shape}")
         self.neutral_changed = False
-        if self.want_neutral and not self._capture(x, np.isfinite(x).all(axis=1)):
-            return None
+        if self.want_neutral:
+            if given is not None:
+                self._head_gather.append(given)
+            if not self._capture(x, np.isfinite(x).all(axis=1)):
+                return None
+            if self._head_gather:
+                self._head_ref = _mean_rotation(self._head_gather)
+                self._head_gather = []
         if self._any_neutral_missing:  # markers never seen at capture: their first sample is theirs
             fill = self._neutral_missing & np.isfinite(x).all(axis=1)
             if fill.any():
@@ -909,6 +932,12 @@ class FrameStream:
         head = None
         if len(self._stable):
             head, xf = self._stabilise(xf)
+        if given is not None:  # the sender's removed rotation since the neutral, then what stabilisation found
+            if self._head_ref is None:
+                self._head_ref = given
+            g = np.eye(4)
+            g[:3, :3] = given @ self._head_ref.T
+            head = g if head is None else g @ head
         p = self.pipeline
         e = p.displacements(xf, self.neutral, self.gains, self.linear)
         w, status, rfit = self.stage.frame(p.solve_rows(e))

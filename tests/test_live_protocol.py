@@ -52,6 +52,28 @@ def test_frame_round_trip_with_nan(double):
     assert dec.dropped == 0 and dec.frames == 1
 
 
+def test_frame_with_the_removed_head_rotation():
+    """A sender that removed the head's motion itself (facebank track) appends its rotation: 9 floats."""
+    from scipy.spatial.transform import Rotation
+
+    dec = FacebankDecoder(NAMES, 3)
+    p = np.arange(9, dtype=np.float64).reshape(3, 3)
+    R = Rotation.from_euler("xyz", [5, -20, 3], degrees=True).as_matrix()
+    (fr,) = dec.decode(encode_frame(1, 0.1, p, head=R), 0.0)
+    np.testing.assert_array_equal(fr.positions, p)
+    np.testing.assert_allclose(fr.head, R, atol=1e-6)
+    (fr,) = dec.decode(encode_frame(2, 0.2, p, head=np.full((3, 3), np.nan)), 0.0)  # no face: no head
+    assert fr.head is None and np.isfinite(fr.positions).all()
+    (fr,) = dec.decode(encode_frame(3, 0.3, p), 0.0)  # without one, as before
+    assert fr.head is None
+    for bad in (2.0 * R, -R, np.eye(3) + 0.01):  # not a proper rotation: the packet is malformed
+        assert dec.decode(encode_frame(4, 0.4, p, head=bad), 0.0) == []
+    assert dec.drops["malformed"] == 3 and dec.frames == 3
+    # 9 floats is the only extra length taken
+    assert dec.decode(encode_frame(5, 0.5, np.r_[p.ravel(), 0.0, 1.0]), 0.0) == []
+    assert dec.drops["malformed"] == 4
+
+
 def test_frame_from_python_osc_doubles_and_2d():
     dec = FacebankDecoder(NAMES, 2)
     m = OscMessageBuilder("/facebank/frame")

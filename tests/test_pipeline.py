@@ -409,3 +409,35 @@ def test_temporal_solve_takes_the_l1_prior_and_rigid_columns(demo):
 
     assert objective(smooth.weights, rigid_fit(smooth)) < objective(per.weights, rigid_fit(per))
     assert np.abs(np.diff(smooth.weights, axis=0)).mean() < 0.8 * np.abs(np.diff(per.weights, axis=0)).mean()
+
+
+def test_live_stream_turns_a_given_head_rotation_into_the_head_pose(demo):
+    """Markers that arrive with the head already removed (facebank track) and its rotation beside them:
+    the frame's head pose is the rotation since the neutral (the chordal mean of the neutral's frames)."""
+    from scipy.spatial.transform import Rotation
+
+    pipe = FramePipeline.from_map(demo.bank, demo.marker_map, options=SolveOptions(stabilise=(), lowpass_hz=None))
+    rest = demo.take.positions[0].astype(np.float64) / 10.0  # the map's cm
+    rot = lambda *deg: Rotation.from_euler("xyz", deg, degrees=True).as_matrix()  # noqa: E731
+    stream = pipe.stream(neutral_frames=3)
+    for i, r in enumerate((rot(2, 0, 0), rot(-2, 0, 0))):
+        assert stream.step(rest, i / 60, head=r) is None  # the neutral is being taken
+    np.testing.assert_allclose(stream.step(rest, 2 / 60, head=rot(0, 0, 0)).head, np.eye(4), atol=1e-3)
+    fr = stream.step(rest, 3 / 60, head=rot(0, 15, 0))
+    np.testing.assert_allclose(fr.head[:3, :3], rot(0, 15, 0), atol=1e-3)  # the mean of +-2 deg and 0 is 0
+    np.testing.assert_array_equal(fr.head[:3, 3], 0.0)
+    assert stream.step(rest, 4 / 60).head is None  # a frame without one has none
+    # a neutral given up front: the first rotation given is the rest
+    given = pipe.stream(neutral=rest)
+    assert np.allclose(given.step(rest, 0.0, head=rot(0, 0, 10)).head, np.eye(4))
+    np.testing.assert_allclose(given.step(rest, 0.1, head=rot(0, 0, 30)).head[:3, :3], rot(0, 0, 20), atol=1e-9)
+    # a stream that also stabilises on its stable markers composes the two: the rotation given, then the
+    # motion its markers still show (here a 3 degree turn left in them)
+    stab = pipe.stream(neutral=rest, options=SolveOptions(stabilise=("Forehead_M", "Forehead_L", "Forehead_R",
+                                                                     "Nose_Bridge"), lowpass_hz=None))
+    np.testing.assert_allclose(stab.step(rest, 0.0, head=rot(0, 40, 0)).head, np.eye(4), atol=1e-9)
+    turned = rest @ rot(0, 0, 3).T
+    np.testing.assert_allclose(stab.step(turned, 0.1, head=rot(0, 50, 0)).head[:3, :3], rot(0, 10, 0) @ rot(0, 0, 3),
+                               atol=1e-6)
+    with pytest.raises(FacebankError, match=r"a head rotation must have shape \(3, 3\)"):
+        stream.step(rest, 5 / 60, head=np.eye(4))

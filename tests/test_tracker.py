@@ -391,14 +391,22 @@ def test_video_streams_markers_over_osc(video):
     assert len(got) == 30 and all(m.address == "/facebank/frame" for m in got)
     assert [m.params[0] for m in got] == list(range(30))
     k = len(mm.names)
-    pts = np.array([m.params[2:] for m in got], dtype=np.float64)
-    assert pts.shape == (30, 3 * k) and np.isfinite(pts).all()
-    pts = pts.reshape(30, k, 3)
+    params = np.array([m.params[2:] for m in got], dtype=np.float64)
+    assert params.shape == (30, 3 * k + 9) and np.isfinite(params).all()
+    pts = params[:, :3 * k].reshape(30, k, 3)
+    # each frame carries the head rotation it removed: the video's in-plane turn of 2 sin(i / 4) degrees,
+    # counter-clockwise on screen = about +z (towards the camera) in the model frame
+    rot = params[:, 3 * k:].reshape(30, 3, 3)
+    np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (30, 3, 3)), atol=1e-5)
+    rel = rot @ rot[0].T
+    roll = np.degrees(np.arctan2(rel[:, 1, 0], rel[:, 0, 0]))
+    np.testing.assert_allclose(roll, 2.0 * np.sin(np.arange(30) / 4.0), atol=0.5)
     # the head's turn and drift are removed: the nose tip stays put, at the character's scale
     eye = np.linalg.norm(pts[:, mm.names.index("mp033")] - pts[:, mm.names.index("mp263")], axis=1)
     np.testing.assert_allclose(eye, mm.extra["track"]["eye_corner_distance"], rtol=0.03)
     # against --keep-head (eye corners centred and scaled, the turn left in), the nose tip moves far less
     nose = pts[:, mm.names.index("mp001")]
+    assert all(len(m.params) == 2 + 3 * k for m in kept)  # --keep-head: the head is in the markers, no rotation
     kept = np.array([m.params[2:] for m in kept], dtype=np.float64).reshape(30, k, 3)
     eye_kept = np.linalg.norm(kept[:, mm.names.index("mp033")] - kept[:, mm.names.index("mp263")], axis=1)
     np.testing.assert_allclose(eye_kept, mm.extra["track"]["eye_corner_distance"], rtol=1e-5)
@@ -433,6 +441,10 @@ def test_tracker_drives_facebank_live(video):
         live.stop()
     assert st.frames == 30 and live.solved > 0, st
     assert sum(st.dropped.values()) == 0, st.dropped
+    # the head rotation the tracker removed reaches the character: its turn since the neutral (frame 0)
+    head = live.last_frame.head
+    roll = np.degrees(np.arctan2(head[1, 0], head[0, 0]))
+    assert roll == pytest.approx(2.0 * np.sin(29 / 4.0), abs=0.5)
     w = live.weights() if callable(getattr(live, "weights", None)) else live.weights
     assert np.all(np.isfinite(w))
 

@@ -7,7 +7,9 @@ of order (frame number or time not after the last accepted frame) is dropped and
 
 facebank OSC (``--input facebank``, the default)
     ``/facebank/frame  i frame, f|d time, then x y z per marker in map order`` (x y in 2D mode; the
-    coordinates all ``f`` or all ``d``). Or per marker ``/facebank/marker s name, x y z`` messages
+    coordinates all ``f`` or all ``d``), optionally followed by 9 more: the performer's head rotation
+    (3 x 3, row-major, head frame -> the markers' frame) when the sender removed the head's motion from
+    the markers itself (``facebank track``); NaN there = no head this frame. Or per marker ``/facebank/marker s name, x y z`` messages
     closed by ``/facebank/commit i frame, f|d time``: markers not sent before the commit are missing.
     NaN (or inf) = missing marker. Time is in seconds on the sender's clock and must increase.
     OSC bundles are unpacked (nested up to 4 deep). ``/facebank/neutral`` (no arguments) asks the
@@ -80,11 +82,14 @@ class MarkerFrame:
     frame : int
     time : float, seconds on the sender's clock
     positions : ndarray of shape (K, D), float64; NaN where missing (sender's units)
+    head : ndarray of shape (3, 3), float64, or None
+        The head rotation the sender removed from the markers (a proper rotation), when it sent one.
     """
 
     frame: int
     time: float
     positions: np.ndarray
+    head: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,9 +215,12 @@ def encode_osc(address: str, tags: str, *args) -> bytes:
     return b"".join(body)
 
 
-def encode_frame(frame: int, time: float, positions, *, double: bool = False) -> bytes:
-    """A ``/facebank/frame`` packet: frame, time (``d`` when ``double``, else ``f``), K x D floats."""
+def encode_frame(frame: int, time: float, positions, *, double: bool = False, head=None) -> bytes:
+    """A ``/facebank/frame`` packet: frame, time (``d`` when ``double``, else ``f``), K x D floats, and
+    the 9 floats of a head rotation (3, 3) when ``head`` is given."""
     p = np.asarray(positions, dtype=">f4").ravel()
+    if head is not None:
+        p = np.concatenate([p, np.asarray(head, dtype=np.float64).ravel()]).astype(">f4")
     head = _pad(b"/facebank/frame") + _pad(b",i" + (b"d" if double else b"f") + b"f" * len(p))
     return head + struct.pack(">i", int(frame)) + struct.pack(">d" if double else ">f", time) + p.tobytes()
 
@@ -305,9 +313,12 @@ class FacebankDecoder(_Decoder):
         self._pending = np.full((k, self.dims), np.nan)
         self._pending_n = 0
         n = k * self.dims
-        # the fast path compares the whole type-tag string at once
-        self._frame_tags = {b"if" + b"f" * n: (">f4", 4, 4), b"id" + b"f" * n: (">f4", 8, 4),
-                            b"if" + b"d" * n: (">f8", 4, 8), b"id" + b"d" * n: (">f8", 8, 8)}
+        # the fast path compares the whole type-tag string at once; a frame may end with 9 more: a rotation
+        self._frame_tags = {}
+        for extra in (0, 9):
+            for tt, ts in ((b"f", 4), (b"d", 8)):
+                for ct, cd, cs in ((b"f", ">f4", 4), (b"d", ">f8", 8)):
+                    self._frame_tags[b"i" + tt + ct * (n + extra)] = (cd, ts, cs, extra)
         self._n = n
 
     def _positions(self, raw: np.ndarray) -> np.ndarray:
@@ -325,16 +336,17 @@ class FacebankDecoder(_Decoder):
                 spec = self._frame_tags.get(tags)
                 if spec is None:
                     raise _Bad
-                dt, tsize, csize = spec
-                if end - pos != 4 + tsize + self._n * csize:
+                dt, tsize, csize, extra = spec
+                if end - pos != 4 + tsize + (self._n + extra) * csize:
                     raise _Bad
                 (frame,) = struct.unpack_from(">i", data, pos)
                 (t,) = struct.unpack_from(">f" if tsize == 4 else ">d", data, pos + 4)
                 if not math.isfinite(t):
                     raise _Bad
-                raw = np.frombuffer(data, dtype=dt, count=self._n, offset=pos + 4 + tsize)
+                raw = np.frombuffer(data, dtype=dt, count=self._n + extra, offset=pos + 4 + tsize)
+                head = _rotation(raw[self._n:]) if extra else None
                 if self._accept(frame, t):
-                    out.append(MarkerFrame(frame, t, self._positions(raw)))
+                    out.append(MarkerFrame(frame, t, self._positions(raw[: self._n]), head))
             elif addr == b"/facebank/marker":
                 if not tags or tags[0] != ord("s") or len(tags) != 1 + self.dims or \
                         any(c not in b"fd" for c in tags[1:]):
@@ -366,6 +378,17 @@ class FacebankDecoder(_Decoder):
         if foreign:
             self.drops["foreign"] += 1
         return out
+
+
+def _rotation(v: np.ndarray) -> np.ndarray | None:
+    """9 floats -> a proper rotation (3, 3), None when any is NaN (no head this frame); anything else that is
+    not a rotation (within float32 round-off) makes the packet malformed."""
+    r = v.astype(np.float64).reshape(3, 3)
+    if np.isnan(r).any():
+        return None
+    if not np.isfinite(r).all() or np.abs(r @ r.T - np.eye(3)).max() > 1e-4 or np.linalg.det(r) <= 0:
+        raise _Bad
+    return r
 
 
 def _rot(yaw: float, pitch: float, roll: float) -> np.ndarray:

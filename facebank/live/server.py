@@ -522,7 +522,7 @@ class LiveServer:
         seen = np.isfinite(x).all(axis=1)
         self.missing = int(len(seen) - seen.sum())
         t0 = time.perf_counter_ns()
-        res = self.stream.step(x, fr.time)
+        res = self.stream.step(x, fr.time, fr.head)
         if self.stream.neutral_changed:
             self._neutral_raw = self.stream.neutral / self._scale
             self._record_neutral(fr)

@@ -13,7 +13,9 @@ uses (+x the subject's left as seen by a camera facing them, +y up, +z out of th
 motion removed: a similarity (scale, rotation, translation) fitted per frame on the rigid landmarks
 onto MediaPipe's template face scaled to the map's ``[track] eye_corner_distance`` (``landmarks.py``,
 beside this file, shared with ``facebank.track.video``), so the markers arrive in the character's
-units and head frame whatever the distance to the camera. ``--keep-head`` sends the old way instead:
+units and head frame whatever the distance to the camera; each frame also carries the removed head
+rotation (9 floats after the markers, row-major; NaN without a face), which ``facebank live`` turns into
+the character's head motion since the neutral. ``--keep-head`` sends the old way instead:
 centred on the eye corners, scaled by their distance, head motion left in for ``facebank live``'s
 ``[stabilise]``. Landmarks are float64 here and float32 on the wire (OSC floats).
 """
@@ -105,24 +107,31 @@ def to_model_frame(points: np.ndarray, eye_corner_distance: float | None) -> np.
 
 
 def to_markers(points: np.ndarray | None, order: np.ndarray, eye_corner_distance: float, *,
-               keep_head: bool = False) -> np.ndarray:
+               keep_head: bool = False, with_head: bool = False):
     """Pixel landmarks (L, 3) of one frame -> markers (K, 3) in map order (``order``: landmark index per
     marker, -1 for none), map units; NaN rows for markers the frame lacks (no face: all NaN).
 
     Default: the head's similarity motion removed (``landmarks.stabilise_landmarks`` onto the template at
-    ``eye_corner_distance``). ``keep_head``: ``to_model_frame`` (eye corners centred and scaled)."""
+    ``eye_corner_distance``). ``keep_head``: ``to_model_frame`` (eye corners centred and scaled).
+    ``with_head``: returns (markers, R) with R (3, 3) the removed head rotation (template head frame ->
+    the model frame; None without a face or with ``keep_head``)."""
     out = np.full((len(order), 3), np.nan)
+    rot = None
     if points is None:
-        return out
+        return (out, rot) if with_head else out
     if keep_head:
         model = to_model_frame(points, eye_corner_distance)
     else:
         full = np.full((N_LANDMARKS, 3), np.nan)
         full[:len(points)] = points
-        model = _lm.stabilise_landmarks(_lm.image_to_model(full)[None], _lm.template(eye_corner_distance))[0][0]
+        stab, poses = _lm.stabilise_landmarks(_lm.image_to_model(full)[None], _lm.template(eye_corner_distance))
+        model = stab[0]
+        sr = poses[0, :3, :3]
+        if np.isfinite(sr).all():
+            rot = sr / np.cbrt(np.linalg.det(sr))  # s R -> R (det(s R) = s^3)
     ok = (order >= 0) & (order < len(points))
     out[ok] = model[order[ok]]
-    return out
+    return (out, rot) if with_head else out
 
 
 def write_csv_take(path, names, times: np.ndarray, markers: np.ndarray, rate: float, units: str) -> None:
@@ -303,11 +312,14 @@ def main(argv=None) -> int:
             saved_t.append(t)
         if client is not None or args.out:
             # 468 landmarks (no irises): the iris markers stay NaN
-            out = to_markers(pts, order_arr, eye_dist, keep_head=args.keep_head)
+            out, rot = to_markers(pts, order_arr, eye_dist, keep_head=args.keep_head, with_head=True)
             if args.out:
                 written.append((t, out))
         if client is not None:
-            client.send_message("/facebank/frame", [int(i), float(t), *map(float, out.reshape(-1))])
+            msg = [int(i), float(t), *map(float, out.reshape(-1))]
+            if not args.keep_head:  # the head rotation removed from the markers: the character's head follows it
+                msg += [float(v) for v in (rot.reshape(-1) if rot is not None else np.full(9, np.nan))]
+            client.send_message("/facebank/frame", msg)
         now = time.perf_counter()
         if not args.quiet and now - last_status >= 1.0:
             last_status = now
