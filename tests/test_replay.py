@@ -143,3 +143,47 @@ def test_cli_replay_with_a_character_file(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "hero: 40 frames (solved)" in out and "csv:" in out and "wav:" in out
     assert (tmp_path / "out" / "hero" / "weights.csv").exists()
+
+
+def test_head_node_reaches_an_avatar_character(tmp_path, capsys):
+    """``replay --head-node NAME``: an avatar character's head motion lands on that node of its GLB; a
+    replay with no avatar character refuses the option by name."""
+    from scipy.spatial.transform import Rotation
+
+    from facebank.binding import MarkerEntry, MarkerMap
+    from facebank.cli import main
+
+    from test_avatar_export import _read_bank, rich_avatar
+    from test_gltf import read_glb
+
+    src = rich_avatar(tmp_path / "avatar.glb")
+    bank = _read_bank(src)
+    rng = np.random.default_rng(3)
+    verts = rng.choice(bank.n_vertices, 12, replace=False)
+    mmap = MarkerMap(markers=tuple(MarkerEntry(name=f"m{i}", vertex=int(v)) for i, v in enumerate(verts)),
+                     units="cm", source="<avatar map>", extra={"stabilise": {"markers": ["m0", "m1", "m2", "m3"]}})
+    frames = 30
+    w = np.zeros((frames, bank.n_expressions))
+    pos = markers_for(bank, mmap, w)
+    centre = pos[0].mean(axis=0)
+    for i in range(frames):  # the head nods: the whole marker cloud turns about its centre
+        R = Rotation.from_euler("x", 8 * np.sin(i / 5), degrees=True).as_matrix()
+        pos[i] = (pos[i] - centre) @ R.T + centre
+    with Recorder(tmp_path / "s.fbrec", markers=mmap.names, dims=3, names=bank.names, units="cm", rate=60.0) as rec:
+        rec.append_meta({"neutral": pos[0]})
+        for i in range(frames):
+            rec.append_frame(i, i / 60, i / 60, pos[i], w[i])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = replay(tmp_path / "s.fbrec", [("avatar", bank, mmap)], tmp_path / "out", formats=("glb",),
+                     head_node="Neck")
+    doc, _ = read_glb(res["avatar"]["glb"])
+    moved = {doc["nodes"][c["target"]["node"]]["name"] for c in doc["animations"][0]["channels"]
+             if c["target"]["path"] == "rotation"}
+    assert moved == {"Neck"}
+    small = small_bank()
+    _session(tmp_path / "t.fbrec", small, small_map())
+    with pytest.raises(FacebankError, match="head_node: 'Neck' applies to an avatar character"):
+        replay(tmp_path / "t.fbrec", [("plain", small, small_map())], tmp_path / "o2", head_node="Neck")
+    assert main(["replay", str(tmp_path / "t.fbrec"), "-o", str(tmp_path / "o3"), "--head-node", "Neck"]) == 2
+    assert "applies to an avatar character" in capsys.readouterr().err

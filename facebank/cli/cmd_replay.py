@@ -24,6 +24,8 @@ def register(sub) -> None:
     p.add_argument("--formats", default="csv,glb",
                    help="comma-separated: csv,json,glb,gltf,obj,fbx,usd,usda (default csv,glb)")
     add_interchange_arguments(p)
+    p.add_argument("--head-node", metavar="NAME",
+                   help="avatar characters: the node (or neck bone) that carries the head motion")
     p.add_argument("--resolve", action="store_true", help="solve again even if a cached solve matches")
     p.set_defaults(func=run)
 
@@ -43,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     formats = tuple(dict.fromkeys(formats + tuple(interchange_formats(args))))
     require_formats(formats)  # a missing extra is named before anything is solved
     results = replay(args.session, args.character, args.out, edits=args.edits, formats=formats,
-                     resolve=args.resolve)
+                     resolve=args.resolve, head_node=args.head_node)
     for name, paths in results.items():
         print(f"{name}: {paths['frames']} frames ({paths['solved']})")
         for key, value in paths.items():

@@ -235,7 +235,7 @@ def _audio_from_zero(rec: Recording, t_zero: float):
 
 def replay(recording: Recording | str | os.PathLike, characters: Sequence, outdir: str | os.PathLike, *,
            edits: Edits | str | os.PathLike | Mapping | None = None, formats: Sequence[str] = ("csv", "glb"),
-           resolve: bool = False, progress=None) -> dict:
+           resolve: bool = False, progress=None, head_node: str | None = None) -> dict:
     """Run one recorded performance through each character and write each one's export.
 
     Parameters
@@ -247,6 +247,9 @@ def replay(recording: Recording | str | os.PathLike, characters: Sequence, outdi
     edits : Edits, a TOML/JSON path or a dict, optional
     formats : subset of ("csv", "json", "glb", "gltf", "obj", "fbx", "usd", "usda"), as ``facebank.export.export_take``
     resolve : bool, solve again even when a cached ``solved.npz`` matches
+    head_node : str, optional
+        For the avatar characters (a bank read from the user's GLB/VRM), the node or bone that carries
+        the head motion in their GLB/FBX (``export.export_take``); at least one character must be one.
 
     Returns
     -------
@@ -266,6 +269,11 @@ def replay(recording: Recording | str | os.PathLike, characters: Sequence, outdi
     jobs = [(_target(c, i), c) for i, c in enumerate(characters)]
     if not jobs:
         jobs = [(None, None)]
+    from ..formats.avatar import avatar_source
+
+    if head_node is not None and not any(tg is not None and avatar_source(tg.bank) for tg, _ in jobs):
+        raise FacebankError(f"head_node: {head_node!r} applies to an avatar character (a bank read from a "
+                            "GLB or VRM); none of these characters is one")
     names_seen: set[str] = set()
     for tg, _src in jobs:
         name = "session" if tg is None else tg.name
@@ -310,7 +318,8 @@ def replay(recording: Recording | str | os.PathLike, characters: Sequence, outdi
 
             fmts = [f for f in formats if f != "glb" or _has_gltf()]
             written = export_take(folder, bank, edited, times, head_pose=head, formats=fmts, name=name,
-                                  units=tg.pipeline.units, rig=tg.pipeline.rig)
+                                  units=tg.pipeline.units, rig=tg.pipeline.rig,
+                                  head_node=head_node if avatar_source(bank) is not None else None)
             paths.update(written)
         else:
             from ..formats.weights import write_weights_csv
