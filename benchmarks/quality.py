@@ -19,6 +19,11 @@ Cheeks (mean per frame of sum |w| over eye*/brow* shapes), jaw mass on Eyebrows 
 eyeWide_L/R on Eyebrows, jawOpen's correlation with the chin marker's drop (both takes).
 
     python benchmarks/quality.py [--shared ../shared/data] [--baseline-map OLD.toml] [--render DIR] [--symmetric]
+                                 [--halves]
+
+``--halves``: takes that do not begin at rest. Each take is cut in two; each half is solved with the
+ratios fitted on the other take and this take's other half (registration from CheeksMoCap, as shipped),
+its density neutral started from frame 0 against from the registered rest face (the default).
 
 The floor lines: the same design (binding, ratios, rigid columns) with no L1 term and no upper bounds,
 per frame. No solve knob (beta, bounds, smoothness, low-pass) can take the residual below it: measured
@@ -268,6 +273,40 @@ TARGETS = {"CheeksMoCap": {"residual_mm": 1.6, "pegged": 0.30, "eye_brow_mass": 
                              "eyeWide_R": 0.25}}
 
 
+def half(take, h: int):
+    """The first (h = 0) or second (h = 1) half of a take, its times from 0."""
+    from facebank.take import Take
+
+    T = take.n_frames
+    a, b = (0, T // 2) if h == 0 else (T // 2, T)
+    return Take(names=take.names, positions=take.positions[a:b], rate=take.rate, units=take.units,
+                times=None if take.times is None else take.times[a:b] - take.times[a], source=f"{take.source}[{h}]")
+
+
+def run_halves(shared: Path) -> dict:
+    """{label: {take: metrics averaged over its two halves}} for the frame-0 and registered-rest starts."""
+    ict, anim = shared / "ict-facekit", shared / "animface"
+    bank = character_bank(ict)
+    options = character_options(ict)
+    pairs = read_pairs(REPO / "examples" / "animface-ict-pairs.toml", bank_path=ict)
+    takes = {n: read_c3d(anim / f"{n}.c3d") for n in TAKES}
+    reg = register_take(bank, takes["CheeksMoCap"], pairs, lowpass_hz=LOWPASS_HZ, bandwidth_mm=BANDWIDTH_MM)
+    out: dict = {}
+    for label, neutral in (("density neutral from frame 0", 0), ("from the registered rest (default)", None)):
+        rows = {}
+        for n in TAKES:
+            other = [m for m in TAKES if m != n][0]
+            ms = []
+            for h in (0, 1):
+                fit = fit_ratios(bank, reg.marker_map, [takes[other], half(takes[n], 1 - h)], l1=L1,
+                                 lowpass_hz=LOWPASS_HZ, bandwidth_mm=BANDWIDTH_MM)
+                opts = options.override(neutral=neutral) if neutral is not None else options
+                ms.append(metrics(solve_protocol(bank, fit.marker_map, half(takes[n], h), opts)))
+            rows[n] = {k: float(np.mean([m[k] for m in ms])) for k in ms[0]}
+        out[label] = rows
+    return out
+
+
 def _print(title: str, results: dict) -> None:
     keys = ["residual_mm", "residual_w_mm", "pegged", "eye_brow_mass", "jaw_mass", "eyeWide_L", "eyeWide_R",
             "jawOpen_corr", "weight_sum"]
@@ -355,7 +394,12 @@ def main() -> None:
                     help="mirror pairs of markers share one motion ratio (calibrate.fit_ratios symmetric=True)")
     ap.add_argument("--pitch", action="store_true",
                     help="calibration also fits the motion pitch (calibrate.fit_ratios pitch=True)")
+    ap.add_argument("--halves", action="store_true",
+                    help="also solve each take's halves (takes that do not begin at rest), both neutral starts")
     args = ap.parse_args()
+    if args.halves:
+        for label, rows in run_halves(args.shared).items():
+            _print(f"halves, ratios fitted on the other take and this take's other half; {label}", rows)
     if args.baseline_map:
         anim = args.shared / "animface"
         base = {n: metrics(solve_baseline(args.shared / "ict-facekit", args.baseline_map, read_c3d(anim / f"{n}.c3d")))

@@ -268,7 +268,7 @@ def ratio_vector(marker_map: MarkerMap, names: Sequence[str] | None = None) -> n
 
 
 def protocol_displacements(bank: Bank, marker_map: MarkerMap, take: Take, *, lowpass_hz: float | None = 6.0,
-                           neutral: str = "density", bandwidth_mm: float = 3.0, frame: int = 0):
+                           neutral: str = "density", bandwidth_mm: float = 3.0, frame: int | None = None):
     """A take's marker displacements as the solve forms them: the one frame pipeline's front half
     (``FramePipeline.prepare``: units -> stabilise on the map's ``[stabilise] markers`` -> zero-phase
     low-pass -> neutral -> e_k(t) = L (x_k(t) - n_k), L this take's head frame aligned to the

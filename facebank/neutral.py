@@ -2,8 +2,9 @@
 
 Runs after stabilisation and low-pass, before displacements are formed. Frame 0 of a capture is rarely
 a rest face (the performer is already talking, or the jaw hangs a little), so by default each marker's
-neutral is the density peak of its own trajectory nearest its frame-0 position: where the marker sits
-most of the time. Computation in float64.
+neutral is the density peak of its own trajectory nearest a start: where the marker sits most of the
+time. The pipeline starts it from the performer's registered rest face when the map has one (a take
+may begin mid-gesture), else from frame 0. Computation in float64.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ DEFAULT_BANDWIDTH_MM = 3.0
 
 def estimate_neutral(take: Take, *, method: NeutralMethod = "density", bandwidth: float = DEFAULT_BANDWIDTH_MM,
                      bandwidth_units: str = "mm", frame: int = 0, refine: bool = False, tol: float = 1e-6,
-                     max_iter: int = 500) -> np.ndarray:
+                     max_iter: int = 500, start: np.ndarray | None = None) -> np.ndarray:
     """Neutral position of every marker of ``take``: positions (K, D), float64, in the take's units.
 
     ``method="density"`` (mean shift). For marker k with trajectory p_k(t) (valid frames only), the
@@ -61,6 +62,8 @@ def estimate_neutral(take: Take, *, method: NeutralMethod = "density", bandwidth
         Length units of ``bandwidth`` (a 2D take in "px" needs "px").
     frame : int
         Start frame of the mean shift, or the neutral frame for ``method="frame"``.
+    start : ndarray of shape (K, D), optional
+        Start positions of the mean shift instead (NaN rows: that marker starts at ``frame``).
     refine : bool
         Continue with h/2 and h/4 (see above).
     tol : float
@@ -81,6 +84,7 @@ def estimate_neutral(take: Take, *, method: NeutralMethod = "density", bandwidth
     frame = int(frame) % n
     pos = take.positions.astype(np.float64)  # (T, K, D)
     valid = np.isfinite(pos).all(axis=2)
+    given = start
     start = pos[frame].copy()
     for k in np.nonzero(~valid[frame])[0]:
         ok = np.nonzero(valid[:, k])[0]
@@ -89,6 +93,11 @@ def estimate_neutral(take: Take, *, method: NeutralMethod = "density", bandwidth
         start[k] = pos[ok[np.argmin(np.abs(ok - frame))], k]
     if method == "frame":
         return start
+    if given is not None:
+        g = np.asarray(given, dtype=np.float64)
+        if g.shape != start.shape:
+            raise FacebankError(f"estimate_neutral: start must have shape {start.shape}, got {g.shape}")
+        start = np.where(np.isfinite(g).all(axis=1, keepdims=True), g, start)
     if take.units == "px" or bandwidth_units == "px":
         if take.units != bandwidth_units:
             raise FacebankError(f"estimate_neutral: bandwidth in {bandwidth_units!r} cannot be used on a take in "

@@ -90,13 +90,18 @@ class SolveOptions:
 
     Attributes
     ----------
-    neutral : int or Take
-        The neutral face: a frame of the take (default 0), or a separate rest take (its first frame, or
-        with "density" each marker's density peak from it), prepared like the take and, with head
-        stabilisation, carried into the take's head frame on the stable markers.
+    neutral : int, Take or None
+        The neutral face: a frame of the take, or a separate rest take (its first frame, or with
+        "density" each marker's density peak from it), prepared like the take and, with head
+        stabilisation, carried into the take's head frame on the stable markers. None (the default):
+        frame 0, except that the "density" method on a registered map starts from the performer's
+        registered rest face (see ``neutral_method``).
     neutral_method : {"frame", "density"}
-        "frame" uses ``neutral`` as given; "density" moves each marker from that frame to the nearest
-        density peak of its (stabilised, filtered) trajectory (``facebank.neutral``).
+        "frame" uses ``neutral`` as given; "density" moves each marker from a start to the nearest
+        density peak of its (stabilised, filtered) trajectory (``facebank.neutral``): from the frame
+        given, or by default from the map's registered rest face (``[registration] neutral``, carried
+        onto this take's head frame on the stable markers) when there is one, else from frame 0. A take
+        that begins mid-gesture then still finds its rest, which a frame-0 start misses.
     neutral_bandwidth : float, millimetres
         Kernel width of the "density" neutral.
     stabilise : tuple of str or None
@@ -126,7 +131,7 @@ class SolveOptions:
         What a frame with no usable marker gives: the last solved pose, or the rest pose.
     """
 
-    neutral: Any = 0
+    neutral: Any = None
     neutral_method: NeutralMethod = "frame"
     neutral_bandwidth: float = 3.0
     stabilise: tuple[str, ...] | None = None
@@ -148,7 +153,7 @@ class SolveOptions:
     def __post_init__(self) -> None:
         from .take import Take
 
-        if not (isinstance(self.neutral, Take) or _int(self.neutral)):
+        if not (self.neutral is None or isinstance(self.neutral, Take) or _int(self.neutral)):
             raise FacebankError(f"options: neutral must be a frame number or a Take, got {self.neutral!r}")
         _choice(self.neutral_method, NeutralMethod, "neutral_method")
         if not (_finite(self.neutral_bandwidth) and self.neutral_bandwidth > 0):

@@ -570,7 +570,7 @@ class FramePipeline:
         missing = tuple(n for n in names if n not in take.names)
         self._check_coverage(src, take, present, missing, opts)
         stable = self.stable if opts.stabilise is None else opts.stabilise
-        ref = opts.neutral if not isinstance(opts.neutral, Take) else 0
+        ref = 0 if opts.neutral is None or isinstance(opts.neutral, Take) else int(opts.neutral)
         if not -take.n_frames <= ref < take.n_frames:
             raise FacebankError(f"{src}: neutral frame {ref} is outside 0..{take.n_frames - 1}")
         head = None
@@ -659,12 +659,39 @@ class FramePipeline:
     def _neutral(self, solved: Take, opts: SolveOptions, src: str, stable: Sequence[str] | None = None) -> np.ndarray:
         if isinstance(opts.neutral, Take):
             return self._neutral_take(opts.neutral, solved, opts, stable)
+        frame = 0 if opts.neutral is None else int(opts.neutral)
         if opts.neutral_method == "density":
             from .neutral import estimate_neutral
 
-            return estimate_neutral(solved, method="density", frame=opts.neutral, bandwidth=opts.neutral_bandwidth,
-                                    bandwidth_units="px" if solved.units == "px" else "mm")
-        return neutral_pose(solved, int(opts.neutral), allow_missing=True)
+            start = self._registered_rest(solved, stable) if opts.neutral is None else None
+            return estimate_neutral(solved, method="density", frame=frame, bandwidth=opts.neutral_bandwidth,
+                                    bandwidth_units="px" if solved.units == "px" else "mm", start=start)
+        return neutral_pose(solved, frame, allow_missing=True)
+
+    def _registered_rest(self, solved: Take, stable: Sequence[str] | None) -> np.ndarray | None:
+        """The performer's rest face from the registration (``[registration] neutral``, carried back by
+        the similarity into the registration take's own coordinates), moved rigidly onto this take's head
+        frame on its stable markers (their median: stabilised, they barely move): (K, 3) in the take's
+        units, NaN for markers the registration lacks; None without a registered neutral, 3D markers or
+        3 stable markers seen in both."""
+        reg = self.registration
+        if reg is None or not reg.neutral or reg.rotation is None or self.dims != 3 or solved.units == "px":
+            return None
+        from .stabilise import kabsch
+
+        names = list(solved.names)
+        Y = np.array([reg.neutral.get(n, (np.nan,) * 3) for n in names], dtype=np.float64)
+        t = np.zeros(3) if reg.translation is None else np.asarray(reg.translation, dtype=np.float64)
+        X = (Y - t) @ np.asarray(reg.rotation, dtype=np.float64) / reg.scale  # map units, the registration take's frame
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a marker never seen: NaN
+            med = np.nanmedian(solved.positions.astype(np.float64), axis=0)
+        st = [names.index(m) for m in (self.stable if stable is None else stable) or () if m in names]
+        st = [k for k in st if np.isfinite(X[k]).all() and np.isfinite(med[k]).all()]
+        if len(st) < 3:
+            return None
+        R, tr = kabsch(X[st], med[st])
+        return X @ R.T + tr
 
     def _neutral_take(self, neutral: Take, solved: Take, opts: SolveOptions,
                       stable: Sequence[str] | None) -> np.ndarray:

@@ -441,3 +441,42 @@ def test_live_stream_turns_a_given_head_rotation_into_the_head_pose(demo):
                                atol=1e-6)
     with pytest.raises(FacebankError, match=r"a head rotation must have shape \(3, 3\)"):
         stream.step(rest, 5 / 60, head=np.eye(4))
+
+
+def test_density_neutral_starts_from_the_registered_rest(demo):
+    """A take that begins mid-gesture: the density neutral climbs from frame 0 to the gesture it starts in;
+    on a registered map it starts from the performer's registered rest face (carried onto the take's head
+    frame) and finds the rest. On the shared AnimFace takes cut in halves this took the residual from 1.87 to
+    1.66 mm (Cheeks) and 1.70 to 1.11 mm (Eyebrows) (benchmarks/quality.py --halves)."""
+    from scipy.spatial.transform import Rotation
+
+    from facebank.register import register
+
+    stable = ["Forehead_M", "Forehead_L", "Forehead_R", "Nose_Bridge"]
+    rest = demo.take.positions[0].astype(np.float64)  # mm, the demo's neutral face
+    names = demo.take.names
+    pairs = {e.name: e.vertex for e in demo.marker_map.markers if e.vertex is not None}
+    reg = register(demo.bank, names, rest, pairs, units="cm", marker_units="mm", stable=stable)
+    mmap = reg.marker_map
+    # another session: the head elsewhere, a gesture held for the first 40% of the take, then rest
+    rng = np.random.default_rng(0)
+    T = 200
+    moving = np.array([n not in stable for n in names])
+    d = rng.normal(0, 1, (len(names), 3))
+    gesture = np.where(moving[:, None], 10.0 * d / np.linalg.norm(d, axis=1, keepdims=True), 0.0)  # 10 mm each
+    pos = np.repeat(rest[None], T, axis=0) + rng.normal(0, 0.2, (T,) + rest.shape)
+    pos[:80] += gesture
+    R = Rotation.from_euler("xyz", [5.0, -12.0, 4.0], degrees=True).as_matrix()
+    pos = pos @ R.T + [30.0, -10.0, 15.0]
+    take = Take(names=names, positions=pos, rate=60.0, units="mm")
+    opts = SolveOptions(neutral_method="density", lowpass_hz=None)
+    prep = FramePipeline.from_map(demo.bank, mmap, options=opts).prepare(take)
+    want = np.median(prep.take.positions[80:], axis=0)  # the rest as the stabilised take shows it, cm
+    got = prep.neutral
+    assert np.linalg.norm(got - want, axis=1).max() < 0.03  # within 0.3 mm
+    from_frame0 = FramePipeline.from_map(demo.bank, mmap, options=opts.override(neutral=0)).prepare(take).neutral
+    assert np.linalg.norm(from_frame0 - want, axis=1)[moving].min() > 0.4  # stuck in the gesture
+    # without a registration the default is the frame-0 start
+    plain = FramePipeline.from_map(demo.bank, demo.marker_map,
+                                   options=opts.override(stabilise=tuple(stable))).prepare(take).neutral
+    np.testing.assert_allclose(plain, from_frame0, atol=1e-9)

@@ -105,7 +105,7 @@ class NeutralSpec:
     """``[neutral]``: which face is the neutral: a frame, or each marker's density peak near it."""
 
     method: str = "frame"
-    frame: int = 0
+    frame: int | None = None  # None: the pipeline's default start (SolveOptions.neutral)
     bandwidth_mm: float = 3.0
 
 
@@ -447,7 +447,7 @@ def _filter(t: Any, ctx: Ctx) -> FilterSpec:
 def _neutral(t: Any, ctx: Ctx) -> NeutralSpec:
     nt = ctx.table(t, "neutral", ("method", "frame", "bandwidth_mm"))
     return NeutralSpec(method=ctx.str_(nt.get("method", "frame"), "neutral.method", ("frame", "density")),
-                       frame=ctx.int_(nt.get("frame", 0), "neutral.frame"),
+                       frame=ctx.int_(nt["frame"], "neutral.frame") if "frame" in nt else None,
                        bandwidth_mm=ctx.num(nt.get("bandwidth_mm", 3.0), "neutral.bandwidth_mm", positive=True))
 
 
