@@ -49,7 +49,8 @@ _IH = 8  # SI header: M, m, n, N, nfixed, nnz, sparse, nl (weights first, then n
 _MISC = 16
 # misc slots: 0 |S1|, 1 key of H the S1 factor belongs to (-1 invalid), 2 masked H valid, 3 mask version,
 #             4 |F2| of the cached Schur factor, 5 S1 version of that factor (-1 invalid), 6 S1 version,
-#             7 how many variables the last frame held (their flags are in ``hl``)
+#             7 how many variables the last frame held (their flags are in ``hl``), 8 S1 version + 1 of the
+#             cached z1 (0 none), 9 version of z1 (bumped at each fresh z1)
 _PIV = 1e-11  # a pivot below _PIV * H_jj is singular
 
 
@@ -58,7 +59,7 @@ def s_size(M, m, n, N, nf, nnz):
 
 
 def fw_size(M, m, n):
-    return 9 * n + 6 * n * n + m
+    return 14 * n + 6 * n * n + m
 
 
 def iw_size(M, m, n):
@@ -86,7 +87,7 @@ def reset_state(iw, m, n):
 
 # ---------------------------------------------------------------- Cholesky factor of the free block
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def _chol(H, idx, f, L):
     """H[idx[:f], idx[:f]] = L L^T into L[:f, :f] (left-looking: row dot products vectorise).
 
@@ -113,8 +114,8 @@ def _chol(H, idx, f, L):
 # ---------------------------------------------------------------- active-set machinery
 # flag: 0 free, 1 at lo, 2 at hi, 3 held at hold[j] (a column no present row sees this frame)
 
-@njit(cache=True, fastmath=_FM)
-def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, zc):
     """Fix the bound variables, solve exactly for the free ones into x. False if the free block is singular.
 
     Leaves t[j] = (H x)_j for every bound j (free entries of t are scratch).
@@ -124,6 +125,12 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     come and go): with W = L11^-1 H[S1, F2] (columns cached per variable), the Schur complement
     H22 - W^T W is small and cheap to factor. S1 is rebuilt only when one of its members leaves the
     free set, or H changes (missing rows).
+
+    ``zc`` (5n,) caches the forward solve across the rounds of a frame: z1 = L11^-1 b1 and, per F2
+    variable j, y_j = b_j - W_j.z1, each with the right-hand side it was computed from (reused only when
+    that is bitwise the same, so the result is the same as computed afresh). Within a frame g is fixed
+    and b = g - (pull of the bound variables) changes only when a variable at a non-zero bound comes or
+    goes, so rounds after the first skip them (the synthetic K=100 frames: ~40% of a round's flops).
     """
     L11 = Fk[0]
     Wc = Fk[1]
@@ -133,7 +140,12 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     sidx = ib[0]
     f2 = ib[1]
     c2 = ib[2]
-    insel = ib[3]  # 1 in S1, 2 Wc row computed, 0 neither
+    insel = ib[3]  # 1 in S1, 2 Wc row computed, 0 neither (3: placed in F2, only while F2 is built)
+    Z1 = zc[0:n]
+    B1 = zc[n:2 * n]  # b1 that Z1 solves (by S1 position); valid while misc[8] == S1 version + 1
+    Y = zc[2 * n:3 * n]
+    BJ = zc[3 * n:4 * n]  # b_j that Y[j] was formed from; valid where YV[j] == misc[9] (z1's version)
+    YV = zc[4 * n:5 * n]
     p = misc[0]
     rebuild = misc[1] != hkey
     if not rebuild:
@@ -160,10 +172,26 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
             return False
         misc[0] = p
         misc[1] = hkey
-    # F2: the other free variables; W rows computed on first use (forward substitution, row dots)
+    # F2: the other free variables; W rows computed on first use (forward substitution, row dots). F2 keeps
+    # the order of the cached Schur factor (c2) for the members still free, new ones at the end: the
+    # factor's rows before the first member that left stay valid (a left-looking factor's row c depends
+    # on rows 0..c only), so a round that only adds variables, or drops recent ones, refactors the tail.
+    qo = misc[4] if misc[5] == misc[6] else 0
+    c0 = 0
+    while c0 < qo and flag[c2[c0]] == 0:
+        c0 += 1
     q = 0
+    for c in range(qo):
+        j = c2[c]
+        if flag[j] == 0:
+            f2[q] = j
+            insel[j] = 3  # placed (reset to 2 below)
+            q += 1
     for j in range(n):
         if flag[j] == 0 and insel[j] != 1:
+            if insel[j] == 3:
+                insel[j] = 2
+                continue
             f2[q] = j
             q += 1
             if insel[j] == 0:
@@ -173,17 +201,12 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
                         s -= L11[a, k] * Wc[j, k]
                     Wc[j, a] = s / L11[a, a]
                 insel[j] = 2
-    same = misc[5] == misc[6] and misc[4] == q
-    if same:
-        for c in range(q):
-            if c2[c] != f2[c]:
-                same = False
-                break
-    if not same:
+    if c0 < q or q != qo:
         misc[5] = -1
-        # its entries from the cache, each pair computed once per S1 (the set F2 changes within a frame)
+        # rows c0.. of the Schur complement's factor, bordered (row by row); its entries from the cache,
+        # each pair computed once per S1 (the set F2 changes within a frame)
         ver = float(misc[6] + 1)
-        for c in range(q):
+        for c in range(c0, q):
             jc = f2[c]
             for d in range(c + 1):
                 jd = f2[d]
@@ -196,21 +219,17 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
                     Cv[jc, jd] = ver
                     Cv[jd, jc] = ver
                 L22[c, d] = Cs[jc, jd]
-        # Cholesky of the Schur complement in place (lower triangle of L22)
-        for c in range(q):
+            for d in range(c):
+                s2 = L22[c, d]
+                for k in range(d):
+                    s2 -= L22[c, k] * L22[d, k]
+                L22[c, d] = s2 / L22[d, d]
             s = L22[c, c]
             for k in range(c):
                 s -= L22[c, k] * L22[c, k]
-            if not (s > _PIV * H[f2[c], f2[c]]) or not (s > 0.0):
+            if not (s > _PIV * H[jc, jc]) or not (s > 0.0):
                 return False
-            dd = np.sqrt(s)
-            L22[c, c] = dd
-            inv = 1.0 / dd
-            for r in range(c + 1, q):
-                s2 = L22[r, c]
-                for k in range(c):
-                    s2 -= L22[r, k] * L22[c, k]
-                L22[r, c] = s2 * inv
+            L22[c, c] = np.sqrt(s)
         for c in range(q):
             c2[c] = f2[c]
         misc[4] = q
@@ -226,18 +245,39 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
             if v != 0.0:
                 for i in range(n):
                     t[i] += v * H[j, i]
-    # block forward solve: L11 z1 = b1; z2 = L22^-1 (b2 - W^T z1)
+    # block forward solve: L11 z1 = b1; z2 = L22^-1 (b2 - W^T z1), z1 and b2 - W^T z1 from the cache
+    zv = misc[8] == misc[6] + 1
+    if zv:
+        for a in range(p):
+            j = sidx[a]
+            if g[j] - t[j] != B1[a]:
+                zv = False
+                break
+    if not zv:
+        for a in range(p):
+            j = sidx[a]
+            s = g[j] - t[j]
+            B1[a] = s
+            for k in range(a):
+                s -= L11[a, k] * Z1[k]
+            Z1[a] = s / L11[a, a]
+        misc[8] = misc[6] + 1
+        misc[9] += 1
     for a in range(p):
-        j = sidx[a]
-        s = g[j] - t[j]
-        for k in range(a):
-            s -= L11[a, k] * rhs[k]
-        rhs[a] = s / L11[a, a]
+        rhs[a] = Z1[a]
+    yver = float(misc[9])
     for c in range(q):
         jc = f2[c]
-        s = g[jc] - t[jc]
-        for k in range(p):
-            s -= Wc[jc, k] * rhs[k]
+        b = g[jc] - t[jc]
+        if YV[jc] == yver and BJ[jc] == b:
+            s = Y[jc]
+        else:
+            s = b
+            for k in range(p):
+                s -= Wc[jc, k] * Z1[k]
+            Y[jc] = s
+            BJ[jc] = b
+            YV[jc] = yver
         for k in range(c):
             s -= L22[c, k] * tmp[k]
         tmp[c] = s / L22[c, c]
@@ -271,7 +311,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     return True
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def _kink_flip(j, t, g, bk, sg, ytol):
     """An L1 kink variable at 0 whose subgradient leaves [-beta/2, beta/2] (it belongs on the other side)."""
     if bk[j] > 0.0:
@@ -282,9 +322,9 @@ def _kink_flip(j, t, g, bk, sg, ytol):
     return False
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM, inline="always", error_model="numpy")
 def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol,
-         ytol, maxit):
+         ytol, maxit, zc):
     """Block principal pivoting with Kim & Park's backup rule on the effective bounds (lo, hi). Returns
     (status, iterations); status -1: singular block, 1: no convergence within maxit.
 
@@ -297,7 +337,7 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
     best = n + 1
     ninf = 3
     for it in range(1, maxit + 1):
-        if not _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
+        if not _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, zc):
             return -1, it
         # violations: a free variable outside its bounds, a bound one whose multiplier has the wrong sign
         cnt = 0
@@ -363,7 +403,7 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
     """Move an L1 kink variable at 0 to the other side: its box and its linear term -sigma*beta/2 change."""
     if sg[j] > 0:
@@ -378,9 +418,9 @@ def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
         hi[j] = bhi[j]
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
-            maxit):
+            maxit, zc):
     """Primal active-set method from the feasible x (the guaranteed finish). Returns (status, iterations)."""
     for j in range(n):
         if flag[j] == 3:
@@ -396,7 +436,7 @@ def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk,
     for it in range(1, maxit + 1):
         for j in range(n):
             z[j] = x[j]
-        if not _subsolve(H, g, lo, hi, hold, flag, z, t, rhs, Fk, ib, tmp, misc, n, hkey):
+        if not _subsolve(H, g, lo, hi, hold, flag, z, t, rhs, Fk, ib, tmp, misc, n, hkey, zc):
             return -1, it
         alpha = 1.0
         block = -1
@@ -453,7 +493,7 @@ def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk,
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def _matvec(H, x, t, n):
     for i in range(n):
         t[i] = 0.0
@@ -464,7 +504,7 @@ def _matvec(H, x, t, n):
                 t[i] += v * H[j, i]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
     for j in range(n):
         if flag[j] == 3:
@@ -488,7 +528,7 @@ def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
 
 # ---------------------------------------------------------------- one frame
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def frame(e, out, S, SI, fw, iw):
     """Solve one frame: e (M,) displacements (NaN = missing row) -> out (N + nuisance,) full weights, then
     the nuisance coefficients. Returns (status, iterations, objective); status NEED_LSQ asks the caller
@@ -500,26 +540,26 @@ def frame(e, out, S, SI, fw, iw):
     return _frame(e, out, S, SI, fw, iw, False, False, e)
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def frame_kinks(e, out, S, SI, fw, iw):
     """``frame`` for problems with L1 kink variables (a weight with lo < 0 < hi under an L1 prior)."""
     return _frame(e, out, S, SI, fw, iw, True, False, e)
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def frame_g(e, out, S, SI, fw, iw, ge):
     """``frame`` with the data term of g given: ge (n,) = (WA)^T W (e - c) over the present rows (the batch
     path forms it for a block of frames with one matrix product)."""
     return _frame(e, out, S, SI, fw, iw, False, True, ge)
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def frame_kinks_g(e, out, S, SI, fw, iw, ge):
     """``frame_kinks`` with the data term of g given (see ``frame_g``)."""
     return _frame(e, out, S, SI, fw, iw, True, True, ge)
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM, inline="always", error_model="numpy")
 def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     M = SI[0]
     m = SI[1]
@@ -584,6 +624,8 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     o += m
     lo = fw[o:o + n]  # effective bounds: (blo, bhi), or one side of 0 for an L1 kink variable
     hi = fw[o + n:o + 2 * n]
+    o += 2 * n
+    zc = fw[o:o + 5 * n]  # the forward solve's cache (see _subsolve)
 
     flag = iw[0:n]
     ib = iw[n:5 * n].reshape((4, n))
@@ -754,7 +796,7 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     ytol = 1e-11 * (gmax + S[1])
     xtol = 1e-11 * S[2]
     status, iters = _bpp(Hs, g, lo, hi, blo, bhi, bk, sg, kinks, wprev, flag, x, t, rhs, Fk, ib, tmp, misc,
-                         n, hkey, xtol, ytol, 3 * n + 10)
+                         n, hkey, xtol, ytol, 3 * n + 10, zc)
     if status == -1:
         _unhold(x, lo, hi, flag, n)
         return NEED_LSQ, iters, 0.0
@@ -783,7 +825,7 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
         for j in range(n):
             x[j] = min(max(x[j], lo[j]), hi[j])
         status, it2 = _primal(Hs, g, lo, hi, blo, bhi, bk, sg, kinks, wprev, flag, x, t, z, rhs, Fk, ib, tmp,
-                              misc, n, hkey, ytol, 20 * n + 50)
+                              misc, n, hkey, ytol, 20 * n + 50, zc)
         iters += it2
         if status == -1:
             _unhold(x, lo, hi, flag, n)
@@ -839,13 +881,13 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     return status, iters, obj
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def mask_ok(e, rows, k):
     v = e[rows[k]]
     return v == v
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _unhold(x, lo, hi, flag, n):
     for j in range(n):
         if flag[j] == 3:
@@ -856,7 +898,7 @@ def _unhold(x, lo, hi, flag, n):
 BLOCK = 64
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM, inline="always", error_model="numpy")
 def _take_chunk(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1, kinks):
     """Frames t0..t1 in sequence on the state (fw, iw): the data term of g for ``BLOCK`` frames at a
     time by one matrix product (the present rows' W (e - c), missing ones 0, times W A), then the
