@@ -404,7 +404,7 @@ def profile(label, A, rw, E, reps: int = 3) -> None:
     s = Solver(A, row_weights=rw)
     s.solve_take(E[:50])
     m, n = s._SI[1], s._SI[2]
-    om = 5 * n + m
+    om = 6 * n + m
     T, I, R = [], [], []
     for _ in range(reps):
         s.reset()

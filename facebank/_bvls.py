@@ -63,7 +63,7 @@ def fw_size(M, m, n):
 
 
 def iw_size(M, m, n):
-    return 7 * n + m + _MISC
+    return 8 * n + m + _MISC
 
 
 def eb_offset(m, n):
@@ -73,14 +73,14 @@ def eb_offset(m, n):
 
 def iw_offsets(m, n):
     """(flag, misc, sign, held) offsets in iw."""
-    o = 5 * n + m
+    o = 6 * n + m
     return 0, o, o + _MISC, o + _MISC + n
 
 
 def reset_state(iw, m, n):
     """Invalidate the factor and the masked-H cache (flags are set by the caller)."""
     iw[n:] = 0
-    misc = iw[5 * n + m:]
+    misc = iw[6 * n + m:]
     misc[1] = -1
     misc[5] = -1
 
@@ -141,6 +141,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
     f2 = ib[1]
     c2 = ib[2]
     insel = ib[3]  # 1 in S1, 2 Wc row computed, 0 neither (3: placed in F2, only while F2 is built)
+    bl = ib[4]  # the bound variables (scratch)
     Z1 = zc[0:n]
     B1 = zc[n:2 * n]  # b1 that Z1 solves (by S1 position); valid while misc[8] == S1 version + 1
     Y = zc[2 * n:3 * n]
@@ -187,20 +188,27 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
             f2[q] = j
             insel[j] = 3  # placed (reset to 2 below)
             q += 1
+    # (appends without branches: the free/bound pattern is data, a branch on it mispredicts often)
+    qn = q
+    nb = 0
     for j in range(n):
-        if flag[j] == 0 and insel[j] != 1:
-            if insel[j] == 3:
-                insel[j] = 2
-                continue
+        fr = flag[j] == 0
+        sj = insel[j]
+        if q < n:  # (once F2 holds every variable the write would land past its end)
             f2[q] = j
-            q += 1
-            if insel[j] == 0:
-                for a in range(p):
-                    s = H[sidx[a], j]
-                    for k in range(a):
-                        s -= L11[a, k] * Wc[j, k]
-                    Wc[j, a] = s / L11[a, a]
-                insel[j] = 2
+        q += fr & (sj != 1) & (sj != 3)
+        bl[nb] = j
+        nb += not fr
+        insel[j] = 2 if sj == 3 else sj
+    for c in range(qn, q):
+        j = f2[c]
+        if insel[j] == 0:
+            for a in range(p):
+                s = H[sidx[a], j]
+                for k in range(a):
+                    s -= L11[a, k] * Wc[j, k]
+                Wc[j, a] = s / L11[a, a]
+            insel[j] = 2
     if c0 < q or q != qo:
         misc[5] = -1
         # rows c0.. of the Schur complement's factor, bordered (row by row); its entries from the cache,
@@ -237,14 +245,14 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
     # bound values and their pull on the free rows
     for i in range(n):
         t[i] = 0.0
-    for j in range(n):
+    for b in range(nb):
+        j = bl[b]
         fl = flag[j]
-        if fl != 0:
-            v = lo[j] if fl == 1 else (hi[j] if fl == 2 else hold[j])
-            x[j] = v
-            if v != 0.0:
-                for i in range(n):
-                    t[i] += v * H[j, i]
+        v = lo[j] if fl == 1 else (hi[j] if fl == 2 else hold[j])
+        x[j] = v
+        if v != 0.0:
+            for i in range(n):
+                t[i] += v * H[j, i]
     # block forward solve: L11 z1 = b1; z2 = L22^-1 (b2 - W^T z1), z1 and b2 - W^T z1 from the cache
     zv = misc[8] == misc[6] + 1
     if zv:
@@ -302,12 +310,12 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
             for k in range(a):
                 rhs[k] -= v * L11[a, k]
     # multipliers of the bound variables need (H x)_j: one row dot each
-    for j in range(n):
-        if flag[j] != 0:
-            s = 0.0
-            for i in range(n):
-                s += H[j, i] * x[i]
-            t[j] = s
+    for b in range(nb):
+        j = bl[b]
+        s = 0.0
+        for i in range(n):
+            s += H[j, i] * x[i]
+        t[j] = s
     return True
 
 
@@ -340,21 +348,16 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
         if not _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, zc):
             return -1, it
         # violations: a free variable outside its bounds, a bound one whose multiplier has the wrong sign
+        # (without branches on the flags: they mispredict)
         cnt = 0
         last = -1
         for j in range(n):
             fl = flag[j]
-            if fl == 0:
-                bad = x[j] < lo[j] - xtol or x[j] > hi[j] + xtol
-            elif fl == 1:
-                bad = t[j] - g[j] < -ytol
-            elif fl == 2:
-                bad = t[j] - g[j] > ytol
-            else:
-                bad = False
-            if bad:
-                cnt += 1
-                last = j
+            y = t[j] - g[j]
+            bad = (((fl == 0) & ((x[j] < lo[j] - xtol) | (x[j] > hi[j] + xtol))) | ((fl == 1) & (y < -ytol))
+                   | ((fl == 2) & (y > ytol)))
+            cnt += bad
+            last = j if bad else last
         if kinks:
             # at 0 on the positive side the box is [0, hi] (flag 1), on the negative side [lo, 0] (flag 2)
             for j in range(n):
@@ -383,17 +386,11 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
                         flag[j] = 0
             for j in range(n):
                 fl = flag[j]
-                if fl == 0:
-                    if x[j] < lo[j] - xtol:
-                        flag[j] = 1
-                    elif x[j] > hi[j] + xtol:
-                        flag[j] = 2
-                elif fl == 1:
-                    if t[j] - g[j] < -ytol:
-                        flag[j] = 0
-                elif fl == 2:
-                    if t[j] - g[j] > ytol:
-                        flag[j] = 0
+                y = t[j] - g[j]
+                f0 = 1 if x[j] < lo[j] - xtol else (2 if x[j] > hi[j] + xtol else 0)
+                f1 = 0 if y < -ytol else 1
+                f2 = 0 if y > ytol else 2
+                flag[j] = f0 if fl == 0 else (f1 if fl == 1 else (f2 if fl == 2 else fl))
         elif flag[last] == 0:
             flag[last] = 1 if x[last] < lo[last] else 2
         else:
@@ -628,10 +625,10 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     zc = fw[o:o + 5 * n]  # the forward solve's cache (see _subsolve)
 
     flag = iw[0:n]
-    ib = iw[n:5 * n].reshape((4, n))
-    mask = iw[5 * n:5 * n + m]
-    misc = iw[5 * n + m:5 * n + m + _MISC]
-    oi = 5 * n + m + _MISC
+    ib = iw[n:6 * n].reshape((5, n))
+    mask = iw[6 * n:6 * n + m]
+    misc = iw[6 * n + m:6 * n + m + _MISC]
+    oi = 6 * n + m + _MISC
     sg = iw[oi:oi + n]
     hl = iw[oi + n:oi + 2 * n]
     misc[7] = 0
@@ -906,7 +903,7 @@ def _take_chunk(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1, kinks
     M = SI[0]
     m = SI[1]
     n = SI[2]
-    om = 5 * n + m
+    om = 6 * n + m
     oh = om + _MISC + n
     Aw = S[_SH:_SH + m * n].reshape((m, n))
     rw = S[_SH + m * n + n * n:_SH + m * n + n * n + M]
