@@ -59,7 +59,7 @@ def s_size(M, m, n, N, nf, nnz):
 
 
 def fw_size(M, m, n):
-    return 14 * n + 6 * n * n + m
+    return 16 * n + 6 * n * n + m
 
 
 def iw_size(M, m, n):
@@ -88,8 +88,9 @@ def reset_state(iw, m, n):
 # ---------------------------------------------------------------- Cholesky factor of the free block
 
 @njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
-def _chol(H, idx, f, L):
-    """H[idx[:f], idx[:f]] = L L^T into L[:f, :f] (left-looking: row dot products vectorise).
+def _chol(H, idx, f, L, dinv):
+    """H[idx[:f], idx[:f]] = L L^T into L[:f, :f] (left-looking: row dot products vectorise), dinv[:f] the
+    reciprocals of its diagonal.
 
     False when a pivot is negligible (below _PIV * H_jj).
     """
@@ -103,6 +104,7 @@ def _chol(H, idx, f, L):
         d = np.sqrt(s)
         L[j, j] = d
         inv = 1.0 / d
+        dinv[j] = inv
         for i in range(j + 1, f):
             t = H[idx[i], jj]
             for k in range(j):
@@ -147,6 +149,9 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
     Y = zc[2 * n:3 * n]
     BJ = zc[3 * n:4 * n]  # b_j that Y[j] was formed from; valid where YV[j] == misc[9] (z1's version)
     YV = zc[4 * n:5 * n]
+    # 1 / diagonal of L11 and of L22: a multiply, not a divide, on the triangular solves' dependency chains
+    d11 = zc[5 * n:6 * n]
+    d22 = zc[6 * n:7 * n]
     p = misc[0]
     rebuild = misc[1] != hkey
     if not rebuild:
@@ -169,7 +174,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
                     insel[j] = 1
                     p += 1
         misc[0] = 0
-        if not _chol(H, sidx, p, L11):
+        if not _chol(H, sidx, p, L11, d11):
             return False
         misc[0] = p
         misc[1] = hkey
@@ -207,7 +212,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
                 s = H[sidx[a], j]
                 for k in range(a):
                     s -= L11[a, k] * Wc[j, k]
-                Wc[j, a] = s / L11[a, a]
+                Wc[j, a] = s * d11[a]
             insel[j] = 2
     if c0 < q or q != qo:
         misc[5] = -1
@@ -231,13 +236,14 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
                 s2 = L22[c, d]
                 for k in range(d):
                     s2 -= L22[c, k] * L22[d, k]
-                L22[c, d] = s2 / L22[d, d]
+                L22[c, d] = s2 * d22[d]
             s = L22[c, c]
             for k in range(c):
                 s -= L22[c, k] * L22[c, k]
             if not (s > _PIV * H[jc, jc]) or not (s > 0.0):
                 return False
             L22[c, c] = np.sqrt(s)
+            d22[c] = 1.0 / L22[c, c]
         for c in range(q):
             c2[c] = f2[c]
         misc[4] = q
@@ -268,7 +274,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
             B1[a] = s
             for k in range(a):
                 s -= L11[a, k] * Z1[k]
-            Z1[a] = s / L11[a, a]
+            Z1[a] = s * d11[a]
         misc[8] = misc[6] + 1
         misc[9] += 1
     for a in range(p):
@@ -288,10 +294,10 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
             YV[jc] = yver
         for k in range(c):
             s -= L22[c, k] * tmp[k]
-        tmp[c] = s / L22[c, c]
+        tmp[c] = s * d22[c]
     # block back solve: L22^T x2 = z2; L11^T x1 = z1 - W x2
     for c in range(q - 1, -1, -1):
-        v = tmp[c] / L22[c, c]
+        v = tmp[c] * d22[c]
         tmp[c] = v
         for k in range(c):
             tmp[k] -= v * L22[c, k]
@@ -303,7 +309,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
             for k in range(p):
                 rhs[k] -= v * Wc[jc, k]
     for a in range(p - 1, -1, -1):
-        v = rhs[a] / L11[a, a]
+        v = rhs[a] * d11[a]
         rhs[a] = v
         x[sidx[a]] = v
         if v != 0.0:
@@ -622,7 +628,7 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     lo = fw[o:o + n]  # effective bounds: (blo, bhi), or one side of 0 for an L1 kink variable
     hi = fw[o + n:o + 2 * n]
     o += 2 * n
-    zc = fw[o:o + 5 * n]  # the forward solve's cache (see _subsolve)
+    zc = fw[o:o + 7 * n]  # the forward solve's cache, 1 / the factors' diagonals (see _subsolve)
 
     flag = iw[0:n]
     ib = iw[n:6 * n].reshape((5, n))
@@ -633,23 +639,25 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     hl = iw[oi + n:oi + 2 * n]
     misc[7] = 0
 
+    # (no branches in these loops: the sum then vectorises; an infinite e_i makes ei - ei NaN, a
+    # missing one is NaN itself)
     const = 0.0
+    ninf = 0
     for i in range(M):
         ei = e[i]
-        if ei == ei:
-            if ei - ei != 0.0:
-                return BADINPUT, 0, 0.0
-            r = rw[i] * (ei - c[i])
-            const += r * r
+        ok = ei == ei
+        ninf += ok & (ei - ei != 0.0)
+        r = rw[i] * (ei - c[i])
+        const += r * r if ok else 0.0
+    if ninf:
+        return BADINPUT, 0, 0.0
     const += S[3]
     nvalid = 0
     for k in range(m):
         ei = e[rows[k]]
-        if ei == ei:
-            we[k] = rw[rows[k]] * (ei - c[rows[k]])
-            nvalid += 1
-        else:
-            we[k] = 0.0
+        ok = ei == ei
+        nvalid += ok
+        we[k] = rw[rows[k]] * (ei - c[rows[k]]) if ok else 0.0
 
     for j in range(nf):
         out[fixed[j]] = fvals[j]
