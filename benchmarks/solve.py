@@ -265,7 +265,8 @@ def baseline_solver(rev: str):
     tmp = Path(tempfile.mkdtemp(prefix="facebank_baseline_"))
     pkg = tmp / "facebank_baseline"
     pkg.mkdir()
-    (pkg / "__init__.py").write_text("")
+    # the kernels' module asks the package where numba caches them: the baseline's own __pycache__ here
+    (pkg / "__init__.py").write_text("def _setup_numba_cache():\n    pass\n")
     for name in ("solve.py", "_bvls.py", "errors.py"):
         src = subprocess.run(["git", "show", f"{rev}:facebank/{name}"], cwd=root, check=True,
                              capture_output=True, text=True).stdout
