@@ -167,7 +167,9 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
         for j in range(n):
             insel[j] = 0
             if flag[j] == 0:
-                d = 0.05 * (hi[j] - lo[j])
+                # 2% of the box from either bound (measured against 0, 1, 5 and 10%: 5% refactored S1 more
+                # often, 0-1% lets members leave S1 sooner; K=100 8.7 us at 2 and 5%, occluded 14.8 vs 15.2 us)
+                d = 0.02 * (hi[j] - lo[j])
                 # (a nuisance column, unbounded, is always stable)
                 if (x[j] > lo[j] + d and x[j] < hi[j] - d) or d == np.inf:
                     sidx[p] = j
