@@ -22,6 +22,11 @@ called a few times a frame, is the exception: a real call measured no slower, an
 caller it made each frame kernel take ~35 s (CPU) to compile instead of ~13 s.
 Each entry point compiles on first use (no eager signatures): a command compiles only the kernels it
 calls (the batch path: ``take`` and ``frame_g``; a live solve: ``frame``).
+The frame kernels and their helpers compile without NRT (``_nrt=False``): they allocate nothing, and
+with it every view (a slice of S, fw, iw) cost an atomic reference count up and down -- 15% of a K=100
+frame in perf. Loops over the free/bound pattern append and test without branches (it is data: a branch
+on it mispredicts), and the factors keep reciprocal diagonals (a multiply on the triangular solves'
+dependency chains).
 """
 
 from __future__ import annotations
@@ -167,8 +172,8 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
         for j in range(n):
             insel[j] = 0
             if flag[j] == 0:
-                # 2% of the box from either bound (measured against 0, 1, 5 and 10%: 5% refactored S1 more
-                # often, 0-1% lets members leave S1 sooner; K=100 8.7 us at 2 and 5%, occluded 14.8 vs 15.2 us)
+                # 2% of the box from either bound (K=100 kernel: 0% 11.2 us, 1-2% 8.6-8.7, 5% 8.7, 10% 9.8;
+                # with the occluded set changing every frame 14.8 at 1-2% against 15.2 at 5%)
                 d = 0.02 * (hi[j] - lo[j])
                 # (a nuisance column, unbounded, is always stable)
                 if (x[j] > lo[j] + d and x[j] < hi[j] - d) or d == np.inf:
