@@ -212,15 +212,25 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
         bl[nb] = j
         nb += not fr
         insel[j] = 2 if sj == 3 else sj
+    # new W rows, all at once with the row loop outside: each row's forward substitution is a chain of
+    # dependent dots, and side by side the rows' chains overlap (c2 lists them: new members mean the
+    # factor is refactored below, which rewrites c2)
+    nw = 0
     for c in range(qn, q):
         j = f2[c]
         if insel[j] == 0:
-            for a in range(p):
-                s = H[sidx[a], j]
-                for k in range(a):
-                    s -= L11[a, k] * Wc[j, k]
-                Wc[j, a] = s * d11[a]
+            c2[nw] = j
+            nw += 1
             insel[j] = 2
+    for a in range(p):
+        ia = sidx[a]
+        da = d11[a]
+        for r in range(nw):
+            j = c2[r]
+            s = H[ia, j]
+            for k in range(a):
+                s -= L11[a, k] * Wc[j, k]
+            Wc[j, a] = s * da
     if c0 < q or q != qo:
         misc[5] = -1
         # rows c0.. of the Schur complement's factor, bordered (row by row); its entries from the cache,
