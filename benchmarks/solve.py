@@ -265,7 +265,8 @@ def baseline_solver(rev: str):
     tmp = Path(tempfile.mkdtemp(prefix="facebank_baseline_"))
     pkg = tmp / "facebank_baseline"
     pkg.mkdir()
-    (pkg / "__init__.py").write_text("")
+    # the kernels' module asks the package where numba caches them: the baseline's own __pycache__ here
+    (pkg / "__init__.py").write_text("def _setup_numba_cache():\n    pass\n")
     for name in ("solve.py", "_bvls.py", "errors.py"):
         src = subprocess.run(["git", "show", f"{rev}:facebank/{name}"], cwd=root, check=True,
                              capture_output=True, text=True).stdout
@@ -404,7 +405,7 @@ def profile(label, A, rw, E, reps: int = 3) -> None:
     s = Solver(A, row_weights=rw)
     s.solve_take(E[:50])
     m, n = s._SI[1], s._SI[2]
-    om = 5 * n + m
+    om = 6 * n + m
     T, I, R = [], [], []
     for _ in range(reps):
         s.reset()

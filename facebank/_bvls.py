@@ -22,6 +22,11 @@ called a few times a frame, is the exception: a real call measured no slower, an
 caller it made each frame kernel take ~35 s (CPU) to compile instead of ~13 s.
 Each entry point compiles on first use (no eager signatures): a command compiles only the kernels it
 calls (the batch path: ``take`` and ``frame_g``; a live solve: ``frame``).
+The frame kernels and their helpers compile without NRT (``_nrt=False``): they allocate nothing, and
+with it every view (a slice of S, fw, iw) cost an atomic reference count up and down -- 15% of a K=100
+frame in perf. Loops over the free/bound pattern append and test without branches (it is data: a branch
+on it mispredicts), and the factors keep reciprocal diagonals (a multiply on the triangular solves'
+dependency chains).
 """
 
 from __future__ import annotations
@@ -49,7 +54,8 @@ _IH = 8  # SI header: M, m, n, N, nfixed, nnz, sparse, nl (weights first, then n
 _MISC = 16
 # misc slots: 0 |S1|, 1 key of H the S1 factor belongs to (-1 invalid), 2 masked H valid, 3 mask version,
 #             4 |F2| of the cached Schur factor, 5 S1 version of that factor (-1 invalid), 6 S1 version,
-#             7 how many variables the last frame held (their flags are in ``hl``)
+#             7 how many variables the last frame held (their flags are in ``hl``), 8 S1 version + 1 of the
+#             cached z1 (0 none), 9 version of z1 (bumped at each fresh z1)
 _PIV = 1e-11  # a pivot below _PIV * H_jj is singular
 
 
@@ -58,11 +64,11 @@ def s_size(M, m, n, N, nf, nnz):
 
 
 def fw_size(M, m, n):
-    return 9 * n + 6 * n * n + m
+    return 16 * n + 6 * n * n + m
 
 
 def iw_size(M, m, n):
-    return 7 * n + m + _MISC
+    return 8 * n + m + _MISC
 
 
 def eb_offset(m, n):
@@ -72,23 +78,24 @@ def eb_offset(m, n):
 
 def iw_offsets(m, n):
     """(flag, misc, sign, held) offsets in iw."""
-    o = 5 * n + m
+    o = 6 * n + m
     return 0, o, o + _MISC, o + _MISC + n
 
 
 def reset_state(iw, m, n):
     """Invalidate the factor and the masked-H cache (flags are set by the caller)."""
     iw[n:] = 0
-    misc = iw[5 * n + m:]
+    misc = iw[6 * n + m:]
     misc[1] = -1
     misc[5] = -1
 
 
 # ---------------------------------------------------------------- Cholesky factor of the free block
 
-@njit(cache=True, fastmath=_FM)
-def _chol(H, idx, f, L):
-    """H[idx[:f], idx[:f]] = L L^T into L[:f, :f] (left-looking: row dot products vectorise).
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+def _chol(H, idx, f, L, dinv):
+    """H[idx[:f], idx[:f]] = L L^T into L[:f, :f] (left-looking: row dot products vectorise), dinv[:f] the
+    reciprocals of its diagonal.
 
     False when a pivot is negligible (below _PIV * H_jj).
     """
@@ -102,6 +109,7 @@ def _chol(H, idx, f, L):
         d = np.sqrt(s)
         L[j, j] = d
         inv = 1.0 / d
+        dinv[j] = inv
         for i in range(j + 1, f):
             t = H[idx[i], jj]
             for k in range(j):
@@ -113,8 +121,8 @@ def _chol(H, idx, f, L):
 # ---------------------------------------------------------------- active-set machinery
 # flag: 0 free, 1 at lo, 2 at hi, 3 held at hold[j] (a column no present row sees this frame)
 
-@njit(cache=True, fastmath=_FM)
-def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, zc):
     """Fix the bound variables, solve exactly for the free ones into x. False if the free block is singular.
 
     Leaves t[j] = (H x)_j for every bound j (free entries of t are scratch).
@@ -124,6 +132,12 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     come and go): with W = L11^-1 H[S1, F2] (columns cached per variable), the Schur complement
     H22 - W^T W is small and cheap to factor. S1 is rebuilt only when one of its members leaves the
     free set, or H changes (missing rows).
+
+    ``zc`` (5n,) caches the forward solve across the rounds of a frame: z1 = L11^-1 b1 and, per F2
+    variable j, y_j = b_j - W_j.z1, each with the right-hand side it was computed from (reused only when
+    that is bitwise the same, so the result is the same as computed afresh). Within a frame g is fixed
+    and b = g - (pull of the bound variables) changes only when a variable at a non-zero bound comes or
+    goes, so rounds after the first skip them (the synthetic K=100 frames: ~40% of a round's flops).
     """
     L11 = Fk[0]
     Wc = Fk[1]
@@ -133,7 +147,16 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     sidx = ib[0]
     f2 = ib[1]
     c2 = ib[2]
-    insel = ib[3]  # 1 in S1, 2 Wc row computed, 0 neither
+    insel = ib[3]  # 1 in S1, 2 Wc row computed, 0 neither (3: placed in F2, only while F2 is built)
+    bl = ib[4]  # the bound variables (scratch)
+    Z1 = zc[0:n]
+    B1 = zc[n:2 * n]  # b1 that Z1 solves (by S1 position); valid while misc[8] == S1 version + 1
+    Y = zc[2 * n:3 * n]
+    BJ = zc[3 * n:4 * n]  # b_j that Y[j] was formed from; valid where YV[j] == misc[9] (z1's version)
+    YV = zc[4 * n:5 * n]
+    # 1 / diagonal of L11 and of L22: a multiply, not a divide, on the triangular solves' dependency chains
+    d11 = zc[5 * n:6 * n]
+    d22 = zc[6 * n:7 * n]
     p = misc[0]
     rebuild = misc[1] != hkey
     if not rebuild:
@@ -149,41 +172,71 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
         for j in range(n):
             insel[j] = 0
             if flag[j] == 0:
-                d = 0.05 * (hi[j] - lo[j])
+                # 2% of the box from either bound (K=100 kernel: 0% 11.2 us, 1-2% 8.6-8.7, 5% 8.7, 10% 9.8;
+                # with the occluded set changing every frame 14.8 at 1-2% against 15.2 at 5%)
+                d = 0.02 * (hi[j] - lo[j])
                 # (a nuisance column, unbounded, is always stable)
                 if (x[j] > lo[j] + d and x[j] < hi[j] - d) or d == np.inf:
                     sidx[p] = j
                     insel[j] = 1
                     p += 1
         misc[0] = 0
-        if not _chol(H, sidx, p, L11):
+        if not _chol(H, sidx, p, L11, d11):
             return False
         misc[0] = p
         misc[1] = hkey
-    # F2: the other free variables; W rows computed on first use (forward substitution, row dots)
+    # F2: the other free variables; W rows computed on first use (forward substitution, row dots). F2 keeps
+    # the order of the cached Schur factor (c2) for the members still free, new ones at the end: the
+    # factor's rows before the first member that left stay valid (a left-looking factor's row c depends
+    # on rows 0..c only), so a round that only adds variables, or drops recent ones, refactors the tail.
+    qo = misc[4] if misc[5] == misc[6] else 0
+    c0 = 0
+    while c0 < qo and flag[c2[c0]] == 0:
+        c0 += 1
     q = 0
-    for j in range(n):
-        if flag[j] == 0 and insel[j] != 1:
+    for c in range(qo):
+        j = c2[c]
+        if flag[j] == 0:
             f2[q] = j
+            insel[j] = 3  # placed (reset to 2 below)
             q += 1
-            if insel[j] == 0:
-                for a in range(p):
-                    s = H[sidx[a], j]
-                    for k in range(a):
-                        s -= L11[a, k] * Wc[j, k]
-                    Wc[j, a] = s / L11[a, a]
-                insel[j] = 2
-    same = misc[5] == misc[6] and misc[4] == q
-    if same:
-        for c in range(q):
-            if c2[c] != f2[c]:
-                same = False
-                break
-    if not same:
+    # (appends without branches: the free/bound pattern is data, a branch on it mispredicts often)
+    qn = q
+    nb = 0
+    for j in range(n):
+        fr = flag[j] == 0
+        sj = insel[j]
+        if q < n:  # (once F2 holds every variable the write would land past its end)
+            f2[q] = j
+        q += fr & (sj != 1) & (sj != 3)
+        bl[nb] = j
+        nb += not fr
+        insel[j] = 2 if sj == 3 else sj
+    # new W rows, all at once with the row loop outside: each row's forward substitution is a chain of
+    # dependent dots, and side by side the rows' chains overlap (c2 lists them: new members mean the
+    # factor is refactored below, which rewrites c2)
+    nw = 0
+    for c in range(qn, q):
+        j = f2[c]
+        if insel[j] == 0:
+            c2[nw] = j
+            nw += 1
+            insel[j] = 2
+    for a in range(p):
+        ia = sidx[a]
+        da = d11[a]
+        for r in range(nw):
+            j = c2[r]
+            s = H[ia, j]
+            for k in range(a):
+                s -= L11[a, k] * Wc[j, k]
+            Wc[j, a] = s * da
+    if c0 < q or q != qo:
         misc[5] = -1
-        # its entries from the cache, each pair computed once per S1 (the set F2 changes within a frame)
+        # rows c0.. of the Schur complement's factor, bordered (row by row); its entries from the cache,
+        # each pair computed once per S1 (the set F2 changes within a frame)
         ver = float(misc[6] + 1)
-        for c in range(q):
+        for c in range(c0, q):
             jc = f2[c]
             for d in range(c + 1):
                 jd = f2[d]
@@ -196,21 +249,18 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
                     Cv[jc, jd] = ver
                     Cv[jd, jc] = ver
                 L22[c, d] = Cs[jc, jd]
-        # Cholesky of the Schur complement in place (lower triangle of L22)
-        for c in range(q):
+            for d in range(c):
+                s2 = L22[c, d]
+                for k in range(d):
+                    s2 -= L22[c, k] * L22[d, k]
+                L22[c, d] = s2 * d22[d]
             s = L22[c, c]
             for k in range(c):
                 s -= L22[c, k] * L22[c, k]
-            if not (s > _PIV * H[f2[c], f2[c]]) or not (s > 0.0):
+            if not (s > _PIV * H[jc, jc]) or not (s > 0.0):
                 return False
-            dd = np.sqrt(s)
-            L22[c, c] = dd
-            inv = 1.0 / dd
-            for r in range(c + 1, q):
-                s2 = L22[r, c]
-                for k in range(c):
-                    s2 -= L22[r, k] * L22[c, k]
-                L22[r, c] = s2 * inv
+            L22[c, c] = np.sqrt(s)
+            d22[c] = 1.0 / L22[c, c]
         for c in range(q):
             c2[c] = f2[c]
         misc[4] = q
@@ -218,32 +268,53 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
     # bound values and their pull on the free rows
     for i in range(n):
         t[i] = 0.0
-    for j in range(n):
+    for b in range(nb):
+        j = bl[b]
         fl = flag[j]
-        if fl != 0:
-            v = lo[j] if fl == 1 else (hi[j] if fl == 2 else hold[j])
-            x[j] = v
-            if v != 0.0:
-                for i in range(n):
-                    t[i] += v * H[j, i]
-    # block forward solve: L11 z1 = b1; z2 = L22^-1 (b2 - W^T z1)
+        v = lo[j] if fl == 1 else (hi[j] if fl == 2 else hold[j])
+        x[j] = v
+        if v != 0.0:
+            for i in range(n):
+                t[i] += v * H[j, i]
+    # block forward solve: L11 z1 = b1; z2 = L22^-1 (b2 - W^T z1), z1 and b2 - W^T z1 from the cache
+    zv = misc[8] == misc[6] + 1
+    if zv:
+        for a in range(p):
+            j = sidx[a]
+            if g[j] - t[j] != B1[a]:
+                zv = False
+                break
+    if not zv:
+        for a in range(p):
+            j = sidx[a]
+            s = g[j] - t[j]
+            B1[a] = s
+            for k in range(a):
+                s -= L11[a, k] * Z1[k]
+            Z1[a] = s * d11[a]
+        misc[8] = misc[6] + 1
+        misc[9] += 1
     for a in range(p):
-        j = sidx[a]
-        s = g[j] - t[j]
-        for k in range(a):
-            s -= L11[a, k] * rhs[k]
-        rhs[a] = s / L11[a, a]
+        rhs[a] = Z1[a]
+    yver = float(misc[9])
     for c in range(q):
         jc = f2[c]
-        s = g[jc] - t[jc]
-        for k in range(p):
-            s -= Wc[jc, k] * rhs[k]
+        b = g[jc] - t[jc]
+        if YV[jc] == yver and BJ[jc] == b:
+            s = Y[jc]
+        else:
+            s = b
+            for k in range(p):
+                s -= Wc[jc, k] * Z1[k]
+            Y[jc] = s
+            BJ[jc] = b
+            YV[jc] = yver
         for k in range(c):
             s -= L22[c, k] * tmp[k]
-        tmp[c] = s / L22[c, c]
+        tmp[c] = s * d22[c]
     # block back solve: L22^T x2 = z2; L11^T x1 = z1 - W x2
     for c in range(q - 1, -1, -1):
-        v = tmp[c] / L22[c, c]
+        v = tmp[c] * d22[c]
         tmp[c] = v
         for k in range(c):
             tmp[k] -= v * L22[c, k]
@@ -255,23 +326,23 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
             for k in range(p):
                 rhs[k] -= v * Wc[jc, k]
     for a in range(p - 1, -1, -1):
-        v = rhs[a] / L11[a, a]
+        v = rhs[a] * d11[a]
         rhs[a] = v
         x[sidx[a]] = v
         if v != 0.0:
             for k in range(a):
                 rhs[k] -= v * L11[a, k]
     # multipliers of the bound variables need (H x)_j: one row dot each
-    for j in range(n):
-        if flag[j] != 0:
-            s = 0.0
-            for i in range(n):
-                s += H[j, i] * x[i]
-            t[j] = s
+    for b in range(nb):
+        j = bl[b]
+        s = 0.0
+        for i in range(n):
+            s += H[j, i] * x[i]
+        t[j] = s
     return True
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def _kink_flip(j, t, g, bk, sg, ytol):
     """An L1 kink variable at 0 whose subgradient leaves [-beta/2, beta/2] (it belongs on the other side)."""
     if bk[j] > 0.0:
@@ -282,9 +353,9 @@ def _kink_flip(j, t, g, bk, sg, ytol):
     return False
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM, inline="always", error_model="numpy")
 def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, xtol,
-         ytol, maxit):
+         ytol, maxit, zc):
     """Block principal pivoting with Kim & Park's backup rule on the effective bounds (lo, hi). Returns
     (status, iterations); status -1: singular block, 1: no convergence within maxit.
 
@@ -297,24 +368,19 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
     best = n + 1
     ninf = 3
     for it in range(1, maxit + 1):
-        if not _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey):
+        if not _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, zc):
             return -1, it
         # violations: a free variable outside its bounds, a bound one whose multiplier has the wrong sign
+        # (without branches on the flags: they mispredict)
         cnt = 0
         last = -1
         for j in range(n):
             fl = flag[j]
-            if fl == 0:
-                bad = x[j] < lo[j] - xtol or x[j] > hi[j] + xtol
-            elif fl == 1:
-                bad = t[j] - g[j] < -ytol
-            elif fl == 2:
-                bad = t[j] - g[j] > ytol
-            else:
-                bad = False
-            if bad:
-                cnt += 1
-                last = j
+            y = t[j] - g[j]
+            bad = (((fl == 0) & ((x[j] < lo[j] - xtol) | (x[j] > hi[j] + xtol))) | ((fl == 1) & (y < -ytol))
+                   | ((fl == 2) & (y > ytol)))
+            cnt += bad
+            last = j if bad else last
         if kinks:
             # at 0 on the positive side the box is [0, hi] (flag 1), on the negative side [lo, 0] (flag 2)
             for j in range(n):
@@ -343,17 +409,11 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
                         flag[j] = 0
             for j in range(n):
                 fl = flag[j]
-                if fl == 0:
-                    if x[j] < lo[j] - xtol:
-                        flag[j] = 1
-                    elif x[j] > hi[j] + xtol:
-                        flag[j] = 2
-                elif fl == 1:
-                    if t[j] - g[j] < -ytol:
-                        flag[j] = 0
-                elif fl == 2:
-                    if t[j] - g[j] > ytol:
-                        flag[j] = 0
+                y = t[j] - g[j]
+                f0 = 1 if x[j] < lo[j] - xtol else (2 if x[j] > hi[j] + xtol else 0)
+                f1 = 0 if y < -ytol else 1
+                f2 = 0 if y > ytol else 2
+                flag[j] = f0 if fl == 0 else (f1 if fl == 1 else (f2 if fl == 2 else fl))
         elif flag[last] == 0:
             flag[last] = 1 if x[last] < lo[last] else 2
         else:
@@ -363,7 +423,7 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
     """Move an L1 kink variable at 0 to the other side: its box and its linear term -sigma*beta/2 change."""
     if sg[j] > 0:
@@ -378,9 +438,9 @@ def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
         hi[j] = bhi[j]
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
-            maxit):
+            maxit, zc):
     """Primal active-set method from the feasible x (the guaranteed finish). Returns (status, iterations)."""
     for j in range(n):
         if flag[j] == 3:
@@ -396,7 +456,7 @@ def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk,
     for it in range(1, maxit + 1):
         for j in range(n):
             z[j] = x[j]
-        if not _subsolve(H, g, lo, hi, hold, flag, z, t, rhs, Fk, ib, tmp, misc, n, hkey):
+        if not _subsolve(H, g, lo, hi, hold, flag, z, t, rhs, Fk, ib, tmp, misc, n, hkey, zc):
             return -1, it
         alpha = 1.0
         block = -1
@@ -453,7 +513,7 @@ def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk,
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def _matvec(H, x, t, n):
     for i in range(n):
         t[i] = 0.0
@@ -464,7 +524,7 @@ def _matvec(H, x, t, n):
                 t[i] += v * H[j, i]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
     for j in range(n):
         if flag[j] == 3:
@@ -488,7 +548,7 @@ def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
 
 # ---------------------------------------------------------------- one frame
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def frame(e, out, S, SI, fw, iw):
     """Solve one frame: e (M,) displacements (NaN = missing row) -> out (N + nuisance,) full weights, then
     the nuisance coefficients. Returns (status, iterations, objective); status NEED_LSQ asks the caller
@@ -500,26 +560,26 @@ def frame(e, out, S, SI, fw, iw):
     return _frame(e, out, S, SI, fw, iw, False, False, e)
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def frame_kinks(e, out, S, SI, fw, iw):
     """``frame`` for problems with L1 kink variables (a weight with lo < 0 < hi under an L1 prior)."""
     return _frame(e, out, S, SI, fw, iw, True, False, e)
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def frame_g(e, out, S, SI, fw, iw, ge):
     """``frame`` with the data term of g given: ge (n,) = (WA)^T W (e - c) over the present rows (the batch
     path forms it for a block of frames with one matrix product)."""
     return _frame(e, out, S, SI, fw, iw, False, True, ge)
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 def frame_kinks_g(e, out, S, SI, fw, iw, ge):
     """``frame_kinks`` with the data term of g given (see ``frame_g``)."""
     return _frame(e, out, S, SI, fw, iw, True, True, ge)
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM, inline="always", error_model="numpy")
 def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     M = SI[0]
     m = SI[1]
@@ -584,33 +644,37 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     o += m
     lo = fw[o:o + n]  # effective bounds: (blo, bhi), or one side of 0 for an L1 kink variable
     hi = fw[o + n:o + 2 * n]
+    o += 2 * n
+    zc = fw[o:o + 7 * n]  # the forward solve's cache, 1 / the factors' diagonals (see _subsolve)
 
     flag = iw[0:n]
-    ib = iw[n:5 * n].reshape((4, n))
-    mask = iw[5 * n:5 * n + m]
-    misc = iw[5 * n + m:5 * n + m + _MISC]
-    oi = 5 * n + m + _MISC
+    ib = iw[n:6 * n].reshape((5, n))
+    mask = iw[6 * n:6 * n + m]
+    misc = iw[6 * n + m:6 * n + m + _MISC]
+    oi = 6 * n + m + _MISC
     sg = iw[oi:oi + n]
     hl = iw[oi + n:oi + 2 * n]
     misc[7] = 0
 
+    # (no branches in these loops: the sum then vectorises; an infinite e_i makes ei - ei NaN, a
+    # missing one is NaN itself)
     const = 0.0
+    ninf = 0
     for i in range(M):
         ei = e[i]
-        if ei == ei:
-            if ei - ei != 0.0:
-                return BADINPUT, 0, 0.0
-            r = rw[i] * (ei - c[i])
-            const += r * r
+        ok = ei == ei
+        ninf += ok & (ei - ei != 0.0)
+        r = rw[i] * (ei - c[i])
+        const += r * r if ok else 0.0
+    if ninf:
+        return BADINPUT, 0, 0.0
     const += S[3]
     nvalid = 0
     for k in range(m):
         ei = e[rows[k]]
-        if ei == ei:
-            we[k] = rw[rows[k]] * (ei - c[rows[k]])
-            nvalid += 1
-        else:
-            we[k] = 0.0
+        ok = ei == ei
+        nvalid += ok
+        we[k] = rw[rows[k]] * (ei - c[rows[k]]) if ok else 0.0
 
     for j in range(nf):
         out[fixed[j]] = fvals[j]
@@ -754,7 +818,7 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     ytol = 1e-11 * (gmax + S[1])
     xtol = 1e-11 * S[2]
     status, iters = _bpp(Hs, g, lo, hi, blo, bhi, bk, sg, kinks, wprev, flag, x, t, rhs, Fk, ib, tmp, misc,
-                         n, hkey, xtol, ytol, 3 * n + 10)
+                         n, hkey, xtol, ytol, 3 * n + 10, zc)
     if status == -1:
         _unhold(x, lo, hi, flag, n)
         return NEED_LSQ, iters, 0.0
@@ -783,7 +847,7 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
         for j in range(n):
             x[j] = min(max(x[j], lo[j]), hi[j])
         status, it2 = _primal(Hs, g, lo, hi, blo, bhi, bk, sg, kinks, wprev, flag, x, t, z, rhs, Fk, ib, tmp,
-                              misc, n, hkey, ytol, 20 * n + 50)
+                              misc, n, hkey, ytol, 20 * n + 50, zc)
         iters += it2
         if status == -1:
             _unhold(x, lo, hi, flag, n)
@@ -839,13 +903,13 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     return status, iters, obj
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def mask_ok(e, rows, k):
     v = e[rows[k]]
     return v == v
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _unhold(x, lo, hi, flag, n):
     for j in range(n):
         if flag[j] == 3:
@@ -856,7 +920,7 @@ def _unhold(x, lo, hi, flag, n):
 BLOCK = 64
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(cache=True, fastmath=_FM, inline="always", error_model="numpy")
 def _take_chunk(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1, kinks):
     """Frames t0..t1 in sequence on the state (fw, iw): the data term of g for ``BLOCK`` frames at a
     time by one matrix product (the present rows' W (e - c), missing ones 0, times W A), then the
@@ -864,7 +928,7 @@ def _take_chunk(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1, kinks
     M = SI[0]
     m = SI[1]
     n = SI[2]
-    om = 5 * n + m
+    om = 6 * n + m
     oh = om + _MISC + n
     Aw = S[_SH:_SH + m * n].reshape((m, n))
     rw = S[_SH + m * n + n * n:_SH + m * n + n * n + M]
