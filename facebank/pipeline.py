@@ -677,21 +677,18 @@ class FramePipeline:
         reg = self.registration
         if reg is None or not reg.neutral or reg.rotation is None or self.dims != 3 or solved.units == "px":
             return None
-        from .stabilise import kabsch
+        from .neutral import carry_neutral
 
         names = list(solved.names)
         Y = np.array([reg.neutral.get(n, (np.nan,) * 3) for n in names], dtype=np.float64)
         t = np.zeros(3) if reg.translation is None else np.asarray(reg.translation, dtype=np.float64)
         X = (Y - t) @ np.asarray(reg.rotation, dtype=np.float64) / reg.scale  # map units, the registration take's frame
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # a marker never seen: NaN
-            med = np.nanmedian(solved.positions.astype(np.float64), axis=0)
-        st = [names.index(m) for m in (self.stable if stable is None else stable) or () if m in names]
-        st = [k for k in st if np.isfinite(X[k]).all() and np.isfinite(med[k]).all()]
+        seen = np.isfinite(solved.positions).all(axis=2).any(axis=0)
+        st = [m for m in (self.stable if stable is None else stable) or ()
+              if m in names and np.isfinite(X[names.index(m)]).all() and seen[names.index(m)]]
         if len(st) < 3:
             return None
-        R, tr = kabsch(X[st], med[st])
-        return X @ R.T + tr
+        return carry_neutral(X, names, solved, st)
 
     def _neutral_take(self, neutral: Take, solved: Take, opts: SolveOptions,
                       stable: Sequence[str] | None) -> np.ndarray:
