@@ -232,10 +232,11 @@ def kernel_only(s, Ec, reps: int = 3) -> float:
     loop = _kernel_loop()
     W = np.empty((len(Ec), s._N + s._nr))
     best = np.inf
+    args = _kernel_args(s)
     for _ in range(reps + 1):
         s.reset()
         t0 = time.perf_counter()
-        loop(s._frame, Ec, W, s._S, s._SI, s._fw, s._iw)
+        loop(s._frame, Ec, W, args)
         best = min(best, time.perf_counter() - t0)
     s.reset()
     return best / len(Ec) * 1e6
@@ -249,12 +250,19 @@ def _kernel_loop():
         from numba import njit
 
         @njit
-        def loop(frame, E, W, S, SI, fw, iw):
+        def loop(frame, E, W, args):
             for f in range(E.shape[0]):
-                frame(E[f], W[f], S, SI, fw, iw)
+                frame(E[f], W[f], *args)
 
         _LOOP.append(loop)
     return _LOOP[0]
+
+
+def _kernel_args(s):
+    """The frame kernel's arguments after (e, out): (S, SI, fw, iw), and since the kernel also serves the
+    batch path an empty ge (a baseline solver's kernel may not take it)."""
+    base = (s._S, s._SI, s._fw, s._iw)
+    return base + (np.zeros(0),) if hasattr(s, "_r0") else base
 
 
 def baseline_solver(rev: str):
@@ -400,7 +408,10 @@ def profile(label, A, rw, E, reps: int = 3) -> None:
     """Where one frame's time goes: per-call wall time regressed on the pivoting rounds (subsolves) and
     the refactorisations of the stable block of that frame, with the kernel-only time, the numba call
     and the Python around it, and g's data term (WA)^T W e timed alone."""
+    import numba
     from numba import njit
+
+    from facebank import _bvls
 
     s = Solver(A, row_weights=rw)
     s.solve_take(E[:50])
@@ -422,11 +433,14 @@ def profile(label, A, rw, E, reps: int = 3) -> None:
     kern = kernel_only(s, E)
     out = np.empty(s._N)
 
-    @njit
-    def nothing(e, out, S, SI, fw, iw):
+    args = _kernel_args(s)
+
+    @njit(_nrt=False)
+    def nothing(e, out, S, SI, fw, iw, ge):
         return 0, 0, 0.0
 
-    nothing(E[0], out, s._S, s._SI, s._fw, s._iw)
+    nothing(E[0], out, *args)
+    nothing_entry = nothing.compile(tuple(numba.typeof(a) for a in (E[0], out) + args))
 
     def best(fn):  # least thread CPU time per frame over 3 passes
         us = np.inf
@@ -434,12 +448,14 @@ def profile(label, A, rw, E, reps: int = 3) -> None:
             s.reset()
             t0 = time.thread_time()
             for e in E:
-                fn(e, out, s._S, s._SI, s._fw, s._iw)
+                fn(e, out, *args)
             us = min(us, (time.thread_time() - t0) / len(E) * 1e6)
         return us
 
     disp = best(nothing)
+    disp_entry = best(nothing_entry)
     direct = best(s._frame)
+    entry = best(_bvls.compiled(s._frame))
     s.reset()
     t0 = time.thread_time()
     for e in E:
@@ -469,8 +485,10 @@ def profile(label, A, rw, E, reps: int = 3) -> None:
     print(f"{label}: m={m} n={n}; per call median {np.median(T):.2f} us = {coef[0]:.2f} fixed + {coef[1]:.2f} "
           f"per pivoting round x {I.mean():.2f} rounds + {coef[2]:.2f} per refactorisation of the stable "
           f"block x {R.mean():.2f}/frame")
-    print(f"  kernel-only {kern:.2f} us; numba call of an empty kernel with the same arguments {disp:.2f} us; "
-          f"kernel through the dispatcher {direct:.2f} us; Solver.solve {call:.2f} us (CPU time, mean)")
+    print(f"  kernel-only {kern:.2f} us; numba call of an empty kernel with the same arguments {disp:.2f} us "
+          f"through the dispatcher, {disp_entry:.2f} us to its compiled entry; the kernel through the "
+          f"dispatcher {direct:.2f} us, to its entry (as Solver.solve) {entry:.2f} us; Solver.solve {call:.2f} us "
+          "(CPU time, mean)")
     print(f"  g's data term alone: {g_us:.2f} us a frame frame by frame, {gemm_us:.2f} us a frame as one GEMM "
           f"({2 * m * n / gemm_us / 1e3:.1f} GFlop/s; W A is {m * n * 8 / 1024:.0f} KB)")
 

@@ -31,6 +31,8 @@ dependency chains).
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
 
 from . import _setup_numba_cache
@@ -548,39 +550,17 @@ def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
 
 # ---------------------------------------------------------------- one frame
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
-def frame(e, out, S, SI, fw, iw):
+def _frame(e, out, S, SI, fw, iw, ge):
     """Solve one frame: e (M,) displacements (NaN = missing row) -> out (N + nuisance,) full weights, then
-    the nuisance coefficients. Returns (status, iterations, objective); status NEED_LSQ asks the caller
-    for the lsq path. ``misc[7]`` and ``hl`` say which variables were held at their previous value.
+    the nuisance coefficients; ge (n,) the data term of g, (WA)^T W (e - c) over the present rows, when
+    the caller formed it (the batch path: one matrix product for a block of frames), else empty (the
+    kernel forms it). Returns (status, iterations, objective); status NEED_LSQ asks the caller for the
+    lsq path. ``misc[7]`` and ``hl`` say which variables were held at their previous value.
 
-    For problems without an L1 kink variable (S[5] == 0); ``frame_kinks`` for the others. Two
-    compiled copies of ``_frame`` so that the kink passes cost the plain solve nothing.
+    Compiled twice from this one body (``frame``, ``frame_kinks``) with the global ``KINKS`` a
+    compile-time constant (see the end of the module).
     """
-    return _frame(e, out, S, SI, fw, iw, False, False, e)
-
-
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
-def frame_kinks(e, out, S, SI, fw, iw):
-    """``frame`` for problems with L1 kink variables (a weight with lo < 0 < hi under an L1 prior)."""
-    return _frame(e, out, S, SI, fw, iw, True, False, e)
-
-
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
-def frame_g(e, out, S, SI, fw, iw, ge):
-    """``frame`` with the data term of g given: ge (n,) = (WA)^T W (e - c) over the present rows (the batch
-    path forms it for a block of frames with one matrix product)."""
-    return _frame(e, out, S, SI, fw, iw, False, True, ge)
-
-
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
-def frame_kinks_g(e, out, S, SI, fw, iw, ge):
-    """``frame_kinks`` with the data term of g given (see ``frame_g``)."""
-    return _frame(e, out, S, SI, fw, iw, True, True, ge)
-
-
-@njit(cache=True, fastmath=_FM, inline="always", error_model="numpy")
-def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
+    kinks = KINKS
     M = SI[0]
     m = SI[1]
     n = SI[2]
@@ -703,7 +683,7 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     if mu2 != 0.0:
         for j in range(nl):
             g[j] += mu2 * wprev[j]
-    if given:
+    if ge.shape[0] != 0:
         for j in range(n):
             g[j] += ge[j]
     elif sparse:
@@ -916,6 +896,39 @@ def _unhold(x, lo, hi, flag, n):
             flag[j] = 1 if x[j] <= lo[j] else (2 if x[j] >= hi[j] else 0)
 
 
+def _variant(fn, name, **consts):
+    """``fn`` as a new function ``name`` whose globals ``consts`` override the module's. numba freezes a
+    global's value at compile time, so a branch on one is folded away as one on a literal argument of an
+    inlined helper would be, without the front end's inlining pass (that pass and the typing of the
+    inlined copy were ~4 s of each frame kernel's compile). Its own name: numba's on-disk cache is keyed
+    by the qualified name."""
+    g = dict(fn.__globals__)
+    g.update(consts)
+    f = types.FunctionType(fn.__code__.replace(co_name=name, co_qualname=name), g, name)
+    f.__qualname__ = name
+    f.__doc__ = fn.__doc__
+    return f
+
+
+KINKS = False  # (read by _frame; each compiled copy has its own value)
+_FRAME_OPTS = dict(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+#: the frame kernel for problems without an L1 kink variable (S[5] == 0), the live and the batch path
+frame = njit(**_FRAME_OPTS)(_variant(_frame, "frame", KINKS=False))
+#: the frame kernel for problems with L1 kink variables (a weight with lo < 0 < hi under an L1 prior)
+frame_kinks = njit(**_FRAME_OPTS)(_variant(_frame, "frame_kinks", KINKS=True))
+
+
+def compiled(kernel):
+    """The compiled entry point of ``frame`` or ``frame_kinks`` for the arguments ``Solver.solve`` passes
+    (1-D C-contiguous arrays: e, out, S, SI, fw, iw, ge; SI and iw int64, the others float64), loaded from
+    the cache or compiled on first use. The batch path calls the same specialisation. Called directly it
+    skips the dispatcher's typing of seven arguments (~0.13 us a call); the caller guarantees the types."""
+    from numba import types as nt
+
+    f1, i1 = nt.float64[::1], nt.int64[::1]
+    return kernel.compile((f1, f1, f1, i1, f1, i1, f1))
+
+
 #: frames per block of the batch path's matrix product
 BLOCK = 64
 
@@ -949,9 +962,9 @@ def _take_chunk(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1, kinks
         for i in range(nb):
             f = b0 + i
             if kinks:
-                st, it, ob = frame_kinks_g(E[f], W[f], S, SI, fw, iw, G[i])
+                st, it, ob = frame_kinks(E[f], W[f], S, SI, fw, iw, G[i])
             else:
-                st, it, ob = frame_g(E[f], W[f], S, SI, fw, iw, G[i])
+                st, it, ob = frame(E[f], W[f], S, SI, fw, iw, G[i])
             status[f] = st
             iters[f] = it
             obj[f] = ob

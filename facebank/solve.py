@@ -55,6 +55,7 @@ from typing import Literal, Sequence, get_args
 import numpy as np
 
 from . import _bvls
+from ._bvls import OPTIMAL
 from .errors import FacebankError
 
 __all__ = ["Method", "SolveResult", "TakeSolveResult", "Solver", "solve_bounded", "rigid_columns",
@@ -157,11 +158,17 @@ class TakeSolveResult:
 
 
 def _result(weights, status, path, iterations, objective, unid, rigid=None) -> SolveResult:
-    # frozen-dataclass __init__ costs ~2 us through object.__setattr__; this is the per-frame hot path
-    r = object.__new__(SolveResult)
+    # frozen-dataclass __init__ costs ~1 us through object.__setattr__; the normal path's common case
+    # (``Solver.solve``) fills a copy of a per-solver template instead
+    r = _new(SolveResult)
     r.__dict__.update(weights=weights, status=status, message=MESSAGES[status], path=path,
                       iterations=iterations, objective=objective, unidentifiable=unid, rigid=rigid)
     return r
+
+
+_new = object.__new__
+_setattr = object.__setattr__
+_NO_GE = np.zeros(0)  # the frame kernel forms g's data term itself
 
 
 def _vector(value, n: int, label: str, default: float) -> np.ndarray:
@@ -395,6 +402,7 @@ class Solver:
         S[4] = float(np.any(beta_r > 0))
         S[5] = float(np.any(kink))
         self._frame = _bvls.frame_kinks if S[5] else _bvls.frame
+        self._call = None  # the frame kernel's compiled entry, on the first solve
         S[_bvls._SH:] = np.concatenate([Aw.ravel(), H.ravel(), rw, c, lo_r, hi_r, rest_r, gsh, bk,
                                         self._fvals, vals, Aw.T.ravel()])
         rptr = np.concatenate([[0], np.cumsum(nz.sum(axis=1))]).astype(np.int64)
@@ -407,6 +415,12 @@ class Solver:
         o = _bvls.eb_offset(m, n)
         self._eb = self._fw[o:o + 2 * n]  # a view: the L1 kink variables' effective bounds
         _, self._o_misc, self._o_sg, self._o_hl = _bvls.iw_offsets(m, n)
+        self._eshape = (M,)
+        self._nout = N + nr
+        self._normal = path == "normal"
+        # what a normal-path optimum's result holds besides weights, iterations and objective
+        self._r0 = dict(weights=None, status=OPTIMAL, message=MESSAGES[OPTIMAL], path="normal", iterations=0,
+                        objective=0.0, unidentifiable=self._unid, rigid=None)
         self.reset()
         if self._unid:
             listed = ", ".join(names[j] for j in self._unid)
@@ -507,28 +521,42 @@ class Solver:
             Warm start and w_prev of the smoothness term, instead of the previous call's weights (the
             nuisance motion keeps its previous value).
         """
-        e = np.asarray(e, dtype=np.float64)
-        if e.shape != (self._M,):
-            raise FacebankError(f"solve: e must have shape ({self._M},), got {e.shape}")
+        a = np.ascontiguousarray(e, dtype=np.float64)  # (e itself when it is one: the usual case)
+        if a.shape != self._eshape or (a is not e and np.ndim(e) != 1):
+            raise FacebankError(f"solve: e must have shape ({self._M},), got {np.shape(e)}")
+        e = a
         if x0 is not None:
             x0 = _vector(x0, self._N, "x0", 0.0)
             x_r = self._state()
             x_r[:self._nl] = np.clip(x0[self._idc[:self._nl]], self._lo_r[:self._nl], self._hi_r[:self._nl])
             self._set_state(x_r)
-        out = np.empty(self._N + self._nr)
-        if self._path == "normal":
-            status, iters, obj = self._frame(e, out, self._S, self._SI, self._fw, self._iw)
+        if self._normal:
+            out = np.empty(self._nout)
+            call = self._call
+            if call is None:
+                call = self._call = _bvls.compiled(self._frame)
+            status, iters, obj = call(e, out, self._S, self._SI, self._fw, self._iw, _NO_GE)
+            if status == OPTIMAL and not self._nr:
+                d = self._r0.copy()
+                d["weights"] = out
+                d["iterations"] = iters
+                d["objective"] = obj
+                r = _new(SolveResult)
+                _setattr(r, "__dict__", d)
+                return r
             if status >= 0:
-                if self._nr:
-                    w, rig = self._split(out)
-                    return _result(w, status, "normal" if status != 2 else "rest", iters, obj, self._unid,
-                                   rig)
-                return _result(out, status, "normal" if status != 2 else "rest", iters, obj, self._unid)
+                w, rig = self._split(out)
+                return _result(w, status, "normal" if status != 2 else "rest", iters, obj, self._unid, rig)
             if status == -2:
                 self._raise_inf(e)
         elif np.isinf(e).any():
             self._raise_inf(e)
         return self._solve_lsq(e)
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_call"] = None  # a compiled entry does not pickle; found again on the first solve
+        return state
 
     def _raise_inf(self, e):
         i = int(np.nonzero(np.isinf(e))[0][0])

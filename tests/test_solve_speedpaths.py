@@ -111,7 +111,7 @@ def test_batch_matches_scipy_objective():
 
 
 def test_frame_with_given_data_term_equals_frame():
-    # frame_g (the batch path's kernel) on g's data term formed outside equals frame on the same frame
+    # the frame kernel given g's data term formed outside (the batch path) equals it forming the term itself
     A, rw, E = bank(11, T=60)
     E = occlude_every_frame(E, 40, 4)
     a, b = Solver(A, row_weights=rw), Solver(A, row_weights=rw)
@@ -120,8 +120,8 @@ def test_frame_with_given_data_term_equals_frame():
     for e in E:
         we = np.where(np.isnan(e[rows]), 0.0, rw[rows] * e[rows])
         out_a, out_b = np.empty(n), np.empty(n)
-        ra = _bvls.frame(e, out_a, a._S, a._SI, a._fw, a._iw)
-        rb = _bvls.frame_g(e, out_b, b._S, b._SI, b._fw, b._iw, we @ a._Aw)
+        ra = _bvls.frame(e, out_a, a._S, a._SI, a._fw, a._iw, np.zeros(0))
+        rb = _bvls.frame(e, out_b, b._S, b._SI, b._fw, b._iw, we @ a._Aw)
         assert ra[0] == rb[0] == 0
         np.testing.assert_allclose(out_b, out_a, rtol=0, atol=1e-12)
         # the objective is const + x.Hx - 2 g.x: round-off relative to ||W e||^2
