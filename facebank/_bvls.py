@@ -59,6 +59,9 @@ _MISC = 16
 #             7 how many variables the last frame held (their flags are in ``hl``), 8 S1 version + 1 of the
 #             cached z1 (0 none), 9 version of z1 (bumped at each fresh z1)
 _PIV = 1e-11  # a pivot below _PIV * H_jj is singular
+# helpers called only from compiled code: no Python or C wrapper to build (boxing their many array
+# arguments was a good part of each helper's compile)
+_HELPER = dict(no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
 def s_size(M, m, n, N, nf, nnz):
@@ -94,7 +97,7 @@ def reset_state(iw, m, n):
 
 # ---------------------------------------------------------------- Cholesky factor of the free block
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _chol(H, idx, f, L, dinv):
     """H[idx[:f], idx[:f]] = L L^T into L[:f, :f] (left-looking: row dot products vectorise), dinv[:f] the
     reciprocals of its diagonal.
@@ -123,7 +126,7 @@ def _chol(H, idx, f, L, dinv):
 # ---------------------------------------------------------------- active-set machinery
 # flag: 0 free, 1 at lo, 2 at hi, 3 held at hold[j] (a column no present row sees this frame)
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, zc):
     """Fix the bound variables, solve exactly for the free ones into x. False if the free block is singular.
 
@@ -344,7 +347,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
     return True
 
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _kink_flip(j, t, g, bk, sg, ytol):
     """An L1 kink variable at 0 whose subgradient leaves [-beta/2, beta/2] (it belongs on the other side)."""
     if bk[j] > 0.0:
@@ -425,7 +428,7 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
     """Move an L1 kink variable at 0 to the other side: its box and its linear term -sigma*beta/2 change."""
     if sg[j] > 0:
@@ -440,7 +443,7 @@ def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
         hi[j] = bhi[j]
 
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
             maxit, zc):
     """Primal active-set method from the feasible x (the guaranteed finish). Returns (status, iterations)."""
@@ -515,7 +518,7 @@ def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk,
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _matvec(H, x, t, n):
     for i in range(n):
         t[i] = 0.0
@@ -526,7 +529,7 @@ def _matvec(H, x, t, n):
                 t[i] += v * H[j, i]
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, **_HELPER)
 def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
     for j in range(n):
         if flag[j] == 3:
@@ -883,13 +886,13 @@ def _frame(e, out, S, SI, fw, iw, ge):
     return status, iters, obj
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, **_HELPER)
 def mask_ok(e, rows, k):
     v = e[rows[k]]
     return v == v
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, **_HELPER)
 def _unhold(x, lo, hi, flag, n):
     for j in range(n):
         if flag[j] == 3:

@@ -89,7 +89,9 @@ def run(args: argparse.Namespace) -> int:
     dt = time.perf_counter() - t0
     err = res.weights - demo.true_weights
     raw_rmse = float(np.sqrt(np.mean((raw.weights - demo.true_weights) ** 2)))
-    rb = Rebuilder(bank)
+    # one thread: 600 mostly-sparse frames take milliseconds either way, and a first run then compiles only
+    # the serial rebuild kernel (the parallel one is another ~1 s)
+    rb = Rebuilder(bank, threads=1)
     solved_mesh = rb.batch(res.weights.astype(np.float32))
     true_mesh = rb.batch(demo.true_weights.astype(np.float32))
     vrmse_mm = float(np.sqrt(np.mean(np.sum((solved_mesh - true_mesh) ** 2, axis=2)))) * 10.0
