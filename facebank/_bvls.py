@@ -742,15 +742,17 @@ def _frame(e, out, S, SI, fw, iw, ge):
                 for i in range(n):
                     for j in range(n):
                         Hm[i, j] = H[i, j]
-                # a missing row's outer product touches only its nonzeros' rows and columns
+                # a missing row's outer product touches only its nonzeros' rows; along a row, all n
+                # columns (a contiguous, vectorised axpy beats the gather of the nonzeros' columns)
                 for k in range(m):
                     if mask[k] == 0:
+                        ak = Aw[k]
                         for pa in range(rptr[k], rptr[k + 1]):
                             i = rcol[pa]
-                            a = Aw[k, i]
-                            for pb in range(rptr[k], rptr[k + 1]):
-                                j = rcol[pb]
-                                Hm[i, j] -= a * Aw[k, j]
+                            a = ak[i]
+                            hrow = Hm[i]
+                            for j in range(n):
+                                hrow[j] -= a * ak[j]
             else:
                 for i in range(n):
                     for j in range(n):
