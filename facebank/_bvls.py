@@ -19,9 +19,15 @@ offsets are written out in ``_frame``.
 Few array arguments and helpers inlined on purpose: numba's dispatcher costs ~0.1 us per array
 argument, and a non-inlined helper taking arrays costs as much per call inside a loop. ``_subsolve``,
 called a few times a frame, is the exception: a real call measured no slower, and inlined into every
-caller it made each frame kernel take ~35 s (CPU) to compile instead of ~13 s.
-Each entry point compiles on first use (no eager signatures): a command compiles only the kernels it
-calls (the batch path: ``take`` and ``frame_g``; a live solve: ``frame``).
+caller it made each frame kernel take ~35 s (CPU) to compile instead of ~13 s. ``Solver.solve`` calls the
+frame kernel's compiled entry point (``compiled``), not the dispatcher: no typing of its arguments.
+One frame kernel serves the live and the batch path (``ge``: g's data term when the caller formed it),
+so a process compiles one large function, whatever it solves: ``frame`` (``frame_kinks`` with L1 kink
+variables), ~7 s on this machine, then ``take`` around it, ~2 s (most of it LLVM optimising the linked
+frame kernel again). Its two copies come from one body with ``KINKS`` a compile-time global
+(``_variant``) rather than through an inlined function taking it as an argument: numba's inlining pass
+and the typing of the inlined copy were ~4 s of the compile. Helpers called only from compiled code
+build no Python or C wrappers. Each entry point compiles on first use (no eager signatures).
 The frame kernels and their helpers compile without NRT (``_nrt=False``): they allocate nothing, and
 with it every view (a slice of S, fw, iw) cost an atomic reference count up and down -- 15% of a K=100
 frame in perf. Loops over the free/bound pattern append and test without branches (it is data: a branch

@@ -661,6 +661,8 @@ class Solver:
         that after the last frame.
         """
         E = np.ascontiguousarray(E, dtype=np.float64)
+        if not (E.flags.writeable and E.flags.aligned):
+            E = E.copy()  # (numba types a read-only array apart: the kernels would compile again for it)
         if E.ndim != 2 or E.shape[1] != self._M:
             raise FacebankError(f"solve: E must have shape (T, {self._M}), got {E.shape}")
         if np.isinf(E).any():

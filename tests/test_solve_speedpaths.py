@@ -10,6 +10,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from facebank import _bvls
+from facebank.errors import FacebankError
 from facebank.solve import Solver
 
 RTOL = 1e-9
@@ -126,3 +127,33 @@ def test_frame_with_given_data_term_equals_frame():
         np.testing.assert_allclose(out_b, out_a, rtol=0, atol=1e-12)
         # the objective is const + x.Hx - 2 g.x: round-off relative to ||W e||^2
         assert abs(ra[2] - rb[2]) <= 1e-12 * np.nansum((rw * e) ** 2)
+
+
+def test_live_and_batch_paths_share_one_frame_kernel():
+    # the large kernel compiles once per process: a live solve and the batch path call the same
+    # specialisation, read-only, strided, float32 and list input included
+    A, rw, E = bank(13, T=80)
+    a, b = Solver(A, row_weights=rw), Solver(A, row_weights=rw)
+    Er = E.copy()
+    Er.flags.writeable = False
+    take = a.solve_take(Er)
+    strided = np.repeat(E, 2, axis=1)[:, ::2]
+    for f in range(len(E)):
+        for x in (E[f], strided[f], Er[f], E[f].tolist()):
+            np.testing.assert_allclose(b.solve(x).weights, take.weights[f], rtol=0, atol=1e-9)
+    assert len(_bvls.frame.overloads) == 1, list(_bvls.frame.overloads)
+    assert len(_bvls.take.overloads) == 1, list(_bvls.take.overloads)
+
+
+def test_solve_rejects_bad_frames_on_the_fast_path():
+    A, rw, E = bank(14, T=5)
+    s = Solver(A, row_weights=rw)
+    s.solve(E[0])  # the compiled entry is in use from here on
+    with pytest.raises(FacebankError, match=r"e must have shape \(120,\), got \(\)"):
+        s.solve(1.0)
+    with pytest.raises(FacebankError, match=r"e must have shape \(120,\), got \(1, 120\)"):
+        s.solve(E[:1])
+    with pytest.raises(FacebankError, match=r"e\[7\] is inf"):
+        s.solve(np.where(np.arange(120) == 7, np.inf, E[1]))
+    r = s.solve(E[1].astype(np.float32))
+    assert r.status == 0 and r.weights.dtype == np.float64
