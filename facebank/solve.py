@@ -556,7 +556,14 @@ class Solver:
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_call"] = None  # a compiled entry does not pickle; found again on the first solve
+        del state["_eb"]
         return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        # _eb is a view into fw: a copy of it would leave the kernel reading stale effective bounds
+        o = _bvls.eb_offset(len(self._rows), len(self._idc))
+        self._eb = self._fw[o:o + 2 * len(self._idc)]
 
     def _raise_inf(self, e):
         i = int(np.nonzero(np.isinf(e))[0][0])

@@ -360,3 +360,20 @@ def test_take_with_gaps_and_fallback_frames():
     for t in (0, 50, 105, 399):
         assert_matches(SolveResult(take.weights[t], 0, "", "", 0, take.objective[t], ()), A, E[t], rw,
                        unique=t < 100 or t >= 110)
+
+
+def test_a_pickled_or_copied_solver_solves_as_the_original():
+    # its state arrays hold views (the effective bounds in fw): a copy must rebind them, not detach them
+    import copy
+    import pickle
+
+    rng = np.random.default_rng(3)
+    A = np.abs(rng.normal(size=(60, 20))) * (rng.random((60, 20)) < 0.3)
+    E = rng.normal(size=(6, 60))
+    s = Solver(A, lo=np.full(20, -1.0), l1=0.05)
+    s.solve(E[0])
+    for c in (pickle.loads(pickle.dumps(s)), copy.deepcopy(s)):
+        c.reset()
+        s.reset()
+        for e in E:
+            np.testing.assert_allclose(c.solve(e).weights, s.solve(e).weights, rtol=0, atol=1e-12)
