@@ -19,9 +19,15 @@ offsets are written out in ``_frame``.
 Few array arguments and helpers inlined on purpose: numba's dispatcher costs ~0.1 us per array
 argument, and a non-inlined helper taking arrays costs as much per call inside a loop. ``_subsolve``,
 called a few times a frame, is the exception: a real call measured no slower, and inlined into every
-caller it made each frame kernel take ~35 s (CPU) to compile instead of ~13 s.
-Each entry point compiles on first use (no eager signatures): a command compiles only the kernels it
-calls (the batch path: ``take`` and ``frame_g``; a live solve: ``frame``).
+caller it made each frame kernel take ~35 s (CPU) to compile instead of ~13 s. ``Solver.solve`` calls the
+frame kernel's compiled entry point (``compiled``), not the dispatcher: no typing of its arguments.
+One frame kernel serves the live and the batch path (``ge``: g's data term when the caller formed it),
+so a process compiles one large function, whatever it solves: ``frame`` (``frame_kinks`` with L1 kink
+variables), ~7 s on this machine, then ``take`` around it, ~2 s (most of it LLVM optimising the linked
+frame kernel again). Its two copies come from one body with ``KINKS`` a compile-time global
+(``_variant``) rather than through an inlined function taking it as an argument: numba's inlining pass
+and the typing of the inlined copy were ~4 s of the compile. Helpers called only from compiled code
+build no Python or C wrappers. Each entry point compiles on first use (no eager signatures).
 The frame kernels and their helpers compile without NRT (``_nrt=False``): they allocate nothing, and
 with it every view (a slice of S, fw, iw) cost an atomic reference count up and down -- 15% of a K=100
 frame in perf. Loops over the free/bound pattern append and test without branches (it is data: a branch
@@ -30,6 +36,8 @@ dependency chains).
 """
 
 from __future__ import annotations
+
+import types
 
 import numpy as np
 
@@ -57,6 +65,9 @@ _MISC = 16
 #             7 how many variables the last frame held (their flags are in ``hl``), 8 S1 version + 1 of the
 #             cached z1 (0 none), 9 version of z1 (bumped at each fresh z1)
 _PIV = 1e-11  # a pivot below _PIV * H_jj is singular
+# helpers called only from compiled code: no Python or C wrapper to build (boxing their many array
+# arguments was a good part of each helper's compile)
+_HELPER = dict(no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
 def s_size(M, m, n, N, nf, nnz):
@@ -92,7 +103,7 @@ def reset_state(iw, m, n):
 
 # ---------------------------------------------------------------- Cholesky factor of the free block
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _chol(H, idx, f, L, dinv):
     """H[idx[:f], idx[:f]] = L L^T into L[:f, :f] (left-looking: row dot products vectorise), dinv[:f] the
     reciprocals of its diagonal.
@@ -121,7 +132,7 @@ def _chol(H, idx, f, L, dinv):
 # ---------------------------------------------------------------- active-set machinery
 # flag: 0 free, 1 at lo, 2 at hi, 3 held at hold[j] (a column no present row sees this frame)
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, zc):
     """Fix the bound variables, solve exactly for the free ones into x. False if the free block is singular.
 
@@ -342,7 +353,7 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
     return True
 
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _kink_flip(j, t, g, bk, sg, ytol):
     """An L1 kink variable at 0 whose subgradient leaves [-beta/2, beta/2] (it belongs on the other side)."""
     if bk[j] > 0.0:
@@ -423,7 +434,7 @@ def _bpp(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, rhs, Fk, ib, t
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
     """Move an L1 kink variable at 0 to the other side: its box and its linear term -sigma*beta/2 change."""
     if sg[j] > 0:
@@ -438,7 +449,7 @@ def _to_other_side(j, g, lo, hi, blo, bhi, bk, sg):
         hi[j] = bhi[j]
 
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk, ib, tmp, misc, n, hkey, ytol,
             maxit, zc):
     """Primal active-set method from the feasible x (the guaranteed finish). Returns (status, iterations)."""
@@ -513,7 +524,7 @@ def _primal(H, g, lo, hi, blo, bhi, bk, sg, kinks, hold, flag, x, t, z, rhs, Fk,
     return 1, maxit
 
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy", **_HELPER)
 def _matvec(H, x, t, n):
     for i in range(n):
         t[i] = 0.0
@@ -524,7 +535,7 @@ def _matvec(H, x, t, n):
                 t[i] += v * H[j, i]
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, **_HELPER)
 def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
     for j in range(n):
         if flag[j] == 3:
@@ -548,39 +559,17 @@ def _kkt_ok(x, t, g, lo, hi, bk, sg, kinks, flag, n, tol):
 
 # ---------------------------------------------------------------- one frame
 
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
-def frame(e, out, S, SI, fw, iw):
+def _frame(e, out, S, SI, fw, iw, ge):
     """Solve one frame: e (M,) displacements (NaN = missing row) -> out (N + nuisance,) full weights, then
-    the nuisance coefficients. Returns (status, iterations, objective); status NEED_LSQ asks the caller
-    for the lsq path. ``misc[7]`` and ``hl`` say which variables were held at their previous value.
+    the nuisance coefficients; ge (n,) the data term of g, (WA)^T W (e - c) over the present rows, when
+    the caller formed it (the batch path: one matrix product for a block of frames), else empty (the
+    kernel forms it). Returns (status, iterations, objective); status NEED_LSQ asks the caller for the
+    lsq path. ``misc[7]`` and ``hl`` say which variables were held at their previous value.
 
-    For problems without an L1 kink variable (S[5] == 0); ``frame_kinks`` for the others. Two
-    compiled copies of ``_frame`` so that the kink passes cost the plain solve nothing.
+    Compiled twice from this one body (``frame``, ``frame_kinks``) with the global ``KINKS`` a
+    compile-time constant (see the end of the module).
     """
-    return _frame(e, out, S, SI, fw, iw, False, False, e)
-
-
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
-def frame_kinks(e, out, S, SI, fw, iw):
-    """``frame`` for problems with L1 kink variables (a weight with lo < 0 < hi under an L1 prior)."""
-    return _frame(e, out, S, SI, fw, iw, True, False, e)
-
-
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
-def frame_g(e, out, S, SI, fw, iw, ge):
-    """``frame`` with the data term of g given: ge (n,) = (WA)^T W (e - c) over the present rows (the batch
-    path forms it for a block of frames with one matrix product)."""
-    return _frame(e, out, S, SI, fw, iw, False, True, ge)
-
-
-@njit(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
-def frame_kinks_g(e, out, S, SI, fw, iw, ge):
-    """``frame_kinks`` with the data term of g given (see ``frame_g``)."""
-    return _frame(e, out, S, SI, fw, iw, True, True, ge)
-
-
-@njit(cache=True, fastmath=_FM, inline="always", error_model="numpy")
-def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
+    kinks = KINKS
     M = SI[0]
     m = SI[1]
     n = SI[2]
@@ -703,7 +692,7 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     if mu2 != 0.0:
         for j in range(nl):
             g[j] += mu2 * wprev[j]
-    if given:
+    if ge.shape[0] != 0:
         for j in range(n):
             g[j] += ge[j]
     elif sparse:
@@ -759,15 +748,17 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
                 for i in range(n):
                     for j in range(n):
                         Hm[i, j] = H[i, j]
-                # a missing row's outer product touches only its nonzeros' rows and columns
+                # a missing row's outer product touches only its nonzeros' rows; along a row, all n
+                # columns (a contiguous, vectorised axpy beats the gather of the nonzeros' columns)
                 for k in range(m):
                     if mask[k] == 0:
+                        ak = Aw[k]
                         for pa in range(rptr[k], rptr[k + 1]):
                             i = rcol[pa]
-                            a = Aw[k, i]
-                            for pb in range(rptr[k], rptr[k + 1]):
-                                j = rcol[pb]
-                                Hm[i, j] -= a * Aw[k, j]
+                            a = ak[i]
+                            hrow = Hm[i]
+                            for j in range(n):
+                                hrow[j] -= a * ak[j]
             else:
                 for i in range(n):
                     for j in range(n):
@@ -903,17 +894,50 @@ def _frame(e, out, S, SI, fw, iw, kinks, given, ge):
     return status, iters, obj
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, **_HELPER)
 def mask_ok(e, rows, k):
     v = e[rows[k]]
     return v == v
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, **_HELPER)
 def _unhold(x, lo, hi, flag, n):
     for j in range(n):
         if flag[j] == 3:
             flag[j] = 1 if x[j] <= lo[j] else (2 if x[j] >= hi[j] else 0)
+
+
+def _variant(fn, name, **consts):
+    """``fn`` as a new function ``name`` whose globals ``consts`` override the module's. numba freezes a
+    global's value at compile time, so a branch on one is folded away as one on a literal argument of an
+    inlined helper would be, without the front end's inlining pass (that pass and the typing of the
+    inlined copy were ~4 s of each frame kernel's compile). Its own name: numba's on-disk cache is keyed
+    by the qualified name."""
+    g = dict(fn.__globals__)
+    g.update(consts)
+    f = types.FunctionType(fn.__code__.replace(co_name=name, co_qualname=name), g, name)
+    f.__qualname__ = name
+    f.__doc__ = fn.__doc__
+    return f
+
+
+KINKS = False  # (read by _frame; each compiled copy has its own value)
+_FRAME_OPTS = dict(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
+#: the frame kernel for problems without an L1 kink variable (S[5] == 0), the live and the batch path
+frame = njit(**_FRAME_OPTS)(_variant(_frame, "frame", KINKS=False))
+#: the frame kernel for problems with L1 kink variables (a weight with lo < 0 < hi under an L1 prior)
+frame_kinks = njit(**_FRAME_OPTS)(_variant(_frame, "frame_kinks", KINKS=True))
+
+
+def compiled(kernel):
+    """The compiled entry point of ``frame`` or ``frame_kinks`` for the arguments ``Solver.solve`` passes
+    (1-D C-contiguous arrays: e, out, S, SI, fw, iw, ge; SI and iw int64, the others float64), loaded from
+    the cache or compiled on first use. The batch path calls the same specialisation. Called directly it
+    skips the dispatcher's typing of seven arguments (~0.13 us a call); the caller guarantees the types."""
+    from numba import types as nt
+
+    f1, i1 = nt.float64[::1], nt.int64[::1]
+    return kernel.compile((f1, f1, f1, i1, f1, i1, f1))
 
 
 #: frames per block of the batch path's matrix product
@@ -949,9 +973,9 @@ def _take_chunk(E, W, status, obj, iters, nh, held, S, SI, fw, iw, t0, t1, kinks
         for i in range(nb):
             f = b0 + i
             if kinks:
-                st, it, ob = frame_kinks_g(E[f], W[f], S, SI, fw, iw, G[i])
+                st, it, ob = frame_kinks(E[f], W[f], S, SI, fw, iw, G[i])
             else:
-                st, it, ob = frame_g(E[f], W[f], S, SI, fw, iw, G[i])
+                st, it, ob = frame(E[f], W[f], S, SI, fw, iw, G[i])
             status[f] = st
             iters[f] = it
             obj[f] = ob
