@@ -259,5 +259,5 @@ def note_first_compile() -> None:
         places.append(pkg / "__pycache__")
     found = any(any(d.glob("_bvls*.nbi")) for d in places if d.is_dir())
     if not found:
-        print("first run: compiling the solver and rebuild kernels it uses (about 20 s; cached for later runs)",
+        print("first run: compiling the solver and rebuild kernels it uses (about 10 s; cached for later runs)",
               flush=True)
