@@ -427,20 +427,22 @@ def _export_avatar(out: Path, avatar: Path, bank: Bank, w: np.ndarray, t: np.nda
 
 def write_solved_take(outdir: str | os.PathLike, pipe, result, *, formats: Sequence[Format] = ("csv",),
                       report: bool = False, obj_frames: Sequence[int] | None = None, arkit: bool = False,
-                      head_node: str | None = None, progress: bool = False) -> dict[str, Path]:
+                      head_node: str | None = None, progress: bool = False,
+                      head_pose: np.ndarray | None = None) -> dict[str, Path]:
     """Write one take solved by ``pipe`` (a ``FramePipeline``; ``result`` its ``TakeResult``): what
     ``facebank solve`` and every ``facebank batch`` task write.
 
-    ``export_take`` of the character's face with its head motion in model units, its rig's accessories
-    and the per-frame confidence, in ``formats`` ("obj" added for ``obj_frames``), the files named
-    ``character``; with ``report``, ``report.write_report`` and the contact sheet under ``report/``.
-    Returns {label: path}.
+    ``export_take`` of the character's face with its head motion in model units (``head_pose`` (T, 4, 4)
+    instead when given, e.g. a tracker's ``head.csv``), its rig's accessories and the per-frame
+    confidence, in ``formats`` ("obj" added for ``obj_frames``), the files named ``character``; with
+    ``report``, ``report.write_report`` and the contact sheet under ``report/``. Returns {label: path}.
     """
     out = Path(outdir)
     frames = list(obj_frames or [])
     fmts = list(dict.fromkeys([*formats, *(["obj"] if frames else [])]))
     face = pipe.face_bank
-    paths = export_take(out, face, result.weights, result.times, head_pose=model_head_pose(result, face),
+    head = model_head_pose(result, face) if head_pose is None else head_pose
+    paths = export_take(out, face, result.weights, result.times, head_pose=head,
                         formats=fmts, rig=pipe.rig, rig_out=result.rig, confidence=result.confidence,
                         arkit=arkit, obj_frames=frames or None, stem="character", units=pipe.units,
                         progress=progress, head_node=head_node)

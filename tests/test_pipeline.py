@@ -480,3 +480,27 @@ def test_density_neutral_starts_from_the_registered_rest(demo):
     plain = FramePipeline.from_map(demo.bank, demo.marker_map,
                                    options=opts.override(stabilise=tuple(stable))).prepare(take).neutral
     np.testing.assert_allclose(plain, from_frame0, atol=1e-9)
+
+
+def test_solve_exports_a_given_head_motion(scene, demo, tmp_path, capsys):
+    """``solve --head HEAD.csv`` (a tracker's head rotation, which its markers no longer carry) exports that
+    head motion, one pose a frame; another length is one clean error naming both files."""
+    from scipy.spatial.transform import Rotation
+
+    from facebank.cli import main
+    from facebank.formats.headpose import read_head_csv, write_head_csv
+
+    _, char, take = scene
+    T = demo.take.n_frames
+    poses = np.tile(np.eye(4), (T, 1, 1))
+    poses[:, :3, :3] = Rotation.from_euler("y", 20 * np.sin(np.arange(T) / 9)[:, None], degrees=True).as_matrix()
+    given = write_head_csv(tmp_path / "take.head.csv", demo.take.times, poses)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["solve", str(char), str(take), "-o", str(tmp_path / "out"), "--head", str(given)]) == 0
+    _, got = read_head_csv(tmp_path / "out" / "head.csv")
+    np.testing.assert_allclose(got, poses, atol=1e-8)
+    short = write_head_csv(tmp_path / "short.head.csv", demo.take.times[:10], poses[:10])
+    assert main(["solve", str(char), str(take), "-o", str(tmp_path / "o2"), "--head", str(short)]) == 2
+    err = capsys.readouterr().err
+    assert f"short.head.csv: 10 head poses, the take {take} has {T} frames" in err

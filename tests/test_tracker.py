@@ -523,6 +523,15 @@ def test_video_of_a_moving_still_face_gives_no_expression(tmp_path, ict_bank):
     scale = np.linalg.norm(pose[:, :3, 0], axis=1)
     turn = np.degrees(np.arctan2(pose[:, 1, 0], pose[:, 0, 0]))
     assert 1.15 < scale.max() / scale.min() < 1.3 and 17 < np.ptp(turn) < 23
+    # --out wrote the head's rotation beside the take: the turn about the take's mean orientation, which
+    # `facebank solve --head` exports as the character's head motion
+    from facebank.formats.headpose import read_head_csv
+
+    head_t, head = read_head_csv(tmp_path / "clip.head.csv")
+    np.testing.assert_allclose(head_t, take.times, atol=1e-5)
+    roll = np.degrees(np.arctan2(head[:, 1, 0], head[:, 0, 0]))
+    np.testing.assert_allclose(roll, turn - turn.mean(), atol=0.3)
+    np.testing.assert_array_equal(head[:, :3, 3], 0.0)
     pipe = video_pipeline(ict_bank)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -25,6 +25,9 @@ def register(sub) -> None:
     p.add_argument("--glb", action="store_true", help="also write the animated character as GLB (for an avatar "
                    "bank: the avatar itself, unchanged, with the animation added)")
     p.add_argument("--head-node", metavar="NAME", help="avatar: the node (or neck bone) that carries the head motion")
+    p.add_argument("--head", metavar="HEAD.csv",
+                   help="export this head motion (a head.csv, e.g. facebank track's TAKE.head.csv) instead of the "
+                        "one head stabilisation found; one row per frame of TAKE")
     add_interchange_arguments(p)
     p.add_argument("--arkit", action="store_true", help="write ARKit-52 names in the weights files")
     p.add_argument("--report", action="store_true", help="also write plots and a summary of the solve")
@@ -47,6 +50,14 @@ def run(args: argparse.Namespace) -> int:
         raise FacebankError(f"--units: only a CSV take may lack units; {args.take} declares its own")
     take = read_take(args.take, **({"units": args.units} if args.units else {}))
     frames = list(range(take.n_frames)) if args.obj else parse_frames(args.obj_frames, take.n_frames)
+    head = None
+    if args.head:
+        from ..formats.headpose import read_head_csv
+
+        _, head = read_head_csv(args.head)
+        if len(head) != take.n_frames:
+            raise FacebankError(f"{args.head}: {len(head)} head poses, the take {args.take} has {take.n_frames} "
+                                "frames: expected one pose a frame")
     if character is not None:
         pipe = FramePipeline.from_character(character)
     else:
@@ -76,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
     formats = ["csv"] + (["glb"] if args.glb else []) + interchange
     with staged_output(out) as stage:
         paths = write_solved_take(stage, pipe, res, formats=formats, report=args.report, obj_frames=frames,
-                                  arkit=args.arkit, head_node=args.head_node, progress=len(frames) > 10)
+                                  arkit=args.arkit, head_node=args.head_node, progress=len(frames) > 10,
+                                  head_pose=head)
     labels = {"csv": "weights", "glb": "glb", "obj": "obj"}
     for label, p in final_paths(paths, stage, out).items():
         label = labels.get(label, label.replace("csv ", "weights "))

@@ -26,7 +26,8 @@ def register(sub) -> None:
     p.add_argument("--send", metavar="HOST:PORT", help="facebank live's address (its default is 127.0.0.1:9000)")
     p.add_argument("--save", metavar="FILE.npz", help="also save the landmarks (T, 478, 3) in pixels")
     p.add_argument("--out", metavar="TAKE.csv", help="write the markers as a facebank CSV take (map order and units, "
-                                                   "head motion removed) for facebank solve")
+                                                   "head motion removed) for facebank solve, and the head's "
+                                                   "rotation as TAKE.head.csv (facebank solve --head)")
     p.add_argument("--keep-head", action="store_true",
                    help="leave the head motion in (markers centred and scaled on the eye corners)")
     p.add_argument("--max-frames", type=int, help="stop after N frames")

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["FaceMeshTracker", "TrackResult", "read_track_map", "to_model_frame", "to_markers", "gaze",
-           "write_csv_take", "main", "N_LANDMARKS", "EYE_CORNERS"]
+           "write_csv_take", "write_head_csv", "main", "N_LANDMARKS", "EYE_CORNERS"]
 
 _NAME = re.compile(r"^mp(\d{3})$")
 
@@ -132,6 +132,23 @@ def to_markers(points: np.ndarray | None, order: np.ndarray, eye_corner_distance
     ok = (order >= 0) & (order < len(points))
     out[ok] = model[order[ok]]
     return (out, rot) if with_head else out
+
+
+def write_head_csv(path, times: np.ndarray, rotations: list) -> None:
+    """facebank's ``head.csv`` layout (``facebank.formats.headpose``): each frame's head rotation relative to
+    the take's mean head orientation (the chordal mean of the frames with a face), no translation; a frame
+    without a face holds the nearest one's. Nothing is written when no frame has a face."""
+    have = [i for i, r in enumerate(rotations) if r is not None]
+    if not have:
+        return
+    U, _, Vt = np.linalg.svd(np.sum([rotations[i] for i in have], axis=0))
+    mean = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+    idx = np.array(have)
+    with open(path, "w", newline="") as f:
+        f.write("frame,time,r00,r01,r02,r10,r11,r12,r20,r21,r22,tx,ty,tz\n")
+        for i, t in enumerate(times):
+            r = rotations[int(idx[np.argmin(np.abs(idx - i))])] @ mean.T
+            f.write(f"{i},{t:.6f}," + ",".join(f"{v:.9g}" for v in r.reshape(-1)) + ",0,0,0\n")
 
 
 def write_csv_take(path, names, times: np.ndarray, markers: np.ndarray, rate: float, units: str) -> None:
@@ -263,7 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--send", metavar="HOST:PORT", help="stream /facebank/frame over OSC to facebank live")
     p.add_argument("--save", metavar="FILE.npz", help="save landmarks (T, 478, 3) pixels, times and image size")
     p.add_argument("--out", metavar="TAKE.csv", help="write the markers (map order, map units, head motion removed) "
-                                                   "as a facebank CSV take, for facebank solve")
+                                                   "as a facebank CSV take, for facebank solve, and the head's "
+                                                   "rotation beside it as TAKE.head.csv (solve --head)")
     p.add_argument("--keep-head", action="store_true",
                    help="send/write markers with head motion left in (centred and scaled on the eye corners)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
@@ -283,6 +301,7 @@ def main(argv=None) -> int:
         names = [f"mp{i:03d}" for i in order]
     order_arr = np.array(order)
     written = []
+    head_out = None
     client = None
     if args.send:
         from pythonosc.udp_client import SimpleUDPClient
@@ -314,7 +333,7 @@ def main(argv=None) -> int:
             # 468 landmarks (no irises): the iris markers stay NaN
             out, rot = to_markers(pts, order_arr, eye_dist, keep_head=args.keep_head, with_head=True)
             if args.out:
-                written.append((t, out))
+                written.append((t, out, rot))
         if client is not None:
             msg = [int(i), float(t), *map(float, out.reshape(-1))]
             if not args.keep_head:  # the head rotation removed from the markers: the character's head follows it
@@ -332,13 +351,18 @@ def main(argv=None) -> int:
                  times=np.array(saved_t), size=np.array(size))
     if args.out:
         rate = args.rate if not args.video else (_video_rate(args.video) or args.rate)
-        write_csv_take(args.out, names, np.array([t for t, _ in written]),
-                       np.array([m for _, m in written]).reshape(len(written), len(names), 3), rate, units)
+        times = np.array([t for t, _, _ in written])
+        write_csv_take(args.out, names, times,
+                       np.array([m for _, m, _ in written]).reshape(len(written), len(names), 3), rate, units)
+        if not args.keep_head:  # the head motion taken out of the markers, for `facebank solve --head`
+            head_out = str(Path(args.out).with_suffix("")) + ".head.csv"
+            write_head_csv(head_out, times, [r for _, _, r in written])
     fps = n_frames / t_track if t_track > 0 else math.nan
     print(f"track: {n_frames} frames, face found in {n_found}; tracking {fps:.1f} frames/s = "
           f"{fps * N_LANDMARKS:,.0f} landmarks/s ({t_track / max(n_frames, 1) * 1e3:.1f} ms a frame, "
           f"{wall:.2f} s wall)" + (f"; sent {len(order)} markers in {units} to {args.send}" if client else "")
-          + (f"; saved {args.save}" if args.save else "") + (f"; wrote {args.out}" if args.out else ""), flush=True)
+          + (f"; saved {args.save}" if args.save else "") + (f"; wrote {args.out}" if args.out else "")
+          + (f" and its head motion {head_out}" if head_out and Path(head_out).exists() else ""), flush=True)
     return 0 if n_found else 1
 
 
