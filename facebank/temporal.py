@@ -286,27 +286,20 @@ def _solve_box(prob: _Problem, x, lo, hi, fixed, coupled, max_iter):
     return (x3, it1 + it2 + it3, 2) if ok else (x2, it1 + it2 + it3, 1)
 
 
-def _per_frame(A, E, w, lo, hi, rest, prob, fixed, max_iter, l1, points):
+def _per_frame(A, E, w, lo, hi, rest, fixed, l1, points):
     """The per-frame optimum (the start of the coupled solve), weights then any rigid nuisance: the
-    prepared per-frame solver (microseconds a frame, the same terms), else the active-set method on the
-    uncoupled problem (no L1 or rigid columns then)."""
-    try:
-        from .solve import Solver
-    except ImportError:  # pragma: no cover - the solver module ships with facebank
-        Solver = None
+    prepared per-frame solver, with the same terms (microseconds a frame)."""
+    from .solve import Solver
+
     n = A.shape[1]
-    if Solver is not None:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # unidentifiable shapes are reported by TemporalResult
-            res = Solver(A, row_weights=w, lo=lo[:n], hi=hi[:n], rest=rest[:n], l1=l1, rigid=points is not None,
-                         points=points).solve_take(E)
-        x = np.asarray(res.weights, dtype=np.float64)
-        if points is not None:
-            x = np.hstack([x, np.asarray(res.rigid, dtype=np.float64)])
-        return np.where(fixed, rest[None, :], x), (0 if res.success else 1)
-    x, _, status = _solve_box(prob, np.broadcast_to(rest, E.shape[:1] + rest.shape).copy(), lo, hi, fixed,
-                              False, max_iter)
-    return x, status
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unidentifiable shapes are reported by TemporalResult
+        res = Solver(A, row_weights=w, lo=lo[:n], hi=hi[:n], rest=rest[:n], l1=l1, rigid=points is not None,
+                     points=points).solve_take(E)
+    x = np.asarray(res.weights, dtype=np.float64)
+    if points is not None:
+        x = np.hstack([x, np.asarray(res.rigid, dtype=np.float64)])
+    return np.where(fixed, rest[None, :], x), (0 if res.success else 1)
 
 
 def temporal_objective(A, E, weights, *, row_weights=None, first=0.0, second=0.0, l1=0.0,
@@ -435,7 +428,7 @@ def _temporal_solve(A, E, *, row_weights, lo, hi, rest, first, second, x0, max_i
     coupled = bool(first or second)
     st0 = None
     if x0 is None:
-        start, st0 = _per_frame(A, E, w, lo_f, hi_f, rest_full, prob, fixed, max_iter, beta, points)
+        start, st0 = _per_frame(A, E, w, lo_f, hi_f, rest_full, fixed, beta, points)
     else:
         start = np.asarray(x0, dtype=np.float64)
         if start.shape != (T, n):
@@ -475,7 +468,7 @@ def _solve_l1(prob: _Problem, x, lo, hi, fixed, coupled, max_iter, beta):
             elo = np.where(kink & (sign > 0), 0.0, lo)
             ehi = np.where(kink & (sign < 0), 0.0, hi)
             x, it, st = _solve_box(prob, np.clip(x, elo, ehi), elo, ehi, fixed, coupled, max_iter)
-            iters, status = iters + it, max(status, st)
+            iters, status = iters + it, (1 if 1 in (status, st) else max(status, st))
             if not kink.any():
                 break
             g0 = prob.hess(x, coupled) - b0  # gradient of the smooth half objective
