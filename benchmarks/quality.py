@@ -18,7 +18,7 @@ beside it), share of frames with any weight at a bound (hi, or lo where lo < 0),
 Cheeks (mean per frame of sum |w| over eye*/brow* shapes), jaw mass on Eyebrows (jaw* shapes), mean
 eyeWide_L/R on Eyebrows, jawOpen's correlation with the chin marker's drop (both takes).
 
-    python benchmarks/quality.py [--shared ../shared/data] [--baseline-map OLD.toml] [--render DIR] [--symmetric]
+    python benchmarks/quality.py [--shared ../shared/data] [--baseline-map OLD.toml] [--render DIR] [--per-side]
                                  [--halves]
 
 ``--halves``: takes that do not begin at rest. Each take is cut in two; each half is solved with the
@@ -239,7 +239,7 @@ def metrics(s: Solved, units: str = "cm") -> dict:
 
 def run_protocol(shared: Path, *, l1: float = L1, rigid: bool = True, prior_mm: float = 1.0,
                  bandwidth_mm: float = BANDWIDTH_MM, neutral: str = "density", calibrate: bool = True,
-                 verbose: bool = True, options=None, symmetric: bool = False, pitch: bool = False):
+                 verbose: bool = True, options=None, symmetric: bool = True, pitch: bool = False):
     """Cross-validated protocol: {test take name: (metrics, Solved, trained map)}; the test take is solved
     with ``options`` (default: the example character's)."""
     ict, anim = shared / "ict-facekit", shared / "animface"
@@ -283,7 +283,7 @@ def half(take, h: int):
                 times=None if take.times is None else take.times[a:b] - take.times[a], source=f"{take.source}[{h}]")
 
 
-def run_halves(shared: Path) -> dict:
+def run_halves(shared: Path, **fit_kw) -> dict:
     """{label: {take: metrics averaged over its two halves}} for the frame-0 and registered-rest starts."""
     ict, anim = shared / "ict-facekit", shared / "animface"
     bank = character_bank(ict)
@@ -299,7 +299,7 @@ def run_halves(shared: Path) -> dict:
             ms = []
             for h in (0, 1):
                 fit = fit_ratios(bank, reg.marker_map, [takes[other], half(takes[n], 1 - h)], l1=L1,
-                                 lowpass_hz=LOWPASS_HZ, bandwidth_mm=BANDWIDTH_MM)
+                                 lowpass_hz=LOWPASS_HZ, bandwidth_mm=BANDWIDTH_MM, **fit_kw)
                 opts = options.override(neutral=neutral) if neutral is not None else options
                 ms.append(metrics(solve_protocol(bank, fit.marker_map, half(takes[n], h), opts)))
             rows[n] = {k: float(np.mean([m[k] for m in ms])) for k in ms[0]}
@@ -390,15 +390,15 @@ def main() -> None:
     ap.add_argument("--shared", type=Path, default=default_shared)
     ap.add_argument("--baseline-map", type=Path, help="the old shipped map, solved the old way as the peer")
     ap.add_argument("--render", type=Path, metavar="DIR", help="write front-view PNGs of the key frames here")
-    ap.add_argument("--symmetric", action="store_true",
-                    help="mirror pairs of markers share one motion ratio (calibrate.fit_ratios symmetric=True)")
+    ap.add_argument("--per-side", action="store_true",
+                    help="one motion ratio per marker (calibrate.fit_ratios symmetric=False; default: mirror pairs share one)")
     ap.add_argument("--pitch", action="store_true",
                     help="calibration also fits the motion pitch (calibrate.fit_ratios pitch=True)")
     ap.add_argument("--halves", action="store_true",
                     help="also solve each take's halves (takes that do not begin at rest), both neutral starts")
     args = ap.parse_args()
     if args.halves:
-        for label, rows in run_halves(args.shared).items():
+        for label, rows in run_halves(args.shared, symmetric=not args.per_side, pitch=args.pitch).items():
             _print(f"halves, ratios fitted on the other take and this take's other half; {label}", rows)
     if args.baseline_map:
         anim = args.shared / "animface"
@@ -407,7 +407,7 @@ def main() -> None:
         _print(f"baseline ({args.baseline_map}: warped + snapped registration, gains, frame-0 neutral, plain solve)",
                base)
     print("protocol (registration + ratios fitted on the other take; density neutral; L1 + rigid solve)")
-    res = run_protocol(args.shared, symmetric=args.symmetric, pitch=args.pitch)
+    res = run_protocol(args.shared, symmetric=not args.per_side, pitch=args.pitch)
     _print("", {k: v[0] for k, v in res.items()})
     for take, (m, s, _) in res.items():
         lo_only, free = floor(s)

@@ -16,8 +16,9 @@ The same as the two commands (which is all a new performer needs):
    snapping; every marker bound to the closest point of the face region (vertices 0..9408).
 3. Calibration (``calibrate.fit_ratios``) on both takes: one performer/character motion ratio per marker,
    by alternating exact solves (L1 prior 0.03 cm^2, six rigid nuisance columns, the character's
-   leave-outs and bounds read from examples/animface-ict-character.toml) and closed-form ratios pulled
-   toward 1 (1 mm) within [0.5, 2]. No per-axis gains.
+   leave-outs and bounds read from examples/animface-ict-character.toml) and closed-form ratios within
+   [0.5, 2], mirror pairs sharing one, pulled (1 mm) toward 1 and then toward the typical ratio of the
+   markers the takes move. No per-axis gains.
 4. Check: per marker, the distance to the surface, the ratio and the expressions that move its bound
    point most are printed; they should name the region's shapes.
 

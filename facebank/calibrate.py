@@ -3,7 +3,7 @@
 After registration and before the solve. The protocol's calibration (``fit_ratios``) fits one motion
 ratio m_k per marker over training takes: the character's deltas at marker k are scaled by m_k in the
 design (A -> diag(m) A), by alternating exact solves of the weights and closed-form ratios, regularised
-toward 1 and bounded. It only rescales, never turns, a displacement. ``prior_solve`` is the exact
+toward the performer's typical ratio and bounded. It only rescales, never turns, a displacement. ``prior_solve`` is the exact
 per-frame solve it alternates with (``facebank.Solver`` with its L1 prior, rigid nuisance columns and
 bounds), returning the model's fit as well.
 
@@ -301,6 +301,9 @@ class Ratios:
     converged : bool
     pitch_deg : float, the map's motion pitch after the fit (``[registration] motion_pitch_deg``)
     pitch_history : ndarray of shape (I,), the fitted increment after each alternation, degrees
+    centre : float, the value the prior pulls each ratio toward in the final stage
+    first_stage : int, alternations of the first stage (centred on 1); ``objective`` never increases
+        within a stage
     """
 
     marker_map: MarkerMap
@@ -311,6 +314,8 @@ class Ratios:
     converged: bool
     pitch_deg: float = 0.0
     pitch_history: np.ndarray | None = None
+    centre: float = 1.0
+    first_stage: int = 0
 
 
 def with_ratios(marker_map: MarkerMap, ratios: Mapping[str, float], **record) -> MarkerMap:
@@ -361,23 +366,23 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
                rigid: bool = True, bounds: tuple[float, float] = (0.5, 2.0), prior_mm: float = 1.0,
                lowpass_hz: float | None = 6.0, neutral: str = "density", bandwidth_mm: float = 3.0,
                max_iter: int = 60, tol: float = 1e-3, stride: int | None = None,
-               fixed: Sequence[str] = (), symmetric: bool = False, pitch: bool = False,
-               max_pitch_deg: float = 30.0) -> Ratios:
+               fixed: Sequence[str] = (), symmetric: bool = True, pitch: bool = False,
+               max_pitch_deg: float = 30.0, centre: float | None = None) -> Ratios:
     """Per-marker motion ratios m_k over training takes, by alternating exact solves.
 
     With a_k(t) = A_k w_t (the character's displacement of marker k's bound point, model units, A the
     bank's deltas, bounds ``bank.lo``/``bank.hi``) and r_k(t) the rigid nuisance at marker k::
 
         minimize over m, w_t, nu_t   sum_t [ ||W (diag(m) A w_t + R nu_t - e_t)||^2 + l1 sum_i |w_ti| ]
-                                     + sum_k w_k^2 gamma (m_k - 1)^2,    lo <= w_t <= hi,  m_lo <= m_k <= m_hi
+                                     + sum_k w_k^2 gamma (m_k - c)^2,    lo <= w_t <= hi,  m_lo <= m_k <= m_hi
 
     1. w, nu: ``prior_solve`` of every frame with diag(m) A (exact).
     2. m: each m_k in closed form, clipped to ``bounds``:
-       m_k = (sum_t a_k . (e_k - r_k) + gamma) / (sum_t |a_k|^2 + gamma),  gamma = T (prior_mm)^2.
+       m_k = (sum_t a_k . (e_k - r_k) + gamma c) / (sum_t |a_k|^2 + gamma),  gamma = T (prior_mm)^2.
        (With ``symmetric``, a mirror pair's sums, each times w_k^2, are pooled into one ratio.)
-       The prior acts as one extra observation per frame of ``prior_mm`` of motion matched at ratio 1:
+       The prior acts as one extra observation per frame of ``prior_mm`` of motion matched at ratio c:
        a marker whose bank motion is well above ``prior_mm`` is fitted by its data, one that barely
-       moves stays near 1.
+       moves stays near c.
     3. (``pitch``) theta: the rotation P of the performer's displacements about the model's left-right (x)
        axis, e_t -> P e_t, in closed form: with f the model's fit diag(m) A w + R nu,
        theta = atan2(sum w_k^2 (f_z e_y - f_y e_z), sum w_k^2 (f_y e_y + f_z e_z)), clipped to
@@ -387,16 +392,26 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
        symmetry, so it carries from the training takes to any other take. Written as
        ``[registration] motion_pitch_deg`` (added to the map's own); the head frame is untouched.
        Measured on the shared takes (cross-trained, benchmarks/quality.py --pitch): fitted +20 deg on
-       EyebrowsMoCap and +15 deg on CheeksMoCap; on the other take the residual falls 1.614 -> 1.541 mm
-       (Cheeks) and 1.199 -> 1.109 mm (Eyebrows), but the frames with a weight at a bound rise
-       26.8% -> 40.0% and 24.6% -> 38.1%: once the directions agree, more of the performer's motion lands
-       on shapes the character cannot take as far (browInnerUp, mouthFrown, eyeSquint), which the ratios,
-       fitted on a take that does not exercise those markers, cannot scale. Off by default for that.
-    Each step minimises the joint objective over its block, so the objective never increases; it stops
-    when no ratio moves by more than ``tol``. The pull toward 1 is what fixes the scale shared by m and
-    w (m -> c m, w -> w / c leaves the data term unchanged while the L1 term falls): a prior centred on
-    a fitted common ratio instead runs away to the upper bound (measured: 19 of 41 markers at 2.0 when
-    fitted on EyebrowsMoCap), a face that moves half as much as the performer.
+       EyebrowsMoCap and +16 deg on CheeksMoCap; on the other take the residual falls 1.596 -> 1.530 mm
+       (Cheeks) and 1.176 -> 1.083 mm (Eyebrows) at the same share of frames with a weight at a bound
+       (23.1%, 21.1 -> 21.3%), and on a frown eyeSquint replaces eyeWide. But the jaw moves less on
+       Cheeks (jaw mass 0.57 -> 0.49, jawOpen's correlation with the chin 0.965 -> 0.950), and on takes
+       that do not begin at rest (``--halves``) the Eyebrows halves reach a bound in 23.8% -> 29.2% of
+       frames, jawOpen's correlation 0.76 -> 0.70. Off by default for that.
+    The centre c, in two stages. Stage one pulls toward c = 1: that pull is what fixes the scale shared by
+    m and w (m -> c m, w -> w / c leaves the data term unchanged while the L1 term falls). Stage two
+    starts from its ratios with c the mean ratio of the markers the data determine, each weighted by the
+    data's share of its precision, s_k = sum_t |a_k|^2 / (sum_t |a_k|^2 + gamma): one empirical-Bayes
+    step. A marker the training takes barely move (the mouth on a brow take, the brows on a cheek take)
+    then takes the performer's typical ratio rather than the character's 1. Measured cross-trained on the
+    shared takes (benchmarks/quality.py; c = 1.13 fitted on EyebrowsMoCap, 1.16 on CheeksMoCap): residual
+    1.614 -> 1.596 mm and frames at a bound 26.8% -> 23.1% (Cheeks), 1.199 -> 1.176 mm and
+    24.6% -> 21.1% (Eyebrows). One step only: repeating it feeds the L1 term's pull on the scale back
+    into c (measured 1.13 -> 1.23 at the next step), and a centre fitted jointly with the ratios runs
+    away to the upper bound (19 of 41 markers at 2.0 when fitted on EyebrowsMoCap), a face that moves
+    half as much as the performer.
+    Each step minimises the joint objective of its stage over its block, so the objective never
+    increases within a stage; a stage stops when no ratio moves by more than ``tol``.
 
     Parameters
     ----------
@@ -413,7 +428,10 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     bounds : (m_lo, m_hi)
         A performer's face moves within half to twice the character's after scaling by the registration.
     prior_mm : float
-        Strength of the pull toward 1, millimetres (see above).
+        Strength of the pull toward the centre, millimetres (see above).
+    centre : float, optional
+        Fix the centre of the second stage (1.0: a single stage, every ratio pulled toward 1). Default:
+        fitted (see above).
     lowpass_hz, neutral, bandwidth_mm : how displacements are formed (``protocol_displacements``).
     fixed : sequence of str
         Markers whose ratio stays 1.
@@ -423,9 +441,11 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         Mirror pairs of markers (``mirror_groups`` of the bound points: Mouth_Lend/Mouth_Rend, ...) share
         one ratio, fitted from both sides' sums: how much skin moves per unit of the character's motion is
         a property of the tissue, not of the side, so a pair halves each ratio's variance. Measured on the
-        shared takes (cross-trained, benchmarks/quality.py --symmetric): residual 1.614 -> 1.606 mm and
-        frames at a bound 26.8% -> 25.4% (Cheeks), 1.199 -> 1.197 mm and 24.6% -> 24.7% (Eyebrows). Needs
-        the bank's x axis across the face (the same assumption as the mirror splits). Off by default.
+        shared takes (cross-trained, benchmarks/quality.py against --per-side): residual 1.596 -> 1.590 mm
+        and frames at a bound 23.1% -> 23.1% (Cheeks), 1.176 -> 1.173 mm and 21.1% -> 20.0% (Eyebrows); on
+        takes that do not begin at rest (``--halves``) 29.3% -> 26.8% and 23.8% -> 13.5%: a side the training
+        takes move less no longer saturates. Uses the bank's x axis as left-right (the same assumption as the
+        mirror splits); a marker with no mirror image keeps its own ratio. False: one ratio per marker.
     stride : int, optional
         Fit on every ``stride``-th frame. Default: after a low-pass at f Hz the trajectories carry
         nothing above f, so sampling at 2.5 f loses no information: stride = floor(rate / (2.5 f))
@@ -469,56 +489,76 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         keep = np.isin(groups, groups[keep])
     if not (np.isfinite(max_pitch_deg) and 0 <= max_pitch_deg <= 45):
         raise FacebankError(f"fit_ratios: max_pitch_deg must be within [0, 45], got {max_pitch_deg}")
-    m = np.ones(K)
-    theta = 0.0  # degrees, on top of the map's own motion pitch (already in E)
+    if centre is not None and not (isinstance(centre, (int, float)) and m_lo <= centre <= m_hi):
+        raise FacebankError(f"fit_ratios: centre must be a number within the bounds {list(bounds)}, got {centre!r}")
     E0 = E.reshape(len(E), K, 3)
     ok = valid.reshape(len(E), K, 3)
-    history, objective, pitches = [], [], []
-    converged = False
-    for _ in range(int(max_iter)):
-        e = E0 @ pitch_rotation(theta).T
-        Et = e.reshape(len(E), 3 * K)
-        Am = A * np.repeat(m, 3)[:, None]
-        sol = prior_solve(Am, Et, lo=bank.lo, hi=bank.hi, row_weights=rw, l1=l1,
-                          rigid_points=pts if rigid else None)
-        a = (sol.weights @ A.T).reshape(len(E), K, 3)
-        rig = (sol.fit - sol.weights @ Am.T).reshape(len(E), K, 3)
-        num = np.where(ok, a * (e - rig), 0.0).sum(axis=(0, 2))
-        den = np.where(ok, a * a, 0.0).sum(axis=(0, 2))
-        if groups is not None:  # a mirror pair shares one ratio: the block minimiser pools both sides' sums
-            num = np.bincount(groups, wk2 * num)[groups]
-            den = np.bincount(groups, wk2 * den)[groups]
-            gam = np.bincount(groups, wk2 * gamma)[groups]
-        else:
-            gam = gamma
-        with np.errstate(divide="ignore", invalid="ignore"):
-            new = np.where(den + gam > 0, (num + gam) / (den + gam), 1.0)
-        new = np.clip(new, m_lo, m_hi)
-        new[keep] = 1.0
-        step = float(np.abs(new - m).max())
-        m = new
-        if pitch:
-            f = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig, 0.0)
-            e0 = np.where(ok, E0, 0.0)
-            sin = (wk2 * (f[..., 2] * e0[..., 1] - f[..., 1] * e0[..., 2]).sum(axis=0)).sum()
-            cos = (wk2 * (f[..., 1] * e0[..., 1] + f[..., 2] * e0[..., 2]).sum(axis=0)).sum()
-            new_theta = float(np.clip(np.degrees(np.arctan2(sin, cos)), -max_pitch_deg, max_pitch_deg))
-            # a degree of pitch moves a 1 cm displacement by ~0.17 mm: compare it with tol like a ratio
-            step = max(step, abs(np.radians(new_theta - theta)))
-            theta = new_theta
+    history: list[np.ndarray] = []
+    objective: list[float] = []
+    pitches: list[float] = []
+
+    def alternate(m: np.ndarray, theta: float, c: float) -> tuple[np.ndarray, float, np.ndarray, bool]:
+        """Block descent from (m, theta) with the prior centred on c; returns (m, theta, the data's
+        share of each ratio's precision, converged). Appends to history/objective/pitches."""
+        share = np.zeros(K)
+        for _ in range(int(max_iter)):
             e = E0 @ pitch_rotation(theta).T
-        r = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig - e, 0.0)
-        obj = float(((r ** 2).sum(axis=2) * wk2).sum() + l1 * np.abs(sol.weights).sum()
-                    + (wk2 * gamma * (m - 1) ** 2).sum())
-        history.append(m.copy())
-        objective.append(obj)
-        pitches.append(theta)
-        if step < tol:
-            converged = True
-            break
+            Et = e.reshape(len(E), 3 * K)
+            Am = A * np.repeat(m, 3)[:, None]
+            sol = prior_solve(Am, Et, lo=bank.lo, hi=bank.hi, row_weights=rw, l1=l1,
+                              rigid_points=pts if rigid else None)
+            a = (sol.weights @ A.T).reshape(len(E), K, 3)
+            rig = (sol.fit - sol.weights @ Am.T).reshape(len(E), K, 3)
+            num = np.where(ok, a * (e - rig), 0.0).sum(axis=(0, 2))
+            den = np.where(ok, a * a, 0.0).sum(axis=(0, 2))
+            if groups is not None:  # a mirror pair shares one ratio: the block minimiser pools both sides' sums
+                num = np.bincount(groups, wk2 * num)[groups]
+                den = np.bincount(groups, wk2 * den)[groups]
+                gam = np.bincount(groups, wk2 * gamma)[groups]
+            else:
+                gam = gamma
+            with np.errstate(divide="ignore", invalid="ignore"):
+                new = np.where(den + gam > 0, (num + gam * c) / (den + gam), c)
+                share = np.where(den + gam > 0, den / (den + gam), 0.0)
+            new = np.clip(new, m_lo, m_hi)
+            new[keep] = 1.0
+            share[keep] = 0.0
+            step = float(np.abs(new - m).max())
+            m = new
+            if pitch:
+                f = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig, 0.0)
+                e0 = np.where(ok, E0, 0.0)
+                sin = (wk2 * (f[..., 2] * e0[..., 1] - f[..., 1] * e0[..., 2]).sum(axis=0)).sum()
+                cos = (wk2 * (f[..., 1] * e0[..., 1] + f[..., 2] * e0[..., 2]).sum(axis=0)).sum()
+                new_theta = float(np.clip(np.degrees(np.arctan2(sin, cos)), -max_pitch_deg, max_pitch_deg))
+                # a degree of pitch moves a 1 cm displacement by ~0.17 mm: compare it with tol like a ratio
+                step = max(step, abs(np.radians(new_theta - theta)))
+                theta = new_theta
+                e = E0 @ pitch_rotation(theta).T
+            r = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig - e, 0.0)
+            obj = float(((r ** 2).sum(axis=2) * wk2).sum() + l1 * np.abs(sol.weights).sum()
+                        + (wk2 * gamma * (m - c) ** 2).sum())
+            history.append(m.copy())
+            objective.append(obj)
+            pitches.append(theta)
+            if step < tol:
+                return m, theta, share, True
+        return m, theta, share, False
+
+    # stage 1: anchored at 1 (this fixes the scale m and w share); stage 2: centred on the ratio the data
+    # determine (one empirical-Bayes step), so a marker the takes barely move takes the performer's typical
+    # ratio rather than 1
+    m, theta, share, converged = alternate(np.ones(K), 0.0, 1.0)
+    first_stage = len(history)
+    if centre is None:
+        c = float(np.clip((share * m).sum() / share.sum(), m_lo, m_hi)) if share.sum() > 0 else 1.0
+    else:
+        c = float(centre)
+    if c != 1.0:
+        m, theta, _, converged = alternate(m, theta, c)
     out = with_ratios(marker_map, dict(zip(names, m)), l1=float(l1), rigid=bool(rigid),
                       bounds=[float(m_lo), float(m_hi)], prior_mm=float(prior_mm), symmetric=bool(symmetric),
-                      pitch=bool(pitch), takes=[str(t.source).split("/")[-1] for t in takes],
+                      pitch=bool(pitch), centre=round(c, 6), takes=[str(t.source).split("/")[-1] for t in takes],
                       iterations=len(history))
     total = 0.0 if marker_map.registration is None else marker_map.registration.motion_pitch_deg
     total += theta
@@ -529,4 +569,4 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         out = with_tables(out, {**out.extra, "registration": reg.to_dict()})
     return Ratios(marker_map=out, names=names, ratios=m, history=np.asarray(history),
                   objective=np.asarray(objective), converged=converged, pitch_deg=float(total),
-                  pitch_history=np.asarray(pitches))
+                  pitch_history=np.asarray(pitches), centre=c, first_stage=first_stage)

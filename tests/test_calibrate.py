@@ -242,14 +242,22 @@ def test_fit_ratios_recovers_known_ratios():
     m_true = np.ones(14)
     m_true[4:] = np.linspace(0.7, 1.6, 10)
     bank, mmap, take = _performer(m_true)
-    fit = fit_ratios(bank, mmap, take, l1=0.0, rigid=True, prior_mm=0.0, lowpass_hz=None, bounds=(0.5, 2.0),
+    fit = fit_ratios(bank, mmap, take, symmetric=False, l1=0.0, rigid=True, prior_mm=0.0, lowpass_hz=None, bounds=(0.5, 2.0),
                      neutral="frame")
     assert fit.converged
     # the scale of (m, w) is fixed by m_k = 1 at no marker: ratios agree up to one common factor
     r = fit.ratios[4:] / m_true[4:]
     np.testing.assert_allclose(r / np.median(r), 1.0, atol=0.01)
-    np.testing.assert_allclose(fit.ratios[:4], 1.0)  # still markers: no data, no change
-    assert np.all(np.diff(fit.objective) <= 1e-9 * fit.objective[0])  # alternation never increases it
+    # still markers have no data: they take the centre, the mean of the others' ratios (prior_mm = 0: each
+    # moving marker's data carries all of its precision)
+    assert fit.centre == pytest.approx(fit.ratios[4:].mean(), rel=1e-3)
+    np.testing.assert_allclose(fit.ratios[:4], fit.centre)
+    for stage in (fit.objective[:fit.first_stage], fit.objective[fit.first_stage:]):  # a descent in each stage
+        assert np.all(np.diff(stage) <= 1e-9 * stage[0])
+    fixed = fit_ratios(bank, mmap, take, symmetric=False, l1=0.0, rigid=True, prior_mm=0.0, lowpass_hz=None, neutral="frame",
+                       centre=1.0)
+    np.testing.assert_allclose(fixed.ratios[:4], 1.0)  # a fixed centre of 1: one stage, the old pull
+    assert fixed.first_stage == len(fixed.objective) and fixed.centre == 1.0
     cal = fit.marker_map.extra["calibration"]
     assert cal["method"] == "ratio" and set(cal["ratios"]) == set(mmap.names)
 
@@ -258,16 +266,35 @@ def test_fit_ratios_prior_and_bounds():
     m_true = np.ones(14)
     m_true[4:] = 3.0  # beyond the bound
     bank, mmap, take = _performer(m_true, seed=1)
-    fit = fit_ratios(bank, mmap, take, l1=0.0, prior_mm=0.0, lowpass_hz=None, bounds=(0.5, 2.0))
+    fit = fit_ratios(bank, mmap, take, symmetric=False, l1=0.0, prior_mm=0.0, lowpass_hz=None, bounds=(0.5, 2.0))
     assert fit.ratios[4:].max() <= 2.0 and fit.ratios[4:].min() > 1.5
-    strong = fit_ratios(bank, mmap, take, l1=0.0, prior_mm=50.0, lowpass_hz=None)
+    strong = fit_ratios(bank, mmap, take, symmetric=False, l1=0.0, prior_mm=50.0, lowpass_hz=None)
     assert np.abs(strong.ratios - 1).max() < np.abs(fit.ratios - 1).max() / 2  # pulled toward 1
-    pinned = fit_ratios(bank, mmap, take, l1=0.0, prior_mm=0.0, lowpass_hz=None, fixed=["m4", "m5"])
+    pinned = fit_ratios(bank, mmap, take, symmetric=False, l1=0.0, prior_mm=0.0, lowpass_hz=None, fixed=["m4", "m5"])
     assert pinned.ratios[4] == 1.0 and pinned.ratios[5] == 1.0 and pinned.ratios[6:].min() > 1.5
     with pytest.raises(FacebankError, match="bounds must satisfy 0 < lo <= 1 <= hi"):
-        fit_ratios(bank, mmap, take, bounds=(1.2, 2.0))
+        fit_ratios(bank, mmap, take, symmetric=False, bounds=(1.2, 2.0))
     with pytest.raises(FacebankError, match=r"fixed names markers \['zz'\]"):
-        fit_ratios(bank, mmap, take, fixed=["zz"])
+        fit_ratios(bank, mmap, take, symmetric=False, fixed=["zz"])
+    with pytest.raises(FacebankError, match=r"centre must be a number within the bounds \[0.5, 2.0\], got 3"):
+        fit_ratios(bank, mmap, take, symmetric=False, centre=3)
+
+
+def test_fit_ratios_centre_is_the_typical_ratio_of_the_markers_that_move():
+    """A performer whose face moves 1.4x the character's everywhere: the four markers the bank does not
+    move are pulled toward the ratio the moving markers settle on, not toward 1. (The common scale of m
+    and w is seen only where the performer drives a weight past its bound, so the moving markers'
+    ratios come out between 1 and 1.4.)"""
+    m_true = np.full(14, 1.4)
+    bank, mmap, take = _performer(m_true, seed=2)
+    kw = dict(symmetric=False, l1=0.0, rigid=True, prior_mm=1.0, lowpass_hz=None, neutral="frame")
+    pooled = fit_ratios(bank, mmap, take, **kw)
+    anchored = fit_ratios(bank, mmap, take, centre=1.0, **kw)
+    stage1 = pooled.history[pooled.first_stage - 1][4:]  # the moving markers' ratios, anchored at 1
+    assert 1.1 < pooled.centre < 1.4 and stage1.min() <= pooled.centre <= stage1.max()
+    np.testing.assert_allclose(pooled.ratios[:4], pooled.centre, atol=0.02)  # no data there: the centre
+    np.testing.assert_allclose(anchored.ratios[:4], 1.0, atol=0.02)
+    assert pooled.marker_map.extra["calibration"]["centre"] == pytest.approx(pooled.centre, abs=1e-6)
 
 
 def test_mirror_groups_pairs_mirror_images_only():
@@ -341,7 +368,7 @@ def test_fit_ratios_recovers_the_motion_pitch(tmp_path):
 
 
 def test_calibrate_command_fits_ratios_and_the_pitch(tmp_path, capsys):
-    """`facebank calibrate MAP TAKE --bank BANK --pitch --symmetric -o OUT`: the same fit as the library."""
+    """`facebank calibrate MAP TAKE --bank BANK --pitch [--per-side] -o OUT`: the same fit as the library."""
     from facebank.cli import main
     from facebank.formats.maptoml import read_map, write_map
     from facebank.formats.obj import write_obj
@@ -368,6 +395,8 @@ def test_calibrate_command_fits_ratios_and_the_pitch(tmp_path, capsys):
     out = read_map(tmp_path / "out.toml")
     assert out.registration.motion_pitch_deg == pytest.approx(12.0, abs=0.3)
     assert float(said.group(1)) == pytest.approx(out.registration.motion_pitch_deg, abs=0.05)
-    assert main(args + ["--symmetric", "-o", str(tmp_path / "sym.toml")]) == 0
-    sym = read_map(tmp_path / "sym.toml")
-    assert sym.calibration["symmetric"] is True and sym.registration.motion_pitch_deg == 0.0
+    assert out.calibration["symmetric"] is True  # mirror pairs share a ratio unless told
+    assert main(args + ["--per-side", "-o", str(tmp_path / "own.toml")]) == 0
+    own = read_map(tmp_path / "own.toml")
+    assert own.calibration["symmetric"] is False and own.registration.motion_pitch_deg == 0.0
+    assert "prior centre" in capsys.readouterr().out

@@ -27,9 +27,8 @@ def protocol(ict_dir, animface_dir):
 
 def test_cheeks_calibrated_on_eyebrows(protocol):
     m, s, _ = protocol["CheeksMoCap"]
-    # the issue's target is 1.6 mm; measured 1.614 (the prototype's 1.61): not met yet, guarded here so it
-    # cannot get worse unnoticed (issue 10 stays open on this number)
-    assert m["residual_mm"] <= 1.62
+    # measured 1.596 with the ratio prior centred on the performer's typical ratio (1.614 centred on 1)
+    assert m["residual_mm"] <= 1.6
     assert m["pegged"] <= 0.30
     assert m["eye_brow_mass"] <= 0.7
     assert m["jawOpen_corr"] >= 0.9  # jawOpen follows the chin's drop

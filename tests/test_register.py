@@ -262,7 +262,9 @@ def test_shipped_animface_map_is_reproducible(ict_dir, animface_dir, tmp_path):
     assert set(mmap.names) == set(take.names) and len(mmap.names) == 41
     assert mmap.extra["stabilise"]["markers"] == ["ForeHead_L", "ForeHead_M", "ForeHead_R", "NoseTop"]
     m = dict(zip(mmap.names, ratio_vector(mmap)))
-    assert 0.8 < m["Chin"] < 1.3 and m["Mouth_Up"] > 1.2  # jaw ~1, upper lip moves more than ICT's
+    c = mmap.calibration["centre"]  # the performer's typical ratio (1.15)
+    assert 1.0 < c < 1.3
+    assert 0.8 < m["Chin"] / c < 1.3 and m["Mouth_Up"] / c > 1.2  # the jaw moves like the rest, the upper lip more
 
 
 def test_register_cli_on_the_animface_take(ict_dir, animface_dir, tmp_path):

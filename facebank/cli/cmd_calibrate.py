@@ -30,9 +30,9 @@ def register(sub) -> None:
                    help="density-neutral bandwidth, mm (default 3)")
     p.add_argument("--ratio-bounds", default="0.5,2", metavar="LO,HI", help="bounds of the ratios (default 0.5,2)")
     p.add_argument("--prior-mm", type=float, default=1.0, metavar="MM",
-                   help="pull of the ratios toward 1, millimetres of motion per frame (default 1)")
-    p.add_argument("--symmetric", action="store_true",
-                   help="mirror pairs of markers (across the bank's x = midplane) share one ratio")
+                   help="pull of the ratios toward their centre, millimetres of motion per frame (default 1)")
+    p.add_argument("--per-side", action="store_true",
+                   help="one ratio per marker (default: mirror pairs across the bank's x midplane share one)")
     p.add_argument("--pitch", action="store_true",
                    help="also fit the rotation of the performer's motion about the left-right axis "
                         "([registration] motion_pitch_deg): a closer fit, more weights at their bounds")
@@ -85,11 +85,12 @@ def run(args: argparse.Namespace) -> int:
     takes = [read_take(t) for t in args.takes]
     fit = fit_ratios(bank, mmap, takes, l1=args.l1, rigid=not args.no_rigid, bounds=rb,  # type: ignore[arg-type]
                      prior_mm=args.prior_mm, lowpass_hz=args.lowpass or None, bandwidth_mm=args.bandwidth,
-                     symmetric=args.symmetric, pitch=args.pitch)
+                     symmetric=not args.per_side, pitch=args.pitch)
     m = fit.ratios
     print(f"ratios over {sum(t.n_frames for t in takes)} frames of {len(takes)} take(s): "
           f"{m.min():.2f}..{m.max():.2f}, median {float(sorted(m)[len(m) // 2]):.2f}; "
-          f"{len(fit.history)} alternations ({'converged' if fit.converged else 'iteration limit'})")
+          f"{len(fit.history)} alternations ({'converged' if fit.converged else 'iteration limit'}); "
+          f"prior centre {fit.centre:.3f} (the typical ratio of the markers the takes move)")
     if args.pitch:
         print(f"motion pitch {fit.pitch_deg:+.1f} deg about the model's left-right axis")
     for n, v in sorted(zip(fit.names, m), key=lambda x: -abs(x[1] - 1))[:8]:
