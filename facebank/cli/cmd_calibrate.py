@@ -93,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
           f"prior centre {fit.centre:.3f} (the typical ratio of the markers the takes move)")
     if args.pitch:
         print(f"motion pitch {fit.pitch_deg:+.1f} deg about the model's left-right axis")
-    for n, v in sorted(zip(fit.names, m), key=lambda x: -abs(x[1] - 1))[:8]:
+    print("furthest from the centre:")
+    for n, v in sorted(zip(fit.names, m), key=lambda x: -abs(x[1] - fit.centre))[:8]:
         print(f"  {n:<18} {v:.3f}")
     out = write_map(args.out, fit.marker_map, header=(
         f"made by: facebank calibrate {args.map} {' '.join(args.takes)}\n"
