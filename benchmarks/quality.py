@@ -27,7 +27,7 @@ its density neutral started from frame 0 against from the registered rest face (
 
 The floor lines: the same design (binding, ratios, rigid columns) with no L1 term and no upper bounds,
 per frame. No solve knob (beta, bounds, smoothness, low-pass) can take the residual below it: measured
-1.558 mm (Cheeks) and 1.156 mm (Eyebrows), so the knobs only trade pegging against residual above that
+1.547 mm (Cheeks) and 1.149 mm (Eyebrows), so the knobs only trade pegging against residual above that
 wall; only a better design (binding, ratios) or bank moves it.
 """
 
