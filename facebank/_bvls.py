@@ -121,11 +121,31 @@ def _chol(H, idx, f, L, dinv):
         L[j, j] = d
         inv = 1.0 / d
         dinv[j] = inv
-        for i in range(j + 1, f):
+        # the rows below, four at a time: each load of row j serves four sums held in registers (one
+        # row at a time was 1.35x slower for 18-40 variables)
+        i = j + 1
+        while i + 4 <= f:
+            t0 = H[idx[i], jj]
+            t1 = H[idx[i + 1], jj]
+            t2 = H[idx[i + 2], jj]
+            t3 = H[idx[i + 3], jj]
+            for k in range(j):
+                v = L[j, k]
+                t0 -= L[i, k] * v
+                t1 -= L[i + 1, k] * v
+                t2 -= L[i + 2, k] * v
+                t3 -= L[i + 3, k] * v
+            L[i, j] = t0 * inv
+            L[i + 1, j] = t1 * inv
+            L[i + 2, j] = t2 * inv
+            L[i + 3, j] = t3 * inv
+            i += 4
+        while i < f:
             t = H[idx[i], jj]
             for k in range(j):
                 t -= L[i, k] * L[j, k]
             L[i, j] = t * inv
+            i += 1
     return True
 
 
@@ -244,8 +264,8 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
             Wc[j, a] = s * da
     if c0 < q or q != qo:
         misc[5] = -1
-        # rows c0.. of the Schur complement's factor, bordered (row by row); its entries from the cache,
-        # each pair computed once per S1 (the set F2 changes within a frame)
+        # rows c0.. of the Schur complement's factor; its entries from the cache, each pair computed once
+        # per S1 (the set F2 changes within a frame)
         ver = float(misc[6] + 1)
         for c in range(c0, q):
             jc = f2[c]
@@ -260,18 +280,43 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
                     Cv[jc, jd] = ver
                     Cv[jd, jc] = ver
                 L22[c, d] = Cs[jc, jd]
-            for d in range(c):
+        # then factored column by column as ``_chol``: a column's entries in the rows below are independent
+        # dots, four at a time; the chain runs through the diagonal only (bordered row by row, each row's
+        # forward substitution was one chain of dependent dots, 1.4x slower)
+        for d in range(q):
+            if d >= c0:
+                s = L22[d, d]
+                for k in range(d):
+                    s -= L22[d, k] * L22[d, k]
+                jd = f2[d]
+                if not (s > _PIV * H[jd, jd]) or not (s > 0.0):
+                    return False
+                L22[d, d] = np.sqrt(s)
+                d22[d] = 1.0 / L22[d, d]
+            dd = d22[d]
+            c = max(c0, d + 1)
+            while c + 4 <= q:
+                s0 = L22[c, d]
+                s1 = L22[c + 1, d]
+                s2 = L22[c + 2, d]
+                s3 = L22[c + 3, d]
+                for k in range(d):
+                    v = L22[d, k]
+                    s0 -= L22[c, k] * v
+                    s1 -= L22[c + 1, k] * v
+                    s2 -= L22[c + 2, k] * v
+                    s3 -= L22[c + 3, k] * v
+                L22[c, d] = s0 * dd
+                L22[c + 1, d] = s1 * dd
+                L22[c + 2, d] = s2 * dd
+                L22[c + 3, d] = s3 * dd
+                c += 4
+            while c < q:
                 s2 = L22[c, d]
                 for k in range(d):
                     s2 -= L22[c, k] * L22[d, k]
-                L22[c, d] = s2 * d22[d]
-            s = L22[c, c]
-            for k in range(c):
-                s -= L22[c, k] * L22[c, k]
-            if not (s > _PIV * H[jc, jc]) or not (s > 0.0):
-                return False
-            L22[c, c] = np.sqrt(s)
-            d22[c] = 1.0 / L22[c, c]
+                L22[c, d] = s2 * dd
+                c += 1
         for c in range(q):
             c2[c] = f2[c]
         misc[4] = q
@@ -343,13 +388,37 @@ def _subsolve(H, g, lo, hi, hold, flag, x, t, rhs, Fk, ib, tmp, misc, n, hkey, z
         if v != 0.0:
             for k in range(a):
                 rhs[k] -= v * L11[a, k]
-    # multipliers of the bound variables need (H x)_j: one row dot each
-    for b in range(nb):
+    # multipliers of the bound variables need (H x)_j: row dots, four rows at a time against x (each x
+    # load serves four sums held in registers: one row at a time was 1.7x slower on the real take, with more
+    # bound than free variables)
+    b = 0
+    while b + 4 <= nb:
+        j0 = bl[b]
+        j1 = bl[b + 1]
+        j2 = bl[b + 2]
+        j3 = bl[b + 3]
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
+        for i in range(n):
+            v = x[i]
+            s0 += H[j0, i] * v
+            s1 += H[j1, i] * v
+            s2 += H[j2, i] * v
+            s3 += H[j3, i] * v
+        t[j0] = s0
+        t[j1] = s1
+        t[j2] = s2
+        t[j3] = s3
+        b += 4
+    while b < nb:
         j = bl[b]
         s = 0.0
         for i in range(n):
             s += H[j, i] * x[i]
         t[j] = s
+        b += 1
     return True
 
 
@@ -646,24 +715,26 @@ def _frame(e, out, S, SI, fw, iw, ge):
     misc[7] = 0
 
     # (no branches in these loops: the sum then vectorises; an infinite e_i makes ei - ei NaN, a
-    # missing one is NaN itself)
+    # missing one is NaN itself. The counts are float sums: an integer sum of the tests kept both loops
+    # scalar, 1.4x slower)
     const = 0.0
-    ninf = 0
+    ninf = 0.0
     for i in range(M):
         ei = e[i]
         ok = ei == ei
-        ninf += ok & (ei - ei != 0.0)
+        ninf += 1.0 if ok & (ei - ei != 0.0) else 0.0
         r = rw[i] * (ei - c[i])
         const += r * r if ok else 0.0
-    if ninf:
+    if ninf != 0.0:
         return BADINPUT, 0, 0.0
     const += S[3]
-    nvalid = 0
+    nv = 0.0
     for k in range(m):
         ei = e[rows[k]]
         ok = ei == ei
-        nvalid += ok
+        nv += 1.0 if ok else 0.0
         we[k] = rw[rows[k]] * (ei - c[rows[k]]) if ok else 0.0
+    nvalid = int(nv)
 
     for j in range(nf):
         out[fixed[j]] = fvals[j]
