@@ -13,6 +13,10 @@ tiles form runs of consecutive tiles, split at chunk boundaries and ordered by (
 of shape i in chunk c are ``runs[cs_ptr[c*N + i] : cs_ptr[c*N + i + 1]]``. A run is ``run_len`` components
 (a multiple of 16 except at the end of the frame) from component ``run_start`` of the frame and from
 ``run_off`` in ``data``; ``data * scale[i]`` are the deltas.
+
+Batches (``Rebuilder._tile_layout``) read the same values as float32, regrouped by tile: for tile g, the
+shapes whose runs cover it and their 16 deltas each, contiguous, so the kernel streams one tile's deltas
+and keeps 16 frames' sums of that tile in registers.
 """
 
 from __future__ import annotations
@@ -42,13 +46,12 @@ _PARALLEL_MIN_WORK = 200_000
 # parallel region then waits a whole scheduler slice (ms) for it.
 _EXPLORE = 16
 _EMA = 0.25
-# Batches of at least _GEMM_MIN_FRAMES frames whose weights are mostly non-zero go through one dense BLAS
-# SGEMM on the bank's float32 deltas: register-blocked GEMM does a multiply-add about 4-5x cheaper than
-# the sparse kernel, which wins when few weights are zero. (SGEMM on per-chunk blocks of only the shapes
-# touching each chunk, 49% of the multiply-adds on ICT, measured no faster than the one dense SGEMM.)
-_GEMM_MIN_FRAMES = 64
-_GEMM_ROWS = 256  # frames per SGEMM call (measured: 256 ~ one call; 64 slower)
-_GEMM_ADVANTAGE = 4.0
+# Batches of at least _TILE_MIN_FRAMES frames run the tile kernel (see _rebuild_kernels): blocks of 16
+# frames, one register accumulator per frame, each stored delta tile read once per block. On ICT, 2 cores,
+# all 57 weights non-zero it runs ~40k frames/s against ~6-13k for one dense BLAS SGEMM (the path it replaced:
+# register blocking over frames on the compact deltas, 33% of the dense multiply-adds, won every case).
+_TILE_MIN_FRAMES = 8  # measured on ICT: at 4 frames the sparse kernel is faster on realistic weights
+_TILE_GROUP = 256  # tiles per work item: ~20 deltas x 64 bytes each, 330 KB, stays in L2 (64: slower)
 
 
 def rebuild(bank: Bank, weights) -> np.ndarray:
@@ -110,9 +113,8 @@ class Rebuilder:
         Fraction of the N x V (shape, vertex) deltas stored.
     nbytes : int
         Bytes of the compact deltas and their run tables.
-    last_path : {"serial", "parallel", "gemm"}
-        How the last ``frame`` or ``batch`` ran: the sparse kernel on one thread or on several, or (a
-        batch of at least 64 frames with few zero weights) dense BLAS SGEMM on the float32 deltas.
+    last_path : {"serial", "parallel"}
+        How the last ``frame`` or ``batch`` ran: on one thread or on several.
     """
 
     def __init__(self, bank: Bank, *, tolerance: float | None = None, threads: int | None = None):
@@ -141,7 +143,8 @@ class Rebuilder:
         self.max_error = float(err.max()) if err.size else 0.0
         assert self.max_error <= tol * (1 + 1e-9) + 1e-300, (self.max_error, tol)
         self._stats: dict = {}
-        self._daug = None  # [deltas; neutral] (N+1, 3V) float32 for the dense batch path, on first use
+        self._warm: set = set()  # (key, kernel) pairs run once: their first time is not a sample
+        self._tiles = None  # the batch kernel's float32 tile layout, on first use
         self.last_path = ""
         self.nbytes = int(sum(a.nbytes for a in (self._cs_ptr, self._run_start, self._run_len,
                                                  self._run_off, self._data)))
@@ -172,16 +175,18 @@ class Rebuilder:
             self._run(K.frame_serial, ws, out.reshape(-1))
             self.last_path = "serial"
         else:
-            self._timed("frame", (K.frame_serial, K.frame_parallel), work, ws, out.reshape(-1))
+            self._timed("frame", (K.frame_serial, K.frame_parallel), work, self._args(ws, out.reshape(-1)))
         return out
 
     def batch(self, weights, *, out: np.ndarray | None = None) -> np.ndarray:
         """Positions of T frames.
 
-        Frames whose weights are mostly zero run the sparse kernel (zero weights skipped per frame); a
-        batch of at least 64 frames with few zero weights runs one dense BLAS SGEMM on the bank's own
-        float32 deltas (single-threaded BLAS, frames split over our threads), which is then exact to
-        float32 accumulation. Either way the error stays within ``max_error``.
+        A batch of at least 8 frames runs the tile kernel: blocks of 16 frames, each stored 16-component
+        delta tile read once per block and multiplied into all 16 frames' register accumulators, shapes
+        whose weight is zero in a whole block skipped. It reads the compact deltas (times their scale, as
+        float32: a 6 MB copy on ICT, built on the first such batch), so it agrees with ``frame`` to float32
+        accumulation and stays within ``max_error``. Shorter batches run the sparse per-frame kernel
+        (zero weights skipped per frame).
 
         Parameters
         ----------
@@ -200,17 +205,17 @@ class Rebuilder:
                                 f"got {w.shape}")
         t = w.shape[0]
         out = self._check_out(out, (t, self.n_vertices, 3))
-        work = int(self._shape_comps @ np.count_nonzero(w, axis=0))
-        if t >= _GEMM_MIN_FRAMES and t * self.n_expressions * 3 * self.n_vertices < _GEMM_ADVANTAGE * work:
-            self._batch_gemm(w, out.reshape(t, -1))
-            self.last_path = "gemm"
+        if t >= _TILE_MIN_FRAMES:
+            self._batch_tiles(w, out.reshape(t, -1))
             return out
+        work = int(self._shape_comps @ np.count_nonzero(w, axis=0))
         ws = np.ascontiguousarray((w * self.scale).astype(np.float32))
         if work < _PARALLEL_MIN_WORK or self.threads == 1:
             self._run(K.batch_serial, ws, out.reshape(t, -1), _BLOCK)
             self.last_path = "serial"
         else:
-            self._timed("batch", (K.batch_serial, K.batch_parallel), work, ws, out.reshape(t, -1), _BLOCK)
+            self._timed("batch", (K.batch_serial, K.batch_parallel), work,
+                        self._args(ws, out.reshape(t, -1), _BLOCK))
         return out
 
     def vertices(self, weights, idx) -> np.ndarray:
@@ -247,45 +252,73 @@ class Rebuilder:
                 f"density={self.density:.3f}, max_error={self.max_error:.3g}, nbytes={self.nbytes})")
 
     # -- private ------------------------------------------------------------------------------------
-    def _batch_gemm(self, w, out2):
-        """out2 (T, 3V) = [w 1] (T, N+1) @ [deltas; neutral] (N+1, 3V), by one BLAS SGEMM on the bank's
-        float32 deltas with the neutral as one more row of weight 1: the output is written once (adding
-        the neutral in a second pass read and wrote the whole (T, 3V) output again, which bounded this
-        path: it streams 12 bytes per vertex per frame). The neutral then enters the float32 sum inside
-        the product rather than last; the error stays that of float32 accumulation (tested against
-        ``max_error``)."""
-        from concurrent.futures import ThreadPoolExecutor
+    def _tile_layout(self):
+        """The batch kernel's float32 copy of the compact deltas, tile by tile (built on first use).
 
-        import numba
-        from threadpoolctl import threadpool_limits
+        Tile g is components [16 g, 16 g + 16) of the flat (3V,) frame; the shapes that store it (a run of
+        the compact layout covers it) are ``tile_shape[tile_ptr[g]:tile_ptr[g+1]]`` in increasing order,
+        their deltas ``tile_data[16 j : 16 j + 16]`` = the compact values times their shape's scale (so a
+        batch reads the same deltas as ``frame``: the same ``max_error``), zero past the frame's end.
+        """
+        if self._tiles is not None:
+            return self._tiles
+        from . import _rebuild_kernels as K
 
+        lanes = K.LANES
+        ncomp = 3 * self.n_vertices
+        n_tiles = max(1, -(-ncomp // lanes))
         n = self.n_expressions
-        t = w.shape[0]
-        w32 = np.empty((t, n + 1), np.float32)
-        w32[:, :n] = w
-        w32[:, n] = 1.0
-        if self._daug is None:
-            self._daug = np.ascontiguousarray(np.vstack([self.bank.deltas.reshape(n, -1),
-                                                         self._neutral[None]]), dtype=np.float32)
-        d = self._daug
+        # the shape of every run: cs_ptr is ordered (chunk, shape)
+        run_shape = np.repeat(np.tile(np.arange(n), len(self._cs_ptr) // n if n else 0),
+                              np.diff(self._cs_ptr)).astype(np.int64)
+        t_first = self._run_start // lanes                       # runs start on a tile
+        t_count = -(-self._run_len.astype(np.int64) // lanes)
+        tile = np.repeat(t_first.astype(np.int64), t_count)
+        first = np.cumsum(t_count) - t_count
+        k = np.arange(int(t_count.sum())) - np.repeat(first, t_count)   # tile number within its run
+        tile = tile + k
+        shape = np.repeat(run_shape, t_count)
+        src = np.repeat(self._run_off, t_count) + k * lanes      # first value of the tile in data
+        order = np.lexsort((shape, tile))
+        tile, shape, src = tile[order], shape[order], src[order]
+        vals = np.zeros((len(tile), lanes), np.float32)
+        comp = tile[:, None] * lanes + np.arange(lanes)
+        inside = comp < ncomp
+        idx = src[:, None] + np.arange(lanes)
+        vals[inside] = (self._data[idx[inside]].astype(np.float64)
+                        * np.broadcast_to(self.scale[shape][:, None], idx.shape)[inside])
+        tile_ptr = np.zeros(n_tiles + 1, np.int64)
+        np.cumsum(np.bincount(tile, minlength=n_tiles), out=tile_ptr[1:])
+        neutral = np.zeros(n_tiles * lanes, np.float32)
+        neutral[:ncomp] = self._neutral
+        self._tiles = (tile_ptr, shape.astype(np.int32), vals.reshape(-1), neutral,
+                       np.bincount(shape, minlength=n).astype(np.int64))
+        return self._tiles
 
-        def run(rows):
-            for a in range(rows.start, rows.stop, _GEMM_ROWS):
-                b = min(a + _GEMM_ROWS, rows.stop)
-                np.matmul(w32[a:b], d, out=out2[a:b])
+    def _batch_tiles(self, w, out2):
+        """out2 (T, 3V) by the tile kernel: blocks of FRAMES frames, the shapes zero in a whole block
+        skipped."""
+        from . import _rebuild_kernels as K
 
-        nthreads = max(1, min(self.threads or numba.get_num_threads(), t // 32))
-        # BLAS held to one thread, our threads over the frames: no nested pools, and no multi-threaded
-        # BLAS call that a busy second core can stall
-        with threadpool_limits(limits=1, user_api="blas"):
-            if nthreads == 1:
-                run(range(t))
-            else:
-                cuts = np.linspace(0, t, nthreads + 1).astype(int)
-                with ThreadPoolExecutor(nthreads) as ex:
-                    list(ex.map(run, [range(cuts[k], cuts[k + 1]) for k in range(nthreads)]))
+        tile_ptr, tile_shape, tile_data, neutral, shape_tiles = self._tile_layout()
+        t, n = w.shape
+        nf = K.FRAMES
+        nb = -(-t // nf)
+        wp = np.zeros((nb * nf, n), np.float32)
+        wp[:t] = w
+        wp = wp.reshape(nb, nf, n)
+        active = (wp != 0).any(axis=1)
+        wb = np.ascontiguousarray(wp.transpose(0, 2, 1)).reshape(nb, n * nf)
+        work = int(shape_tiles @ active.sum(axis=0)) * nf * K.LANES
+        args = (wb, active.view(np.uint8), tile_ptr, tile_shape, tile_data, neutral, out2.reshape(-1), t,
+                out2.shape[1], _TILE_GROUP)
+        if work < _PARALLEL_MIN_WORK or self.threads == 1:
+            self._run_args(K.tiles_serial, args)
+            self.last_path = "serial"
+        else:
+            self._timed("tiles", (K.tiles_serial, K.tiles_parallel), work, args)
 
-    def _timed(self, key, kernels, work, *args):
+    def _timed(self, key, kernels, work, args):
         """Run the serial or the parallel kernel, whichever has been faster per unit of work lately."""
         import time
 
@@ -298,16 +331,27 @@ class Rebuilder:
             if st[2] % _EXPLORE == 0:
                 pick = 1 - pick
         t0 = time.perf_counter()
-        self._run(kernels[pick], *args)
+        self._run_args(kernels[pick], args)
         sec = (time.perf_counter() - t0) / work
-        # a faster sample is taken at once (the first call of each kernel pays for loading it and for
-        # starting threads); a slower one moves the estimate by _EMA only (one preempted call)
+        if (key, pick) not in self._warm:
+            # the first call of each kernel pays for compiling or loading it and for starting threads
+            # (~1 s against ~30 ms for a 1000-frame batch): not a sample, or the EMA below would keep a
+            # batch on the other kernel for many calls
+            self._warm.add((key, pick))
+            self.last_path = ("serial", "parallel")[pick]
+            return
+        # a faster sample is taken at once; a slower one moves the estimate by _EMA only (one preempted call)
         st[pick] = sec if st[pick] is None or sec < st[pick] else (1 - _EMA) * st[pick] + _EMA * sec
         self.last_path = ("serial", "parallel")[pick]
 
     def _run(self, kern, ws, out_flat, *extra):
-        args = (ws, self._neutral, self.chunk, self.n_vertices, self._cs_ptr, self._run_start,
+        self._run_args(kern, self._args(ws, out_flat, *extra))
+
+    def _args(self, ws, out_flat, *extra):
+        return (ws, self._neutral, self.chunk, self.n_vertices, self._cs_ptr, self._run_start,
                 self._run_len, self._run_off, self._data, out_flat) + extra
+
+    def _run_args(self, kern, args):
         if self.threads is None:
             kern(*args)
             return

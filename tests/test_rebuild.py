@@ -248,6 +248,8 @@ def test_ict_full_head(ict_bank):
     w[3] = rng.uniform(0, 1, b.n_expressions)     # everything at once
     ref = exact(b, w)
     assert np.abs(r.batch(w) - ref).max() <= r.max_error + 1e-5
+    wt = np.concatenate([np.repeat(w, 5, axis=0), w[:1]])   # 21 frames: the tile kernel
+    assert np.abs(r.batch(wt) - exact(b, wt)).max() <= r.max_error + 1e-5
     for k in range(4):
         assert np.abs(r.frame(w[k]) - ref[k]).max() <= r.max_error + 1e-5
     idx = np.arange(0, b.n_vertices, 997)
@@ -275,42 +277,79 @@ def test_adaptive_threading_tries_both_kernels_and_agrees(bank, monkeypatch):
 
 
 @pytest.mark.parametrize("threads", [1, None])
-def test_dense_gemm_batch_path(bank, monkeypatch, threads):
+@pytest.mark.parametrize("t", [8, 16, 37])
+def test_tile_batch_path(bank, monkeypatch, threads, t):
+    # T a multiple of the 16-frame block or not; 3V = 2100 is not a multiple of the 16-component tile
     import facebank.rebuild as R
 
+    assert (3 * bank.n_vertices) % 16 != 0
     r = Rebuilder(bank, threads=threads)
-    rng = np.random.default_rng(13)
-    w = rng.uniform(-1, 1, (R._GEMM_MIN_FRAMES + 5, bank.n_expressions))
-    monkeypatch.setattr(R, "_GEMM_ADVANTAGE", np.inf)    # force the GEMM path
-    got = r.batch(w)
-    assert r.last_path == "gemm"
-    np.testing.assert_allclose(got, exact(bank, w), atol=F32, rtol=0)   # dense float32: exact
-    monkeypatch.setattr(R, "_GEMM_ADVANTAGE", 0.0)       # force the sparse kernel
-    ref = r.batch(w)
+    rng = np.random.default_rng(13 + t)
+    w = rng.uniform(-1, 1, (t, bank.n_expressions))
+    w[rng.random(w.shape) < 0.3] = 0.0
+    out = np.full((t, bank.n_vertices, 3), np.nan, np.float32)
+    assert r.batch(w, out=out) is out
     assert r.last_path in ("serial", "parallel")
-    assert np.abs(ref - got).max() <= r.max_error + F32
+    assert np.abs(out - exact(bank, w)).max() <= r.max_error + F32
+    for k in (0, t - 1):                               # the same stored deltas as the frame kernel
+        np.testing.assert_allclose(out[k], r.frame(w[k]), atol=F32, rtol=0)
+    monkeypatch.setattr(R, "_TILE_MIN_FRAMES", 10**9)   # force the sparse batch kernel
+    np.testing.assert_allclose(r.batch(w), out, atol=F32, rtol=0)
 
 
-def test_dense_gemm_folds_the_neutral_in_within_float32_accumulation(monkeypatch):
-    # The GEMM path adds the neutral inside the float32 product (one more row of weight 1) instead of
-    # in a second pass: the error against float64 stays that of a float32 sum of N+1 terms, also far
-    # from the origin (a neutral 100 units away), and the output does not depend on the block size.
+def test_tile_batch_zero_frames_and_zero_blocks():
+    # frames with every weight zero are the neutral exactly; a shape zero over a whole 16-frame block is
+    # skipped there (a garbage shape at weight 0 contributes nothing) and used in the next block
+    b = random_bank(5)
+    d = b.deltas.copy()
+    d[0] = 1e6
+    b = b.with_expressions(b.names, d)
+    r = Rebuilder(b)
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0, 1, (40, b.n_expressions))
+    w[:, 0] = 0.0
+    w[:16, 5] = 0.0                                   # shape 5 off in block 0, on in blocks 1 and 2
+    w[[3, 17, 39]] = 0.0
+    e = r.batch(w)
+    for k in (3, 17, 39):
+        np.testing.assert_array_equal(e[k], b.neutral)
+    assert np.abs(e - exact(b, w)).max() <= r.max_error + F32
+    assert np.abs(r.batch(np.zeros((9, b.n_expressions))) - b.neutral).max() == 0.0
+
+
+@pytest.mark.parametrize("v", [3, 5, 16, 32, 1500])
+def test_tile_batch_frame_lengths(v):
+    # 3V below one tile, exactly whole tiles (v = 16, 32), more than one work item of tiles (v = 1500)
     import facebank.rebuild as R
 
+    assert 3 * 1500 > 16 * R._TILE_GROUP
+    b = random_bank(21, n=5, v=v, sparse=0.3)
+    r = Rebuilder(b)
+    w = np.random.default_rng(v).uniform(0, 1, (19, 5))
+    out = np.full((19, v, 3), np.nan, np.float32)
+    r.batch(w, out=out)
+    assert np.abs(out - exact(b, w)).max() <= r.max_error + F32
+
+
+def test_tile_batch_threads_agree_exactly(bank):
+    w = np.random.default_rng(22).uniform(0, 1, (45, bank.n_expressions))
+    a = Rebuilder(bank, threads=1).batch(w)
+    np.testing.assert_array_equal(Rebuilder(bank, threads=2).batch(w), a)
+    np.testing.assert_array_equal(Rebuilder(bank).batch(w), a)
+
+
+def test_tile_batch_neutral_far_from_origin():
+    # the tile kernel adds the neutral last, after the float32 sum of the deltas: within a float32 sum of
+    # N+1 terms also 100 units away from the origin
     b = random_bank(5, n=12, v=900, sparse=0.3)
     b = Bank(names=b.names, neutral=(b.neutral + 100.0).astype(np.float32), deltas=b.deltas,
              face_sizes=b.face_sizes, face_vertices=b.face_vertices)
-    r = Rebuilder(b)
+    r = Rebuilder(b, tolerance=0)
     rng = np.random.default_rng(2)
-    w = rng.uniform(0, 1, (R._GEMM_MIN_FRAMES * 3 + 7, b.n_expressions))
-    monkeypatch.setattr(R, "_GEMM_ADVANTAGE", np.inf)
+    w = rng.uniform(0, 1, (16 * 3 + 7, b.n_expressions))
     got = r.batch(w)
-    assert r.last_path == "gemm"
     ref = exact(b, w)
     terms = np.abs(b.neutral.astype(np.float64)) + np.tensordot(np.abs(w), np.abs(b.deltas.astype(np.float64)),
                                                                axes=(-1, 0))
     bound = (b.n_expressions + 2) * np.finfo(np.float32).eps * terms   # a float32 sum of N+1 terms, rounded
     assert (np.abs(got - ref) <= bound).all()
-    assert np.abs(got - ref).max() <= r.max_error + 1e-4
-    monkeypatch.setattr(R, "_GEMM_ROWS", 16)
-    np.testing.assert_allclose(r.batch(w), got, rtol=0, atol=float(bound.max()))
