@@ -5,7 +5,9 @@
 Prints median µs per frame, frames/s and the ratio to the dense peer (x > 1: facebank faster; single
 frame: ratio to the faster of the two peer settings) for one frame (realistic sparse weights: 5-20 of 57
 non-zero; and all 57 non-zero) and for a batch of T frames, plus the max error against the float64
-reference. The dense peer runs with one BLAS thread and with the default thread count. The machine is
+reference. The dense peer runs with one BLAS thread and with the default thread count. Batch rows also give
+the tile kernel's multiply-adds a frame, their rate and the output bandwidth (12 bytes a vertex a frame),
+to read against the FMA peak and the memory's write bandwidth. The machine is
 shared: run it twice and read the load average (`uptime`) before trusting a number.
 """
 
@@ -62,10 +64,31 @@ def realistic_weights(rng, t: int, n: int) -> np.ndarray:
     return w
 
 
-def timeit(fn, reps: int, rounds: int = 5) -> tuple[float, float]:
+def mostly(paths) -> str:
+    """The path most of the timed calls took (the Rebuilder tries the other kernel now and then)."""
+    return max(set(paths), key=paths.count) if paths else "?"
+
+
+def tile_multiply_adds(rb, w) -> float:
+    """Multiply-adds a frame the batch tile kernel does on weights w: per block of 16 frames, 16 per stored
+    (shape, 16-component tile) of the shapes non-zero somewhere in the block."""
+    from facebank import _rebuild_kernels as K
+
+    shape_tiles = rb._tile_layout()[4]
+    t = len(w)
+    nb = -(-t // K.FRAMES)
+    wp = np.zeros((nb * K.FRAMES, w.shape[1]))
+    wp[:t] = w
+    active = (wp.reshape(nb, K.FRAMES, -1) != 0).any(axis=1)
+    return float(shape_tiles @ active.sum(axis=0)) * K.FRAMES * K.LANES / t
+
+
+def timeit(fn, reps: int, rounds: int = 5, warm: int = 1) -> tuple[float, float]:
     """Median over rounds of the mean wall seconds per call of `reps` calls, and the least CPU seconds of
-    this thread per call (robust to other work on a shared machine; meaningful for one-thread rows)."""
-    fn()
+    this thread per call (robust to other work on a shared machine; meaningful for one-thread rows), after
+    `warm` calls (the Rebuilder times its serial and parallel kernel on its first calls)."""
+    for _ in range(warm):
+        fn()
     wall, cpu = [], []
     for _ in range(rounds):
         c = time.thread_time()
@@ -134,8 +157,9 @@ def main(argv=None) -> int:
         report("dense float32 GEMV, default BLAS threads", peers[None], peer_best)
         for threads in (1, None):
             r = rb if threads is None else Rebuilder(bank, threads=threads)
-            sec = timeit(lambda: r.frame(w, out=out), reps)
-            report(f"Rebuilder.frame, threads={threads or 'auto'} ({r.last_path})", sec, peer_best)
+            paths = []
+            sec = timeit(lambda: paths.append(r.frame(w, out=out) is not None and r.last_path), reps)
+            report(f"Rebuilder.frame, threads={threads or 'auto'} ({mostly(paths)})", sec, peer_best)
         err = np.abs(rb.frame(w) - exact(w)).max()
         print(f"  max error vs float64 reference: {err:.2e} (bound {rb.max_error:.2e})")
 
@@ -152,8 +176,15 @@ def main(argv=None) -> int:
         report("dense float32 GEMM, default BLAS threads", peer_sec, peer_sec, t_batch)
         for threads in (1, None):
             r = rb if threads is None else Rebuilder(bank, threads=threads)
-            sec = timeit(lambda: r.batch(w, out=bout), 1, rounds=3)
-            report(f"Rebuilder.batch, threads={threads or 'auto'} ({r.last_path})", sec, peer_sec, t_batch)
+            paths = []
+            sec = timeit(lambda: paths.append(r.batch(w, out=bout) is not None and r.last_path), 1, rounds=3,
+                         warm=5)
+            report(f"Rebuilder.batch, threads={threads or 'auto'} ({mostly(paths[5:])})", sec, peer_sec,
+                   t_batch)
+        fma = tile_multiply_adds(rb, w)
+        fps = rows[-1][2]
+        print(f"  tile kernel: {fma / 1e6:.2f} M multiply-adds a frame ({fma / (n * 3 * v):.0%} of dense), "
+              f"{fma * fps / 1e9:.1f} G/s at threads=auto; output {12 * v * fps / 1e9:.1f} GB/s written")
         sample = np.arange(0, t_batch, max(1, t_batch // 20))
         err = np.abs(bout[sample] - exact(w[sample])).max()
         print(f"  max error vs float64 reference (20 frames): {err:.2e} (bound {rb.max_error:.2e})")
