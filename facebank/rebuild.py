@@ -265,11 +265,12 @@ class Rebuilder:
         from . import _rebuild_kernels as K
 
         lanes = K.LANES
+        assert lanes == _TILE                                      # runs start and end on its tiles
         ncomp = 3 * self.n_vertices
         n_tiles = max(1, -(-ncomp // lanes))
         n = self.n_expressions
         # the shape of every run: cs_ptr is ordered (chunk, shape)
-        run_shape = np.repeat(np.tile(np.arange(n), len(self._cs_ptr) // n if n else 0),
+        run_shape = np.repeat(np.tile(np.arange(n), (len(self._cs_ptr) - 1) // n if n else 0),
                               np.diff(self._cs_ptr)).astype(np.int64)
         t_first = self._run_start // lanes                       # runs start on a tile
         t_count = -(-self._run_len.astype(np.int64) // lanes)

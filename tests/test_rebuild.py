@@ -331,6 +331,16 @@ def test_tile_batch_frame_lengths(v):
     assert np.abs(out - exact(b, w)).max() <= r.max_error + F32
 
 
+def test_tile_batch_one_expression():
+    rng = np.random.default_rng(4)
+    b = Bank(names=("a",), neutral=rng.uniform(-1, 1, (1500, 3)).astype(np.float32),
+             deltas=rng.normal(0, 0.3, (1, 1500, 3)).astype(np.float32), face_sizes=np.array([3]),
+             face_vertices=np.array([0, 1, 2]))
+    r = Rebuilder(b)
+    w = rng.uniform(-1, 1, (20, 1))
+    assert np.abs(r.batch(w) - exact(b, w)).max() <= r.max_error + F32
+
+
 def test_tile_batch_threads_agree_exactly(bank):
     w = np.random.default_rng(22).uniform(0, 1, (45, bank.n_expressions))
     a = Rebuilder(bank, threads=1).batch(w)
