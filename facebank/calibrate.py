@@ -404,7 +404,8 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     data's share of its precision, s_k = sum_t |a_k|^2 / (sum_t |a_k|^2 + gamma): one empirical-Bayes
     step. A marker the training takes barely move (the mouth on a brow take, the brows on a cheek take)
     then takes the performer's typical ratio rather than the character's 1. Measured cross-trained on the
-    shared takes (benchmarks/quality.py; c = 1.13 fitted on EyebrowsMoCap, 1.16 on CheeksMoCap): residual
+    shared takes, one ratio per marker (benchmarks/quality.py --per-side; c = 1.13 fitted on EyebrowsMoCap,
+    1.16 on CheeksMoCap; 1.13 and 1.17 with mirror pairs sharing a ratio): residual
     1.614 -> 1.596 mm and frames at a bound 26.8% -> 23.1% (Cheeks), 1.199 -> 1.176 mm and
     24.6% -> 21.1% (Eyebrows). One step only: repeating it feeds the L1 term's pull on the scale back
     into c (measured 1.13 -> 1.23 at the next step), and a centre fitted jointly with the ratios runs
