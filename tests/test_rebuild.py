@@ -111,12 +111,17 @@ def test_zero_weight_shapes_are_skipped(bank, rb):
     assert np.abs(e - exact(bank, w)).max() <= rb.max_error + F32
 
 
-def test_zero_weight_skips_garbage_shape():
-    # a shape with huge deltas must contribute nothing, not 0 * huge with rounding, when its weight is 0
+def _garbage_bank():
+    """A random bank whose shape 0 has huge deltas: it must contribute nothing at weight 0."""
     b = random_bank(5)
     d = b.deltas.copy()
     d[0] = 1e6
-    b = b.with_expressions(b.names, d)
+    return b.with_expressions(b.names, d)
+
+
+def test_zero_weight_skips_garbage_shape():
+    # a shape with huge deltas must contribute nothing, not 0 * huge with rounding, when its weight is 0
+    b = _garbage_bank()
     r = Rebuilder(b)
     w = np.zeros(b.n_expressions)
     w[3] = 0.5
@@ -300,10 +305,7 @@ def test_tile_batch_path(bank, monkeypatch, threads, t):
 def test_tile_batch_zero_frames_and_zero_blocks():
     # frames with every weight zero are the neutral exactly; a shape zero over a whole 16-frame block is
     # skipped there (a garbage shape at weight 0 contributes nothing) and used in the next block
-    b = random_bank(5)
-    d = b.deltas.copy()
-    d[0] = 1e6
-    b = b.with_expressions(b.names, d)
+    b = _garbage_bank()
     r = Rebuilder(b)
     rng = np.random.default_rng(3)
     w = rng.uniform(0, 1, (40, b.n_expressions))
