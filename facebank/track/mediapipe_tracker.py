@@ -212,6 +212,42 @@ class FaceMeshTracker:
         self._mesh.close()
 
 
+class BlendshapePeer:
+    """MediaPipe's Face Landmarker task (``face_landmarker.task``): its own 52 ARKit-style blendshape scores per
+    frame, the product a video user compares facebank with. ``scores(frame_bgr, t)`` -> (52,) float64 in
+    ``names`` order, NaN when it finds no face. VIDEO mode (it tracks between frames, as its apps run it)."""
+
+    def __init__(self, model: str) -> None:
+        from mediapipe.tasks.python import vision
+        from mediapipe.tasks.python.core.base_options import BaseOptions
+
+        if not Path(model).is_file():
+            raise SystemExit(f"facebank track: error: --peer {model}: no such model file (face_landmarker.task)")
+        self._lm = vision.FaceLandmarker.create_from_options(vision.FaceLandmarkerOptions(
+            base_options=BaseOptions(model_asset_path=str(model)), running_mode=vision.RunningMode.VIDEO,
+            num_faces=1, output_face_blendshapes=True))
+        self.names: list[str] = []
+        self._last_ms = -1
+
+    def scores(self, frame_bgr: np.ndarray, t: float) -> np.ndarray:
+        import cv2
+        import mediapipe as mp
+
+        ms = max(int(round(t * 1000)), self._last_ms + 1)  # VIDEO mode needs increasing timestamps
+        self._last_ms = ms
+        img = mp.Image(image_format=mp.ImageFormat.SRGB, data=cv2.cvtColor(frame_bgr, cv2.COLOR_BGR2RGB))
+        res = self._lm.detect_for_video(img, ms)
+        if not res.face_blendshapes:
+            return np.full(len(self.names) or 52, np.nan)
+        cats = res.face_blendshapes[0]
+        if not self.names:
+            self.names = [c.category_name for c in cats]
+        return np.array([c.score for c in cats], dtype=np.float64)
+
+    def close(self) -> None:
+        self._lm.close()
+
+
 def _frames(args):
     """(index, time s, BGR image) from --video, --camera or --image."""
     import cv2
@@ -279,6 +315,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", metavar="MAP.toml", help="marker map with mpNNN markers (default: all 478 landmarks)")
     p.add_argument("--send", metavar="HOST:PORT", help="stream /facebank/frame over OSC to facebank live")
     p.add_argument("--save", metavar="FILE.npz", help="save landmarks (T, 478, 3) pixels, times and image size")
+    p.add_argument("--peer", metavar="MODEL.task",
+                   help="with --save: also run MediaPipe's Face Landmarker task and save its blendshape scores "
+                        "(the peer facebank is compared with)")
+    p.add_argument("--mirror", action="store_true",
+                   help="the source is mirrored (a selfie camera): flip each image before tracking, so the "
+                        "performer's left drives the character's left")
     p.add_argument("--out", metavar="TAKE.csv", help="write the markers (map order, map units, head motion removed) "
                                                    "as a facebank CSV take, for facebank solve, and the head's "
                                                    "rotation beside it as TAKE.head.csv (solve --head)")
@@ -308,7 +350,8 @@ def main(argv=None) -> int:
 
         client = SimpleUDPClient(*_parse_send(args.send))
     tracker = FaceMeshTracker(static=bool(args.image))
-    saved_pts, saved_t = [], []
+    peer = BlendshapePeer(args.peer) if args.peer else None
+    saved_pts, saved_t, saved_peer = [], [], []
     n_found = n_frames = 0
     size = (0, 0)
     t_start = time.perf_counter()
@@ -319,6 +362,8 @@ def main(argv=None) -> int:
             delay = t - (time.perf_counter() - t_start)
             if delay > 0:
                 time.sleep(delay)
+        if args.mirror:
+            img = img[:, ::-1].copy()
         size = img.shape[1], img.shape[0]
         t0 = time.perf_counter()
         pts = tracker.track(img)
@@ -329,6 +374,8 @@ def main(argv=None) -> int:
         if args.save:
             saved_pts.append(pts if pts is not None else np.full((N_LANDMARKS, 3), np.nan))
             saved_t.append(t)
+            if peer is not None:
+                saved_peer.append(peer.scores(img, t))
         if client is not None or args.out:
             # 468 landmarks (no irises): the iris markers stay NaN
             out, rot = to_markers(pts, order_arr, eye_dist, keep_head=args.keep_head, with_head=True)
@@ -347,8 +394,13 @@ def main(argv=None) -> int:
     tracker.close()
     wall = time.perf_counter() - t_start
     if args.save:
+        extra = {}
+        if peer is not None:
+            peer.close()
+            extra = dict(peer_blendshapes=np.array(saved_peer, dtype=np.float64).reshape(len(saved_peer), -1),
+                         peer_names=np.array(peer.names or [f"score{i}" for i in range(52)]))
         np.savez(args.save, landmarks=np.array(saved_pts, dtype=np.float64).reshape(-1, N_LANDMARKS, 3),
-                 times=np.array(saved_t), size=np.array(size))
+                 times=np.array(saved_t), size=np.array(size), mirrored=np.array(bool(args.mirror)), **extra)
     if args.out:
         rate = args.rate if not args.video else (_video_rate(args.video) or args.rate)
         times = np.array([t for t, _, _ in written])
