@@ -41,6 +41,19 @@ class MarkerEntry:
         Importance w of the marker: its rows of the objective are multiplied by w.
     gain : tuple of 3 float
         Per-axis scale applied to the marker's displacement before the solve.
+    minus : tuple of int, or None
+        A *relative* marker: it measures the vector from the mean of these one or two vertices to its
+        ``vertex`` (an eyelid's opening, an iris from the eye's corners), not a position. Its rows are
+        the bank's deltas at ``vertex`` less theirs; rigid motion turns it but does not shift it.
+    span : bool
+        With ``minus``: the marker spans an opening that closes (an eyelid's). Its displacement is read
+        as a share of the performer's opening at the neutral and given the character's: the most any one
+        expression closes it (``FramePipeline``), so a performer's eye shut closes the character's eye
+        whatever the two faces' apertures.
+    only : tuple of str, or None
+        The marker measures only these expressions (names or globs, ``eyeLook*``): its rows of the design
+        are zero for the others. An iris measures the gaze, not the lid that the bank's blink moves over
+        the eye's surface.
     """
 
     name: str
@@ -50,6 +63,9 @@ class MarkerEntry:
     barycentric: tuple[float, float, float] | None = None
     weight: float = 1.0
     gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    minus: tuple[int, ...] | None = None
+    span: bool = False
+    only: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -216,6 +232,9 @@ class MarkerMap:
         ``[calibration]``: what calibration recorded (kept as written; gains live on the markers).
     track : dict
         ``[track]``: what a tracker's map tells the tracker (``eye_corner_distance``, map units).
+    axis_weights : tuple of 3 float
+        ``axis_weights``: each axis's rows of the objective are weighted so (x, y, z), on top of the
+        markers' weights; a monocular tracker's z (its depth guess) gets less than x and y.
     """
 
     markers: tuple[MarkerEntry, ...]
@@ -226,6 +245,7 @@ class MarkerMap:
     registration: Registration | None = field(default=None, compare=False)
     calibration: dict = field(default_factory=dict, compare=False, repr=False)
     track: dict = field(default_factory=dict, compare=False, repr=False)
+    axis_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     def __post_init__(self) -> None:
         # ``extra`` is the tables as read: each is checked and typed here, once; unknown ones are errors
@@ -303,6 +323,8 @@ class MarkerMap:
         out_names = []
         weights = []
         gains = []
+        spans = []
+        onlys: list = []
         ratios = self.ratios
         seen: set[str] = set()
         for m in self.markers:
@@ -310,7 +332,20 @@ class MarkerMap:
             if m.name in seen:
                 raise FacebankError(f"{where}: marker name appears twice")
             seen.add(m.name)
-            if m.vertex is not None:
+            if m.minus is not None:
+                if m.vertex is None or not 1 <= len(m.minus) <= 2:
+                    raise FacebankError(f"{where}: minus goes with vertex and lists one or two vertices, "
+                                        f"got {list(m.minus)}")
+                if any(not 0 <= x < v for x in (m.vertex, *m.minus)):
+                    raise FacebankError(f"{where}: vertex {m.vertex} or minus {list(m.minus)} is out of range "
+                                        f"0..{v - 1}")
+                if len(m.minus) == 1:
+                    t, b = (m.vertex, m.minus[0], m.minus[0]), (1.0, -1.0, 0.0)
+                else:
+                    t, b = (m.vertex, m.minus[0], m.minus[1]), (1.0, -0.5, -0.5)
+            elif m.span:
+                raise FacebankError(f"{where}: span goes with minus (a relative marker)")
+            elif m.vertex is not None:
                 if not 0 <= m.vertex < v:
                     raise FacebankError(f"{where}: vertex {m.vertex} is out of range 0..{v - 1}")
                 t, b = (m.vertex, m.vertex, m.vertex), (1.0, 0.0, 0.0)
@@ -339,6 +374,9 @@ class MarkerMap:
             out_names.append(m.name)
             weights.append(m.weight)
             gains.append(m.gain)
+            spans.append(bool(m.span))
+            onlys.append(tuple(m.only) if m.only else None)
+        rel = np.asarray([abs(sum(b)) < 0.5 for b in bary], dtype=bool)
         return Binding(
             names=tuple(out_names),
             triangles=np.asarray(tri, dtype=np.int32).reshape(-1, 3),
@@ -347,6 +385,10 @@ class MarkerMap:
             gains=np.asarray(gains, dtype=np.float64).reshape(-1, 3),
             source=self.source,
             scales=np.asarray([ratios.get(n, 1.0) for n in out_names], dtype=np.float64),
+            relative=rel if rel.any() else None,
+            axis_weights=np.asarray(self.axis_weights, dtype=np.float64),
+            spans=np.asarray(spans, dtype=bool) if any(spans) else None,
+            only=tuple(onlys) if any(o is not None for o in onlys) else None,
         )
 
 
@@ -369,6 +411,15 @@ class Binding:
         The performer/character motion ratio m_k of each marker (``[calibration] ratios``): the solve
         explains the marker's displacement by m_k times the bank's motion there (``design``); the rebuilt
         face uses the bank as it is. None: all 1.
+    relative : ndarray of shape (K,), bool, or None
+        Relative markers (``MarkerEntry.minus``): ``points`` gives a vector between model points for them
+        (their barycentric coordinates sum to 0), not a position. None: none.
+    spans : ndarray of shape (K,), bool, or None
+        Relative markers that span an opening (``MarkerEntry.span``). None: none.
+    axis_weights : ndarray of shape (3,), or None
+        The map's per-axis row weights (``MarkerMap.axis_weights``). None: all 1.
+    only : tuple (length K) of tuples of str or None, or None
+        Per marker, the expressions (names or globs) it measures (``MarkerEntry.only``). None: all.
     """
 
     names: tuple[str, ...]
@@ -378,6 +429,23 @@ class Binding:
     gains: np.ndarray
     source: str = "<memory>"
     scales: np.ndarray | None = None
+    relative: np.ndarray | None = None
+    spans: np.ndarray | None = None
+    axis_weights: np.ndarray | None = None
+    only: tuple | None = None
+
+    @property
+    def positional(self) -> np.ndarray:
+        """(K,) bool: the markers that stand for a point of the face (not relative ones)."""
+        return np.ones(len(self.names), bool) if self.relative is None else ~self.relative
+
+    def rigid_points(self, positions: np.ndarray) -> np.ndarray:
+        """The bound points for the rigid nuisance columns (``solve.rigid_columns``): (K, 3), or with
+        relative markers (K, 4) homogeneous, the 4th column 1 for a point and 0 for a vector."""
+        p = self.points(positions)
+        if self.relative is None:
+            return p
+        return np.concatenate([p, (~self.relative).astype(np.float64)[:, None]], axis=1)
 
     @property
     def n_markers(self) -> int:
@@ -412,15 +480,33 @@ class Binding:
         a = self.points(bank.deltas)[:, :, :dims]  # (N, K, D)
         if self.scales is not None:
             a = a * self.scales[None, :, None]
+        if self.only is not None:
+            a = a * self.sees(bank.names).T[:, :, None]
         return np.ascontiguousarray(a.reshape(bank.n_expressions, -1).T)
 
+    def sees(self, names) -> np.ndarray:
+        """(K, N) float64: 1 where marker k measures expression n (``MarkerEntry.only``), else 0."""
+        from fnmatch import fnmatchcase
+
+        out = np.ones((self.n_markers, len(names)))
+        for k, pats in enumerate(self.only or ()):
+            if pats is not None:
+                out[k] = [any(fnmatchcase(n, p) for p in pats) for n in names]
+        return out
+
     def row_weights(self, dims: int = 3) -> np.ndarray:
-        """Per-row weights of W, shape (K*D,), marker-major."""
-        return np.repeat(self.weights, dims)
+        """Per-row weights of W, shape (K*D,), marker-major: the marker's weight times its axis's."""
+        rw = np.repeat(self.weights, dims)
+        if self.axis_weights is not None:
+            rw = rw * np.tile(self.axis_weights[:dims], len(self.weights))
+        return rw
 
     def subset(self, names) -> "Binding":
         """Only the named markers, in the given order."""
         idx = [self.names.index(n) for n in names]
         return Binding(tuple(self.names[i] for i in idx), self.triangles[idx], self.barycentric[idx],
                        self.weights[idx], self.gains[idx], self.source,
-                       None if self.scales is None else self.scales[idx])
+                       None if self.scales is None else self.scales[idx],
+                       None if self.relative is None or not self.relative[idx].any() else self.relative[idx],
+                       None if self.spans is None or not self.spans[idx].any() else self.spans[idx],
+                       self.axis_weights, None if self.only is None else tuple(self.only[i] for i in idx))

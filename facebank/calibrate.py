@@ -465,7 +465,7 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     K = len(names)
     A = binding.design(bank, 3)  # (3K, N)
     rw = binding.row_weights(3)
-    pts = binding.points(bank.neutral)
+    pts = binding.rigid_points(bank.neutral)
     # every take's displacements over the full marker list (absent markers: NaN rows)
     Es = []
     for take in takes:

@@ -240,7 +240,7 @@ class _SolveStage:
                 self.rows = [np.arange(binding.n_markers * dims)]
                 self.cols = [np.arange(bank.n_expressions)]
                 designs = [binding.design(bank, dims)]
-                self._points = [binding.points(bank.neutral)]
+                self._points = [binding.rigid_points(bank.neutral)]
             else:
                 sb = regions
                 self.names = sb.bank.names
@@ -253,7 +253,7 @@ class _SolveStage:
                     self.rows.append(sb._rows(binding.names, g, dims))
                     self.cols.append(c)
                     designs.append(bd.design(b, dims))
-                    self._points.append(bd.points(b.neutral))
+                    self._points.append(bd.rigid_points(b.neutral))
         self.rest = np.zeros(len(self.names))
         for s, c in zip(self.solvers, self.cols):
             self.rest[c] = s.rest
@@ -430,7 +430,8 @@ class FramePipeline:
         fit_bank = regions.bank if regions is not None else bank
         self._fit_bank = fit_bank
         self._fit_A = binding.design(fit_bank, dims)  # (K*D, N_solve)
-        self.bound_points = binding.points(face.neutral)  # (K, 3) model units
+        self.bound_points = binding.points(face.neutral)  # (K, 3) model units (vectors for relative markers)
+        self._span_close = _span_closures(bank, binding)
 
     # ---- construction
     @classmethod
@@ -527,7 +528,29 @@ class FramePipeline:
         if self.motion is not None:
             d = d @ self.motion.T
         g = self.binding.gains if gains is None else gains
-        return d * g[:, : self.dims]
+        d = d * g[:, : self.dims]
+        if self._span_close is not None:
+            d = d * self.span_factors(neutral, lin)[:, None]
+        return d
+
+    def span_factors(self, neutral: np.ndarray, linear: np.ndarray | None = None) -> np.ndarray:
+        """(K,) the factor on each marker's displacement that gives a spanning marker (an eyelid's opening,
+        ``MarkerEntry.span``) the character's opening: the most any one expression closes it over the
+        performer's opening at ``neutral`` (its length, model axes), so a performer's opening closed to
+        nothing closes the character's as far as its bank can. 1 for the other markers and where the
+        neutral lacks the marker."""
+        out = np.ones(self.binding.n_markers)
+        if self._span_close is None:
+            return out
+        idx, close = self._span_close
+        n = np.asarray(neutral, dtype=np.float64)[idx]
+        lin = self.linear if linear is None else linear
+        if lin is not None:
+            n = n @ lin.T
+        length = np.linalg.norm(n, axis=-1)
+        ok = np.isfinite(length) & (length > 1e-9) & (close > 0)
+        out[idx[ok]] = close[ok] / length[ok]
+        return out
 
     def solve_rows(self, e: np.ndarray) -> np.ndarray:
         """Real displacements (..., K, D) -> the solver's rows (..., (K + J) * D), virtual markers added."""
@@ -734,6 +757,18 @@ class FramePipeline:
                options: SolveOptions | None = None) -> "FrameStream":
         """A causal, frame-by-frame session on this pipeline (see ``FrameStream``)."""
         return FrameStream(self, neutral=neutral, neutral_frames=neutral_frames, options=options)
+
+
+def _span_closures(bank: Bank, binding: Binding):
+    """(indices, closures) of the binding's spanning markers: for each, the most any one expression of
+    ``bank`` shortens its neutral vector along itself (model units); None when it has none."""
+    if binding.spans is None:
+        return None
+    idx = np.nonzero(binding.spans)[0]
+    b = binding.points(bank.neutral)[idx]                      # (S, 3) the character's openings
+    unit = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    along = np.einsum("nsd,sd->ns", binding.points(bank.deltas)[:, idx], unit)  # (N, S)
+    return idx, np.maximum(-along.min(axis=0), 0.0) if len(along) else np.zeros(len(idx))
 
 
 def _aligned(take: Take, names: Sequence[str], dims: int) -> Take:

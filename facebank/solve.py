@@ -195,12 +195,18 @@ RIGID_COLUMNS = {3: ("rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z"), 2: ("rot_z
 def rigid_columns(points, dims: int) -> np.ndarray:
     """The unscaled nuisance columns R of shape (K*D, 6) for D = 3 or (K*D, 4) for D = 2.
 
-    points : ndarray of shape (K, 3) or (K, D), float64 -- the bound points (positions, model units).
+    points : ndarray of shape (K, 3) or (K, D), float64 -- the bound points (positions, model units);
+        or (K, 4) homogeneous (``Binding.rigid_points``): the 4th column h is 1 for a point and 0 for a
+        relative marker's vector, which turns with the head but does not shift (h scales the centroid
+        and the translations).
     D = 3: a x (x - c) for a = x, y, z (c the centroid of the points; nu in radians), then unit
     translations. D = 2: in-plane rotation (-y, x), uniform scale (x, y) (both about c), translations.
     """
-    P = np.asarray(points, dtype=np.float64)[:, :dims]
-    p = P - P.mean(axis=0)
+    P0 = np.asarray(points, dtype=np.float64)
+    h = P0[:, 3] if P0.shape[1] == 4 else np.ones(len(P0))
+    P = P0[:, :dims]
+    c = (h @ P) / h.sum() if h.sum() > 0 else np.zeros(dims)
+    p = P - h[:, None] * c
     K = len(P)
     if dims == 3:
         R = np.zeros((K, 3, 6))
@@ -209,13 +215,13 @@ def rigid_columns(points, dims: int) -> np.ndarray:
         R[:, 0, 1], R[:, 2, 1] = pz, -px          # e_y x p
         R[:, 0, 2], R[:, 1, 2] = -py, px          # e_z x p
         for d in range(3):
-            R[:, d, 3 + d] = 1.0
+            R[:, d, 3 + d] = h
         return R.reshape(3 * K, 6)
     R = np.zeros((K, 2, 4))
     R[:, 0, 0], R[:, 1, 0] = -p[:, 1], p[:, 0]
     R[:, :, 1] = p
-    R[:, 0, 2] = 1.0
-    R[:, 1, 3] = 1.0
+    R[:, 0, 2] = h
+    R[:, 1, 3] = h
     return R.reshape(2 * K, 4)
 
 
@@ -444,7 +450,7 @@ class Solver:
         hi = bank.hi if hi is None else hi
         rest = np.clip(bank.rest, _vector(lo, bank.n_expressions, "lo", 0.0),
                        _vector(hi, bank.n_expressions, "hi", 1.0))
-        points = binding.points(bank.neutral) if rigid else None
+        points = binding.rigid_points(bank.neutral) if rigid else None
         return cls(binding.design(bank, dims), row_weights=binding.row_weights(dims), lo=lo, hi=hi,
                    rest=rest, names=bank.names, method=method, smoothness=smoothness, l1=l1, rigid=rigid,
                    points=points)

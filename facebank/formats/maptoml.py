@@ -11,7 +11,14 @@ weight = 1.0                 # importance of this marker, optional
 triangle = [10, 11, 12]      # or: face = 345 (a polygon index of the mesh)
 barycentric = [0.2, 0.3, 0.5]
 gain = [1.0, 1.0, 1.0]       # per-axis scale of this marker's displacement, optional
+[markers.lidR]               # a relative marker: the vector from vertex 5678 (or the mean of two) to 1234
+vertex = 1234
+minus = [5678]
+span = true                  # an opening that closes (an eyelid): read as a share of the neutral opening
+only = ["eyeBlink*"]         # the expressions this marker measures (names or globs; default: all)
 ```
+The map may also give ``axis_weights = [1, 1, 0.3]``: the rows of each axis are weighted so (a monocular
+tracker's depth is a guess, weaker than its image-plane x and y).
 Tables other than ``markers`` are kept in ``MarkerMap.extra`` for the stages that read them.
 """
 
@@ -30,7 +37,7 @@ from ..take import UNITS
 
 __all__ = ["read_map", "parse_map", "write_map", "map_to_dict", "read_toml"]
 
-_KEYS = {"vertex", "triangle", "face", "barycentric", "weight", "gain"}
+_KEYS = {"vertex", "triangle", "face", "barycentric", "weight", "gain", "minus", "span", "only"}
 
 
 def read_toml(path: str | os.PathLike) -> dict:
@@ -114,10 +121,27 @@ def parse_map(data: Mapping[str, Any], *, source: str = "<map>", base: str = "ma
             raise FacebankError(f"{where}: triangle needs barycentric = [u, v, w]")
         weight = _num(spec.get("weight", 1.0), where, "weight")
         gain = _vec(spec.get("gain", [1.0, 1.0, 1.0]), 3, where, "gain")
+        minus = None
+        if "minus" in spec:
+            mv = spec["minus"]
+            if not isinstance(mv, list) or not 1 <= len(mv) <= 2:
+                raise FacebankError(f"{where}: minus must be a list of one or two vertex indices, got {mv!r}")
+            minus = _vec(mv, len(mv), where, "minus", integer=True)
+        span = spec.get("span", False)
+        if not isinstance(span, bool):
+            raise FacebankError(f"{where}: span must be true or false, got {span!r}")
+        only = spec.get("only")
+        if only is not None and (not isinstance(only, list) or not only or not all(isinstance(x, str) and x for x in only)):
+            raise FacebankError(f"{where}: only must be a list of expression names or globs, got {only!r}")
         entries.append(MarkerEntry(name=str(name), vertex=vertex, triangle=triangle, face=face,
-                                   barycentric=bary, weight=weight, gain=gain))
-    extra = {k: v for k, v in data.items() if k not in ("units", base)}
-    return MarkerMap(markers=tuple(entries), units=units, source=source, extra=extra)
+                                   barycentric=bary, weight=weight, gain=gain, minus=minus, span=span,
+                                   only=tuple(only) if only else None))
+    aw = data.get("axis_weights", (1.0, 1.0, 1.0))
+    aw = _vec(list(aw) if isinstance(aw, (list, tuple)) else aw, 3, source, "axis_weights")
+    if not all(np.isfinite(x) and x > 0 for x in aw):
+        raise FacebankError(f"{source}: axis_weights must be 3 numbers > 0 (x, y, z), got {list(aw)}")
+    extra = {k: v for k, v in data.items() if k not in ("units", base, "axis_weights")}
+    return MarkerMap(markers=tuple(entries), units=units, source=source, extra=extra, axis_weights=aw)
 
 
 def _fmt(v: Any) -> str:
@@ -145,6 +169,8 @@ def _key(name: str) -> str:
 def map_to_dict(marker_map: MarkerMap) -> dict:
     """The map as plain data (what ``write_map`` writes)."""
     out: dict[str, Any] = {"units": marker_map.units, **marker_map.extra, "markers": {}}
+    if tuple(marker_map.axis_weights) != (1.0, 1.0, 1.0):
+        out["axis_weights"] = [float(x) for x in marker_map.axis_weights]
     for m in marker_map.markers:
         d: dict[str, Any] = {}
         if m.vertex is not None:
@@ -159,6 +185,12 @@ def map_to_dict(marker_map: MarkerMap) -> dict:
             d["weight"] = float(m.weight)
         if tuple(m.gain) != (1.0, 1.0, 1.0):
             d["gain"] = [float(x) for x in m.gain]
+        if m.minus is not None:
+            d["minus"] = list(m.minus)
+        if m.span:
+            d["span"] = True
+        if m.only:
+            d["only"] = list(m.only)
         out["markers"][m.name] = d
     return out
 

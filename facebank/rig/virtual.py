@@ -242,6 +242,10 @@ class VirtualMarkers:
             gains=np.vstack([binding.gains, np.ones((j, 3))]),
             source=binding.source,
             scales=None if binding.scales is None else np.concatenate([binding.scales, np.ones(j)]),
+            relative=None if binding.relative is None else np.concatenate([binding.relative, np.zeros(j, bool)]),
+            spans=None if binding.spans is None else np.concatenate([binding.spans, np.zeros(j, bool)]),
+            axis_weights=binding.axis_weights,
+            only=None if binding.only is None else tuple(binding.only) + (None,) * j,
         )
 
     def augment(self, real: np.ndarray) -> np.ndarray:

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["N_LANDMARKS", "EYE_CORNERS", "RIGID", "TEMPLATE", "image_to_model", "template", "umeyama",
-           "stabilise_landmarks"]
+__all__ = ["N_LANDMARKS", "EYE_CORNERS", "RIGID", "TEMPLATE", "EYES", "CLOSED_APERTURE", "image_to_model",
+           "template", "umeyama", "stabilise_landmarks", "eye_markers", "markers", "marker_names"]
 
 #: landmarks with irises (refine_landmarks=True): 468 face + 2 x 5 iris
 N_LANDMARKS = 478
@@ -40,6 +40,70 @@ EYE_CORNERS = (33, 263)
 RIGID = (33, 133, 362, 263, 168, 6, 197, 195, 5, 4, 1)
 #: MediaPipe's landmarks of a frontal face in the model frame, outer eye corners 1 apart (build_maps.py)
 TEMPLATE = Path(__file__).resolve().parent / "maps" / "mediapipe_template.json"
+
+
+#: the eyes' own measurements, per eye (subject's R = image left on a camera that is not mirrored):
+#: three lid pairs (upper, lower landmark) across the middle of the opening, the iris centre, and the
+#: outer and inner corners. ``eye_markers`` turns them into relative markers for the solve.
+EYES = {"R": {"lids": ((159, 145), (158, 153), (160, 144)), "iris": 468, "corners": (33, 133)},
+        "L": {"lids": ((386, 374), (385, 380), (387, 373)), "iris": 473, "corners": (263, 362)}}
+#: an eye whose lid opening (the mean of its lid pairs) is below this share of its width (corner to
+#: corner) is shut or nearly: MediaPipe's iris landmark then follows the lid, not the eye, and is not
+#: read as gaze. Open eyes measure 0.25-0.45 on the shared clips, shut ones 0.01-0.03.
+CLOSED_APERTURE = 0.12
+
+
+def marker_names(eye: str) -> tuple[str, ...]:
+    """The relative markers ``eye_markers`` makes for one eye ("R" or "L"): lidR1..3, irisR."""
+    return tuple(f"lid{eye}{i + 1}" for i in range(len(EYES[eye]["lids"]))) + (f"iris{eye}",)
+
+
+def eye_markers(points: np.ndarray) -> dict[str, np.ndarray]:
+    """The eyes' measurements from stabilised landmarks (T, 478, 3) (model frame, map units), as relative
+    markers: name -> (T, 3) float64, NaN where not measured.
+
+    ``lid{R,L}{1,2,3}``: upper lid landmark minus lower (the opening; bound with ``span = true``).
+    ``iris{R,L}``: the iris centre's motion in the eye, conjugate: both eyes get the mean of their irises'
+    vectors from their eye's corner midpoint (the two eyes turn together; MediaPipe reads an iris moving
+    toward the nose farther than one moving away, and the mean is the same gaze for both), from the open
+    eye alone when the other is shut (``CLOSED_APERTURE``), NaN when both are (the solve holds the gaze
+    through a blink). Vergence is not measured.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    out: dict[str, np.ndarray] = {}
+    iris, is_open = {}, {}
+    for eye, e in EYES.items():
+        gaps = [p[:, u] - p[:, l] for u, l in e["lids"]]
+        for i, g in enumerate(gaps):
+            out[f"lid{eye}{i + 1}"] = g
+        a, b = p[:, e["corners"][0]], p[:, e["corners"][1]]
+        width = np.linalg.norm((a - b)[:, :2], axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            aperture = np.mean([np.linalg.norm(g[:, :2], axis=1) for g in gaps], axis=0) / width
+        is_open[eye] = aperture >= CLOSED_APERTURE  # False where NaN
+        iris[eye] = p[:, e["iris"]] - (a + b) / 2
+    both = is_open["R"] & is_open["L"]
+    conj = np.where(both[:, None], (iris["R"] + iris["L"]) / 2,
+                    np.where(is_open["R"][:, None], iris["R"], np.where(is_open["L"][:, None], iris["L"], np.nan)))
+    out["irisR"] = conj
+    out["irisL"] = conj.copy()
+    return out
+
+
+def markers(points: np.ndarray, names) -> np.ndarray:
+    """Stabilised landmarks (T, L, 3) -> markers (T, K, 3) for map marker ``names``: ``mpNNN`` is landmark
+    NNN, ``lid*``/``iris*`` the eyes' measurements (``eye_markers``); NaN for landmarks the frames lack."""
+    p = np.asarray(points, dtype=np.float64)
+    out = np.full((len(p), len(names), 3), np.nan)
+    eyes = None
+    for k, n in enumerate(names):
+        if n.startswith("mp") and n[2:].isdigit() and int(n[2:]) < p.shape[1]:
+            out[:, k] = p[:, int(n[2:])]
+        elif n.startswith(("lid", "iris")) and p.shape[1] >= N_LANDMARKS:
+            eyes = eye_markers(p) if eyes is None else eyes
+            if n in eyes:
+                out[:, k] = eyes[n]
+    return out
 
 
 def image_to_model(points: np.ndarray) -> np.ndarray:

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import math
-import re
 import sys
 import time
 import tomllib
@@ -37,7 +36,6 @@ import numpy as np
 __all__ = ["FaceMeshTracker", "TrackResult", "read_track_map", "to_model_frame", "to_markers", "gaze",
            "write_csv_take", "write_head_csv", "main", "N_LANDMARKS", "EYE_CORNERS"]
 
-_NAME = re.compile(r"^mp(\d{3})$")
 
 
 def _load_landmarks():
@@ -69,10 +67,11 @@ class TrackResult:
     height: int
 
 
-def read_track_map(path) -> tuple[list[int], float, str]:
-    """Landmark indices in map order, the eye-corner distance (model units) and the units of a map.
+def read_track_map(path) -> tuple[list[str], float, str]:
+    """The marker names in map order, the eye-corner distance (model units) and the units of a map.
 
-    Map marker names are ``mpNNN`` (NNN the MediaPipe landmark index); other markers are sent as NaN.
+    Map marker names are ``mpNNN`` (NNN the MediaPipe landmark index) or the eyes' measurements
+    (``lidR1``.., ``irisR``, ``landmarks.eye_markers``); other markers are sent as NaN.
     """
     path = Path(path)
     try:
@@ -82,13 +81,9 @@ def read_track_map(path) -> tuple[list[int], float, str]:
     markers = data.get("markers")
     if not isinstance(markers, dict) or not markers:
         raise SystemExit(f"facebank track: error: {path}: no [markers.*] tables")
-    idx = []
-    for name in markers:
-        m = _NAME.match(name)
-        idx.append(int(m.group(1)) if m and int(m.group(1)) < N_LANDMARKS else -1)
     track = data.get("track", {}) if isinstance(data.get("track"), dict) else {}
     dist = float(track.get("eye_corner_distance", 9.0))
-    return idx, dist, str(data.get("units", "cm"))
+    return [str(n) for n in markers], dist, str(data.get("units", "cm"))
 
 
 def to_model_frame(points: np.ndarray, eye_corner_distance: float | None) -> np.ndarray:
@@ -106,31 +101,31 @@ def to_model_frame(points: np.ndarray, eye_corner_distance: float | None) -> np.
     return q
 
 
-def to_markers(points: np.ndarray | None, order: np.ndarray, eye_corner_distance: float, *,
+def to_markers(points: np.ndarray | None, names, eye_corner_distance: float, *,
                keep_head: bool = False, with_head: bool = False):
-    """Pixel landmarks (L, 3) of one frame -> markers (K, 3) in map order (``order``: landmark index per
-    marker, -1 for none), map units; NaN rows for markers the frame lacks (no face: all NaN).
+    """Pixel landmarks (L, 3) of one frame -> markers (K, 3) for the map's marker ``names`` (``mpNNN``
+    landmarks and the eyes' measurements ``lid*``/``iris*``, ``landmarks.markers``), map units; NaN rows for
+    markers the frame lacks (no face: all NaN).
 
     Default: the head's similarity motion removed (``landmarks.stabilise_landmarks`` onto the template at
     ``eye_corner_distance``). ``keep_head``: ``to_model_frame`` (eye corners centred and scaled).
     ``with_head``: returns (markers, R) with R (3, 3) the removed head rotation (template head frame ->
     the model frame; None without a face or with ``keep_head``)."""
-    out = np.full((len(order), 3), np.nan)
+    out = np.full((len(names), 3), np.nan)
     rot = None
     if points is None:
         return (out, rot) if with_head else out
+    full = np.full((N_LANDMARKS, 3), np.nan)
+    full[:len(points)] = points
     if keep_head:
-        model = to_model_frame(points, eye_corner_distance)
+        model = to_model_frame(full, eye_corner_distance)
     else:
-        full = np.full((N_LANDMARKS, 3), np.nan)
-        full[:len(points)] = points
         stab, poses = _lm.stabilise_landmarks(_lm.image_to_model(full)[None], _lm.template(eye_corner_distance))
         model = stab[0]
         sr = poses[0, :3, :3]
         if np.isfinite(sr).all():
             rot = sr / np.cbrt(np.linalg.det(sr))  # s R -> R (det(s R) = s^3)
-    ok = (order >= 0) & (order < len(points))
-    out[ok] = model[order[ok]]
+    out = _lm.markers(model[None], list(names))[0]
     return (out, rot) if with_head else out
 
 
@@ -278,10 +273,6 @@ def _frames(args):
         cap.release()
 
 
-def _map_names(path) -> list[str]:
-    return list(tomllib.loads(Path(path).read_text())["markers"])
-
-
 def _video_rate(path) -> float:
     import cv2
 
@@ -336,12 +327,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.map:
-        order, eye_dist, units = read_track_map(args.map)
-        names = list(_map_names(args.map))
+        names, eye_dist, units = read_track_map(args.map)
     else:
-        order, eye_dist, units = list(range(N_LANDMARKS)), 9.0, "cm"
-        names = [f"mp{i:03d}" for i in order]
-    order_arr = np.array(order)
+        names, eye_dist, units = [f"mp{i:03d}" for i in range(N_LANDMARKS)], 9.0, "cm"
     written = []
     head_out = None
     client = None
@@ -378,7 +366,7 @@ def main(argv=None) -> int:
                 saved_peer.append(peer.scores(img, t))
         if client is not None or args.out:
             # 468 landmarks (no irises): the iris markers stay NaN
-            out, rot = to_markers(pts, order_arr, eye_dist, keep_head=args.keep_head, with_head=True)
+            out, rot = to_markers(pts, names, eye_dist, keep_head=args.keep_head, with_head=True)
             if args.out:
                 written.append((t, out, rot))
         if client is not None:
@@ -412,7 +400,7 @@ def main(argv=None) -> int:
     fps = n_frames / t_track if t_track > 0 else math.nan
     print(f"track: {n_frames} frames, face found in {n_found}; tracking {fps:.1f} frames/s = "
           f"{fps * N_LANDMARKS:,.0f} landmarks/s ({t_track / max(n_frames, 1) * 1e3:.1f} ms a frame, "
-          f"{wall:.2f} s wall)" + (f"; sent {len(order)} markers in {units} to {args.send}" if client else "")
+          f"{wall:.2f} s wall)" + (f"; sent {len(names)} markers in {units} to {args.send}" if client else "")
           + (f"; saved {args.save}" if args.save else "") + (f"; wrote {args.out}" if args.out else "")
           + (f" and its head motion {head_out}" if head_out and Path(head_out).exists() else ""), flush=True)
     return 0 if n_found else 1

@@ -60,15 +60,14 @@ class TrackedTake:
     head_pose: np.ndarray
 
 
-def _order(marker_map: MarkerMap) -> np.ndarray:
-    idx = []
+def _check_names(marker_map: MarkerMap) -> None:
+    eyes = set(_lm.marker_names("R") + _lm.marker_names("L"))
     for n in marker_map.names:
         m = _NAME.match(n)
-        if not m or int(m.group(1)) >= _lm.N_LANDMARKS:
+        if n not in eyes and (not m or int(m.group(1)) >= _lm.N_LANDMARKS):
             raise FacebankError(f"{marker_map.source}: marker {n!r} is not a MediaPipe landmark "
-                                f"(expected mpNNN, NNN < {_lm.N_LANDMARKS})")
-        idx.append(int(m.group(1)))
-    return np.array(idx)
+                                f"(expected mpNNN, NNN < {_lm.N_LANDMARKS}) or an eye measurement "
+                                f"({', '.join(sorted(eyes))})")
 
 
 def landmarks_take(landmarks: np.ndarray, times: np.ndarray | None = None, *, rate: float = 30.0,
@@ -103,8 +102,9 @@ def landmarks_take(landmarks: np.ndarray, times: np.ndarray | None = None, *, ra
     full[:, :lm.shape[1]] = lm
     stab, poses = _lm.stabilise_landmarks(_lm.image_to_model(full), _lm.template(float(eye)), rigid=rigid)
     times = np.arange(len(lm)) / rate if times is None else np.asarray(times, dtype=np.float64)
-    take = Take(names=mmap.names, positions=stab[:, _order(mmap)], rate=rate, units=mmap.units, times=times,
-                source=source)
+    _check_names(mmap)
+    take = Take(names=mmap.names, positions=_lm.markers(stab, mmap.names).astype(np.float32), rate=rate,
+                units=mmap.units, times=times, source=source)
     return TrackedTake(take=take, head_pose=poses)
 
 

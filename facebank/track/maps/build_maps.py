@@ -52,8 +52,7 @@ VIDEO_LANDMARKS = tuple(sorted(set(
     + (1, 2, 4, 5, 6, 19, 45, 48, 64, 94, 97, 98, 115, 168, 195, 197, 220, 275, 278, 294, 326, 327, 344,
        440)                                                                                           # nose
     + (152, 148, 176, 149, 150, 136, 172, 58, 132, 377, 400, 378, 379, 365, 397, 288, 361)         # jaw line
-    + (50, 280, 205, 425, 207, 427, 117, 346, 101, 330, 36, 266)                                    # cheeks
-    + (468, 473))))                                                                                   # irises
+    + (50, 280, 205, 425, 207, 427, 117, 346, 101, 330, 36, 266))))                                 # cheeks
 #: MediaPipe landmark for each of the 68 Multi-PIE landmarks (jaw 0-16, brows, nose, eyes, lips)
 MP_FOR_68 = (127, 234, 132, 58, 172, 150, 149, 148, 152, 377, 378, 379, 397, 288, 361, 454, 356,
              70, 63, 105, 66, 107, 336, 296, 334, 293, 300,
@@ -111,9 +110,32 @@ def fit_landmarks(template: np.ndarray, anchors_mp, anchors_pos: np.ndarray, tru
     return moved + warp(moved)
 
 
-def _write(path: Path, header: str, entries: list[tuple[str, dict]], stable, eye_dist: float) -> Path:
+#: how far the iris centre travels from the eye's middle at a full look (eyeLook* = 1), in eye widths
+#: (corner to corner): an eyeball of ~12 mm radius turned ~35 degrees moves its iris ~7 mm, in an eye
+#: ~30 mm wide. Anatomy, not a fit to the clips.
+GAZE_TRAVEL = 0.23
+#: the iris measurements' weight: a full look moves them the bank's gaze travel (~2 mm on ICT), the
+#: size of a lid landmark's error; weighted up so that one measurement per eye is heard over the L1
+#: prior, which is sized for the map's ~150 landmarks
+IRIS_WEIGHT = 6.0
+#: the eye contour's lid landmarks (not the corners): the lid openings (``lid*``) measure the blink; the
+#: contour keeps a smaller say, for the lids' shape (a squint's lower lid, a wide eye's upper one).
+#: MediaPipe's shut eye meets halfway (its lower lid rises as far as the upper falls), which no bank's
+#: blink does, so at full weight the contour holds every blink at about 0.6
+EYE_CONTOUR = (373, 374, 380, 381, 382, 384, 385, 386, 387, 388, 390, 398, 466, 249,
+               7, 144, 145, 153, 154, 155, 157, 158, 159, 160, 161, 163, 173, 246)
+LID_WEIGHT = 0.3
+#: the video map's weight of the depth rows: MediaPipe's z is its regressor's guess from one image
+DEPTH_WEIGHT = 0.3
+
+
+def _write(path: Path, header: str, entries: list[tuple[str, dict]], stable, eye_dist: float,
+           axis_weights=None) -> Path:
     lines = [f"# {line}" if line else "#" for line in header.splitlines()]
-    lines += ['units = "cm"', "", "[track]", f"eye_corner_distance = {eye_dist:.6f}", ""]
+    lines += ['units = "cm"']
+    if axis_weights is not None:
+        lines += [f"axis_weights = {json.dumps([float(x) for x in axis_weights])}"]
+    lines += ["", "[track]", f"eye_corner_distance = {eye_dist:.6f}", ""]
     if stable:
         lines += ["[stabilise]", "markers = [" + ", ".join(f'"{s}"' for s in stable) + "]", ""]
     for name, e in entries:
@@ -189,12 +211,42 @@ def build_ict_map(template: np.ndarray, ict: Path) -> tuple[Path, Path]:
               "ICT's eyeLook* shapes move, so they drive gaze; the other iris landmarks are not bound.")
     full = _write(HERE / "mediapipe-ict.toml", header, entries, [f"mp{i:03d}" for i in STABLE], eye)
     keep = {f"mp{i:03d}" for i in VIDEO_LANDMARKS}
+    lids = {f"mp{i:03d}" for i in EYE_CONTOUR}
+    video_entries = [(n, {**e, "weight": LID_WEIGHT} if n in lids else e) for n, e in entries if n in keep]
+    video_entries += _eye_entries(bank, dict(entries))
     header = ("MediaPipe face mesh -> ICT-FaceKit's head, the video map: the landmarks on image features only\n"
               "(lips, eyes, brows, nose, jaw line, cheek points, iris centres), bound as in mediapipe-ict.toml.\n"
               "Made by facebank/track/maps/build_maps.py. No [stabilise]: the tracker (and facebank.track.video)\n"
               "sends landmarks with the head's similarity motion removed; solve with facebank.track.video's options.")
-    video = _write(HERE / "mediapipe-ict-video.toml", header, [e for e in entries if e[0] in keep], (), eye)
+    video = _write(HERE / "mediapipe-ict-video.toml", header, video_entries, (), eye,
+                   axis_weights=(1.0, 1.0, DEPTH_WEIGHT))
     return full, video
+
+
+def _eye_entries(bank, entries: dict) -> list[tuple[str, dict]]:
+    """The video map's eye measurements (``landmarks.eye_markers``) bound as relative markers: each lid pair's
+    upper vertex minus its lower one (``span``: the opening closes), each iris vertex minus its eye's two
+    corner vertices, with a gain that gives a full look (``GAZE_TRAVEL`` eye widths of iris travel) the
+    bank's largest gaze motion there."""
+    sys.path.insert(0, str(HERE.parent))
+    from landmarks import EYES
+
+    p = bank.neutral.astype(np.float64)
+    out = []
+    for eye, e in EYES.items():
+        for i, (u, l) in enumerate(e["lids"]):
+            out.append((f"lid{eye}{i + 1}", {"vertex": entries[f"mp{u:03d}"]["vertex"],
+                                              "minus": [entries[f"mp{l:03d}"]["vertex"]], "span": True}))
+        iv = entries[f"mp{e['iris']:03d}"]["vertex"]
+        corners = [entries[f"mp{c:03d}"]["vertex"] for c in e["corners"]]
+        width = float(np.linalg.norm(p[corners[0]] - p[corners[1]]))
+        rel = bank.deltas[:, iv].astype(np.float64) - bank.deltas[:, corners].astype(np.float64).mean(axis=1)
+        looks = [bank.index(f"eyeLook{d}_{eye}") for d in ("In", "Out") if f"eyeLook{d}_{eye}" in bank.names]
+        travel = float(np.abs(rel[looks, 0]).max()) if looks else GAZE_TRAVEL * width
+        g = round(travel / (GAZE_TRAVEL * width), 6)
+        out.append((f"iris{eye}", {"vertex": iv, "minus": corners, "gain": [g, g, g], "weight": IRIS_WEIGHT,
+                                   "only": [f"eyeLook*_{eye}"]}))
+    return out
 
 
 def main(argv=None) -> int:
