@@ -43,6 +43,8 @@ __all__ = ["FramePipeline", "FrameStream", "TakeResult", "FrameResult", "Prepare
 
 #: complete frames whose per-marker median is the live neutral (one packet is never the neutral)
 NEUTRAL_FRAMES = 10
+#: the quantile of a spanning marker's opening over a take that is its open rest (``FramePipeline._open_spans``)
+SPAN_OPEN = 0.75
 #: incomplete frames waited for before frames with half the markers may form the live neutral
 NEUTRAL_WAIT = 30
 #: an expression is flagged in a frame when the present markers see less than this share of its energy
@@ -687,9 +689,27 @@ class FramePipeline:
             from .neutral import estimate_neutral
 
             start = self._registered_rest(solved, stable) if opts.neutral is None else None
-            return estimate_neutral(solved, method="density", frame=frame, bandwidth=opts.neutral_bandwidth,
-                                    bandwidth_units="px" if solved.units == "px" else "mm", start=start)
+            n = estimate_neutral(solved, method="density", frame=frame, bandwidth=opts.neutral_bandwidth,
+                                 bandwidth_units="px" if solved.units == "px" else "mm", start=start)
+            return self._open_spans(solved, n)
         return neutral_pose(solved, frame, allow_missing=True)
+
+    def _open_spans(self, solved: Take, neutral: np.ndarray) -> np.ndarray:
+        """The density neutral with each spanning marker (an eyelid's opening) at its open rest: its
+        direction kept, its length the ``SPAN_OPEN`` quantile of its length over the take. An eye's rest is
+        open; the density peak is the opening the take holds longest, which a take with long squints,
+        frowns or looks down (a third of a clip, on the shared ones) pulls half shut, and every open
+        frame then reads as a wide eye."""
+        if self._span_close is None:
+            return neutral
+        out = np.array(neutral, dtype=np.float64)
+        for k in self._span_close[0]:
+            length = np.linalg.norm(solved.positions[:, k].astype(np.float64), axis=-1)
+            length = length[np.isfinite(length)]
+            n = np.linalg.norm(out[k])
+            if len(length) and np.isfinite(n) and n > 0:
+                out[k] *= float(np.quantile(length, SPAN_OPEN)) / n
+        return out
 
     def _registered_rest(self, solved: Take, stable: Sequence[str] | None) -> np.ndarray | None:
         """The performer's rest face from the registration (``[registration] neutral``, carried back by

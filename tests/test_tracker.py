@@ -123,9 +123,17 @@ def test_landmarks_take_is_head_stabilised_in_map_units():
         lm.append(_pixels(s * ref @ r.T + t / 50))
     tt = landmarks_take(np.array(lm), rate=25.0)
     tk = tt.take
-    assert tk.names == mm.names and tk.units == "cm" and tk.rate == 25.0 and tk.positions.shape == (4, 147, 3)
-    order = [int(n[2:]) for n in mm.names]
-    np.testing.assert_allclose(tk.positions, np.broadcast_to(ref[order] * eye, tk.positions.shape), atol=2e-5)
+    assert tk.names == mm.names and tk.units == "cm" and tk.rate == 25.0 and tk.positions.shape == (4, len(mm.names), 3)
+    lm_cols = [j for j, n in enumerate(mm.names) if n.startswith("mp")]
+    order = [int(mm.names[j][2:]) for j in lm_cols]
+    np.testing.assert_allclose(tk.positions[:, lm_cols], np.broadcast_to(ref[order] * eye, (4, len(order), 3)),
+                               atol=2e-5)
+    # the eyes' measurements: a lid pair's upper landmark minus its lower one, the iris from the corners
+    j = mm.names.index("lidR1")
+    np.testing.assert_allclose(tk.positions[:, j], np.broadcast_to((ref[159] - ref[145]) * eye, (4, 3)), atol=2e-5)
+    iris = (ref[468] - (ref[33] + ref[133]) / 2 + ref[473] - (ref[263] + ref[362]) / 2) / 2 * eye
+    for n in ("irisR", "irisL"):
+        np.testing.assert_allclose(tk.positions[:, mm.names.index(n)], np.broadcast_to(iris, (4, 3)), atol=2e-5)
     np.testing.assert_allclose(tk.times, np.arange(4) / 25.0)
     assert tt.head_pose.shape == (4, 4, 4)
 
@@ -188,15 +196,22 @@ def test_gaze_from_irises():
 @pytest.mark.parametrize("which", ["demo", "ict", "ict-video"])
 def test_shipped_maps_name_landmarks(which):
     mm = read_map(MAPS[which])
-    idx = [int(re.fullmatch(r"mp(\d{3})", n).group(1)) for n in mm.names]
+    eyes = [n for n in mm.names if not n.startswith("mp")]
+    idx = [int(re.fullmatch(r"mp(\d{3})", n).group(1)) for n in mm.names if n.startswith("mp")]
     assert idx == sorted(idx) and idx[0] == 0 and max(idx) < 478
-    assert (468 in idx and 473 in idx) == (which != "demo")  # iris centres drive gaze on ICT
+    assert (468 in idx and 473 in idx) == (which == "ict")  # iris centres drive gaze on the full ICT map
+    assert eyes == ([] if which != "ict-video" else list(landmarks.marker_names("R") + landmarks.marker_names("L")))
     assert mm.extra["track"]["eye_corner_distance"] > 5  # cm: a human-sized face
     if which == "ict-video":
         # image-feature landmarks only, bound like the full map, no second stabilisation
-        assert len(idx) == 147 and "stabilise" not in mm.extra
+        assert len(idx) == 145 and "stabilise" not in mm.extra and mm.axis_weights == (1.0, 1.0, 0.3)
         full = {m.name: m for m in read_map(MAPS["ict"]).markers}
-        assert all(m == full[m.name] for m in mm.markers)
+        # bound like the full map; the eye contour weighted down (the lid openings measure the blink)
+        assert all(m.vertex == full[m.name].vertex for m in mm.markers if m.name.startswith("mp"))
+        by = {m.name: m for m in mm.markers}
+        assert by["mp159"].weight == 0.3 and by["mp061"].weight == full["mp061"].weight
+        assert by["lidR1"].minus == (by["mp145"].vertex,) and by["lidR1"].span
+        assert by["irisL"].minus == (by["mp263"].vertex, by["mp362"].vertex) and by["irisL"].only == ("eyeLook*_L",)
         assert not {10, 151, 109, 338, 123, 352, 187, 411} & set(idx)  # forehead, cheek interior left out
     else:
         assert set(range(468)) <= set(idx)

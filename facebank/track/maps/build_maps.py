@@ -111,9 +111,9 @@ def fit_landmarks(template: np.ndarray, anchors_mp, anchors_pos: np.ndarray, tru
 
 
 #: how far the iris centre travels from the eye's middle at a full look (eyeLook* = 1), in eye widths
-#: (corner to corner): an eyeball of ~12 mm radius turned ~35 degrees moves its iris ~7 mm, in an eye
-#: ~30 mm wide. Anatomy, not a fit to the clips.
-GAZE_TRAVEL = 0.23
+#: (corner to corner): an eyeball of ~12 mm radius turned to its ~45 degree limit moves its iris ~8.5 mm,
+#: in an eye ~30 mm wide. Anatomy, not a fit to the clips.
+GAZE_TRAVEL = 0.28
 #: the iris measurements' weight: a full look moves them the bank's gaze travel (~2 mm on ICT), the
 #: size of a lid landmark's error; weighted up so that one measurement per eye is heard over the L1
 #: prior, which is sized for the map's ~150 landmarks
