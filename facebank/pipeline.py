@@ -444,10 +444,13 @@ class FramePipeline:
         return cls(bank, marker_map, dims=dims, units="cm", options=options, name=bank.source)
 
     @classmethod
-    def from_character(cls, character, *, options: SolveOptions | None = None) -> "FramePipeline":
-        """A character's pipeline: virtual markers, sub-banks, the rig and the file's ``[solve]``/``[filter]``."""
+    def from_character(cls, character, *, options: SolveOptions | None = None,
+                       dims: int | None = None) -> "FramePipeline":
+        """A character's pipeline: virtual markers, sub-banks, the rig and the file's ``[solve]``/``[filter]``.
+
+        ``dims``: 2 solves a 3D character in the image plane (a 2D tracker); None: the file's ``[solve] dims``."""
         mmap = character.marker_map
-        return cls(character.solve_bank(), character.binding(), dims=int(character.solve.dims),
+        return cls(character.solve_bank(), character.binding(), dims=int(character.solve.dims if dims is None else dims),
                    units=mmap.units, registration=mmap.registration, stable=character.stabilise,
                    virtual=character.virtual_markers(), regions=character.sub_banks(), rig=character.rig(),
                    options=options or character.options(), name=character.name)

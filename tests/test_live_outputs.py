@@ -171,3 +171,163 @@ def test_a_marker_session_feeds_live_link_through_the_server():
     assert got[1][ark.index("jawOpen")] == pytest.approx(0.5, abs=1e-4)
     rx.close()
     tx.close()
+
+
+# ---------------------------------------------------------------------------------------------------
+# the head and the eyes as VMC bones, read by python-osc's own UDP server
+
+GAZE_BANK = ("jawOpen", "eyeBlink_L", "eyeLookIn_L", "eyeLookOut_L", "eyeLookUp_L", "eyeLookDown_L",
+             "eyeLookIn_R", "eyeLookOut_R", "eyeLookUp_R", "eyeLookDown_R")
+
+
+class OscCatcher:
+    """python-osc's ThreadingOSCUDPServer on loopback, keeping every VMC message as (address, params)."""
+
+    def __init__(self):
+        import threading
+
+        from pythonosc.dispatcher import Dispatcher
+        from pythonosc.osc_server import ThreadingOSCUDPServer
+
+        self.messages: list = []
+        self.applied = threading.Event()
+        d = Dispatcher()
+        d.map("/VMC/Ext/*", self._on)
+        self.server = ThreadingOSCUDPServer(("127.0.0.1", 0), d)
+        self.address = self.server.server_address
+        self._thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self._thread.start()
+
+    def _on(self, address, *params):
+        self.messages.append((address, list(params)))
+        if address == "/VMC/Ext/Blend/Apply":
+            self.applied.set()
+
+    def frame(self, timeout=10.0) -> list:
+        """The messages up to the next Apply."""
+        assert self.applied.wait(timeout), "no /VMC/Ext/Blend/Apply arrived"
+        self.applied.clear()
+        out = list(self.messages)
+        self.messages.clear()
+        return out
+
+    def close(self):
+        self.server.shutdown()
+        self.server.server_close()
+
+
+@pytest.fixture
+def catcher():
+    c = OscCatcher()
+    yield c
+    c.close()
+
+
+def _unity_quat(axis: str, degrees: float) -> np.ndarray:
+    """Unity's quaternion (x, y, z, w) of a rotation about one of its axes, by its own (left-handed) sign."""
+    h = np.radians(degrees) / 2
+    v = {"x": (1, 0, 0), "y": (0, 1, 0)}[axis]
+    return np.array([*(np.sin(h) * np.array(v)), np.cos(h)])
+
+
+def _unity_forward(q: np.ndarray) -> np.ndarray:
+    """Where Unity's +z (the eye's forward) points after q: Unity's left-handed rotation of a vector equals
+    the right-handed formula on the same components (a quaternion product is handedness-free)."""
+    return Rotation.from_quat(q).apply([0.0, 0.0, 1.0])
+
+
+def test_vmc_quaternion_mirrors_into_unitys_frame():
+    from facebank.live.output import vmc_quaternion
+
+    # the character turns its head to its own left: about +y in the bank frame (+z out of the face -> +x)
+    r = Rotation.from_euler("y", 20, degrees=True).as_matrix()
+    q = vmc_quaternion(r)
+    np.testing.assert_allclose(q, _unity_quat("y", -20), atol=1e-12)
+    # in Unity the avatar's left is -x: its forward turns to -x
+    assert _unity_forward(q)[0] < -0.3
+    for rv in np.random.default_rng(0).normal(size=(20, 3)):  # every branch of the conversion
+        m = Rotation.from_rotvec(rv).as_matrix()
+        mirror = np.diag([-1.0, 1.0, 1.0])
+        want = Rotation.from_matrix(mirror @ m @ mirror).as_quat()
+        want = -want if want[3] < 0 else want
+        np.testing.assert_allclose(vmc_quaternion(m), want, atol=1e-12)
+
+
+def test_gaze_weights_give_the_eye_bones_over_vmc(catcher):
+    """A known gaze solved from markers reaches a python-osc receiver as known LeftEye/RightEye quaternions,
+    the head's rotation as Head, beside every blend shape and before Apply."""
+    from facebank.rig.gaze import DEFAULT_ANGLES
+
+    bank = small_bank(GAZE_BANK, seed=3)
+    from test_live_server import markers_for, small_map
+
+    mmap = small_map(k=24)
+    srv = LiveServer(bank, mmap, listen=("127.0.0.1", 0), neutral_frames=1, vmc=catcher.address, osc=None,
+                     filter="none")
+    assert srv.gaze is not None and len(srv.gaze.driven) == 8
+    w = np.zeros((3, len(GAZE_BANK)))
+    ix = {n: i for i, n in enumerate(GAZE_BANK)}
+    w[1, ix["eyeLookOut_L"]] = 0.5   # both eyes to the character's left: the left eye out, the right eye in
+    w[1, ix["eyeLookIn_R"]] = 0.5
+    w[2, ix["eyeLookUp_L"]] = 0.4    # the left eye alone looks up
+    p = markers_for(bank, mmap, w)
+    head = Rotation.from_euler("y", 20, degrees=True).as_matrix()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    frames = []
+    with srv:
+        from facebank.live.protocol import encode_frame
+
+        for i, h in enumerate([np.eye(3), head, head]):
+            tx.sendto(encode_frame(i, i / 60, p[i], head=h), srv.address)
+            frames.append(catcher.frame())
+    tx.close()
+    horizontal, up, _ = DEFAULT_ANGLES
+    for i, msgs in enumerate(frames):
+        addrs = [a for a, _ in msgs]
+        assert addrs == ["/VMC/Ext/Blend/Val"] * len(GAZE_BANK) + ["/VMC/Ext/Bone/Pos"] * 3 + ["/VMC/Ext/Blend/Apply"]
+        bones = {p[0]: np.array(p[1:]) for a, p in msgs if a == "/VMC/Ext/Bone/Pos"}
+        assert list(bones) == ["Head", "LeftEye", "RightEye"]
+        for b in bones.values():
+            assert b.shape == (7,) and np.all(b[:3] == 0.0)  # positions are not sent
+        if i == 0:
+            for b in bones.values():
+                np.testing.assert_allclose(b[3:], [0, 0, 0, 1], atol=1e-4)
+        if i >= 1:  # the head turned 20 degrees to its left since the neutral: Unity -y
+            np.testing.assert_allclose(bones["Head"][3:], _unity_quat("y", -20), atol=1e-4)
+        if i == 1:
+            turn = _unity_quat("y", -0.5 * horizontal)
+            np.testing.assert_allclose(bones["LeftEye"][3:], turn, atol=1e-4)
+            np.testing.assert_allclose(bones["RightEye"][3:], turn, atol=1e-4)
+            assert _unity_forward(bones["LeftEye"][3:])[0] < -0.2  # Unity -x: the avatar's left
+        if i == 2:
+            np.testing.assert_allclose(bones["LeftEye"][3:], _unity_quat("x", -0.4 * up), atol=1e-4)
+            assert _unity_forward(bones["LeftEye"][3:])[1] > 0.1  # up
+            np.testing.assert_allclose(bones["RightEye"][3:], [0, 0, 0, 1], atol=1e-4)
+        vals = {p[0]: p[1] for a, p in msgs if a == "/VMC/Ext/Blend/Val"}
+        np.testing.assert_allclose([vals[n] for n in GAZE_BANK], w[i], atol=1e-4)
+
+
+def test_vmc_sends_no_bones_it_does_not_know(catcher):
+    """No gaze shapes and no head pose: blend shapes and Apply only."""
+    out = VmcOutput(["jawOpen"], *catcher.address)
+    out.send_frame(np.array([0.3]))
+    msgs = catcher.frame()
+    assert [a for a, _ in msgs] == ["/VMC/Ext/Blend/Val", "/VMC/Ext/Blend/Apply"]
+    out.send_frame(np.array([0.3]), head=np.eye(4))
+    assert [p[0] for a, p in catcher.frame() if a == "/VMC/Ext/Bone/Pos"] == ["Head"]
+    out.close()
+
+
+def test_gaze_angles_and_errors():
+    from facebank.rig.gaze import Gaze
+
+    g = Gaze(["eyeLookInLeft", "eyeLookOut_L", "eyeLookDown_R", "jawOpen"], horizontal=40, down=10)
+    assert g.driven == ("eyeLookInLeft", "eyeLookOutLeft", "eyeLookDownRight")
+    a = g.angles(np.array([1.0, 0.25, 0.5, 1.0]))
+    np.testing.assert_allclose(np.degrees(a), [[-30.0, 0.0], [0.0, -5.0]])  # left: in 40 - out 10; right: down 5
+    r = g.rotations(np.array([0.0, 1.0, 0.0, 0.0]))[0]
+    np.testing.assert_allclose(r @ [0, 0, 1], [np.sin(np.radians(40)), 0, np.cos(np.radians(40))], atol=1e-12)
+    with pytest.raises(FacebankError, match="the up angle must be in"):
+        Gaze(["eyeLookUp_L"], up=0)
+    with pytest.raises(FacebankError, match="expected 4 weights, got 3"):
+        g.angles(np.zeros(3))

@@ -44,7 +44,8 @@ def register(sub) -> None:
     p.add_argument("--record", metavar="FILE.fbrec", help="record the session (crash-safe)")
     p.add_argument("--wav", metavar="FILE", help="a WAV fed into the recording in real time from the start")
     p.add_argument("--mic", action="store_true", help="record the microphone (needs the sounddevice package)")
-    p.add_argument("--2d", dest="two_d", action="store_true", help="markers carry x y only")
+    p.add_argument("--2d", dest="two_d", action="store_true",
+                   help="markers carry x y only (a 3D character is then solved in the image plane)")
     p.add_argument("--units", help="units of the incoming markers (default: the map's units)")
     p.add_argument("--neutral-take", metavar="FILE", help="a take whose first frame is the neutral face "
                    "(default: the median of the first complete frames; /facebank/neutral re-captures)")
@@ -100,6 +101,10 @@ def run(args: argparse.Namespace) -> int:
         if lost:
             print(f"note: --arkit: {len(lost)} shapes have no ARKit name and are not sent over VMC: "
                   f"{', '.join(lost[:8])}{' ...' if len(lost) > 8 else ''} (--arkit-keep sends them by their names)")
+    dims = 2 if args.two_d else (int(character.solve.dims) if character is not None else 3)
+    if dims == 2 and character is not None and character.stabilise and args.input == "facebank":
+        print(f"note: 2D markers: the character's head stabilisation ({', '.join(character.stabilise)}) needs 3D "
+              "markers and is off", file=sys.stderr)
     neutral = None
     if args.neutral_take:
         from ..formats import read_take
@@ -110,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         absent = [n for n in names if n not in nt.names]
         if absent:
             raise FacebankError(f"--neutral-take {args.neutral_take}: lacks the map's markers {absent[:8]}")
-        neutral = neutral_pose(nt.select(list(names)), 0)[:, : (2 if args.two_d else 3)]
+        neutral = neutral_pose(nt.select(list(names)), 0)[:, :dims]
         if args.units is None and nt.units != "px":
             args.units = nt.units
     arkit_matrix = (read_arkit_mapping(args.arkit_map, (character.rig().bank if character is not None else bank).names)
@@ -154,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
         outputs.append(LiveLinkOutput(out_names, host, port, fps=int(args.rate) if args.rate else 60))
     interactive = sys.stderr.isatty()
     server = LiveServer(bank, mmap, character=character, input=args.input, listen=listen,
-                        dims=2 if args.two_d else 3, units=args.units, vmc=vmc, osc=osc, vmc_names=vmc_names,
+                        dims=dims, units=args.units, vmc=vmc, osc=osc, vmc_names=vmc_names,
                         feed=feed, outputs=outputs, options=options, filter=args.filter, max_gap=args.max_gap, neutral=neutral,
                         neutral_frames=args.neutral_frames, smoothness=args.smooth, arkit_matrix=arkit_matrix, status=not args.quiet,
                         status_interval=0.5 if interactive else 5.0, rate=args.rate, realtime=args.realtime)
@@ -189,7 +194,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"listening: udp://{host}:{port} ({args.input} input, {len(server.marker_names)} markers, "
               f"{len(server.out_names)} expressions)")
         if vmc:
-            print(f"VMC: {vmc[0]}:{vmc[1]} (/VMC/Ext/Blend/Val + /VMC/Ext/Blend/Apply)")
+            bones = ["Head"] + (["LeftEye", "RightEye"] if server.gaze is not None else [])
+            print(f"VMC: {vmc[0]}:{vmc[1]} (/VMC/Ext/Blend/Val, /VMC/Ext/Bone/Pos {', '.join(bones)}, "
+                  "/VMC/Ext/Blend/Apply)")
         if osc:
             print(f"/facebank/weights: {osc[0]}:{osc[1]}")
         if args.livelink_out:

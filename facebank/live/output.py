@@ -5,9 +5,15 @@ prepared bytes (one NumPy scatter) and sends one datagram, so the hot path neith
 allocates per shape.
 
 * VMC (Virtual Motion Capture protocol, default 127.0.0.1:39539): one OSC bundle holding
-  ``/VMC/Ext/Blend/Val s name, f value`` per shape then ``/VMC/Ext/Blend/Apply``, sent as one UDP
+  ``/VMC/Ext/Blend/Val s name, f value`` per shape, ``/VMC/Ext/Bone/Pos s name, f px py pz qx qy qz qw``
+  for the bones ``Head``, ``LeftEye`` and ``RightEye``, then ``/VMC/Ext/Blend/Apply``, sent as one UDP
   datagram (the VMC reference sender bundles the same way). ``bundle=False`` sends each message as its
-  own datagram instead, for receivers that do not read bundles.
+  own datagram instead, for receivers that do not read bundles. Bones are in Unity's frame, as VMC is:
+  left-handed, +y up, +z the avatar's forward, +x its right; a rotation R in facebank's bank frame
+  (right-handed, +y up, +z out of the face, +x the character's left) is mirrored in x, so its quaternion
+  (x, y, z, w) goes out as (x, -y, -z, w) (``vmc_quaternion``). A bone's local rotation is sent, its
+  position as 0 0 0 (facebank does not know the avatar's bone offsets: in EVMC4U turn "Bone Position
+  Synchronize" off, as for iFacialMocap).
 * ``/facebank/confidence i frame, f seen, f residual, s held`` after each frame's weights: the share of
   markers seen, the marker residual (model units) and the expressions held (``;``-separated).
 * ``/facebank/weights i frame, d time, f w_0 ... f w_{N-1}`` (default 127.0.0.1:39541, its own port):
@@ -31,7 +37,11 @@ import numpy as np
 
 from ..errors import FacebankError
 
-__all__ = ["VmcOutput", "WeightsOutput", "LiveLinkOutput", "parse_hostport", "WEIGHTS_PORT"]
+__all__ = ["VmcOutput", "WeightsOutput", "LiveLinkOutput", "parse_hostport", "vmc_quaternion", "WEIGHTS_PORT",
+           "VMC_BONES"]
+
+#: the bones ``VmcOutput.send_frame`` moves, in VMC's (Unity humanoid) names
+VMC_BONES = ("Head", "LeftEye", "RightEye")
 
 
 def parse_hostport(text: str, default_host: str = "127.0.0.1", *, what: str = "address") -> tuple[str, int]:
@@ -78,8 +88,34 @@ class _Udp:
         self._sock.close()
 
 
+def vmc_quaternion(rotation: np.ndarray) -> np.ndarray:
+    """A rotation (3, 3) in facebank's bank frame (right-handed, +y up, +z out of the face, +x the
+    character's left) -> its quaternion (4,) x, y, z, w in Unity's (left-handed, +y up, +z forward,
+    +x the avatar's right), w >= 0: the rotation mirrored in x, M R M with M = diag(-1, 1, 1)."""
+    r = np.asarray(rotation, dtype=np.float64)
+    # Shepperd: from the largest of the four squared components, so no branch divides by ~0
+    tr = r[0, 0] + r[1, 1] + r[2, 2]
+    k = int(np.argmax([tr, r[0, 0], r[1, 1], r[2, 2]]))
+    if k == 0:
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
+        q = (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4
+    elif k == 1:
+        s = 2.0 * math.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
+        q = s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s
+    elif k == 2:
+        s = 2.0 * math.sqrt(max(1.0 - r[0, 0] + r[1, 1] - r[2, 2], 0.0))
+        q = (r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s
+    else:
+        s = 2.0 * math.sqrt(max(1.0 - r[0, 0] - r[1, 1] + r[2, 2], 0.0))
+        q = (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4, (r[1, 0] - r[0, 1]) / s
+    out = np.array([q[0], -q[1], -q[2], q[3]])
+    out /= np.linalg.norm(out)
+    return -out if out[3] < 0 else out
+
+
 class VmcOutput(_Udp):
-    """``/VMC/Ext/Blend/Val`` per shape + ``/VMC/Ext/Blend/Apply`` to ``host:port``.
+    """``/VMC/Ext/Blend/Val`` per shape, ``/VMC/Ext/Bone/Pos`` for the head and eyes, then
+    ``/VMC/Ext/Blend/Apply``, to ``host:port``.
 
     Parameters
     ----------
@@ -90,7 +126,7 @@ class VmcOutput(_Udp):
         mean): a receiver keeps one value per name.
     host, port : where to send (default 127.0.0.1:39539)
     bundle : bool
-        One bundle datagram a frame (default), or one datagram per sent name + 1.
+        One bundle datagram a frame (default), or one datagram per message.
 
     ``names`` (after the merge) holds the names sent, in order.
     """
@@ -108,6 +144,10 @@ class VmcOutput(_Udp):
         addr = _pad(b"/VMC/Ext/Blend/Val") + _pad(b",sf")
         msgs = [addr + _pad(n.encode("utf-8")) + b"\0\0\0\0" for n in self.names]
         apply = _pad(b"/VMC/Ext/Blend/Apply") + _pad(b",")
+        bone = _pad(b"/VMC/Ext/Bone/Pos") + _pad(b",sfffffff")
+        # the bones' messages, 7 big-endian floats at the end of each, written per frame
+        self._bones = [bytearray(bone + _pad(n.encode()) + bytes(28)) for n in VMC_BONES]
+        self._bone_vals = [np.frombuffer(b, dtype=">f4", count=7, offset=len(b) - 28) for b in self._bones]
         if self.bundle:
             parts = [b"#bundle\0" + struct.pack(">Q", 1)]  # timetag 1 = immediately
             offsets = []
@@ -116,9 +156,10 @@ class VmcOutput(_Udp):
                 parts.append(struct.pack(">i", len(m)) + m)
                 offsets.append(pos + 4 + len(m) - 4)
                 pos += 4 + len(m)
-            parts.append(struct.pack(">i", len(apply)) + apply)
             self._packet = bytearray(b"".join(parts))
             self._offsets = np.asarray(offsets, dtype=np.int64)
+            self._apply = struct.pack(">i", len(apply)) + apply
+            self._bone_sizes = [struct.pack(">i", len(b)) for b in self._bones]
         else:
             self._msgs = [bytearray(m) for m in msgs]
             self._apply = apply
@@ -127,16 +168,39 @@ class VmcOutput(_Udp):
         self._vals = np.zeros(len(self.names), dtype=">f4")
 
     def send_weights(self, weights: np.ndarray) -> None:
-        """Send one frame: weights (N,) in the order of the ``names`` given."""
+        """Send one frame of blend shapes only: weights (N,) in the order of the ``names`` given."""
+        self.send_frame(weights)
+
+    def send_frame(self, weights: np.ndarray, head: np.ndarray | None = None,
+                   eyes: np.ndarray | None = None) -> None:
+        """Send one frame: weights (N,) in the order of the ``names`` given; ``head`` the head's rotation
+        (3, 3) or pose (4, 4, its rotation part is sent) and ``eyes`` (2, 3, 3) the left and right eyes'
+        rotations, in facebank's bank frame (see the module docstring); None: that bone is not sent."""
         self._vals[:] = weights if self._merge is None else self._merge @ weights
+        rots = []
+        if head is not None:
+            rots.append((0, np.asarray(head)[:3, :3]))
+        if eyes is not None:
+            rots += [(1, eyes[0]), (2, eyes[1])]
+        for b, r in rots:
+            self._bone_vals[b][3:] = vmc_quaternion(r)
         if self.bundle:
             self._u8[self._idx] = self._vals.view(np.uint8)
-            self.send(self._packet)
+            if not rots:
+                self.send(self._packet + self._apply)
+                return
+            parts = [self._packet]
+            for b, _ in rots:
+                parts += [self._bone_sizes[b], self._bones[b]]
+            parts.append(self._apply)
+            self.send(b"".join(parts))
         else:
             raw = self._vals.tobytes()
             for i, m in enumerate(self._msgs):
                 m[-4:] = raw[4 * i:4 * i + 4]
                 self.send(m)
+            for b, _ in rots:
+                self.send(self._bones[b])
             self.send(self._apply)
 
 

@@ -248,6 +248,8 @@ class _Decoder:
         self.restarts = 0     # sender restarts detected (frame numbers jumped back)
         self._last_frame: int | None = None
         self._last_time = -math.inf
+        #: what was wrong with the first malformed datagram, for the one warning the server gives
+        self.first_malformed: str | None = None
 
     def reset_order(self) -> None:
         """Forget the last frame (a new sender may start from frame 0)."""
@@ -283,10 +285,14 @@ class _Decoder:
             return []
         try:
             return self._decode(data, now)
-        except _Bad:
+        except _Bad as exc:
             self.drops["malformed"] += 1
+            why = str(exc)
         except (struct.error, ValueError, IndexError, OverflowError):
             self.drops["malformed"] += 1
+            why = ""
+        if self.first_malformed is None:
+            self.first_malformed = why or "not valid OSC or the protocol's layout"
         return []
 
     def _decode(self, data, now: float) -> list:  # pragma: no cover - overridden
@@ -321,6 +327,19 @@ class FacebankDecoder(_Decoder):
                     self._frame_tags[b"i" + tt + ct * (n + extra)] = (cd, ts, cs, extra)
         self._n = n
 
+    def _frame_problem(self, tags: bytes) -> str:
+        """Why a ``/facebank/frame`` type-tag string does not fit: the count against K x D (+ 9)."""
+        k, d = len(self.names), self.dims
+        n = len(tags) - 2
+        if tags[:1] != b"i" or len(tags) < 2 or tags[1:2] not in (b"f", b"d") or any(c not in b"fd" for c in tags[2:]):
+            return f"/facebank/frame: type tags {tags.decode('ascii', 'replace')!r}, expected i, f|d, then f or d"
+        other = 5 - d  # the other dimensionality
+        hint = ""
+        if n in (k * other, k * other + 9):
+            hint = f": {k} markers x {other} coordinates, " + ("add --2d" if other == 2 else "leave out --2d")
+        return (f"/facebank/frame: {n} coordinates, expected {k * d} ({k} markers x {d}) or {k * d + 9} "
+                f"with a head rotation{hint}")
+
     def _positions(self, raw: np.ndarray) -> np.ndarray:
         p = raw.astype(np.float64).reshape(-1, self.dims)
         bad = ~(np.abs(p) < _HUGE)  # NaN, inf and absurd values are missing markers
@@ -335,7 +354,7 @@ class FacebankDecoder(_Decoder):
             if addr == b"/facebank/frame":
                 spec = self._frame_tags.get(tags)
                 if spec is None:
-                    raise _Bad
+                    raise _Bad(self._frame_problem(tags))
                 dt, tsize, csize, extra = spec
                 if end - pos != 4 + tsize + (self._n + extra) * csize:
                     raise _Bad

@@ -7,7 +7,7 @@ does the per-frame work once for every face of facebank:
 
     packet -> decoder (protocol) -> units -> FrameStream.step: neutral (median of the first complete
     frames) -> causal filter with prediction -> head stabilisation -> displacements -> solve -> rig
-    -> /facebank/weights + /facebank/confidence, VMC, WebSocket, recording
+    -> /facebank/weights + /facebank/confidence, VMC (blend shapes, head and eye bones), WebSocket, recording
 
 This module keeps only sockets, scheduling and publishing.
 
@@ -35,6 +35,7 @@ from ..bank import Bank
 from ..binding import Binding, MarkerMap
 from ..errors import FacebankError
 from ..pipeline import NEUTRAL_FRAMES
+from ..rig.gaze import Gaze
 from .output import VmcOutput, WeightsOutput
 from .protocol import DROP_REASONS, MAX_PACKET, Control, MarkerFrame, WeightFrame, make_decoder
 
@@ -176,11 +177,14 @@ class LiveServer:
     input : {"facebank", "livelink", "facecap"}
     listen : (host, port)
         Where to listen; 127.0.0.1 unless told otherwise. Port 0 picks a free one (``address``).
-    dims : 2 or 3 (a character's ``[solve] dims`` wins)
+    dims : 2, 3 or None
+        Coordinates per marker in a packet. None: the character's ``[solve] dims`` (3 without one). 2 with a
+        3D character solves its bank in the image plane (x, y rows; no head stabilisation).
     units : str, optional
         Units of the incoming markers (default: the map's units; "px" in 2D is taken as is).
     vmc, osc : (host, port) or None
-        Where VMC blendshapes and ``/facebank/weights`` + ``/facebank/confidence`` go (None: not sent).
+        Where VMC (blend shapes; the head and, from the gaze weights, the eyes as bones: ``gaze``) and
+        ``/facebank/weights`` + ``/facebank/confidence`` go (None: not sent).
     vmc_names : sequence of N str, optional
         Names VMC receives (default: the output names, e.g. ARKit names through ``to_arkit``).
     feed : WeightFeed, optional
@@ -209,7 +213,7 @@ class LiveServer:
     """
 
     def __init__(self, bank: Bank, marker_map: MarkerMap | Binding | None = None, *, character=None,
-                 input: Input = "facebank", listen: tuple[str, int] = ("127.0.0.1", 9000), dims: int = 3,
+                 input: Input = "facebank", listen: tuple[str, int] = ("127.0.0.1", 9000), dims: int | None = None,
                  units: str | None = None, vmc: tuple[str, int] | None = ("127.0.0.1", 39539),
                  osc: tuple[str, int] | None = None, vmc_names: Sequence[str] | None = None,
                  feed=None, feed_hz: float = 60.0, recorder=None, outputs: Sequence = (), options=None,
@@ -220,7 +224,7 @@ class LiveServer:
                  rate: float = 0.0, realtime: bool = False) -> None:
         if input not in ("facebank", "livelink", "facecap"):
             raise FacebankError(f"live: unknown input {input!r}, expected facebank, livelink or facecap")
-        if dims not in (2, 3):
+        if dims is not None and dims not in (2, 3):
             raise FacebankError(f"live: dims must be 2 or 3, got {dims}")
         self.bank = bank
         self.character = character
@@ -231,7 +235,7 @@ class LiveServer:
         if self._markers_mode and marker_map is None and character is None:
             raise FacebankError("live: marker input needs a marker map (--map MAP.toml) or a character")
         self.pipeline = p = _pipeline(bank, marker_map, character, dims)
-        self.dims = dims = p.dims if p is not None else dims
+        self.dims = dims = p.dims if p is not None else (dims or 3)
         self.options = _options(options, character, filter, max_gap, filter_options, smoothness)
         self.rig = p.rig if p is not None else (character.rig() if character is not None else None)
         self.binding = p.binding if p is not None else Binding.from_vertices(np.zeros(0, np.int32))
@@ -284,6 +288,10 @@ class LiveServer:
         self._mv = memoryview(self._buf)
         self.vmc_names = tuple(vmc_names) if vmc_names is not None else self.out_names
         self.vmc = VmcOutput(self.vmc_names, *vmc) if vmc else None
+        gaze = Gaze(self.out_names)
+        #: the eye rotations VMC's LeftEye/RightEye get, from the gaze weights (None: the bank has none)
+        self.gaze = gaze if gaze.driven else None
+        self._linear_q = (None, None)  # (the stream's registration linear, its rotation part)
         self.osc = WeightsOutput(len(self.out_names), *osc) if osc else None
         self.outputs = tuple(outputs)
         self.feed = feed
@@ -311,6 +319,7 @@ class LiveServer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._pending_controls: collections.deque = collections.deque(maxlen=64)
+        self._told_malformed = False
         self._warm_up()
         if self.feed is not None:
             self.feed.set_hello(self.hello())
@@ -459,6 +468,15 @@ class LiveServer:
         if self.status:
             self._tick(self.clock(), final=True)
 
+    def _say(self, text: str) -> None:
+        """One line to the status stream (stderr unless ``status`` is a stream), even when the status is off."""
+        stream = self.status if self.status not in (True, False, None) else sys.stderr
+        try:
+            stream.write(text + "\n")
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+
     def _tick(self, now: float, final: bool = False) -> None:
         t0, n0 = self._rate_mark
         frames = self.decoder.frames
@@ -501,6 +519,10 @@ class LiveServer:
             self._restarts_seen = dec.restarts
             if self.stream is not None:
                 self.stream.reset_filter()
+        if dec.first_malformed is not None and not self._told_malformed:
+            self._told_malformed = True
+            self._say(f"warning: live: dropping malformed packets ({dec.first_malformed}); the status line "
+                      "counts them as malformed")
         if newest is None:
             return
         try:
@@ -561,7 +583,7 @@ class LiveServer:
             if res is not None:
                 self.osc.send_confidence(fr.frame, res.seen, res.residual, res.held)
         if self.vmc is not None:
-            self.vmc.send_weights(w)
+            self.vmc.send_frame(w, self._model_head(head), None if self.gaze is None else self.gaze.rotations(w))
         for out in self.outputs:
             out.send_frame(fr.time, w, head)
         if self.recorder is not None:
@@ -586,6 +608,24 @@ class LiveServer:
                                        "residual": None if math.isnan(res.residual) else res.residual,
                                        "held": list(res.held)}})
 
+    def _model_head(self, head) -> np.ndarray | None:
+        """The head's rotation (3, 3) in the bank's axes: a marker stream's pose is in the take's axes, turned
+        by the rotation Q of the registration's linear map (R' = Q R Q^T); a phone's is in the bank's."""
+        if head is None:
+            return None
+        r = np.asarray(head, dtype=np.float64)[:3, :3]
+        lin = None if self.stream is None else self.stream.linear
+        if lin is None or lin.shape != (3, 3):
+            return r
+        if self._linear_q[0] is not lin:
+            u, _, vt = np.linalg.svd(lin)
+            q = u @ vt
+            if np.linalg.det(q) < 0:  # a mirroring registration: keep the rotation proper
+                q = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+            self._linear_q = (lin, q)
+        q = self._linear_q[1]
+        return q @ r @ q.T
+
     @property
     def weights(self) -> np.ndarray:
         """The last published weights (N_out,), float64."""
@@ -597,10 +637,10 @@ def _pipeline(bank, marker_map, character, dims):
     from ..pipeline import FramePipeline
 
     if character is not None:
-        return FramePipeline.from_character(character)
+        return FramePipeline.from_character(character, dims=dims)
     if marker_map is None:
         return None
-    return FramePipeline.from_map(bank, marker_map, dims=dims)
+    return FramePipeline.from_map(bank, marker_map, dims=dims or 3)
 
 
 def _options(options, character, filter, max_gap, filter_options, smoothness):

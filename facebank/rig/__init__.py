@@ -19,6 +19,7 @@ from ..bank import Bank
 from ..binding import Binding
 from ..errors import FacebankError
 from .accessory import AccessoryBank, Driver, DriverGraph, RigidItem, kabsch
+from .gaze import Gaze
 from .eyelid import Eyelid, EyelidShape, inbetween_weights, opening
 from .split import Plane, side_weights, split_deltas, split_expression, split_expressions, symmetry_plane
 from .subbank import Region, SubBanks, blend_weights
@@ -27,7 +28,7 @@ from .virtual import VirtualMarkers, Zone, falloff
 __all__ = [
     "Rig", "RigOutput",
     "AccessoryBank", "Driver", "DriverGraph", "RigidItem", "kabsch",
-    "Eyelid", "EyelidShape", "inbetween_weights", "opening",
+    "Gaze", "Eyelid", "EyelidShape", "inbetween_weights", "opening",
     "Plane", "side_weights", "split_deltas", "split_expression", "split_expressions", "symmetry_plane",
     "Region", "SubBanks", "blend_weights",
     "VirtualMarkers", "Zone", "falloff",
