@@ -453,3 +453,89 @@ def test_neutral_from_a_tracker_that_never_sees_some_markers(rx):
         tx.sendto(encode_frame(NEUTRAL_WAIT + 1, (NEUTRAL_WAIT + 1) / 60, p1), srv.address)
         rx.weights()
         np.testing.assert_allclose(srv.neutral[15], [1.0, 2.0, 3.0])
+
+
+def _character_3d(tmp_path, bank, mmap, *, stable=()):
+    _write_bank(tmp_path / "face", bank)
+    lines = ['name = "hero"', 'units = "mm"', "[bank]", 'source = "face"', "[solve]", "dims = 3"]
+    if stable:
+        lines += ["[stabilise]", "markers = [" + ", ".join(f'"{m}"' for m in stable) + "]"]
+    for m in mmap.markers:
+        lines += [f"[markers.{m.name}]", f"vertex = {m.vertex}"]
+    path = tmp_path / "hero.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_a_3d_character_solves_2d_packets(tmp_path, rx):
+    """``dims=2`` with a 3D character: x, y packets are solved against its bank in the image plane."""
+    from facebank.character import load_character
+
+    bank, mmap = small_bank(), small_map(k=24)
+    ch = load_character(_character_3d(tmp_path, bank, mmap))
+    srv = LiveServer(ch.solve_bank(), character=ch, listen=("127.0.0.1", 0), neutral_frames=1, vmc=None,
+                     osc=rx.address, filter="none", dims=2)
+    assert srv.dims == 2 and srv.pipeline.dims == 2
+    names = ch.rig().bank.names
+    truth = np.zeros((2, len(names)))
+    truth[1, names.index("jawOpen")] = 0.6
+    truth[1, names.index("mouthSmile_L")] = 0.3
+    order = [bank.names.index(n) for n in names]
+    p = markers_for(bank, mmap, truth[:, np.argsort(order)])  # the OBJ folder's order -> the bank's
+    tx = _sender()
+    with srv:
+        for i in range(2):
+            tx.sendto(encode_frame(i, i / 60, p[i, :, :2]), srv.address)
+            _, _, w = rx.weights()
+    np.testing.assert_allclose(w, truth[1], atol=1e-4)
+    st = srv.stats()
+    assert st.solved == 2 and st.dropped["malformed"] == 0
+    # the character's own dims when none is asked for
+    assert LiveServer(ch.solve_bank(), character=ch, listen=("127.0.0.1", 0), vmc=None, osc=None).dims == 3
+
+
+def test_cli_live_2d_with_a_3d_character_and_malformed_packets_said_once(tmp_path, rx, capsys):
+    """``facebank live CHARACTER --2d`` over real UDP: 2D frames are solved; 3D frames sent to it are
+    malformed, said once with the reason and counted."""
+    from facebank.cli import main
+
+    bank, mmap = small_bank(), small_map(k=24)
+    path = _character_3d(tmp_path, bank, mmap, stable=("m0", "m1", "m2"))
+    port = _free_port()
+    argv = ["live", str(path), "--2d", "--listen", f"127.0.0.1:{port}", "--no-vmc", "--osc",
+            f"{rx.address[0]}:{rx.address[1]}", "--duration", "4", "--quiet", "--neutral-frames", "1",
+            "--filter", "none"]
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault("rc", main(argv)))
+    t.start()
+    w = np.zeros((20, bank.n_expressions))
+    w[:, bank.names.index("jawOpen")] = np.linspace(0, 0.5, 20)
+    p = markers_for(bank, mmap, w)
+    tx = _sender()
+    got, i = {}, 0
+    deadline = time.monotonic() + 120
+    while len(got) < 20 and time.monotonic() < deadline and t.is_alive():
+        tx.sendto(encode_frame(i, i / 60, p[i % 20, :, :2]), ("127.0.0.1", port))
+        rx.sock.settimeout(0.2)
+        try:
+            frame, _, out = rx.weights()
+            got[frame] = out
+            i += 1
+        except TimeoutError:
+            pass  # the server was still loading
+    for j in range(3):  # a 3D sender at a 2D server
+        tx.sendto(encode_frame(100 + j, 10.0 + j, p[0]), ("127.0.0.1", port))
+    t.join(120)
+    assert result.get("rc") == 0 and len(got) == 20
+    from facebank.character import load_character
+
+    face = load_character(path).rig().bank.names
+    jaw = np.array([got[k][face.index("jawOpen")] for k in range(20)])
+    np.testing.assert_allclose(jaw, np.linspace(0, 0.5, 20), atol=1e-4)
+    captured = capsys.readouterr()
+    assert "head stabilisation (m0, m1, m2) needs 3D markers and is off" in captured.err
+    said = [ln for ln in captured.err.splitlines() if "malformed packets" in ln]
+    assert said == ["warning: live: dropping malformed packets (/facebank/frame: 72 coordinates, expected 48 "
+                    "(24 markers x 2) or 57 with a head rotation: 24 markers x 3 coordinates, leave out --2d); "
+                    "the status line counts them as malformed"]
+    assert "malformed 3" in captured.out
