@@ -16,7 +16,7 @@ import numpy as np
 from .bank import Bank
 from .errors import FacebankError
 
-__all__ = ["write_solved_take", "parse_frames", "write_obj_sequence", "write_rig_obj_sequence", "rig_export_parts", "export_take", "write_confidence_csv",
+__all__ = ["write_solved_take", "parse_frames", "write_obj_sequence", "write_rig_obj_sequence", "rig_export_parts", "rig_face_bank", "export_take", "write_confidence_csv",
            "head_pose_in_model", "model_head_pose", "require_formats", "FORMATS"]
 
 Format = Literal["csv", "json", "glb", "gltf", "obj", "fbx", "usd", "usda"]
@@ -186,20 +186,79 @@ def write_rig_obj_sequence(outdir: str | os.PathLike, rig, rig_out, *, frames: S
 
 
 def rig_export_parts(rig, rig_out) -> tuple[list, list]:
-    """What ``formats.gltf.write_gltf`` needs of a rigged take beside the face.
+    """What ``formats.gltf.write_gltf`` (and the FBX and USD writers) need of a rigged take beside the face.
 
     Returns ``accessories`` — (name, bank, weights (T, N_acc)) per accessory bank — and ``rigid`` —
-    (name, mesh as a bank without expressions, transforms (T, 4, 4)) per rigid item with its own mesh.
+    (name, mesh as a bank without expressions, transforms (T, 4, 4)) per rigid item with a mesh: its own
+    (glasses), or the polygons of the face bank's own vertices it moves (ICT-FaceKit's eyeballs), cut out
+    of the face by ``rig_face_bank``, so the item's node moves them as the OBJ frames do.
     """
     accessories = [(acc.name, acc.bank, rig_out.accessories[acc.name]) for acc in rig.graph.accessories]
     rigid = []
     for item in rig.rigid:
-        if item.vertices is None and item.faces is not None:
+        if item.vertices is not None:
+            own = _own_polygons(rig.bank, item)
+            if own is None:
+                continue
+            sizes, local = own
+            uvs = None if rig.bank.uvs is None else rig.bank.uvs[item.vertices]
+            mesh = Bank(names=(), neutral=item.rest, deltas=np.zeros((0, len(item.rest), 3)), face_sizes=sizes,
+                        face_vertices=local, uvs=uvs, source=item.name)
+        elif item.faces is not None:
             faces = np.asarray(item.faces, dtype=np.int32)
             mesh = Bank(names=(), neutral=item.rest, deltas=np.zeros((0, len(item.rest), 3)),
                         face_sizes=np.full(len(faces), 3), face_vertices=faces.ravel(), source=item.name)
-            rigid.append((item.name, mesh, rig_out.transforms[item.name]))
+        else:
+            continue
+        rigid.append((item.name, mesh, rig_out.transforms[item.name]))
     return accessories, rigid
+
+
+def _polygon_membership(bank: Bank, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per polygon of ``bank``: (all corners in ``vertices``, some corner in ``vertices``), bool (F,)."""
+    inside = np.zeros(bank.n_vertices, bool)
+    inside[vertices] = True
+    corner = inside[bank.face_vertices].astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(bank.face_sizes)[:-1]])
+    n_in = np.add.reduceat(corner, starts) if len(starts) else np.zeros(0, np.int64)
+    return n_in == bank.face_sizes, n_in > 0
+
+
+def _own_polygons(bank: Bank, item) -> tuple[np.ndarray, np.ndarray] | None:
+    """The face polygons wholly made of a rigid item's own vertices, as (sizes, corners indexing
+    ``item.vertices``); None when there are none. Polygons that mix item and face vertices stay with the
+    face, with a warning: only the OBJ frames move their item corners."""
+    whole, some = _polygon_membership(bank, item.vertices)
+    mixed = int((some & ~whole).sum())
+    if mixed:
+        import warnings
+
+        warnings.warn(f"rigid item {item.name!r}: {mixed} polygons join its vertices to the face's; in the "
+                      "GLB/FBX/USD they stay with the face (only the OBJ frames move those corners)",
+                      UserWarning, stacklevel=3)
+    if not whole.any():
+        return None
+    local = np.full(bank.n_vertices, -1, np.int64)
+    local[item.vertices] = np.arange(len(item.vertices))
+    keep = np.repeat(whole, bank.face_sizes)
+    return bank.face_sizes[whole], local[bank.face_vertices[keep]].astype(np.int32)
+
+
+def rig_face_bank(rig, bank: Bank) -> Bank:
+    """``bank`` without the polygons its rigid items move (``rig_export_parts`` gives them to the items'
+    nodes); its vertices, their order and the expressions are kept, so weights and targets still line up."""
+    if rig is None or not any(item.vertices is not None for item in rig.rigid):
+        return bank
+    whole = np.zeros(len(bank.face_sizes), bool)
+    for item in rig.rigid:
+        if item.vertices is not None:
+            whole |= _polygon_membership(bank, item.vertices)[0]
+    if not whole.any():
+        return bank
+    import dataclasses
+
+    keep = np.repeat(~whole, bank.face_sizes)
+    return dataclasses.replace(bank, face_sizes=bank.face_sizes[~whole], face_vertices=bank.face_vertices[keep])
 
 
 def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, times: np.ndarray, *,
@@ -303,6 +362,7 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
     from .formats import weights as wf
 
     accessories, rigid = rig_export_parts(rig, rig_out) if rig is not None else ([], [])
+    scene_bank = rig_face_bank(rig, bank)  # the face the GLB, FBX and USD write: its rigid items' polygons cut out
     if "csv" in fmts:
         paths["csv"] = wf.write_weights_csv(out / "weights.csv", bank.names, t, w, arkit=arkit)
         for acc_name, acc_bank, w_acc in accessories:  # teeth, tongue: their own banks, driven by the face
@@ -322,9 +382,9 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
         if kind in fmts and avatar is None:
             from .formats.gltf import write_gltf
 
-            paths[kind] = write_gltf(out / f"{stem or name}.{kind}", bank, weights=w, times=t, head_pose=head_pose,
+            paths[kind] = write_gltf(out / f"{stem or name}.{kind}", scene_bank, weights=w, times=t, head_pose=head_pose,
                                      name=name, units=units, accessories=accessories, rigid=rigid)
-    paths.update(_export_interchange(out, fmts, bank, w, t, head_pose=head_pose, accessories=accessories,
+    paths.update(_export_interchange(out, fmts, scene_bank, w, t, head_pose=head_pose, accessories=accessories,
                                      rigid=rigid, name=name, stem=stem, units=units, avatar=avatar,
                                      avatar_glb=paths.get("glb") if avatar is not None else None,
                                      rig=rig, rig_out=rig_out, head_node=head_node))
@@ -405,9 +465,9 @@ def _export_avatar(out: Path, avatar: Path, bank: Bank, w: np.ndarray, t: np.nda
     names, cols = list(bank.names), [w]
     if rig is not None:
         accessories, rigid = rig_export_parts(rig, rig_out)
-        if rigid:
-            raise FacebankError(f"export: rigid items with their own mesh ({', '.join(r[0] for r in rigid)}) "
-                                f"have no node in the avatar {avatar.name}; export them with an OBJ bank")
+        if rigid:  # the avatar is written as it is: no node to move an item by, nor polygons to cut out
+            raise FacebankError(f"export: rigid items ({', '.join(r[0] for r in rigid)}) have no node in the "
+                                f"avatar {avatar.name}; rig them in the avatar (eye bones) or export an OBJ bank")
         for _, acc_bank, w_acc in accessories:  # accessory banks drive the avatar's targets of their names
             new = [i for i, n in enumerate(acc_bank.names) if n not in names]
             names += [acc_bank.names[i] for i in new]

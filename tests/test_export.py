@@ -230,3 +230,109 @@ def test_model_head_pose_from_retarget_result():
     out = model_head_pose(res, bank)
     np.testing.assert_allclose(out[:, 0, 3], [0.0, 1.0, 2.0], atol=1e-9)  # pure translation passes through
     assert model_head_pose(SimpleNamespace(head_pose=None), bank) is None
+
+
+# ---------------------------------------------------------------------------------------------------
+# rigid items over the bank's own vertices (ICT-FaceKit's eyeballs) move in the GLB and the FBX too
+
+def _eyeball_rig():
+    """A face (a quad) and an eyeball (an octahedron, the bank's own vertices 4..9) that two gaze shapes
+    turn about its centre; the eyeball a rigid item over its own vertices, anchored on them."""
+    from scipy.spatial.transform import Rotation
+
+    from facebank.binding import Binding
+    from facebank.rig import Rig, RigidItem
+
+    c = np.array([0.3, 0.5, 0.2])
+    eye = c + 0.1 * np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1.0]])
+    face = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0.0]])
+    neutral = np.concatenate([face, eye])
+    octa = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]]) + 4
+    deltas = np.zeros((3, 10, 3))
+    deltas[0, :2, 1] = -0.3  # jawOpen: the chin edge drops
+    for k, (axis, deg) in enumerate((("y", 25.0), ("x", -15.0)), start=1):
+        r = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+        deltas[k, 4:] = (eye - c) @ r.T + c - eye
+    bank = Bank(names=("jawOpen", "eyeLookOut_L", "eyeLookUp_L"), neutral=neutral, deltas=deltas,
+                face_sizes=[4] + [3] * 8, face_vertices=np.concatenate([[0, 1, 2, 3], octa.ravel()]),
+                source="<eyeball bank>")
+    vs = np.arange(4, 10, dtype=np.int32)
+    item = RigidItem("eyeL", anchors=vs, rest=bank.neutral[vs].astype(np.float64), vertices=vs)
+    return bank, Rig(bank, Binding.from_vertices([0, 1, 2]), rigid=[item]), vs
+
+
+def _accessor(doc, blob: bytes, i: int) -> np.ndarray:
+    a = doc.accessors[i]
+    assert a.sparse is None
+    v = doc.bufferViews[a.bufferView]
+    width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4}[a.type]
+    dtype = {5126: np.float32, 5123: np.uint16, 5125: np.uint32}[a.componentType]
+    arr = np.frombuffer(blob, dtype=dtype, count=a.count * width, offset=(v.byteOffset or 0) + (a.byteOffset or 0))
+    return arr.reshape(a.count, width) if width > 1 else arr
+
+
+def test_glb_moves_eyeballs_bound_over_the_banks_own_vertices_as_the_obj_frames_do(tmp_path):
+    from pygltflib import GLTF2
+    from scipy.spatial.transform import Rotation
+
+    bank, rig, vs = _eyeball_rig()
+    times = np.arange(4) / 30.0
+    w = np.array([[0, 0, 0], [0.2, 1.0, 0], [0.5, 0.6, 0.8], [0, 0, 1.0]])
+    paths = export_take(tmp_path / "out", bank, w, times, formats=("glb", "obj"), rig=rig, units="cm")
+    doc = GLTF2().load(str(paths["glb"]))
+    blob = doc.binary_blob()
+    nodes = {n.name: i for i, n in enumerate(doc.nodes)}
+    assert doc.nodes[nodes["face"]].children == [nodes["eyeL"]]  # follows the head
+    # the face no longer draws the eyeball: its polygons are the eyeball node's
+    face_idx = _accessor(doc, blob, doc.meshes[doc.nodes[nodes["face"]].mesh].primitives[0].indices)
+    assert not np.isin(face_idx, vs).any() and len(face_idx) == 6
+    eye_prim = doc.meshes[doc.nodes[nodes["eyeL"]].mesh].primitives[0]
+    eye_rest = _accessor(doc, blob, eye_prim.attributes.POSITION) * 100.0  # metres -> the bank's cm
+    np.testing.assert_allclose(eye_rest, bank.neutral[vs], atol=1e-5)
+    assert len(_accessor(doc, blob, eye_prim.indices)) == 24
+    anim = doc.animations[0]
+    track = {}
+    for ch in anim.channels:
+        if ch.target.node == nodes["eyeL"]:
+            track[ch.target.path] = _accessor(doc, blob, anim.samplers[ch.sampler].output)
+    assert set(track) == {"rotation", "translation"}
+    for f in range(len(times)):
+        obj = read_obj(paths["obj"] / f"frame_{f:04d}.obj").vertices[vs]
+        m = Rotation.from_quat(track["rotation"][f]).as_matrix()
+        moved = eye_rest @ m.T + track["translation"][f] * 100.0
+        np.testing.assert_allclose(moved, obj, atol=1e-4)
+    # it does move: frame 1 turns the eye 25 degrees about y
+    angle = np.degrees(Rotation.from_quat(track["rotation"][1]).magnitude())
+    assert angle == pytest.approx(25.0, abs=0.5)
+
+
+def test_fbx_gets_the_eyeball_as_an_animated_child(tmp_path, monkeypatch):
+    """What ``write_fbx`` hands Blender (no Blender here: its runner is replaced by a catcher): the face
+    without the eyeball's polygons and the eyeball as a child object keyed with the OBJ frames' motion."""
+    import facebank.formats.fbx as fbx
+    from facebank.formats.fbx import _TO_BLENDER
+
+    caught = {}
+
+    def catch(path, meta, arrays, timeout):
+        caught.update(meta=meta, arrays=arrays)
+        path.write_bytes(b"")
+        return path
+
+    monkeypatch.setattr(fbx, "blender_command", lambda: ["blender"])
+    monkeypatch.setattr(fbx, "_run_blender", catch)
+    bank, rig, vs = _eyeball_rig()
+    times = np.arange(3) / 30.0
+    w = np.array([[0, 0, 0], [0.2, 1.0, 0], [0.5, 0.6, 0.8]])
+    export_take(tmp_path / "out", bank, w, times, formats=("fbx",), rig=rig, units="cm")
+    objs = caught["meta"]["objects"]
+    assert [(o["name"], o["parent"]) for o in objs] == [("face", -1), ("eyeL", 0)]
+    a = caught["arrays"]
+    assert a["o0_sizes"].tolist() == [4] and not np.isin(a["o0_verts"], vs).any()
+    assert a["o1_sizes"].tolist() == [3] * 8
+    transforms = rig.drive(w).transforms["eyeL"]
+    for f in range(len(times)):
+        # Blender's pose maps Blender points: M_b = B M B^T, so M_b (B p) = B (M p)
+        want = (bank.neutral[vs] @ transforms[f][:3, :3].T + transforms[f][:3, 3]) @ _TO_BLENDER.T
+        got = a["o1_points"].astype(np.float64) @ a["o1_pose"][f][:3, :3].T + a["o1_pose"][f][:3, 3]
+        np.testing.assert_allclose(got, want, atol=1e-5)
