@@ -22,7 +22,8 @@ def register(sub) -> None:
     p.add_argument("--listen", metavar="HOST:PORT", help="UDP address to listen on (default 127.0.0.1:9000; "
                    "livelink: 127.0.0.1:11111)")
     p.add_argument("--vmc", default="127.0.0.1:39539", metavar="HOST:PORT",
-                   help="VMC receiver of /VMC/Ext/Blend/Val (default 127.0.0.1:39539)")
+                   help="VMC receiver of /VMC/Ext/Blend/Val and /VMC/Ext/Bone/Pos (Head, LeftEye, RightEye) "
+                        "(default 127.0.0.1:39539)")
     p.add_argument("--no-vmc", action="store_true", help="send no VMC")
     p.add_argument("--osc", default="127.0.0.1:39541", metavar="HOST:PORT",
                    help="receiver of /facebank/weights, on its own port (default 127.0.0.1:39541)")
@@ -194,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"listening: udp://{host}:{port} ({args.input} input, {len(server.marker_names)} markers, "
               f"{len(server.out_names)} expressions)")
         if vmc:
-            bones = ["Head"] + (["LeftEye", "RightEye"] if server.gaze is not None else [])
+            bones = ["Head (when posed)"] + (["LeftEye", "RightEye"] if server.gaze is not None else [])
             print(f"VMC: {vmc[0]}:{vmc[1]} (/VMC/Ext/Blend/Val, /VMC/Ext/Bone/Pos {', '.join(bones)}, "
                   "/VMC/Ext/Blend/Apply)")
         if osc:
