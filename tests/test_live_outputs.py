@@ -327,6 +327,9 @@ def test_gaze_angles_and_errors():
     np.testing.assert_allclose(np.degrees(a), [[-30.0, 0.0], [0.0, -5.0]])  # left: in 40 - out 10; right: down 5
     r = g.rotations(np.array([0.0, 1.0, 0.0, 0.0]))[0]
     np.testing.assert_allclose(r @ [0, 0, 1], [np.sin(np.radians(40)), 0, np.cos(np.radians(40))], atol=1e-12)
+    for wv in np.random.default_rng(1).uniform(0, 1, (10, 4)):  # the live path's closed form, against the matrix
+        for q, m in zip(g.quaternions(wv), g.rotations(wv)):
+            np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), m, atol=1e-12)
     with pytest.raises(FacebankError, match="the up angle must be in"):
         Gaze(["eyeLookUp_L"], up=0)
     with pytest.raises(FacebankError, match="expected 4 weights, got 3"):

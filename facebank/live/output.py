@@ -92,25 +92,33 @@ def vmc_quaternion(rotation: np.ndarray) -> np.ndarray:
     """A rotation (3, 3) in facebank's bank frame (right-handed, +y up, +z out of the face, +x the
     character's left) -> its quaternion (4,) x, y, z, w in Unity's (left-handed, +y up, +z forward,
     +x the avatar's right), w >= 0: the rotation mirrored in x, M R M with M = diag(-1, 1, 1)."""
-    r = np.asarray(rotation, dtype=np.float64)
-    # Shepperd: from the largest of the four squared components, so no branch divides by ~0
-    tr = r[0, 0] + r[1, 1] + r[2, 2]
-    k = int(np.argmax([tr, r[0, 0], r[1, 1], r[2, 2]]))
+    return _unity(_quaternion(np.asarray(rotation, dtype=np.float64)[:3, :3].tolist()))
+
+
+def _quaternion(r: list) -> tuple[float, float, float, float]:
+    """A rotation as nested lists (3 x 3) -> x, y, z, w (Shepperd: from the largest of the four squared
+    components, so no branch divides by ~0); plain floats: this runs per frame."""
+    tr = r[0][0] + r[1][1] + r[2][2]
+    k = max(range(4), key=(tr, r[0][0], r[1][1], r[2][2]).__getitem__)
     if k == 0:
         s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
-        q = (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4
-    elif k == 1:
-        s = 2.0 * math.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
-        q = s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s
-    elif k == 2:
-        s = 2.0 * math.sqrt(max(1.0 - r[0, 0] + r[1, 1] - r[2, 2], 0.0))
-        q = (r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s
-    else:
-        s = 2.0 * math.sqrt(max(1.0 - r[0, 0] - r[1, 1] + r[2, 2], 0.0))
-        q = (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4, (r[1, 0] - r[0, 1]) / s
-    out = np.array([q[0], -q[1], -q[2], q[3]])
-    out /= np.linalg.norm(out)
-    return -out if out[3] < 0 else out
+        return (r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s, s / 4
+    if k == 1:
+        s = 2.0 * math.sqrt(max(1.0 + r[0][0] - r[1][1] - r[2][2], 0.0))
+        return s / 4, (r[0][1] + r[1][0]) / s, (r[0][2] + r[2][0]) / s, (r[2][1] - r[1][2]) / s
+    if k == 2:
+        s = 2.0 * math.sqrt(max(1.0 - r[0][0] + r[1][1] - r[2][2], 0.0))
+        return (r[0][1] + r[1][0]) / s, s / 4, (r[1][2] + r[2][1]) / s, (r[0][2] - r[2][0]) / s
+    s = 2.0 * math.sqrt(max(1.0 - r[0][0] - r[1][1] + r[2][2], 0.0))
+    return (r[0][2] + r[2][0]) / s, (r[1][2] + r[2][1]) / s, s / 4, (r[1][0] - r[0][1]) / s
+
+
+def _unity(q) -> np.ndarray:
+    """A quaternion x, y, z, w in the bank frame -> Unity's (mirrored in x: x, -y, -z, w), unit, w >= 0."""
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    n = -n if w < 0 else n
+    return np.array([x / n, -y / n, -z / n, w / n])
 
 
 class VmcOutput(_Udp):
@@ -174,16 +182,18 @@ class VmcOutput(_Udp):
     def send_frame(self, weights: np.ndarray, head: np.ndarray | None = None,
                    eyes: np.ndarray | None = None) -> None:
         """Send one frame: weights (N,) in the order of the ``names`` given; ``head`` the head's rotation
-        (3, 3) or pose (4, 4, its rotation part is sent) and ``eyes`` (2, 3, 3) the left and right eyes'
-        rotations, in facebank's bank frame (see the module docstring); None: that bone is not sent."""
+        (3, 3) or pose (4, 4, its rotation part is sent) and ``eyes`` (2, 4) the left and right eyes'
+        quaternions x, y, z, w (``facebank.rig.Gaze.quaternions``), in facebank's bank frame (see the
+        module docstring); None: that bone is not sent."""
         self._vals[:] = weights if self._merge is None else self._merge @ weights
         rots = []
         if head is not None:
-            rots.append((0, np.asarray(head)[:3, :3]))
+            rots.append((0, vmc_quaternion(head)))
         if eyes is not None:
-            rots += [(1, eyes[0]), (2, eyes[1])]
-        for b, r in rots:
-            self._bone_vals[b][3:] = vmc_quaternion(r)
+            e = np.asarray(eyes, dtype=np.float64).tolist()
+            rots += [(1, _unity(e[0])), (2, _unity(e[1]))]
+        for b, q in rots:
+            self._bone_vals[b][3:] = q
         if self.bundle:
             self._u8[self._idx] = self._vals.view(np.uint8)
             if not rots:

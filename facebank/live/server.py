@@ -583,7 +583,7 @@ class LiveServer:
             if res is not None:
                 self.osc.send_confidence(fr.frame, res.seen, res.residual, res.held)
         if self.vmc is not None:
-            self.vmc.send_frame(w, self._model_head(head), None if self.gaze is None else self.gaze.rotations(w))
+            self.vmc.send_frame(w, self._model_head(head), None if self.gaze is None else self.gaze.quaternions(w))
         for out in self.outputs:
             out.send_frame(fr.time, w, head)
         if self.recorder is not None:

@@ -76,6 +76,18 @@ class Gaze:
             raise FacebankError(f"gaze: expected {len(self.names)} weights, got {w.shape[-1]}")
         return (w @ self._coef.T).reshape(w.shape[:-1] + (2, 2))
 
+    def quaternions(self, weights: np.ndarray) -> np.ndarray:
+        """One frame's weights (N,) -> (2, 4) float64: [left, right] unit quaternions x, y, z, w (w >= 0) of
+        ``rotations``, for the live path (closed form, no matrix)."""
+        (yl, pl), (yr, pr) = self.angles(weights).tolist()
+        out = np.empty((2, 4))
+        for i, (yaw, pitch) in enumerate(((yl, pl), (yr, pr))):
+            # q_y(yaw) q_x(-pitch): (cy sx, sy cx, -sy sx, cy cx) with the half angles
+            sy, cy = math.sin(yaw / 2), math.cos(yaw / 2)
+            sx, cx = math.sin(-pitch / 2), math.cos(-pitch / 2)
+            out[i] = cy * sx, sy * cx, -sy * sx, cy * cx
+        return out
+
     def rotations(self, weights: np.ndarray) -> np.ndarray:
         """weights (..., N) -> (..., 2, 3, 3) float64: [left, right] eye rotations R_y(yaw) R_x(-pitch)."""
         a = self.angles(weights)
