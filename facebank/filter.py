@@ -19,7 +19,7 @@ from scipy.ndimage import gaussian_filter1d
 from .errors import FacebankError
 from .take import Take
 
-__all__ = ["lowpass", "valid_runs", "OneEuro", "ConstantVelocityKalman", "make_causal", "filter_take",
+__all__ = ["lowpass", "lowpass_curves", "valid_runs", "OneEuro", "ConstantVelocityKalman", "make_causal", "filter_take",
            "measured_lag", "smooth_weights", "add_noise", "jitter", "lag", "CAUSAL"]
 
 #: the causal filters by name (a character's ``[filter] causal``, ``facebank live --filter``)
@@ -37,7 +37,7 @@ def valid_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist()))
 
 
-def lowpass(take: Take, cutoff_hz: float, *, order: int = 2) -> Take:
+def lowpass(take: Take, cutoff_hz: float | np.ndarray, *, order: int = 2) -> Take:
     """Zero-phase Butterworth low-pass of every marker trajectory, gaps respected.
 
     The filter (``scipy.signal.sosfiltfilt``: forward then backward, so no phase lag) runs over each
@@ -48,7 +48,8 @@ def lowpass(take: Take, cutoff_hz: float, *, order: int = 2) -> Take:
     Parameters
     ----------
     take : Take, positions (T, K, D)
-    cutoff_hz : float, 0 < cutoff_hz < take.rate / 2
+    cutoff_hz : float, or ndarray of shape (K,) (one cutoff a marker: per-shape timing), each in
+        (0, take.rate / 2)
     order : int >= 1
 
     Returns
@@ -56,29 +57,53 @@ def lowpass(take: Take, cutoff_hz: float, *, order: int = 2) -> Take:
     Take with the same names, rate and units; positions (T, K, D) float32.
     """
     nyq = take.rate / 2
-    if not (np.isfinite(cutoff_hz) and 0 < cutoff_hz < nyq):
-        raise FacebankError(f"lowpass: cutoff {cutoff_hz} Hz must lie in (0, {nyq:g}) for a {take.rate:g} Hz take")
+    t, k, d = take.positions.shape
+    cut = np.broadcast_to(np.asarray(cutoff_hz, dtype=np.float64), (k,))
+    bad = ~(np.isfinite(cut) & (cut > 0) & (cut < nyq))
+    if bad.any():
+        c = cut[bad][0]
+        raise FacebankError(f"lowpass: cutoff {c:g} Hz must lie in (0, {nyq:g}) for a {take.rate:g} Hz take")
     if int(order) != order or order < 1:
         raise FacebankError(f"lowpass: order must be an integer >= 1, got {order}")
-    sos = signal.butter(int(order), cutoff_hz, btype="low", fs=take.rate, output="sos")
-    default_pad = 3 * (2 * len(sos) + 1 - min((sos[:, 2] == 0).sum(), (sos[:, 5] == 0).sum()))
     pos = take.positions.astype(np.float64)
-    t, k, d = pos.shape
     flat = pos.reshape(t, k * d)
     out = flat.copy()
     valid = np.isfinite(pos).all(axis=2)
-    # markers sharing the same run are filtered together (one call for a take without gaps)
-    groups: dict[tuple[int, int], list[int]] = {}
+    # markers sharing a run and a cutoff are filtered together (one call for a take without gaps)
+    groups: dict[tuple[int, int, float], list[int]] = {}
     for j in range(k):
-        for run in valid_runs(valid[:, j]):
-            groups.setdefault(run, []).append(j)
-    for (a, b), markers in groups.items():
-        n = b - a
-        if n < 2:
+        for a, b in valid_runs(valid[:, j]):
+            groups.setdefault((a, b, float(cut[j])), []).append(j)
+    for (a, b, c), markers in groups.items():
+        if b - a < 2:
             continue
         cols = (np.asarray(markers)[:, None] * d + np.arange(d)).ravel()
-        out[a:b, cols] = signal.sosfiltfilt(sos, flat[a:b, cols], axis=0, padlen=min(default_pad, n - 1))
+        out[a:b, cols] = _zero_phase(flat[a:b, cols], c, take.rate, int(order))
     return take.with_positions(out.reshape(t, k, d).astype(np.float32))
+
+
+def lowpass_curves(x: np.ndarray, cutoff_hz: float | np.ndarray, rate: float, *, order: int = 2) -> np.ndarray:
+    """``lowpass`` for finite curves without gaps (weight curves): x (T, C), one cutoff or (C,) -> (T, C) float64.
+
+    Cutoffs must lie in (0, rate / 2) (callers check them against their own fields); a curve of fewer
+    than 2 samples is returned as is.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    cut = np.broadcast_to(np.asarray(cutoff_hz, dtype=np.float64), (x.shape[1],))
+    out = x.copy()
+    if len(x) < 2:
+        return out
+    for c in np.unique(cut):
+        cols = np.nonzero(cut == c)[0]
+        out[:, cols] = _zero_phase(x[:, cols], float(c), rate, order)
+    return out
+
+
+def _zero_phase(x: np.ndarray, cutoff_hz: float, rate: float, order: int) -> np.ndarray:
+    """The forward-backward Butterworth of ``lowpass`` over the rows of x (T >= 2, C)."""
+    sos = signal.butter(order, cutoff_hz, btype="low", fs=rate, output="sos")
+    default_pad = 3 * (2 * len(sos) + 1 - min((sos[:, 2] == 0).sum(), (sos[:, 5] == 0).sum()))
+    return signal.sosfiltfilt(sos, x, axis=0, padlen=min(default_pad, len(x) - 1))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -90,13 +115,19 @@ class _Causal:
 
     max_gap: int
 
-    def __init__(self, shape: tuple[int, int], max_gap: int):
+    def __init__(self, shape: tuple[int, int], max_gap: int, speed: np.ndarray | None = None):
         if len(shape) != 2:
             raise FacebankError(f"causal filter: shape must be (K, D), got {shape}")
         if int(max_gap) != max_gap or max_gap < 0:
             raise FacebankError(f"causal filter: max_gap must be an integer >= 0, got {max_gap}")
         self.shape = tuple(int(s) for s in shape)
         self.max_gap = int(max_gap)
+        if speed is None:
+            self.speed = np.ones(self.shape[0])
+        else:
+            self.speed = np.array(np.broadcast_to(np.asarray(speed, dtype=np.float64), (self.shape[0],)))
+            if not (np.isfinite(self.speed) & (self.speed > 0)).all():
+                raise FacebankError(f"causal filter: speed must be numbers > 0, one a marker, got {speed!r}")
         self.reset()
 
     def reset(self) -> None:
@@ -192,17 +223,23 @@ class OneEuro(_Causal):
     beta : float, s/unit (speed coefficient)
     d_cutoff : float, Hz, cutoff of the velocity low-pass
     max_gap : int, frames a missing marker is bridged by prediction
+    speed : ndarray of shape (K,), optional
+        Per-marker factor s_k > 0 on the filter's time scale (per-shape timing): marker k runs with
+        min_cutoff s_k and d_cutoff s_k, so a motion s_k times faster is filtered as the base filter
+        filters the slower one (beta needs no factor: the speed |v| it multiplies scales by s_k itself).
     """
 
     def __init__(self, shape: tuple[int, int], *, min_cutoff: float = 1.0, beta: float = 0.0,
-                 d_cutoff: float = 1.0, max_gap: int = 10):
+                 d_cutoff: float = 1.0, max_gap: int = 10, speed: np.ndarray | None = None):
         for label, v in (("min_cutoff", min_cutoff), ("d_cutoff", d_cutoff)):
             if not (np.isfinite(v) and v > 0):
                 raise FacebankError(f"OneEuro: {label} must be > 0 Hz, got {v}")
         if not (np.isfinite(beta) and beta >= 0):
             raise FacebankError(f"OneEuro: beta must be >= 0, got {beta}")
         self.min_cutoff, self.beta, self.d_cutoff = float(min_cutoff), float(beta), float(d_cutoff)
-        super().__init__(shape, max_gap)
+        super().__init__(shape, max_gap, speed)
+        self._min_cutoffs = self.min_cutoff * self.speed  # (K,) the kernels' per-marker cutoffs, Hz
+        self._d_cutoffs = self.d_cutoff * self.speed
 
     @staticmethod
     def _alpha(cutoff: np.ndarray | float, dt: np.ndarray) -> np.ndarray:
@@ -213,10 +250,10 @@ class OneEuro(_Causal):
         dt = (t - self._t_upd[idx])[:, None]
         xo = self._x[idx]
         raw_v = (x[idx] - xo) / dt
-        a_d = self._alpha(self.d_cutoff, dt)
+        a_d = self._alpha(self._d_cutoffs[idx, None], dt)
         v = self._v[idx] + a_d * (raw_v - self._v[idx])
         speed = np.linalg.norm(v, axis=1, keepdims=True)
-        a = self._alpha(self.min_cutoff + self.beta * speed, dt)
+        a = self._alpha(self._min_cutoffs[idx, None] + self.beta * speed, dt)
         self._x[idx] = xo + a * (x[idx] - xo)
         self._v[idx] = v
         self._t_upd[idx] = t
@@ -227,7 +264,7 @@ class OneEuro(_Causal):
         x = self._check(x, t)
         out = np.empty(self.shape)
         _kernel(_one_euro_step)(x, float(t), self._x, self._v, self._t_upd, self._alive, self._missed,
-                           self.min_cutoff, self.beta, self.d_cutoff, self.max_gap, out)
+                                self._min_cutoffs, self.beta, self._d_cutoffs, self.max_gap, out)
         self._t = t
         return out
 
@@ -259,16 +296,21 @@ class ConstantVelocityKalman(_Causal):
     accel_std : float, units / s^2
     noise_std : float, units
     max_gap : int, frames a missing marker is bridged by prediction
+    speed : ndarray of shape (K,), optional
+        Per-marker factor s_k > 0 on the filter's time scale (per-shape timing): marker k runs with
+        accel_std s_k^2, which multiplies the steady-state filter's natural frequency (q / r)^(1/4) by s_k
+        (a motion s_k times faster has s_k^2 times the acceleration).
     """
 
     def __init__(self, shape: tuple[int, int], *, accel_std: float = 500.0, noise_std: float = 0.5,
-                 max_gap: int = 10):
+                 max_gap: int = 10, speed: np.ndarray | None = None):
         for label, v in (("accel_std", accel_std), ("noise_std", noise_std)):
             if not (np.isfinite(v) and v > 0):
                 raise FacebankError(f"ConstantVelocityKalman: {label} must be > 0, got {v}")
         self.q = float(accel_std) ** 2
         self.r = float(noise_std) ** 2
-        super().__init__(shape, max_gap)
+        super().__init__(shape, max_gap, speed)
+        self._qs = self.q * self.speed ** 4  # (K,) the kernel's per-marker process noise
 
     def reset(self) -> None:
         super().reset()
@@ -282,7 +324,7 @@ class ConstantVelocityKalman(_Causal):
         x = self._check(x, t)
         out = np.empty(self.shape)
         _kernel(_kalman_step)(x, float(t), self._x, self._v, self._t_upd, self._alive, self._missed, self._p11,
-                         self._p12, self._p22, self.q, self.r, self.max_gap, out)
+                              self._p12, self._p22, self._qs, self.r, self.max_gap, out)
         self._t = t
         return out
 
@@ -295,11 +337,12 @@ class ConstantVelocityKalman(_Causal):
 def _kalman_step(z, t, x, v, t_upd, alive, missed, p11, p12, p22, q, r, max_gap, out):  # pragma: no cover
     """One frame of the constant-velocity Kalman filter, marker by marker, in place (compiled).
 
-    z, x, v, p11, p12, p22, out: (K, D); t_upd (K,); alive (K,) bool; missed (K,) int. F = [[1, dt], [0, 1]],
-    Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]], R = r; a marker first seen starts at its sample, velocity unknown.
+    z, x, v, p11, p12, p22, out: (K, D); t_upd, q (K,); alive (K,) bool; missed (K,) int. F = [[1, dt], [0, 1]],
+    Q = q_k [[dt^3/3, dt^2/2], [dt^2/2, dt]], R = r; a marker first seen starts at its sample, velocity unknown.
     """
     k, d = z.shape
     for i in range(k):
+        qi = q[i]
         seen = True
         for j in range(d):
             if not math.isfinite(z[i, j]):
@@ -316,9 +359,9 @@ def _kalman_step(z, t, x, v, t_upd, alive, missed, p11, p12, p22, q, r, max_gap,
         elif seen:
             dt = t - t_upd[i]
             for j in range(d):
-                a11 = p11[i, j] + dt * (2 * p12[i, j] + dt * p22[i, j]) + q * dt ** 3 / 3
-                a12 = p12[i, j] + dt * p22[i, j] + q * dt ** 2 / 2
-                a22 = p22[i, j] + q * dt
+                a11 = p11[i, j] + dt * (2 * p12[i, j] + dt * p22[i, j]) + qi * dt ** 3 / 3
+                a12 = p12[i, j] + dt * p22[i, j] + qi * dt ** 2 / 2
+                a22 = p22[i, j] + qi * dt
                 xp = x[i, j] + v[i, j] * dt
                 s = a11 + r
                 k1 = a11 / s
@@ -351,10 +394,11 @@ def _one_euro_step(z, t, x, v, t_upd, alive, missed, min_cutoff, beta, d_cutoff,
                    out):  # pragma: no cover
     """One frame of the One-Euro filter, marker by marker, in place (compiled); ``OneEuro.step_numpy``
     term by term: alpha(c) = 1 / (1 + tau / dt), tau = 1 / (2 pi c); the velocity low-passed at d_cutoff,
-    the position at min_cutoff + beta |v|; a marker first seen starts at its sample with velocity 0."""
+    the position at min_cutoff + beta |v| (min_cutoff, d_cutoff (K,): one a marker); a marker first seen
+    starts at its sample with velocity 0."""
     k, d = z.shape
-    tau_d = 1.0 / (2 * np.pi * d_cutoff)
     for i in range(k):
+        tau_d = 1.0 / (2 * np.pi * d_cutoff[i])
         seen = True
         for j in range(d):
             if not math.isfinite(z[i, j]):
@@ -374,7 +418,7 @@ def _one_euro_step(z, t, x, v, t_upd, alive, missed, min_cutoff, beta, d_cutoff,
                 vj = v[i, j] + a_d * (raw - v[i, j])
                 v[i, j] = vj
                 ss += vj * vj
-            tau = 1.0 / (2 * np.pi * (min_cutoff + beta * np.sqrt(ss)))
+            tau = 1.0 / (2 * np.pi * (min_cutoff[i] + beta * np.sqrt(ss)))
             a = 1.0 / (1.0 + tau / dt)
             for j in range(d):
                 x[i, j] = x[i, j] + a * (z[i, j] - x[i, j])
@@ -415,11 +459,13 @@ def _kernel(step):
     return _KERNELS[step]
 
 
-def make_causal(kind: str | None, shape: tuple[int, int], *, max_gap: int = 8, **params: float):
+def make_causal(kind: str | None, shape: tuple[int, int], *, max_gap: int = 8, speed: np.ndarray | None = None,
+                **params: float):
     """The causal filter ``kind`` ("kalman", "one-euro" or "none" -> None) for (K, D) frames.
 
     ``params`` are the filter's own (``OneEuro``: min_cutoff, beta, d_cutoff; ``ConstantVelocityKalman``:
-    accel_std, noise_std); ``max_gap`` in ``params`` wins over the keyword.
+    accel_std, noise_std); ``max_gap`` in ``params`` wins over the keyword; ``speed`` (K,) is the
+    per-marker time-scale factor of per-shape timing (see the filters).
     """
     max_gap = int(params.pop("max_gap", max_gap))
     if kind in (None, "none"):
@@ -434,7 +480,7 @@ def make_causal(kind: str | None, shape: tuple[int, int], *, max_gap: int = 8, *
         raise FacebankError(f"causal filter: {bad[0]!r} is not a parameter of {kind} "
                             f"(its parameters: {', '.join(allowed[kind])})")
     cls = ConstantVelocityKalman if kind == "kalman" else OneEuro
-    return cls(shape, max_gap=max_gap, **params)
+    return cls(shape, max_gap=max_gap, speed=speed, **params)
 
 
 def filter_take(take: Take, filt: _Causal) -> Take:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Literal, Sequence, get_args
+from typing import Any, Literal, Mapping, Sequence, get_args
 
 from .errors import FacebankError
 
@@ -108,6 +108,13 @@ class SolveOptions:
         Rigid head markers; None uses the map's (or character's) ``[stabilise]``, () turns it off.
     lowpass_hz : float or None
         Zero-phase low-pass of the marker trajectories before the solve (offline).
+    shape_hz : tuple of (str, float)
+        Per-shape timing (a character's ``[filter.shapes]``): (expression name or glob, cutoff Hz)
+        entries. Each marker is low-passed at the highest cutoff of the shapes that move it, each shape
+        whose markers pass faster motion than it wants is smoothed at its own cutoff after the solve;
+        shapes not listed get ``lowpass_hz``, which it needs. Live, the causal filter runs per marker at
+        c_k / lowpass_hz times its speed and those weights through a causal low-pass
+        (``facebank.timing``). Names and globs are checked against the solve's expressions by the pipeline.
     causal : {"none", "kalman", "one-euro"}, causal_params
         The live filter, with prediction across short gaps (``facebank.filter``).
     max_gap : int, frames a missing marker is bridged by the causal filter's prediction.
@@ -136,6 +143,7 @@ class SolveOptions:
     neutral_bandwidth: float = 3.0
     stabilise: tuple[str, ...] | None = None
     lowpass_hz: float | None = None
+    shape_hz: tuple[tuple[str, float], ...] = ()
     causal: CausalKind = "none"
     causal_params: tuple[tuple[str, float], ...] = ()
     max_gap: int = 8
@@ -167,6 +175,7 @@ class SolveOptions:
             object.__setattr__(self, "stabilise", st)
         if self.lowpass_hz is not None and not (_finite(self.lowpass_hz) and self.lowpass_hz > 0):
             raise FacebankError(f"options: lowpass_hz must be a number > 0, got {self.lowpass_hz!r}")
+        self._check_shape_hz()
         _choice(self.causal, CausalKind, "causal")
         if not (_int(self.max_gap) and self.max_gap >= 0):
             raise FacebankError(f"options: max_gap must be an integer >= 0 (frames), got {self.max_gap!r}")
@@ -189,6 +198,28 @@ class SolveOptions:
         if not (_finite(self.min_coverage) and 0 <= self.min_coverage <= 1):
             raise FacebankError(f"options: min_coverage must be in [0, 1], got {self.min_coverage!r}")
         _choice(self.hold, Hold, "hold")
+
+    def _check_shape_hz(self) -> None:
+        table = self.shape_hz
+        if isinstance(table, Mapping):
+            table = tuple(table.items())
+        try:
+            pairs = tuple((p, h) for p, h in table)
+        except (TypeError, ValueError):
+            raise FacebankError(f"options: shape_hz must be (name or glob, Hz) pairs, got {self.shape_hz!r}") from None
+        seen = set()
+        for p, h in pairs:
+            if not (isinstance(p, str) and p):
+                raise FacebankError(f"options: shape_hz: a name or glob must be a non-empty string, got {p!r}")
+            if p in seen:
+                raise FacebankError(f'options: shape_hz: "{p}" is given twice')
+            seen.add(p)
+            if not (_finite(h) and h > 0):
+                raise FacebankError(f'options: shape_hz."{p}": the cutoff must be a number > 0 (Hz), got {h!r}')
+        if pairs and self.lowpass_hz is None:
+            raise FacebankError("options: shape_hz needs lowpass_hz: the cutoff of the shapes not listed and "
+                                "the live filter's reference speed")
+        object.__setattr__(self, "shape_hz", tuple((p, float(h)) for p, h in pairs))
 
     def override(self, **changes: Any) -> "SolveOptions":
         """A copy with the given fields replaced; ``None`` values mean "not given" and keep the field."""

@@ -12,14 +12,17 @@ markers, the solver or sub-banks, and the rig. Every face calls it and none re-i
 Offline, per take (``take``)::
 
     take (map units) -> coverage check -> head stabilisation (Kabsch on the stable markers; pose kept)
-      -> zero-phase low-pass -> neutral (a frame, a take, or each marker's density peak)
+      -> zero-phase low-pass (per marker with per-shape timing) -> neutral (a frame, a take, or each
+         marker's density peak)
       -> e = gain * L (x - x_neutral) for the real markers, then the virtual ones
       -> Solver.solve_take (or per region) [-> temporal solve] -> hold the last pose where a frame has no
-         marker -> weight post-filter, seeded noise -> rig (eyelids, accessories, rigid items)
+         marker -> per-shape weight smoothing -> weight post-filter, seeded noise -> rig (eyelids,
+         accessories, rigid items)
       -> TakeResult: weights, rig output, head pose, per-frame confidence
 
 Live, per frame (``FrameStream.step``): the same stages, causal: the neutral is the median of the first
-complete frames, the filter predicts across short gaps, the solver warm-starts from the last frame.
+complete frames, the filter predicts across short gaps (per marker at its shapes' speed with per-shape
+timing, whose slow shapes then pass a causal low-pass), the solver warm-starts from the last frame.
 Solve in float64; results are float64 (stream and store them as float32).
 """
 
@@ -423,6 +426,7 @@ class FramePipeline:
         self.name = name
         self.solve_binding = binding if virtual is None else virtual.extend(binding)
         self._stages: dict = {}
+        self._timings: dict = {}
         face = self.face_bank
         self.accessories = [] if rig is None else [(a.name, a.bank) for a in rig.graph.accessories]
         self.out_names = face.names + tuple(f"{a}.{n}" for a, b in self.accessories for n in b.names)
@@ -507,6 +511,30 @@ class FramePipeline:
         return st.lo, st.hi
 
     # ---- the stages shared by take and stream
+    def timing(self, options: SolveOptions | None = None):
+        """The per-shape timing of ``options.shape_hz`` resolved on this solve (``facebank.timing.ShapeTiming``),
+        or None without a table; prepared once per (table, lowpass_hz)."""
+        from .timing import ShapeTiming
+
+        opts = options or self.options
+        if not opts.shape_hz:
+            return None
+        key = (opts.shape_hz, opts.lowpass_hz)
+        if key not in self._timings:
+            self._timings[key] = ShapeTiming.prepare(opts.shape_hz, self._fit_bank.names, self._fit_A, self.dims,
+                                                     opts.lowpass_hz)
+        return self._timings[key]
+
+    def _lowpass(self, take: Take, opts: SolveOptions, src: str) -> Take:
+        """The offline marker low-pass: ``lowpass_hz`` for all, or per marker with per-shape timing."""
+        from .filter import lowpass
+
+        timing = self.timing(opts)
+        if timing is None:
+            return lowpass(take, opts.lowpass_hz)
+        timing.check_rate(take.rate, src)
+        return lowpass(take, timing.take_cutoffs(take.names, self.binding.names))
+
     def linear_for(self, neutral: np.ndarray, stable: Sequence[str] | None = None) -> np.ndarray | None:
         """The take-axes -> model-axes map for a take (or stream) with this neutral (K, D), map units."""
         if self.registration is None or not self.registration.neutral or self.dims != 3:
@@ -556,7 +584,6 @@ class FramePipeline:
     def prepare(self, take: Take, options: SolveOptions | None = None) -> Prepared:
         """The front half of ``take``: units, coverage, stabilisation, low-pass, neutral, registration and the
         real markers' displacements, everything the solve is given (calibration fits on this too)."""
-        from .filter import lowpass
         from .stabilise import stabilise as _stabilise
 
         opts = options or self.options
@@ -583,7 +610,7 @@ class FramePipeline:
                 raise FacebankError(f"{src}: stable markers {absent} are not in the take")
             take, head = _stabilise(take, list(stable), reference=ref)
         if opts.lowpass_hz:
-            take = lowpass(take, opts.lowpass_hz)
+            take = self._lowpass(take, opts, src)
         solved = _aligned(take, names, self.dims)
         neutral = self._neutral(solved, opts, src, stable)
         linear = self.linear_for(neutral, stable)
@@ -613,6 +640,9 @@ class FramePipeline:
         held = stage.held(E)
         if opts.hold == "last":
             w = _hold_last(w, np.asarray(res.status) == 2)
+        timing = self.timing(opts)
+        if timing is not None:
+            w = timing.smooth_take(w, take.rate, stage.lo, stage.hi)
         if opts.weight_filter is not None:
             f = opts.weight_filter
             if f.kind == "savgol" and len(w) < f.window:
@@ -700,7 +730,6 @@ class FramePipeline:
         each take sits in its own frame 0's head coordinates, so the neutral is carried onto the solved
         take's by the rigid motion of its stable markers (``neutral.carry_neutral``); without it the two
         takes are taken to share one head frame (a live session's rest take, a head-mounted camera)."""
-        from .filter import lowpass
         from .neutral import carry_neutral, estimate_neutral
         from .stabilise import stabilise as _stabilise
 
@@ -716,7 +745,7 @@ class FramePipeline:
                 raise FacebankError(f"{neutral.source}: the neutral take lacks the stable markers {missing}")
             ref, _ = _stabilise(ref, list(stable), reference=0)
         if opts.lowpass_hz and ref.n_frames > 1:
-            ref = lowpass(ref, opts.lowpass_hz)
+            ref = self._lowpass(ref, opts, neutral.source)
         ref = _aligned(ref, solved.names, self.dims)
         if opts.neutral_method == "density":
             n = estimate_neutral(ref, method="density", frame=0, bandwidth=opts.neutral_bandwidth,
@@ -805,7 +834,10 @@ class FrameStream:
     ``NEUTRAL_WAIT`` incomplete ones, and those markers take their first sample later. (A "density"
     neutral needs the whole take; live, this median of the first frames is its counterpart.) The causal
     filter (``options.causal``) predicts missing markers for ``options.max_gap`` frames, then leaves them
-    out. ``options.lowpass_hz`` is the offline filter and does not apply to a stream.
+    out. ``options.lowpass_hz`` is the offline filter and does not apply to a stream. Per-shape timing
+    (``options.shape_hz``) runs the causal filter per marker at c_k / lowpass_hz times its speed and the
+    weights of the shapes it smooths through a first-order causal low-pass at their cutoffs; with
+    ``causal = "none"`` a stream filters nothing, so neither applies.
 
     Parameters
     ----------
@@ -831,8 +863,13 @@ class FrameStream:
         self.shape = (k, d)
         self.stage = pipeline._stage(self.options)
         self.gains = pipeline.binding.gains[:, :d].copy()
+        self.timing = pipeline.timing(self.options)
         self.filter = make_causal(self.options.causal, (k, d), max_gap=self.options.max_gap,
+                                  speed=None if self.timing is None else self.timing.marker_speed,
                                   **dict(self.options.causal_params))
+        # the slow shapes' causal weight smoothing (per-shape timing), with the marker filter only
+        self.weight_smoother = None if self.timing is None or self.filter is None else self.timing.weight_filter()
+        self._smooth_cols = None if self.weight_smoother is None else np.nonzero(self.timing.smooth)[0]
         self.neutral_frames = int(neutral_frames)
         stable = pipeline.stable if self.options.stabilise is None else self.options.stabilise
         self._stable_names = tuple(stable)
@@ -891,6 +928,8 @@ class FrameStream:
         """Forget the filter's state (the sender restarted its clock)."""
         if self.filter is not None:
             self.filter.reset()
+        if self.weight_smoother is not None:
+            self.weight_smoother.reset()
 
     def _set_neutral(self, n: np.ndarray) -> None:
         self.neutral = n.copy()
@@ -968,6 +1007,10 @@ class FrameStream:
         if status == 2 and self.options.hold == "last":
             w = self._last.copy()
         self._last = w
+        if self.weight_smoother is not None:
+            c = self._smooth_cols
+            w = w.copy()
+            w[c] = self.weight_smoother.step(w[c, None], t)[:, 0]
         rig_out, face = p._rig(w, e)
         if rig_out is not None and p.accessories:
             outputs = np.concatenate([face] + [rig_out.accessories[a] for a, _ in p.accessories])

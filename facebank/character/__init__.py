@@ -63,6 +63,11 @@ Schema (every table but the bank and the markers is optional)::
     weights = "gaussian"                # post-filter of the weight curves: "gaussian" (sigma, frames)
     sigma = 2.0                         #   or "savgol" (window, order)
     noise = { std = 0.01, seed = 1 }    # seeded noise re-introduced on the curves (cutoff_hz, shapes)
+    [filter.shapes]                     # per-shape timing, Hz; names or globs (needs lowpass_hz: the
+    "eyeBlink_*" = 15                   #   others' cutoff). Each marker is low-passed at the highest cutoff
+    "mouth*" = 4                        #   of the shapes moving it, slower shapes are smoothed at theirs
+                                        #   after the solve; live the causal filter runs per marker at
+                                        #   cutoff / lowpass_hz its speed (facebank.timing)
 
     [stabilise]
     markers = ["Head_L", "Head_R", "Head_M", "NoseTop"]   # rigid head markers (take names)

@@ -106,7 +106,7 @@ class Character(CharacterSpec):
         params = dict(f.params)
         max_gap = int(params.pop("max_gap", 8))
         return SolveOptions(neutral=n.frame, neutral_method=n.method, neutral_bandwidth=n.bandwidth_mm,
-                            lowpass_hz=f.lowpass_hz, causal=f.causal, causal_params=tuple(params.items()),
+                            lowpass_hz=f.lowpass_hz, shape_hz=f.shapes, causal=f.causal, causal_params=tuple(params.items()),
                             max_gap=max_gap, smoothness=s.smoothness, temporal=s.temporal, method=s.method,
                             l1=s.l1, rigid=s.rigid, weight_filter=f.weights, noise=f.noise,
                             min_coverage=s.min_coverage, hold=s.hold)

@@ -87,9 +87,11 @@ class SolveSpec:
 
 @dataclass(frozen=True)
 class FilterSpec:
-    """``[filter]``: offline low-pass, the live causal filter and its parameters, weight post-filter, noise."""
+    """``[filter]``: offline low-pass, per-shape timing (``[filter.shapes]``: (name or glob, Hz) in file
+    order), the live causal filter and its parameters, weight post-filter, noise."""
 
     lowpass_hz: float | None = None
+    shapes: tuple[tuple[str, float], ...] = ()
     causal: str = "none"
     params: tuple[tuple[str, float], ...] = ()
     weights: WeightFilter | None = None
@@ -402,7 +404,7 @@ _CAUSAL_PARAMS = {"one-euro": ("min_cutoff", "beta", "d_cutoff", "max_gap"),
 
 def _filter(t: Any, ctx: Ctx) -> FilterSpec:
     keys = ("lowpass_hz", "causal", "min_cutoff", "beta", "d_cutoff", "max_gap", "accel_std", "noise_std",
-            "weights", "sigma", "window", "order", "noise")
+            "weights", "sigma", "window", "order", "noise", "shapes")
     ft = ctx.table(t, "filter", keys)
     causal = ctx.str_(ft.get("causal", "none"), "filter.causal", tuple(_CAUSAL_PARAMS))
     allowed = _CAUSAL_PARAMS[causal]
@@ -441,7 +443,15 @@ def _filter(t: Any, ctx: Ctx) -> FilterSpec:
                       cutoff_hz=None if "cutoff_hz" not in nt else ctx.num(nt["cutoff_hz"], "filter.noise.cutoff_hz",
                                                                            positive=True),
                       shapes=ctx.strs(nt.get("shapes", []), "filter.noise.shapes"))
-    return FilterSpec(lowpass_hz=lowpass, causal=causal, params=tuple(params), weights=weights, noise=noise)
+    shapes = ()
+    if "shapes" in ft:
+        st = ctx.table(ft["shapes"], "filter.shapes")
+        shapes = tuple((k, ctx.num(v, f'filter.shapes."{k}"', positive=True)) for k, v in st.items())
+        if shapes and lowpass is None:
+            ctx.fail("filter.shapes", "needs filter.lowpass_hz: the cutoff of the shapes not listed and the "
+                     "live filter's reference speed")
+    return FilterSpec(lowpass_hz=lowpass, shapes=shapes, causal=causal, params=tuple(params), weights=weights,
+                      noise=noise)
 
 
 def _neutral(t: Any, ctx: Ctx) -> NeutralSpec:
@@ -725,6 +735,11 @@ def parse_spec(data: Mapping[str, Any], *, source: str = "<character>", base: st
     for s in (filt.noise.shapes if filt.noise else ()):
         ctx.name_in(s, solve_names, "filter.noise.shapes")
     subbanks = _subbanks(data["subbanks"], markers, solve_names, bank, ctx) if "subbanks" in data else ()
+    if filt.shapes:  # names and globs against what the solve solves (a sub-bank's "<region>.<expression>")
+        from ..timing import match_shapes
+
+        match_shapes(filt.shapes, subbank_names(subbanks) if subbanks else solve_names,
+                     where=f"{source}: filter.shapes")
     rigid, accessories = (), ()
     if "accessories" in data:
         pool = char_names if not subbanks else subbank_names(subbanks)
