@@ -64,8 +64,9 @@ def match_shapes(table: Sequence[tuple[str, float]], names: Sequence[str], *,
         if not hit:
             what = "matches no expression" if glob else "unknown expression"
             hint = "" if glob else did_you_mean(pattern, names)
-            raise FacebankError(f"{at}: {what}{hint} (the expressions: {', '.join(names[:6])}"
-                                f"{', ...' if len(names) > 6 else ''})")
+            if not hint:
+                hint = f" (the expressions: {', '.join(names[:6])}{', ...' if len(names) > 6 else ''})"
+            raise FacebankError(f"{at}: {what}{hint}")
         r = 10 ** 6 if not glob else len(pattern)
         for i in hit:
             if r > rank[i]:
