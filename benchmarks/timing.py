@@ -2,18 +2,20 @@
 
 A bank-driven performance on the ICT-FaceKit bank through the AnimFace character's 41 markers
 (``examples/animface-ict-character.toml``: its bank, leave-outs, binding and motion ratios, its ``l1``;
-no head motion, so no stabilisation or registration; the neutral is the clean rest face): the jaw and the smile move slowly
-(0.3-0.4 Hz) while both eyes blink, each blink a raised cosine of 120 ms full width, peak 1.0; the markers
-are the bank's bound points plus 0.3 mm Gaussian noise per axis, 60 Hz. Solved through ``FramePipeline``
-offline (``take``: zero-phase, ``lowpass_hz = 6``) and live (``stream().step``: the causal filter), each
-with one cutoff for every marker ("global") and with the per-shape table ``eyeBlink_* = 15, mouth* = 4``.
+no head motion, so no stabilisation or registration; the neutral is the clean rest face): the jaw and the
+smile move slowly (0.3-0.4 Hz) while both eyes blink, each blink a raised cosine of 120 ms full width, peak
+1.0; the markers are the bank's bound points plus 0.3 mm Gaussian noise per axis, 60 Hz. Solved through
+``FramePipeline`` offline (``take``: zero-phase, ``lowpass_hz = 6``) and live (``stream().step``: the causal
+filter), each with one cutoff for every marker ("global") and with the per-shape table ``eyeBlink_* = 15,
+mouth* = 4``.
 The solve's per-frame smoothness term (the character's ``smoothness = 1``, one mu for every shape and
 causal) is left out (``--smoothness`` puts it back): it holds the blink back on its own, whatever the filter.
 
 Per blink (both eyes, mean over blinks): the peak eyeBlink reached, the lag in frames from the true peak
 to the solved peak, and the 50 %-rise lag (frames from the true curve's crossing of half its peak to the
 solved curve's; "-" where it never gets there); for the mouth, jawOpen's jitter (RMS of its second
-difference, weight units per frame^2; the truth's own is ~1e-4) and its RMS error.
+difference, weight units per frame^2; the truth's own is ~2e-4) and its RMS error, and mouthSmile_L's jitter
+(the table's "mouth*" = 4 smooths it after the solve).
 
     python benchmarks/timing.py                 # the table
     python benchmarks/timing.py --seconds 20 --seed 3 --smoothness 1
@@ -126,7 +128,7 @@ def measure(seconds: float = 10.0, seed: int = 0, smoothness: float = 0.0) -> li
     pipe, take, neutral, truth, peaks = setup(seconds, seed, smoothness)
     names = pipe.names
     blink = [names.index("eyeBlink_L"), names.index("eyeBlink_R")]
-    jaw = names.index("jawOpen")
+    jaw, smile = names.index("jawOpen"), names.index("mouthSmile_L")
     runs = [("offline", "zero-phase", None)] + [("live", k, k) for k in CAUSAL]
     rows = []
     skip = int(RATE / 2)  # the live filter's start-up
@@ -139,9 +141,11 @@ def measure(seconds: float = 10.0, seed: int = 0, smoothness: float = 0.0) -> li
             peak, lag_peak, lag_rise = blink_scores(truth[:, blink], w[:, blink], peaks)
             rows.append(dict(path=path, filter=label, timing=timing, peak=peak, lag_peak=lag_peak, lag_rise=lag_rise,
                              jaw_jitter=jitter_rms(w[skip:, jaw]),
-                             jaw_err=float(np.sqrt(np.mean((w[skip:, jaw] - truth[skip:, jaw]) ** 2)))))
+                             jaw_err=float(np.sqrt(np.mean((w[skip:, jaw] - truth[skip:, jaw]) ** 2))),
+                             smile_jitter=jitter_rms(w[skip:, smile])))
     rows.append(dict(path="truth", filter="-", timing="-", peak=1.0, lag_peak=0.0, lag_rise=0.0,
-                     jaw_jitter=jitter_rms(truth[skip:, jaw]), jaw_err=0.0))
+                     jaw_jitter=jitter_rms(truth[skip:, jaw]), jaw_err=0.0,
+                     smile_jitter=jitter_rms(truth[skip:, smile])))
     return rows
 
 
@@ -154,15 +158,17 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     rows = measure(args.seconds, args.seed, args.smoothness)
     print(f"synthetic blink ({BLINK_S * 1000:.0f} ms, both eyes) on the ICT bank, {NOISE_MM} mm marker noise, "
-          f"{RATE:g} Hz, {args.seconds:g} s, smoothness {args.smoothness:g}; global = every marker at {BASE_HZ:g} Hz, per-shape = "
+          f"{RATE:g} Hz, {args.seconds:g} s, smoothness {args.smoothness:g}; global = every marker at "
+          f"{BASE_HZ:g} Hz, per-shape = "
           + ", ".join(f"{p} = {h:g}" for p, h in TABLE))
     print()
-    print("| path | filter | timing | eyeBlink peak | peak lag (frames) | 50 % rise lag (frames) | jawOpen jitter | jawOpen RMS err |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| path | filter | timing | eyeBlink peak | peak lag (frames) | 50 % rise lag (frames) | jawOpen jitter "
+          "| jawOpen RMS err | mouthSmile_L jitter |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         rise = "-" if not np.isfinite(r["lag_rise"]) else f"{r['lag_rise']:+.1f}"
         print(f"| {r['path']} | {r['filter']} | {r['timing']} | {r['peak']:.2f} | {r['lag_peak']:+.1f} | {rise} | "
-              f"{r['jaw_jitter']:.5f} | {r['jaw_err']:.4f} |")
+              f"{r['jaw_jitter']:.5f} | {r['jaw_err']:.4f} | {r['smile_jitter']:.5f} |")
     print(f"\n({time.perf_counter() - t0:.1f} s)")
 
 

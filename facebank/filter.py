@@ -1,8 +1,9 @@
 """Filters on marker trajectories and on weight sequences.
 
 Offline, ``lowpass`` runs a zero-phase Butterworth over each contiguous valid run of a take (gaps stay
-gaps). Live, ``OneEuro`` and ``ConstantVelocityKalman`` filter one frame at a time, predict the next one
-and bridge short occlusions by prediction. For weight curves (T, N) there are post-filters
+gaps), at one cutoff or one a marker. Live, ``OneEuro`` and ``ConstantVelocityKalman`` filter one frame at
+a time, predict the next one and bridge short occlusions by prediction, optionally with a per-marker
+speed (per-shape timing, ``facebank.timing``). For weight curves (T, N) there are post-filters
 (``smooth_weights``), seeded controlled noise (``add_noise``) and the metrics ``jitter`` and ``lag``.
 Filters compute in float64; takes are stored as float32.
 """

@@ -151,11 +151,14 @@ def _grid(root, bank, filt: str):
     return load_character(write(root, GRID.format(filter=filt, markers=marker_tables(bank))))
 
 
+SHAPES = 'lowpass_hz = 6\n[filter.shapes]\n'
+
+
 @pytest.mark.parametrize("filt, message", [
-    ('lowpass_hz = 6\n[filter.shapes]\n"blnk_*" = 15', r'c.toml: filter.shapes."blnk_\*": matches no expression'),
-    ('lowpass_hz = 6\n[filter.shapes]\n"blink" = 15', r'c.toml: filter.shapes."blink": unknown expression \(did you mean "blink_L"'),
-    ('lowpass_hz = 6\n[filter.shapes]\n"blink_*" = 0', r'c.toml: filter.shapes."blink_\*": expected a number > 0, got 0'),
-    ('lowpass_hz = 6\n[filter.shapes]\n"blink_*" = "fast"', r'c.toml: filter.shapes."blink_\*": expected a finite number'),
+    (SHAPES + '"blnk_*" = 15', r'c.toml: filter\.shapes\."blnk_\*": matches no expression'),
+    (SHAPES + '"blink" = 15', r'c.toml: filter\.shapes\."blink": unknown expression \(did you mean "blink_L"'),
+    (SHAPES + '"blink_*" = 0', r'c.toml: filter\.shapes\."blink_\*": expected a number > 0, got 0'),
+    (SHAPES + '"blink_*" = "fast"', r'c.toml: filter\.shapes\."blink_\*": expected a finite number'),
     ('[filter.shapes]\n"blink_*" = 15', r"c.toml: filter.shapes: needs filter.lowpass_hz"),
     ('lowpass_hz = 6\nshapes = 3', r"c.toml: filter.shapes: expected a table"),
 ])
