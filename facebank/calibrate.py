@@ -272,18 +272,19 @@ def protocol_displacements(bank: Bank, marker_map: MarkerMap, take: Take, *, low
     """A take's marker displacements as the solve forms them: the one frame pipeline's front half
     (``FramePipeline.prepare``: units -> stabilise on the map's ``[stabilise] markers`` -> zero-phase
     low-pass -> neutral -> e_k(t) = L (x_k(t) - n_k), L this take's head frame aligned to the
-    registration's). Returns the pipeline's ``Prepared`` (``displacements`` (T, K, 3) in map order, model
-    units, NaN where missing; ``take``, ``neutral``, ``linear``, ``head_pose``)."""
+    registration's). Returns the pipeline's ``Prepared`` (``displacements`` (T, K, D) in map order, model
+    units, NaN where missing; ``take``, ``neutral``, ``linear``, ``head_pose``). A 2D take (D = 2) is
+    prepared as a 2D solve prepares it: x, y only, and no head stabilisation (the map must have none)."""
     from .options import SolveOptions
     from .pipeline import FramePipeline
 
-    if take.dims != 3:
-        raise FacebankError(f"{take.source}: calibration needs 3D markers, the take has D = {take.dims}")
+    if take.dims not in (2, 3):
+        raise FacebankError(f"{take.source}: calibration needs 2D or 3D markers, the take has D = {take.dims}")
     opts = SolveOptions(lowpass_hz=lowpass_hz or None, neutral=frame, neutral_method=neutral,  # type: ignore[arg-type]
                         neutral_bandwidth=bandwidth_mm, allow_partial=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # markers the take lacks are NaN rows here
-        return FramePipeline.from_map(bank, marker_map, options=opts).prepare(take)
+        return FramePipeline.from_map(bank, marker_map, dims=take.dims, options=opts).prepare(take)
 
 
 @dataclass(frozen=True, eq=False)
@@ -421,7 +422,9 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     marker_map : MarkerMap
         A registered map (``[registration]`` with its carried neutral, ``[stabilise] markers``).
     takes : Take or sequence of Take
-        Training takes of the performer (3D, any length units).
+        Training takes of the performer (any length units), all 3D or all 2D: 2D takes are fitted with
+        2D solves (the x, y rows of A and 2D rigid columns: in-plane rotation, scale, shifts), as a
+        ``[solve] dims = 2`` character solves them; ``pitch`` needs 3D.
     l1 : float
         beta of the L1 prior, model units squared.
     rigid : bool
@@ -460,25 +463,33 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     takes = [takes] if isinstance(takes, Take) else list(takes)
     if not takes:
         raise FacebankError("fit_ratios: no training take given")
+    D = takes[0].dims  # the solves are D-dimensional, as the takes' solve is (a 2D take: x, y rows)
+    other = next((t for t in takes if t.dims != D), None)
+    if other is not None:
+        raise FacebankError(f"{other.source}: the take has {other.dims}D markers, {takes[0].source} has {D}D; "
+                            "calibrate on takes of one kind")
+    if pitch and D == 2:
+        raise FacebankError(f"{takes[0].source}: the motion pitch turns displacements in depth, which a 2D take "
+                            "does not measure; fit ratios without pitch")
     names = marker_map.names
     binding = dataclasses.replace(marker_map.bind(bank), scales=None)  # the bank's own motion: ratios refitted
     K = len(names)
-    A = binding.design(bank, 3)  # (3K, N)
-    rw = binding.row_weights(3)
+    A = binding.design(bank, D)  # (D K, N)
+    rw = binding.row_weights(D)
     pts = binding.points(bank.neutral)
     # every take's displacements over the full marker list (absent markers: NaN rows)
     Es = []
     for take in takes:
         full = protocol_displacements(bank, marker_map, take, lowpass_hz=lowpass_hz, neutral=neutral,
-                                      bandwidth_mm=bandwidth_mm).displacements  # (T, K, 3), map order
+                                      bandwidth_mm=bandwidth_mm).displacements  # (T, K, D), map order
         E = full
         step = stride if stride is not None else (max(1, int(take.rate // (2.5 * lowpass_hz))) if lowpass_hz else 1)
         if int(step) != step or step < 1:
             raise FacebankError(f"fit_ratios: stride must be an integer >= 1, got {stride}")
-        Es.append(full.reshape(len(E), 3 * K)[:: int(step)])
+        Es.append(full.reshape(len(E), D * K)[:: int(step)])
     E = np.vstack(Es)
     valid = np.isfinite(E)
-    T_k = valid.reshape(len(E), K, 3).all(axis=2).sum(axis=0)  # frames per marker
+    T_k = valid.reshape(len(E), K, D).all(axis=2).sum(axis=0)  # frames per marker
     gamma = T_k * (prior_mm * unit_scale("mm", marker_map.units, where="fit_ratios: map units")) ** 2
     wk2 = binding.weights ** 2
     unknown = [n for n in fixed if n not in names]
@@ -492,8 +503,8 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         raise FacebankError(f"fit_ratios: max_pitch_deg must be within [0, 45], got {max_pitch_deg}")
     if centre is not None and not (isinstance(centre, (int, float)) and m_lo <= centre <= m_hi):
         raise FacebankError(f"fit_ratios: centre must be a number within the bounds {list(bounds)}, got {centre!r}")
-    E0 = E.reshape(len(E), K, 3)
-    ok = valid.reshape(len(E), K, 3)
+    E0 = E.reshape(len(E), K, D)
+    ok = valid.reshape(len(E), K, D)
     history: list[np.ndarray] = []
     objective: list[float] = []
     pitches: list[float] = []
@@ -503,13 +514,13 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
         share of each ratio's precision, converged). Appends to history/objective/pitches."""
         share = np.zeros(K)
         for _ in range(int(max_iter)):
-            e = E0 @ pitch_rotation(theta).T
-            Et = e.reshape(len(E), 3 * K)
-            Am = A * np.repeat(m, 3)[:, None]
+            e = E0 @ pitch_rotation(theta).T if pitch else E0
+            Et = e.reshape(len(E), D * K)
+            Am = A * np.repeat(m, D)[:, None]
             sol = prior_solve(Am, Et, lo=bank.lo, hi=bank.hi, row_weights=rw, l1=l1,
-                              rigid_points=pts if rigid else None)
-            a = (sol.weights @ A.T).reshape(len(E), K, 3)
-            rig = (sol.fit - sol.weights @ Am.T).reshape(len(E), K, 3)
+                              rigid_points=pts if rigid else None, dims=D)
+            a = (sol.weights @ A.T).reshape(len(E), K, D)
+            rig = (sol.fit - sol.weights @ Am.T).reshape(len(E), K, D)
             num = np.where(ok, a * (e - rig), 0.0).sum(axis=(0, 2))
             den = np.where(ok, a * a, 0.0).sum(axis=(0, 2))
             if groups is not None:  # a mirror pair shares one ratio: the block minimiser pools both sides' sums
@@ -527,7 +538,7 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
             step = float(np.abs(new - m).max())
             m = new
             if pitch:
-                f = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig, 0.0)
+                f = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig, 0.0)  # D = 3 here
                 e0 = np.where(ok, E0, 0.0)
                 sin = (wk2 * (f[..., 2] * e0[..., 1] - f[..., 1] * e0[..., 2]).sum(axis=0)).sum()
                 cos = (wk2 * (f[..., 1] * e0[..., 1] + f[..., 2] * e0[..., 2]).sum(axis=0)).sum()
@@ -536,7 +547,7 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
                 step = max(step, abs(np.radians(new_theta - theta)))
                 theta = new_theta
                 e = E0 @ pitch_rotation(theta).T
-            r = np.where(ok, np.repeat(m, 3).reshape(1, K, 3) * a + rig - e, 0.0)
+            r = np.where(ok, m[None, :, None] * a + rig - e, 0.0)
             obj = float(((r ** 2).sum(axis=2) * wk2).sum() + l1 * np.abs(sol.weights).sum()
                         + (wk2 * gamma * (m - c) ** 2).sum())
             history.append(m.copy())

@@ -15,6 +15,7 @@ import numpy as np
 
 from .bank import Bank
 from .errors import FacebankError
+from .take import unit_scale
 
 __all__ = ["write_solved_take", "parse_frames", "write_obj_sequence", "write_rig_obj_sequence", "rig_export_parts", "export_take", "write_confidence_csv",
            "head_pose_in_model", "model_head_pose", "require_formats", "FORMATS"]
@@ -314,7 +315,7 @@ def export_take(outdir: str | os.PathLike, bank: Bank, weights: np.ndarray, time
 
         paths["head"] = write_head_csv(out / "head.csv", t, head_pose)
     if confidence is not None:
-        paths["confidence"] = write_confidence_csv(out / "confidence.csv", t, confidence)
+        paths["confidence"] = write_confidence_csv(out / "confidence.csv", t, confidence, units=units)
     if avatar is not None and ("glb" in fmts or "gltf" in fmts):
         paths.update(_export_avatar(out, avatar, bank, w, t, head_pose=head_pose, rig=rig, rig_out=rig_out,
                                     name=name, stem=stem, units=units, head_node=head_node))
@@ -451,7 +452,8 @@ def write_solved_take(outdir: str | os.PathLike, pipe, result, *, formats: Seque
 
         rep = write_report(out / "report", names=result.names, times=result.times, weights=result.weights,
                            residual_per_marker=result.marker_residuals(), marker_names=result.binding.names,
-                           raw_take=result.raw_take, filtered_take=result.take, units=pipe.units)
+                           raw_take=result.raw_take, filtered_take=result.take, units=pipe.units,
+                           dims=pipe.dims)
         rep["contact_sheet"] = write_take_contact_sheet(out / "report" / "contact_sheet.png", result, pipe)
         paths.update({f"report {k}": v for k, v in rep.items()})
     return paths
@@ -478,16 +480,20 @@ def parse_frames(text: str | None, n_frames: int, *, where: str = "--obj-frames"
     return out
 
 
-def write_confidence_csv(path: str | os.PathLike, times: np.ndarray, confidence) -> Path:
-    """``frame,time,seen,residual,held``: per frame the share of markers seen, the marker residual (map
-    units) and the expressions held because no present marker sees them (``;``-separated)."""
+def write_confidence_csv(path: str | os.PathLike, times: np.ndarray, confidence, *, units: str = "cm") -> Path:
+    """``frame,time,seen,residual_mm,held``: per frame the time (seconds), the share of markers seen,
+    the RMS marker residual in millimetres (``residual_px`` for a model in pixels; over x, y for a 2D
+    solve) and the expressions held because no present marker sees them (``;``-separated).
+    ``confidence.residual`` is in the model's ``units``."""
     path = Path(path)
-    lines = ["frame,time,seen,residual,held"]
+    unit = "px" if units == "px" else "mm"
+    scale = 1.0 if units == "px" else unit_scale(units, "mm", where=f"{path}: units")
+    lines = [f"frame,time,seen,residual_{unit},held"]
     held = confidence.held
     names = confidence.names
     for f, (tt, s, r) in enumerate(zip(times, confidence.seen, confidence.residual)):
         h = ";".join(n for n, x in zip(names, held[f]) if x)
-        lines.append(f"{f},{tt:.6f},{s:.4f},{'' if not np.isfinite(r) else f'{r:.6g}'},{h}")
+        lines.append(f"{f},{tt:.6f},{s:.4f},{'' if not np.isfinite(r) else f'{r * scale:.6g}'},{h}")
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("\n".join(lines) + "\n")
     os.replace(tmp, path)

@@ -6,6 +6,12 @@ marker is then bound to the closest point of the surface from its carried positi
 barycentric), written out as an editable marker map. Displacements are later carried into model axes by
 s R only: no warp, no snapping, so a bound point is where the marker really sits on the character's
 face. The scale absorbs the size difference between performer and character. Computation in float64.
+
+A 2D take (a camera's image plane, D = 2) is registered orthographically (weak perspective): the image is
+taken to be the model's front view (model x, y; the face looks along +z), the similarity is the 2D one
+from the pairs' x, y onto the paired vertices' x, y, and each marker is bound to the face surface point
+under it along the viewing axis (the first triangle a ray along -z from the camera meets): the depth the
+image does not measure is the bank's surface.
 """
 
 from __future__ import annotations
@@ -25,26 +31,27 @@ from .binding import MarkerEntry, MarkerMap
 from .errors import FacebankError
 from .take import UNITS, Take, unit_scale
 
-__all__ = ["umeyama", "closest_point_on_triangles", "closest_surface_points", "Registration", "register",
+__all__ = ["umeyama", "closest_point_on_triangles", "closest_surface_points", "surface_points_along_z",
+           "Registration", "register",
            "Pairs", "read_pairs", "register_take", "prepare_take", "take_linear", "with_tables"]
 
 
-def umeyama(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None
+def umeyama(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None, *, reflect: bool = False
             ) -> tuple[float, np.ndarray, np.ndarray]:
     """Least-squares similarity: minimize sum_k w_k ||s R P_k + t - Q_k||^2 over s > 0, rotations R, t.
 
-    Umeyama (1991), with the reflection case excluded.
+    Umeyama (1991), with the reflection case excluded (``reflect=True``: over reflections instead).
 
     Parameters
     ----------
-    P, Q : ndarray of shape (K, 3), K >= 3 not collinear
+    P, Q : ndarray of shape (K, D), D = 2 or 3, K >= D not collinear
     weights : ndarray of shape (K,), optional
 
     Returns
     -------
     s : float
-    R : ndarray of shape (3, 3)
-    t : ndarray of shape (3,)
+    R : ndarray of shape (D, D)
+    t : ndarray of shape (D,)
         So that Q ~= s * P @ R.T + t.
     """
     P = np.asarray(P, dtype=np.float64)
@@ -56,9 +63,9 @@ def umeyama(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None
     cov = (Qc * w[:, None]).T @ Pc
     var_p = float(w @ (Pc ** 2).sum(axis=1))
     U, D, Vt = np.linalg.svd(cov)
-    S = np.ones(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2] = -1.0
+    S = np.ones(P.shape[1])
+    if (np.linalg.det(U) * np.linalg.det(Vt) < 0) != reflect:
+        S[-1] = -1.0
     R = (U * S) @ Vt
     s = float((D * S).sum() / var_p)
     t = mq - s * R @ mp
@@ -157,6 +164,68 @@ def closest_surface_points(points: np.ndarray, vertices: np.ndarray, triangles: 
     return tri_index, bary, closest, dist
 
 
+def surface_points_along_z(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The front surface point under each image-plane point: a ray cast along the model's viewing axis.
+
+    The face looks along +z, so a camera in front of it meets, on the line through (x, y) parallel to z,
+    the triangle of largest z first. A point whose line meets no triangle (outside the face's outline)
+    takes the closest point of the mesh's outline in the image plane, the frontmost of equally close
+    ones. Every triangle is tested (K x F), which is exact and fast for a marker set.
+
+    Parameters
+    ----------
+    points : ndarray of shape (K, 2), image-plane positions (model x, y), model units
+    vertices : ndarray of shape (V, 3)
+    triangles : ndarray of shape (F, 3), int
+
+    Returns
+    -------
+    tri_index : ndarray of shape (K,), int, index into ``triangles``
+    bary : ndarray of shape (K, 3), barycentric coordinates on that triangle
+    surface : ndarray of shape (K, 3), the surface points (x, y as given where the ray hits)
+    distance : ndarray of shape (K,), image-plane distance from the point to the face: 0 where the ray hits
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(triangles, dtype=np.int64)
+    A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    e1, e2 = B[:, :2] - A[:, :2], C[:, :2] - A[:, :2]
+    den = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]  # twice the projected (signed) area
+    extent = float(np.ptp(V[:, :2], axis=0).max()) or 1.0
+    seen = np.abs(den) > 1e-12 * extent ** 2  # triangles seen edge-on cover no area of the image
+    safe = np.where(seen, den, 1.0)
+    flat = lambda X: np.concatenate([X[:, :2], np.zeros((len(X), 1))], axis=1)  # noqa: E731
+    A0, B0, C0 = flat(A), flat(B), flat(C)
+    k = len(pts)
+    tri_index = np.empty(k, np.int64)
+    bary = np.empty((k, 3))
+    dist = np.zeros(k)
+    tol = 1e-9
+    for i, p in enumerate(pts):
+        d = p - A[:, :2]
+        v = (d[:, 0] * e2[:, 1] - d[:, 1] * e2[:, 0]) / safe
+        w = (e1[:, 0] * d[:, 1] - e1[:, 1] * d[:, 0]) / safe
+        u = 1.0 - v - w
+        hit = seen & (u >= -tol) & (v >= -tol) & (w >= -tol)
+        if hit.any():
+            z = np.where(hit, u * A[:, 2] + v * B[:, 2] + w * C[:, 2], -np.inf)
+            j = int(np.argmax(z))
+            b = np.array([u[j], v[j], w[j]])
+        else:  # off the outline: the nearest point of the projected mesh, the front one of a tie
+            p0 = np.broadcast_to(np.array([p[0], p[1], 0.0]), A0.shape)
+            q, bc = closest_point_on_triangles(p0, A0, B0, C0)
+            dd = np.linalg.norm(q - p0, axis=1)
+            near = dd <= dd.min() + tol * extent
+            z = np.where(near, (bc * np.stack([A[:, 2], B[:, 2], C[:, 2]], 1)).sum(1), -np.inf)
+            j = int(np.argmax(z))
+            b, dist[i] = bc[j], float(dd[j])
+        b = np.clip(b, 0.0, 1.0)
+        tri_index[i], bary[i] = j, b / b.sum()
+    surface = bary[:, :1] * A[tri_index] + bary[:, 1:2] * B[tri_index] + bary[:, 2:] * C[tri_index]
+    return tri_index, bary, surface, dist
+
+
 @dataclass(frozen=True, eq=False)
 class Registration:
     """Result of ``register``.
@@ -172,13 +241,17 @@ class Registration:
     translation : ndarray of shape (3,), mesh units
         x_mesh = scale * rotation @ x_marker + translation.
     transformed : ndarray of shape (K, 3)
-        The neutral markers carried onto the mesh, mesh units.
+        The neutral markers carried onto the mesh, mesh units (2D: at the depth of the surface under them).
     surface : ndarray of shape (K, 3)
-        Their closest surface points (the bound model points), mesh units.
+        Their closest surface points (the bound model points), mesh units (2D: the front surface point
+        along the viewing axis).
     distance : ndarray of shape (K,)
-        Distance from each carried marker to the surface, mesh units.
+        Distance from each carried marker to the surface, mesh units (2D: in the image plane, to the
+        face's outline; 0 for a marker over the face).
     correspondence_rms : float
-        RMS of the similarity fit over the correspondences, mesh units.
+        RMS of the similarity fit over the correspondences, mesh units (2D: in the image plane).
+    dims : int
+        D of the registered markers: 3, or 2 (orthographic, see ``register``).
     """
 
     marker_map: MarkerMap
@@ -189,6 +262,7 @@ class Registration:
     surface: np.ndarray
     distance: np.ndarray
     correspondence_rms: float
+    dims: int = 3
 
     @property
     def rms(self) -> float:
@@ -200,19 +274,33 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
              correspondences: Mapping[str, int], *, units: str,
              weights: Mapping[str, float] | Sequence[float] | np.ndarray | None = None,
              region: np.ndarray | None = None, stable: Sequence[str] | None = None,
-             marker_units: str | None = None, snap: bool = False, warp: bool = False) -> Registration:
+             marker_units: str | None = None, snap: bool = False, warp: bool = False,
+             where: str = "register") -> Registration:
     """Register a performer's neutral markers onto a bank's neutral mesh.
 
     1. Similarity from the correspondences: minimize sum_c ||s R m_c + t - E0[v_c]||^2 (Umeyama).
     2. Each carried marker s R m_k + t is projected onto the closest point of the neutral surface
        (triangle + barycentric).
 
+    2D markers (D = 2, an image plane) are registered orthographically onto the model's front view:
+
+    1. minimize sum_c ||s R m_c + t - P E0[v_c]||^2 over s > 0, 2D rotations R, t (P: the model's x, y;
+       the face looks along +z), a weak-perspective camera whose axis is the model's z;
+    2. each carried marker s R m_k + t binds to the front surface point under it along z
+       (``surface_points_along_z``): the unmeasured depth is the bank's surface.
+
+    The table's rotation is then diag(R, 1), its translation (t, 0), ``linear`` = s diag(R, 1) (a 2D solve
+    uses its x, y block), ``neutral`` the bound surface points and ``dims = 2``; ``distance`` is the
+    image-plane distance to the face's outline (0 for a marker over the face). A mirrored image (y down, as
+    image rows, or a selfie) fits no rotation: when the pairs fit a reflection better than half as badly,
+    the registration stops and says so.
+
     Parameters
     ----------
     bank : Bank
     names : sequence of str, length K
         Marker names, in the order of ``neutral_markers``.
-    neutral_markers : ndarray of shape (K, 3)
+    neutral_markers : ndarray of shape (K, D), D = 3 or 2
         The markers in the performer's neutral frame (any length units: the scale absorbs them).
     correspondences : mapping marker name -> vertex index, at least 4, not all collinear
     units : str
@@ -244,34 +332,48 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
     """
     names = tuple(str(n) for n in names)
     X = np.asarray(neutral_markers, dtype=np.float64)
-    if X.shape != (len(names), 3):
-        raise FacebankError(f"register: neutral_markers must have shape ({len(names)}, 3), got {X.shape}")
+    if X.ndim != 2 or X.shape[0] != len(names) or X.shape[1] not in (2, 3):
+        raise FacebankError(f"{where}: neutral_markers must have shape ({len(names)}, 3) or ({len(names)}, 2), "
+                            f"got {X.shape}")
+    dims = X.shape[1]
     if not np.isfinite(X).all():
         bad = names[int(np.nonzero(~np.isfinite(X).all(axis=1))[0][0])]
-        raise FacebankError(f"register: marker {bad!r} has no position in the neutral frame")
+        raise FacebankError(f"{where}: marker {bad!r} has no position in the neutral frame")
     if len(set(names)) != len(names):
-        raise FacebankError("register: marker names must be unique")
+        raise FacebankError(f"{where}: marker names must be unique")
     if units not in UNITS:
-        raise FacebankError(f"register: unknown units {units!r}, expected one of {', '.join(UNITS)}")
+        raise FacebankError(f"{where}: unknown units {units!r}, expected one of {', '.join(UNITS)}")
     if marker_units is not None:
-        X = X * unit_scale(marker_units, units, where="register: marker_units")
+        X = X * unit_scale(marker_units, units, where=f"{where}: marker_units")
     if len(correspondences) < 4:
-        raise FacebankError(f"register: need at least 4 marker-vertex correspondences, got {len(correspondences)}")
+        raise FacebankError(f"{where}: need at least 4 marker-vertex correspondences, got {len(correspondences)}")
     v = bank.n_vertices
     for n, vi in correspondences.items():
         if n not in names:
-            raise FacebankError(f"register: correspondence names marker {n!r}, which is not among the markers")
+            raise FacebankError(f"{where}: correspondence names marker {n!r}, which is not among the markers")
         if not 0 <= int(vi) < v:
-            raise FacebankError(f"register: correspondence {n!r} -> vertex {vi} is out of range 0..{v - 1}")
+            raise FacebankError(f"{where}: correspondence {n!r} -> vertex {vi} is out of range 0..{v - 1}")
     ci = [names.index(n) for n in correspondences]
     P = X[ci]
     E0 = bank.neutral.astype(np.float64)
     Q = E0[np.asarray([int(x) for x in correspondences.values()])]
     sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
     if sv[1] <= 1e-6 * sv[0]:
-        raise FacebankError("register: the correspondence markers are collinear; pick markers spread over the face")
-    s, R, t = umeyama(P, Q)
-    fit_rms = float(np.sqrt(np.mean(((s * P @ R.T + t - Q) ** 2).sum(1))))
+        raise FacebankError(f"{where}: the correspondence markers are collinear; pick markers spread over the face")
+    if dims == 2 and warp:
+        raise FacebankError(f"{where}: warp needs 3D markers; a 2D take is carried by its similarity only")
+    Qd = Q[:, :dims]  # 2D: the paired vertices in the model's front view
+    s, R, t = umeyama(P, Qd)
+    fit_rms = float(np.sqrt(np.mean(((s * P @ R.T + t - Qd) ** 2).sum(1))))
+    if dims == 2:
+        sm, Rm, tm = umeyama(P, Qd, reflect=True)
+        mirror_rms = float(np.sqrt(np.mean(((sm * P @ Rm.T + tm - Qd) ** 2).sum(1))))
+        if mirror_rms < 0.5 * fit_rms:
+            raise FacebankError(
+                f"{where}: the pairs fit a mirror image of the markers (pair RMS {mirror_rms:.3g} {units} "
+                f"mirrored, {fit_rms:.3g} as they are): one image axis is flipped (y down as image rows, or "
+                "a selfie camera); flip it so that +x is the subject's left as a camera facing them sees "
+                "it and +y is up")
     Y = s * X @ R.T + t
     Y_similarity = Y.copy()
     if warp:
@@ -289,43 +391,56 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
         allowed[np.asarray(region, dtype=np.int64)] = True
         tris = tris[allowed[tris].all(axis=1)]
         if len(tris) == 0:
-            raise FacebankError("register: no triangle of the mesh lies inside the given region")
-    ti, bary, surf, dist = closest_surface_points(Y, E0, tris)
+            raise FacebankError(f"{where}: no triangle of the mesh lies inside the given region")
+    if dims == 3:
+        ti, bary, surf, dist = closest_surface_points(Y, E0, tris)
+    else:
+        ti, bary, surf, dist = surface_points_along_z(Y, E0, tris)
 
     if weights is None:
         wk = np.ones(len(names))
     elif isinstance(weights, Mapping):
         unknown = [n for n in weights if n not in names]
         if unknown:
-            raise FacebankError(f"register: weights name unknown markers {unknown}")
+            raise FacebankError(f"{where}: weights name unknown markers {unknown}")
         wk = np.array([float(weights.get(n, 1.0)) for n in names])
     else:
         wk = np.asarray(weights, dtype=np.float64)
         if wk.shape != (len(names),):
-            raise FacebankError(f"register: weights must have {len(names)} values, got {wk.shape}")
+            raise FacebankError(f"{where}: weights must have {len(names)} values, got {wk.shape}")
     snapped = {names.index(n): int(vi) for n, vi in correspondences.items()} if snap else {}
     entries = []
     for k, n in enumerate(names):
         if k in snapped:
             surf[k] = E0[snapped[k]]
-            dist[k] = float(np.linalg.norm(Y[k] - surf[k]))
+            dist[k] = float(np.linalg.norm(Y[k] - surf[k, :dims]))
             entries.append(MarkerEntry(name=n, vertex=snapped[k], weight=float(wk[k])))
             continue
         b = np.clip(bary[k], 0.0, 1.0)
         b = b / b.sum()
         entries.append(MarkerEntry(name=n, triangle=tuple(int(x) for x in tris[ti[k]]),
                                    barycentric=tuple(float(x) for x in b), weight=float(wk[k])))
+    if dims == 2:  # the image plane is the model's x, y; the depth of each marker is the surface's
+        R3 = np.eye(3)
+        R3[:2, :2] = R
+        R, t = R3, np.append(t, 0.0)
+        Y = Y_similarity = np.column_stack([Y, surf[:, 2]])
     extra: dict = {"registration": {
         "scale": s, "rotation": R.tolist(), "translation": t.tolist(), "linear": (s * R).tolist(),
+        **({"dims": 2, "projection": "orthographic along the model's z, depth from the face surface"}
+           if dims == 2 else {}),
         "neutral": {n: [float(x) for x in Y_similarity[k]] for k, n in enumerate(names)}}}
+    if stable and dims == 2:
+        raise FacebankError(f"{where}: head stabilisation needs 3D markers; a 2D take's map has no stable markers "
+                            "(the solve's rigid columns take the head's motion in the image plane)")
     if stable is not None:
         missing = [n for n in stable if n not in names]
         if missing:
-            raise FacebankError(f"register: stable markers {missing} are not among the markers")
+            raise FacebankError(f"{where}: stable markers {missing} are not among the markers")
         extra["stabilise"] = {"markers": list(stable)}
     mm = MarkerMap(markers=tuple(entries), units=units, source="<registration>", extra=extra)
     return Registration(marker_map=mm, scale=s, rotation=R, translation=t, transformed=Y, surface=surf,
-                        distance=dist, correspondence_rms=fit_rms)
+                        distance=dist, correspondence_rms=fit_rms, dims=dims)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -434,12 +549,14 @@ def read_pairs(path: str | os.PathLike, *, bank_path: str | os.PathLike | None =
 
 def prepare_take(take: Take, *, units: str, stable: Sequence[str] | None = None,
                  lowpass_hz: float | None = None) -> tuple[Take, np.ndarray | None]:
-    """A take as the protocol measures it: in ``units``, stabilised on ``stable`` (frame 0's head
-    coordinates), low-passed (zero phase). Returns the take and the removed head poses (T, 4, 4) or None."""
+    """A take as the protocol measures it: in ``units`` (a take in pixels stays in pixels), stabilised on
+    ``stable`` (frame 0's head coordinates), low-passed (zero phase). Returns the take and the removed head
+    poses (T, 4, 4) or None."""
     from .filter import lowpass
     from .stabilise import stabilise
 
-    take = take.to_units(units)
+    if take.units != "px":
+        take = take.to_units(units)
     poses = None
     if stable:
         take, poses = stabilise(take, list(stable))
@@ -458,22 +575,33 @@ def register_take(bank: Bank, take: Take, pairs: Pairs | Mapping[str, int], *, u
     ``stable`` and ``region`` default to the pairs file's. The result's map carries the stable markers
     and, in ``[registration]``, how the neutral was found (``neutral_method``, ``neutral_bandwidth_mm``,
     ``neutral_frame``, ``lowpass_hz``, ``take``).
+
+    A 2D take (x, y per marker, in length units or ``px``; +x the subject's left as a camera facing them
+    sees it, +y up) is registered orthographically (see ``register``) without head stabilisation, which
+    needs 3D markers: the pairs file's ``stable`` is left out of its map (an explicit ``stable`` is an
+    error), and the density bandwidth of a take in pixels is in pixels.
     """
     from .neutral import estimate_neutral
 
     if isinstance(pairs, Pairs):
         vertices = pairs.vertices
-        stable = stable if stable is not None else pairs.stable
+        if stable is None and take.dims == 3:
+            stable = pairs.stable
         if region is None and pairs.region is not None:
             region = np.arange(*pairs.region)
     else:
         vertices = dict(pairs)
-    if take.dims != 3:
-        raise FacebankError(f"{take.source}: registration needs 3D markers, the take has D = {take.dims}")
+    if take.dims not in (2, 3):
+        raise FacebankError(f"{take.source}: registration needs 2D or 3D markers, the take has D = {take.dims}")
+    if stable and take.dims == 2:
+        raise FacebankError(f"{take.source}: head stabilisation needs 3D markers, the take is 2D; "
+                            "register it without stable markers")
     prepared, _ = prepare_take(take, units=units, stable=stable, lowpass_hz=lowpass_hz)
     neutral = estimate_neutral(prepared, method=neutral_method,  # type: ignore[arg-type]
-                               bandwidth=bandwidth_mm, frame=frame)
-    reg = register(bank, prepared.names, neutral, vertices, units=units, region=region, stable=stable)
+                               bandwidth=bandwidth_mm, frame=frame,
+                               bandwidth_units="px" if prepared.units == "px" else "mm")
+    reg = register(bank, prepared.names, neutral, vertices, units=units, region=region, stable=stable,
+                   where=str(take.source))
     extra = dict(reg.marker_map.extra)
     extra["registration"] = {**extra["registration"], "neutral_method": str(neutral_method),
                              "neutral_bandwidth_mm": float(bandwidth_mm), "neutral_frame": int(frame),

@@ -24,6 +24,7 @@ __all__ = ["write_report", "summarise", "plot_true_vs_solved", "write_contact_sh
            "pick_frames", "sheet_points"]
 
 _TOP_CURVES = 8      # weight curves drawn
+_AXES = {2: "2D image plane (x, y)", 3: "3D (x, y, z)"}  # what a residual is measured over, by D
 _FILTER_MARKERS = 4  # markers drawn before/after filtering
 
 
@@ -48,7 +49,7 @@ def _check(names, times, weights, where="weights") -> tuple[np.ndarray, np.ndarr
 def summarise(*, names: Sequence[str], times: np.ndarray, weights: np.ndarray,
               residual_per_marker: np.ndarray | None = None, marker_names: Sequence[str] = (),
               raw_take: Take | None = None, true_weights: np.ndarray | None = None,
-              units: str = "mm") -> dict:
+              units: str = "mm", dims: int | None = None) -> dict:
     """The summary numbers of a solved take, as a JSON-able dict.
 
     Parameters
@@ -66,17 +67,25 @@ def summarise(*, names: Sequence[str], times: np.ndarray, weights: np.ndarray,
         Known weights (a synthetic take): adds the recovery error.
     units : str
         Units of ``residual_per_marker``.
+    dims : int, optional
+        D of the solve the residuals are from: 2 (measured in the image plane, x and y only: the depth a
+        2D take does not observe is not counted) or 3. Recorded as ``residual_axes``.
 
-    Returns keys: ``frames``, ``duration_s``, ``residual_rms_mm`` (over all valid samples),
+    Returns keys: ``frames``, ``duration_s``, ``residual_rms_mm`` (over all valid samples), ``residual_axes``
+    (with ``dims``: "2D image plane (x, y)" or "3D (x, y, z)"),
     ``residual_rms_mm_per_marker``, ``residual_max_mm``, ``jitter`` (mean |Δ²λ| over frames and shapes),
     ``jitter_per_shape``, ``missing_frame_share`` (share of frames with at least one marker missing),
     ``missing_sample_share``, ``missing_per_marker``, ``top_shapes`` ([name, mean weight], five), and with
     ``true_weights`` ``weight_rmse`` and ``weight_max_error``.
     """
     t, w = _check(names, times, weights)
+    if dims not in (None, 2, 3):
+        raise FacebankError(f"report: dims must be 2 or 3, got {dims!r}")
     out: dict = {"frames": int(len(t)), "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
                  "expressions": int(len(names))}
     if residual_per_marker is not None:
+        if dims is not None:
+            out["residual_axes"] = _AXES[dims]
         r = np.asarray(residual_per_marker, dtype=np.float64)
         if r.ndim != 2 or r.shape[0] != len(t) or (marker_names and r.shape[1] != len(marker_names)):
             raise FacebankError(f"residual_per_marker: expected shape ({len(t)}, {len(marker_names) or 'K'}), "
@@ -126,8 +135,9 @@ def _summary_text(s: dict) -> str:
 
     lines = [f"frames                 {s['frames']} ({s['duration_s']:.2f} s), {s['expressions']} expressions"]
     if "residual_rms_mm" in s:
+        over = f" over {s['residual_axes']}" if "residual_axes" in s else ""
         lines.append(f"marker residual RMS    {num(s['residual_rms_mm'], '.3f')} mm "
-                     f"(max {num(s['residual_max_mm'], '.3f')} mm)")
+                     f"(max {num(s['residual_max_mm'], '.3f')} mm){over}")
     lines.append(f"jitter mean|d2 w|      {num(s.get('jitter'), '.5f')}")
     if "missing_frame_share" in s:
         lines.append(f"frames with a gap      {100 * s['missing_frame_share']:.1f} % "
@@ -182,7 +192,8 @@ def plot_true_vs_solved(path: str | os.PathLike, names: Sequence[str], times: np
 def write_report(outdir: str | os.PathLike, *, names: Sequence[str], times: np.ndarray, weights: np.ndarray,
                  residual_per_marker: np.ndarray | None, marker_names: Sequence[str],
                  raw_take: Take | None = None, filtered_take: Take | None = None,
-                 true_weights: np.ndarray | None = None, units: str = "mm") -> dict[str, Path]:
+                 true_weights: np.ndarray | None = None, units: str = "mm",
+                 dims: int | None = None) -> dict[str, Path]:
     """Write the plots and summary of a solved take into ``outdir``.
 
     Parameters are those of ``summarise``, plus ``filtered_take`` (the take after stabilisation or
@@ -197,7 +208,8 @@ def write_report(outdir: str | os.PathLike, *, names: Sequence[str], times: np.n
     """
     out = Path(outdir)
     summary = summarise(names=names, times=times, weights=weights, residual_per_marker=residual_per_marker,
-                        marker_names=marker_names, raw_take=raw_take, true_weights=true_weights, units=units)
+                        marker_names=marker_names, raw_take=raw_take, true_weights=true_weights, units=units,
+                        dims=dims)
     t, w = _check(names, times, weights)
     tw = None if true_weights is None else _check(names, times, true_weights, "true_weights")[1]
     out.mkdir(parents=True, exist_ok=True)
@@ -228,8 +240,9 @@ def write_report(outdir: str | os.PathLike, *, names: Sequence[str], times: np.n
         ax.set_yticklabels(labels, fontsize=6)
         ax.set_xlabel("time (s)")
         rms = summary.get("residual_rms_mm")
-        ax.set_title(f"marker residual (mm), RMS {rms:.3f} mm; grey: missing" if rms is not None
-                     else "marker residual (mm)")
+        over = f" over {summary['residual_axes']}" if "residual_axes" in summary else ""
+        ax.set_title(f"marker residual (mm){over}, RMS {rms:.3f} mm; grey: missing" if rms is not None
+                     else f"marker residual (mm){over}")
         fig.colorbar(im, ax=ax, label="mm")
         fig.tight_layout()
         paths["residuals"] = out / "residuals.png"
@@ -395,7 +408,7 @@ def write_take_contact_sheet(path: str | os.PathLike, result, pipeline, *, frame
     targets, fitted = sheet_points(result, pipeline)
     return write_contact_sheet(path, pipeline.face_bank, result.weights, frames=frames, n=n, targets=targets,
                                fitted=fitted, neutral=pipeline.bound_points, times=result.times,
-                               names=result.names, units=pipeline.units,
+                               names=result.names, units=pipeline.units, dims=pipeline.dims,
                                title=f"{pipeline.name}: {Path(str(result.take.source)).name}")
 
 
@@ -412,7 +425,7 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
                         fitted: np.ndarray | None = None, neutral: np.ndarray | None = None,
                         times: np.ndarray | None = None, names: Sequence[str] | None = None,
                         residual: np.ndarray | None = None, units: str = "cm", columns: int = 2,
-                        title: str = "") -> Path:
+                        title: str = "", dims: int = 3) -> Path:
     """PNG of the solved face at a few frames, each beside the markers it was solved from.
 
     Per frame: the face rebuilt from ``weights`` and rendered shaded from the front and from its right
@@ -444,9 +457,13 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
     times : ndarray of shape (T,), seconds, optional
     names : sequence of str, length N, optional (default ``bank.names``)
     residual : ndarray of shape (T,) or (T, K), model units, optional
-        Per-frame RMS (or per-marker) residual; default: RMS |fitted - targets| over the present markers.
+        Per-frame RMS (or per-marker) residual; default: RMS |fitted - targets| over the present markers,
+        on their first ``dims`` axes.
     units : str
         The model's units (residuals are shown in mm).
+    dims : int
+        D of the solve: 2 measures the default residual in the image plane (x, y; a 2D take's targets
+        carry no depth, so the fitted points' z motion is not a miss) and says "2D" beside it; 3 over x, y, z.
     columns : int
         Frames per row of the sheet.
     title : str
@@ -479,6 +496,8 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
         if len(tm) != t_count:
             raise FacebankError(f"times: expected {t_count} times for {t_count} frames, got {len(tm)}")
     mm = 1.0 if units == "px" else unit_scale(units, "mm", where="contact sheet: units")
+    if dims not in (2, 3):
+        raise FacebankError(f"dims: must be 2 or 3, got {dims!r}")
     res_unit = "px" if units == "px" else "mm"
     if residual is not None:
         r = np.asarray(residual, dtype=np.float64)
@@ -489,7 +508,7 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
             raise FacebankError(f"residual: expected shape ({t_count},) or ({t_count}, K), got {r.shape}")
     elif tg is not None and ft is not None:
         with np.errstate(invalid="ignore"), _quiet():
-            r = np.sqrt(np.nanmean(np.sum((ft - tg) ** 2, axis=2), axis=1))
+            r = np.sqrt(np.nanmean(np.sum((ft - tg)[..., :dims] ** 2, axis=2), axis=1))
     else:
         r = None
     if int(columns) < 1:
@@ -600,7 +619,7 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
         for ax, lab in zip(axes, labels):
             ax.text(0.03, 0.98, lab, transform=ax.transAxes, fontsize=7, va="top", color="0.25")
         when = f"frame {int(f)}" + (f"  ·  {tm[f]:.2f} s" if tm is not None else "")
-        res_txt = "" if r is None or not np.isfinite(r[f]) else f"  ·  residual {r[f] * mm:.2f} {res_unit}"
+        res_txt = "" if r is None or not np.isfinite(r[f]) else f"  ·  residual {r[f] * mm:.2f} {res_unit}{' (2D)' if dims == 2 else ''}"
         order = np.argsort(-w[f], kind="stable")[:3]
         tops = ",  ".join(f"{names[i]} {w[f, i]:.2f}" for i in order)
         fig.text((left + cell_w / 2) / fig_w, top / fig_h, f"{when}{res_txt}\n{tops}", ha="center", va="top",

@@ -237,7 +237,7 @@ def test_confidence_csv_and_the_live_stream_carry_it(scene, tmp_path):
     _, char, take = scene
     assert main(["solve", str(char), str(take), "-o", str(tmp_path / "o")]) == 0
     lines = (tmp_path / "o" / "confidence.csv").read_text().splitlines()
-    assert lines[0] == "frame,time,seen,residual,held" and len(lines) == 91
+    assert lines[0] == "frame,time,seen,residual_mm,held" and len(lines) == 91
 
 
 def test_live_neutral_is_a_median_never_one_packet(demo):

@@ -13,7 +13,7 @@ def register(sub) -> None:
                                    "with closed-form per-marker motion ratios over the training takes; write "
                                    "them into the map's [calibration] ratios.")
     p.add_argument("map", metavar="MAP.toml", help="a registered marker map (facebank register)")
-    p.add_argument("takes", nargs="+", metavar="TAKE", help="training takes of the performer (3D)")
+    p.add_argument("takes", nargs="+", metavar="TAKE", help="training takes of the performer (all 3D, or all 2D: fitted with 2D solves)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--bank", metavar="BANK", help="folder of OBJs or a .glb/.gltf")
     src.add_argument("--character", metavar="CHARACTER.toml",

@@ -10,8 +10,11 @@ def register(sub) -> None:
     p = sub.add_parser("register", help="register a performer's take onto a bank: write a marker map",
                        description="Find the take's neutral (stabilised, low-passed, density peak per marker), "
                                    "fit a similarity from the marker-vertex pairs and bind every marker to the "
-                                   "closest point of the face surface. Writes an editable marker map.")
-    p.add_argument("take", metavar="TAKE", help="the performer's take (TRC, C3D, CSV, .fbrec), 3D markers")
+                                   "closest point of the face surface. A 2D take (x, y per marker) is registered "
+                                   "orthographically: a 2D similarity onto the bank's front view (x, y), each "
+                                   "marker bound to the front surface point under it along z, no stabilisation. "
+                                   "Writes an editable marker map.")
+    p.add_argument("take", metavar="TAKE", help="the performer's take (TRC, C3D, CSV, .fbrec), 3D or 2D markers")
     p.add_argument("--bank", required=True, metavar="BANK", help="folder of OBJs or a .glb/.gltf")
     p.add_argument("--neutral", default="neutral", metavar="NAME",
                    help="stem of the neutral OBJ in BANK (default: neutral; ICT-FaceKit: generic_neutral_mesh)")
@@ -41,12 +44,23 @@ def run(args: argparse.Namespace) -> int:
     reg = register_take(bank, take, pairs, units=args.units, lowpass_hz=args.lowpass or None,
                         neutral_method=args.neutral_method, bandwidth_mm=args.bandwidth, frame=args.frame)
     k = len(reg.distance)
-    print(f"similarity: scale {reg.scale:.4f} (character size / performer size), pair RMS "
-          f"{reg.correspondence_rms:.3f} {args.units}; {k} markers bound, distance to the surface RMS "
-          f"{reg.rms:.3f}, max {reg.distance.max():.3f} {args.units} "
-          f"({reg.marker_map.names[int(reg.distance.argmax())]})")
+    worst = reg.marker_map.names[int(reg.distance.argmax())]
+    if reg.dims == 2:
+        off = [n for n, d in zip(reg.marker_map.names, reg.distance) if d > 0]
+        if pairs.stable:
+            print(f"note: {args.take} is 2D: no head stabilisation, the pairs file's stable markers are not used")
+        print(f"2D similarity onto the bank's front view: scale {reg.scale:.4g} ({args.units} per take unit), "
+              f"pair RMS {reg.correspondence_rms:.3f} {args.units} in the image plane; {k} markers bound to the "
+              f"face surface under them along z" + (f", {len(off)} outside the face's outline (max "
+              f"{reg.distance.max():.3f} {args.units}, {worst}) bound to its edge" if off else ""))
+    else:
+        print(f"similarity: scale {reg.scale:.4f} (character size / performer size), pair RMS "
+              f"{reg.correspondence_rms:.3f} {args.units}; {k} markers bound, distance to the surface RMS "
+              f"{reg.rms:.3f}, max {reg.distance.max():.3f} {args.units} ({worst})")
     out = write_map(args.out, reg.marker_map, header=(
         f"made by: facebank register {args.take} --bank {args.bank} --pairs {args.pairs}\n"
-        "(similarity from the pairs, each marker bound to its closest face-surface point; no gains)"))
+        ("(2D similarity from the pairs onto the front view, each marker bound to the face surface under it "
+         "along z; no gains)" if reg.dims == 2 else
+         "(similarity from the pairs, each marker bound to its closest face-surface point; no gains)")))
     print(f"wrote the map to {out}")
     return 0

@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
             res = dataclasses.replace(res, weights=w)
             sheet = (res, pipe)
             kw.update(residual_per_marker=res.marker_residuals(), marker_names=res.binding.names,
-                      units=pipe.units)
+                      units=pipe.units, dims=pipe.dims)
             names = pipe.names
             weights = w
             if "true_weights" in kw:
