@@ -21,7 +21,7 @@ from .errors import FacebankError
 from .take import Take, unit_scale
 
 __all__ = ["write_report", "summarise", "plot_true_vs_solved", "write_contact_sheet", "write_take_contact_sheet",
-           "pick_frames", "sheet_points"]
+           "pick_frames", "sheet_points", "sheet_residual"]
 
 _TOP_CURVES = 8      # weight curves drawn
 _AXES = {2: "2D image plane (x, y)", 3: "3D (x, y, z)"}  # what a residual is measured over, by D
@@ -402,6 +402,15 @@ def sheet_points(result, pipeline) -> tuple[np.ndarray, np.ndarray]:
     return bound + e, fitted
 
 
+def sheet_residual(targets: np.ndarray, fitted: np.ndarray, *, dims: int = 3) -> np.ndarray:
+    """Per-frame RMS distance (T,) between ``fitted`` and ``targets`` (T, K, 3) over their present markers,
+    on the first ``dims`` axes: 2 for a 2D solve (the image plane; its targets carry no depth), 3 else.
+    Model units; NaN for a frame with no marker."""
+    d = np.asarray(fitted, dtype=np.float64) - np.asarray(targets, dtype=np.float64)
+    with np.errstate(invalid="ignore"), _quiet():
+        return np.sqrt(np.nanmean(np.sum(d[..., :dims] ** 2, axis=2), axis=1))
+
+
 def write_take_contact_sheet(path: str | os.PathLike, result, pipeline, *, frames: Sequence[int] | None = None,
                              n: int = 8) -> Path:
     """``write_contact_sheet`` for a ``TakeResult`` of a ``FramePipeline``: everything taken from the two."""
@@ -507,8 +516,7 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
         elif r.shape != (t_count,):
             raise FacebankError(f"residual: expected shape ({t_count},) or ({t_count}, K), got {r.shape}")
     elif tg is not None and ft is not None:
-        with np.errstate(invalid="ignore"), _quiet():
-            r = np.sqrt(np.nanmean(np.sum((ft - tg)[..., :dims] ** 2, axis=2), axis=1))
+        r = sheet_residual(tg, ft, dims=dims)
     else:
         r = None
     if int(columns) < 1:
@@ -572,7 +580,7 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
     fig_h = head_h + rows * (cell_h + cell_gap) + margin
     fig = plt.figure(figsize=(fig_w, fig_h), dpi=100)
     _sheet_header(fig, (margin, fig_h - head_h, fig_w - 2 * margin, head_h), (fig_w, fig_h), motion, tm, picked,
-                  motion_label, title, gain, nu is not None, units, (tg is not None, ft is not None))
+                  motion_label, title, gain, nu is not None, units, (tg is not None, ft is not None), dims)
     # side views show the markers on the camera's side of the face (and the midline), not those behind it
     near = np.ones(k or 0, bool)
     if k:
@@ -646,12 +654,13 @@ class _quiet:
 
 
 def _sheet_header(fig, rect, fig_size, motion, times, picked, label, title, gain, have_motion, units,
-                  drawn=(True, True)) -> None:
+                  drawn=(True, True), dims: int = 3) -> None:
     """The sheet's title, key and the motion strip with the picked frames; rect (left, bottom, w, h) inches."""
     left, bottom, width, height = rect
     fw, fh = fig_size
     key = "; ".join(part for part, shown in (
-        ("red rings: the performer's stabilised markers (bound point + displacement)", drawn[0]),
+        ("red rings: the performer's stabilised markers (bound point + displacement)" if dims == 3 else
+         "red rings: the performer's 2D markers (bound point + x, y displacement; no depth measured)", drawn[0]),
         ("blue dots: the fitted points on the face (bound point + A w)", drawn[1]),
         (f"motion panels: from the neutral bound points (grey), magnified x{gain:g}", have_motion)) if shown)
     fig.text(0.5, (bottom + height - 0.05) / fh, (title + " — " if title else "") + f"the solved face at "

@@ -10,7 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from facebank.bank import Bank
 from facebank.errors import FacebankError
-from facebank.register import closest_point_on_triangles, closest_surface_points, register, umeyama
+from facebank.register import (closest_point_on_triangles, closest_surface_points, register,
+                               surface_points_along_z, umeyama)
 
 
 def _grid_bank(n=12, bump=True) -> Bank:
@@ -144,6 +145,93 @@ def test_register_errors():
     bad[1] = np.nan
     with pytest.raises(FacebankError, match="marker 'b' has no position"):
         register(bank, list("abcd"), bad, {"a": 0, "b": 1, "c": 2, "d": 3}, units="cm")
+
+
+def _on_mesh(bank, k, seed):
+    """k points on the mesh: known triangles and barycentric coordinates."""
+    rng = np.random.default_rng(seed)
+    tri_ids = rng.choice(len(bank.triangles), k, replace=False)
+    bary = rng.dirichlet([3, 3, 3], k)
+    V = bank.neutral.astype(np.float64)
+    return tri_ids, bary, np.einsum("kc,kcd->kd", bary, V[bank.triangles[tri_ids]])
+
+
+def test_surface_points_along_z_hits_the_front_layer():
+    """A bumpy sheet with a flat one above its half u < 5: a ray along z meets the upper one there, the
+    sheet elsewhere (at the point it was drawn from), and a point off the mesh binds to its outline."""
+    low = _grid_bank()
+    tri_ids, bary, pts = _on_mesh(low, 40, seed=3)
+    u, v = np.meshgrid(np.linspace(-1, 5, 7), np.linspace(-1, 11, 13), indexing="ij")
+    top = np.stack([u, v, np.full_like(u, 5.0)], -1).reshape(-1, 3)
+    n0 = len(low.neutral)
+    quads = [[n0 + i * 13 + j, n0 + (i + 1) * 13 + j, n0 + (i + 1) * 13 + j + 1, n0 + i * 13 + j + 1]
+             for i in range(6) for j in range(12)]
+    V = np.vstack([low.neutral.astype(np.float64), top])
+    F = np.vstack([low.triangles, np.asarray(quads)[:, [0, 1, 2]], np.asarray(quads)[:, [0, 2, 3]]])
+    ti, b, surf, dist = surface_points_along_z(pts[:, :2], V, F)
+    under = pts[:, 0] < 5 - 1e-9
+    np.testing.assert_allclose(surf[:, :2], pts[:, :2], atol=1e-9)
+    np.testing.assert_allclose(surf[under, 2], 5.0, atol=1e-9)
+    np.testing.assert_allclose(surf[~under], pts[~under], atol=1e-9)  # the sheet's own point
+    np.testing.assert_array_equal(ti[~under], tri_ids[~under])
+    np.testing.assert_allclose(b[~under], bary[~under], atol=1e-9)
+    assert (dist == 0).all() and under.any() and (~under).any()
+    _, _, s_off, d_off = surface_points_along_z(np.array([[12.0, 4.0], [13.0, 14.0]]), V, F)
+    np.testing.assert_allclose(s_off[0, :2], [10.0, 4.0], atol=1e-9)  # the nearest edge
+    np.testing.assert_allclose(s_off[1], V[143], atol=1e-9)  # the nearest corner, (10, 10)
+    np.testing.assert_allclose(d_off, [2.0, 5.0], atol=1e-9)
+
+
+def test_register_2d_recovers_a_known_image_similarity(tmp_path):
+    """2D markers: the mesh points' x, y under the inverse of a known 2D similarity (a camera's pixels)
+    register back exactly, each bound at the surface point it came from, depth included."""
+    from facebank.formats.maptoml import read_map, write_map
+
+    bank = _grid_bank()
+    V = bank.neutral.astype(np.float64)
+    tri_ids, bary, on_mesh = _on_mesh(bank, 12, seed=2)
+    names = [f"m{i}" for i in range(12)] + ["c0", "c1", "c2", "c3", "c4"]
+    corr_vertices = [0, 11, 132, 143, 70]
+    pts = np.vstack([on_mesh, V[corr_vertices]])
+    a = np.radians(35.0)
+    s, R, t = 0.05, np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]), np.array([3.0, -1.0])
+    pixels = ((pts[:, :2] - t) @ R) / s  # x_model = s R x_px + t
+    reg = register(bank, names, pixels, {n: v for n, v in zip(names[12:], corr_vertices)}, units="cm")
+    assert reg.dims == 2 and reg.scale == pytest.approx(s, rel=1e-9)
+    R3 = np.eye(3)
+    R3[:2, :2] = R
+    np.testing.assert_allclose(reg.rotation, R3, atol=1e-9)
+    np.testing.assert_allclose(reg.translation, [3.0, -1.0, 0.0], atol=1e-9)
+    assert reg.correspondence_rms < 1e-9 and reg.distance.max() < 1e-9
+    np.testing.assert_allclose(reg.surface, pts, atol=1e-9)
+    for k in range(12):
+        got = dict(zip(reg.marker_map.markers[k].triangle, reg.marker_map.markers[k].barycentric))
+        for vtx, w in zip(bank.triangles[tri_ids[k]].tolist(), bary[k]):
+            assert got[vtx] == pytest.approx(w, abs=1e-9)
+    back = read_map(write_map(tmp_path / "m.toml", reg.marker_map))
+    np.testing.assert_allclose(back.registration.linear[:2, :2], s * R, atol=1e-9)  # what a 2D solve applies
+    assert back.registration.fields["dims"] == 2
+    np.testing.assert_allclose(back.registration.neutral["m3"], pts[3], atol=1e-9)  # depth from the surface
+    np.testing.assert_allclose(back.bind(bank).points(bank.neutral), pts, atol=1e-6)
+
+
+def test_register_2d_refuses_a_mirrored_image_stable_markers_and_warp():
+    bank = _grid_bank()
+    V = bank.neutral.astype(np.float64)
+    corr = {"a": 0, "b": 11, "c": 132, "d": 143, "e": 70}
+    xy = V[list(corr.values()), :2] * 40.0
+    flipped = xy * [1, -1]  # image rows: y down
+    with pytest.raises(FacebankError, match=r"^take.csv: the pairs fit a mirror image of the markers \(pair RMS "
+                                            r"[0-9.e-]+ cm mirrored, [0-9.]+ as they are\): one image axis is flipped"):
+        register(bank, list(corr), flipped, corr, units="cm", where="take.csv")
+    reg = register(bank, list(corr), xy, corr, units="cm")
+    assert reg.correspondence_rms < 1e-9
+    with pytest.raises(FacebankError, match=r"^register: head stabilisation needs 3D markers"):
+        register(bank, list(corr), xy, corr, units="cm", stable=["a", "b", "c"])
+    with pytest.raises(FacebankError, match=r"^register: warp needs 3D markers"):
+        register(bank, list(corr), xy, corr, units="cm", warp=True)
+    with pytest.raises(FacebankError, match=r"neutral_markers must have shape \(5, 3\) or \(5, 2\), got \(5, 4\)"):
+        register(bank, list(corr), np.zeros((5, 4)), corr, units="cm")
 
 
 def test_register_on_the_ict_head_recovers_a_known_similarity(ict_bank, ict_landmarks):

@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         off = [n for n, d in zip(reg.marker_map.names, reg.distance) if d > 0]
         if pairs.stable:
             print(f"note: {args.take} is 2D: no head stabilisation, the pairs file's stable markers are not used")
-        print(f"2D similarity onto the bank's front view: scale {reg.scale:.4g} ({args.units} per take unit), "
+        per = f"{args.units} per px" if take.units == "px" else "character size / performer size"
+        print(f"2D similarity onto the bank's front view: scale {reg.scale:.4g} ({per}), "
               f"pair RMS {reg.correspondence_rms:.3f} {args.units} in the image plane; {k} markers bound to the "
               f"face surface under them along z" + (f", {len(off)} outside the face's outline (max "
               f"{reg.distance.max():.3f} {args.units}, {worst}) bound to its edge" if off else ""))
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
               f"{reg.correspondence_rms:.3f} {args.units}; {k} markers bound, distance to the surface RMS "
               f"{reg.rms:.3f}, max {reg.distance.max():.3f} {args.units} ({worst})")
     out = write_map(args.out, reg.marker_map, header=(
-        f"made by: facebank register {args.take} --bank {args.bank} --pairs {args.pairs}\n"
+        f"made by: facebank register {args.take} --bank {args.bank} --pairs {args.pairs}\n" +
         ("(2D similarity from the pairs onto the front view, each marker bound to the face surface under it "
          "along z; no gains)" if reg.dims == 2 else
          "(similarity from the pairs, each marker bound to its closest face-surface point; no gains)")))
