@@ -201,12 +201,13 @@ def test_prior_solve_errors():
         prior_solve(A, np.zeros((1, 6)), lo=np.zeros(2), hi=np.ones(2), l1=-1.0)
 
 
-def _performer(m_true, seed=0, mirror=False, pitch_deg=0.0):
+def _performer(m_true, seed=0, mirror=False, pitch_deg=0.0, planar=False):
     """A bank of 3 shapes over 10 moving vertices + 4 still skull vertices, a map bound to them, and a
     take of a performer whose markers move m_true times the character's, resting 60% of the time.
     ``mirror``: vertices 9..13 are 4..8 mirrored across x = 0 (a symmetric marker layout).
     ``pitch_deg``: the performer's skin moves in directions turned by -pitch_deg about x from the
-    character's (the map needs motion_pitch_deg = pitch_deg to carry them back)."""
+    character's (the map needs motion_pitch_deg = pitch_deg to carry them back).
+    ``planar``: the head turns only about z (in the image plane of a camera looking along z)."""
     rng = np.random.default_rng(seed)
     V = 14
     verts = rng.uniform(-5, 5, (V, 3))
@@ -232,7 +233,8 @@ def _performer(m_true, seed=0, mirror=False, pitch_deg=0.0):
     disp = np.einsum("tn,nvd->tvd", w, deltas) * np.asarray(m_true)[None, :, None]
     disp = disp @ Rotation.from_euler("x", -pitch_deg, degrees=True).as_matrix().T
     pos = verts[None] + disp
-    head = Rotation.from_euler("xyz", rng.normal(0, 2, (T, 3)), degrees=True).as_matrix()
+    angles = rng.normal(0, 2, (T, 3)) * ([0, 0, 1] if planar else 1)
+    head = Rotation.from_euler("xyz", angles, degrees=True).as_matrix()
     pos = np.einsum("tij,tvj->tvi", head, pos) + rng.normal(0, 1, (T, 1, 3))  # head moves
     take = Take(names=names, positions=pos * 10.0, rate=60.0, units="mm")  # the performer in mm
     return bank, mmap, take
@@ -260,6 +262,42 @@ def test_fit_ratios_recovers_known_ratios():
     assert fixed.first_stage == len(fixed.objective) and fixed.centre == 1.0
     cal = fit.marker_map.extra["calibration"]
     assert cal["method"] == "ratio" and set(cal["ratios"]) == set(mmap.names)
+
+
+def _two_d(mmap, take):
+    """The map without head stabilisation (a 2D solve has none) and the take's x, y: a camera along z."""
+    extra = {k: v for k, v in mmap.extra.items() if k != "stabilise"}
+    flat = Take(names=take.names, positions=take.positions[:, :, :2].copy(), rate=take.rate, units=take.units,
+                source="flat.csv")
+    return MarkerMap(markers=mmap.markers, units=mmap.units, extra=extra), flat
+
+
+def test_fit_ratios_on_a_2d_take_recovers_known_ratios():
+    """The same performer seen by a camera along z (x, y only, the head turning in the image plane): the
+    2D solves (x, y rows, 2D rigid columns) recover the ratios as the 3D fit does."""
+    m_true = np.ones(14)
+    m_true[4:] = np.linspace(0.7, 1.6, 10)
+    bank, mmap, take = _performer(m_true, seed=3, planar=True)
+    mmap2, flat = _two_d(mmap, take)
+    kw = dict(symmetric=False, l1=0.0, rigid=True, prior_mm=0.0, lowpass_hz=None, neutral="frame")
+    fit = fit_ratios(bank, mmap2, flat, **kw)
+    assert fit.converged
+    r = fit.ratios[4:] / m_true[4:]
+    np.testing.assert_allclose(r / np.median(r), 1.0, atol=0.02)
+    for stage in (fit.objective[:fit.first_stage], fit.objective[fit.first_stage:]):
+        assert np.all(np.diff(stage) <= 1e-9 * stage[0])
+
+
+def test_fit_ratios_2d_errors():
+    bank, mmap, take = _performer(np.ones(14), seed=4, planar=True)
+    mmap2, flat = _two_d(mmap, take)
+    with pytest.raises(FacebankError, match=r"^<memory>: the take has 3D markers, flat.csv has 2D; calibrate on "
+                                            r"takes of one kind$"):
+        fit_ratios(bank, mmap2, [flat, take], lowpass_hz=None)
+    with pytest.raises(FacebankError, match=r"^flat.csv: the motion pitch turns displacements in depth"):
+        fit_ratios(bank, mmap2, flat, pitch=True, lowpass_hz=None)
+    with pytest.raises(FacebankError, match=r"^flat.csv: head stabilisation needs 3D markers"):
+        fit_ratios(bank, mmap, flat, lowpass_hz=None)  # the map stabilises: a 2D solve cannot
 
 
 def test_fit_ratios_prior_and_bounds():
