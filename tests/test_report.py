@@ -332,3 +332,56 @@ def test_sheet_points_from_a_pipeline(tmp_path):
     p = write_take_contact_sheet(tmp_path / "take.png", res, pipe, n=3)
     _png_ok(p)
 
+
+
+def test_a_2d_solve_measures_its_residual_in_the_image_plane(tmp_path, monkeypatch):
+    """A 2D take (x, y): the summary, the confidence and the contact sheet count x, y only, never the
+    depth the take does not observe, and say so."""
+    from facebank.binding import Binding
+    from facebank.pipeline import FramePipeline
+    from facebank.report import sheet_points, sheet_residual, write_take_contact_sheet
+
+    from facebank.bank import Bank
+
+    sphere = sphere_bank()
+    deltas = sphere.deltas.copy()
+    deltas[0, :, 2] = -0.8 * deltas[0, :, 1]  # the jaw drops and comes forward: depth a camera does not see
+    bank = Bank(names=sphere.names, neutral=sphere.neutral, deltas=deltas, face_sizes=sphere.face_sizes,
+                face_vertices=sphere.face_vertices)
+    w, _, _, _ = _sheet_inputs(bank)
+    v = bank.neutral.astype(np.float64)
+    verts = np.nonzero(v[:, 2] > 5)[0][::3]
+    binding = Binding.from_vertices(verts, names=[f"m{i}" for i in range(len(verts))])
+    truth = v[verts] + np.einsum("tn,nkd->tkd", w, bank.deltas[:, verts].astype(np.float64))
+    pos = truth[:, :, :2] + np.random.default_rng(1).normal(scale=0.02, size=truth[:, :, :2].shape)
+    take = Take(names=binding.names, positions=pos, rate=30.0, units="cm")
+    pipe = FramePipeline.from_map(bank, binding, dims=2)
+    res = pipe.take(take)
+    # by hand: the bank's x, y motion at the bound points under the solved weights against the take's
+    a = bank.deltas[:, verts, :2].astype(np.float64)
+    stored = take.positions.astype(np.float64)  # a take stores float32
+    e = stored - stored[0]  # frame 0 is the rest face: the neutral
+    miss = np.einsum("tn,nkd->tkd", res.weights, a) - e
+    per_frame = np.sqrt((miss ** 2).sum(axis=2).mean(axis=1))
+    np.testing.assert_allclose(res.confidence.residual, per_frame, rtol=1e-6, atol=1e-6)
+    targets, fit = sheet_points(res, pipe)
+    np.testing.assert_allclose(sheet_residual(targets, fit, dims=2), per_frame, rtol=1e-6, atol=1e-6)
+    # counting the face's unobserved z motion (what the sheet did) is a different, larger number
+    assert np.nanmean(sheet_residual(targets, fit, dims=3)) > 2 * per_frame.mean()
+    rms = float(np.sqrt((miss ** 2).sum(axis=2).mean()))
+    paths = write_report(tmp_path / "r", names=res.names, times=res.times, weights=res.weights,
+                         residual_per_marker=res.marker_residuals(), marker_names=res.binding.names,
+                         units="cm", dims=pipe.dims)
+    s = json.loads(paths["summary_json"].read_text())
+    assert s["residual_rms_mm"] == pytest.approx(10 * rms, rel=1e-6)
+    assert s["residual_axes"] == "2D image plane (x, y)"
+    assert f"marker residual RMS    {10 * rms:.3f} mm" in paths["summary_txt"].read_text()
+    assert "over 2D image plane (x, y)" in paths["summary_txt"].read_text()
+    import facebank.report as report
+
+    shown = []  # the residual the sheet prints under each frame
+    monkeypatch.setattr(report, "sheet_residual", lambda *a, **k: shown.append(sheet_residual(*a, **k)) or shown[-1])
+    _png_ok(write_take_contact_sheet(tmp_path / "sheet.png", res, pipe, n=2))
+    np.testing.assert_allclose(shown[0], per_frame, rtol=1e-6, atol=1e-6)
+    with pytest.raises(FacebankError, match=r"report: dims must be 2 or 3, got 4"):
+        summarise(names=res.names, times=res.times, weights=res.weights, dims=4)
