@@ -371,3 +371,117 @@ def test_register_cli_on_the_animface_take(ict_dir, animface_dir, tmp_path):
     assert 0.85 < mm.extra["registration"]["scale"] < 0.92
     assert main(["register", str(animface_dir / "CheeksMoCap.c3d"), "--bank", str(ict_dir), "--pairs",
                  str(tmp_path / "none.toml"), "-o", str(out)]) == 2
+
+
+# ------------------------------------------------------------------------------------------------
+# 2D takes end to end on real mocap: the AnimFace Cheeks take seen by an orthographic camera
+# ------------------------------------------------------------------------------------------------
+
+def _front_distances(bank, ref, other) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (mm) between two maps' bound points, and which markers' bound triangles (in ``ref``)
+    face the camera within about 40 degrees (normal z > 0.75): the front of the face."""
+    V = bank.neutral.astype(np.float64)
+    tri = np.array([e.triangle for e in ref.markers])
+    n = np.cross(V[tri[:, 1]] - V[tri[:, 0]], V[tri[:, 2]] - V[tri[:, 0]])
+    front = n[:, 2] / np.linalg.norm(n, axis=1) > 0.75
+    d = np.linalg.norm(ref.bind(bank).points(bank.neutral) - other.bind(bank).points(bank.neutral), axis=1)
+    return 10.0 * d, front
+
+
+def test_a_2d_take_registers_near_the_3d_registration(ict_dir, ict_bank, animface_dir):
+    """The Cheeks take with z dropped, and the take seen along the model's z through a known image
+    similarity (pixels): every front marker binds within a few mm of the 3D registration's point (the 3D
+    one binds the closest point to a marker 3-4 mm off the skin, the 2D one the point behind it along z),
+    and the known similarity comes back."""
+    import dataclasses
+    from pathlib import Path
+
+    from facebank.formats.c3d import read_c3d
+    from facebank.register import read_pairs, register_take
+
+    pairs = read_pairs(Path(__file__).resolve().parents[1] / "examples" / "animface-ict-pairs.toml",
+                       bank_path=ict_dir)
+    take = read_c3d(animface_dir / "CheeksMoCap.c3d")
+    r3 = register_take(ict_bank, take, pairs)
+    flat = dataclasses.replace(take, positions=take.positions[:, :, :2].copy())
+    r2 = register_take(ict_bank, flat, pairs)
+    assert r2.dims == 2 and not r2.marker_map.stabilise and r2.marker_map.registration.fields["dims"] == 2
+    assert r2.distance.max() == 0  # every marker is over the face
+    d, front = _front_distances(ict_bank, r3.marker_map, r2.marker_map)
+    assert front.sum() >= 18 and d[front].max() < 6.5 and np.median(d[front]) < 3.0, d[front]
+    # the take in the model's axes (the 3D registration's rotation), then into pixels: 3 px/mm, 20 deg, shifted
+    a = np.radians(20.0)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    model = take.positions.astype(np.float64) @ r3.rotation.T
+    px = 3.0 * model[:, :, :2] @ R.T + [320.0, 240.0]
+    rp = register_take(ict_bank, dataclasses.replace(take, positions=px.astype(np.float32), units="px"), pairs)
+    assert rp.scale == pytest.approx(r3.scale / 30.0, rel=0.01)  # cm per px: the 3D scale (cm per cm) / 3 / 10
+    turn = np.degrees(np.arctan2(rp.rotation[1, 0], rp.rotation[0, 0]))
+    assert turn == pytest.approx(-20.0, abs=1.0)
+    d, front = _front_distances(ict_bank, r3.marker_map, rp.marker_map)
+    assert d[front].max() < 6.5 and np.median(d[front]) < 3.0, d[front]
+
+
+def test_2d_takes_register_calibrate_and_solve_from_the_command_line(ict_dir, animface_dir, tmp_path, capsys):
+    """`facebank register` and `facebank calibrate` on 2D CSV takes, then `facebank solve --report` with a
+    `[solve] dims = 2` character: the report's residual is the image-plane one computed here by hand."""
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    from facebank.character import load_character
+    from facebank.cli import main
+    from facebank.formats import read_take
+    from facebank.formats.c3d import read_c3d
+    from facebank.formats.csvtake import write_csv_take
+    from facebank.formats.maptoml import read_map
+    from facebank.pipeline import FramePipeline
+
+    repo = Path(__file__).resolve().parents[1]
+    for name, frames in (("CheeksMoCap", None), ("EyebrowsMoCap", 480)):
+        t = read_c3d(animface_dir / f"{name}.c3d")
+        t = t if frames is None else dataclasses.replace(t, positions=t.positions[:frames], times=t.times[:frames])
+        write_csv_take(tmp_path / f"{name}.csv", dataclasses.replace(t, positions=t.positions[:, :, :2].copy()))
+    cheeks, brows, mp = tmp_path / "CheeksMoCap.csv", tmp_path / "EyebrowsMoCap.csv", tmp_path / "map2d.toml"
+    pairs = str(repo / "examples" / "animface-ict-pairs.toml")
+    bank_args = ["--bank", str(ict_dir), "--neutral", "generic_neutral_mesh", "--pairs", pairs]
+    assert main(["register", str(cheeks), *bank_args, "-o", str(mp)]) == 0
+    out = capsys.readouterr().out
+    assert "2D similarity onto the bank's front view" in out and "stable markers are not used" in out
+    assert read_map(mp).registration.fields["dims"] == 2 and not read_map(mp).stabilise
+    char = (repo / "examples" / "animface-ict-character.toml").read_text()
+    char = char.replace('map = "animface-ict.toml"', 'map = "map2d.toml"').replace(
+        'source = "../../shared/data/ict-facekit"', f'source = "{ict_dir}"').replace("[solve]\n", "[solve]\ndims = 2\n")
+    (tmp_path / "char2d.toml").write_text(char)
+    assert main(["calibrate", str(mp), str(brows), "--character", str(tmp_path / "char2d.toml"), "-o", str(mp)]) == 0
+    ratios = read_map(mp).calibration["ratios"]
+    assert set(ratios) == set(read_map(mp).names) and len(set(ratios.values())) > 5  # fitted, not left at 1
+    assert main(["solve", str(tmp_path / "char2d.toml"), str(cheeks), "-o", str(tmp_path / "o"), "--report"]) == 0
+    summary = json.loads((tmp_path / "o" / "report" / "summary.json").read_text())
+    assert summary["residual_axes"] == "2D image plane (x, y)"
+    # by hand: the bank's x, y motion at each bound point (times its ratio) under the solved weights
+    pipe = FramePipeline.from_character(load_character(tmp_path / "char2d.toml"))
+    res = pipe.take(read_take(cheeks))
+    a = res.binding.points(res.fit_bank.deltas).astype(np.float64) * res.binding.scales[None, :, None]
+    fit = np.einsum("tn,nkd->tkd", res.weights, a)  # (T, K, 3) cm
+    miss = fit[:, :, :2] - res.face_displacements
+    rms_mm = 10 * float(np.sqrt(np.mean((miss ** 2).sum(axis=2))))
+    assert summary["residual_rms_mm"] == pytest.approx(rms_mm, rel=1e-6)
+    with_depth = 10 * float(np.sqrt(np.mean((miss ** 2).sum(axis=2) + fit[:, :, 2] ** 2)))
+    assert with_depth > 1.1 * rms_mm  # what counting the unobserved depth would have shown
+    rows = (tmp_path / "o" / "confidence.csv").read_text().splitlines()
+    assert rows[0] == "frame,time,seen,residual_mm,held"
+    col = np.array([float(r.split(",")[3]) for r in rows[1:]])
+    np.testing.assert_allclose(col, 10 * res.confidence.residual, rtol=1e-5)
+    # wrong inputs: one line naming the file
+    t = read_take(cheeks)
+    mirrored = tmp_path / "mirrored.csv"
+    write_csv_take(mirrored, dataclasses.replace(t, positions=t.positions * np.float32([1, -1])))
+    capsys.readouterr()
+    assert main(["register", str(mirrored), *bank_args, "-o", str(tmp_path / "m.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"facebank register: error: {mirrored}: the pairs fit a mirror")
+    assert main(["calibrate", str(mp), str(brows), "--character", str(tmp_path / "char2d.toml"), "--pitch",
+                 "-o", str(tmp_path / "p.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"facebank calibrate: error: {brows}: the motion pitch")
