@@ -238,6 +238,13 @@ def test_confidence_csv_and_the_live_stream_carry_it(scene, tmp_path):
     assert main(["solve", str(char), str(take), "-o", str(tmp_path / "o")]) == 0
     lines = (tmp_path / "o" / "confidence.csv").read_text().splitlines()
     assert lines[0] == "frame,time,seen,residual_mm,held" and len(lines) == 91
+    from facebank import load_character, read_take
+    from facebank.take import unit_scale
+
+    pipe = FramePipeline.from_character(load_character(char))
+    res = pipe.take(read_take(take))
+    col = np.array([float(r.split(",")[3]) for r in lines[1:]])  # the map is in cm, the column in mm
+    np.testing.assert_allclose(col, res.confidence.residual * unit_scale(pipe.units, "mm"), rtol=1e-5)
 
 
 def test_live_neutral_is_a_median_never_one_packet(demo):
