@@ -292,8 +292,8 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
     The table's rotation is then diag(R, 1), its translation (t, 0), ``linear`` = s diag(R, 1) (a 2D solve
     uses its x, y block), ``neutral`` the bound surface points and ``dims = 2``; ``distance`` is the
     image-plane distance to the face's outline (0 for a marker over the face). A mirrored image (y down, as
-    image rows, or a selfie) fits no rotation: when the pairs fit a reflection better than half as badly,
-    the registration stops and says so.
+    image rows, or a selfie) fits no rotation: when a reflection fits the pairs with under half the RMS
+    of the rotation, the registration stops and says so. No head stabilisation (``stable``: 3D only).
 
     Parameters
     ----------
@@ -311,7 +311,7 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
         Vertex indices the markers may bind to (e.g. the face, leaving out eyeballs and the back of the
         head); a triangle is a candidate when all its corners are in the region.
     stable : sequence of str, optional
-        Stable (skull) markers, written into the map's ``stabilise`` section.
+        Stable (skull) markers, written into the map's ``stabilise`` section (3D markers only).
     marker_units : str, optional
         Units of ``neutral_markers``; they are converted to ``units`` first, so ``scale`` is the
         performer-to-character size ratio. Default: the markers are already in ``units``.
@@ -322,7 +322,9 @@ def register(bank: Bank, names: Sequence[str], neutral_markers: np.ndarray,
     warp : bool
         After the similarity, bend the carried cloud with a thin-plate spline through the
         correspondences. Off by default, for the same reason; kept for meshes far from the performer's
-        proportions.
+        proportions. 3D only.
+    where : str
+        Prefix of the error messages (``register_take`` gives the take's file).
 
     The map's ``[registration]`` table records ``scale``, ``rotation``, ``translation``, ``linear`` =
     scale * rotation (the map from take axes to model axes that the retarget applies to marker

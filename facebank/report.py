@@ -627,7 +627,8 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
         for ax, lab in zip(axes, labels):
             ax.text(0.03, 0.98, lab, transform=ax.transAxes, fontsize=7, va="top", color="0.25")
         when = f"frame {int(f)}" + (f"  ·  {tm[f]:.2f} s" if tm is not None else "")
-        res_txt = "" if r is None or not np.isfinite(r[f]) else f"  ·  residual {r[f] * mm:.2f} {res_unit}{' (2D)' if dims == 2 else ''}"
+        plane = " (2D)" if dims == 2 else ""
+        res_txt = "" if r is None or not np.isfinite(r[f]) else f"  ·  residual {r[f] * mm:.2f} {res_unit}{plane}"
         order = np.argsort(-w[f], kind="stable")[:3]
         tops = ",  ".join(f"{names[i]} {w[f, i]:.2f}" for i in order)
         fig.text((left + cell_w / 2) / fig_w, top / fig_h, f"{when}{res_txt}\n{tops}", ha="center", va="top",
