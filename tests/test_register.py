@@ -10,7 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from facebank.bank import Bank
 from facebank.errors import FacebankError
-from facebank.register import closest_point_on_triangles, closest_surface_points, register, umeyama
+from facebank.register import (closest_point_on_triangles, closest_surface_points, register,
+                               surface_points_along_z, umeyama)
 
 
 def _grid_bank(n=12, bump=True) -> Bank:
@@ -144,6 +145,93 @@ def test_register_errors():
     bad[1] = np.nan
     with pytest.raises(FacebankError, match="marker 'b' has no position"):
         register(bank, list("abcd"), bad, {"a": 0, "b": 1, "c": 2, "d": 3}, units="cm")
+
+
+def _on_mesh(bank, k, seed):
+    """k points on the mesh: known triangles and barycentric coordinates."""
+    rng = np.random.default_rng(seed)
+    tri_ids = rng.choice(len(bank.triangles), k, replace=False)
+    bary = rng.dirichlet([3, 3, 3], k)
+    V = bank.neutral.astype(np.float64)
+    return tri_ids, bary, np.einsum("kc,kcd->kd", bary, V[bank.triangles[tri_ids]])
+
+
+def test_surface_points_along_z_hits_the_front_layer():
+    """A bumpy sheet with a flat one above its half u < 5: a ray along z meets the upper one there, the
+    sheet elsewhere (at the point it was drawn from), and a point off the mesh binds to its outline."""
+    low = _grid_bank()
+    tri_ids, bary, pts = _on_mesh(low, 40, seed=3)
+    u, v = np.meshgrid(np.linspace(-1, 5, 7), np.linspace(-1, 11, 13), indexing="ij")
+    top = np.stack([u, v, np.full_like(u, 5.0)], -1).reshape(-1, 3)
+    n0 = len(low.neutral)
+    quads = [[n0 + i * 13 + j, n0 + (i + 1) * 13 + j, n0 + (i + 1) * 13 + j + 1, n0 + i * 13 + j + 1]
+             for i in range(6) for j in range(12)]
+    V = np.vstack([low.neutral.astype(np.float64), top])
+    F = np.vstack([low.triangles, np.asarray(quads)[:, [0, 1, 2]], np.asarray(quads)[:, [0, 2, 3]]])
+    ti, b, surf, dist = surface_points_along_z(pts[:, :2], V, F)
+    under = pts[:, 0] < 5 - 1e-9
+    np.testing.assert_allclose(surf[:, :2], pts[:, :2], atol=1e-9)
+    np.testing.assert_allclose(surf[under, 2], 5.0, atol=1e-9)
+    np.testing.assert_allclose(surf[~under], pts[~under], atol=1e-9)  # the sheet's own point
+    np.testing.assert_array_equal(ti[~under], tri_ids[~under])
+    np.testing.assert_allclose(b[~under], bary[~under], atol=1e-9)
+    assert (dist == 0).all() and under.any() and (~under).any()
+    _, _, s_off, d_off = surface_points_along_z(np.array([[12.0, 4.0], [13.0, 14.0]]), V, F)
+    np.testing.assert_allclose(s_off[0, :2], [10.0, 4.0], atol=1e-9)  # the nearest edge
+    np.testing.assert_allclose(s_off[1], V[143], atol=1e-9)  # the nearest corner, (10, 10)
+    np.testing.assert_allclose(d_off, [2.0, 5.0], atol=1e-9)
+
+
+def test_register_2d_recovers_a_known_image_similarity(tmp_path):
+    """2D markers: the mesh points' x, y under the inverse of a known 2D similarity (a camera's pixels)
+    register back exactly, each bound at the surface point it came from, depth included."""
+    from facebank.formats.maptoml import read_map, write_map
+
+    bank = _grid_bank()
+    V = bank.neutral.astype(np.float64)
+    tri_ids, bary, on_mesh = _on_mesh(bank, 12, seed=2)
+    names = [f"m{i}" for i in range(12)] + ["c0", "c1", "c2", "c3", "c4"]
+    corr_vertices = [0, 11, 132, 143, 70]
+    pts = np.vstack([on_mesh, V[corr_vertices]])
+    a = np.radians(35.0)
+    s, R, t = 0.05, np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]), np.array([3.0, -1.0])
+    pixels = ((pts[:, :2] - t) @ R) / s  # x_model = s R x_px + t
+    reg = register(bank, names, pixels, {n: v for n, v in zip(names[12:], corr_vertices)}, units="cm")
+    assert reg.dims == 2 and reg.scale == pytest.approx(s, rel=1e-9)
+    R3 = np.eye(3)
+    R3[:2, :2] = R
+    np.testing.assert_allclose(reg.rotation, R3, atol=1e-9)
+    np.testing.assert_allclose(reg.translation, [3.0, -1.0, 0.0], atol=1e-9)
+    assert reg.correspondence_rms < 1e-9 and reg.distance.max() < 1e-9
+    np.testing.assert_allclose(reg.surface, pts, atol=1e-9)
+    for k in range(12):
+        got = dict(zip(reg.marker_map.markers[k].triangle, reg.marker_map.markers[k].barycentric))
+        for vtx, w in zip(bank.triangles[tri_ids[k]].tolist(), bary[k]):
+            assert got[vtx] == pytest.approx(w, abs=1e-9)
+    back = read_map(write_map(tmp_path / "m.toml", reg.marker_map))
+    np.testing.assert_allclose(back.registration.linear[:2, :2], s * R, atol=1e-9)  # what a 2D solve applies
+    assert back.registration.fields["dims"] == 2
+    np.testing.assert_allclose(back.registration.neutral["m3"], pts[3], atol=1e-9)  # depth from the surface
+    np.testing.assert_allclose(back.bind(bank).points(bank.neutral), pts, atol=1e-6)
+
+
+def test_register_2d_refuses_a_mirrored_image_stable_markers_and_warp():
+    bank = _grid_bank()
+    V = bank.neutral.astype(np.float64)
+    corr = {"a": 0, "b": 11, "c": 132, "d": 143, "e": 70}
+    xy = V[list(corr.values()), :2] * 40.0
+    flipped = xy * [1, -1]  # image rows: y down
+    with pytest.raises(FacebankError, match=r"^take.csv: the pairs fit a mirror image of the markers \(pair RMS "
+                                            r"[0-9.e-]+ cm mirrored, [0-9.]+ as they are\): one image axis is flipped"):
+        register(bank, list(corr), flipped, corr, units="cm", where="take.csv")
+    reg = register(bank, list(corr), xy, corr, units="cm")
+    assert reg.correspondence_rms < 1e-9
+    with pytest.raises(FacebankError, match=r"^register: head stabilisation needs 3D markers"):
+        register(bank, list(corr), xy, corr, units="cm", stable=["a", "b", "c"])
+    with pytest.raises(FacebankError, match=r"^register: warp needs 3D markers"):
+        register(bank, list(corr), xy, corr, units="cm", warp=True)
+    with pytest.raises(FacebankError, match=r"neutral_markers must have shape \(5, 3\) or \(5, 2\), got \(5, 4\)"):
+        register(bank, list(corr), np.zeros((5, 4)), corr, units="cm")
 
 
 def test_register_on_the_ict_head_recovers_a_known_similarity(ict_bank, ict_landmarks):
@@ -283,3 +371,117 @@ def test_register_cli_on_the_animface_take(ict_dir, animface_dir, tmp_path):
     assert 0.85 < mm.extra["registration"]["scale"] < 0.92
     assert main(["register", str(animface_dir / "CheeksMoCap.c3d"), "--bank", str(ict_dir), "--pairs",
                  str(tmp_path / "none.toml"), "-o", str(out)]) == 2
+
+
+# ------------------------------------------------------------------------------------------------
+# 2D takes end to end on real mocap: the AnimFace Cheeks take seen by an orthographic camera
+# ------------------------------------------------------------------------------------------------
+
+def _front_distances(bank, ref, other) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (mm) between two maps' bound points, and which markers' bound triangles (in ``ref``)
+    face the camera within about 40 degrees (normal z > 0.75): the front of the face."""
+    V = bank.neutral.astype(np.float64)
+    tri = np.array([e.triangle for e in ref.markers])
+    n = np.cross(V[tri[:, 1]] - V[tri[:, 0]], V[tri[:, 2]] - V[tri[:, 0]])
+    front = n[:, 2] / np.linalg.norm(n, axis=1) > 0.75
+    d = np.linalg.norm(ref.bind(bank).points(bank.neutral) - other.bind(bank).points(bank.neutral), axis=1)
+    return 10.0 * d, front
+
+
+def test_a_2d_take_registers_near_the_3d_registration(ict_dir, ict_bank, animface_dir):
+    """The Cheeks take with z dropped, and the take seen along the model's z through a known image
+    similarity (pixels): every front marker binds within a few mm of the 3D registration's point (the 3D
+    one binds the closest point to a marker 3-4 mm off the skin, the 2D one the point behind it along z),
+    and the known similarity comes back."""
+    import dataclasses
+    from pathlib import Path
+
+    from facebank.formats.c3d import read_c3d
+    from facebank.register import read_pairs, register_take
+
+    pairs = read_pairs(Path(__file__).resolve().parents[1] / "examples" / "animface-ict-pairs.toml",
+                       bank_path=ict_dir)
+    take = read_c3d(animface_dir / "CheeksMoCap.c3d")
+    r3 = register_take(ict_bank, take, pairs)
+    flat = dataclasses.replace(take, positions=take.positions[:, :, :2].copy())
+    r2 = register_take(ict_bank, flat, pairs)
+    assert r2.dims == 2 and not r2.marker_map.stabilise and r2.marker_map.registration.fields["dims"] == 2
+    assert r2.distance.max() == 0  # every marker is over the face
+    d, front = _front_distances(ict_bank, r3.marker_map, r2.marker_map)
+    assert front.sum() >= 18 and d[front].max() < 6.5 and np.median(d[front]) < 3.0, d[front]
+    # the take in the model's axes (the 3D registration's rotation), then into pixels: 3 px/mm, 20 deg, shifted
+    a = np.radians(20.0)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    model = take.positions.astype(np.float64) @ r3.rotation.T
+    px = 3.0 * model[:, :, :2] @ R.T + [320.0, 240.0]
+    rp = register_take(ict_bank, dataclasses.replace(take, positions=px.astype(np.float32), units="px"), pairs)
+    assert rp.scale == pytest.approx(r3.scale / 30.0, rel=0.01)  # cm per px: the 3D scale (cm per cm) / 3 / 10
+    turn = np.degrees(np.arctan2(rp.rotation[1, 0], rp.rotation[0, 0]))
+    assert turn == pytest.approx(-20.0, abs=1.0)
+    d, front = _front_distances(ict_bank, r3.marker_map, rp.marker_map)
+    assert d[front].max() < 6.5 and np.median(d[front]) < 3.0, d[front]
+
+
+def test_2d_takes_register_calibrate_and_solve_from_the_command_line(ict_dir, animface_dir, tmp_path, capsys):
+    """`facebank register` and `facebank calibrate` on 2D CSV takes, then `facebank solve --report` with a
+    `[solve] dims = 2` character: the report's residual is the image-plane one computed here by hand."""
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    from facebank.character import load_character
+    from facebank.cli import main
+    from facebank.formats import read_take
+    from facebank.formats.c3d import read_c3d
+    from facebank.formats.csvtake import write_csv_take
+    from facebank.formats.maptoml import read_map
+    from facebank.pipeline import FramePipeline
+
+    repo = Path(__file__).resolve().parents[1]
+    for name, frames in (("CheeksMoCap", None), ("EyebrowsMoCap", 480)):
+        t = read_c3d(animface_dir / f"{name}.c3d")
+        t = t if frames is None else dataclasses.replace(t, positions=t.positions[:frames], times=t.times[:frames])
+        write_csv_take(tmp_path / f"{name}.csv", dataclasses.replace(t, positions=t.positions[:, :, :2].copy()))
+    cheeks, brows, mp = tmp_path / "CheeksMoCap.csv", tmp_path / "EyebrowsMoCap.csv", tmp_path / "map2d.toml"
+    pairs = str(repo / "examples" / "animface-ict-pairs.toml")
+    bank_args = ["--bank", str(ict_dir), "--neutral", "generic_neutral_mesh", "--pairs", pairs]
+    assert main(["register", str(cheeks), *bank_args, "-o", str(mp)]) == 0
+    out = capsys.readouterr().out
+    assert "2D similarity onto the bank's front view" in out and "stable markers are not used" in out
+    assert read_map(mp).registration.fields["dims"] == 2 and not read_map(mp).stabilise
+    char = (repo / "examples" / "animface-ict-character.toml").read_text()
+    char = char.replace('map = "animface-ict.toml"', 'map = "map2d.toml"').replace(
+        'source = "../../shared/data/ict-facekit"', f'source = "{ict_dir}"').replace("[solve]\n", "[solve]\ndims = 2\n")
+    (tmp_path / "char2d.toml").write_text(char)
+    assert main(["calibrate", str(mp), str(brows), "--character", str(tmp_path / "char2d.toml"), "-o", str(mp)]) == 0
+    ratios = read_map(mp).calibration["ratios"]
+    assert set(ratios) == set(read_map(mp).names) and len(set(ratios.values())) > 5  # fitted, not left at 1
+    assert main(["solve", str(tmp_path / "char2d.toml"), str(cheeks), "-o", str(tmp_path / "o"), "--report"]) == 0
+    summary = json.loads((tmp_path / "o" / "report" / "summary.json").read_text())
+    assert summary["residual_axes"] == "2D image plane (x, y)"
+    # by hand: the bank's x, y motion at each bound point (times its ratio) under the solved weights
+    pipe = FramePipeline.from_character(load_character(tmp_path / "char2d.toml"))
+    res = pipe.take(read_take(cheeks))
+    a = res.binding.points(res.fit_bank.deltas).astype(np.float64) * res.binding.scales[None, :, None]
+    fit = np.einsum("tn,nkd->tkd", res.weights, a)  # (T, K, 3) cm
+    miss = fit[:, :, :2] - res.face_displacements
+    rms_mm = 10 * float(np.sqrt(np.mean((miss ** 2).sum(axis=2))))
+    assert summary["residual_rms_mm"] == pytest.approx(rms_mm, rel=1e-6)
+    with_depth = 10 * float(np.sqrt(np.mean((miss ** 2).sum(axis=2) + fit[:, :, 2] ** 2)))
+    assert with_depth > 1.1 * rms_mm  # what counting the unobserved depth would have shown
+    rows = (tmp_path / "o" / "confidence.csv").read_text().splitlines()
+    assert rows[0] == "frame,time,seen,residual_mm,held"
+    col = np.array([float(r.split(",")[3]) for r in rows[1:]])
+    np.testing.assert_allclose(col, 10 * res.confidence.residual, rtol=1e-5)
+    # wrong inputs: one line naming the file
+    t = read_take(cheeks)
+    mirrored = tmp_path / "mirrored.csv"
+    write_csv_take(mirrored, dataclasses.replace(t, positions=t.positions * np.float32([1, -1])))
+    capsys.readouterr()
+    assert main(["register", str(mirrored), *bank_args, "-o", str(tmp_path / "m.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"facebank register: error: {mirrored}: the pairs fit a mirror")
+    assert main(["calibrate", str(mp), str(brows), "--character", str(tmp_path / "char2d.toml"), "--pitch",
+                 "-o", str(tmp_path / "p.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"facebank calibrate: error: {brows}: the motion pitch")
