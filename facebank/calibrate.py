@@ -496,7 +496,7 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     if unknown:
         raise FacebankError(f"fit_ratios: fixed names markers {unknown} that the map does not have")
     keep = np.isin(np.asarray(names), list(fixed))
-    groups = mirror_groups(pts) if symmetric else None
+    groups = mirror_groups(binding.points(bank.neutral)) if symmetric else None
     if groups is not None and keep.any():  # a fixed marker pins its partner too
         keep = np.isin(groups, groups[keep])
     if not (np.isfinite(max_pitch_deg) and 0 <= max_pitch_deg <= 45):
