@@ -114,6 +114,8 @@ def fit_landmarks(template: np.ndarray, anchors_mp, anchors_pos: np.ndarray, tru
 #: (corner to corner): an eyeball of ~12 mm radius turned to its ~45 degree limit moves its iris ~8.5 mm,
 #: in an eye ~30 mm wide. Anatomy, not a fit to the clips.
 GAZE_TRAVEL = 0.28
+#: ... and up or down: the eye turns ~25-30 degrees vertically before the head does (~0.19 eye widths)
+GAZE_TRAVEL_VERTICAL = 0.19
 #: the iris measurements' weight: a full look moves them the bank's gaze travel (~2 mm on ICT), the
 #: size of a lid landmark's error; weighted up so that one measurement per eye is heard over the L1
 #: prior, which is sized for the map's ~150 landmarks
@@ -242,9 +244,12 @@ def _eye_entries(bank, entries: dict) -> list[tuple[str, dict]]:
         width = float(np.linalg.norm(p[corners[0]] - p[corners[1]]))
         rel = bank.deltas[:, iv].astype(np.float64) - bank.deltas[:, corners].astype(np.float64).mean(axis=1)
         looks = [bank.index(f"eyeLook{d}_{eye}") for d in ("In", "Out") if f"eyeLook{d}_{eye}" in bank.names]
-        travel = float(np.abs(rel[looks, 0]).max()) if looks else GAZE_TRAVEL * width
-        g = round(travel / (GAZE_TRAVEL * width), 6)
-        out.append((f"iris{eye}", {"vertex": iv, "minus": corners, "gain": [g, g, g], "weight": IRIS_WEIGHT,
+        ups = [bank.index(f"eyeLook{d}_{eye}") for d in ("Up", "Down") if f"eyeLook{d}_{eye}" in bank.names]
+        across = float(np.abs(rel[looks, 0]).max()) if looks else GAZE_TRAVEL * width
+        along = float(np.abs(rel[ups, 1]).max()) if ups else GAZE_TRAVEL_VERTICAL * width
+        gx = round(across / (GAZE_TRAVEL * width), 6)
+        gy = round(along / (GAZE_TRAVEL_VERTICAL * width), 6)
+        out.append((f"iris{eye}", {"vertex": iv, "minus": corners, "gain": [gx, gy, gx], "weight": IRIS_WEIGHT,
                                    "only": [f"eyeLook*_{eye}"]}))
     return out
 
