@@ -61,12 +61,12 @@ AT_BOUND = 1e-3
 
 def track(clip: Path, cache: Path = CACHE, *, peer: Path | None = None, mirror: bool = False) -> Path:
     """The landmarks of ``clip`` (``facebank track --save``), cached; with the peer's blendshapes."""
-    from facebank.track import run_tracker
+    from facebank.track import TRACKER, run_tracker
 
     cache.mkdir(parents=True, exist_ok=True)
     out = cache / f"{clip.stem}{'-mirror' if mirror else ''}.npz"
-    if out.exists() and out.stat().st_mtime > clip.stat().st_mtime:
-        return out
+    if out.exists() and out.stat().st_mtime > max(clip.stat().st_mtime, TRACKER.stat().st_mtime):
+        return out  # tracked since the clip and the tracker last changed
     args = ["--video", str(clip), "--save", str(out), "--quiet"] + (["--peer", str(peer)] if peer else [])
     done = run_tracker(args + ["--mirror"] * mirror, capture_output=True, text=True)
     if done.returncode != 0 or not out.exists():
@@ -85,6 +85,51 @@ def solve(npz: Path, pipeline, marker_map) -> tuple[np.ndarray, tuple[str, ...],
         res = pipeline.take(take)
     bank = pipeline.face_bank
     return res.weights, res.names, np.asarray(bank.lo), np.asarray(bank.hi)
+
+
+class _Collect:
+    """A live output that keeps every published pose by its frame time."""
+
+    def __init__(self) -> None:
+        self.got: dict[float, np.ndarray] = {}
+
+    def send_frame(self, time: float, weights: np.ndarray, head=None) -> None:
+        self.got[round(float(time), 4)] = np.array(weights, dtype=np.float64)
+
+    def close(self) -> None:
+        pass
+
+
+def solve_live(clip: Path, character, n_frames: int, rate: float = 30.0) -> np.ndarray:
+    """The live path on a clip: ``facebank track --send --realtime`` into a ``LiveServer`` of the character
+    (its causal filter, the median-of-first-frames neutral): the published weights (T, N) by frame, NaN
+    rows for frames that published none (the neutral's frames)."""
+    import subprocess
+
+    from facebank.live.server import LiveServer
+    from facebank.track import MAPS, TRACKER, tracker_python
+
+    col = _Collect()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        live = LiveServer(character.solve_bank(), character.marker_map, character=character,
+                          listen=("127.0.0.1", 0), vmc=None, osc=None, outputs=[col])
+    live.start()
+    try:
+        host, port = live.address[:2]
+        done = subprocess.run([str(tracker_python()), str(TRACKER), "--video", str(clip), "--map", str(MAPS["ict-video"]),
+                               "--send", f"{host}:{port}", "--quiet", "--realtime"], capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"video: streaming {clip} failed:\n{done.stderr[-2000:]}")
+        time.sleep(0.3)
+    finally:
+        live.stop()
+    W = np.full((n_frames, len(character.solve_bank().names)), np.nan)
+    for t, w in col.got.items():
+        f = int(round(t * rate))
+        if 0 <= f < n_frames and len(w) == W.shape[1]:
+            W[f] = w
+    return W
 
 
 def peer_weights(npz: Path, names) -> np.ndarray | None:
@@ -119,7 +164,11 @@ def col(W, names, n):
 
 
 def score(label: str, W: np.ndarray, names, f: np.ndarray) -> dict:
-    """The label's numbers on frames ``f`` for one weight matrix (facebank's or the peer's)."""
+    """The label's numbers on frames ``f`` for one weight matrix (facebank's or the peer's; frames with no
+    weights, a live stream's neutral frames, are left out)."""
+    f = f[~np.isnan(W[f]).all(axis=1)]
+    if not len(f):
+        return {}
     g = lambda n: col(W, names, n)[f]  # noqa: E731
     if label == "both_shut":
         return {"L": float(np.mean(g("eyeBlink_L"))), "R": float(np.mean(g("eyeBlink_R")))}
@@ -149,6 +198,8 @@ def score(label: str, W: np.ndarray, names, f: np.ndarray) -> dict:
 def passes(label: str, fb: dict, peer: dict | None) -> bool | None:
     """The issue's criterion for facebank on one label (None: reported only)."""
     p = peer or {}
+    if not fb:
+        return None
     if label == "both_shut":
         ok = fb["L"] >= 0.7 and fb["R"] >= 0.7
         return ok and (not p or (fb["L"] >= p["L"] - 1e-9 and fb["R"] >= p["R"] - 1e-9))
@@ -168,7 +219,7 @@ def passes(label: str, fb: dict, peer: dict | None) -> bool | None:
 def at_bound(W: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
     """Share of frames with any weight at its upper bound (or at a lower bound below 0)."""
     hit = (W >= hi - AT_BOUND) | ((lo < 0) & (W <= lo + AT_BOUND))
-    return float(hit.any(axis=1).mean())
+    return float(hit.any(axis=1)[~np.isnan(W).all(axis=1)].mean())
 
 
 def _fmt(d: dict | None) -> str:
@@ -193,6 +244,9 @@ def main(argv=None) -> int:
     ap.add_argument("--character", type=Path, default=CHARACTER)
     ap.add_argument("--labels", type=Path, default=LABELS)
     ap.add_argument("--demo", action="store_true", help="also drive the demo bank, scored by shape family")
+    ap.add_argument("--live", action="store_true",
+                    help="score the live path instead: each clip streamed in real time (track --send --realtime) "
+                         "into facebank live's server")
     args = ap.parse_args(argv)
 
     import facebank
@@ -217,6 +271,9 @@ def main(argv=None) -> int:
     for clip in clips:
         npz = track(video / f"{clip}.mp4", peer=model if model.exists() else None)
         W, names, lo, hi = solve(npz, pipe, mmap)
+        if args.live:
+            W = solve_live(video / f"{clip}.mp4", character, len(W))
+            assert list(pipe.face_bank.names) == list(names)
         P = peer_weights(npz, names)
         bound = at_bound(W, lo, hi)
         pbound = at_bound(P, lo, hi) if P is not None else float("nan")

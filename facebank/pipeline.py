@@ -48,6 +48,10 @@ __all__ = ["FramePipeline", "FrameStream", "TakeResult", "FrameResult", "Prepare
 NEUTRAL_FRAMES = 10
 #: the quantile of a spanning marker's opening over a take that is its open rest (``FramePipeline._open_spans``)
 SPAN_OPEN = 0.75
+#: a live "density" neutral is re-estimated this many frames after its capture (``FrameStream``) ...
+DENSITY_REFINE = frozenset(list(range(30, 241, 30)) + list(range(360, 961, 120)))
+#: ... over at most this many of the latest frames
+DENSITY_FRAMES = 480
 #: incomplete frames waited for before frames with half the markers may form the live neutral
 NEUTRAL_WAIT = 30
 #: an expression is flagged in a frame when the present markers see less than this share of its energy
@@ -889,8 +893,12 @@ class FrameStream:
     The neutral face is the per-marker median of the first ``neutral_frames`` complete frames (or of the
     frames after ``request_neutral()``), so no single packet can become the neutral; a tracker that
     never sees some markers gets a neutral from frames with at least half of them after
-    ``NEUTRAL_WAIT`` incomplete ones, and those markers take their first sample later. (A "density"
-    neutral needs the whole take; live, this median of the first frames is its counterpart.) The causal
+    ``NEUTRAL_WAIT`` incomplete ones, and those markers take their first sample later. With
+    ``options.neutral_method = "density"`` that median is where the offline estimate starts: it is
+    re-estimated as each marker's density peak over the frames seen so far at ``DENSITY_REFINE`` frames
+    after the capture (every second for 8 s, then every 4 s to 32 s at 30 Hz; over at most the last
+    ``DENSITY_FRAMES``), so first frames
+    that were not the rest face stop mattering within seconds. The causal
     filter (``options.causal``) predicts missing markers for ``options.max_gap`` frames, then leaves them
     out. ``options.lowpass_hz`` is the offline filter and does not apply to a stream. Per-shape timing
     (``options.shape_hz``) runs the causal filter per marker at c_k / lowpass_hz times its speed and the
@@ -947,6 +955,12 @@ class FrameStream:
         self._head_ref: np.ndarray | None = None  # the given head rotation at the neutral
         self._tries = 0
         self.want_neutral = neutral is None
+        # a "density" neutral live: the captured median is re-estimated as each marker's density peak over
+        # the frames seen so far at ``DENSITY_REFINE`` frames after the capture (from the frames kept in
+        # a ring, at most ``DENSITY_FRAMES`` of them)
+        self._refine = self.options.neutral_method == "density" and neutral is None
+        self._hist = np.full((DENSITY_FRAMES, k, d), np.nan, dtype=np.float32) if self._refine else None
+        self._n_since = 0
         if neutral is not None:
             n = np.asarray(neutral, dtype=np.float64)
             if n.shape != (k, d):
@@ -1016,7 +1030,34 @@ class FrameStream:
             self._set_neutral(np.nanmedian(np.stack(self._gather), axis=0))
         self._gather = []
         self._tries = 0
+        self._n_since = 0
         return True
+
+    def _refine_neutral(self, xf: np.ndarray) -> None:
+        """Keep the frame for the density neutral; at ``DENSITY_REFINE`` frames after the capture, the
+        neutral becomes each marker's density peak over the frames kept (started from the current one),
+        the offline estimate on the take so far: a stream whose first frames were not the rest face
+        (a word, a smile) finds its rest within seconds."""
+        n = self._n_since
+        self._hist[n % DENSITY_FRAMES] = xf
+        self._n_since = n + 1
+        if self._n_since not in DENSITY_REFINE:
+            return
+        from .neutral import estimate_neutral
+
+        kept = self._hist[: min(self._n_since, DENSITY_FRAMES)]
+        p = self.pipeline
+        take = Take(names=p.binding.names, positions=kept, rate=30.0, units=p.units)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            n_new = estimate_neutral(take, method="density", bandwidth=self.options.neutral_bandwidth,
+                                     bandwidth_units="px" if p.units == "px" else "mm", start=self.neutral)
+        n_new = p._open_spans(take, n_new)
+        keep = np.isfinite(n_new).all(axis=1)
+        n_new[~keep] = self.neutral[~keep]
+        self.neutral = n_new
+        self.linear = p.linear_for(self.neutral, self._stable_names)
+        self.neutral_changed = True
 
     # ---- the frame
     def step(self, positions: np.ndarray, t: float, head: np.ndarray | None = None) -> FrameResult | None:
@@ -1059,6 +1100,8 @@ class FrameStream:
             g = np.eye(4)
             g[:3, :3] = given @ self._head_ref.T
             head = g if head is None else g @ head
+        if self._refine:
+            self._refine_neutral(xf)
         p = self.pipeline
         e = p.displacements(xf, self.neutral, self.gains, self.linear)
         w, status, rfit = self.stage.frame(p.solve_rows(e))

@@ -481,6 +481,29 @@ for i in range(n):   # turns of +-10 deg, scalings of +-10 %, shifts of 15 and 1
 out.release()
 """
 
+MAKE_RIGID_CURVES = """
+import sys, cv2, numpy as np
+from skimage import data
+img = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+path, n, kind, seed = sys.argv[1], int(sys.argv[2]), sys.argv[3], int(sys.argv[4])
+rng = np.random.default_rng(seed)
+t = np.arange(n) / 30.0
+def curve(amp):   # a random smooth curve: three sines of random frequency (0.1-0.6 Hz), phase and size
+    f, ph, a = rng.uniform(0.1, 0.6, 3), rng.uniform(0, 2 * np.pi, 3), rng.normal(size=3)
+    c = (a[:, None] * np.sin(2 * np.pi * f[:, None] * t + ph[:, None])).sum(0)
+    return amp * c / np.abs(c).max()
+turn = curve(10) if kind == "turn" else 0 * t
+scale = 1 + (curve(0.1) if kind == "scale" else 0 * t)
+sx, sy = (curve(15), curve(10)) if kind == "shift" else (0 * t, 0 * t)
+out = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (512, 512))
+assert out.isOpened()
+for i in range(n):
+    m = cv2.getRotationMatrix2D((235.0, 140.0), float(turn[i]), float(scale[i]))
+    m[:, 2] += (sx[i], sy[i])
+    out.write(cv2.warpAffine(img, m, (512, 512), borderMode=cv2.BORDER_REFLECT))
+out.release()
+"""
+
 MAKE_JAW = """
 import sys, cv2, numpy as np, mediapipe as mp
 from skimage import data
@@ -555,6 +578,31 @@ def test_video_of_a_moving_still_face_gives_no_expression(tmp_path, ict_bank):
     print(f"moving still face: mean sum of weights {total.mean():.3f}, max {total.max():.3f}; top "
           + ", ".join(f"{pipe.names[i]} {w[:, i].mean():.3f}" for i in np.argsort(-w.mean(0))[:3]))
     assert total.mean() <= 0.2
+
+
+@needs_tracker
+@pytest.mark.parametrize("kind", ["turn", "scale", "shift"])
+def test_a_still_face_moved_by_random_curves_gives_no_expression(tmp_path, ict_dir, kind):
+    """A still photo turned (+-10 deg), scaled (+-10 %) or shifted (15, 10 px) by a random smooth curve, each
+    motion on its own, through the video character: no expression on any frame, the first included (the
+    tracker's first pass on a newly found face is re-tracked)."""
+    import facebank
+    from facebank.pipeline import FramePipeline
+    from facebank.track.video import landmarks_take, read_landmarks
+
+    video = tmp_path / f"{kind}.avi"
+    subprocess.run([str(PY), "-c", MAKE_RIGID_CURVES, str(video), "150", kind, "1"], check=True, timeout=120,
+                   capture_output=True)
+    npz = tmp_path / f"{kind}.npz"
+    _run(["--video", str(video), "--save", str(npz), "--quiet"])
+    ch = facebank.load_character(MAPS["ict-video"].with_name("mediapipe-ict-video-character.toml"))
+    lm_, times, _ = read_landmarks(npz)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        w = FramePipeline.from_character(ch).take(landmarks_take(lm_, times, marker_map=ch.marker_map).take).weights
+    total = w.sum(axis=1)
+    print(f"{kind}: sum of weights mean {total.mean():.3f}, max {total.max():.3f} (frame {int(np.argmax(total))})")
+    assert total.mean() <= 0.1 and total.max() <= 0.25
 
 
 @needs_tracker

@@ -192,12 +192,22 @@ class FaceMeshTracker:
         self._mesh = mp.solutions.face_mesh.FaceMesh(
             static_image_mode=static, max_num_faces=1, refine_landmarks=True,
             min_detection_confidence=min_confidence, min_tracking_confidence=min_confidence)
+        self._static = static
+        self._had_face = False
 
     def track(self, frame_bgr: np.ndarray) -> np.ndarray | None:
+        """The landmarks of one frame. A frame where the face is found afresh (the first, or after frames
+        without one) is tracked twice: the first pass crops on the face detector's box and its landmarks
+        are visibly off (a still face read as a 0.5 weight expression on that frame alone); the second
+        crops on those landmarks, as every later frame does."""
         import cv2
 
         h, w = frame_bgr.shape[:2]
-        res = self._mesh.process(cv2.cvtColor(frame_bgr, cv2.COLOR_BGR2RGB))
+        rgb = cv2.cvtColor(frame_bgr, cv2.COLOR_BGR2RGB)
+        res = self._mesh.process(rgb)
+        if res.multi_face_landmarks and not self._had_face and not self._static:
+            res = self._mesh.process(rgb)
+        self._had_face = bool(res.multi_face_landmarks)
         if not res.multi_face_landmarks:
             return None
         lm = res.multi_face_landmarks[0].landmark
