@@ -222,6 +222,15 @@ def at_bound(W: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
     return float(hit.any(axis=1)[~np.isnan(W).all(axis=1)].mean())
 
 
+def most_at_bound(W: np.ndarray, names, lo: np.ndarray, hi: np.ndarray) -> str:
+    """The shape most often at a bound, with its share of frames."""
+    hit = ((W >= hi - AT_BOUND) | ((lo < 0) & (W <= lo + AT_BOUND)))[~np.isnan(W).all(axis=1)]
+    if not hit.any():
+        return ""
+    j = int(np.argmax(hit.mean(axis=0)))
+    return f" ({names[j]} {hit[:, j].mean():.0%})"
+
+
 def _fmt(d: dict | None) -> str:
     return "-" if not d else " ".join(f"{k} {v:.2f}" for k, v in d.items())
 
@@ -279,8 +288,8 @@ def main(argv=None) -> int:
         pbound = at_bound(P, lo, hi) if P is not None else float("nan")
         ok = bound <= 0.10
         verdicts.append(ok)
-        rows.append((clip, "(all frames)", len(W), f"at a bound {bound:.1%}", f"at a bound {pbound:.1%}",
-                     "ok" if ok else "FAIL"))
+        rows.append((clip, "(all frames)", len(W), f"at a bound {bound:.1%}{most_at_bound(W, names, lo, hi)}",
+                     f"at a bound {pbound:.1%}", "ok" if ok else "FAIL"))
         for label, ranges in labels[clip].items():
             f = frames(ranges, len(W))
             if not len(f):

@@ -39,7 +39,7 @@ from .bank import Bank
 from .binding import Binding, MarkerMap
 from .errors import FacebankError
 from .options import SolveOptions
-from .take import Take
+from .take import Take, unit_scale
 
 __all__ = ["FramePipeline", "FrameStream", "TakeResult", "FrameResult", "Prepared", "Confidence", "neutral_pose",
            "NEUTRAL_FRAMES"]
@@ -815,6 +815,22 @@ class FramePipeline:
         return FrameStream(self, neutral=neutral, neutral_frames=neutral_frames, options=options)
 
 
+def _densest_samples(positions: np.ndarray, h: float, fallback: np.ndarray, n: int = 64) -> np.ndarray:
+    """(K, D) per marker, the sample of ``positions`` (T, K, D) with the highest Gaussian kernel density
+    (width ``h``) among ``n`` evenly spread samples: where a live density neutral starts its climb, so it
+    reaches the mode the stream holds longest, not the one nearest its first frames. ``fallback`` for
+    markers never seen."""
+    p = np.asarray(positions, dtype=np.float64)[np.linspace(0, len(positions) - 1, min(n, len(positions))).astype(int)]
+    d2 = ((p[:, None] - p[None]) ** 2).sum(axis=-1)                 # (S, S, K)
+    dens = np.nansum(np.exp(-0.5 * d2 / (h * h)), axis=1)           # (S, K), NaN samples count 0
+    dens[~np.isfinite(p).all(axis=-1)] = -1.0
+    best = np.argmax(dens, axis=0)                                   # (K,)
+    out = p[best, np.arange(p.shape[1])]
+    bad = ~np.isfinite(out).all(axis=1)
+    out[bad] = np.asarray(fallback, dtype=np.float64)[bad]
+    return out
+
+
 def _span_closures(bank: Bank, binding: Binding):
     """(indices, closures) of the binding's spanning markers: for each, the most any one expression of
     ``bank`` shortens its neutral vector along itself (model units); None when it has none."""
@@ -1048,10 +1064,12 @@ class FrameStream:
         kept = self._hist[: min(self._n_since, DENSITY_FRAMES)]
         p = self.pipeline
         take = Take(names=p.binding.names, positions=kept, rate=30.0, units=p.units)
+        h = self.options.neutral_bandwidth * (1.0 if p.units == "px" else unit_scale("mm", p.units))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             n_new = estimate_neutral(take, method="density", bandwidth=self.options.neutral_bandwidth,
-                                     bandwidth_units="px" if p.units == "px" else "mm", start=self.neutral)
+                                     bandwidth_units="px" if p.units == "px" else "mm",
+                                     start=_densest_samples(kept, h, fallback=self.neutral))
         n_new = p._open_spans(take, n_new)
         keep = np.isfinite(n_new).all(axis=1)
         n_new[~keep] = self.neutral[~keep]

@@ -265,6 +265,36 @@ def test_live_neutral_is_a_median_never_one_packet(demo):
     assert stream.step(p0 + 1.0, 11 / 60) is None  # gathering again
 
 
+def test_live_density_neutral_finds_the_rest_after_a_start_mid_expression(demo):
+    """A stream whose first second is a smile: the median neutral is the smile (a relaxed face then reads as
+    its opposite); with the "density" method the neutral is re-estimated from the frames seen so far and
+    settles on the rest face the stream holds most, as the offline estimate does, and the smile is a smile."""
+    from facebank.pipeline import DENSITY_REFINE
+
+    bank, pipe = demo.bank, FramePipeline.from_map(demo.bank, demo.marker_map)
+    j = bank.index("mouthSmile_L")
+    p0 = pipe.bound_points
+    smile = pipe.solve_binding.points(bank.neutral[None] + bank.deltas[j][None])[0]
+    rng = np.random.default_rng(1)
+    frames = [smile] * 40 + [p0] * 200 + [smile] * 20
+    results = {}
+    for mode in ("frame", "density"):
+        stream = pipe.stream(options=SolveOptions(neutral_method=mode))
+        out = [stream.step(x + rng.normal(0, 0.005, x.shape), i / 30) for i, x in enumerate(frames)]
+        results[mode] = (stream.neutral.copy(), np.array([o.weights if o is not None else np.full(len(bank.names), np.nan)
+                                                           for o in out]))
+    n_frame, w_frame = results["frame"]
+    n_dens, w_dens = results["density"]
+    np.testing.assert_allclose(n_frame, smile, atol=0.02)          # the median of the first frames
+    np.testing.assert_allclose(n_dens, p0, atol=0.05)              # re-estimated: the rest (the 3 mm kernel
+    # leans toward the smile by a fraction of a millimetre, as offline)
+    assert max(DENSITY_REFINE) > 240 and min(DENSITY_REFINE) <= 60
+    # once the rest frames outnumber the smile's (from frame 99), the rest reads as rest and the smile as a
+    # smile; with the median neutral, the rest reads as an anti-smile and the smile as nothing
+    assert w_dens[-5:, j].mean() > 0.9 and np.nanmax(np.abs(w_dens[110:230])) < 0.15
+    assert w_frame[-5:, j].mean() < 0.1 and np.nanmax(np.abs(w_frame[110:230])) > 0.4
+
+
 def test_live_refuses_offline_only_options(demo):
     pipe = FramePipeline.from_map(demo.bank, demo.marker_map)
     for opts in (SolveOptions(temporal=(1.0, 0.0)), SolveOptions(weight_filter=WeightFilter()),
