@@ -132,6 +132,43 @@ def solve_live(clip: Path, character, n_frames: int, rate: float = 30.0) -> np.n
     return W
 
 
+def solve_calibrated(npz: Path, character, marker_map) -> np.ndarray:
+    """Calibration for a person, held out: the clip cut in two halves; each half is solved with the video
+    map's ratios fitted (``calibrate.fit_ratios`` under the character's options, as ``facebank calibrate
+    --character`` fits them) on the other half only. The weights (T, N), both halves."""
+    import dataclasses
+
+    from facebank.calibrate import fit_ratios
+    from facebank.pipeline import FramePipeline
+    from facebank.track.video import landmarks_take, read_landmarks
+
+    lms, times, _ = read_landmarks(npz)
+    take = landmarks_take(lms, times, rate=30.0, marker_map=marker_map, source=str(npz)).take
+    half = take.n_frames // 2
+    parts = [slice(0, half), slice(half, take.n_frames)]
+    cut = [dataclasses.replace(take, positions=take.positions[s], times=take.times[s] - take.times[s][0])
+           for s in parts]
+    import tempfile
+
+    from facebank.character import load_character
+    from facebank.formats.maptoml import write_map
+
+    opts = character.options()
+    bank = character.solve_bank()
+    W = None
+    with warnings.catch_warnings(), tempfile.TemporaryDirectory() as tmp:
+        warnings.simplefilter("ignore")
+        for i, s in enumerate(parts):
+            fit = fit_ratios(bank, marker_map, [cut[1 - i]], l1=opts.l1, rigid=opts.rigid,
+                             lowpass_hz=opts.lowpass_hz, bandwidth_mm=opts.neutral_bandwidth)
+            fitted = load_character(character.path, bank=character.bank,
+                                    marker_map=write_map(Path(tmp) / f"half{i}.toml", fit.marker_map))
+            w = FramePipeline.from_character(fitted).take(cut[i]).weights
+            W = np.zeros((take.n_frames, w.shape[1])) if W is None else W
+            W[s] = w
+    return W
+
+
 def peer_weights(npz: Path, names) -> np.ndarray | None:
     """The peer's scores in facebank's names (T, N) (NaN for shapes it has not), or None without a peer."""
     from facebank.names import map_weights
@@ -253,6 +290,9 @@ def main(argv=None) -> int:
     ap.add_argument("--character", type=Path, default=CHARACTER)
     ap.add_argument("--labels", type=Path, default=LABELS)
     ap.add_argument("--demo", action="store_true", help="also drive the demo bank, scored by shape family")
+    ap.add_argument("--calibrate", action="store_true",
+                    help="calibration for a person: each clip's map ratios fitted on one half of the clip "
+                         "(facebank calibrate), each half scored with the ratios of the other")
     ap.add_argument("--live", action="store_true",
                     help="score the live path instead: each clip streamed in real time (track --send --realtime) "
                          "into facebank live's server")
@@ -280,6 +320,8 @@ def main(argv=None) -> int:
     for clip in clips:
         npz = track(video / f"{clip}.mp4", peer=model if model.exists() else None)
         W, names, lo, hi = solve(npz, pipe, mmap)
+        if args.calibrate:
+            W = solve_calibrated(npz, character, mmap)
         if args.live:
             W = solve_live(video / f"{clip}.mp4", character, len(W))
             assert list(pipe.face_bank.names) == list(names)

@@ -496,6 +496,8 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     if unknown:
         raise FacebankError(f"fit_ratios: fixed names markers {unknown} that the map does not have")
     keep = np.isin(np.asarray(names), list(fixed))
+    if binding.relative is not None:  # relative markers (an eye's opening, its iris) keep their ratio:
+        keep |= binding.relative      # the front end measures them on the performer's own eye already
     groups = mirror_groups(binding.points(bank.neutral)) if symmetric else None
     if groups is not None and keep.any():  # a fixed marker pins its partner too
         keep = np.isin(groups, groups[keep])

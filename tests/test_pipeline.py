@@ -86,7 +86,7 @@ def test_bad_options_are_refused_not_ignored(scene, tmp_path, capsys):
                            (["--post", "median:3"], "--post: expected gaussian"),
                            (["--post", "savgol:4"], "window must be an odd integer"),
                            (["--noise", "x"], "--noise: expected STD"),
-                           (["--map", "m.toml"], "brings its own map"),
+                           (["--map", "m.toml"], "--map: m.toml: no such map file"),
                            (["--units", "mm"], "--units: only a CSV take may lack units"),
                            (["--stabilise", "Forehead_M,Nope,Chin"], "stable markers ['Nope'] are not in the take")]:
         assert main(["solve", str(char), str(take), "-o", str(tmp_path / "x"), *flags]) == 2, flags

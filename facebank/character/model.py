@@ -227,7 +227,8 @@ def build_character(spec: CharacterSpec) -> Character:
                      _binding=binding, _virtual=virtual, _subbanks=subbanks, _rig=rig)
 
 
-def load_character(path: str | os.PathLike, *, bank: Bank | None = None) -> Character:
+def load_character(path: str | os.PathLike, *, bank: Bank | None = None,
+                   marker_map: str | os.PathLike | None = None) -> Character:
     """Read, validate and build a character file.
 
     Parameters
@@ -236,13 +237,21 @@ def load_character(path: str | os.PathLike, *, bank: Bank | None = None) -> Char
     bank : Bank, optional
         Use this already-loaded bank instead of loading ``[bank].source`` (its ``neutral`` and
         ``source`` keys are still checked for type, not for existence).
+    marker_map : path, optional
+        A marker map file in place of the file's ``map =`` (a performer's calibrated copy of it).
 
     Raises FacebankError naming the file and key path at the first problem.
     """
     from ..formats.maptoml import read_toml
 
     path = Path(path)
-    return parse_character(read_toml(path), source=str(path), base=path.parent, bank=bank, path=path)
+    data = read_toml(path)
+    if marker_map is not None:
+        m = Path(marker_map)
+        if not m.is_file():
+            raise FacebankError(f"{m}: no such map file")
+        data = {**data, "map": str(m.resolve())}
+    return parse_character(data, source=str(path), base=path.parent, bank=bank, path=path)
 
 
 def parse_character(data: Mapping[str, Any], *, source: str = "<character>", base: str | os.PathLike = ".",

@@ -30,7 +30,8 @@ def add_bank_arguments(p: argparse.ArgumentParser) -> None:
                    help="folder of OBJ expressions, a .glb/.gltf with morph targets, or a character .toml")
     add_source_arguments(p)
     p.add_argument("--map", dest="map", metavar="MAP.toml",
-                   help="marker map (TOML); not with a character file, which brings its own")
+                   help="marker map (TOML); with a character file, replaces the character's own (a performer's "
+                        "calibrated copy of it: facebank calibrate)")
 
 
 def load_bank_any(path: str | Path, neutral: str = "neutral", mesh=None) -> Bank:
@@ -48,19 +49,19 @@ def load_bank_any(path: str | Path, neutral: str = "neutral", mesh=None) -> Bank
 def load_inputs(args: argparse.Namespace) -> tuple[Bank, MarkerMap | None, object | None]:
     """(bank, marker map, character or None) from the BANK/--neutral/--map arguments.
 
-    With a character file the bank is its solve bank and the map its own; ``--map`` is refused there
-    (edit the character's ``map =`` instead), so no argument is silently ignored.
+    With a character file the bank is its solve bank and the map its own, or ``--map``'s in its place (the
+    character file's ``map =`` replaced: a performer's calibrated copy of the character's map).
     """
     path = Path(args.bank)
     if path.suffix.lower() == ".toml" and path.is_file():
         from ..character import load_character
 
-        if getattr(args, "map", None):
-            raise FacebankError(f"--map: {path} is a character file and brings its own map; "
-                                "change its map = ... (or pass a bank folder with --map)")
         if getattr(args, "mesh", None):
             raise FacebankError(f"--mesh: {path} is a character file; choose meshes with its [bank] mesh = ...")
-        character = load_character(path)
+        try:
+            character = load_character(path, marker_map=getattr(args, "map", None))
+        except FacebankError as exc:
+            raise FacebankError(f"--map: {exc}") if "no such map file" in str(exc) else exc from None
         return character.solve_bank(), character.marker_map, character
     bank = load_bank_any(path, args.neutral, getattr(args, "mesh", None))
     mmap = None

@@ -22,12 +22,14 @@ def register(sub) -> None:
     p.add_argument("--leave-out", default="", metavar="A,B", help="expressions left out of the solve (with --bank)")
     p.add_argument("--bound", action="append", default=[], metavar="NAME=LO:HI",
                    help="a weight's bounds (with --bank), e.g. jawForward=-0.5:1; repeatable")
-    p.add_argument("--l1", type=float, default=0.03, metavar="BETA",
-                   help="L1 prior beta, model units squared (default 0.03: 3 mm^2 for a bank in cm)")
+    p.add_argument("--l1", type=float, default=None, metavar="BETA",
+                   help="L1 prior beta, model units squared (default: the character's [solve] l1, else 0.03: "
+                        "3 mm^2 for a bank in cm)")
     p.add_argument("--no-rigid", action="store_true", help="no rigid-motion nuisance columns")
-    p.add_argument("--lowpass", type=float, default=6.0, metavar="HZ", help="zero-phase low-pass (default 6; 0 = none)")
-    p.add_argument("--bandwidth", type=float, default=3.0, metavar="MM",
-                   help="density-neutral bandwidth, mm (default 3)")
+    p.add_argument("--lowpass", type=float, default=None, metavar="HZ",
+                   help="zero-phase low-pass (default: the character's [filter] lowpass_hz, else 6; 0 = none)")
+    p.add_argument("--bandwidth", type=float, default=None, metavar="MM",
+                   help="density-neutral bandwidth, mm (default: the character's [neutral], else 3)")
     p.add_argument("--ratio-bounds", default="0.5,2", metavar="LO,HI", help="bounds of the ratios (default 0.5,2)")
     p.add_argument("--prior-mm", type=float, default=1.0, metavar="MM",
                    help="pull of the ratios toward their centre, millimetres of motion per frame (default 1)")
@@ -38,6 +40,24 @@ def register(sub) -> None:
                         "([registration] motion_pitch_deg): a closer fit, more weights at their bounds")
     p.add_argument("-o", "--out", required=True, metavar="MAP.toml")
     p.set_defaults(func=run)
+
+
+def _defaults(args) -> None:
+    """The solve the ratios are fitted under: the flags, else the character's own options (so a video
+    character's prior, 0.3, is what its map is calibrated with), else the marker protocol's."""
+    opts = None
+    if args.character:
+        from ..character import load_character
+
+        opts = load_character(args.character).options()
+    if args.l1 is None:
+        args.l1 = opts.l1 if opts is not None and opts.l1 else 0.03
+    if args.lowpass is None:
+        args.lowpass = opts.lowpass_hz or 0 if opts is not None else 6.0
+    if args.bandwidth is None:
+        args.bandwidth = opts.neutral_bandwidth if opts is not None else 3.0
+    if opts is not None and not opts.rigid:
+        args.no_rigid = True
 
 
 def _bank(args):
@@ -80,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError
     except ValueError:
         raise FacebankError(f"--ratio-bounds: expected LO,HI, got {args.ratio_bounds!r}") from None
+    _defaults(args)
     bank = _bank(args)
     mmap = read_map(args.map)
     takes = [read_take(t) for t in args.takes]
@@ -87,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
                      prior_mm=args.prior_mm, lowpass_hz=args.lowpass or None, bandwidth_mm=args.bandwidth,
                      symmetric=not args.per_side, pitch=args.pitch)
     m = fit.ratios
+    print(f"fitted under l1 {args.l1:g}, {'rigid columns, ' if not args.no_rigid else ''}"
+          f"low-pass {args.lowpass or 'none'}{' Hz' if args.lowpass else ''}, neutral bandwidth {args.bandwidth:g} mm")
     print(f"ratios over {sum(t.n_frames for t in takes)} frames of {len(takes)} take(s): "
           f"{m.min():.2f}..{m.max():.2f}, median {float(sorted(m)[len(m) // 2]):.2f}; "
           f"{len(fit.history)} alternations ({'converged' if fit.converged else 'iteration limit'}); "
