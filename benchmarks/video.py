@@ -24,9 +24,12 @@ Left is left: on a camera that is not mirrored the performer's left eye is on th
 ``image_right_eye_shut`` scores eyeBlink_L and a gaze to the image's left is eyeLookOut_R with
 eyeLookIn_L (the clips' mirroring is unknown; MediaPipe's blendshapes read them the same way).
 
-``--demo`` also drives the embedded demo bank (``facebank.demo``, ``mediapipe-demo.toml``) from the same
-landmarks and scores it by shape family (eyes closed, mouth open, smile): the one thing MediaPipe's
-blendshapes cannot do is drive a bank that is not ARKit's.
+``--demo`` also drives the embedded demo bank (``facebank.demo``: 33 shapes, no eyeballs, a head of its own;
+``mediapipe-demo.toml``: landmarks only, no eye measurements) from the same landmarks and scores it on the
+labels its shapes have (eyes, mouth, smile, brows; not gaze): the one thing MediaPipe's blendshapes cannot
+do is drive a bank that is not ARKit's. ``--calibrate``: each clip cut in halves, each half solved with
+the map's ratios fitted on the other (calibration for a person, held out). ``--live``: each clip streamed
+in real time through ``facebank track --send --realtime`` into the live server.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ sys.path.insert(0, str(REPO))
 LABELS = Path(__file__).with_name("video_labels.toml")
 CACHE = REPO / "out" / "video-bench"
 CHARACTER = REPO / "facebank" / "track" / "maps" / "mediapipe-ict-video-character.toml"
+DEMO_MAP = REPO / "facebank" / "track" / "maps" / "mediapipe-demo.toml"
 #: label -> the shapes (the character's names) whose mean is the label's score, for facebank and the peer
 SHAPES = {"mouth_open": ("jawOpen",), "smile": ("mouthSmile_L", "mouthSmile_R"), "pucker": ("mouthPucker",),
           "brows_up": ("browInnerUp_L", "browInnerUp_R", "browOuterUp_L", "browOuterUp_R"),
@@ -243,11 +247,11 @@ def passes(label: str, fb: dict, peer: dict | None) -> bool | None:
     if label.endswith("_eye_shut"):
         return fb["shut"] >= 0.7 and fb["open"] <= 0.25
     if label == "open":
-        return fb["blink"] <= 0.25 and fb["look_max"] < 0.99
+        return fb["blink"] <= 0.25 and not fb["look_max"] >= 0.99
     if label in GAZE:
         return fb["same_way"] >= 0.8 and fb["max"] < 0.99
     if label == "mouth_open":
-        return fb["jawForward"] <= 0.3 and (not p or fb["jawOpen"] >= p["jawOpen"] - 0.05)
+        return not fb["jawForward"] > 0.3 and (not p or fb["jawOpen"] >= p["jawOpen"] - 0.05)
     if label in SHAPES:
         return not p or not np.isfinite(p["mean"]) or fb["mean"] >= p["mean"] - 0.05
     return None
@@ -272,15 +276,12 @@ def _fmt(d: dict | None) -> str:
     return "-" if not d else " ".join(f"{k} {v:.2f}" for k, v in d.items())
 
 
-def demo_families(npz: Path) -> dict:
-    """The demo bank driven from the same landmarks: the mean of each family's weights on the labels."""
+def demo_pipeline():
+    """The embedded demo bank (33 ARKit-named shapes, no eyeballs) on its MediaPipe map, solved as video."""
     from facebank.demo import demo_bank
     from facebank.track.video import video_pipeline
 
-    bank = demo_bank()
-    pipe = video_pipeline(bank, REPO / "facebank" / "track" / "maps" / "mediapipe-demo.toml")
-    W, names, _, _ = solve(npz, pipe, REPO / "facebank" / "track" / "maps" / "mediapipe-demo.toml")
-    return {"W": W, "names": names}
+    return video_pipeline(demo_bank(), DEMO_MAP), DEMO_MAP
 
 
 def main(argv=None) -> int:
@@ -342,6 +343,22 @@ def main(argv=None) -> int:
             if v is not None:
                 verdicts.append(v)
             rows.append((clip, label, len(f), _fmt(fb), _fmt(pe), "" if v is None else ("ok" if v else "FAIL")))
+    if args.demo:
+        dpipe, dmap = demo_pipeline()
+        for clip in clips:
+            npz = track(video / f"{clip}.mp4", peer=model if model.exists() else None)
+            W, names, lo, hi = solve(npz, dpipe, dmap)
+            P = peer_weights(npz, names)
+            rows.append((f"{clip} demo", "(all frames)", len(W), f"at a bound {at_bound(W, lo, hi):.1%}"
+                         f"{most_at_bound(W, names, lo, hi)}", "", ""))
+            for label, ranges in labels[clip].items():
+                f = frames(ranges, len(W))
+                need = {"open": "eyeBlink_L", **{g: GAZE[g][0] for g in GAZE}}.get(label, "eyeBlink_L")
+                if not len(f) or need not in names:
+                    continue  # the demo bank has no gaze shapes
+                fb, pe = score(label, W, names, f), score(label, P, names, f) if P is not None else None
+                v = passes(label, fb, pe)
+                rows.append((f"{clip} demo", label, len(f), _fmt(fb), _fmt(pe), "" if v is None else ("ok" if v else "FAIL")))
     w = [max(len(str(r[i])) for r in rows) for i in range(6)]
     head = ("clip", "label", "frames", "facebank", "MediaPipe blendshapes", "")
     w = [max(a, len(b)) for a, b in zip(w, head)]
