@@ -5,7 +5,6 @@ on a real clip flipped horizontally."""
 from __future__ import annotations
 
 import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -17,7 +16,7 @@ from facebank import FacebankError
 from facebank.bank import Bank
 from facebank.formats.maptoml import map_to_dict, parse_map, read_map, write_map
 from facebank.pipeline import FramePipeline
-from facebank.solve import Solver, rigid_columns
+from facebank.solve import rigid_columns
 from facebank.take import Take
 from facebank.track import landmarks as lm
 

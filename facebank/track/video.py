@@ -7,7 +7,8 @@ are the marker takes' protocol: a density neutral, the L1 prior and the six rigi
 with a prior strength for MediaPipe's landmark error (see ``VIDEO_L1``).
 
 Shapes: ICT's ``PupilDilate_*`` move only the pupil, which no landmark sees (``VIDEO_LEAVE_OUT``);
-gaze (``eyeLook*``) is driven by the iris centres. Positions are float32 in the Take (map units),
+the eyes are driven by their own measurements (``landmarks.eye_markers``: the lids' openings and the
+iris in the eye's frame, relative markers of the video map). Positions are float32 in the Take (map units),
 float64 in the fits.
 """
 
