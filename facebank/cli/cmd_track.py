@@ -28,6 +28,13 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="TAKE.csv", help="write the markers as a facebank CSV take (map order and units, "
                                                    "head motion removed) for facebank solve, and the head's "
                                                    "rotation as TAKE.head.csv (facebank solve --head)")
+    p.add_argument("--mirror", action="store_true",
+                   help="the source is mirrored (a selfie camera): flip each image before tracking, so the "
+                        "performer's left eye drives the character's left (default: a camera that is not "
+                        "mirrored, the performer's left on the image's right)")
+    p.add_argument("--peer", metavar="MODEL.task",
+                   help="with --save: also save MediaPipe's own blendshape scores (its Face Landmarker task "
+                        "model) beside the landmarks, to compare with")
     p.add_argument("--keep-head", action="store_true",
                    help="leave the head motion in (markers centred and scaled on the eye corners)")
     p.add_argument("--max-frames", type=int, help="stop after N frames")
@@ -47,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
         raise FacebankError("track: give a source: --video FILE, --camera N or --image FILE")
     argv: list[str] = []
     for flag, value in (("--video", args.video), ("--camera", args.camera), ("--image", args.image),
-                        ("--send", args.send), ("--save", args.save), ("--out", args.out)):
+                        ("--send", args.send), ("--save", args.save), ("--out", args.out),
+                        ("--peer", args.peer)):
         if value is not None:
             argv += [flag, str(value)]
     mp_map = resolve_map(args.map)
@@ -55,7 +63,10 @@ def run(args: argparse.Namespace) -> int:
         argv += ["--map", str(mp_map)]
     if args.max_frames is not None:
         argv += ["--max-frames", str(args.max_frames)]
+    if args.peer and not args.save:
+        raise FacebankError("track: --peer saves its scores with the landmarks; give --save FILE.npz")
     argv += ["--realtime"] * bool(args.realtime) + ["--quiet"] * bool(args.quiet) + ["--keep-head"] * bool(args.keep_head)
+    argv += ["--mirror"] * bool(args.mirror)
     done = run_tracker(argv)
     if args.save and done.returncode == 0:
         print(f"landmarks: {args.save}")
