@@ -570,6 +570,16 @@ class FramePipeline:
             d = d * self.span_factors(neutral, lin)[:, None]
         return d
 
+    def _no_relative_with(self, stable, where: str) -> None:
+        """Head stabilisation moves positions; a relative marker is a vector (it turns, it does not
+        shift), so the two are refused together: a map with relative markers has the head removed before
+        (``facebank track``)."""
+        if stable and self.binding.relative is not None:
+            rel = [n for n, r in zip(self.binding.names, self.binding.relative) if r]
+            raise FacebankError(f"{where}: head stabilisation would shift the relative markers {rel[:4]} "
+                                "(vectors, not positions); give their take with the head removed and "
+                                "stabilise none")
+
     def span_factors(self, neutral: np.ndarray, linear: np.ndarray | None = None) -> np.ndarray:
         """(K,) the factor on each marker's displacement that gives a spanning marker (an eyelid's opening,
         ``MarkerEntry.span``) the character's opening: the most any one expression closes it over the
@@ -634,6 +644,7 @@ class FramePipeline:
             raise FacebankError(f"{src}: neutral frame {ref} is outside 0..{take.n_frames - 1}")
         head = None
         raw_take = take.select(present)
+        self._no_relative_with(stable, src)
         if stable:
             if self.dims == 2 or take.dims == 2:
                 raise FacebankError(f"{src}: head stabilisation needs 3D markers; turn it off for a 2D solve")
@@ -954,6 +965,7 @@ class FrameStream:
         self._smooth_cols = None if self.weight_smoother is None else np.nonzero(self.timing.smooth)[0]
         self.neutral_frames = int(neutral_frames)
         stable = pipeline.stable if self.options.stabilise is None else self.options.stabilise
+        pipeline._no_relative_with(stable, "live")
         self._stable_names = tuple(stable)
         self.linear = pipeline.linear
         self._stable = np.array([pipeline.binding.names.index(m) for m in stable

@@ -116,6 +116,17 @@ def test_a_closed_opening_closes_the_character_whatever_the_apertures():
     np.testing.assert_allclose(res.weights[1], ref, atol=1e-8)
 
 
+def test_relative_markers_refuse_head_stabilisation():
+    from facebank.options import SolveOptions
+
+    pipe = FramePipeline.from_map(eye_bank(), eye_map())
+    take = _take([[[0, 1.0, 0], [0.0, 0.0, 0.2], [1.0, 0.5, 0.0]]] * 3)
+    with pytest.raises(FacebankError, match="would shift the relative markers"):
+        pipe.take(take, SolveOptions(stabilise=("corner", "iris", "lid")))
+    with pytest.raises(FacebankError, match="live: head stabilisation would shift"):
+        pipe.stream(options=SolveOptions(stabilise=("corner", "iris", "lid")))
+
+
 def test_the_iris_measures_gaze_not_the_lid():
     """A blink drags the bank's iris vertex down; the iris marker (``only = ["look"]``) does not see it, so
     an eye that closes with the iris held still is a blink, not a blink fought by the iris rows."""
