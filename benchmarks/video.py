@@ -11,7 +11,7 @@ for the peer on the same frames:
 
 | label | score (facebank / peer) | criterion (facebank) |
 |---|---|---|
-| both_shut | mean eyeBlink_L / _R | >= 0.7 each, and >= the peer's |
+| both_shut | mean eyeBlink_L / _R; the highest eyeLook* | >= 0.7 each, and >= the peer's; <= 0.3 |
 | image_right_eye_shut / image_left_eye_shut (a wink) | the shut eye's eyeBlink, the open one's | >= 0.7, <= 0.25 |
 | open | mean of the higher eyeBlink; the highest eyeLook* | <= 0.25; < 0.99 |
 | gaze_image_left / _right / up / down | share of frames where both eyes turn that way; the two eyes' mean | >= 0.8; < 0.99 |
@@ -212,7 +212,9 @@ def score(label: str, W: np.ndarray, names, f: np.ndarray) -> dict:
         return {}
     g = lambda n: col(W, names, n)[f]  # noqa: E731
     if label == "both_shut":
-        return {"L": float(np.mean(g("eyeBlink_L"))), "R": float(np.mean(g("eyeBlink_R")))}
+        look = [g(n) for n in names if n.startswith("eyeLook")]
+        return {"L": float(np.mean(g("eyeBlink_L"))), "R": float(np.mean(g("eyeBlink_R"))),
+                "look": float(np.mean(np.max(look, axis=0))) if look else float("nan")}
     if label in ("image_right_eye_shut", "image_left_eye_shut"):
         shut, other = ("L", "R") if label == "image_right_eye_shut" else ("R", "L")
         return {"shut": float(np.mean(g(f"eyeBlink_{shut}"))), "open": float(np.mean(g(f"eyeBlink_{other}")))}
@@ -241,8 +243,8 @@ def passes(label: str, fb: dict, peer: dict | None) -> bool | None:
     p = peer or {}
     if not fb:
         return None
-    if label == "both_shut":
-        ok = fb["L"] >= 0.7 and fb["R"] >= 0.7
+    if label == "both_shut":  # shut, and not read as a look
+        ok = fb["L"] >= 0.7 and fb["R"] >= 0.7 and not fb["look"] > 0.3
         return ok and (not p or (fb["L"] >= p["L"] - 1e-9 and fb["R"] >= p["R"] - 1e-9))
     if label.endswith("_eye_shut"):
         return fb["shut"] >= 0.7 and fb["open"] <= 0.25

@@ -51,9 +51,9 @@ class MarkerEntry:
         expression closes it (``FramePipeline``), so a performer's eye shut closes the character's eye
         whatever the two faces' apertures.
     only : tuple of str, or None
-        The marker measures only these expressions (names or globs, ``eyeLook*``): its rows of the design
-        are zero for the others. An iris measures the gaze, not the lid that the bank's blink moves over
-        the eye's surface.
+        The marker measures only these expressions (names or globs, ``eyeLook*``; ``!glob`` leaves those
+        out): its rows of the design are zero for the others. An iris measures the gaze, not the lid that
+        the bank's blink moves over the eye's surface; a lid measures the lid, not a look that lowers it.
     """
 
     name: str
@@ -439,6 +439,14 @@ class Binding:
         """(K,) bool: the markers that stand for a point of the face (not relative ones)."""
         return np.ones(len(self.names), bool) if self.relative is None else ~self.relative
 
+    def anchor_points(self, positions: np.ndarray) -> np.ndarray:
+        """Where each marker sits on the face, (..., K, 3): its bound point; a relative marker's own
+        ``vertex`` (an eyelid's opening is drawn at the upper lid, moving as the opening changes)."""
+        p = self.points(positions)
+        if self.relative is not None:
+            p[..., self.relative, :] = np.asarray(positions, dtype=np.float64)[..., self.triangles[self.relative, 0], :]
+        return p
+
     def rigid_points(self, positions: np.ndarray) -> np.ndarray:
         """The bound points for the rigid nuisance columns (``solve.rigid_columns``): (K, 3), or with
         relative markers (K, 4) homogeneous, the 4th column 1 for a point and 0 for a vector."""
@@ -491,7 +499,10 @@ class Binding:
         out = np.ones((self.n_markers, len(names)))
         for k, pats in enumerate(self.only or ()):
             if pats is not None:
-                out[k] = [any(fnmatchcase(n, p) for p in pats) for n in names]
+                yes = [p for p in pats if not p.startswith("!")]
+                no = [p[1:] for p in pats if p.startswith("!")]
+                out[k] = [(not yes or any(fnmatchcase(n, p) for p in yes)) and not any(fnmatchcase(n, p) for p in no)
+                          for n in names]
         return out
 
     def row_weights(self, dims: int = 3) -> np.ndarray:

@@ -440,7 +440,7 @@ class FramePipeline:
         fit_bank = regions.bank if regions is not None else bank
         self._fit_bank = fit_bank
         self._fit_A = binding.design(fit_bank, dims)  # (K*D, N_solve)
-        self.bound_points = binding.points(face.neutral)  # (K, 3) model units (vectors for relative markers)
+        self.bound_points = binding.anchor_points(face.neutral)  # (K, 3) model units: where markers are drawn
         self._span_close = _span_closures(bank, binding)
 
     # ---- construction

@@ -233,3 +233,14 @@ def test_a_flipped_clip_swaps_every_left_right_pair(flipped, ict_dir):
     # frames 56-64: both irises toward the image's left = the performer's right: right eye out, left eye in
     assert W[False][56:65, look_out_r].mean() > 0.3 and W[False][56:65, look_in_l].mean() > 0.3
     assert W[True][56:65, names.index("eyeLookOut_L")].mean() > 0.3
+
+
+def test_only_leaves_out_with_a_bang():
+    bank = eye_bank()
+    mm = parse_map({"markers": {"lid": {"vertex": 0, "minus": [1], "span": True, "only": ["!look", "!raise"]},
+                                "any": {"vertex": 2, "only": ["*", "!blink"]}}}, source="m.toml")
+    b = mm.bind(bank)
+    np.testing.assert_array_equal(b.sees(bank.names), [[1, 0, 0], [0, 1, 1]])
+    A = b.design(bank).reshape(2, 3, 3)
+    np.testing.assert_allclose(A[1, :, 0], 0)
+    np.testing.assert_allclose(A[1, :, 1], bank.deltas[1, 2])

@@ -15,7 +15,7 @@ gain = [1.0, 1.0, 1.0]       # per-axis scale of this marker's displacement, opt
 vertex = 1234
 minus = [5678]
 span = true                  # an opening that closes (an eyelid): read as a share of the neutral opening
-only = ["eyeBlink*"]         # the expressions this marker measures (names or globs; default: all)
+only = ["!eyeLook*"]         # the expressions this marker measures (names or globs, !glob: all but; default: all)
 ```
 The map may also give ``axis_weights = [1, 1, 0.3]``: the rows of each axis are weighted so (a monocular
 tracker's depth is a guess, weaker than its image-plane x and y).

@@ -127,6 +127,11 @@ IRIS_WEIGHT = 6.0
 EYE_CONTOUR = (373, 374, 380, 381, 382, 384, 385, 386, 387, 388, 390, 398, 466, 249,
                7, 144, 145, 153, 154, 155, 157, 158, 159, 160, 161, 163, 173, 246)
 LID_WEIGHT = 0.3
+#: the lids (openings and contour) do not measure a look down: a closing lid is not a look (ICT's
+#: eyeLookDown lowers the upper lid, so a closing lid was read as one: 0.92 on a blink of d14; MediaPipe's
+#: own blendshapes read shut eyes as eyeLookDown 0.76-0.88). The iris measures the gaze; a look up
+#: still lifts the lids as it does in the bank
+LOOKS = "eyeLookDown*"
 #: the video map's weight of the depth rows: MediaPipe's z is its regressor's guess from one image
 DEPTH_WEIGHT = 0.3
 
@@ -214,7 +219,8 @@ def build_ict_map(template: np.ndarray, ict: Path) -> tuple[Path, Path]:
     full = _write(HERE / "mediapipe-ict.toml", header, entries, [f"mp{i:03d}" for i in STABLE], eye)
     keep = {f"mp{i:03d}" for i in VIDEO_LANDMARKS}
     lids = {f"mp{i:03d}" for i in EYE_CONTOUR}
-    video_entries = [(n, {**e, "weight": LID_WEIGHT} if n in lids else e) for n, e in entries if n in keep]
+    video_entries = [(n, {**e, "weight": LID_WEIGHT, "only": [f"!{LOOKS}"]} if n in lids else e)
+                     for n, e in entries if n in keep]
     video_entries += _eye_entries(bank, dict(entries))
     header = ("MediaPipe face mesh -> ICT-FaceKit's head, the video map: the landmarks on image features only\n"
               "(lips, eyes, brows, nose, jaw line, cheek points, iris centres), bound as in mediapipe-ict.toml.\n"
@@ -238,7 +244,8 @@ def _eye_entries(bank, entries: dict) -> list[tuple[str, dict]]:
     for eye, e in EYES.items():
         for i, (u, l) in enumerate(e["lids"]):
             out.append((f"lid{eye}{i + 1}", {"vertex": entries[f"mp{u:03d}"]["vertex"],
-                                              "minus": [entries[f"mp{l:03d}"]["vertex"]], "span": True}))
+                                              "minus": [entries[f"mp{l:03d}"]["vertex"]], "span": True,
+                                              "only": [f"!{LOOKS}"]}))
         iv = entries[f"mp{e['iris']:03d}"]["vertex"]
         corners = [entries[f"mp{c:03d}"]["vertex"] for c in e["corners"]]
         width = float(np.linalg.norm(p[corners[0]] - p[corners[1]]))
