@@ -662,4 +662,4 @@ def test_video_character_live_and_offline(tmp_path, ict_dir):
     assert len(w) > 20 and np.isfinite(w).all()
     print(f"live, video character: mean sum of weights {w.sum(1).mean():.3f} over {len(w)} published poses; "
           f"offline {offline.sum(1).mean():.3f}")
-    assert w.sum(1).mean() <= 0.3 and offline.sum(1).mean() <= 0.2
+    assert w.sum(1).mean() <= 0.2 and offline.sum(1).mean() <= 0.2  # live reaches the offline bound
