@@ -127,6 +127,8 @@ IRIS_WEIGHT = 6.0
 EYE_CONTOUR = (373, 374, 380, 381, 382, 384, 385, 386, 387, 388, 390, 398, 466, 249,
                7, 144, 145, 153, 154, 155, 157, 158, 159, 160, 161, 163, 173, 246)
 LID_WEIGHT = 0.3
+#: the lid openings' weight: the three openings of an eye (6) outweigh its 14 contour landmarks (14 x 0.3)
+SPAN_WEIGHT = 2.0
 #: the lids (openings and contour) do not measure a look down: a closing lid is not a look (ICT's
 #: eyeLookDown lowers the upper lid, so a closing lid was read as one: 0.92 on a blink of d14; MediaPipe's
 #: own blendshapes read shut eyes as eyeLookDown 0.76-0.88). The iris measures the gaze; a look up
@@ -245,7 +247,7 @@ def _eye_entries(bank, entries: dict) -> list[tuple[str, dict]]:
         for i, (u, l) in enumerate(e["lids"]):
             out.append((f"lid{eye}{i + 1}", {"vertex": entries[f"mp{u:03d}"]["vertex"],
                                               "minus": [entries[f"mp{l:03d}"]["vertex"]], "span": True,
-                                              "only": [f"!{LOOKS}"]}))
+                                              "weight": SPAN_WEIGHT, "only": [f"!{LOOKS}"]}))
         iv = entries[f"mp{e['iris']:03d}"]["vertex"]
         corners = [entries[f"mp{c:03d}"]["vertex"] for c in e["corners"]]
         width = float(np.linalg.norm(p[corners[0]] - p[corners[1]]))
