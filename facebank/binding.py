@@ -7,6 +7,7 @@ checks it against a bank and gives a ``Binding``: arrays the solver reads, K mar
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -446,6 +447,16 @@ class Binding:
         if self.relative is not None:
             p[..., self.relative, :] = np.asarray(positions, dtype=np.float64)[..., self.triangles[self.relative, 0], :]
         return p
+
+    def as_points(self) -> "Binding":
+        """The same markers with each relative one bound to its own vertex (``anchor_points``): the control
+        points of a mask, which stand for places on the face, not for measurements between them."""
+        if self.relative is None:
+            return self
+        tri, bary = self.triangles.copy(), self.barycentric.copy()
+        tri[self.relative] = self.triangles[self.relative, :1]
+        bary[self.relative] = (1.0, 0.0, 0.0)
+        return dataclasses.replace(self, triangles=tri, barycentric=bary, relative=None, spans=None)
 
     def rigid_points(self, positions: np.ndarray) -> np.ndarray:
         """The bound points for the rigid nuisance columns (``solve.rigid_columns``): (K, 3), or with

@@ -244,3 +244,14 @@ def test_only_leaves_out_with_a_bang():
     A = b.design(bank).reshape(2, 3, 3)
     np.testing.assert_allclose(A[1, :, 0], 0)
     np.testing.assert_allclose(A[1, :, 1], bank.deltas[1, 2])
+
+
+def test_a_mask_takes_relative_markers_at_their_vertex():
+    from facebank.viewer.mask import MaskSolver
+
+    bank = eye_bank()
+    b = eye_map().bind(bank)
+    m = MaskSolver(bank, b)
+    np.testing.assert_allclose(m.p0, bank.neutral[[0, 2, 3]])              # lid at the upper lid, iris at the iris
+    np.testing.assert_allclose(m.A[0], bank.deltas[:, 0].T)               # a point's motion, not an opening's
+    np.testing.assert_allclose(b.anchor_points(bank.neutral), m.p0)

@@ -224,6 +224,7 @@ class MaskSolver:
     """
 
     def __init__(self, bank: Bank, binding: Binding, *, units: str = "cm") -> None:
+        binding = binding.as_points()  # a relative marker (an eyelid's opening) is a point of the mask at its vertex
         self.names = bank.names
         self.units = units
         self.source = bank.source
