@@ -553,11 +553,13 @@ class FramePipeline:
         return self.registration.take_linear(self.binding.names, neutral, st)
 
     def displacements(self, positions: np.ndarray, neutral: np.ndarray, gains: np.ndarray | None = None,
-                      linear: np.ndarray | None = None) -> np.ndarray:
+                      linear: np.ndarray | None = None, span: np.ndarray | None = None) -> np.ndarray:
         """e = gain * (M L (x - x_neutral)) for the real markers: (..., K, D) float64, NaN where missing.
 
         ``linear`` L (D, D) defaults to the pipeline's (the registration's); M is the registration's
-        motion rotation (``Registration.motion``), identity when calibration fitted none."""
+        motion rotation (``Registration.motion``), identity when calibration fitted none. Spanning markers
+        are scaled by ``span_factors(neutral, L)`` (``span``: those factors computed already, as a live
+        stream keeps them for its neutral)."""
         d = np.asarray(positions, dtype=np.float64) - neutral
         lin = self.linear if linear is None else linear
         if lin is not None:
@@ -567,7 +569,7 @@ class FramePipeline:
         g = self.binding.gains if gains is None else gains
         d = d * g[:, : self.dims]
         if self._span_close is not None:
-            d = d * self.span_factors(neutral, lin)[:, None]
+            d = d * (self.span_factors(neutral, lin) if span is None else span)[:, None]
         return d
 
     def _no_relative_with(self, stable, where: str) -> None:
@@ -989,6 +991,7 @@ class FrameStream:
         self._refine = self.options.neutral_method == "density" and neutral is None
         self._hist = np.full((DENSITY_FRAMES, k, d), np.nan, dtype=np.float32) if self._refine else None
         self._n_since = 0
+        self._span: np.ndarray | None = None  # the spanning markers' factors for the current neutral
         if neutral is not None:
             n = np.asarray(neutral, dtype=np.float64)
             if n.shape != (k, d):
@@ -1034,6 +1037,7 @@ class FrameStream:
     def _set_neutral(self, n: np.ndarray) -> None:
         self.neutral = n.copy()
         self.linear = self.pipeline.linear_for(self.neutral, self._stable_names)
+        self._span = self.pipeline.span_factors(self.neutral, self.linear)
         self._neutral_missing = ~np.isfinite(n).all(axis=1)
         self._any_neutral_missing = bool(self._neutral_missing.any())
         self.want_neutral = False
@@ -1087,6 +1091,7 @@ class FrameStream:
         n_new[~keep] = self.neutral[~keep]
         self.neutral = n_new
         self.linear = p.linear_for(self.neutral, self._stable_names)
+        self._span = p.span_factors(self.neutral, self.linear)
         self.neutral_changed = True
 
     # ---- the frame
@@ -1119,6 +1124,7 @@ class FrameStream:
                 self.neutral[fill] = x[fill]
                 self._neutral_missing &= ~fill
                 self._any_neutral_missing = bool(self._neutral_missing.any())
+                self._span = self.pipeline.span_factors(self.neutral, self.linear)
                 self.neutral_changed = True
         xf = self.filter.step(x, t) if self.filter is not None else x
         head = None
@@ -1133,7 +1139,7 @@ class FrameStream:
         if self._refine:
             self._refine_neutral(xf)
         p = self.pipeline
-        e = p.displacements(xf, self.neutral, self.gains, self.linear)
+        e = p.displacements(xf, self.neutral, self.gains, self.linear, self._span)
         w, status, rfit = self.stage.frame(p.solve_rows(e))
         if status == 2 and self.options.hold == "last":
             w = self._last.copy()
