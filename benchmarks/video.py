@@ -29,7 +29,9 @@ eyeLookIn_L (the clips' mirroring is unknown; MediaPipe's blendshapes read them 
 labels its shapes have (eyes, mouth, smile, brows; not gaze): the one thing MediaPipe's blendshapes cannot
 do is drive a bank that is not ARKit's. ``--calibrate``: each clip cut in halves, each half solved with
 the map's ratios fitted on the other (calibration for a person, held out). ``--live``: each clip streamed
-in real time through ``facebank track --send --realtime`` into the live server.
+in real time through ``facebank track --send --realtime`` into the live server; ``--causal live`` the
+same frame loop (``FrameStream``) fed from the cached landmarks, without sockets or a clock, and
+``--causal offline`` that loop given the offline neutral (the live neutral's share of the gap).
 """
 
 from __future__ import annotations
@@ -133,6 +135,36 @@ def solve_live(clip: Path, character, n_frames: int, rate: float = 30.0) -> np.n
         f = int(round(t * rate))
         if 0 <= f < n_frames and len(w) == W.shape[1]:
             W[f] = w
+    return W
+
+
+def solve_causal(npz: Path, character, marker_map, neutral: str = "live") -> np.ndarray:
+    """The live path's frame loop without sockets or a clock: every tracked frame through one
+    ``FrameStream`` of the character (its causal filter, the live neutral: captured from the first frames,
+    refined as the stream goes), in order. Deterministic, so a change to the live solve can be measured
+    on a loaded machine; ``--live`` is the same path end to end. ``neutral="offline"`` gives the stream
+    the offline solve's neutral of the whole clip instead (what a perfect live neutral would reach).
+    The weights (T, N), NaN rows for the frames that published none."""
+    from facebank.pipeline import FramePipeline
+    from facebank.track.video import landmarks_take, read_landmarks
+
+    lm, times, _ = read_landmarks(npz)
+    take = landmarks_take(lm, times, rate=30.0, marker_map=marker_map, source=str(npz)).take
+    pipe = FramePipeline.from_character(character)
+    opts = character.options()
+    names = list(take.names)
+    idx = [names.index(n) if n in names else -1 for n in pipe.binding.names]
+    X = np.stack([take.positions[:, j] if j >= 0 else np.full(take.positions.shape[::2], np.nan)
+                  for j in idx], axis=1).astype(np.float64)  # (T, K, D) in the binding's order
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        start = pipe.prepare(take, opts).neutral if neutral == "offline" else None
+        stream = pipe.stream(options=opts, neutral=start)
+        W = np.full((take.n_frames, len(pipe.face_bank.names)), np.nan)
+        for f in range(take.n_frames):
+            r = stream.step(X[f], float(take.times[f]))
+            if r is not None:
+                W[f] = r.weights
     return W
 
 
@@ -296,6 +328,9 @@ def main(argv=None) -> int:
     ap.add_argument("--calibrate", action="store_true",
                     help="calibration for a person: each clip's map ratios fitted on one half of the clip "
                          "(facebank calibrate), each half scored with the ratios of the other")
+    ap.add_argument("--causal", choices=("live", "offline"), default=None,
+                    help="score the live frame loop without sockets or a clock (deterministic): 'live' with the "
+                         "live neutral, 'offline' with the offline solve's neutral of the whole clip")
     ap.add_argument("--live", action="store_true",
                     help="score the live path instead: each clip streamed in real time (track --send --realtime) "
                          "into facebank live's server")
@@ -325,6 +360,8 @@ def main(argv=None) -> int:
         W, names, lo, hi = solve(npz, pipe, mmap)
         if args.calibrate:
             W = solve_calibrated(npz, character, mmap)
+        if args.causal:
+            W = solve_causal(npz, character, mmap, args.causal)
         if args.live:
             W = solve_live(video / f"{clip}.mp4", character, len(W))
             assert list(pipe.face_bank.names) == list(names)
