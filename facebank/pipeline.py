@@ -29,6 +29,7 @@ Solve in float64; results are float64 (stream and store them as float32).
 from __future__ import annotations
 
 import dataclasses
+import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -368,6 +369,56 @@ class _SolveStage:
             nus.append(res.rigid)
         return out, self._rigid_fit(nus, len(E))
 
+    def edit(self, E: np.ndarray, w: np.ndarray, rfit: np.ndarray | None, targets: np.ndarray,
+             spread: float) -> np.ndarray:
+        """The take's weights w (T, N_solve) edited toward soft ``targets`` (T, N_solve; NaN: free), each
+        edit spreading ``spread`` frames either side; E (T, M) the solve rows, rfit the rigid columns'
+        fit (T, M) or None.
+
+        The shapes an animator posed are solved again, per region, on the frames within 3 ``spread`` of
+        their edits, against the markers with the other shapes and the head motion held as solved (their
+        fit removed from e_t), with the poses as soft constraints and second differences on the change:
+
+            sum_t ||W (A_p w'_t - (e_t - A_o w_o,t - R nu_t))||^2 + mu^2 ||D2 (w' - w_p)||^2
+                + kappa sum_posed (w' - p)^2 + eps ||w' - w_p||^2,   lo <= w' <= hi
+
+        so the posed frame reaches its pose (kappa = 1e4 g, g the posed shapes' mean data curvature), the
+        frames around it move toward it smoothly and the change fades over ``spread`` frames (mu^2 =
+        g (spread / 3)^4: the change's decay length against the markers' pull), the motion underneath is
+        kept and the shapes the animator did not touch stay as they were (the markers would have them
+        cancel the edit). No L1 prior: the change is measured from the solve, which had it."""
+        from .temporal import temporal_solve
+
+        out = np.array(w, dtype=np.float64)
+        T = len(out)
+        for s, r, c in zip(self.solvers, self.rows, self.cols):
+            P = targets[:, c]
+            cols = np.flatnonzero(np.isfinite(P).any(axis=0))
+            if not len(cols):
+                continue
+            A, rw = s._A, s._rw
+            Ap = A[:, cols]
+            g = float(((Ap * rw[:, None]) ** 2).sum(axis=0).mean()) or 1.0
+            reach = int(math.ceil(3 * spread)) + 2
+            frames = np.zeros(T, bool)
+            for f in np.flatnonzero(np.isfinite(P).any(axis=1)):
+                frames[max(0, f - reach): f + reach + 1] = True
+            edges = np.flatnonzero(np.diff(np.r_[0, frames.astype(np.int8), 0]))
+            for a, b in zip(edges[::2], edges[1::2]):  # each stretch of edited frames on its own
+                wc = np.clip(out[a:b][:, c], s.lo, s.hi)
+                anchor = wc[:, cols]
+                rest = E[a:b][:, r] - np.delete(wc, cols, axis=1) @ np.delete(A, cols, axis=1).T
+                if rfit is not None:
+                    rest = rest - rfit[a:b][:, r]
+                pp = P[a:b][:, cols]
+                res = temporal_solve(Ap, rest, row_weights=rw, lo=s.lo[cols], hi=s.hi[cols], rest=s.rest[cols],
+                                     second=math.sqrt(g) * (max(spread, 0.5) / 3) ** 2, x0=anchor,
+                                     targets=np.where(np.isfinite(pp), pp, anchor),
+                                     target_weight=np.where(np.isfinite(pp), 1e4 * g, 1e-3 * g), anchor=anchor)
+                wc[:, cols] = res.weights
+                out[a:b, c] = wc
+        return out
+
     def held(self, E: np.ndarray) -> np.ndarray:
         """(T, N_solve) bool: expressions the present rows of each frame see less than ``VISIBLE`` of."""
         present = np.isfinite(E).astype(np.float64)
@@ -663,8 +714,13 @@ class FramePipeline:
         return Prepared(take=solved, raw_take=raw_take, neutral=neutral, linear=linear, displacements=e,
                         head_pose=head, missing=missing, unused=tuple(n for n in take.names if n not in names))
 
-    def take(self, take: Take, options: SolveOptions | None = None, *, progress: bool = False) -> TakeResult:
-        """Solve a whole take (see the module docstring for the stages); ``options`` default to the pipeline's."""
+    def take(self, take: Take, options: SolveOptions | None = None, *, progress: bool = False,
+             poses: Sequence = (), spread: float | None = None) -> TakeResult:
+        """Solve a whole take (see the module docstring for the stages); ``options`` default to the pipeline's.
+
+        ``poses`` (``facebank.poses.Pose``: a frame and the weights an animator wants there) edit the
+        solved take last: each posed frame reaches its pose and the frames within ``spread`` seconds
+        (default ``poses.DEFAULT_SPREAD_S``) move toward it smoothly (``_SolveStage.edit``)."""
         from .filter import add_noise, smooth_weights
 
         opts = options or self.options
@@ -702,6 +758,14 @@ class FramePipeline:
             cols = [stage.names.index(s) for s in nz.shapes] or None
             w = add_noise(w, shapes=cols, amplitude=nz.std, cutoff=nz.cutoff_hz, rate=take.rate, seed=nz.seed,
                           lo=stage.lo, hi=stage.hi)
+        if len(poses):
+            from .poses import DEFAULT_SPREAD_S, pose_targets
+
+            spread_s = DEFAULT_SPREAD_S if spread is None else float(spread)
+            if not (math.isfinite(spread_s) and spread_s >= 0):
+                raise FacebankError(f"{src}: the poses' spread must be a number of seconds >= 0, got {spread}")
+            targets = pose_targets(poses, stage.names, len(w), lo=stage.lo, hi=stage.hi, where=f"{src}: poses")
+            w = stage.edit(E, w, rfit, targets, spread_s * take.rate)
         rig_out, face = self._rig(w, e)
         rms, seen = self._residual(w, e if rigid_motion is None else e - rigid_motion)
         conf = Confidence(seen=seen, residual=rms, held=held, names=stage.names)

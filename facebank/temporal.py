@@ -4,8 +4,12 @@ Where the per-frame solver treats frames independently (and a post-filter smooth
 lag), this solves
 
     minimize  sum_t ||W_t (A w_t + R nu_t - e_t)||^2 + sum_t sum_i beta_i |w_ti|
-              + mu1^2 sum_t ||w_t - w_{t-1}||^2 + mu2^2 sum_t ||w_{t+1} - 2 w_t + w_{t-1}||^2
+              + mu1^2 sum_t ||d_t - d_{t-1}||^2 + mu2^2 sum_t ||d_{t+1} - 2 d_t + d_{t-1}||^2
+              + sum_(t,i posed) kappa_ti (w_ti - p_ti)^2
     subject to lo <= w_t <= hi  for every frame t,  nu_t free
+
+with d_t = w_t (or d_t = w_t - a_t, the change from an ``anchor`` curve a: an edit smooths what it
+adds, not the motion underneath) and soft targets p (an animator's posed weights, ``targets``)
 
 exactly: the per-frame solve's terms (the L1 prior, the free rigid-motion columns R of the bound points,
 ``solve.rigid_columns``) with difference penalties on the weights across frames. The Hessian is
@@ -150,7 +154,8 @@ def _build_band(Gt, s0, s1, s2, mask, free, ridge):  # pragma: no cover - compil
 class _Problem:
     """The quadratic 1/2 x^T H x - b^T x (+ const) of the objective, x of shape (T, N)."""
 
-    def __init__(self, A, E, row_weights, first, second, rest, mask=None):
+    def __init__(self, A, E, row_weights, first, second, rest, mask=None, kappa=None, targets=None,
+                 anchor=None):
         T, M = E.shape
         N = A.shape[1]
         valid = np.isfinite(E)
@@ -176,17 +181,32 @@ class _Problem:
         self.scale = scale
         self.T, self.N = T, N
         self.mask = np.ones(N) if mask is None else np.asarray(mask, dtype=np.float64)
+        if kappa is not None:  # soft targets: kappa on the diagonal, kappa p in b
+            n = kappa.shape[1]
+            idx = np.arange(n)
+            self.Gt[:, idx, idx] += kappa
+            self.b[:, :n] += kappa * targets
+            self.const += float((kappa * targets ** 2).sum())
+        if anchor is not None:  # the differences act on w - a: S a joins b
+            a = np.zeros((T, N))
+            a[:, : anchor.shape[1]] = anchor
+            self.b = self.b + self._smooth(a)
+
+    def _smooth(self, x):
+        """S x, the difference terms' Hessian (on the masked variables)."""
+        xm = x * self.mask
+        y = self.s0[:, None] * xm
+        y[:-1] += self.s1[:-1, None] * xm[1:]
+        y[1:] += self.s1[:-1, None] * xm[:-1]
+        if self.T >= 3:
+            y[:-2] += self.s2[:-2, None] * xm[2:]
+            y[2:] += self.s2[:-2, None] * xm[:-2]
+        return y
 
     def hess(self, x, coupled=True):
         y = np.einsum("tij,tj->ti", self.Gt, x) + self.ridge * x
         if coupled:
-            xm = x * self.mask
-            y += self.s0[:, None] * xm
-            y[:-1] += self.s1[:-1, None] * xm[1:]
-            y[1:] += self.s1[:-1, None] * xm[:-1]
-            if self.T >= 3:
-                y[:-2] += self.s2[:-2, None] * xm[2:]
-                y[2:] += self.s2[:-2, None] * xm[:-2]
+            y += self._smooth(x)
         return y
 
     def solve_free(self, free, x, coupled=True):
@@ -303,9 +323,10 @@ def _per_frame(A, E, w, lo, hi, rest, fixed, l1, points):
 
 
 def temporal_objective(A, E, weights, *, row_weights=None, first=0.0, second=0.0, l1=0.0,
-                       rigid_points=None, rigid=None) -> float:
+                       rigid_points=None, rigid=None, targets=None, target_weight=1.0, anchor=None) -> float:
     """The objective of ``temporal_solve`` at ``weights`` (T, N) (and the rigid nuisance ``rigid``
-    (T, 6) with ``rigid_points``); NaN rows of E are left out."""
+    (T, 6) with ``rigid_points``, the soft ``targets`` and the ``anchor`` of its differences); NaN rows
+    of E are left out."""
     A = np.asarray(A, dtype=np.float64)
     E = np.asarray(E, dtype=np.float64)
     w = np.ones(A.shape[0]) if row_weights is None else np.asarray(row_weights, dtype=np.float64)
@@ -314,10 +335,15 @@ def temporal_objective(A, E, weights, *, row_weights=None, first=0.0, second=0.0
         fit = fit + np.asarray(rigid) @ _rigid_columns(rigid_points, A.shape[0]).T
     r = (fit - E) * w[None]
     val = float(np.nansum(r ** 2))
+    d = weights if anchor is None else weights - np.asarray(anchor, dtype=np.float64)
     if first:
-        val += first ** 2 * float((np.diff(weights, axis=0) ** 2).sum())
+        val += first ** 2 * float((np.diff(d, axis=0) ** 2).sum())
     if second and len(weights) >= 3:
-        val += second ** 2 * float((np.diff(weights, n=2, axis=0) ** 2).sum())
+        val += second ** 2 * float((np.diff(d, n=2, axis=0) ** 2).sum())
+    if targets is not None:
+        p = np.asarray(targets, dtype=np.float64)
+        k = np.where(np.isfinite(p), np.broadcast_to(np.asarray(target_weight, dtype=np.float64), p.shape), 0.0)
+        val += float((k * (weights - np.nan_to_num(p)) ** 2).sum())
     beta = np.broadcast_to(np.asarray(l1, dtype=np.float64), (A.shape[1],))
     return val + float((np.abs(weights) * beta[None, :]).sum())
 
@@ -342,7 +368,7 @@ def _bounds(v, n, label):
 
 def temporal_solve(A, E, *, row_weights=None, lo=0.0, hi=1.0, rest=None, first: float = 0.0,
                    second: float = 0.0, x0=None, max_iter: int = 200, l1=0.0,
-                   rigid_points=None) -> TemporalResult:
+                   rigid_points=None, targets=None, target_weight=1.0, anchor=None) -> TemporalResult:
     """Solve a whole take at once (see the module docstring for the objective).
 
     Parameters
@@ -366,6 +392,13 @@ def temporal_solve(A, E, *, row_weights=None, lo=0.0, hi=1.0, rest=None, first: 
         beta of the L1 prior, (model units)^2, per shape or one for all.
     rigid_points : ndarray of shape (K, 3), optional
         Bound points of the markers: free rigid-motion columns (``solve.rigid_columns``) per frame.
+    targets : ndarray of shape (T, N), optional
+        Soft targets p_ti (NaN: none), e.g. the weights an animator posed on some frames.
+    target_weight : float or ndarray of shape (T, N)
+        kappa_ti >= 0 of each target, in the data term's units ((model units)^2 per unit weight^2).
+    anchor : ndarray of shape (T, N), optional
+        a_t: the difference terms act on w_t - a_t (an edit of a solved take, a = that solve: the change
+        is smooth, the motion underneath is kept).
 
     Returns
     -------
@@ -377,11 +410,12 @@ def temporal_solve(A, E, *, row_weights=None, lo=0.0, hi=1.0, rest=None, first: 
 
     with threadpool_limits(1):
         return _temporal_solve(A, E, row_weights=row_weights, lo=lo, hi=hi, rest=rest, first=first,
-                               second=second, x0=x0, max_iter=max_iter, l1=l1, rigid_points=rigid_points)
+                               second=second, x0=x0, max_iter=max_iter, l1=l1, rigid_points=rigid_points,
+                               targets=targets, target_weight=target_weight, anchor=anchor)
 
 
 def _temporal_solve(A, E, *, row_weights, lo, hi, rest, first, second, x0, max_iter, l1,
-                    rigid_points) -> TemporalResult:
+                    rigid_points, targets=None, target_weight=1.0, anchor=None) -> TemporalResult:
     A = np.asarray(A, dtype=np.float64)
     E = np.asarray(E, dtype=np.float64)
     if A.ndim != 2:
@@ -419,9 +453,24 @@ def _temporal_solve(A, E, *, row_weights, lo, hi, rest, first, second, x0, max_i
     inf = np.full(nr, np.inf)
     lo_f, hi_f = np.r_[lo, -inf], np.r_[hi, inf]
 
-    prob = _Problem(Afull, E, w, float(first), float(second), np.r_[rest, np.zeros(nr)],
-                    mask=np.r_[np.ones(n), np.zeros(nr)])
     T = E.shape[0]
+    kappa = p = a = None
+    if targets is not None:
+        p = np.asarray(targets, dtype=np.float64)
+        if p.shape != (T, n) or np.isinf(p).any():
+            raise FacebankError(f"solve_temporal: targets must have shape ({T}, {n}), finite or NaN, got {p.shape}")
+        k = np.broadcast_to(np.asarray(target_weight, dtype=np.float64), p.shape) if np.ndim(target_weight) in (0, 2) \
+            else None
+        if k is None or k.shape != p.shape or not (np.isfinite(k).all() and (k >= 0).all()):
+            raise FacebankError(f"solve_temporal: target_weight must be a number >= 0 or have shape ({T}, {n})")
+        kappa = np.where(np.isfinite(p), k, 0.0)
+        p = np.nan_to_num(p)
+    if anchor is not None:
+        a = np.asarray(anchor, dtype=np.float64)
+        if a.shape != (T, n) or not np.isfinite(a).all():
+            raise FacebankError(f"solve_temporal: anchor must have shape ({T}, {n}), finite, got {a.shape}")
+    prob = _Problem(Afull, E, w, float(first), float(second), np.r_[rest, np.zeros(nr)],
+                    mask=np.r_[np.ones(n), np.zeros(nr)], kappa=kappa, targets=p, anchor=a)
     fixed = np.broadcast_to(prob.unseen[None, :] | (lo_f == hi_f)[None, :], (T, n + nr)).copy()
     rest_full = np.where(lo_f == hi_f, lo_f, prob.rest)
     prob.rest = rest_full
@@ -435,6 +484,8 @@ def _temporal_solve(A, E, *, row_weights, lo, hi, rest, first, second, x0, max_i
             raise FacebankError(f"solve_temporal: x0 must have shape ({T}, {n}), got {start.shape}")
         start = np.c_[np.clip(np.nan_to_num(start), lo, hi), np.zeros((T, nr))]
     start = np.where(fixed, rest_full[None, :], start)
+    if kappa is not None:
+        st0 = None  # the per-frame start ignores the targets: solve with them
     if coupled or st0 is None:
         x, iters, status = _solve_l1(prob, start, lo_f, hi_f, fixed, coupled, max_iter, np.r_[beta, np.zeros(nr)])
     else:
@@ -446,7 +497,8 @@ def _temporal_solve(A, E, *, row_weights, lo, hi, rest, first, second, x0, max_i
     weights, nu = x[:, :n], (x[:, n:] if nr else None)
     return TemporalResult(weights=weights, objective=temporal_objective(
                               A, E, weights, row_weights=w, first=first, second=second, l1=beta,
-                              rigid_points=points, rigid=nu),
+                              rigid_points=points, rigid=nu, targets=targets, target_weight=target_weight,
+                              anchor=anchor),
                           status=status, message=message, iterations=iters, unidentifiable=prob.unseen[:n].copy(),
                           rigid=nu)
 

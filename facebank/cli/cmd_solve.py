@@ -32,6 +32,11 @@ def register(sub) -> None:
     p.add_argument("--arkit", action="store_true", help="write ARKit-52 names in the weights files")
     p.add_argument("--report", action="store_true", help="also write plots and a summary of the solve")
     p.add_argument("--units", help="units of a CSV take that does not declare them")
+    p.add_argument("--poses", metavar="POSES.toml",
+                   help="an animator's poses on frames of TAKE ([[pose]] frame or time, [pose.weights]): each posed "
+                        "frame reaches its pose and the frames around it follow smoothly")
+    p.add_argument("--spread", type=float, metavar="SECONDS",
+                   help="how far a pose reaches either side of its frame (default 0.25 s)")
     p.set_defaults(func=run)
 
 
@@ -63,8 +68,22 @@ def run(args: argparse.Namespace) -> int:
     else:
         pipe = FramePipeline.from_map(bank, mmap, dims=min(take.dims, 3))
     opts = solve_options(args, pipe.options)
+    poses = ()
+    if args.poses:
+        from ..poses import read_poses
+
+        poses = read_poses(args.poses, rate=take.rate, n_frames=take.n_frames)
+    elif args.spread is not None:
+        raise FacebankError("--spread: it sets how far --poses reach; give --poses POSES.toml too")
+    if args.spread is not None and not (np.isfinite(args.spread) and args.spread >= 0):
+        raise FacebankError(f"--spread: expected a number of seconds >= 0, got {args.spread}")
     note_first_compile()
-    res = pipe.take(take, opts, progress=take.n_frames >= 2000)
+    res = pipe.take(take, opts, progress=take.n_frames >= 2000, poses=poses, spread=args.spread)
+    if poses:
+        from ..poses import DEFAULT_SPREAD_S
+
+        print(f"poses: {len(poses)} frames of {args.poses} posed, spread "
+              f"{DEFAULT_SPREAD_S if args.spread is None else args.spread:g} s either side")
 
     status = np.asarray(res.solve.status)
     ok = int((status == 0).sum())
