@@ -275,6 +275,16 @@ class MarkerMap:
                                     f"{did_you_mean(k, names)}")
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise FacebankError(f"{self.source}: calibration.ratios.{k}: expected a number > 0, got {v!r}")
+        response = self.calibration.get("response", {}) if self.calibration else {}
+        if not isinstance(response, Mapping):
+            raise FacebankError(f"{self.source}: calibration.response: expected a table of shape = [gain, offset], "
+                                f"got {response!r}")
+        for k, v in response.items():
+            ok = (isinstance(v, (list, tuple)) and len(v) == 2
+                  and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v))
+            if not ok or v[0] <= 0:
+                raise FacebankError(f"{self.source}: calibration.response.{k}: expected [gain, offset] with a gain > 0, "
+                                    f"got {v!r}")
         if "track" in extra and not self.track:
             t = extra["track"]
             if not isinstance(t, Mapping) or not all(
@@ -307,6 +317,13 @@ class MarkerMap:
         """``[calibration] ratios``: marker -> performer/character motion ratio m_k (absent: 1)."""
         r = self.calibration.get("ratios", {}) if self.calibration else {}
         return {str(k): float(v) for k, v in r.items()}
+
+    @property
+    def response(self) -> dict:
+        """``[calibration] response``: expression -> (gain, offset) of the solve's output, w -> gain w + offset
+        (fitted from an animator's poses, ``calibrate.fit_poses``); absent: (1, 0)."""
+        r = self.calibration.get("response", {}) if self.calibration else {}
+        return {str(k): (float(v[0]), float(v[1])) for k, v in r.items()}
 
     def bind(self, bank: Bank, names: tuple[str, ...] | list[str] | None = None) -> "Binding":
         """Check the map against ``bank`` and build the arrays of the solve.

@@ -26,7 +26,7 @@ from .binding import MarkerMap, pitch_rotation
 from .errors import FacebankError
 from .take import Take, unit_scale
 
-__all__ = ["calibrate", "calibration_table", "PriorSolve", "prior_solve", "Ratios", "mirror_groups",
+__all__ = ["calibrate", "calibration_table", "PriorSolve", "prior_solve", "Ratios", "mirror_groups", "PoseFit", "fit_poses",
            "fit_ratios", "ratio_vector", "with_ratios", "protocol_displacements"]
 
 
@@ -584,3 +584,159 @@ def fit_ratios(bank: Bank, marker_map: MarkerMap, takes: Take | Sequence[Take], 
     return Ratios(marker_map=out, names=names, ratios=m, history=np.asarray(history),
                   objective=np.asarray(objective), converged=converged, pitch_deg=float(total),
                   pitch_history=np.asarray(pitches), centre=c, first_stage=first_stage)
+
+
+@dataclass(frozen=True, eq=False)
+class PoseFit:
+    """Result of ``fit_poses``.
+
+    Attributes
+    ----------
+    marker_map : MarkerMap
+        The map with the fitted ``[calibration] ratios`` and ``response`` (and the poses' record).
+    names : tuple of str, the markers (K)
+    ratios : ndarray of shape (K,)
+    response : dict of str to (gain, offset), the posed expressions' output response
+    frames : tuple of int, the posed frames
+    error_before, error_after : ndarray of shape (P,)
+        Per pose, the largest |solved - posed| over the shapes it sets, with the map as given and as
+        fitted: how far each pose is from being reproduced.
+    """
+
+    marker_map: MarkerMap
+    names: tuple[str, ...]
+    ratios: np.ndarray
+    response: dict
+    frames: tuple[int, ...]
+    error_before: np.ndarray
+    error_after: np.ndarray
+
+
+def fit_poses(bank: Bank, marker_map: MarkerMap, take: Take, poses, *, l1: float = 0.03, rigid: bool = True,
+              bounds: tuple[float, float] = (0.5, 2.0), prior_mm: float = 1.0, lowpass_hz: float | None = 6.0,
+              neutral: str = "density", bandwidth_mm: float = 3.0, symmetric: bool = True, max_iter: int = 40,
+              tol: float = 1e-4, response_prior: float = 0.05) -> PoseFit:
+    """Teach the map an animator's poses on frames of ``take``: per-marker ratios, then per-shape response.
+
+    With P the posed frames, p_f the weights posed there (some shapes; the others free) and e_f the
+    frame's displacements (``protocol_displacements``):
+
+    1. Ratios, by alternation as ``fit_ratios`` but on the posed frames, the posed shapes held at their
+       pose: w_f (the free shapes) and nu_f by the exact solve with lo_i = hi_i = p_fi for the posed
+       shapes; then each m_k in closed form, m_k = (sum_f a_k . (e_k - r_k) + gamma m0_k) /
+       (sum_f |a_k|^2 + gamma), a_k = A_k w_f, gamma = |P| (prior_mm)^2, clipped to ``bounds``: the prior
+       pulls each ratio toward the map's own (m0), so the markers the poses do not move keep theirs. Mirror
+       pairs share a ratio (``symmetric``). The design then explains the posed frames' markers with the
+       posed weights as closely as a per-marker scale can.
+    2. Response, where ratios are not enough (a shape the bank makes differently from this performer): the
+       posed frames are solved with the fitted map, and each posed expression i gets w -> g_i w + o_i, the
+       ridge fit of its posed values on its solved ones, sum_f (g ŵ_fi + o - p_fi)^2 + rho n_i ((g - 1)^2
+       + o^2) (rho = ``response_prior``, n_i its poses), with g > 0 and o <= 0 (a threshold, never a lift of
+       the rest face); written only where it moves a pose by more than 0.01.
+
+    Returns the fitted map and, per pose, its largest error over the shapes it sets before and after.
+    """
+    from .poses import pose_targets
+
+    poses = list(poses)
+    if not poses:
+        raise FacebankError("fit_poses: no pose given")
+    m_lo, m_hi = bounds
+    if not 0 < m_lo <= 1 <= m_hi:
+        raise FacebankError(f"fit_poses: bounds must satisfy 0 < lo <= 1 <= hi, got {bounds}")
+    D = take.dims
+    names = marker_map.names
+    K = len(names)
+    P = pose_targets(poses, bank.names, take.n_frames, lo=bank.lo, hi=bank.hi, where=f"{take.source}: poses")
+    frames = np.flatnonzero(np.isfinite(P).any(axis=1))
+    full = protocol_displacements(bank, marker_map, take, lowpass_hz=lowpass_hz, neutral=neutral,
+                                  bandwidth_mm=bandwidth_mm).displacements  # (T, K, D) map order
+    E0 = full[frames].astype(np.float64)  # (F, K, D)
+    ok = np.isfinite(E0)
+    Pf = P[frames]
+    binding = dataclasses.replace(marker_map.bind(bank), scales=None)
+    A = binding.design(bank, D)
+    rw = binding.row_weights(D)
+    pts = binding.rigid_points(bank.neutral)
+    wk2 = binding.weights ** 2
+    m0 = ratio_vector(marker_map, names)
+    keep = np.zeros(K, bool) if binding.relative is None else binding.relative.copy()
+    groups = mirror_groups(binding.points(bank.neutral)) if symmetric else None
+    if groups is not None and keep.any():
+        keep = np.isin(groups, groups[keep])
+    T_k = ok.all(axis=2).sum(axis=0)
+    gamma = T_k * (prior_mm * unit_scale("mm", marker_map.units, where="fit_poses: map units")) ** 2
+
+    def solve(m: np.ndarray, pinned: bool) -> PriorSolve:
+        """The posed frames solved with ratios m (the posed shapes held at their pose with ``pinned``)."""
+        Am = A * np.repeat(m, D)[:, None]
+        rows = []
+        for j in range(len(frames)):
+            lo, hi = bank.lo.copy(), bank.hi.copy()
+            if pinned:
+                s = np.isfinite(Pf[j])
+                lo[s] = hi[s] = Pf[j, s]
+            rows.append(prior_solve(Am, E0[j].reshape(1, -1), lo=lo, hi=hi, row_weights=rw, l1=l1,
+                                    rigid_points=pts if rigid else None, dims=D))
+        return PriorSolve(weights=np.vstack([r.weights for r in rows]),
+                          nuisance=None if not rigid else np.vstack([r.nuisance for r in rows]),
+                          objective=np.concatenate([r.objective for r in rows]),
+                          status=np.concatenate([r.status for r in rows]),
+                          fit=np.vstack([r.fit for r in rows]))
+
+    def error(weights: np.ndarray) -> np.ndarray:
+        return np.nanmax(np.where(np.isfinite(Pf), np.abs(weights - np.nan_to_num(Pf)), np.nan), axis=1)
+
+    before = error(solve(m0, pinned=False).weights)
+    m = m0.copy()
+    for _ in range(int(max_iter)):
+        sol = solve(m, pinned=True)
+        Am = A * np.repeat(m, D)[:, None]
+        a = (sol.weights @ A.T).reshape(len(frames), K, D)
+        rig = (sol.fit - sol.weights @ Am.T).reshape(len(frames), K, D)
+        num = np.where(ok, a * (E0 - rig), 0.0).sum(axis=(0, 2))
+        den = np.where(ok, a * a, 0.0).sum(axis=(0, 2))
+        if groups is not None:
+            num = np.bincount(groups, wk2 * num)[groups]
+            den = np.bincount(groups, wk2 * den)[groups]
+            gam = np.bincount(groups, wk2 * gamma)[groups]
+            centre = np.bincount(groups, wk2 * gamma * m0)[groups] / np.maximum(gam, 1e-300)
+        else:
+            gam, centre = gamma, m0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            new = np.where(den + gam > 0, (num + gam * centre) / (den + gam), m0)
+        new = np.clip(new, m_lo, m_hi)
+        new[keep] = m0[keep]
+        step = float(np.abs(new - m).max())
+        m = new
+        if step < tol:
+            break
+    # 2. the posed expressions' response
+    solved = solve(m, pinned=False).weights
+    response: dict[str, tuple[float, float]] = dict(marker_map.response)
+    for i in np.flatnonzero(np.isfinite(Pf).any(axis=0)):
+        s = np.isfinite(Pf[:, i])
+        x, y, n = solved[s, i], Pf[s, i], int(s.sum())
+        rho = response_prior * n
+        # normal equations of the ridge fit toward (g, o) = (1, 0)
+        H = np.array([[x @ x + rho, x.sum()], [x.sum(), n + rho]])
+        b = np.array([x @ y + rho, y.sum()])
+        g, o = np.linalg.solve(H, b)
+        if o > 0:  # never lift the rest face: refit the gain alone
+            g, o = (x @ y + rho) / (x @ x + rho), 0.0
+        g = max(float(g), 1e-3)
+        if np.abs(np.clip(g * x + o, bank.lo[i], bank.hi[i]) - x).max() > 0.01:
+            response[bank.names[i]] = (round(g, 6), round(float(o), 6))
+    cal = dict(marker_map.calibration or {"method": "ratio"})
+    cal["ratios"] = {n: float(round(v, 6)) for n, v in zip(names, m)}
+    cal["response"] = {k: [v[0], v[1]] for k, v in response.items()}
+    cal["poses"] = {"take": str(take.source).split("/")[-1], "frames": [int(f) for f in frames]}
+    from .register import with_tables
+
+    out = with_tables(marker_map, {**marker_map.extra, "calibration": cal})
+    final = solved.copy()
+    for n, (g, o) in response.items():
+        j = bank.index(n)
+        final[:, j] = np.clip(g * solved[:, j] + o, bank.lo[j], bank.hi[j])
+    return PoseFit(marker_map=out, names=names, ratios=m, response=response, frames=tuple(int(f) for f in frames),
+                   error_before=before, error_after=error(final))

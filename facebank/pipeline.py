@@ -38,7 +38,7 @@ import numpy as np
 
 from .bank import Bank
 from .binding import Binding, MarkerMap
-from .errors import FacebankError
+from .errors import FacebankError, did_you_mean
 from .options import SolveOptions
 from .take import Take, unit_scale
 
@@ -460,7 +460,8 @@ class FramePipeline:
 
     def __init__(self, bank: Bank, binding: Binding, *, dims: int = 3, units: str = "cm",
                  linear: np.ndarray | None = None, registration=None, stable: Sequence[str] = (), virtual=None,
-                 regions=None, rig=None, options: SolveOptions | None = None, name: str = "character") -> None:
+                 regions=None, rig=None, options: SolveOptions | None = None, name: str = "character",
+                 response=None) -> None:
         if dims not in (2, 3):
             raise FacebankError(f"pipeline: dims must be 2 or 3, got {dims}")
         if binding.n_markers == 0:
@@ -481,9 +482,11 @@ class FramePipeline:
         self.rig = rig
         self.options = options or SolveOptions()
         self.name = name
+        self.response = dict(response or {})  # expression -> (gain, offset) of the solve's output
         self.solve_binding = binding if virtual is None else virtual.extend(binding)
         self._stages: dict = {}
         self._timings: dict = {}
+        self._responses: dict = {}
         face = self.face_bank
         self.accessories = [] if rig is None else [(a.name, a.bank) for a in rig.graph.accessories]
         self.out_names = face.names + tuple(f"{a}.{n}" for a, b in self.accessories for n in b.names)
@@ -502,7 +505,7 @@ class FramePipeline:
         if isinstance(marker_map, MarkerMap):
             binding = marker_map.bind(bank)
             return cls(bank, binding, dims=dims, units=marker_map.units, registration=marker_map.registration,
-                       stable=marker_map.stabilise, options=options, name=bank.source)
+                       stable=marker_map.stabilise, options=options, name=bank.source, response=marker_map.response)
         return cls(bank, marker_map, dims=dims, units="cm", options=options, name=bank.source)
 
     @classmethod
@@ -515,7 +518,7 @@ class FramePipeline:
         return cls(character.solve_bank(), character.binding(), dims=int(character.solve.dims if dims is None else dims),
                    units=mmap.units, registration=mmap.registration, stable=character.stabilise,
                    virtual=character.virtual_markers(), regions=character.sub_banks(), rig=character.rig(),
-                   options=options or character.options(), name=character.name)
+                   options=options or character.options(), name=character.name, response=mmap.response)
 
     def with_bounds(self, lo, hi) -> "FramePipeline":
         """The same pipeline with other bounds on the solved expressions (the viewer's sliders)."""
@@ -735,6 +738,7 @@ class FramePipeline:
         w = res.weights
         if opts.temporal is not None:
             w, rfit = stage.temporal(E, opts.temporal[0], opts.temporal[1], w, src)
+        w = self._respond(w, stage)
         rigid_motion = None
         if rfit is not None:  # the head motion the rigid columns took: not the face's
             rigid_motion = rfit[:, : e.shape[1] * e.shape[2]].reshape(e.shape)
@@ -774,6 +778,26 @@ class FramePipeline:
                           missing=prep.missing, unused=prep.unused, raw_take=prep.raw_take, linear=linear,
                           rig=rig_out, confidence=conf,
                           neutral=neutral, options=opts, rigid_motion=rigid_motion, fit_bank=self.face_bank)
+
+    def _respond(self, w: np.ndarray, stage: "_SolveStage") -> np.ndarray:
+        """The calibrated response of the solve's output (``MarkerMap.response``): w_i -> gain_i w_i +
+        offset_i within the bounds, for the expressions it names; w (..., N_solve)."""
+        if not self.response:
+            return w
+        key = stage.names
+        if key not in self._responses:
+            unknown = [n for n in self.response if n not in stage.names]
+            if unknown:
+                raise FacebankError(f"{self.binding.source}: calibration.response.{unknown[0]}: not an expression "
+                                    f"of the solve{did_you_mean(unknown[0], stage.names)}")
+            cols = np.array([stage.names.index(n) for n in self.response], dtype=np.int64)
+            g = np.array([v[0] for v in self.response.values()])
+            o = np.array([v[1] for v in self.response.values()])
+            self._responses[key] = (cols, g, o)
+        cols, g, o = self._responses[key]
+        out = np.array(w, dtype=np.float64)
+        out[..., cols] = np.clip(g * out[..., cols] + o, stage.lo[cols], stage.hi[cols])
+        return out
 
     def _check_coverage(self, src: str, take: Take, present: list, missing: tuple, opts: SolveOptions) -> None:
         k = self.binding.n_markers
@@ -1205,6 +1229,7 @@ class FrameStream:
         p = self.pipeline
         e = p.displacements(xf, self.neutral, self.gains, self.linear, self._span)
         w, status, rfit = self.stage.frame(p.solve_rows(e))
+        w = p._respond(w, self.stage)
         if status == 2 and self.options.hold == "last":
             w = self._last.copy()
         self._last = w

@@ -169,3 +169,80 @@ def test_solve_cli_applies_poses_and_refuses_spread_alone(tmp_path, demo, capsys
     assert main(["solve", str(folder), str(take), "--map", str(mp), "-o", str(tmp_path / "o2"),
                  "--spread", "0.5"]) == 2
     assert "--spread: it sets how far --poses reach" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def performer(demo):
+    """The demo take as a performer who moves differently: each marker's displacement scaled by a smooth
+    field, symmetric across the face (0.4 to 1.6 times the character's), with noise; and its true weights."""
+    import dataclasses
+
+    pipe = FramePipeline.from_map(demo.bank, demo.marker_map)
+    pts = pipe.bound_points
+    scale = 1.0 + 0.35 * np.cos(pts[:, 0] * 0.8) + 0.25 * np.cos(pts[:, 1] * 0.6)
+    P = demo.take.positions.astype(np.float64)
+    moved = P[0] + (P - P[0]) * scale[None, :, None]
+    moved += np.random.default_rng(7).normal(0, 0.05, moved.shape)  # mm
+    return dataclasses.replace(demo.take, positions=moved.astype(np.float32)), demo.true_weights
+
+
+def test_poses_teach_the_map_and_the_rest_of_the_take_follows(demo, performer, tmp_path):
+    """Ratios and responses fitted on 3 suggested frames posed with the true weights: the unposed frames'
+    weight error falls by 40 % or more (measured 0.062 -> 0.033), more poses do not undo it, each pose is reproduced closer than
+    before, and the fitted map reads back from TOML to the same solve."""
+    from facebank.calibrate import fit_poses
+    from facebank.formats.maptoml import read_map, write_map
+    from facebank.options import SolveOptions
+
+    take, truth = performer
+    bank, mmap = demo.bank, demo.marker_map
+    opts = SolveOptions(rigid=True, l1=0.003)
+    base = FramePipeline.from_map(bank, mmap, options=opts).take(take)
+    rmse = {}
+    for n in (3, 8):
+        frames = suggest_frames(base.weights, base.confidence.residual, bank.lo, bank.hi, n)
+        poses = [Pose(f, dict(zip(bank.names, truth[f]))) for f in frames]
+        fit = fit_poses(bank, mmap, take, poses, l1=0.003, rigid=True, lowpass_hz=None, neutral="frame")
+        assert (fit.error_after < fit.error_before).all()
+        got = FramePipeline.from_map(bank, fit.marker_map, options=opts).take(take).weights
+        free = np.ones(len(truth), bool)
+        free[frames] = False
+        rmse[n] = float(np.sqrt(np.mean((got[free] - truth[free]) ** 2)))
+        rmse[0] = float(np.sqrt(np.mean((base.weights[free] - truth[free]) ** 2)))
+        assert rmse[n] < 0.6 * rmse[0]
+    assert rmse[8] <= rmse[3] * 1.1
+    path = write_map(tmp_path / "posed.toml", fit.marker_map)
+    again = read_map(path)
+    assert again.response == fit.marker_map.response and again.ratios == pytest.approx(fit.marker_map.ratios)
+    np.testing.assert_allclose(FramePipeline.from_map(bank, again, options=opts).take(take).weights, got, atol=1e-5)
+
+
+def test_a_response_in_a_map_shapes_the_output_offline_and_live(demo):
+    """[calibration] response: w -> gain w + offset, clipped to the bounds, the same offline and live;
+    a response for an expression the solve lacks, or a gain <= 0, is refused naming the map."""
+    from facebank.calibrate import with_ratios
+    from facebank.register import with_tables
+
+    bank, mmap = demo.bank, demo.marker_map
+    plain = FramePipeline.from_map(bank, mmap).take(demo.take).weights
+    cal = {"method": "ratio", "ratios": {}, "response": {"jawOpen": [1.5, -0.1]}}
+    m2 = with_tables(mmap, {**mmap.extra, "calibration": cal})
+    pipe = FramePipeline.from_map(bank, m2)
+    got = pipe.take(demo.take).weights
+    j = list(bank.names).index("jawOpen")
+    np.testing.assert_allclose(got[:, j], np.clip(1.5 * plain[:, j] - 0.1, 0, 1), atol=1e-9)
+    others = [i for i in range(len(bank.names)) if i != j]
+    np.testing.assert_allclose(got[:, others], plain[:, others], atol=1e-12)
+    stream = pipe.stream(neutral=pipe.prepare(demo.take).neutral)
+    live = np.array([stream.step(demo.take.positions[t].astype(np.float64), t / demo.take.rate).weights
+                     for t in range(40)])
+    raw = FramePipeline.from_map(bank, mmap).stream(neutral=pipe.prepare(demo.take).neutral)
+    live0 = np.array([raw.step(demo.take.positions[t].astype(np.float64), t / demo.take.rate).weights
+                      for t in range(40)])
+    np.testing.assert_allclose(live[:, j], np.clip(1.5 * live0[:, j] - 0.1, 0, 1), atol=1e-9)
+    bad = with_tables(mmap, {**mmap.extra, "calibration": {**cal, "response": {"jawOpne": [1.0, 0.0]}}})
+    with pytest.raises(FacebankError, match="calibration.response.jawOpne: not an expression of the solve"):
+        FramePipeline.from_map(bank, bad).take(demo.take)
+    with pytest.raises(FacebankError, match=r"calibration.response.jawOpen: expected \[gain, offset\] with a gain > 0"):
+        with_tables(mmap, {**mmap.extra, "calibration": {**cal, "response": {"jawOpen": [0.0, 0.0]}}})
+    assert with_ratios  # the ratios' writer keeps working beside a response

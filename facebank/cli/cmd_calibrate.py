@@ -38,6 +38,10 @@ def register(sub) -> None:
     p.add_argument("--pitch", action="store_true",
                    help="also fit the rotation of the performer's motion about the left-right axis "
                         "([registration] motion_pitch_deg): a closer fit, more weights at their bounds")
+    p.add_argument("--poses", metavar="POSES.toml",
+                   help="an animator's poses on frames of the (one) TAKE: the ratios are fitted so that those frames "
+                        "solve to their poses, then a gain and threshold per posed expression where ratios are not "
+                        "enough ([calibration] response)")
     p.add_argument("-o", "--out", required=True, metavar="MAP.toml")
     p.set_defaults(func=run)
 
@@ -104,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
     bank = _bank(args)
     mmap = read_map(args.map)
     takes = [read_take(t) for t in args.takes]
+    if args.poses:
+        return _run_poses(args, bank, mmap, takes, rb)
     fit = fit_ratios(bank, mmap, takes, l1=args.l1, rigid=not args.no_rigid, bounds=rb,  # type: ignore[arg-type]
                      prior_mm=args.prior_mm, lowpass_hz=args.lowpass or None, bandwidth_mm=args.bandwidth,
                      symmetric=not args.per_side, pitch=args.pitch)
@@ -122,5 +128,32 @@ def run(args: argparse.Namespace) -> int:
     out = write_map(args.out, fit.marker_map, header=(
         f"made by: facebank calibrate {args.map} {' '.join(args.takes)}\n"
         "([calibration] ratios scale the character's deltas per marker: A -> diag(m) A)"))
+    print(f"wrote the map to {out}")
+    return 0
+
+
+def _run_poses(args, bank, mmap, takes, rb) -> int:
+    from ..calibrate import fit_poses
+    from ..formats.maptoml import write_map
+    from ..poses import read_poses
+
+    if len(takes) != 1:
+        raise FacebankError(f"--poses: the poses are frames of one take; got {len(takes)} takes")
+    take = takes[0]
+    poses = read_poses(args.poses, rate=take.rate, n_frames=take.n_frames)
+    fit = fit_poses(bank, mmap, take, poses, l1=args.l1, rigid=not args.no_rigid, bounds=rb,  # type: ignore[arg-type]
+                    prior_mm=args.prior_mm, lowpass_hz=args.lowpass or None, bandwidth_mm=args.bandwidth,
+                    symmetric=not args.per_side)
+    m = fit.ratios
+    print(f"fitted {len(poses)} poses of {args.poses} on {take.source}: ratios {m.min():.2f}..{m.max():.2f}, "
+          f"{len(fit.response)} expressions with a response (gain, threshold)")
+    print("pose   frame  largest error over its shapes: before -> after")
+    for i, f in enumerate(fit.frames):
+        print(f"  {i + 1:<4} {f:>6}  {fit.error_before[i]:.3f} -> {fit.error_after[i]:.3f}")
+    for n, (g, o) in sorted(fit.response.items()):
+        print(f"  response {n:<18} gain {g:.3f}, threshold {-o:.3f}")
+    out = write_map(args.out, fit.marker_map, header=(
+        f"made by: facebank calibrate {args.map} {args.takes[0]} --poses {args.poses}\n"
+        "([calibration] ratios scale the character's deltas per marker; response: w -> gain w + offset)"))
     print(f"wrote the map to {out}")
     return 0
