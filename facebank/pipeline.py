@@ -70,9 +70,10 @@ class Confidence:
     Attributes
     ----------
     seen : ndarray of shape (T,), float64
-        Share of the map's real markers present in the frame (after the filter's bridging).
+        Share of the map's real markers measured in the frame (a marker a live filter bridges is
+        predicted, not seen: live and offline agree).
     residual : ndarray of shape (T,), float64
-        RMS distance |A_k w - e_k| over the present real markers, map units; NaN with none present.
+        RMS distance |A_k w - e_k| over the measured real markers, map units; NaN with none measured.
     held : ndarray of shape (T, N_solve), bool
         Expressions whose markers are (almost) all gone in that frame: the present ones see less than
         ``VISIBLE`` of their motion at the markers. With none left the solver holds the last value; with a
@@ -172,6 +173,15 @@ class TakeResult:
         fit = np.einsum("tn,nkd->tkd", self.weights, a)
         return np.linalg.norm(fit - self.face_displacements, axis=2)
 
+    def status_message(self, status: int) -> str:
+        """What a frame of this status got: the solver's message, except that a frame without data holds
+        the last solved pose under ``hold = "last"`` (rest values only before the first solved frame)."""
+        from .solve import MESSAGES
+
+        if status == 2 and self.options.hold == "last":
+            return "no usable data in this frame; the last solved pose is held (rest before the first)"
+        return MESSAGES[status]
+
 
 @dataclass(frozen=True, eq=False)
 class Prepared:
@@ -203,9 +213,9 @@ class FrameResult:
     rig : RigOutput or None
     head : ndarray of shape (4, 4) or None — the head pose removed (map units)
     displacements : ndarray of shape (K, D) — the real markers' displacements (NaN where left out)
-    seen : float — share of real markers present after bridging
-    residual : float — RMS marker residual over the present markers, map units
-    held : tuple of str — expressions whose markers are (almost) all gone (``Confidence.held``)
+    seen : float — share of real markers measured in this frame (bridged ones are predicted, not seen)
+    residual : float — RMS marker residual over the measured markers, map units; NaN with none
+    held : tuple of str — expressions whose measured markers see (almost) none of them (``Confidence.held``)
     """
 
     weights: np.ndarray
@@ -1153,12 +1163,13 @@ class FrameStream:
             outputs = np.concatenate([face] + [rig_out.accessories[a] for a, _ in p.accessories])
         else:
             outputs = face
-        # the residual of the present markers, lean: this runs every frame
+        # confidence from what was measured: a marker the filter bridged is a prediction, not seen (as
+        # offline, where it is missing); the residual of the measured markers, lean: this runs every frame
         d = (p._fit_A @ w).reshape(e.shape) - e
         if rfit is not None:
             d += rfit[: e.size].reshape(e.shape)
         r2 = (d * d).sum(axis=1)
-        ok = ~np.isnan(r2)
+        ok = ~np.isnan(r2) & ~np.isnan(x).any(axis=1)
         n_ok = int(ok.sum())
         rms = float(np.sqrt(r2[ok].sum() / n_ok)) if n_ok else float("nan")
         share = n_ok / len(ok)
@@ -1166,7 +1177,7 @@ class FrameStream:
         if n_ok < len(ok):
             rows = np.repeat(ok, p.dims)
             if p.virtual is not None:
-                rows = np.isfinite(p.solve_rows(e))
+                rows = np.isfinite(p.solve_rows(np.where(ok[:, None], e, np.nan)))
             h = (rows.astype(np.float64) @ self.stage.support[: len(rows)]) < VISIBLE
             held = tuple(n for n, f in zip(self.stage.names, h) if f)
         # a frozen dataclass's __init__ costs microseconds through object.__setattr__: this is the hot path

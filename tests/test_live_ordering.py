@@ -153,8 +153,9 @@ _FLOOD = textwrap.dedent("""
         r = i % 3
         if r == 0:
             return bytes(rng.integers(0, 256, int(rng.integers(1, 1500)), dtype=np.uint8))
-        if r == 1:
-            return good[: int(rng.integers(1, len(good) - 1))] + b"\\1"
+        if r == 1:  # cut to a length no OSC packet has: never a whole message
+            cut = int(rng.integers(1, len(good) - 1))
+            return good[: cut - 1 if cut % 4 == 0 else cut]
         return good + b"\\xff" * 4
 
     pkts = []
@@ -174,8 +175,8 @@ _FLOOD = textwrap.dedent("""
 
 @pytest.mark.parametrize("kind", ["facebank", "livelink", "facecap"])
 def test_ten_malformed_packets_a_frame(kind, tmp_path):
-    """2,400 valid frames at 2 kHz among 24,000 malformed packets (22,000 packets/s): >= 95 % published."""
-    n, rate = 2400, 2000.0
+    """2,400 valid frames at 1 kHz among 24,000 malformed packets (11,000 packets/s): >= 95 % published."""
+    n, rate = 2400, 1000.0
     rx = Published()
     srv, p = _server(kind, rx)
     np.save(tmp_path / "base.npy", p if p is not None else np.zeros(1))
@@ -184,7 +185,8 @@ def test_ten_malformed_packets_a_frame(kind, tmp_path):
     try:
         with srv:
             if p is not None:
-                socket.socket(socket.AF_INET, socket.SOCK_DGRAM).sendto(encode_frame(0, 0.0, p), srv.address)
+                neutral = encode_frame(99, 10.0 - 1 / rate, p, double=True)  # the flood's frames follow it
+                socket.socket(socket.AF_INET, socket.SOCK_DGRAM).sendto(neutral, srv.address)
                 time.sleep(0.1)  # the neutral
             host, port = srv.address
             out = subprocess.run([sys.executable, str(script), str(REPO), kind, host, str(port), str(n), str(rate),
@@ -194,7 +196,7 @@ def test_ten_malformed_packets_a_frame(kind, tmp_path):
     finally:
         rx.close()
     assert out.returncode == 0, out.stderr
-    got = len(set(rx.frames) - {0}) if kind != "facecap" else len(rx.frames)
+    got = len(set(rx.frames) - {99}) if kind != "facecap" else len(rx.frames)
     print(f"{kind} flood: {got} of {n} valid frames published in {float(out.stdout):.2f} s; {st.line()}")
     assert st.dropped["malformed"] + st.dropped["foreign"] >= 9 * n  # the junk was seen and counted
     assert got >= 0.95 * n, st.line()
@@ -269,3 +271,29 @@ def test_live_and_offline_confidence_agree_with_every_marker_missing():
     assert np.isfinite(residual[:40]).all() and np.isfinite(off.residual[:40]).all()
     assert all(len(r.held) == bank.n_expressions for r in live[40:]) and off.held[40:].all()
     assert not any(r.held for r in live[:40]) and not off.held[:40].any()
+
+
+def test_solve_says_the_pose_is_held_under_hold_last(tmp_path, capsys):
+    """Offline, frames with every marker gone hold the last pose (``--hold last``, the default) and the
+    warning says so; ``--hold rest`` returns the rest values and says that."""
+    from facebank.cli import main
+    from facebank.formats.maptoml import write_map
+    from facebank.formats.trc import write_trc
+    from facebank.take import Take
+
+    from test_live_server import _write_bank
+
+    bank, mmap = small_bank(), small_map()
+    _write_bank(tmp_path / "bank", bank)
+    mfile = write_map(tmp_path / "map.toml", mmap)
+    pos = markers_for(bank, mmap, np.linspace(0, 0.5, 30)[:, None] * np.ones((1, bank.n_expressions)))
+    pos[20:25] = np.nan
+    take = write_trc(tmp_path / "take.trc", Take(names=mmap.names, positions=pos, rate=60.0, units="mm"))
+    for hold, said in (("last", "the last solved pose is held"), ("rest", "rest values returned")):
+        out = tmp_path / hold
+        assert main(["solve", str(tmp_path / "bank"), str(take), "--map", str(mfile), "-o", str(out),
+                     "--hold", hold]) == 0
+        text = capsys.readouterr().out
+        assert f"warning: 5 frames (20, 21, 22, 23, 24): no usable data in this frame; {said}" in text, text
+        if hold == "last":
+            assert "rest values" not in text

@@ -131,10 +131,12 @@ def test_duplicate_out_of_order_and_restart():
     assert dec.drops["out_of_order"] == 1
     assert dec.decode(encode_frame(11, 0.95, p), 0.0) == []  # a newer number but an older time
     assert dec.drops["out_of_order"] == 2
-    assert dec.decode(encode_frame(12, 5.0, p), 0.0)
-    # far behind: the sender restarted from 0; accepted, and its clock may restart too
-    assert dec.decode(encode_frame(0, 0.0, p), 0.0)
-    assert dec.restarts == 1
+    assert dec.decode(encode_frame(12, 5.0, p), 0.0) == []  # 4 s ahead in 0 s: far ahead, a lone packet
+    assert dec.drops["far_ahead"] == 1
+    assert dec.decode(encode_frame(12, 1.1, p), 0.0)
+    # far behind: the sender restarted from 0, its clock too; followed from the third frame that agrees
+    assert [len(dec.decode(encode_frame(i, i / 60, p), 0.0)) for i in range(4)] == [0, 0, 1, 1]
+    assert dec.resyncs == 1 and dec.drops["far_behind"] == 2  # 0 and 1: 1.1 s behind
 
 
 @pytest.mark.parametrize("packet,reason", [

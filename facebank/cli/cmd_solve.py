@@ -73,13 +73,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"solved {take.n_frames} frames x {len(res.names)} expressions with {used} markers{virtual} "
           f"({res.solve.path} path): {ok} optimal")
     if ok < take.n_frames:
-        from ..solve import MESSAGES
-
         bad = np.nonzero(status != 0)[0]
         for code in sorted(set(status[bad].tolist())):
             fr = bad[status[bad] == code]
             print(f"warning: {len(fr)} frames ({', '.join(map(str, fr[:5]))}{', ...' if len(fr) > 5 else ''})"
-                  f": {MESSAGES[code]}")
+                  f": {res.status_message(code)}")
     held = res.confidence.held.any(axis=1)
     if held.any():
         print(f"note: {int(held.sum())} frames hold expressions no present marker sees (confidence.csv)")

@@ -1,9 +1,19 @@
 """Input packets of the live server: UDP datagrams -> marker frames or ARKit weight frames.
 
 Three inputs, one decoder class each, all defensive: a datagram that is oversized, malformed (bad OSC,
-wrong argument count or types, bad lengths), foreign (another address or protocol), a duplicate or out
-of order (frame number or time not after the last accepted frame) is dropped and counted in
-``decoder.drops`` (a ``collections.Counter`` keyed by ``DROP_REASONS``); nothing raises.
+wrong argument count or types, bad lengths), foreign (another address or protocol), a duplicate, late
+or out of the stream's window is dropped and counted in ``decoder.drops`` (a ``collections.Counter``
+keyed by ``DROP_REASONS``); nothing raises.
+
+Ordering (``_Order``): a frame is taken when it comes after the last one taken, in number and in time,
+within a window: at most ``WINDOW_SECONDS`` further on the sender's clock than the server's clock moved
+since (a sender that paused goes on at once), and at most ``WINDOW_FRAMES`` + ``MAX_RATE`` x that time
+further in number. A frame behind the last one by less than the window is late ("out_of_order"); one
+outside the window ("far_ahead", "far_behind") may be a lone bad packet or the start of a new timeline
+(a sender restarted, its clock jumped): after ``RESYNC`` consecutive frames outside the window that agree
+with each other (each within the window of the one before), the stream follows them (``resyncs``
+counts it; the server resets its filter). So one packet far ahead costs no valid frame, a restart or a
+clock jump costs ``RESYNC - 1``.
 
 facebank OSC (``--input facebank``, the default)
     ``/facebank/frame  i frame, f|d time, then x y z per marker in map order`` (x y in 2D mode; the
@@ -24,7 +34,8 @@ Face Cap (``--input facecap``, OSC)
     ``FACECAP_NAMES``), ``/HT f x y z`` head position, ``/HR f x y z`` head rotation (Euler degrees),
     ``/HRQ f x y z w`` (quaternion), ``/ELR``/``/ERR f x y`` eye rotations. A frame is closed by the end
     of an OSC bundle holding several messages, by the 52nd distinct weight, or by a weight index
-    repeating; its time is the server's receive time (Face Cap sends none).
+    repeating; its time is the server's receive time (Face Cap sends none), so its frames are taken in the
+    order they arrive.
 
 Decoded coordinates are float64 (marker positions in the sender's units); weights are float64 in [0, 1]
 as sent (clipped by the server to the bank's bounds).
@@ -47,13 +58,19 @@ __all__ = ["MarkerFrame", "WeightFrame", "Control", "FacebankDecoder", "LiveLink
            "encode_livelink", "livelink_header", "livelink_angles", "osc_messages"]
 
 #: why a packet was dropped (keys of ``decoder.drops``)
-DROP_REASONS = ("oversized", "malformed", "foreign", "duplicate", "out_of_order", "unknown_marker")
+DROP_REASONS = ("oversized", "malformed", "foreign", "duplicate", "out_of_order", "far_ahead", "far_behind",
+                "unknown_marker")
 #: default largest datagram accepted, bytes (a 68-marker 3D frame is about 1.1 kB)
 MAX_PACKET = 16384
-#: a frame number this far below the last one, or a time this many seconds earlier, is a restarted
-#: sender, not a late packet (late UDP packets are late by milliseconds)
-RESTART_FRAMES = 1000
-RESTART_SECONDS = 2.0
+#: the ordering window (see the module docstring): seconds on the sender's clock beyond the server's,
+#: frames beyond MAX_RATE x the time moved (late UDP packets are late by milliseconds)
+WINDOW_SECONDS = 0.5
+WINDOW_FRAMES = 64
+MAX_RATE = 1000.0
+#: consecutive frames outside the window, agreeing with each other, that make the stream follow them
+RESYNC = 3
+#: candidate timelines followed at once (a flood of stray packets cannot push a restart's frames out)
+_TRACKS = 4
 #: the largest coordinate taken as a position; beyond it a value is treated as missing
 _HUGE = 1e7
 
@@ -137,6 +154,10 @@ def _string(data, pos: int, end: int) -> tuple[bytes, int]:
     return bytes(data[pos:nul]), nxt
 
 
+_IF = struct.Struct(">if")
+#: a bundle element holding one ``/W i f`` message: size 16, address, type tags, index, value
+_W_ELEMENT = np.dtype([("head", "u1", 12), ("i", ">i4"), ("v", ">f4")])
+_W_HEAD = np.frombuffer(b"\0\0\0\x10/W\0\0,if\0", np.uint8)
 _ARG = {ord("i"): (">i", 4), ord("f"): (">f", 4), ord("d"): (">d", 8), ord("h"): (">q", 8)}
 
 
@@ -149,32 +170,44 @@ def osc_messages(data, start: int = 0, end: int | None = None, depth: int = 0):
     end = len(data) if end is None else end
     if end - start < 4 or (end - start) % 4:
         raise _Bad
-    if data[start:start + 8] == b"#bundle\0":
-        if depth >= 4 or end - start < 16:
+    if data[start:start + 8] != b"#bundle\0":
+        yield _message(data, start, end) + (0,)
+        return
+    if depth >= 4 or end - start < 16:
+        raise _Bad
+    pos = start + 16
+    bid = start + 1
+    while pos < end:
+        if pos + 4 > end:
             raise _Bad
-        pos = start + 16
-        bid = start + 1
-        while pos < end:
-            if pos + 4 > end:
-                raise _Bad
-            (size,) = struct.unpack_from(">i", data, pos)
-            pos += 4
-            if size <= 0 or size % 4 or pos + size > end:
-                raise _Bad
+        (size,) = struct.unpack_from(">i", data, pos)
+        pos += 4
+        if size <= 0 or size % 4 or pos + size > end:
+            raise _Bad
+        if data[pos] == 0x2F:  # a message, parsed here: a bundle of many small messages is Face Cap's frame
+            yield _message(data, pos, pos + size) + (bid,)
+        else:
             for m in osc_messages(data, pos, pos + size, depth + 1):
                 yield m if m[4] else m[:4] + (bid,)
-            pos += size
-        return
-    if data[start] != ord("/"):
+        pos += size
+
+
+def _message(data, start: int, end: int) -> tuple:
+    """One OSC message at ``start`` (length a multiple of 4): (address, tags, args_offset, end)."""
+    if data[start] != 0x2F:
         raise _Bad
-    addr, pos = _string(data, start, end)
+    nul = data.find(b"\0", start, end)  # the two strings inline (``_string``): this runs per message
+    pos = (nul + 4) & ~3
+    if nul < 0 or pos > end:
+        raise _Bad
+    addr = bytes(data[start:nul])
     if pos >= end:
-        yield addr, b"", pos, end, 0  # no type tag string: no arguments (old OSC)
-        return
-    tags, pos = _string(data, pos, end)
-    if not tags.startswith(b","):
+        return addr, b"", pos, end  # no type tag string: no arguments (old OSC)
+    nul = data.find(b"\0", pos, end)
+    nxt = (nul + 4) & ~3
+    if nul < 0 or nxt > end or data[pos] != 0x2C:  # ","
         raise _Bad
-    yield addr, tags[1:], pos, end, 0
+    return addr, bytes(data[pos + 1:nul]), nxt, end
 
 
 def _args(data, tags: bytes, pos: int, end: int) -> list:
@@ -237,6 +270,59 @@ def encode_livelink(frame: int, values, *, subframe: float = 0.0, fps: int = 60,
 # decoders
 # ---------------------------------------------------------------------------------------------------
 
+class _Order:
+    """The ordering of one input's frames (see the module docstring): ``accept(frame, time, now)``."""
+
+    def __init__(self) -> None:
+        self.frames = 0       # frames taken
+        self.resyncs = 0      # new timelines followed (a restart, a clock jump, a long silence)
+        self.reset()
+
+    def reset(self) -> None:
+        self.last: tuple[int, float, float] | None = None  # (frame, sender time, server time) taken last
+        self._tracks: list[list] = []                        # [frame, time, now, count] outside the window
+
+    @staticmethod
+    def _follows(prev, frame: int, time: float, now: float) -> bool:
+        """Whether (frame, time) comes after ``prev`` = (frame, time, now), within the window."""
+        f0, t0, n0 = prev[0], prev[1], prev[2]
+        dt = time - t0
+        return (f0 < frame and 0.0 < dt <= WINDOW_SECONDS + max(0.0, now - n0)
+                and frame - f0 <= WINDOW_FRAMES + MAX_RATE * dt)
+
+    def accept(self, frame: int, time: float, now: float, drops: collections.Counter) -> bool:
+        last = self.last
+        if last is None or self._follows(last, frame, time, now):
+            return self.take(frame, time, now)
+        f0, t0 = last[0], last[1]
+        if frame == f0:
+            reason = "duplicate"
+        elif abs(frame - f0) <= WINDOW_FRAMES and abs(time - t0) <= WINDOW_SECONDS:
+            reason = "out_of_order"  # late, or newer in number and older in time
+        else:
+            reason = "far_behind" if frame < f0 or time <= t0 else "far_ahead"
+        for tr in self._tracks:
+            if self._follows(tr, frame, time, now):
+                tr[:] = frame, time, now, tr[3] + 1
+                if tr[3] >= RESYNC:
+                    self.resyncs += 1
+                    return self.take(frame, time, now)
+                break
+        else:
+            if len(self._tracks) >= _TRACKS:
+                self._tracks.pop(0)
+            self._tracks.append([frame, time, now, 1])
+        drops[reason] += 1
+        return False
+
+    def take(self, frame: int, time: float, now: float) -> bool:
+        """Take a frame without the order check (an input whose frames are ordered as received)."""
+        self.last = (frame, time, now)
+        self._tracks.clear()  # consecutive: a frame taken ends every candidate timeline
+        self.frames += 1
+        return True
+
+
 class _Decoder:
     """Counting and ordering shared by the decoders."""
 
@@ -244,33 +330,28 @@ class _Decoder:
         self.max_packet = int(max_packet)
         self.drops: collections.Counter = collections.Counter({r: 0 for r in DROP_REASONS})
         self.packets = 0      # datagrams seen
-        self.frames = 0       # frames emitted
-        self.restarts = 0     # sender restarts detected (frame numbers jumped back)
-        self._last_frame: int | None = None
-        self._last_time = -math.inf
+        self._order = _Order()
+        self._now = 0.0       # the receive time of the datagram being decoded
         #: what was wrong with the first malformed datagram, for the one warning the server gives
         self.first_malformed: str | None = None
 
+    @property
+    def frames(self) -> int:
+        """Frames emitted."""
+        return self._order.frames
+
+    @property
+    def resyncs(self) -> int:
+        """New timelines followed: a sender restarted, its clock jumped (see the module docstring)."""
+        return self._order.resyncs
+
     def reset_order(self) -> None:
         """Forget the last frame (a new sender may start from frame 0)."""
-        self._last_frame, self._last_time = None, -math.inf
+        self._order.reset()
 
     def _accept(self, frame: int, time: float) -> bool:
-        """Order check: a frame must come after the last one, in number and in time."""
-        last = self._last_frame
-        if last is not None:
-            if frame == last:
-                self.drops["duplicate"] += 1
-                return False
-            if frame < last or not time > self._last_time:
-                if frame <= last - RESTART_FRAMES or time < self._last_time - RESTART_SECONDS:
-                    self.restarts += 1  # the sender restarted (its numbering or its clock): accept
-                else:
-                    self.drops["out_of_order"] += 1
-                    return False
-        self._last_frame, self._last_time = frame, time
-        self.frames += 1
-        return True
+        """Order check: a frame must come after the last one, in number and in time, within the window."""
+        return self._order.accept(frame, time, self._now, self.drops)
 
     @property
     def dropped(self) -> int:
@@ -280,6 +361,7 @@ class _Decoder:
         """Decode one datagram (bytes-like) received at ``now`` (seconds, server clock): a list of
         ``MarkerFrame`` / ``WeightFrame`` / ``Control``, usually of length 0 or 1. Never raises."""
         self.packets += 1
+        self._now = now
         if len(data) > self.max_packet:
             self.drops["oversized"] += 1
             return []
@@ -491,14 +573,16 @@ class FaceCapDecoder(_Decoder):
         self._to_arkit = np.array([ark.index(n) for n in FACECAP_NAMES])
         self._w = np.zeros(52)          # sticky: an index not resent keeps its value
         self._seen = np.zeros(52, bool)
+        self._n_seen = 0
         self._head_t = np.zeros(3)
         self._head_r: np.ndarray | None = None
         self._count = 0
 
     def _commit(self, now: float, out: list) -> None:
-        if not self._seen.any():
+        if not self._n_seen:
             return
         self._seen[:] = False
+        self._n_seen = 0
         self._count += 1
         head = None
         if self._head_r is not None:
@@ -507,27 +591,33 @@ class FaceCapDecoder(_Decoder):
             head[:3, 3] = self._head_t
         w = np.empty(52)
         w[self._to_arkit] = self._w
-        t = now if now > self._last_time else self._last_time + 1e-6  # two frames in one packet
-        if self._accept(self._count, t):
-            out.append(WeightFrame(self._count, now, w, head))
+        # Face Cap sends no frame number nor time: its frames are ordered as they arrive
+        self._order.take(self._count, now, now)
+        out.append(WeightFrame(self._count, now, w, head))
 
     def _decode(self, data, now: float) -> list:
         out: list = []
+        if self._weights_bundle(data, now, out):
+            return out
         msgs = list(osc_messages(data))  # validate the whole packet before using any of it
         per_bundle = collections.Counter(m[4] for m in msgs)
         foreign = False
         for j, (addr, tags, pos, end, bid) in enumerate(msgs):
             if addr == b"/W":
-                if tags not in (b"if", b"id"):
+                if tags == b"if" and end - pos == 8:
+                    i, v = _IF.unpack_from(data, pos)
+                elif tags == b"id":
+                    i, v = _args(data, tags, pos, end)
+                else:
                     raise _Bad
-                i, v = _args(data, tags, pos, end)
                 if not 0 <= i < 52 or not math.isfinite(v):
                     raise _Bad
                 if self._seen[i]:  # an index repeating starts the next frame
                     self._commit(now, out)
                 self._w[i] = v
                 self._seen[i] = True
-                if self._seen.all():
+                self._n_seen += 1
+                if self._n_seen == 52:
                     self._commit(now, out)
             elif addr in (b"/HT", b"/HR", b"/HRQ", b"/ELR", b"/ERR"):
                 self._head(addr, _args(data, tags, pos, end))
@@ -539,6 +629,39 @@ class FaceCapDecoder(_Decoder):
         if foreign:
             self.drops["foreign"] += 1
         return out
+
+    def _weights_bundle(self, data, now: float, out: list) -> bool:
+        """The common packet at once: a bundle of several ``/W i f`` messages and nothing else, no index
+        twice nor pending. A bundle of them cut or with bytes left over is malformed (raises ``_Bad``
+        without reading every message); False (nothing done) for any other packet: the general path
+        reads it."""
+        n = len(data) - 16
+        if n < 20 or data[:8] != b"#bundle\0":
+            return False
+        k = n // 20
+        el = np.frombuffer(data, _W_ELEMENT, count=k, offset=16)
+        if not (el["head"] == _W_HEAD).all():
+            return False
+        rest = n - 20 * k
+        if rest:  # what follows the weights: a size and a whole element, or malformed
+            if rest < 4:
+                raise _Bad
+            (size,) = struct.unpack_from(">i", data, 16 + 20 * k)
+            if size <= 0 or size % 4 or size + 4 > rest:
+                raise _Bad
+            return False
+        if k < 2:
+            return False
+        i, v = el["i"], el["v"].astype(np.float64)
+        if (i < 0).any() or (i >= 52).any() or not np.isfinite(v).all():
+            raise _Bad
+        if self._n_seen and self._seen[i].any() or np.bincount(i, minlength=52).max() > 1:
+            return False
+        self._w[i] = v
+        self._seen[i] = True
+        self._n_seen += k
+        self._commit(now, out)  # a bundle of several messages is one frame
+        return True
 
     def _head(self, addr: bytes, vals: list) -> None:
         if not all(isinstance(v, float) and math.isfinite(v) for v in vals):

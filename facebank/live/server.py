@@ -1,9 +1,13 @@
 """The live session: UDP packets in -> causal filter -> solve -> rig -> OSC/VMC, WebSocket, recording.
 
-One thread owns the path of a frame. It drains the socket (every datagram is decoded, so drops are
-counted), keeps only the newest frame -- late frames are never waited for, a frame older than the last
-one solved is dropped -- and gives it to the pipeline's ``FrameStream`` (``facebank.pipeline``), which
-does the per-frame work once for every face of facebank:
+One thread owns the path of a frame. It reads every waiting datagram (every one is decoded, so drops
+are counted) into a queue of frames in order (the decoder's window: late frames are never waited for, a
+lone packet far ahead or behind is dropped, a new timeline is followed after a few frames), then solves
+the queued frames in turn while the next datagrams wait in the kernel's buffer (``RCVBUF``). A frame
+that has waited longer than ``MAX_LAG`` is skipped for a newer one (``superseded``): a burst is caught
+up on, a sender faster than the solve is followed at a bounded delay, and a flood of bad packets
+costs their decoding only. Each frame goes to the pipeline's ``FrameStream`` (``facebank.pipeline``), which does the
+per-frame work once for every face of facebank:
 
     packet -> decoder (protocol) -> units -> FrameStream.step: neutral (median of the first complete
     frames) -> causal filter with prediction -> head stabilisation -> displacements -> solve -> rig
@@ -42,8 +46,15 @@ from .protocol import DROP_REASONS, MAX_PACKET, Control, MarkerFrame, WeightFram
 __all__ = ["LiveServer", "LiveStats", "arkit_mapping", "read_arkit_mapping"]
 
 Input = Literal["facebank", "livelink", "facecap"]
-#: datagrams drained per loop turn at most (then the newest frame among them is solved)
+#: datagrams read per loop turn at most, and for at most READ_SLICE seconds (then the queued frames are solved)
 MAX_DRAIN = 4096
+READ_SLICE = 0.01
+#: seconds a received frame may wait for its solve; an older one is skipped when a newer one waits
+MAX_LAG = 0.1
+#: frames queued at most (the oldest is skipped beyond)
+MAX_QUEUE = 4096
+#: the socket's receive buffer asked for, bytes (the system caps it: net.core.rmem_max on Linux)
+RCVBUF = 1 << 23
 #: samples kept for the solve-time and latency percentiles (a ring: memory does not grow)
 RING = 4096
 
@@ -56,8 +67,9 @@ class LiveStats:
     ----------
     packets : int, datagrams received
     frames : int, frames accepted by the decoder (valid, in order)
-    solved : int, frames solved and published (a frame superseded by a newer one in the same drain
-        is not solved: ``frames - solved`` of them, ``superseded``)
+    solved : int, frames solved and published
+    superseded : int, frames skipped because they waited longer than ``MAX_LAG`` while a newer one
+        waited (the server was behind)
     dropped : dict of reason -> count (see ``protocol.DROP_REASONS``; "no_neutral": frames before the
         neutral face was captured; "bad_frame": a frame the filter or solver refused)
     input_hz : float, accepted frames per second over the last status interval
@@ -66,6 +78,7 @@ class LiveStats:
     missing : int, markers missing in the last frame as received
     left_out : int, markers left out of the last solve (missing longer than the filter bridges)
     status : int, the last solve's status
+    resyncs : int, new timelines the input was followed onto (a sender restarted, its clock jumped)
     """
 
     packets: int
@@ -79,6 +92,7 @@ class LiveStats:
     missing: int
     left_out: int
     status: int
+    resyncs: int = 0
 
     def line(self) -> str:
         """The terminal status line."""
@@ -88,8 +102,10 @@ class LiveStats:
         solve = ("solve     -    " if math.isnan(self.solve_us[0])
                  else f"solve {self.solve_us[0]:6.1f} us (p99 {self.solve_us[1]:.0f})")
         lat = "-" if math.isnan(self.latency_us[1]) else f"{self.latency_us[1] / 1000:.2f} ms"
-        return (f"in {self.input_hz:6.1f} Hz | {solve} | latency p99 {lat} | frames {self.solved} | "
-                f"dropped {d}{detail} | missing {self.missing} (left out {self.left_out})")
+        skipped = f" (superseded {self.superseded})" if self.superseded else ""
+        resyncs = f" | resyncs {self.resyncs}" if self.resyncs else ""
+        return (f"in {self.input_hz:6.1f} Hz | {solve} | latency p99 {lat} | frames {self.solved}{skipped} | "
+                f"dropped {d}{detail}{resyncs} | missing {self.missing} (left out {self.left_out})")
 
 
 def arkit_mapping(bank_names: Sequence[str], src_names: Sequence[str] | None = None) -> np.ndarray:
@@ -315,7 +331,9 @@ class LiveServer:
         self._latency_us = _Ring()
         self._rate_mark = (clock(), 0)
         self._input_hz = 0.0
-        self._restarts_seen = 0
+        self._resyncs_seen = 0
+        #: frames read and not yet solved: (frame, receive time in ns, the decoder's resyncs then)
+        self._queue: collections.deque = collections.deque()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._pending_controls: collections.deque = collections.deque(maxlen=64)
@@ -397,7 +415,7 @@ class LiveServer:
         return LiveStats(packets=d.packets, frames=d.frames, solved=self.solved, superseded=self.superseded,
                          dropped=dropped, input_hz=self._input_hz, solve_us=self._solve_us.pct(50, 99),
                          latency_us=(p50, p99, mx), missing=self.missing, left_out=self.left_out,
-                         status=self.last_status)
+                         status=self.last_status, resyncs=d.resyncs)
 
     def reset_latency(self) -> None:
         """Forget the latency and solve-time samples (after a warm-up or a flood)."""
@@ -464,7 +482,9 @@ class LiveServer:
             except (OSError, ValueError):
                 break
             if ready:
-                self._drain()
+                self._read()
+            while self._queue:  # what waits in the kernel meanwhile is read next turn (its buffer is large)
+                self._solve_next()
         if self.status:
             self._tick(self.clock(), final=True)
 
@@ -492,11 +512,11 @@ class LiveServer:
             except (OSError, ValueError):
                 pass
 
-    def _drain(self) -> None:
-        """Read every waiting datagram; solve the newest frame."""
-        sock, buf, mv, dec = self._sock, self._buf, self._mv, self.decoder
-        newest = None
-        t_in = 0
+    def _read(self) -> None:
+        """Read the waiting datagrams (for ``READ_SLICE`` at most); queue their frames (controls are applied
+        at once)."""
+        sock, buf, mv, dec, q = self._sock, self._buf, self._mv, self.decoder, self._queue
+        deadline = time.perf_counter_ns() + int(READ_SLICE * 1e9)
         for _ in range(MAX_DRAIN):
             try:
                 n = sock.recv_into(buf)
@@ -509,27 +529,38 @@ class LiveServer:
                 if isinstance(item, Control):
                     self._pending_controls.append(item.name)
                     continue
-                if newest is not None:
+                if len(q) >= MAX_QUEUE:
+                    q.popleft()
                     self.superseded += 1
-                newest, t_in = item, t
+                q.append((item, t, dec.resyncs))
+            if t > deadline:  # a flood is read on next turn: what was queued is solved first
+                break
         while self._pending_controls:
             if self._pending_controls.popleft() == "neutral" and self.stream is not None:
                 self.stream.request_neutral()
-        if dec.restarts != self._restarts_seen:  # the sender restarted: its clock did too
-            self._restarts_seen = dec.restarts
-            if self.stream is not None:
-                self.stream.reset_filter()
         if dec.first_malformed is not None and not self._told_malformed:
             self._told_malformed = True
             self._say(f"warning: live: dropping malformed packets ({dec.first_malformed}); the status line "
                       "counts them as malformed")
-        if newest is None:
-            return
+
+    def _solve_next(self) -> None:
+        """Solve and publish the oldest queued frame that has not waited longer than ``MAX_LAG`` (the last
+        one queued always is)."""
+        q = self._queue
+        stale = time.perf_counter_ns() - int(MAX_LAG * 1e9)
+        while len(q) > 1 and q[0][1] < stale:
+            q.popleft()
+            self.superseded += 1
+        item, t_in, resyncs = q.popleft()
+        if resyncs != self._resyncs_seen:  # a new timeline (a restart, a clock jump): the filter's clock is gone
+            self._resyncs_seen = resyncs
+            if self.stream is not None:
+                self.stream.reset_filter()
         try:
-            if isinstance(newest, MarkerFrame):
-                ok = self._process_markers(newest)
+            if isinstance(item, MarkerFrame):
+                ok = self._process_markers(item)
             else:
-                ok = self._process_weights(newest)
+                ok = self._process_weights(item)
         except FacebankError:
             self._extra_drops["bad_frame"] += 1
             return
@@ -668,7 +699,7 @@ def _bind(listen: tuple[str, int]) -> socket.socket:
     try:
         info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
         sock = socket.socket(info[0], socket.SOCK_DGRAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
         sock.bind(info[4])
     except OSError as exc:
         raise FacebankError(f"--listen {host}:{port}: cannot bind ({exc.strerror or exc})") from None
