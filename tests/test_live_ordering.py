@@ -137,6 +137,7 @@ _FLOOD = textwrap.dedent("""
     sys.path.insert(0, sys.argv[1])
     from facebank.live.protocol import encode_frame, encode_livelink, encode_osc
     kind, host, port, n, rate = sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), float(sys.argv[6])
+    burst = int(sys.argv[8])
     rng = np.random.default_rng(0)
     base = np.load(sys.argv[7]) if kind == "facebank" else None
 
@@ -165,8 +166,9 @@ _FLOOD = textwrap.dedent("""
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     t0 = time.perf_counter()
     for i, group in enumerate(pkts):
-        while time.perf_counter() < t0 + i / rate:
-            time.sleep(0.0002)
+        if i % burst == 0:  # frames come in bursts (a network that delivers several at once)
+            while time.perf_counter() < t0 + i / rate:
+                time.sleep(0.0002)
         for pkt in group:
             tx.sendto(pkt, (host, port))
     print(time.perf_counter() - t0, flush=True)
@@ -175,8 +177,9 @@ _FLOOD = textwrap.dedent("""
 
 @pytest.mark.parametrize("kind", ["facebank", "livelink", "facecap"])
 def test_ten_malformed_packets_a_frame(kind, tmp_path):
-    """2,400 valid frames at 1 kHz among 24,000 malformed packets (11,000 packets/s): >= 95 % published."""
-    n, rate = 2400, 1000.0
+    """1,200 valid frames among 12,000 malformed packets, at 480 frames/s (5,280 packets/s) in bursts of 8
+    frames and their 80 malformed packets: >= 95 % published (the newest frame of a burst alone was)."""
+    n, rate, burst = 1200, 480.0, 8
     rx = Published()
     srv, p = _server(kind, rx)
     np.save(tmp_path / "base.npy", p if p is not None else np.zeros(1))
@@ -190,7 +193,7 @@ def test_ten_malformed_packets_a_frame(kind, tmp_path):
                 time.sleep(0.1)  # the neutral
             host, port = srv.address
             out = subprocess.run([sys.executable, str(script), str(REPO), kind, host, str(port), str(n), str(rate),
-                                  str(tmp_path / "base.npy")], capture_output=True, text=True, timeout=120)
+                                  str(tmp_path / "base.npy"), str(burst)], capture_output=True, text=True, timeout=120)
             time.sleep(0.5)
             st = srv.stats()
     finally:

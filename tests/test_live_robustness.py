@@ -85,11 +85,13 @@ def test_sender_restart_and_livelink_on_the_wrong_port(setup):
         tx.sendto(encode_frame(5000 + i, 100.0 + i / 60, p), srv.address)
         _wait_frame(rx, 5000 + i)
     tx.sendto(encode_livelink(1, np.zeros(61)), srv.address)
-    for i in range(3):  # the sender restarted: frame numbers and its clock start over
+    for i in range(5):  # the sender restarted: frame numbers and its clock start over; followed from frame 2
         tx.sendto(encode_frame(i, i / 60, p), srv.address)
-        _wait_frame(rx, i)
+        if i >= 2:
+            _wait_frame(rx, i)
     st = srv.stats()
-    assert st.dropped["malformed"] == 1 and st.solved == 8 and st.dropped["bad_frame"] == 0
+    assert st.dropped["malformed"] == 1 and st.dropped["far_behind"] == 2 and st.resyncs == 1
+    assert st.solved == 8 and st.dropped["bad_frame"] == 0
 
 
 _FLOOD = textwrap.dedent("""
@@ -180,10 +182,10 @@ def test_flood_at_ten_times_the_rate(tmp_path):
         except (TimeoutError, OSError):
             pass
         # recovery: lock-step frames are answered at once, each reply is the frame just sent (no backlog)
-        last = 10 ** 6
+        last = sent + 1  # the flood's timeline goes on (frame i + 1 at 1 + i / 2400 s)
         srv.reset_latency()
         for i in range(20):
-            tx.sendto(encode_frame(last + i, 1000.0 + i / 240, p), srv.address)
+            tx.sendto(encode_frame(last + i, 1.0 + (sent + i) / 2400, p), srv.address)
             assert _wait_frame(rx, last + i, timeout=10.0) <= 2  # at most one late reply from the flood
         after = srv.stats()
     rx.close()

@@ -4,9 +4,9 @@ One thread owns the path of a frame. It reads every waiting datagram (every one 
 are counted) into a queue of frames in order (the decoder's window: late frames are never waited for, a
 lone packet far ahead or behind is dropped, a new timeline is followed after a few frames), then solves
 the queued frames in turn while the next datagrams wait in the kernel's buffer (``RCVBUF``). A frame
-that has waited longer than ``MAX_LAG`` is skipped for a newer one (``superseded``): a burst is caught
-up on, a sender faster than the solve is followed at a bounded delay, and a flood of bad packets
-costs their decoding only. Each frame goes to the pipeline's ``FrameStream`` (``facebank.pipeline``), which does the
+that has waited longer than ``MAX_LAG`` since it arrived (in the kernel's buffer too, where the kernel
+stamps arrivals) is skipped for a newer one (``superseded``): a burst is caught up on, a sender faster than the solve is
+followed at a bounded delay, and a flood of bad packets costs their decoding only. Each frame goes to the pipeline's ``FrameStream`` (``facebank.pipeline``), which does the
 per-frame work once for every face of facebank:
 
     packet -> decoder (protocol) -> units -> FrameStream.step: neutral (median of the first complete
@@ -25,8 +25,10 @@ from __future__ import annotations
 import collections
 import math
 import os
+import platform
 import select
 import socket
+import struct
 import sys
 import threading
 import time
@@ -55,6 +57,12 @@ MAX_LAG = 0.1
 MAX_QUEUE = 4096
 #: the socket's receive buffer asked for, bytes (the system caps it: net.core.rmem_max on Linux)
 RCVBUF = 1 << 23
+#: Linux's SO_TIMESTAMPNS (the generic ABI's number; Python's socket module does not name it; sparc and
+#: parisc number it otherwise): the kernel stamps each datagram as it arrives, so the time a frame waited
+#: in the buffer counts towards MAX_LAG and the latency. Elsewhere the time read stands for it.
+_SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") and not platform.machine().startswith(("sparc", "parisc")) \
+    else None
+_STAMP = struct.Struct("qq")  # struct timespec: seconds, nanoseconds (CLOCK_REALTIME)
 #: samples kept for the solve-time and latency percentiles (a ring: memory does not grow)
 RING = 4096
 
@@ -68,13 +76,13 @@ class LiveStats:
     packets : int, datagrams received
     frames : int, frames accepted by the decoder (valid, in order)
     solved : int, frames solved and published
-    superseded : int, frames skipped because they waited longer than ``MAX_LAG`` while a newer one
-        waited (the server was behind)
+    superseded : int, frames skipped because they waited longer than ``MAX_LAG`` since they arrived
+        while a newer one waited (the server was behind)
     dropped : dict of reason -> count (see ``protocol.DROP_REASONS``; "no_neutral": frames before the
         neutral face was captured; "bad_frame": a frame the filter or solver refused)
     input_hz : float, accepted frames per second over the last status interval
     solve_us : (p50, p99) of the solve time, microseconds
-    latency_us : (p50, p99, max) packet received -> weights sent, microseconds
+    latency_us : (p50, p99, max) packet arrived (the kernel's stamp, on Linux) -> weights sent, microseconds
     missing : int, markers missing in the last frame as received
     left_out : int, markers left out of the last solve (missing longer than the filter bridges)
     status : int, the last solve's status
@@ -298,10 +306,11 @@ class LiveServer:
 
         # ---- socket and outputs
         self.decoder = make_decoder(input, self.marker_names, dims, max_packet=max_packet)
-        self._sock = _bind(listen)
+        self._sock, self._stamped = _bind(listen)
         self.address = self._sock.getsockname()[:2]
         self._buf = bytearray(65536)
         self._mv = memoryview(self._buf)
+        self._bufs = [self._buf]
         self.vmc_names = tuple(vmc_names) if vmc_names is not None else self.out_names
         self.vmc = VmcOutput(self.vmc_names, *vmc) if vmc else None
         gaze = Gaze(self.out_names)
@@ -332,7 +341,7 @@ class LiveServer:
         self._rate_mark = (clock(), 0)
         self._input_hz = 0.0
         self._resyncs_seen = 0
-        #: frames read and not yet solved: (frame, receive time in ns, the decoder's resyncs then)
+        #: frames read and not yet solved: (frame, arrival in ns (``perf_counter_ns``), the decoder's resyncs)
         self._queue: collections.deque = collections.deque()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -517,14 +526,22 @@ class LiveServer:
         at once)."""
         sock, buf, mv, dec, q = self._sock, self._buf, self._mv, self.decoder, self._queue
         deadline = time.perf_counter_ns() + int(READ_SLICE * 1e9)
+        anc = socket.CMSG_SPACE(_STAMP.size)
         for _ in range(MAX_DRAIN):
             try:
-                n = sock.recv_into(buf)
+                if self._stamped:
+                    n, stamp, _, _ = sock.recvmsg_into(self._bufs, anc)
+                else:
+                    n, stamp = sock.recv_into(buf), ()
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 break
             t = time.perf_counter_ns()
+            for level, kind, data in stamp:  # the kernel's arrival time: the wait in its buffer
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _STAMP.size:
+                    sec, ns = _STAMP.unpack_from(data)
+                    t -= max(0, time.time_ns() - (sec * 1_000_000_000 + ns))
             for item in dec.decode(bytes(mv[:n]), self.clock()):
                 if isinstance(item, Control):
                     self._pending_controls.append(item.name)
@@ -544,8 +561,8 @@ class LiveServer:
                       "counts them as malformed")
 
     def _solve_next(self) -> None:
-        """Solve and publish the oldest queued frame that has not waited longer than ``MAX_LAG`` (the last
-        one queued always is)."""
+        """Solve and publish the oldest queued frame that has not waited longer than ``MAX_LAG`` since it
+        arrived (the last one queued always is)."""
         q = self._queue
         stale = time.perf_counter_ns() - int(MAX_LAG * 1e9)
         while len(q) > 1 and q[0][1] < stale:
@@ -694,7 +711,8 @@ def _options(options, character, filter, max_gap, filter_options, smoothness):
     return options.override(**changes)
 
 
-def _bind(listen: tuple[str, int]) -> socket.socket:
+def _bind(listen: tuple[str, int]) -> tuple[socket.socket, bool]:
+    """The bound, non-blocking socket, and whether the kernel stamps its datagrams' arrival."""
     host, port = listen
     try:
         info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
@@ -704,4 +722,11 @@ def _bind(listen: tuple[str, int]) -> socket.socket:
     except OSError as exc:
         raise FacebankError(f"--listen {host}:{port}: cannot bind ({exc.strerror or exc})") from None
     sock.setblocking(False)
-    return sock
+    stamped = False
+    if _SO_TIMESTAMPNS is not None:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            stamped = True
+        except OSError:
+            pass
+    return sock, stamped
