@@ -281,3 +281,25 @@ def test_make_decoder_names_the_bad_input():
     with pytest.raises(FacebankError, match="unknown input 'mocap'"):
         make_decoder("mocap")
     assert set(DROP_REASONS) >= {"oversized", "malformed", "foreign", "duplicate", "out_of_order"}
+
+
+def test_facecap_weights_bundle_read_at_once_as_message_by_message():
+    """A bundle of /W messages only is read in one step; it gives what the messages give one by one, and
+    the same bundle cut anywhere, or with bytes after it, is malformed and changes nothing."""
+    vals = np.random.default_rng(5).uniform(0, 1, 52)
+    bundle = _bundle(*[_msg("/W", i, float(v)) for i, v in enumerate(vals)])
+    fast, slow = FaceCapDecoder(), FaceCapDecoder()
+    (a,) = fast.decode(bundle, 1.0)
+    b = [f for i, v in enumerate(vals) for f in slow.decode(_msg("/W", i, float(v)), 1.0)]
+    np.testing.assert_array_equal(a.weights, b[0].weights)
+    cuts = [c for c in range(1, len(bundle)) if c < 16 or (c - 16) % 20]  # not a shorter whole bundle
+    for cut in cuts:
+        assert fast.decode(bundle[:cut], 2.0) == []
+    assert fast.decode(bundle + b"\xff" * 4, 2.0) == [] and fast.decode(bundle + bytes(8), 2.0) == []
+    assert fast.drops["malformed"] == len(cuts) + 2 and fast.drops["foreign"] == 0
+    (c,) = fast.decode(bundle, 3.0)
+    np.testing.assert_array_equal(c.weights, a.weights)  # nothing of the bad packets stuck
+    # a bundle with the head among the weights is read the general way
+    (d,) = fast.decode(_facecap_bundle(vals, hr=(0.0, 30.0, 0.0)), 4.0)
+    np.testing.assert_array_equal(d.weights, a.weights)
+    assert d.head is not None
