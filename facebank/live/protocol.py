@@ -271,7 +271,8 @@ def encode_livelink(frame: int, values, *, subframe: float = 0.0, fps: int = 60,
 # ---------------------------------------------------------------------------------------------------
 
 class _Order:
-    """The ordering of one input's frames (see the module docstring): ``accept(frame, time, now)``."""
+    """The ordering of one input's frames (see the module docstring): ``accept(frame, time, now, drops)``
+    with ``now`` the receive time (server clock, s); a frame dropped is counted in ``drops`` by reason."""
 
     def __init__(self) -> None:
         self.frames = 0       # frames taken

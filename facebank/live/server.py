@@ -5,9 +5,10 @@ are counted) into a queue of frames in order (the decoder's window: late frames 
 lone packet far ahead or behind is dropped, a new timeline is followed after a few frames), then solves
 the queued frames in turn while the next datagrams wait in the kernel's buffer (``RCVBUF``). A frame
 that has waited longer than ``MAX_LAG`` since it arrived (in the kernel's buffer too, where the kernel
-stamps arrivals) is skipped for a newer one (``superseded``): a burst is caught up on, a sender faster than the solve is
-followed at a bounded delay, and a flood of bad packets costs their decoding only. Each frame goes to the pipeline's ``FrameStream`` (``facebank.pipeline``), which does the
-per-frame work once for every face of facebank:
+stamps arrivals) is skipped for a newer one (``superseded``): a burst is caught up on, a sender faster
+than the solve is followed at a bounded delay, and a flood of bad packets costs their decoding only.
+Each frame goes to the pipeline's ``FrameStream`` (``facebank.pipeline``), which does the per-frame
+work once for every face of facebank:
 
     packet -> decoder (protocol) -> units -> FrameStream.step: neutral (median of the first complete
     frames) -> causal filter with prediction -> head stabilisation -> displacements -> solve -> rig
@@ -48,10 +49,10 @@ from .protocol import DROP_REASONS, MAX_PACKET, Control, MarkerFrame, WeightFram
 __all__ = ["LiveServer", "LiveStats", "arkit_mapping", "read_arkit_mapping"]
 
 Input = Literal["facebank", "livelink", "facecap"]
-#: datagrams read per loop turn at most, and for at most READ_SLICE seconds (then the queued frames are solved)
+#: datagrams read per loop turn at most, and for READ_SLICE seconds at most (then the queued frames are solved)
 MAX_DRAIN = 4096
 READ_SLICE = 0.01
-#: seconds a received frame may wait for its solve; an older one is skipped when a newer one waits
+#: seconds a frame may wait for its solve since it arrived; an older one is skipped when a newer one waits
 MAX_LAG = 0.1
 #: frames queued at most (the oldest is skipped beyond)
 MAX_QUEUE = 4096
