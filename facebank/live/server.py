@@ -538,12 +538,13 @@ class LiveServer:
                 break
             except OSError:
                 break
-            t = time.perf_counter_ns()
+            t, now = time.perf_counter_ns(), self.clock()
             for level, kind, data in stamp:  # the kernel's arrival time: the wait in its buffer
                 if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _STAMP.size:
                     sec, ns = _STAMP.unpack_from(data)
-                    t -= max(0, time.time_ns() - (sec * 1_000_000_000 + ns))
-            for item in dec.decode(bytes(mv[:n]), self.clock()):
+                    waited = max(0, time.time_ns() - (sec * 1_000_000_000 + ns))
+                    t, now = t - waited, now - waited * 1e-9
+            for item in dec.decode(bytes(mv[:n]), now):
                 if isinstance(item, Control):
                     self._pending_controls.append(item.name)
                     continue
