@@ -335,3 +335,37 @@ def _check_same_faces(p: Path, flines: list[bytes], v: int, base: ObjMesh, neutr
         face = int(np.searchsorted(ends, first, side="right")) if np.array_equal(sizes, base.face_sizes) else first
         raise FacebankError(f"{p}: face {face + 1} differs from the neutral {neutral_path.name} "
                             f"(expected the same topology)")
+
+
+def read_obj_materials(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray]:
+    """The material of each polygon of an OBJ (its ``usemtl`` groups), in the file's face order.
+
+    Returns ``names`` (M,), the materials in order of first use ("" for faces before any ``usemtl``),
+    and ``face_material`` (F,) int32 indexing them. A file without ``usemtl`` gives one name, "".
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    names: dict[str, int] = {}
+    current = -1
+    counts: list[tuple[int, int]] = []  # runs of (material, faces)
+    n = 0
+    for line in data.replace(b"\r", b"").split(b"\n"):
+        line = line.lstrip(b" \t")
+        if line[:2] in (b"f ", b"f\t"):
+            n += 1
+        elif line[:7] in (b"usemtl ", b"usemtl\t"):
+            counts.append((current, n))
+            name = line[7:].strip().decode(errors="replace")
+            current = names.setdefault(name, len(names))
+            n = 0
+    counts.append((current, n))
+    if any(m < 0 and c for m, c in counts):
+        names = {"": -1, **names}
+    order = {m: i for i, m in enumerate(names.values())}
+    runs = [(order[m], c) for m, c in counts if c]
+    face_material = np.repeat(np.array([m for m, _ in runs], np.int32), [c for _, c in runs]) if runs \
+        else np.zeros(0, np.int32)
+    return tuple(names) if names else ("",), face_material

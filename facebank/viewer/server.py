@@ -886,6 +886,8 @@ class _Handler(http.server.BaseHTTPRequestHandler):
                 self._send(204, b"", "image/x-icon")
             elif route == "/character.glb":
                 self._send(200, v.glb(), "model/gltf-binary")
+            elif route == "/api/looks":
+                self._send(200, v.looks(), "application/json")
             elif route == "/api/hello":
                 self._json(v.hello())
             elif route == "/api/state":
@@ -959,7 +961,8 @@ class ViewerServer:
     ``url`` (the page), ``port``.
 
     Routes: ``/`` the page, ``/static/*`` its script and the vendored three.js, ``/character.glb`` the
-    bank with its morph targets (written once), ``/api/hello``, ``/api/state``, ``/api/timeline``,
+    bank with its morph targets (written once), ``/api/looks`` its parts and eyes (``facebank.looks``),
+    ``/api/hello``, ``/api/state``, ``/api/timeline``,
     ``/api/keys.csv`` (the keys interpolated), and ``POST /api/message`` (the same messages as the
     WebSocket, for clients without one). Requests whose Host is not this machine get 403 (DNS
     rebinding), POSTs from a foreign Origin too.
@@ -974,6 +977,7 @@ class ViewerServer:
         self.host = host
         self._own_feed = own_feed
         self._glb: bytes | None = None
+        self._looks: bytes | None = None
         self._glb_lock = threading.Lock()
         self._feed_names: tuple[str, ...] | None = None
         self._feed_index: np.ndarray | None = None
@@ -991,7 +995,17 @@ class ViewerServer:
         return f"http://{self.host}:{self.port}/"
 
     def hello(self) -> dict:
-        return self.session.hello(ws=self.feed.url)
+        return self.session.hello(ws=self.feed.url, looks="/api/looks")
+
+    def looks(self) -> bytes:
+        """How the page draws the bank (``facebank.looks``: parts, eye colours, gaze) as JSON, made once."""
+        with self._glb_lock:
+            if self._looks is None:
+                from ..live.wsfeed import encode
+                from ..looks import bank_looks
+
+                self._looks = encode(bank_looks(self.session.bank).to_json()).encode()
+            return self._looks
 
     def glb(self) -> bytes:
         """The character as GLB (morph targets in the bank's order), written once and kept."""
@@ -1127,6 +1141,7 @@ def start_viewer(bank: Bank, binding: Binding, feed=None, *, port: int = 8080, w
         raise
     if prebuild_glb:
         server.glb()
+        server.looks()
     server.start()
     if open_browser:
         webbrowser.open(server.url)

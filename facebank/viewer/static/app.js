@@ -13,13 +13,14 @@ const S = {
   hello: null, names: [], weights: null, lo: null, hi: null, gains: null, mask: null,
   markers: null, targetIndex: [], framesReceived: 0, framesApplied: 0, renders: 0, lastSolveUs: 0,
   timeline: null, frame: 0, playing: false, dragging: -1, ready: false, error: null, fps: 0,
-  renderedApplied: 0, feedIndex: null,
+  renderedApplied: 0, feedIndex: null, webgl: null, looks: null,
 };
 let resolveReady;
 const ready = new Promise((r) => { resolveReady = r; });
 window.facebank = { state: S, ready, screenOf, send, render: () => requestRender(), setWeightsLocal, timeRender };
 
 let renderer, scene, camera, controls, mesh, faceRoot, maskPoints, maskLines, markerPoints;
+let morphMeshes = [], eyePivots = [], gaze = null;  // the face and its eyes (drawn apart when they turn)
 let ws = null;
 let needRender = true;
 const bench = params.has('bench');
@@ -72,10 +73,11 @@ function onMessage(m) {
 // ---------------------------------------------------------------- pose
 function setWeightsLocal(w) {
   S.weights = Float64Array.from(w, (x) => (x == null ? 0 : x));
-  if (mesh) {
-    const inf = mesh.morphTargetInfluences;
+  for (const m of morphMeshes) {
+    const inf = m.morphTargetInfluences;
     for (let i = 0; i < S.names.length; i++) { const t = S.targetIndex[i]; if (t >= 0) inf[t] = S.weights[i]; }
   }
+  turnEyes();
   scheduleBars();
   requestRender();
 }
@@ -196,30 +198,127 @@ async function setupScene() {
   const rim = new THREE.DirectionalLight(0x9fb7ff, 0.8); rim.position.set(-1.0, 0.4, -0.8); scene.add(rim);
   faceRoot = new THREE.Group(); faceRoot.matrixAutoUpdate = false; scene.add(faceRoot);
 
-  const gltf = await new GLTFLoader().loadAsync(S.hello.glb || '/character.glb');
+  const [gltf, looks] = await Promise.all([
+    new GLTFLoader().loadAsync(S.hello.glb || '/character.glb'),
+    S.hello.looks ? fetch(S.hello.looks).then((r) => r.json()).catch(() => null) : null]);
   gltf.scene.traverse((o) => { if (o.isMesh && o.morphTargetInfluences && !mesh) mesh = o; });
   if (!mesh) gltf.scene.traverse((o) => { if (o.isMesh && !mesh) mesh = o; });
   faceRoot.add(gltf.scene);
   if (mesh) {
-    if (params.has('lambert') || (soft && !params.has('pbr'))) {
-      // software WebGL spends most of a frame in the PBR fragment shader: a Lambert skin there
+    // software WebGL spends most of a frame in the PBR fragment shader: Lambert skin there
+    const cheap = params.has('lambert') || (soft && !params.has('pbr'));
+    if (looks && looks.type === 'looks') applyLooks(looks, cheap);
+    else {
       const m = mesh.material;
-      mesh.material = new THREE.MeshLambertMaterial({ color: m.color ? m.color.clone() : 0xcc9e8a });
+      if (cheap) mesh.material = new THREE.MeshLambertMaterial({ color: m.color ? m.color.clone() : 0xcc9e8a });
+      mesh.material.side = THREE.DoubleSide;
     }
-    mesh.material.side = THREE.DoubleSide;
+    morphMeshes = [mesh, ...eyePivots.map((p) => p.children[0])];
     const dict = mesh.morphTargetDictionary || {};
     S.targetIndex = S.names.map((n, i) => (n in dict ? dict[n] : (mesh.morphTargetInfluences && i < mesh.morphTargetInfluences.length ? i : -1)));
     mesh.frustumCulled = false;
   }
   const box = new THREE.Box3().setFromObject(gltf.scene), c = box.getCenter(new THREE.Vector3());
   const size = box.getSize(new THREE.Vector3()).length();
-  camera.position.set(c.x + size * 0.25, c.y + size * 0.08, c.z + size * 1.6);
+  // ?view=front|side (from the character's right)|left; default a little off the front
+  const dir = { front: [0, 0.05, 1], side: [-1, 0.05, 0], left: [1, 0.05, 0] }[params.get('view')] || [0.16, 0.05, 1];
+  const d = new THREE.Vector3(...dir).normalize().multiplyScalar(size * 1.62);
+  camera.position.set(c.x + d.x, c.y + d.y, c.z + d.z);
   controls = new OrbitControls(camera, canvas);
   controls.target.copy(c); controls.update();
   controls.addEventListener('change', requestRender);
   makeOverlay(S.hello.markers.length, S.hello.mask_edges.length);
   new ResizeObserver(resize).observe(canvas);
   resize();
+}
+
+// the bank's parts (``facebank.looks``): the triangles sorted into one group per kind, each with its
+// material; the eyes, where they turn with the gaze, as meshes of their own on a pivot at their centre
+function applyLooks(L, cheap) {
+  S.looks = L;
+  const geom = mesh.geometry, idx = geom.index.array, V = geom.attributes.position.count, s = S.hello.scale;
+  const partOf = new Int32Array(idx.length / 3);
+  let t = 0;
+  for (const [p, n] of L.runs) { partOf.fill(p, t, t + n); t += n; }
+  const eyeOf = new Int8Array(V).fill(-1);
+  if (L.gaze) L.eyes.forEach((e, j) => { for (const v of e.vertices) eyeOf[v] = j; });
+  // every vertex's colour (linear, 0-255): the eyes' iris and pupil, the mouth darker inside
+  const colors = Uint8Array.from(atob(L.colors), (ch) => ch.charCodeAt(0));
+  geom.setAttribute('color', new THREE.BufferAttribute(colors, 3, true));
+  const mats = {};
+  const material = (kind) => {
+    if (mats[kind]) return mats[kind];
+    const p = L.parts.find((q) => q.kind === kind);
+    const base = { color: 0xffffff, vertexColors: true, side: THREE.DoubleSide };
+    // software WebGL: Lambert skin (most of the pixels); the few pixels of eyes and teeth keep a highlight
+    mats[kind] = !cheap ? new THREE.MeshStandardMaterial({ ...base, roughness: p.roughness, metalness: 0 })
+      : kind === 'skin' || p.specular === 0 ? new THREE.MeshLambertMaterial(base)
+        : new THREE.MeshPhongMaterial({ ...base, shininess: 2 / Math.max(0.02, p.roughness ** 4) - 2,
+                                        specular: new THREE.Color(p.specular, p.specular, p.specular) });
+    return mats[kind];
+  };
+  // triangles by kind (hidden ones dropped); an eye's own triangles go to its mesh
+  const kinds = [...new Set(L.parts.map((p) => p.kind))].filter((k) => k !== 'hidden');
+  const lists = Object.fromEntries(kinds.map((k) => [k, []]));
+  const eyeLists = L.eyes.map(() => []);
+  for (let f = 0; f < partOf.length; f++) {
+    const kind = L.parts[partOf[f]].kind;
+    if (kind === 'hidden') continue;
+    const e = eyeOf[idx[3 * f]];
+    (kind === 'eye' && e >= 0 ? eyeLists[e] : lists[kind]).push(f);
+  }
+  const order = new idx.constructor(idx.length), used = [];
+  let o = 0;
+  for (const k of kinds) {
+    if (!lists[k].length) continue;
+    geom.addGroup(o, 3 * lists[k].length, used.length); used.push(material(k));
+    for (const f of lists[k]) { order[o++] = idx[3 * f]; order[o++] = idx[3 * f + 1]; order[o++] = idx[3 * f + 2]; }
+  }
+  const faceCount = o;
+  geom.setIndex(new THREE.BufferAttribute(order.slice(0, faceCount), 1));
+  mesh.material = used;
+  eyePivots = [];
+  eyeLists.forEach((list, j) => {
+    if (!list.length) return;
+    const g = new THREE.BufferGeometry(), tri = new idx.constructor(3 * list.length);
+    list.forEach((f, i) => tri.set(idx.subarray(3 * f, 3 * f + 3), 3 * i));
+    for (const [k, a] of Object.entries(geom.attributes)) g.setAttribute(k, a);
+    g.morphAttributes = geom.morphAttributes; g.morphTargetsRelative = geom.morphTargetsRelative;
+    g.setIndex(new THREE.BufferAttribute(tri, 1));
+    const em = new THREE.Mesh(g, material('eye')), c = L.eyes[j].centre;
+    em.frustumCulled = false;
+    const pivot = new THREE.Group();
+    pivot.position.set(c[0] * s, c[1] * s, c[2] * s); em.position.set(-c[0] * s, -c[1] * s, -c[2] * s);
+    pivot.rotation.order = 'YXZ'; pivot.userData.side = L.eyes[j].side;
+    pivot.add(em); mesh.add(pivot); eyePivots.push(pivot);
+  });
+  gaze = L.gaze;
+}
+
+function turnEyes() {
+  // yaw, pitch per eye = w @ gaze (radians, +yaw toward the character's left, +pitch up): R_y(yaw) R_x(-pitch)
+  if (!gaze || !S.weights) return;
+  const a = [0, 0, 0, 0];
+  for (let i = 0; i < S.weights.length; i++) { const w = S.weights[i]; if (w) for (let k = 0; k < 4; k++) a[k] += w * gaze[i][k]; }
+  S.eyeAngles = a;
+  for (const p of eyePivots) { const j = p.userData.side === 'left' ? 0 : 2; p.rotation.set(-a[j + 1], a[j], 0); }
+}
+
+// WebGL 2 (three.js's need) or why not: a headless browser without a GPU gets none unless told to use
+// its software one
+function webglMissing() {
+  try {
+    const c = document.createElement('canvas');
+    return c.getContext('webgl2') ? '' : 'this browser gives the page no WebGL 2 context';
+  } catch (e) { return String(e); }
+}
+
+function showNoWebGL(why) {
+  S.webgl = false;
+  const box = $('nogl');
+  box.querySelector('.why').textContent = why;
+  box.hidden = false;
+  status('no WebGL: the 3D view cannot draw');
 }
 
 function resize() {
@@ -484,7 +583,11 @@ async function main() {
     S.mask = hello.mask || hello.bound_points;
     $('charname').textContent = `${hello.names.length} expressions · ${hello.markers.length} markers`;
     buildPanel();
+    const why = webglMissing();
+    if (why) { showNoWebGL(why); resolveReady(false); return; }
+    S.webgl = true;
     await setupScene();
+    $('view').addEventListener('webglcontextlost', () => showNoWebGL('the WebGL context was lost (GPU reset or out of memory); reload the page'));
     setupDrag();
     showKeys(hello.keys || []);
     if (hello.drag_strength) showStrength(hello.drag_strength);
@@ -496,7 +599,9 @@ async function main() {
     requestAnimationFrame(loop);
     resolveReady(true);
   } catch (e) {
-    S.error = String(e && e.stack || e); status(`error: ${e}`); console.error(e); resolveReady(false);
+    S.error = String(e && e.stack || e); status(`error: ${e}`); console.error(e);
+    if (/webgl/i.test(String(e))) showNoWebGL(String(e && e.message || e));
+    resolveReady(false);
   }
 }
 main();
