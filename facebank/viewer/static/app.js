@@ -285,6 +285,8 @@ function applyLooks(L, cheap) {
     for (const [k, a] of Object.entries(geom.attributes)) g.setAttribute(k, a);
     g.morphAttributes = geom.morphAttributes; g.morphTargetsRelative = geom.morphTargetsRelative;
     g.setIndex(new THREE.BufferAttribute(tri, 1));
+    // the loader's bounds (computed here, three.js would sum every morph target's reach)
+    g.boundingBox = geom.boundingBox; g.boundingSphere = geom.boundingSphere;
     const em = new THREE.Mesh(g, material('eye')), c = L.eyes[j].centre;
     em.frustumCulled = false;
     const pivot = new THREE.Group();
