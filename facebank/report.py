@@ -4,8 +4,9 @@ After ``retarget`` (or the demo), ``write_report`` draws the weight curves, a pe
 heatmap over time and the markers before/after filtering, and writes the numbers an animator checks
 first (residual RMS in mm, jitter, missing markers, top shapes) as ``summary.json`` and ``summary.txt``.
 Matplotlib runs on the Agg backend: no display is needed. ``summarise`` computes the numbers alone.
-``write_contact_sheet`` renders the solved face (a NumPy z-buffer, shaded) at the frames of largest marker
-motion (``pick_frames``) beside the performer's markers and the fitted points, to judge the solve by eye.
+``write_contact_sheet`` renders the solved face (a NumPy z-buffer, shaded; its eyes, teeth and mouth apart
+from the skin, ``facebank.looks``) at the frames of largest marker motion (``pick_frames``) beside the
+performer's markers and the fitted points, to judge the solve by eye.
 """
 
 from __future__ import annotations
@@ -437,8 +438,9 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
                         title: str = "", dims: int = 3) -> Path:
     """PNG of the solved face at a few frames, each beside the markers it was solved from.
 
-    Per frame: the face rebuilt from ``weights`` and rendered shaded from the front and from its right
-    side, the targets (red rings) and fitted points (blue dots) drawn on it at their positions, and two
+    Per frame: the face rebuilt from ``weights`` (its eyes turned with the gaze weights, where
+    ``facebank.looks`` finds eyes that turn) and rendered shaded from the front and from its right
+    side, each part of the bank in its own colour (skin, eyes with iris and pupil, teeth, a dark mouth), the targets (red rings) and fitted points (blue dots) drawn on it at their positions, and two
     panels of the markers' motion from ``neutral``, magnified (red: the performer, blue: the face), with
     the frame number and time, the three largest weights and the residual. A strip on top shows the
     marker motion over the take and where the frames are. Model convention: +y up, the face looks
@@ -555,7 +557,7 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
     boxes = {"front": (lo_[0] - m, hi_[0] + m, v0, v1), "side": (hi_[2] + m - side_w, hi_[2] + m, v0, v1)}
     size = v1 - v0
     px_per_unit = 320.0 / size
-    tris = np.asarray(bank.triangles, dtype=np.int64)
+    looks, tris, paint = _sheet_paint(bank)
 
     # magnification of the motion panels: the largest shown motion about a tenth of the box
     gain = 1.0
@@ -591,7 +593,7 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
     if nu is not None:
         for v in ("front", "side"):
             neutral_imgs[v] = _fade(_render(bank.neutral.astype(np.float64), tris, _VIEWS[v], boxes[v],
-                                            px_per_unit))
+                                            px_per_unit, **paint))
     for j, f in enumerate(picked):
         row, col = divmod(j, cols)
         left = margin + col * (cell_w + cell_gap)
@@ -601,8 +603,9 @@ def write_contact_sheet(path: str | os.PathLike, bank, weights: np.ndarray, *,
         for wd in widths:
             axes.append(fig.add_axes([x / fig_w, (top - cell_h) / fig_h, wd / fig_w, ph / fig_h]))
             x += wd + gap
+        face = looks.pose(faces[j], w[f])   # the eyes turned with the gaze
         for ax, v in zip(axes[:2], ("front", "side")):
-            _show(ax, _render(faces[j], tris, _VIEWS[v], boxes[v], px_per_unit), boxes[v])
+            _show(ax, _render(face, tris, _VIEWS[v], boxes[v], px_per_unit, **paint), boxes[v])
             rot = _VIEWS[v]
             for arr, style in ((tg, dict(s=16, facecolors="none", edgecolors=_TARGET_COLOR, lw=0.8)),
                                (ft, dict(s=5, color=_FIT_COLOR, lw=0))):
@@ -696,11 +699,32 @@ def _fade(img: np.ndarray) -> np.ndarray:
     return 1.0 - 0.35 * (1.0 - img)
 
 
-def _render(positions: np.ndarray, tris: np.ndarray, rot: np.ndarray, box, px_per_unit: float) -> np.ndarray:
+def _sheet_paint(bank):
+    """The bank's parts shaded apart (eyes, teeth, a dark mouth; see-through layers left out):
+    (its ``Looks``, the triangles drawn (F, 3) int64, ``_render``'s colors and specular for them)."""
+    from .looks import KINDS, SHADING, bank_looks
+
+    looks = bank_looks(bank)
+    kind = looks.triangle_kind
+    shown = kind != KINDS.index("hidden")
+    paint = dict(colors=_display(looks.colors),
+                 specular=np.array([SHADING[k]["specular"] for k in KINDS])[kind[shown]])
+    return looks, np.asarray(bank.triangles, dtype=np.int64)[shown], paint
+
+
+def _display(linear: np.ndarray) -> np.ndarray:
+    """Linear RGB (the viewer's colours) -> the sheet's display values (sRGB's gamma, near enough)."""
+    return np.clip(linear, 0.0, 1.0).astype(np.float64) ** (1.0 / 2.2)
+
+
+def _render(positions: np.ndarray, tris: np.ndarray, rot: np.ndarray, box, px_per_unit: float, *,
+            colors: np.ndarray | None = None, specular: np.ndarray | None = None) -> np.ndarray:
     """Orthographic z-buffered render with per-pixel (Phong-interpolated) normals: (H, W, 3) floats in [0, 1].
 
     positions (V, 3) model units; tris (F, 3) counter-clockwise seen from outside (back faces culled);
-    rot the view rows (screen right, up, toward the camera); box (u0, u1, v0, v1) the framed area.
+    rot the view rows (screen right, up, toward the camera); box (u0, u1, v0, v1) the framed area;
+    colors (V, 3) display colours per vertex, interpolated (default clay); specular (F,) each
+    triangle's highlight strength (default 0.12).
     """
     u0, u1, v0, v1 = box
     width = max(1, int(round((u1 - u0) * px_per_unit)))
@@ -719,6 +743,8 @@ def _render(positions: np.ndarray, tris: np.ndarray, rot: np.ndarray, box, px_pe
     img = np.full((height, width, 3), _BACKGROUND)
     front = fn[:, 2] > 0                                                 # back faces culled
     tris = tris[front]
+    if specular is not None:
+        specular = np.asarray(specular, dtype=np.float64)[front]
     tx, ty = xs[tris], ys[tris]                                          # (F, 3) pixel coordinates
     x0 = np.maximum(np.ceil(np.minimum(np.minimum(tx[:, 0], tx[:, 1]), tx[:, 2]) - 0.5), 0).astype(np.int64)
     x1 = np.minimum(np.floor(np.maximum(np.maximum(tx[:, 0], tx[:, 1]), tx[:, 2]) - 0.5), width - 1).astype(np.int64)
@@ -731,6 +757,8 @@ def _render(positions: np.ndarray, tris: np.ndarray, rot: np.ndarray, box, px_pe
         return img
     idx = np.nonzero(keep)[0]
     tris, tx, ty, x0, y0, nxp, nyp, den = (a[idx] for a in (tris, tx, ty, x0, y0, nxp, nyp, den))
+    if specular is not None:
+        specular = specular[idx]
     keep = np.ones(len(idx), bool)
     # barycentrics and depth are affine in the pixel centre (X, Y): l = a X + b Y + c per triangle
     dinv = np.where(keep, 1.0 / np.where(keep, den, 1.0), 0.0)
@@ -787,8 +815,10 @@ def _render(positions: np.ndarray, tris: np.ndarray, rot: np.ndarray, box, px_pe
     half = key + np.array([0.0, 0.0, 1.0]); half /= np.linalg.norm(half)
     lam = np.clip(nrm @ key, 0, None)
     shade = 0.16 + 0.72 * lam + 0.22 * np.clip(nrm @ fill, 0, None)
-    spec = 0.12 * np.clip(nrm @ half, 0, None) ** 30
-    col = np.clip(shade[:, None] * _CLAY + spec[:, None], 0, 1)
+    strength = 0.12 if specular is None else specular[g]
+    spec = strength * np.clip(nrm @ half, 0, None) ** 30
+    albedo = _CLAY if colors is None else l0 * colors[t3[:, 0]] + l1 * colors[t3[:, 1]] + l2 * colors[t3[:, 2]]
+    col = np.clip(shade[:, None] * albedo + spec[:, None], 0, 1)
     flat = img.reshape(-1, 3)
     flat[pix] = col
     return img

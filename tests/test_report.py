@@ -385,3 +385,37 @@ def test_a_2d_solve_measures_its_residual_in_the_image_plane(tmp_path, monkeypat
     np.testing.assert_allclose(shown[0], per_frame, rtol=1e-6, atol=1e-6)
     with pytest.raises(FacebankError, match=r"report: dims must be 2 or 3, got 4"):
         summarise(names=res.names, times=res.times, weights=res.weights, dims=4)
+
+
+def test_sheet_draws_the_parts_apart(tmp_path):
+    """The eyes show an iris and pupil, turning with the gaze; a see-through card (the lashes) is left out."""
+    from eyed_head import EYE_CENTRES, write_eyed_head
+    from facebank.formats.obj import load_bank
+    from facebank.report import _VIEWS, _render, _sheet_paint
+
+    bank = load_bank(write_eyed_head(tmp_path / "head"), use_cache=False)
+    looks, tris, paint = _sheet_paint(bank)
+    assert len(tris) == len(bank.triangles) - 2          # the lash card's quad, two triangles, is not drawn
+    box, px = (-6.0, 6.0, -6.0, 6.0), 20.0
+
+    def pixel(img, p):  # the pixel under model point p in the front view
+        return img[int((box[3] - p[1]) * px), int((p[0] - box[0]) * px)]
+
+    def front_pole(eye):
+        return EYE_CENTRES[eye] + [0.0, 0.0, 1.0]
+
+    p0 = bank.neutral.astype(np.float64)
+    img = _render(p0, tris, _VIEWS["front"], box, px, **paint)
+    plain = _render(p0, bank.triangles.astype(np.int64), _VIEWS["front"], box, px)
+    for eye in ("left", "right"):
+        assert pixel(img, front_pole(eye)).max() < 0.25, f"the {eye} pupil is not dark"
+    assert pixel(plain, front_pole("right")).min() > 0.5  # clay everywhere before
+    side = EYE_CENTRES["right"] + [0.0, 0.7, 0.72]       # up on the white of the eye
+    assert pixel(img, side).min() > 0.6 and np.ptp(pixel(img, side)) < 0.1
+    # the left eye looks out (towards +x): its pupil moves off the pole, the right one stays
+    w = np.zeros(bank.n_expressions)
+    w[bank.index("eyeLookOut_L")] = 1.0
+    turned = _render(looks.pose(p0, w), tris, _VIEWS["front"], box, px, **paint)
+    assert pixel(turned, front_pole("left")).max() > 0.25
+    assert pixel(turned, EYE_CENTRES["left"] + [np.sin(np.radians(30)), 0, 0]).max() < 0.25
+    assert pixel(turned, front_pole("right")).max() < 0.25

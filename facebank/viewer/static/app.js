@@ -207,8 +207,11 @@ async function setupScene() {
   if (mesh) {
     // software WebGL spends most of a frame in the PBR fragment shader: Lambert skin there
     const cheap = params.has('lambert') || (soft && !params.has('pbr'));
-    if (looks && looks.type === 'looks') applyLooks(looks, cheap);
-    else {
+    let drawn = false;
+    if (looks && looks.type === 'looks') {
+      try { applyLooks(looks, cheap); drawn = true; } catch (e) { console.warn('looks not applied:', e); }
+    }
+    if (!drawn) {
       const m = mesh.material;
       if (cheap) mesh.material = new THREE.MeshLambertMaterial({ color: m.color ? m.color.clone() : 0xcc9e8a });
       mesh.material.side = THREE.DoubleSide;
