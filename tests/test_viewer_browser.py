@@ -2,7 +2,9 @@
 
 The page must render the demo character (a screenshot region is not blank and changes when a weight
 changes), dragging a mask point must change the weights the server reports, and a bound slider must
-change the solve. Skipped, with the reason, when playwright or chromium is missing.
+change the solve. A bank with drawing parts (``tests/eyed_head.py``) shows them apart and turns its
+eyes with the gaze weights; a browser without WebGL gets a visible message, not an empty view.
+Skipped, with the reason, when playwright or chromium is missing.
 """
 
 from __future__ import annotations
@@ -50,20 +52,39 @@ def viewer():
 
 
 @pytest.fixture(scope="module")
-def page(viewer, tmp_path_factory):
-    profile = tmp_path_factory.mktemp("chromium-profile")
+def playwright():
     with sync_api.sync_playwright() as pw:
-        ctx = pw.chromium.launch_persistent_context(str(profile), executable_path=CHROMIUM, args=ARGS,
-                                                   headless=True, viewport={"width": 1100, "height": 760})
-        pg = ctx.new_page()
-        errors: list[str] = []
-        pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(viewer.url)
-        assert pg.evaluate("window.facebank.ready") is True, pg.evaluate("window.facebank.state.error")
-        pg.wait_for_function("window.facebank.state.renders > 0", timeout=20000)
-        pg.errors = errors
-        yield pg
-        ctx.close()
+        yield pw
+
+
+def _browser(pw, profile, args=ARGS):
+    return pw.chromium.launch_persistent_context(str(profile), executable_path=CHROMIUM, args=args,
+                                                headless=True, viewport={"width": 1100, "height": 760})
+
+
+def _open(ctx, url):
+    pg = ctx.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.goto(url)
+    assert pg.evaluate("window.facebank.ready") is True, pg.evaluate("window.facebank.state.error")
+    pg.wait_for_function("window.facebank.state.renders > 0", timeout=20000)
+    pg.errors = errors
+    return pg
+
+
+@pytest.fixture(scope="module")
+def browser(playwright, tmp_path_factory):
+    ctx = _browser(playwright, tmp_path_factory.mktemp("chromium-profile"))
+    yield ctx
+    ctx.close()
+
+
+@pytest.fixture(scope="module")
+def page(viewer, browser):
+    pg = _open(browser, viewer.url)
+    yield pg
+    pg.close()
 
 
 def _state(viewer) -> dict:
@@ -198,3 +219,82 @@ def test_drag_strength_slider_and_mask_keys(page, viewer):
     assert st, "the mask-key button did not store a key"
     assert st["keys"][-1]["kind"] == "mask" and len(st["keys"][-1]["mask"]) == viewer.session.binding.n_markers
     assert _wait(lambda: page.locator("#keys .key.mask").count() == 1), "the page does not show the mask key"
+
+
+# ------------------------------------------------------------------------------- looks, headless
+
+def test_no_webgl_shows_a_message(viewer, playwright, tmp_path):
+    # a browser with the 3D APIs off: the page says why the view is empty; the panel still works
+    ctx = _browser(playwright, tmp_path / "profile", ARGS + ["--disable-3d-apis"])
+    try:
+        pg = ctx.new_page()
+        pg.goto(viewer.url)
+        assert pg.evaluate("window.facebank.ready") is False
+        note = pg.locator("#nogl")
+        assert note.is_visible()
+        assert "No WebGL" in note.text_content() and "--use-gl=swiftshader" in note.text_content()
+        assert pg.evaluate("window.facebank.state.webgl") is False
+        assert pg.locator(".expr").count() == viewer.session.bank.n_expressions
+        assert "no WebGL" in pg.locator("#status").text_content()
+    finally:
+        ctx.close()
+
+
+def test_the_message_stays_hidden_with_webgl(page):
+    assert page.evaluate("window.facebank.state.webgl") is True
+    assert not page.locator("#nogl").is_visible()
+    # the demo's bank has no parts: one skin, no eyes
+    assert page.evaluate("window.facebank.state.looks.parts.map(p => p.kind)") == ["skin"]
+
+
+@pytest.fixture(scope="module")
+def eyed_viewer(tmp_path_factory):
+    from eyed_head import write_eyed_head
+    from facebank.binding import MarkerEntry, MarkerMap
+    from facebank.formats.obj import load_bank
+    from facebank.viewer import start_viewer
+
+    bank = load_bank(write_eyed_head(tmp_path_factory.mktemp("eyed") / "head"), use_cache=False)
+    p = bank.neutral
+    # mask points on the face around the eyes (the grid's vertices at whole centimetres)
+    spots = [(-4, 0), (-4, 3), (0, 0), (0, 3), (4, 0), (4, 3), (0, -4)]
+    entries = tuple(MarkerEntry(f"m{i}", vertex=int(np.argmin(np.abs(p[:, 0] - x) + np.abs(p[:, 1] - y) + np.abs(p[:, 2]))))
+                    for i, (x, y) in enumerate(spots))
+    mmap = MarkerMap(markers=entries, units="cm")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        v = start_viewer(bank, mmap.bind(bank), port=0, marker_map=mmap)
+    yield v
+    v.stop()
+
+
+def test_parts_drawn_apart_and_eyes_turn_with_the_gaze(eyed_viewer, browser):
+    pg = _open(browser, eyed_viewer.url)
+    try:
+        looks = pg.evaluate("window.facebank.state.looks")
+        assert [p["kind"] for p in looks["parts"]] == ["skin", "eye", "eye", "teeth", "hidden"]
+        assert looks["gaze"] is not None
+
+        def eyes_shot():  # the face between the mask points around the eyes
+            from matplotlib.image import imread
+
+            q = [pg.evaluate(f"window.facebank.screenOf({k})") for k in range(6)]
+            x0, x1 = int(min(p["x"] for p in q)) + 3, int(max(p["x"] for p in q)) - 3
+            y0, y1 = int(min(p["y"] for p in q)) + 3, int(max(p["y"] for p in q)) - 3
+            return imread(io.BytesIO(pg.screenshot()), format="png")[y0:y1, x0:x1, :3] * 255.0
+
+        pg.evaluate("window.facebank.render()")
+        pg.wait_for_timeout(200)
+        a = eyes_shot()
+        assert (a.sum(axis=2) < 250).mean() > 0.002, "no dark pupil in the eye region"
+        n = pg.evaluate("window.facebank.state.framesApplied")
+        _post(eyed_viewer, {"type": "weights", "weights": {"eyeLookOut_L": 1.0, "eyeLookIn_R": 1.0}})
+        _rendered_after(pg, n)
+        pg.wait_for_timeout(200)
+        yaw = np.radians(30)
+        np.testing.assert_allclose(pg.evaluate("window.facebank.state.eyeAngles"), [yaw, 0, yaw, 0], atol=1e-9)
+        b = eyes_shot()
+        assert (np.abs(a - b).sum(axis=2) > 60).mean() > 0.01, "the eyes did not turn"
+        assert pg.errors == []
+    finally:
+        pg.close()
