@@ -189,8 +189,9 @@ def bank_looks(bank: Bank) -> Looks:
 
 
 def _material_groups(bank: Bank) -> tuple[tuple[str, ...], np.ndarray]:
-    """(part names, part per polygon (F,)) from an OBJ beside the bank's source with the same polygons;
-    one part "skin" otherwise. All OBJs of a bank folder share the topology: the first with groups serves."""
+    """(part names, part per polygon (F,)) from an OBJ of the bank's source folder with the same polygons;
+    one part "skin" otherwise. All OBJs of a bank folder share the topology, and an exporter writes the
+    groups into all or none: a neutral-looking file is read first, then one other (not all 58 of a bank)."""
     plain = ("skin",), np.zeros(len(bank.face_sizes), np.int32)
     folder = Path(str(bank.source))
     if not folder.is_dir():
@@ -198,7 +199,8 @@ def _material_groups(bank: Bank) -> tuple[tuple[str, ...], np.ndarray]:
     from .errors import FacebankError
     from .formats.obj import read_obj_materials
 
-    for p in sorted(folder.glob("*.obj")):
+    files = sorted(folder.glob("*.obj"), key=lambda p: ("neutral" not in p.stem.lower(), p.name))
+    for p in files[:2]:
         try:
             names, face_part = read_obj_materials(p)
         except FacebankError:

@@ -1,5 +1,7 @@
 // facebank viewer: the character's GLB is loaded once and blended on the GPU (morphTargetInfluences);
-// the server sends only weights per frame. Positions on the wire are in model units (hello.units);
+// the server sends only weights per frame. /api/looks says how to draw the bank's parts (eyes, teeth,
+// mouth; facebank.looks); the eyes turn with the gaze weights here. ?view=front|side|left frames the
+// camera (screenshots). Positions on the wire are in model units (hello.units);
 // hello.scale (metres per unit) brings them into the GLB's metres.
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
@@ -277,8 +279,7 @@ function applyLooks(L, cheap) {
     geom.addGroup(o, 3 * lists[k].length, used.length); used.push(material(k));
     for (const f of lists[k]) { order[o++] = idx[3 * f]; order[o++] = idx[3 * f + 1]; order[o++] = idx[3 * f + 2]; }
   }
-  const faceCount = o;
-  geom.setIndex(new THREE.BufferAttribute(order.slice(0, faceCount), 1));
+  geom.setIndex(new THREE.BufferAttribute(order.slice(0, o), 1));
   mesh.material = used;
   eyePivots = [];
   eyeLists.forEach((list, j) => {
