@@ -236,6 +236,11 @@ def test_no_webgl_shows_a_message(viewer, playwright, tmp_path):
         assert pg.evaluate("window.facebank.state.webgl") is False
         assert pg.locator(".expr").count() == viewer.session.bank.n_expressions
         assert "no WebGL" in pg.locator("#status").text_content()
+        # the panel still follows the session over the feed
+        pg.wait_for_function("window.facebank.state.timeline !== null", timeout=10000)
+        _post(viewer, {"type": "weights", "weights": {"jawOpen": 0.5}})
+        val = pg.locator('.expr[data-name="jawOpen"] .val')
+        assert _wait(lambda: val.text_content() == "0.50"), val.text_content()
     finally:
         ctx.close()
 

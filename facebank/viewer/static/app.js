@@ -329,7 +329,7 @@ function showNoWebGL(why) {
 
 function resize() {
   const canvas = $('view'), w = canvas.clientWidth, h = canvas.clientHeight;
-  if (!w || !h) return;
+  if (!w || !h || !renderer) return;
   renderer.setSize(w, h, false);
   camera.aspect = w / h; camera.updateProjectionMatrix();
   requestRender();
@@ -589,21 +589,23 @@ async function main() {
     S.mask = hello.mask || hello.bound_points;
     $('charname').textContent = `${hello.names.length} expressions · ${hello.markers.length} markers`;
     buildPanel();
+    // without WebGL the page says so over the empty view; the panel, feed and timeline still work
     const why = webglMissing();
-    if (why) { showNoWebGL(why); resolveReady(false); return; }
-    S.webgl = true;
-    await setupScene();
-    $('view').addEventListener('webglcontextlost', () => showNoWebGL('the WebGL context was lost (GPU reset or out of memory); reload the page'));
-    setupDrag();
+    S.webgl = !why;
+    if (why) showNoWebGL(why);
+    else {
+      await setupScene();
+      $('view').addEventListener('webglcontextlost', () => showNoWebGL('the WebGL context was lost (GPU reset or out of memory); reload the page'));
+      setupDrag();
+    }
     showKeys(hello.keys || []);
     if (hello.drag_strength) showStrength(hello.drag_strength);
     setWeightsLocal(S.weights); updateOverlay();
     await setupTimeline();
     if (hello.ws) connect(hello.ws);
-    S.ready = true;
-    status('ready');
-    requestAnimationFrame(loop);
-    resolveReady(true);
+    S.ready = S.webgl;
+    if (S.webgl) { status('ready'); requestAnimationFrame(loop); }
+    resolveReady(S.webgl);
   } catch (e) {
     S.error = String(e && e.stack || e); status(`error: ${e}`); console.error(e);
     if (/webgl/i.test(String(e))) showNoWebGL(String(e && e.message || e));
