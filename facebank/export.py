@@ -513,7 +513,7 @@ def write_solved_take(outdir: str | os.PathLike, pipe, result, *, formats: Seque
         rep = write_report(out / "report", names=result.names, times=result.times, weights=result.weights,
                            residual_per_marker=result.marker_residuals(), marker_names=result.binding.names,
                            raw_take=result.raw_take, filtered_take=result.take, units=pipe.units,
-                           dims=pipe.dims)
+                           dims=pipe.dims, lo=face.lo, hi=face.hi)
         rep["contact_sheet"] = write_take_contact_sheet(out / "report" / "contact_sheet.png", result, pipe)
         paths.update({f"report {k}": v for k, v in rep.items()})
     return paths

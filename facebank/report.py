@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -50,7 +51,7 @@ def _check(names, times, weights, where="weights") -> tuple[np.ndarray, np.ndarr
 def summarise(*, names: Sequence[str], times: np.ndarray, weights: np.ndarray,
               residual_per_marker: np.ndarray | None = None, marker_names: Sequence[str] = (),
               raw_take: Take | None = None, true_weights: np.ndarray | None = None,
-              units: str = "mm", dims: int | None = None) -> dict:
+              units: str = "mm", dims: int | None = None, lo=None, hi=None) -> dict:
     """The summary numbers of a solved take, as a JSON-able dict.
 
     Parameters
@@ -71,12 +72,16 @@ def summarise(*, names: Sequence[str], times: np.ndarray, weights: np.ndarray,
     dims : int, optional
         D of the solve the residuals are from: 2 (measured in the image plane, x and y only: the depth a
         2D take does not observe is not counted) or 3. Recorded as ``residual_axes``.
+    lo, hi : ndarray of shape (N,), optional
+        The weights' bounds (default 0 and 1), for the frames at a bound.
 
     Returns keys: ``frames``, ``duration_s``, ``residual_rms_mm`` (over all valid samples), ``residual_axes``
     (with ``dims``: "2D image plane (x, y)" or "3D (x, y, z)"),
     ``residual_rms_mm_per_marker``, ``residual_max_mm``, ``jitter`` (mean |Δ²λ| over frames and shapes),
     ``jitter_per_shape``, ``missing_frame_share`` (share of frames with at least one marker missing),
-    ``missing_sample_share``, ``missing_per_marker``, ``top_shapes`` ([name, mean weight], five), and with
+    ``missing_sample_share``, ``missing_per_marker``, ``top_shapes`` ([name, mean weight], five), with the
+    residuals ``frames_to_pose`` (the 8 frames an animator's pose would teach the solve most,
+    ``poses.suggest_frames``: largest residual, most weights at a bound, different poses), and with
     ``true_weights`` ``weight_rmse`` and ``weight_max_error``.
     """
     t, w = _check(names, times, weights)
@@ -102,6 +107,15 @@ def summarise(*, names: Sequence[str], times: np.ndarray, weights: np.ndarray,
         out["residual_rms_mm_per_marker"] = {n: (None if not np.isfinite(v) else float(v))
                                              for n, v in zip(labels, per)}
         missing = ~valid
+        from .poses import suggest_frames
+
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # frames with no marker: NaN, not suggested
+            per_frame = np.sqrt(np.nanmean(np.where(valid, r, np.nan) ** 2, axis=1))
+        n = w.shape[1]
+        lo_ = np.zeros(n) if lo is None else np.asarray(lo, dtype=np.float64)
+        hi_ = np.ones(n) if hi is None else np.asarray(hi, dtype=np.float64)
+        out["frames_to_pose"] = [int(f) for f in suggest_frames(w, per_frame, lo_, hi_, 8)]
     else:
         missing = None
     if raw_take is not None:
@@ -145,6 +159,9 @@ def _summary_text(s: dict) -> str:
                      f"({100 * s['missing_sample_share']:.2f} % of samples)")
     if "weight_rmse" in s:
         lines.append(f"weight error vs true   RMSE {s['weight_rmse']:.4f}, max {s['weight_max_error']:.4f}")
+    if s.get("frames_to_pose"):
+        lines.append("frames to pose first   " + ", ".join(map(str, s["frames_to_pose"]))
+                     + "  (facebank solve --poses / calibrate --poses)")
     lines.append("top shapes by mean weight:")
     lines += [f"  {n:<24} {v:.3f}" for n, v in s["top_shapes"]]
     if s.get("residual_rms_mm_per_marker"):
@@ -194,7 +211,7 @@ def write_report(outdir: str | os.PathLike, *, names: Sequence[str], times: np.n
                  residual_per_marker: np.ndarray | None, marker_names: Sequence[str],
                  raw_take: Take | None = None, filtered_take: Take | None = None,
                  true_weights: np.ndarray | None = None, units: str = "mm",
-                 dims: int | None = None) -> dict[str, Path]:
+                 dims: int | None = None, lo=None, hi=None) -> dict[str, Path]:
     """Write the plots and summary of a solved take into ``outdir``.
 
     Parameters are those of ``summarise``, plus ``filtered_take`` (the take after stabilisation or
@@ -210,7 +227,7 @@ def write_report(outdir: str | os.PathLike, *, names: Sequence[str], times: np.n
     out = Path(outdir)
     summary = summarise(names=names, times=times, weights=weights, residual_per_marker=residual_per_marker,
                         marker_names=marker_names, raw_take=raw_take, true_weights=true_weights, units=units,
-                        dims=dims)
+                        dims=dims, lo=lo, hi=hi)
     t, w = _check(names, times, weights)
     tw = None if true_weights is None else _check(names, times, true_weights, "true_weights")[1]
     out.mkdir(parents=True, exist_ok=True)

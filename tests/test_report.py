@@ -419,3 +419,20 @@ def test_sheet_draws_the_parts_apart(tmp_path):
     assert pixel(turned, front_pole("left")).max() > 0.25
     assert pixel(turned, EYE_CENTRES["left"] + [np.sin(np.radians(30)), 0, 0]).max() < 0.25
     assert pixel(turned, front_pole("right")).max() < 0.25
+
+
+def test_the_summary_names_the_frames_to_pose_first():
+    """The frames an animator's pose would teach most: the largest residual first, frames at a bound, apart."""
+    from facebank.report import _summary_text, summarise
+
+    T, N, K = 400, 4, 5
+    t = np.arange(T) / 30.0
+    w = np.full((T, N), 0.2)
+    r = np.full((T, K), 0.5)
+    r[40] = 4.0      # the worst fit
+    r[41] = 3.9      # too near the worst to be listed as well
+    w[90, 1] = 1.0   # a weight at its bound
+    s = summarise(names=[f"s{i}" for i in range(N)], times=t, weights=w, residual_per_marker=r,
+                  marker_names=[f"m{k}" for k in range(K)])
+    assert s["frames_to_pose"][:2] == [40, 90] and 41 not in s["frames_to_pose"] and len(s["frames_to_pose"]) == 8
+    assert "frames to pose first   40, 90" in _summary_text(s)
