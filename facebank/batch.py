@@ -62,6 +62,8 @@ STATE_FILE = "batch.json"
 SUMMARY_FILE = "summary.csv"
 TASK_FILE = "task.json"
 LOCK_FILE = ".batch.lock"
+#: seconds to wait for an existing scheduler (``--scheduler``) to answer: nothing listening fails fast
+SCHEDULER_CONNECT_S = 5.0
 #: extra outputs a task may write besides the weights (``facebank solve``'s flags)
 OUTPUTS = ("glb", "report", "obj")
 #: the state file is rewritten at most this often while tasks complete (and always at the end)
@@ -132,11 +134,19 @@ def _opt_noise(v, where):
         unknown = set(v) - {"std", "seed"}
         if unknown or "std" not in v:
             raise FacebankError(f"{where}: expected {{ std = STD, seed = SEED }}, got {dict(v)!r}")
-        return [_as_float(v["std"], f"{where}.std"), _as_int(v.get("seed", 0), f"{where}.seed")]
-    parts = _as_list(v, where) if not isinstance(v, (int, float)) else [v]
-    if len(parts) not in (1, 2):
-        raise FacebankError(f"{where}: expected STD[,SEED], got {v!r}")
-    return [_as_float(parts[0], where), _as_int(parts[1], where) if len(parts) == 2 else 0]
+    else:
+        parts = _as_list(v, where) if not isinstance(v, (int, float)) else [v]
+        if len(parts) not in (1, 2):
+            raise FacebankError(f"{where}: expected STD[,SEED], got {v!r}")
+        v = {"std": parts[0], "seed": parts[1] if len(parts) == 2 else 0}
+    std, seed = _as_float(v["std"], f"{where}.std"), _as_int(v.get("seed", 0), f"{where}.seed")
+    from .options import Noise
+
+    try:  # its ranges, before any task runs
+        Noise(std=std, seed=seed)
+    except FacebankError as exc:
+        raise FacebankError(f"{where}: {exc}") from None
+    return [std, seed]
 
 
 def _opt_post(v, where):
@@ -1005,7 +1015,7 @@ def _cluster(scheduler: str | None, workers: int | None, dashboard: str | None, 
         raise FacebankError("batch needs Dask's distributed scheduler: pip install 'facebank[batch]'") from None
     if scheduler:
         try:
-            client = Client(scheduler, timeout=timeout)
+            client = Client(scheduler, timeout=min(timeout, SCHEDULER_CONNECT_S))
         except (OSError, TimeoutError) as exc:
             raise FacebankError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there ({exc})") from None
         try:
@@ -1054,6 +1064,8 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
     progress : show a progress bar (tqdm, on stderr)
     log : called with one line each for the dashboard address and the plan
     on_result : called on the driver with each task's record as it completes (and for skipped ones)
+    timeout : seconds a LocalCluster may take to start; an existing scheduler must answer within
+        ``SCHEDULER_CONNECT_S`` (5 s), and a run that cannot reach it leaves nothing in ``out``
 
     Returns
     -------
@@ -1071,6 +1083,10 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
         raise FacebankError(f"--workers: expected a whole number >= 1, got {workers!r}")
     if scheduler is not None and not (isinstance(scheduler, str) and "://" in scheduler):
         raise FacebankError(f"--scheduler: expected an address like tcp://HOST:8786, got {scheduler!r}")
+    if scheduler is not None:
+        from .live.output import parse_hostport
+
+        parse_hostport(scheduler.split("://", 1)[1], what=f"--scheduler {scheduler}")
     base_opts = parse_options(options or {}, "options")
     outputs: dict[str, Any] = {"glb": bool(glb), "report": bool(report), "arkit": bool(arkit)}
     if interchange:
@@ -1100,11 +1116,18 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
             if c not in by_name:
                 raise FacebankError(f"{t.source}: characters: unknown character {c!r}{did_you_mean(c, list(by_name))}; "
                                     f"the run has {', '.join(by_name)}")
+    made = next((p for p in [*reversed(out.parents), out] if not p.exists()), None)
     out.mkdir(parents=True, exist_ok=True)
-    with _Lock(out):
-        return _run_locked(takes, chars, out, base_opts, outputs, workers=workers, scheduler=scheduler,
-                           dashboard=dashboard, redo=redo, progress=progress, say=say, on_result=on_result,
-                           timeout=timeout, t_start=t_start)
+    try:
+        with _Lock(out):
+            return _run_locked(takes, chars, out, base_opts, outputs, workers=workers, scheduler=scheduler,
+                               dashboard=dashboard, redo=redo, progress=progress, say=say, on_result=on_result,
+                               timeout=timeout, t_start=t_start)
+    except BaseException:
+        # a run that failed before writing anything (no scheduler there) leaves no folder behind
+        if made is not None and made.is_dir() and not any(p.is_file() for p in made.rglob("*")):
+            shutil.rmtree(made, ignore_errors=True)
+        raise
 
 
 def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, scheduler, dashboard, redo, progress,
@@ -1147,8 +1170,6 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
                               options=opts, outputs=outputs, out_dir=str(folder), digest=digest))
     if not order:
         raise FacebankError("batch: no task: no take goes through any of the characters (check 'characters')")
-    for ch in chars:
-        (out / ch.name).mkdir(parents=True, exist_ok=True)
     say(f"{_count(len(order), 'task')} ({_count(len(takes), 'take')} x {_count(len(chars), 'character')}): "
         f"{len(todo)} to run, "
         f"{len(order) - len(todo)} complete and unchanged")
@@ -1166,6 +1187,8 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
                 say(f"dashboard: {dash}")
             client.register_plugin(_plugin())
             n_workers = len(client.scheduler_info().get("workers", {}))
+            for ch in chars:  # once there is a cluster to write them
+                (out / ch.name).mkdir(parents=True, exist_ok=True)
             _execute(client, todo, records, state, state_file, out, progress, on_result)
     state["updated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     _write_json(state_file, state)

@@ -65,6 +65,10 @@ class WeightFilter:
         raise FacebankError(f"{where}: expected gaussian[:SIGMA] or savgol[:WINDOW[,ORDER]], got {text!r}")
 
 
+#: the largest ``Noise.std``
+NOISE_STD_MAX = 0.25
+
+
 @dataclass(frozen=True)
 class Noise:
     """Seeded noise re-introduced on the solved curves (``facebank.filter.add_noise``): ``std`` in weight
@@ -76,10 +80,12 @@ class Noise:
     shapes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        if not (_finite(self.std) and self.std >= 0):
-            raise FacebankError(f"noise: std must be a number >= 0 (weight units), got {self.std!r}")
-        if not _int(self.seed):
-            raise FacebankError(f"noise: seed must be an integer, got {self.seed!r}")
+        # beyond a quarter of a weight's 0..1 span the noise, not the performance, is what moves the face
+        if not (_finite(self.std) and 0 <= self.std <= NOISE_STD_MAX):
+            raise FacebankError(f"noise: std must be a number in 0..{NOISE_STD_MAX:g} (weight units; 0.02 is "
+                                f"typical), got {self.std!r}")
+        if not (_int(self.seed) and self.seed >= 0):
+            raise FacebankError(f"noise: seed must be an integer >= 0, got {self.seed!r}")
         if self.cutoff_hz is not None and not (_finite(self.cutoff_hz) and self.cutoff_hz > 0):
             raise FacebankError(f"noise: cutoff_hz must be a number > 0, got {self.cutoff_hz!r}")
 

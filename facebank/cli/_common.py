@@ -5,8 +5,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
+import re
 import shutil
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..bank import Bank
@@ -132,9 +137,15 @@ def solve_options(args: argparse.Namespace, base: SolveOptions | None = None) ->
     if args.noise:
         parts = args.noise.split(",")
         try:
-            noise = Noise(std=float(parts[0]), seed=int(parts[1]) if len(parts) > 1 else 0)
-        except (ValueError, IndexError):
+            if len(parts) > 2:
+                raise ValueError
+            std, seed = float(parts[0]), int(parts[1]) if len(parts) > 1 else 0
+        except ValueError:
             raise FacebankError(f"--noise: expected STD[,SEED], got {args.noise!r}") from None
+        try:
+            noise = Noise(std=std, seed=seed)
+        except FacebankError as exc:
+            raise FacebankError(f"--noise {args.noise}: {exc}") from None
     try:
         return base.override(neutral=neutral, neutral_method=args.neutral_method, stabilise=stab,
                              lowpass_hz=args.lowpass, smoothness=args.smooth, temporal=_temporal(args.temporal),
@@ -156,6 +167,94 @@ def _temporal(text: str | None) -> tuple[float, float] | None:
     if len(parts) not in (1, 2) or min(parts) < 0:
         raise FacebankError(f"--temporal: expected one or two numbers >= 0, got {text!r}")
     return (parts[0], parts[1] if len(parts) == 2 else 0.0)
+
+
+# ---------------------------------------------------------------------------------------------- numbers
+
+@dataclass(frozen=True)
+class Range:
+    """The values a numeric option takes: finite, ``lo <= x <= hi`` (None: no bound; ``lo`` itself
+    excluded with ``open_lo``); ``note`` says the unit or a special value."""
+
+    lo: float | None = None
+    hi: float | None = None
+    open_lo: bool = False
+    note: str = ""
+
+    def problem(self, value: float) -> str | None:
+        """None when ``value`` is in range, else what was expected."""
+        ok = math.isfinite(value)
+        if ok and self.lo is not None:
+            ok = value > self.lo if self.open_lo else value >= self.lo
+        if ok and self.hi is not None:
+            ok = value <= self.hi
+        return None if ok else f"expected {self.describe(isinstance(value, int))}"
+
+    def describe(self, integer: bool = False) -> str:
+        kind = "a whole number" if integer else "a number"
+        if self.lo is not None and self.hi is not None and not self.open_lo:
+            text = f"{kind} in {self.lo:g}..{self.hi:g}"
+        else:
+            parts = ([f"{'>' if self.open_lo else '>='} {self.lo:g}"] if self.lo is not None else []) + \
+                    ([f"<= {self.hi:g}"] if self.hi is not None else [])
+            text = f"{kind} {' and '.join(parts)}" if parts else f"a finite {kind[2:]}"
+        return text + (f" ({self.note})" if self.note else "")
+
+
+_PORT = Range(0, 65535, note="a port; 0: any free one")
+_HZ_OR_OFF = Range(0, note="Hz; 0: none")
+
+#: The range of every numeric option (``type=int`` or ``float``), by ``"command.dest"`` or by ``dest`` for
+#: every command; ``apply_ranges`` checks each value as it is parsed, so a bad one is refused before any
+#: work. A numeric option missing here is still checked finite (and tests/test_cli_errors.py fails).
+OPTION_RANGES: dict[str, Range] = {
+    "port": _PORT, "ws_port": _PORT, "live.view": _PORT,
+    "k": Range(1, note="markers"),
+    "min_spacing": Range(0, note="model units"),
+    "workers": Range(1, note="worker processes"),
+    "neutral_frame": Range(0, note="a frame of the take"),
+    "lowpass": Range(0, open_lo=True, note="Hz"),
+    "calibrate.lowpass": _HZ_OR_OFF, "register.lowpass": _HZ_OR_OFF, "demo.lowpass": _HZ_OR_OFF,
+    "smooth": Range(0),
+    "l1": Range(0, note="model units squared"),
+    "bandwidth": Range(0, open_lo=True, note="mm"),
+    "prior_mm": Range(0, note="mm"),
+    "threshold": Range(0, 1, open_lo=True, note="|cos| of two expressions"),
+    "frames": Range(1),
+    "seed": Range(0),
+    "seconds": Range(0),
+    "max_gap": Range(0, note="frames"),
+    "neutral_frames": Range(1, note="frames"),
+    "rate": Range(0, note="Hz; 0: not declared"),
+    "duration": Range(0, open_lo=True, note="seconds"),
+    "frame": Range(0, note="a frame of the take"),
+    "max_frames": Range(1, note="frames"),
+}
+
+
+def option_range(command: str, dest: str) -> Range | None:
+    return OPTION_RANGES.get(f"{command}.{dest}", OPTION_RANGES.get(dest))
+
+
+def apply_ranges(command: str, parser: argparse.ArgumentParser) -> None:
+    """Wrap the ``type`` of each numeric option of ``parser`` so that argparse refuses a value out of its
+    range (``OPTION_RANGES``) with one line naming the option."""
+    for action in parser._actions:
+        if action.type not in (int, float) or action.choices:
+            continue
+        action.type = _ranged(action.type, option_range(command, action.dest) or Range())
+
+
+def _ranged(base, rng: Range):
+    def parse(text: str):
+        value = base(text)  # a ValueError here is argparse's own "invalid int value: 'x'"
+        problem = rng.problem(value)
+        if problem:
+            raise argparse.ArgumentTypeError(f"{problem}, got {text!r}")
+        return value
+
+    parse.__name__ = base.__name__
+    return parse
 
 
 # ---------------------------------------------------------------------------------------------- outputs
@@ -180,24 +279,74 @@ def interchange_formats(args: argparse.Namespace) -> list[str]:
     return fmts
 
 
+#: suffixes an output folder may not have: it would be a folder named like a file (``-o face.glb``)
+_FOLDER_SUFFIX = re.compile(r"\.[A-Za-z][A-Za-z0-9]{0,4}$")
+
+
 def check_output_dir(path: str | Path, what: str = "-o") -> Path:
-    """The output folder, checked before anything runs: not a file, and creatable."""
+    """The output folder, checked before anything runs: not a file, not named like one (``e3.glb``) unless
+    it already is a folder, and creatable (tried: a probe folder is made and removed in the nearest folder
+    that exists, so a read-only or virtual file system such as /proc is refused here, not half-way)."""
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise FacebankError(f"{what} {out}: exists and is not a folder")
-    parent = out if out.exists() else next((p for p in out.parents if p.exists()), Path("."))
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise FacebankError(f"{what} {out}: cannot write into {parent}")
+    if not out.exists() and _FOLDER_SUFFIX.search(out.name):
+        raise FacebankError(f"{what} {out}: names a file ({out.suffix}); expected an output folder, into which "
+                            f"the command writes its files (a name without an extension, or an existing folder)")
+    _probe_writable(out, out, what)
     return out
 
 
-def check_output_file(path: str | Path, what: str = "-o") -> Path:
-    """An output file, checked before anything runs: not a folder, in a folder that exists or can be made."""
+def check_output_file(path: str | Path, what: str = "-o", suffixes: Sequence[str] = ()) -> Path:
+    """An output file, checked before anything runs: not a folder, with one of ``suffixes`` (when given), in a
+    folder that exists or can be made."""
     out = Path(path)
     if out.is_dir():
         raise FacebankError(f"{what} {out}: is a folder; expected a file name")
-    check_output_dir(out.parent if str(out.parent) else Path("."), what)
+    if suffixes and out.suffix.lower() not in suffixes:
+        raise FacebankError(f"{what} {out}: expected a {' or '.join(suffixes)} file, got "
+                            f"{repr(out.suffix) if out.suffix else 'no extension'}")
+    _probe_writable(out.parent, out, what)
     return out
+
+
+def _probe_writable(folder: Path, out: Path, what: str) -> None:
+    """Make and remove a probe folder where ``folder`` (the folder ``out`` is written into) would be made."""
+    parent = folder if folder.is_dir() else next((p for p in folder.parents if p.is_dir()), Path("."))
+    blocked = next((p for p in [folder, *folder.parents] if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        raise FacebankError(f"{what} {out}: {blocked} is a file, not a folder")
+    try:
+        probe = tempfile.mkdtemp(prefix=".facebank-probe-", dir=parent)
+    except OSError as exc:
+        raise FacebankError(f"{what} {out}: cannot write into {parent} ({exc.strerror or exc})") from None
+    os.rmdir(probe)
+
+
+def created_root(path: str | Path) -> Path | None:
+    """The outermost folder or file of ``path`` that does not exist yet (what a command creating ``path``
+    creates), or None when ``path`` exists."""
+    out = Path(path)
+    if os.path.lexists(out):
+        return None
+    top = out
+    for p in out.parents:
+        if os.path.lexists(p) or not str(p) or str(p) == ".":
+            break
+        top = p
+    return top
+
+
+def remove_if_no_files(path: Path) -> None:
+    """Remove ``path`` (a file, or a folder tree) when it holds no file: what a failed command made and left
+    empty. A folder with any file in it is left alone: it may hold results."""
+    with contextlib.suppress(OSError):
+        if path.is_dir() and not path.is_symlink():
+            if any(p.is_file() or p.is_symlink() for p in path.rglob("*")):
+                return
+            shutil.rmtree(path)
+        elif path.is_file() and path.stat().st_size == 0:
+            path.unlink()
 
 
 @contextlib.contextmanager

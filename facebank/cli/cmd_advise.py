@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from ..formats.maptoml import read_map, write_map
     from ._common import check_output_file, load_bank_any
 
-    check_output_file(args.out)
+    check_output_file(args.out, suffixes=(".toml",))
     path = Path(args.bank)
     units = args.units
     compare = read_map(args.compare) if args.compare else None
@@ -74,8 +74,6 @@ def run(args: argparse.Namespace) -> int:
         compare = compare or ch.marker_map
     else:
         bank = load_bank_any(path, args.neutral, args.mesh)
-    if args.k < 1:
-        raise FacebankError(f"advise: -k must be >= 1, got {args.k}")
     cand = candidate_vertices(bank, allowed=_vertex_list(args.candidates, "candidates"),
                               forbidden=_vertex_list(args.forbid, "forbid"))
     print(f"advising {args.k} markers on {bank.n_expressions} expressions from {len(cand)} candidate vertices "

@@ -76,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
         flag = "--dashboard" if args.dashboard else "--no-dashboard"
         raise FacebankError(f"{flag}: the cluster at {args.scheduler} has its own dashboard (dask scheduler "
                             "--dashboard-address)")
+    if args.dashboard:
+        from ..live.output import parse_hostport
+
+        parse_hostport(args.dashboard, what="--dashboard")
     dashboard = None if args.no_dashboard else (args.dashboard or "127.0.0.1:8787")
     res = batch.run(args.inputs, args.character, out, options=_options(args), glb=args.glb, report=args.report,
                     obj=obj, arkit=args.arkit, head_node=args.head_node, interchange=interchange,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from ..errors import FacebankError
 
@@ -82,8 +83,8 @@ def _bank(args):
             raise FacebankError(f"--bound: expected NAME=LO:HI, got {spec!r}") from None
         if name not in bank.names:
             raise FacebankError(f"--bound: {name!r} is not an expression of the bank")
-        if not a <= b:
-            raise FacebankError(f"--bound {spec}: lo must be <= hi")
+        if not (math.isfinite(a) and math.isfinite(b) and a <= b):
+            raise FacebankError(f"--bound {spec}: expected finite numbers LO <= HI")
         lo[bank.index(name)], hi[bank.index(name)] = a, b
     return bank.with_bounds(lo=lo, hi=hi)
 
@@ -93,7 +94,9 @@ def run(args: argparse.Namespace) -> int:
     from ..formats import read_take
     from ..formats.maptoml import read_map
     from ..formats.maptoml import write_map
+    from ._common import check_output_file
 
+    out_path = check_output_file(args.out, suffixes=(".toml",))
     try:
         rb = tuple(float(x) for x in args.ratio_bounds.split(","))
         if len(rb) != 2:
@@ -119,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
     print("furthest from the centre:")
     for n, v in sorted(zip(fit.names, m), key=lambda x: -abs(x[1] - fit.centre))[:8]:
         print(f"  {n:<18} {v:.3f}")
-    out = write_map(args.out, fit.marker_map, header=(
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out = write_map(out_path, fit.marker_map, header=(
         f"made by: facebank calibrate {args.map} {' '.join(args.takes)}\n"
         "([calibration] ratios scale the character's deltas per marker: A -> diag(m) A)"))
     print(f"wrote the map to {out}")

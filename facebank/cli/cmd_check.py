@@ -27,7 +27,10 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..diagnostics import diagnose
+    from ._common import check_output_file
 
+    if args.out:
+        check_output_file(args.out)
     path = Path(args.character)
     if path.suffix.lower() == ".toml" and not path.is_file():
         raise FacebankError(f"{path}: no such character file")

@@ -82,6 +82,10 @@ def run(args: argparse.Namespace) -> int:
     from ..live.output import parse_hostport
     from ..live.server import LiveServer, read_arkit_mapping
 
+    if args.record:
+        from ._common import check_output_file
+
+        check_output_file(args.record, "--record", (".fbrec",))
     bank, mmap, character = load_inputs(args)
     if args.input == "facebank" and mmap is None:
         raise FacebankError("live: marker input needs a marker map: pass --map MAP.toml or a character file")

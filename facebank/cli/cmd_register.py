@@ -36,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
     from ..formats import read_take
     from ..formats.maptoml import write_map
     from ..register import read_pairs, register_take
-    from ._common import load_bank_any
+    from ._common import check_output_file, load_bank_any
 
+    out_path = check_output_file(args.out, suffixes=(".toml",))
     bank = load_bank_any(args.bank, args.neutral)
     pairs = read_pairs(args.pairs, bank_path=args.bank if Path(args.bank).is_dir() else None)
     take = read_take(args.take)
@@ -58,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"similarity: scale {reg.scale:.4f} (character size / performer size), pair RMS "
               f"{reg.correspondence_rms:.3f} {args.units}; {k} markers bound, distance to the surface RMS "
               f"{reg.rms:.3f}, max {reg.distance.max():.3f} {args.units} ({worst})")
-    out = write_map(args.out, reg.marker_map, header=(
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out = write_map(out_path, reg.marker_map, header=(
         f"made by: facebank register {args.take} --bank {args.bank} --pairs {args.pairs}\n" +
         ("(2D similarity from the pairs onto the front view, each marker bound to the face surface under it "
          "along z; no gains)" if reg.dims == 2 else

@@ -52,6 +52,16 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not (args.video or args.camera is not None or args.image):
         raise FacebankError("track: give a source: --video FILE, --camera N or --image FILE")
+    from ..live.output import parse_hostport
+    from ._common import check_output_file
+
+    if args.send:
+        parse_hostport(args.send, what="--send")
+    if args.camera is not None and not args.camera.strip().isdigit():
+        raise FacebankError(f"--camera: expected a camera index (0, 1, ...), got {args.camera!r}")
+    for flag, value, suffix in (("--out", args.out, ".csv"), ("--save", args.save, ".npz")):
+        if value:
+            check_output_file(value, flag, (suffix,))
     argv: list[str] = []
     for flag, value in (("--video", args.video), ("--camera", args.camera), ("--image", args.image),
                         ("--send", args.send), ("--save", args.save), ("--out", args.out),

@@ -86,7 +86,9 @@ def run(args: argparse.Namespace) -> int:
 
     from ..formats.maptoml import read_map, read_toml
     from ..transfer import ict_landmarks, read_pairs, transfer, transfer_map, triangle_quality, write_transfer
+    from ._common import check_output_dir, final_paths, staged_output
 
+    out = check_output_dir(args.out)
     template, mmap, leave_out, tpath = _load_template(args)
     if args.map:
         mmap = read_map(args.map)
@@ -113,9 +115,11 @@ def run(args: argparse.Namespace) -> int:
                       region=region, source=str(args.target), progress=lambda i: bar.update(1))
     bar.close()
     new_map = transfer_map(mmap, template, result) if mmap is not None else None
-    name = args.name or Path(args.out).name
-    paths = write_transfer(result, args.out, marker_map=new_map, glb=args.glb, name=name,
-                           units=mmap.units if mmap else "cm", leave_out=leave_out, template=str(tpath))
+    name = args.name or out.name
+    with staged_output(out) as stage:
+        paths = write_transfer(result, stage, marker_map=new_map, glb=args.glb, name=name,
+                               units=mmap.units if mmap else "cm", leave_out=leave_out, template=str(tpath))
+    paths = final_paths(paths, stage, out)
     corr = result.correspondence
     t = result.timing
     if corr.same_topology:
