@@ -139,6 +139,55 @@ def test_rigid_parts_are_found_and_moved_rigidly(demo):
     assert np.abs(res.bank.deltas[1:, ball]).max() < 1e-6  # and stays put where the template's does
 
 
+def test_a_part_rigid_in_most_expressions_keeps_the_deformation_of_the_one_that_deforms_it(demo):
+    """A ball every expression but one moves rigidly or not at all, and one squashes (a pupil dilating):
+    it is a rigid part, and the squash comes through, exactly onto the template itself and as the
+    template's own squash onto a warped target."""
+    bank = _with_ball(demo)
+    ball = np.arange(demo.n_vertices, bank.n_vertices)
+    x = bank.neutral.astype(np.float64)
+    c = x[ball].mean(0)
+    deltas = bank.deltas.astype(np.float64)
+    deltas[1, ball] = (x[ball] - c) * [0.0, -0.3, 0.0]  # squashed to 70 % of its height
+    bank = Bank(names=bank.names, neutral=bank.neutral, deltas=deltas, face_sizes=bank.face_sizes,
+                face_vertices=bank.face_vertices)
+    own = transfer(bank, bank)
+    assert any(np.array_equal(p.target, ball) for p in own.rigid)
+    err = np.abs(own.bank.deltas.astype(np.float64) - bank.deltas).max()
+    assert err <= 1e-6, err
+    y = x * [1.0, 1.15, 1.0] + 0.3 * np.sin(x / 4.0)
+    res = transfer(bank, _mesh(bank, y))
+    assert any(np.array_equal(p.target, ball) for p in res.rigid)
+    corr = res.correspondence
+    want = corr.scale * deltas[1, ball] @ corr.rotation.T  # the template's squash, in the target's frame
+    assert np.abs(res.bank.deltas[1, ball] - want).max() < 1e-5
+    assert np.abs(res.bank.deltas[0, ball]).max() > 0.2  # the rotation still turns it
+
+
+def test_ict_onto_its_own_neutral_obj_gives_every_delta_back(ict_bank, ict_dir):
+    """`facebank transfer ICT --to generic_neutral_mesh.obj` around the left eye: PupilDilate_L, the one
+    shape that deforms the eyeball, came back 3 mm off on 613 vertices (the repair re-solved the pupil's
+    thin triangles); the eyeball is now a rigid part whose dilation is carried over."""
+    from facebank.formats.obj import read_obj
+
+    names = ["PupilDilate_L", "eyeBlink_L", "eyeLookUp_L", "eyeWide_L"]
+    sub = ict_bank.subset(names)
+    x = sub.neutral.astype(np.float64)
+    pupil = np.linalg.norm(sub.deltas[sub.index("PupilDilate_L")], axis=1) > 0.05
+    keep = np.nonzero(np.linalg.norm(x - x[pupil].mean(0), axis=1) < 2.0)[0]
+    template = _crop(sub, keep)
+    y = read_obj(ict_dir / "generic_neutral_mesh.obj").vertices[keep]
+    res = transfer(template, _mesh(template, y))
+    assert res.correspondence.same_topology
+    # the OBJ's six significant digits put its neutral up to 1e-6 cm off the bank's float32 one
+    noise = np.abs(y - template.neutral).max()
+    assert 0 < noise < 1e-6
+    err = np.abs(res.bank.deltas.astype(np.float64) - template.deltas).max(axis=(1, 2))
+    assert (err <= 2 * noise).all(), dict(zip(template.names, err))
+    assert res.repair.flagged.sum() == 0
+
+
+
 def _ict_crop(ict_bank):
     return _crop(ict_bank, np.arange(ICT_FACE))
 

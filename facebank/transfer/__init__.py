@@ -109,8 +109,9 @@ def transfer(template: Bank, target, *, pairs: np.ndarray | Sequence[Sequence[in
     pairs : array of shape (L, 2), int, optional
         (template vertex, target vertex) landmark pairs, L >= 4; needed when the topologies differ.
     rigid : "auto", "none", or a list of template vertex index lists
-        Parts moved rigidly: "auto" finds the template's connected components that every expression
-        moves rigidly (ICT-FaceKit: eyeballs, teeth); a list names them.
+        Parts moved rigidly: "auto" finds the template's connected components that all expressions
+        but a few move rigidly (ICT-FaceKit: eyeballs, teeth; ``deformation.rigid_parts``), and an
+        expression that deforms such a part keeps the deformation; a list names them.
     contacts : bool
         Keep the template's open/closed state across eyelids and lips (see ``contact_pairs``).
     region : ndarray of shape (R,), int, optional

@@ -80,11 +80,17 @@ class TriangleRepair:
 
 
 def rigid_parts(template: np.ndarray, template_triangles: np.ndarray, deltas: np.ndarray,
-                corr: Correspondence, target_triangles: np.ndarray, *, tol: float = 5e-3) -> list[RigidPart]:
-    """Connected components that every template expression moves rigidly (to ``tol`` x the part's
-    size: ICT-FaceKit's teeth and eyeballs, not its corneas, which its gaze shapes bend by 9 %), and the
-    target components that stand for them (>= 90 % of their points on that part)."""
+                corr: Correspondence, target_triangles: np.ndarray, *, tol: float = 5e-3,
+                deforming: float = 0.05) -> list[RigidPart]:
+    """Connected components that the template's expressions move rigidly (to ``tol`` x the part's size;
+    leaving a part still counts), all but a few: at most ``max(1, deforming x N)`` of the N expressions,
+    and fewer than half, may deform it. ICT-FaceKit: the teeth, and the eyeballs, which only
+    PupilDilate_L/R deform; not its corneas, which 14 of its 57 shapes bend (the gaze by 9 %). An
+    expression that deforms a rigid part keeps that deformation: ``deformation_transfer`` carries the
+    part's non-rigid residual over. Returns the parts with the target components that stand for them
+    (>= 90 % of their points on that part)."""
     n_c, lab = components(len(template), template_triangles)
+    allowed = min(max(1, int(deforming * len(deltas))), (len(deltas) - 1) // 2)
     rigid_labels = {}
     for c in range(n_c):
         idx = np.nonzero(lab == c)[0]
@@ -92,16 +98,17 @@ def rigid_parts(template: np.ndarray, template_triangles: np.ndarray, deltas: np
             continue
         p = template[idx]
         size = float(np.linalg.norm(np.ptp(p, axis=0)))
-        ok = True
+        deformed = 0
         for e in range(len(deltas)):
             q = p + deltas[e, idx]
             if not np.any(deltas[e, idx]):
                 continue
             r, t = kabsch(p, q)
             if np.abs(p @ r.T + t - q).max() > tol * size:
-                ok = False
-                break
-        if ok:
+                deformed += 1
+                if deformed > allowed:
+                    break
+        if deformed <= allowed:
             rigid_labels[c] = idx
     if not rigid_labels:
         return []
@@ -541,8 +548,9 @@ def deformation_transfer(template: np.ndarray, template_triangles: np.ndarray, d
             ys = y[part.target]
             cs = (corr.vertex_map[part.target] @ x).mean(axis=0)
             ct = ys.mean(axis=0)
-            # the template's own departure from rigidity (ICT's lower teeth: 0.4 % of their size) rides
-            # along, so the template onto itself stays exact and a rigid template part stays rigid
+            # the template's own departure from rigidity rides along (ICT's lower teeth: 0.4 % of their
+            # size; its eyeballs in PupilDilate: the whole dilation), so the template onto itself stays
+            # exact, a rigid template part stays rigid and a deformed one keeps its deformation
             full = np.zeros_like(x)
             full[part.template] = q - (p @ rot.T + tr)
             d[part.target] = (ys - ct) @ rot.T + ct + (rot @ cs + tr - cs) - ys + corr.vertex_map[part.target] @ full
