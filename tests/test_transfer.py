@@ -343,7 +343,9 @@ def ict_new(ict_bank):
 def test_new_identity_against_icts_linear_model(ict_bank, ict_new):
     """ICT's own rule for a new person: neutral_new + the template's deltas (a reference, not a truth)."""
     y, res = ict_new
-    assert len(res.rigid) == 36  # eyeballs (2), their blend shells (2), upper and lower teeth (16 + 16)
+    # upper and lower teeth (16 + 16), the eyeballs PupilDilate_L/R deform (2 x 800 vertices: rigid in the 56
+    # other shapes, their dilation carried over) and four eye parts no shape moves (2 x 770, 2 x 24)
+    assert len(res.rigid) == 38
     d = np.linalg.norm(res.bank.deltas[:, :ICT_FACE].astype(np.float64) - ict_bank.deltas[:, :ICT_FACE], axis=2) * 10
     mean, p99 = d.mean(axis=1), np.percentile(d, 99, axis=1)
     assert mean.max() < 1.0 and np.median(mean) < 0.15, (mean.max(), np.median(mean))
