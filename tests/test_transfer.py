@@ -164,26 +164,33 @@ def test_a_part_rigid_in_most_expressions_keeps_the_deformation_of_the_one_that_
     assert np.abs(res.bank.deltas[0, ball]).max() > 0.2  # the rotation still turns it
 
 
-def test_ict_onto_its_own_neutral_obj_gives_every_delta_back(ict_bank, ict_dir):
+@pytest.mark.parametrize("rigid", ["auto", "none"])
+def test_ict_onto_its_own_neutral_obj_gives_every_delta_back(ict_bank, ict_dir, rigid):
     """`facebank transfer ICT --to generic_neutral_mesh.obj` around the left eye: PupilDilate_L, the one
-    shape that deforms the eyeball, came back 3 mm off on 613 vertices (the repair re-solved the pupil's
-    thin triangles); the eyeball is now a rigid part whose dilation is carried over."""
+    shape that deforms the eyeball, came back 3 mm off on 613 vertices: the OBJ's rounding turned the
+    normals of the pupil triangles the shape collapses (to 1e-5 of their area) and the repair re-solved
+    them. Now the eyeball is a rigid part whose dilation is carried over, and, rigid parts or not, a
+    triangle the template collapses is not the repair's to fix."""
     from facebank.formats.obj import read_obj
 
     names = ["PupilDilate_L", "eyeBlink_L", "eyeLookUp_L", "eyeWide_L"]
     sub = ict_bank.subset(names)
     x = sub.neutral.astype(np.float64)
     pupil = np.linalg.norm(sub.deltas[sub.index("PupilDilate_L")], axis=1) > 0.05
-    keep = np.nonzero(np.linalg.norm(x - x[pupil].mean(0), axis=1) < 2.0)[0]
+    keep = np.nonzero(np.linalg.norm(x - x[pupil].mean(0), axis=1) < 3.0)[0]  # the eyeball and lids
     template = _crop(sub, keep)
     y = read_obj(ict_dir / "generic_neutral_mesh.obj").vertices[keep]
-    res = transfer(template, _mesh(template, y))
+    res = transfer(template, _mesh(template, y), rigid=rigid)
     assert res.correspondence.same_topology
+    assert any(len(p.target) == 800 for p in res.rigid) == (rigid == "auto")  # the eyeball
     # the OBJ's six significant digits put its neutral up to 1e-6 cm off the bank's float32 one
     noise = np.abs(y - template.neutral).max()
     assert 0 < noise < 1e-6
     err = np.abs(res.bank.deltas.astype(np.float64) - template.deltas).max(axis=(1, 2))
-    assert (err <= 2 * noise).all(), dict(zip(template.names, err))
+    # without rigid parts the eyeball goes through the deformation solve, whose thin pupil triangles
+    # amplify that rounding a few times (1.7e-6 cm); 3.6e-1 cm before
+    tol = 2 * noise if rigid == "auto" else 1e-5
+    assert (err <= tol).all(), dict(zip(template.names, err))
     assert res.repair.flagged.sum() == 0
 
 

@@ -268,6 +268,10 @@ def _rigid_targets(x: np.ndarray, xd: np.ndarray, stris: np.ndarray, y: np.ndarr
     return q @ r @ np.transpose(q, (0, 2, 1))
 
 
+#: area fraction below which a template triangle's normal is not a direction to keep
+_ERASED = 1e-3
+
+
 class _TriangleCheck:
     """Flipped / collapsed triangles of a deformed mesh against its rest shape.
 
@@ -301,7 +305,9 @@ class _TriangleCheck:
         # safe side of both lines
         flip_line = np.minimum(self.cos_margin, 0.5 * ref_cos)
         area_line = np.minimum(self.area_margin * self.collapse, np.maximum(self.collapse, ref_ratio * (1 - 1e-6)))
-        flips = (ref_cos >= 0) & (cos < flip_line)
+        # a triangle the template's own expression all but erases has no direction left to keep: its
+        # normal is rounding noise (ICT's pupil in PupilDilate: 1e-5 of its area)
+        flips = (ref_cos >= 0) & (ref_ratio >= _ERASED) & (cos < flip_line)
         collapses = (ref_ratio >= self.collapse) & (ratio < area_line)
         return ok & (flips | collapses)
 
