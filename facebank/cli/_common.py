@@ -229,6 +229,7 @@ OPTION_RANGES: dict[str, Range] = {
     "duration": Range(0, open_lo=True, note="seconds"),
     "frame": Range(0, note="a frame of the take"),
     "max_frames": Range(1, note="frames"),
+    "spread": Range(0, note="seconds"),
 }
 
 

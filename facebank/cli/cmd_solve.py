@@ -75,8 +75,6 @@ def run(args: argparse.Namespace) -> int:
         poses = read_poses(args.poses, rate=take.rate, n_frames=take.n_frames)
     elif args.spread is not None:
         raise FacebankError("--spread: it sets how far --poses reach; give --poses POSES.toml too")
-    if args.spread is not None and not (np.isfinite(args.spread) and args.spread >= 0):
-        raise FacebankError(f"--spread: expected a number of seconds >= 0, got {args.spread}")
     note_first_compile()
     res = pipe.take(take, opts, progress=take.n_frames >= 2000, poses=poses, spread=args.spread)
     if poses:
