@@ -1,6 +1,6 @@
 """An animator's poses teach the solve: weight error on the frames nobody posed, with 0, 3, 8, 16 poses.
 
-    python benchmarks/poses.py [--shared ../shared/data] [--identity 3] [--seconds 20]
+    python benchmarks/poses.py [--shared ../shared/data] [--identity 3] [--seconds 20] [--animface]
 
 A synthetic performer with known weights: another ICT-FaceKit identity than the character
 (``ict-identities/identity00N.obj``) whose face moves by ICT-FaceKit's deltas scaled by a smooth field of
@@ -18,6 +18,13 @@ baseline solve, and the map is fitted to them (``calibrate.fit_poses``: ratios o
 response per expression where ratios are not enough). Printed: the weight RMSE over the frames not posed
 (every shape of the solve bank), the share of active frames whose largest weight is the true largest,
 and the fit's time.
+
+``--animface``: the shared takes, which have no known weights. Each take is solved with the map
+registered and calibrated on the other take (cross-take, the protocol of ``benchmarks/quality.py``) and
+with ratios fitted on the take itself (in-take: the ceiling a calibration can reach); then 8 frames the
+tool suggests on the cross-take solve are posed with the in-take solve's weights there (what an animator
+who agrees with the in-take solve would pose) and the cross-take map is fitted to them. Printed: marker
+residual (mm) and frames at a bound for the three.
 """
 
 from __future__ import annotations
@@ -92,11 +99,48 @@ def scores(W: np.ndarray, truth: np.ndarray, free: np.ndarray) -> tuple[float, f
     return rmse, right
 
 
+def animface(shared: Path, n_poses: int = 8) -> None:
+    """Cross-take, in-take and cross-take + ``n_poses`` poses on the shared AnimFace takes."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    import quality as q
+
+    from facebank.calibrate import fit_poses
+    from facebank.poses import Pose, suggest_frames
+
+    ict, anim = shared / "ict-facekit", shared / "animface"
+    bank = q.character_bank(ict)
+    opts = q.character_options(ict)
+    pairs = q.read_pairs(REPO / "examples" / "animface-ict-pairs.toml", bank_path=ict)
+    takes = {n: q.read_c3d(anim / f"{n}.c3d") for n in q.TAKES}
+    fit_kw = dict(l1=q.L1, rigid=True, lowpass_hz=q.LOWPASS_HZ, bandwidth_mm=q.BANDWIDTH_MM)
+    print(f"\n{'AnimFace':<14} {'solve':<44} {'residual mm':>11} {'at a bound':>11} {'fit':>7}")
+    for test in q.TAKES:
+        train = [n for n in q.TAKES if n != test][0]
+        reg = q.register_take(bank, takes[train], pairs, lowpass_hz=q.LOWPASS_HZ, bandwidth_mm=q.BANDWIDTH_MM)
+        cross = q.fit_ratios(bank, reg.marker_map, takes[train], **fit_kw).marker_map
+        within = q.fit_ratios(bank, reg.marker_map, takes[test], **fit_kw).marker_map
+        s_cross = q.solve_protocol(bank, cross, takes[test], opts)
+        s_in = q.solve_protocol(bank, within, takes[test], opts)
+        res = np.sqrt(np.nanmean(s_cross.residual ** 2, axis=1))
+        frames = suggest_frames(s_cross.weights, res, bank.lo, bank.hi, n_poses)
+        poses = [Pose(f, dict(zip(bank.names, s_in.weights[f]))) for f in frames]
+        t0 = time.perf_counter()
+        posed = fit_poses(bank, cross, takes[test], poses, **fit_kw).marker_map
+        dt = time.perf_counter() - t0
+        s_pose = q.solve_protocol(bank, posed, takes[test], opts)
+        for label, sv, d in ((f"cross-take (calibrated on {train})", s_cross, 0.0),
+                             ("in-take (calibrated on the take itself)", s_in, 0.0),
+                             (f"cross-take + {n_poses} poses of the in-take solve", s_pose, dt)):
+            m = q.metrics(sv)
+            print(f"{test:<14} {label:<44} {m['residual_mm']:>11.3f} {m['pegged']:>11.1%} {d:>6.1f}s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shared", type=Path, default=REPO.parent / "shared" / "data")
     ap.add_argument("--identity", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--animface", action="store_true", help="also the shared AnimFace takes (see above)")
     args = ap.parse_args()
 
     from facebank.calibrate import fit_poses, fit_ratios
@@ -153,6 +197,8 @@ def main() -> None:
     for label, rmse, right, dt in rows:
         print(f"{label:<46} {rmse:>12.4f} {rmse / base_rmse:>10.2f} {right:>16.1%} {dt:>6.1f}s")
     print("\n(RMSE over the frames not posed; right top shape: frames whose true largest weight > 0.2)")
+    if args.animface:
+        animface(args.shared)
 
 
 if __name__ == "__main__":
