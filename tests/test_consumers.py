@@ -314,3 +314,74 @@ def test_blender_imports_the_ict_cheeks_glb(tmp_path, ict_dir, animface_dir):
     got = _check_blender(res, glb, tmp_path / "weights.csv", {face: targets}, [face])
     print(f"blender ICT Cheeks GLB: {got}")
     assert got[0] == got[1] == len(targets) and got[2] < 1e-6 and got[3] < 1e-6, got
+
+
+def test_solve_with_a_relative_out_writes_the_fbx(tmp_path, monkeypatch, capsys):
+    """The README's ``facebank solve CHARACTER TAKE -o out/cheeks --fbx`` from the working folder: Blender
+    runs in a temporary folder of its own, so the writer hands it absolute paths; the FBX it wrote is the
+    take (read back by Blender's importer), beside the USD and GLB of the same relative -o."""
+    from facebank.cli import main
+    from facebank.formats.weights import read_weights_csv
+    from test_interchange import _demo_inputs, _shape_curves, fbx_probe
+
+    py = _blender_python()
+    monkeypatch.setenv("FACEBANK_BLENDER_PYTHON", py)
+    character, take = _demo_inputs(tmp_path / "in")
+    monkeypatch.chdir(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["solve", "in/character.toml", "in/take.trc", "-o", "out/demo", "--fbx", "--usda", "--glb"]) == 0
+    text = capsys.readouterr().out
+    for label, name in (("fbx", "character.fbx"), ("usda", "character.usda"), ("glb", "character.glb")):
+        assert f"{label}: out/demo/{name}" in text, text
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["demo"]  # no staging folder left
+    names, _, w = read_weights_csv(tmp_path / "out" / "demo" / "weights.csv")
+    meta, a = fbx_probe(py, tmp_path / "out" / "demo" / "character.fbx")
+    assert meta["objects"]["face"]["keys"] == ["Basis", *names]
+    curves = _shape_curves(meta, a, "face")
+    assert max(float(np.abs(curves[n][:, 1] - w[:, j]).max()) for j, n in enumerate(names)) < 1e-5
+
+
+def test_a_failed_fbx_says_blender_s_own_error(tmp_path, monkeypatch):
+    """When Blender cannot write the file, the one-line error is its real cause (the exception a failing
+    operator wraps in ``RuntimeError: Error: Python: Traceback ...``), not the traceback's first line."""
+    from facebank.errors import FacebankError
+    from facebank.formats.fbx import write_fbx
+
+    monkeypatch.setenv("FACEBANK_BLENDER_PYTHON", _blender_python())
+    monkeypatch.chdir(tmp_path)
+    bank = grid_bank()
+    (tmp_path / "rel" / f".face.partial-{os.getpid()}.fbx").mkdir(parents=True)  # the writer's temporary name
+    with pytest.raises(FacebankError) as err:
+        write_fbx("rel/face.fbx", bank, np.zeros((3, bank.n_expressions)), np.arange(3) / 30)
+    msg = str(err.value)
+    assert msg.startswith("rel/face.fbx: Blender (") and "could not write the FBX (exit 1): " in msg, msg
+    assert msg.endswith(f"IsADirectoryError: [Errno 21] Is a directory: '{tmp_path / 'rel'}/.face.partial-{os.getpid()}.fbx'"), msg
+    assert "\n" not in msg and "Traceback" not in msg
+
+
+def test_blender_s_error_is_the_last_exception_line():
+    """What Blender 5.0 prints when its FBX exporter fails (stderr, then stdout), cut down: the cause is the
+    wrapped exception's line; a crash with no traceback gives its last error line."""
+    from facebank.formats.fbx import _blender_error
+
+    stderr = """Traceback (most recent call last):
+  File "_fbx_blender.py", line 224, in <module>
+    code = main(sys.argv)
+RuntimeError: Error: Python: Traceback (most recent call last):
+  File "io_scene_fbx/encode_bin.py", line 402, in write
+    with open(fn, 'wb') as f:
+         ^^^^^^^^^^^^^^
+FileNotFoundError: [Errno 2] No such file or directory: '/tmp/facebank-fbx-x/out/.c.partial-1.fbx'
+Location: bpy/ops.py:109
+"""
+    stdout = """FBX export starting... '/tmp/facebank-fbx-x/out/.c.partial-1.fbx'
+00:00.678  bpy.rna          | ERROR Python script error in EXPORT_SCENE_OT_fbx.execute
+Error: Python: Traceback (most recent call last):
+"""
+    assert _blender_error(stderr, stdout) == ("FileNotFoundError: [Errno 2] No such file or directory: "
+                                              "'/tmp/facebank-fbx-x/out/.c.partial-1.fbx'")
+    assert _blender_error("ModuleNotFoundError: No module named 'bpy'\n") == "ModuleNotFoundError: No module named 'bpy'"
+    assert _blender_error("", "Read prefs\nError: Not freed memory blocks: 2\nSegmentation fault\n") == \
+        "Error: Not freed memory blocks: 2"
+    assert _blender_error("", "") == "no output"

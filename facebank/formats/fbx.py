@@ -25,6 +25,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -46,7 +47,7 @@ BLENDER_ENV = "FACEBANK_BLENDER_PYTHON"
 #: the one-line error when no Blender is found
 MISSING = (f"FBX export needs Blender's Python module: pip install 'facebank[fbx]' (CPython 3.11), "
            f"or set {BLENDER_ENV} to a Python that can import bpy, or put blender on PATH")
-_SCRIPT = Path(__file__).with_name("_fbx_blender.py")
+_SCRIPT = Path(__file__).resolve().with_name("_fbx_blender.py")
 # bank axes (Y up, glTF's) -> Blender's (Z up): (x, y, z) -> (x, -z, y); the exporter turns it back
 _TO_BLENDER = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
 _MAX_NAME = 63  # bytes: Blender's object and shape-key names
@@ -202,10 +203,12 @@ def write_fbx_avatar(path: str | os.PathLike, glb: str | os.PathLike, times: np.
 
 def _run_blender(path: Path, meta: dict, arrays: dict, timeout: float) -> Path:
     """Run ``_fbx_blender.py`` on ``meta`` + ``arrays`` (through a temporary .npz); the FBX is written to
-    a temporary name beside ``path`` and renamed when Blender says it is done."""
+    a temporary name beside ``path`` and renamed when Blender says it is done. Blender runs in a
+    temporary folder, so every path it is given is absolute."""
     cmd = blender_command()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}.fbx")
+    target = path.absolute()
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.stem}.partial-{os.getpid()}.fbx")
     with tempfile.TemporaryDirectory(prefix="facebank-fbx-") as td:
         npz = Path(td) / "scene.npz"
         np.savez(npz, meta=np.array(json.dumps(meta)), **arrays)
@@ -219,10 +222,26 @@ def _run_blender(path: Path, meta: dict, arrays: dict, timeout: float) -> Path:
         except OSError as exc:
             raise FacebankError(f"{path}: cannot run Blender ({cmd[0]}): {exc.strerror}") from None
     if proc.returncode != 0 or "FBXOK" not in proc.stdout or not tmp.is_file():
-        tmp.unlink(missing_ok=True)
-        lines = [ln for ln in (proc.stderr + proc.stdout).splitlines() if ln.strip()]
-        last = next((ln for ln in reversed(lines) if "Error" in ln), lines[-1] if lines else "no output")
+        if not tmp.is_dir():
+            tmp.unlink(missing_ok=True)
         raise FacebankError(f"{path}: Blender ({cmd[0]}) could not write the FBX (exit {proc.returncode}): "
-                            f"{last.strip()[:300]}")
-    os.replace(tmp, path)
+                            f"{_blender_error(proc.stderr, proc.stdout)[:400]}")
+    os.replace(tmp, target)
     return path
+
+
+#: a Python exception line: ``FileNotFoundError: [Errno 2] ...``, ``bpy.types.X.Error: ...``
+_EXCEPTION = re.compile(r"^(?:[A-Za-z_][\w]*\.)*[A-Za-z_]\w*(?:Error|Exception|Exit|Interrupt)(?::\s.*)?$")
+
+
+def _blender_error(stderr: str, stdout: str = "") -> str:
+    """The cause of a failed Blender run, one line: the last exception line of its output (a failing
+    operator wraps the script's traceback in ``RuntimeError: Error: Python: Traceback ...``, whose last
+    line is the real error), else its last ``Error`` line, else its last line."""
+    for text in (stderr, stdout):
+        lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+        hits = [ln for ln in lines if _EXCEPTION.match(ln) and not ln.endswith("Traceback (most recent call last):")]
+        if hits:
+            return hits[-1]
+    lines = [ln.strip() for ln in (stderr + "\n" + stdout).splitlines() if ln.strip()]
+    return next((ln for ln in reversed(lines) if "Error" in ln), lines[-1] if lines else "no output")
