@@ -20,7 +20,13 @@ written under ``OUT/<character>/<take>/``. What this module adds is the engine a
   the rest. A task that fails
   (a damaged file, a solve error) is recorded with its error and the others go on; a task whose worker
   dies is rerun on another one by the scheduler (up to ``distributed.scheduler.allowed-failures`` times,
-  then recorded as failed).
+  then recorded as failed). A staging folder is named after the worker that writes it
+  (``.<take>.partial-HOST-PID-ID``): one whose worker is gone (killed mid-write, or a run killed with its
+  workers) is removed at the start of the next run and at the end of this one, never one a live worker
+  still writes.
+* **Coverage**: a take that carries too few of a character's markers (another performer's take in a
+  shared archive) is left out for that character -- status "uncovered", one line in the summary -- not
+  failed, unless the run is ``strict``.
 * **Summary** (``summarise``): per character the takes done, failed and skipped, frames, the marker
   residual RMS and the worst takes, written to ``OUT/summary.csv``.
 
@@ -50,7 +56,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from . import __version__
-from .errors import FacebankError, did_you_mean
+from .errors import CoverageError, FacebankError, did_you_mean
 from .formats import TAKE_FORMATS
 
 __all__ = ["run", "BatchResult", "TaskRecord", "TakeInput", "CharacterInput", "SummaryRow", "collect_takes",
@@ -627,6 +633,7 @@ class _Task:
     out_dir: str
     digest: str
     version: str = __version__
+    strict: bool = False
 
 
 @dataclass
@@ -760,10 +767,41 @@ def _write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def _owner() -> tuple[str, int]:
+    """This process as the owner of the staging folders it writes: (host name, pid)."""
+    return socket.gethostname(), os.getpid()
+
+
+def _scratch(final: Path, kind: str) -> Path:
+    """A hidden folder beside ``final`` named after this process: ``.<name>.<kind>-HOST-PID-ID``."""
+    host, pid = _owner()
+    return final.with_name(f".{final.name}.{kind}-{host}-{pid}-{uuid.uuid4().hex[:8]}")
+
+
+def _clear_stale(out: Path, live: set[tuple[str, int]] | None = None) -> list[Path]:
+    """Remove the staging and replaced folders under ``OUT/<character>/`` whose writer is gone: on this host
+    a process that no longer runs, on another host one not among ``live`` (the cluster's workers; None:
+    unknown, kept). A folder without an owner in its name (an older facebank's) counts as gone. The caller
+    holds the output folder's lock, so no other run writes here. Returns the folders removed."""
+    here = socket.gethostname()
+    gone = []
+    for d in [out, *(p for p in out.iterdir() if p.is_dir() and not p.name.startswith("."))]:
+        for junk in [*d.glob(".*.partial-*"), *d.glob(".*.old-*")]:
+            kind = ".partial-" if ".partial-" in junk.name else ".old-"
+            owner = junk.name.rsplit(kind, 1)[1].rsplit("-", 2)
+            if len(owner) == 3 and owner[1].isdigit():
+                host, pid = owner[0], int(owner[1])
+                if (_alive(pid) if host == here else live is None or (host, pid) in live):
+                    continue
+            shutil.rmtree(junk, ignore_errors=True)
+            gone.append(junk)
+    return gone
+
+
 def _move_into_place(stage: Path, final: Path) -> None:
     """Rename a complete staging folder to ``final``, replacing an old one; never a half-written final."""
     if final.exists():
-        old = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
+        old = _scratch(final, "old")
         os.replace(final, old)
         os.replace(stage, final)
         shutil.rmtree(old, ignore_errors=True)
@@ -783,7 +821,7 @@ def _run_task(task: _Task) -> dict:
                             "options": dict(task.options), "outputs": dict(task.outputs)},
                  "worker": f"{socket.gethostname()}:{os.getpid()}", "facebank": __version__}
     final = Path(task.out_dir)
-    stage = final.with_name(f".{final.name}.partial-{uuid.uuid4().hex[:8]}")
+    stage = _scratch(final, "partial")
     _one_thread()
     try:
         if task.version != __version__:
@@ -848,8 +886,9 @@ def _run_task(task: _Task) -> dict:
         else:
             msg = f"{type(exc).__name__}: {exc}"
             rec["traceback"] = traceback.format_exc(limit=6)[-2000:]
-        rec.update(status="failed", error=msg.splitlines()[0] if msg else type(exc).__name__,
-                   seconds=time.perf_counter() - t0,
+        uncovered = isinstance(exc, CoverageError) and not task.strict
+        rec.update(status="uncovered" if uncovered else "failed",
+                   error=msg.splitlines()[0] if msg else type(exc).__name__, seconds=time.perf_counter() - t0,
                    finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
         return rec
 
@@ -862,8 +901,10 @@ def _run_task(task: _Task) -> dict:
 class TaskRecord:
     """The outcome of one (take, character) task.
 
-    ``status`` is "done" (run now), "skipped" (complete and unchanged from an earlier run) or "failed"
-    (``error`` says why). ``residual_rms`` is the marker residual RMS over the take's frames, in
+    ``status`` is "done" (run now), "skipped" (complete and unchanged from an earlier run), "uncovered"
+    (the take carries too few of the character's markers: left out, ``error`` says which) or "failed"
+    (``error`` says why). ``ran``: whether this run executed it (an unchanged uncovered pair is known
+    from ``batch.json``). ``residual_rms`` is the marker residual RMS over the take's frames, in
     ``residual_units`` (mm; px for a 2D pixel solve). ``data`` is the full record (``task.json``).
     """
 
@@ -879,11 +920,13 @@ class TaskRecord:
     error: str | None = None
     folder: Path | None = None
     data: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    ran: bool = True
 
 
 @dataclass(frozen=True)
 class SummaryRow:
-    """One character's line of the summary (``residual_rms`` frame-weighted over done and skipped takes)."""
+    """One character's line of the summary (``residual_rms`` frame-weighted over done and skipped takes;
+    ``uncovered``: (take, why) of each take the character's map cannot cover)."""
 
     character: str
     takes: int
@@ -895,6 +938,7 @@ class SummaryRow:
     worst: tuple[tuple[str, float], ...]
     failures: tuple[tuple[str, str], ...]
     residual_units: str = "mm"
+    uncovered: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -915,16 +959,17 @@ class BatchResult:
 
     @property
     def ran(self) -> tuple[TaskRecord, ...]:
-        """The tasks this run executed (done or failed)."""
-        return tuple(r for r in self.records if r.status != "skipped")
+        """The tasks this run executed (done, failed or found uncovered)."""
+        return tuple(r for r in self.records if r.ran)
 
 
-def _record(data: Mapping[str, Any], status: str | None = None, folder: Path | None = None) -> TaskRecord:
+def _record(data: Mapping[str, Any], status: str | None = None, folder: Path | None = None, *,
+            ran: bool = True) -> TaskRecord:
     return TaskRecord(key=data["key"], character=data["character"], take=data["take"],
                       status=status or data.get("status", "failed"), digest=data.get("digest", ""),
                       frames=data.get("frames"), residual_rms=data.get("residual_rms"),
                       residual_units=data.get("residual_units", "mm"), seconds=data.get("seconds"),
-                      error=data.get("error"), folder=folder, data=dict(data))
+                      error=data.get("error"), folder=folder, data=dict(data), ran=ran)
 
 
 def _complete(folder: Path, digest: str) -> dict | None:
@@ -982,6 +1027,7 @@ class _Lock:
 
 
 def _alive(pid: Any) -> bool:
+    """Whether process ``pid`` of this host runs (a zombie, killed and not yet reaped, does not)."""
     if not isinstance(pid, int) or pid <= 0:
         return False
     try:
@@ -990,7 +1036,11 @@ def _alive(pid: Any) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):  # not Linux, or gone meanwhile
+        return True
 
 
 @contextlib.contextmanager
@@ -1032,8 +1082,9 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
         *, options: Mapping[str, Any] | None = None, glb: bool = False, report: bool = False,
         obj: bool | str = False, arkit: bool = False, head_node: str | None = None,
         interchange: Sequence[str] = (), workers: int | None = None, scheduler: str | None = None, dashboard: str | None = "127.0.0.1:8787",
-        redo: bool = False, progress: bool = False, log: Callable[[str], None] | None = None,
-        on_result: Callable[[TaskRecord], None] | None = None, timeout: float = 60.0) -> BatchResult:
+        redo: bool = False, strict: bool = False, progress: bool = False,
+        log: Callable[[str], None] | None = None, on_result: Callable[[TaskRecord], None] | None = None,
+        timeout: float = 60.0) -> BatchResult:
     """Run every (take, character) pair of an archive on Dask and write ``OUT/<character>/<take>/``.
 
     Parameters
@@ -1051,6 +1102,8 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
         inputs and ``out`` at the same paths (a shared filesystem) and run this facebank version
     dashboard : the LocalCluster's dashboard address (None: no dashboard)
     redo : run every task, complete or not
+    strict : a take that carries too few of a character's markers fails that task (default: the pair is
+        left out, status "uncovered", one line in the summary)
     progress : show a progress bar (tqdm, on stderr)
     log : called with one line each for the dashboard address and the plan
     on_result : called on the driver with each task's record as it completes (and for skipped ones)
@@ -1103,12 +1156,12 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
     out.mkdir(parents=True, exist_ok=True)
     with _Lock(out):
         return _run_locked(takes, chars, out, base_opts, outputs, workers=workers, scheduler=scheduler,
-                           dashboard=dashboard, redo=redo, progress=progress, say=say, on_result=on_result,
-                           timeout=timeout, t_start=t_start)
+                           dashboard=dashboard, redo=redo, strict=strict, progress=progress, say=say,
+                           on_result=on_result, timeout=timeout, t_start=t_start)
 
 
-def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, scheduler, dashboard, redo, progress,
-                say, on_result, timeout, t_start) -> BatchResult:
+def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, scheduler, dashboard, redo, strict,
+                progress, say, on_result, timeout, t_start) -> BatchResult:
     state_file = out / STATE_FILE
     try:
         state = json.loads(state_file.read_text()) if state_file.exists() else {}
@@ -1117,12 +1170,8 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
     if not isinstance(state.get("tasks"), dict):
         state = {"tasks": {}}
     state.update(format=1, facebank=__version__)
-    for d in [out, *(out / c.name for c in chars)]:  # what a killed run left half-written
-        if d.is_dir():
-            for junk in d.glob(".*.partial-*"):
-                shutil.rmtree(junk, ignore_errors=True)
-            for junk in d.glob(".*.old-*"):
-                shutil.rmtree(junk, ignore_errors=True)
+    _clear_stale(out)  # what a killed run or worker on this host left half-written
+
 
     take_digest = {t.name: file_digest(t.path) for t in takes}
     records: dict[str, TaskRecord] = {}
@@ -1139,19 +1188,29 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
             order.append(key)
             done = None if redo else _complete(folder, digest)
             if done is not None:
-                records[key] = _record(done, "skipped", folder)
+                records[key] = _record(done, "skipped", folder, ran=False)
                 state["tasks"][key] = {**done, "last_run": "skipped"}
+                continue
+            known = state["tasks"].get(key)
+            if not (redo or strict) and isinstance(known, dict) and known.get("status") == "uncovered" \
+                    and known.get("digest") == digest:  # the same take through the same map: still uncovered
+                records[key] = _record(known, "uncovered", ran=False)
                 continue
             todo.append(_Task(key=key, take_path=str(t.path), take_name=t.name, take_digest=take_digest[t.name],
                               character_path=str(ch.path), character_name=ch.name, character_digest=ch.digest,
-                              options=opts, outputs=outputs, out_dir=str(folder), digest=digest))
+                              options=opts, outputs=outputs, out_dir=str(folder), digest=digest, strict=strict))
     if not order:
         raise FacebankError("batch: no task: no take goes through any of the characters (check 'characters')")
     for ch in chars:
         (out / ch.name).mkdir(parents=True, exist_ok=True)
-    say(f"{_count(len(order), 'task')} ({_count(len(takes), 'take')} x {_count(len(chars), 'character')}): "
-        f"{len(todo)} to run, "
-        f"{len(order) - len(todo)} complete and unchanged")
+    pairs = len(takes) * len(chars)
+    plan = f"{_count(len(takes), 'take')} x {_count(len(chars), 'character')}"
+    if len(order) < pairs:
+        plan += f" = {pairs} pairs, {pairs - len(order)} left out by the manifests' characters"
+    known = sum(r.status == "uncovered" for r in records.values())
+    say(f"{_count(len(order), 'task')} ({plan}): {len(todo)} to run, "
+        f"{len(order) - len(todo) - known} complete and unchanged"
+        + (f", {known} known not covered by the character's map" if known else ""))
     for key in order:
         if key in records and on_result is not None:
             on_result(records[key])
@@ -1166,7 +1225,11 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
                 say(f"dashboard: {dash}")
             client.register_plugin(_plugin())
             n_workers = len(client.scheduler_info().get("workers", {}))
-            _execute(client, todo, records, state, state_file, out, progress, on_result)
+            _clear_stale(out, _live_workers(client))  # a dead run's workers elsewhere
+            try:
+                _execute(client, todo, records, state, state_file, out, progress, on_result)
+            finally:
+                _clear_stale(out, _live_workers(client))  # a worker killed while it wrote
     state["updated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     _write_json(state_file, state)
     recs = tuple(records[k] for k in order)
@@ -1174,6 +1237,14 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
     summary_file = write_summary(out / SUMMARY_FILE, rows)
     return BatchResult(out=out, records=recs, summary=rows, state_file=state_file, summary_file=summary_file,
                        dashboard=dash, workers=n_workers, seconds=time.perf_counter() - t_start)
+
+
+def _live_workers(client) -> set[tuple[str, int]] | None:
+    """The (host, pid) of every worker of the cluster now; None when they cannot be asked."""
+    try:
+        return {tuple(v) for v in client.run(_owner).values()}
+    except Exception:  # noqa: BLE001 - a worker dying as it is asked: keep what other hosts left
+        return None
 
 
 def _cores() -> int:
@@ -1243,7 +1314,8 @@ def _execute(client, todo: list[_Task], records: dict, state: dict, state_file: 
 def summarise(records: Sequence[TaskRecord], characters: Sequence[str] | None = None, *,
               worst: int = 3) -> tuple[SummaryRow, ...]:
     """Per character: takes, done, skipped, failed, frames and the frame-weighted residual RMS of the done
-    and skipped takes, the ``worst`` takes by residual and each failed take with its error."""
+    and skipped takes, the ``worst`` takes by residual, each failed take with its error and each take the
+    character's map cannot cover with why."""
     names = list(characters) if characters is not None else list(dict.fromkeys(r.character for r in records))
     rows = []
     for name in names:
@@ -1260,19 +1332,20 @@ def summarise(records: Sequence[TaskRecord], characters: Sequence[str] | None = 
                                failed=sum(r.status == "failed" for r in rs), frames=frames, residual_rms=rms,
                                worst=tuple((r.take, r.residual_rms) for r in bad),
                                failures=tuple((r.take, r.error or "") for r in rs if r.status == "failed"),
-                               residual_units=units))
+                               residual_units=units,
+                               uncovered=tuple((r.take, r.error or "") for r in rs if r.status == "uncovered")))
     return tuple(rows)
 
 
-_COLUMNS = ("character", "takes", "done", "skipped", "failed", "frames", "residual_rms", "residual_units",
-            "worst_takes", "failed_takes")
+_COLUMNS = ("character", "takes", "done", "skipped", "failed", "uncovered", "frames", "residual_rms",
+            "residual_units", "worst_takes", "failed_takes", "uncovered_takes")
 
 
 def _row_cells(r: SummaryRow) -> list[str]:
-    return [r.character, str(r.takes), str(r.done), str(r.skipped), str(r.failed), str(r.frames),
-            "" if r.residual_rms is None else f"{r.residual_rms:.4f}", r.residual_units,
+    return [r.character, str(r.takes), str(r.done), str(r.skipped), str(r.failed), str(len(r.uncovered)),
+            str(r.frames), "" if r.residual_rms is None else f"{r.residual_rms:.4f}", r.residual_units,
             "; ".join(f"{t} ({v:.3f})" for t, v in r.worst),
-            " | ".join(f"{t}: {e}" for t, e in r.failures)]
+            " | ".join(f"{t}: {e}" for t, e in r.failures), " | ".join(f"{t}: {e}" for t, e in r.uncovered)]
 
 
 def write_summary(path: str | os.PathLike, rows: Sequence[SummaryRow]) -> Path:
@@ -1290,17 +1363,22 @@ def write_summary(path: str | os.PathLike, rows: Sequence[SummaryRow]) -> Path:
 
 
 def format_summary(rows: Sequence[SummaryRow]) -> str:
-    """The summary as a text table, then one line per failed task with its error."""
-    head = ["character", "takes", "done", "skipped", "failed", "frames", "residual RMS", "worst takes"]
+    """The summary as a text table, then one line per failed task with its error and one per take a
+    character's map cannot cover (left out) with why."""
+    head = ["character", "takes", "done", "skipped", "failed", "not covered", "frames", "residual RMS",
+            "worst takes"]
     body = []
     for r in rows:
         res = "-" if r.residual_rms is None else f"{r.residual_rms:.3f} {r.residual_units}"
-        body.append([r.character, str(r.takes), str(r.done), str(r.skipped), str(r.failed), f"{r.frames:,}", res,
-                     ", ".join(f"{t} ({v:.2f})" for t, v in r.worst) or "-"])
+        body.append([r.character, str(r.takes), str(r.done), str(r.skipped), str(r.failed), str(len(r.uncovered)),
+                     f"{r.frames:,}", res, ", ".join(f"{t} ({v:.2f})" for t, v in r.worst) or "-"])
     widths = [max(len(x) for x in col) for col in zip(head, *body)]
     lines = ["  ".join(c.ljust(wd) for c, wd in zip(row, widths)).rstrip() for row in [head, *body]]
     lines.insert(1, "  ".join("-" * wd for wd in widths))
     for r in rows:
         for t, e in r.failures:
             lines.append(f"failed: {r.character}/{t}: {e}")
+    for r in rows:
+        for t, e in r.uncovered:
+            lines.append(f"not covered, left out: {r.character}/{t}: {e}")
     return "\n".join(lines)

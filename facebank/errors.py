@@ -9,11 +9,16 @@ from __future__ import annotations
 import difflib
 from typing import Iterable
 
-__all__ = ["FacebankError", "did_you_mean"]
+__all__ = ["FacebankError", "CoverageError", "did_you_mean"]
 
 
 class FacebankError(ValueError):
     """Bad user input: the message names the file or field, what was expected and what was found."""
+
+
+class CoverageError(FacebankError):
+    """A take that carries too few of a map's markers to solve (a take of another performer or marker set;
+    ``allow_partial`` goes on anyway when it carries some): ``facebank batch`` leaves that pair out."""
 
 
 def did_you_mean(name: object, pool: Iterable[object], *, n: int = 1) -> str:

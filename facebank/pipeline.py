@@ -37,7 +37,7 @@ import numpy as np
 
 from .bank import Bank
 from .binding import Binding, MarkerMap
-from .errors import FacebankError
+from .errors import CoverageError, FacebankError
 from .options import SolveOptions
 from .take import Take, unit_scale
 
@@ -714,7 +714,7 @@ class FramePipeline:
     def _check_coverage(self, src: str, take: Take, present: list, missing: tuple, opts: SolveOptions) -> None:
         k = self.binding.n_markers
         if not present:
-            raise FacebankError(f"{src}: none of the map's markers are in the take (the map has {k}: "
+            raise CoverageError(f"{src}: none of the map's markers are in the take (the map has {k}: "
                                 f"{', '.join(self.binding.names[:5])}...; take has {', '.join(take.names[:5])}...)")
         if not missing:
             return
@@ -726,7 +726,7 @@ class FramePipeline:
         why = (f"carries {len(present)} of the map's {k} markers" if few else
                f"carries {len(present)} markers ({len(present) * self.dims} rows) for {need} identifiable expressions")
         if (few or under) and not opts.allow_partial:
-            raise FacebankError(f"{src}: the take {why}; missing: {listed} "
+            raise CoverageError(f"{src}: the take {why}; missing: {listed} "
                                 "(check the map matches the take, or go on anyway with --allow-partial)")
         warnings.warn(f"{src}: {len(missing)} map markers are not in the take and are left out: {listed}",
                       UserWarning, stacklevel=3)

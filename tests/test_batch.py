@@ -144,6 +144,7 @@ def test_local_cluster_runs_every_pair_and_matches_facebank_solve(archive, refer
                                                        for t in good + ["broken", "stranger"])
     done = [r for r in res.records if r.status == "done"]
     assert sorted(r.key for r in done) == sorted(f"{c}/{t}" for c in ("demo", "sparse") for t in good)
+    assert all(r.ran for r in res.records)
     assert len({r.data["worker"] for r in done}) == 2  # both worker processes took tasks
     assert len(reference["seen"]) == len(res.records)
     # each task is what `facebank solve CHARACTER TAKE` writes, byte for byte
@@ -164,20 +165,24 @@ def test_local_cluster_runs_every_pair_and_matches_facebank_solve(archive, refer
     assert 0.05 < rec["demo/take2"].residual_rms < 5.0  # mm: the takes carry 0.3 mm tracker noise
 
 
-def test_corrupt_take_and_wrong_markers_fail_alone_with_their_errors(archive, reference):
+def test_a_corrupt_take_fails_alone_and_an_uncovered_one_is_left_out(archive, reference):
+    """A damaged take fails with its error; a take of other markers (another performer's) is no failure:
+    the pair is left out, said in one line of the summary."""
     res, out = reference["result"], reference["out"]
     rec = {r.key: r for r in res.records}
     for char in ("demo", "sparse"):
         assert rec[f"{char}/broken"].status == "failed"
         assert "broken.trc" in rec[f"{char}/broken"].error
-        assert "none of the map's markers are in the take" in rec[f"{char}/stranger"].error
-        assert not (out / char / "broken").exists()
+        assert rec[f"{char}/stranger"].status == "uncovered"
+        assert "stranger.trc: none of the map's markers are in the take" in rec[f"{char}/stranger"].error
+        assert not (out / char / "broken").exists() and not (out / char / "stranger").exists()
         assert not list((out / char).glob(".*"))  # no staging folder left
     rows = {r.character: r for r in res.summary}
     good = len(archive["good"])
     for char in ("demo", "sparse"):
         r = rows[char]
-        assert (r.takes, r.done, r.skipped, r.failed) == (good + 2, good, 0, 2)
+        assert (r.takes, r.done, r.skipped, r.failed) == (good + 2, good, 0, 1)
+        assert r.uncovered == (("stranger", rec[f"{char}/stranger"].error),)
         assert r.frames == sum(90 + 30 * s for s in range(5))
         assert dict(r.failures)["broken"] == rec[f"{char}/broken"].error
         rms = [rec[f"{char}/{Path(n).stem}"] for n in archive["good"]]
@@ -190,8 +195,19 @@ def test_corrupt_take_and_wrong_markers_fail_alone_with_their_errors(archive, re
     assert state["tasks"]["demo/broken"]["status"] == "failed"
     assert state["tasks"]["demo/broken"]["error"] == rec["demo/broken"].error
     assert state["tasks"]["demo/take0"]["digest"] == rec["demo/take0"].digest
+    assert state["tasks"]["demo/stranger"]["status"] == "uncovered"
     table = batch.format_summary(res.summary)
     assert f"failed: demo/broken: {rec['demo/broken'].error}" in table
+    lines = table.splitlines()
+    assert lines[0].split() == ["character", "takes", "done", "skipped", "failed", "not", "covered", "frames",
+                                "residual", "RMS", "worst", "takes"]
+    assert lines[2].split()[:6] == ["demo", "7", "5", "0", "1", "1"]
+    assert [ln for ln in lines if "stranger" in ln] == [
+        f"not covered, left out: {c}/stranger: {rec[f'{c}/stranger'].error}" for c in ("demo", "sparse")]
+    import csv
+
+    rows = list(csv.DictReader((out / batch.SUMMARY_FILE).open()))
+    assert rows[0]["uncovered"] == "1" and rows[0]["uncovered_takes"] == f"stranger: {rec['demo/stranger'].error}"
 
 
 def test_rerun_skips_unchanged_and_redoes_what_changed(archive, cluster, reference, tmp_path):
@@ -201,8 +217,10 @@ def test_rerun_skips_unchanged_and_redoes_what_changed(archive, cluster, referen
     shutil.copytree(reference["out"], out)
     stamp = {p: p.stat().st_mtime_ns for p in out.glob("*/*/weights.csv")}
     res = batch.run([archive["takes"]], archive["chars"], out, scheduler=cluster.scheduler_address)
-    # the complete, unchanged tasks are skipped; only the two failing takes run again
-    assert sorted(r.key for r in res.ran) == ["demo/broken", "demo/stranger", "sparse/broken", "sparse/stranger"]
+    # the complete, unchanged tasks are skipped, the uncovered pairs known as such; only the failed take runs again
+    assert sorted(r.key for r in res.ran) == ["demo/broken", "sparse/broken"]
+    assert {r.key: r.ran for r in res.records if r.status == "uncovered"} == {"demo/stranger": False,
+                                                                               "sparse/stranger": False}
     assert {p: p.stat().st_mtime_ns for p in out.glob("*/*/weights.csv")} == stamp
     assert {r.character: r.skipped for r in res.summary} == {"demo": 5, "sparse": 5}
     # editing one character's file redoes its tasks only; one take's bytes, that take's
@@ -259,6 +277,59 @@ def test_cli_starts_a_local_cluster_of_two_workers(archive, tmp_path, capsys):
     assert "dashboard" not in text
 
 
+def test_strict_fails_a_take_the_map_cannot_cover(archive, cluster, tmp_path, capsys):
+    """``facebank batch`` leaves an uncovered pair out (exit 0, one line each in the summary, known as such
+    on a re-run); ``--strict`` fails it (exit 1)."""
+    from facebank.cli import main
+
+    out = tmp_path / "out"
+    args = ["batch", str(archive["takes"] / "take0.trc"), str(archive["takes"] / "stranger.trc"), "--character",
+            str(archive["chars"][0]), "--character", str(archive["chars"][1]), "-o", str(out), "--scheduler",
+            cluster.scheduler_address, "--no-progress"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "ran 4 tasks on 2 workers" in text and "(2 done, 0 failed, 0 skipped, 2 not covered)" in text, text
+    left = [ln for ln in text.splitlines() if ln.startswith("not covered, left out: ")]
+    assert [ln.split(": ")[1] for ln in left] == ["demo/stranger", "sparse/stranger"]
+    assert all("stranger.trc: none of the map's markers are in the take" in ln for ln in left)
+    assert main(args) == 0  # nothing changed: nothing runs, the pairs are still left out
+    text = capsys.readouterr().out
+    assert "4 tasks (2 takes x 2 characters): 0 to run, 2 complete and unchanged, 2 known not covered" in text
+    assert "nothing to run" in text and "(0 done, 0 failed, 2 skipped, 2 not covered)" in text, text
+    assert main(args + ["--strict"]) == 1
+    text = capsys.readouterr().out
+    assert "(0 done, 2 failed, 2 skipped)" in text, text
+    assert "failed: demo/stranger: " in text and "not covered, left out" not in text
+
+
+def test_a_run_removes_staging_folders_whose_writer_is_gone(archive, cluster, tmp_path):
+    """Staging folders are named after their writer (host, pid). At the start of a run those of a process
+    gone from this host are removed (and those of an older facebank, without a writer in the name); a live
+    writer's stay; another host's stay while no cluster says whether its worker lives, and go once one does."""
+    import socket
+
+    out = tmp_path / "out"
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    host = socket.gethostname()
+    names = {"dead": f".take0.partial-{host}-{gone.pid}-0badc0de", "old": f".take1.old-{host}-{gone.pid}-0badc0de",
+             "legacy": ".take0.partial-1234abcd", "live": f".take1.partial-{host}-{os.getpid()}-00c0ffee",
+             "remote": ".take0.partial-elsewhere-4242-feedface"}
+    for n in names.values():
+        (out / "demo" / n).mkdir(parents=True)
+        (out / "demo" / n / "weights.csv").write_bytes(b"x" * 1000)
+    take = archive["takes"] / "take0.trc"
+    res = batch.run([take], archive["chars"][:1], out, scheduler=cluster.scheduler_address)
+    assert [r.status for r in res.records] == ["done"]
+    left = sorted(p.name for p in (out / "demo").glob(".*"))
+    assert left == sorted([names["live"]])  # the cluster's workers are not "elsewhere": that one is gone too
+    (out / "demo" / names["remote"]).mkdir()
+    (out / "demo" / names["dead"]).mkdir()
+    res = batch.run([take], archive["chars"][:1], out, scheduler=cluster.scheduler_address)
+    assert [r.status for r in res.records] == ["skipped"]  # no task, no cluster asked: the remote one stays
+    assert sorted(p.name for p in (out / "demo").glob(".*")) == sorted([names["live"], names["remote"]])
+
+
 def test_manifests_carry_names_characters_and_per_take_options(archive, cluster, reference, tmp_path):
     from facebank.cli import main
 
@@ -269,9 +340,12 @@ def test_manifests_carry_names_characters_and_per_take_options(archive, cluster,
     (tmp_path / "m.csv").write_text(f"# a CSV manifest\ntake,name,characters,l1,units\n"
                                     f"{takes / 'take4.csv'},csvtake,demo,0.02,mm\n")
     out = tmp_path / "out"
+    said = []
     res = batch.run([tmp_path / "m.toml", tmp_path / "m.csv"], archive["chars"], out,
-                    scheduler=cluster.scheduler_address)
+                    scheduler=cluster.scheduler_address, log=said.append)
     assert sorted(r.key for r in res.records) == ["demo/csvtake", "demo/take2", "sparse/first", "sparse/take2"]
+    assert said[0] == ("4 tasks (3 takes x 2 characters = 6 pairs, 2 left out by the manifests' characters): "
+                       "4 to run, 0 complete and unchanged")
     assert all(r.status in ("done", "skipped") for r in res.records), [r.error for r in res.records]
     # each task's options are those of `facebank solve` with the same flags
     for char, take, folder, flags in (("sparse", "take0.trc", "first", ["--lowpass", "4"]),
@@ -374,16 +448,23 @@ def test_dask_scheduler_and_workers_survive_a_killed_worker_then_resume(archive,
         out = tmp_path / "killed-worker"
         seen = []
 
+        import socket
+
+        stage = out / "demo" / f".take0.partial-{socket.gethostname()}-{victim.pid}-0badc0de"
+
         def kill_after_first(rec):  # the victim dies right after its first result reaches the driver
             seen.append(rec)
             mine = [r for r in seen if r.data.get("worker", "").endswith(f":{victim.pid}")]
             if len(mine) == 1 and rec is mine[0]:
+                stage.mkdir()  # as if it were killed while writing its next task
+                (stage / "weights.csv").write_bytes(b"x" * 1000)
                 os.kill(victim.pid, signal.SIGKILL)
 
         res = batch.run([archive["takes"]], archive["chars"], out, scheduler=address, on_result=kill_after_first)
         assert victim.wait(timeout=10) == -signal.SIGKILL
         on_victim = [r.key for r in seen if r.data.get("worker", "").endswith(f":{victim.pid}")]
         assert 1 <= len(on_victim) <= 2  # its first result, maybe one more already on the wire; the rest moved
+        assert not stage.exists() and not list(out.glob("*/.*"))  # the killed worker's staging folder is gone
         assert {r.key: r.status for r in res.records} == {r.key: r.status for r in reference["result"].records}
         assert outputs(out) == outputs(reference["out"])
         assert len(seen) == len(res.records)

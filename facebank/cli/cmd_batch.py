@@ -13,8 +13,10 @@ def register(sub) -> None:
                     "processes started here (one per core, --workers N) or an existing one (--scheduler). Each "
                     "task writes OUT/<character>/<take>/ (weights, head.csv, confidence.csv; --glb, --fbx, "
                     "--usd, --report, --obj). OUT/batch.json records each task's input hash and outcome: a re-run skips the "
-                    "tasks that are complete and unchanged. OUT/summary.csv sums up each character. Exits 1 "
-                    "when a task failed (its error is in the summary), 2 on a user error.")
+                    "tasks that are complete and unchanged. OUT/summary.csv sums up each character. A take that "
+                    "carries too few of a character's markers is left out for that character (one line in the "
+                    "summary; --strict fails it). Exits 1 when a task failed (its error is in the summary), 2 on "
+                    "a user error.")
     p.add_argument("inputs", nargs="+", metavar="INPUT",
                    help="take files (.trc .c3d .csv .fbrec), folders searched for them, or manifests "
                         "(.toml with [[take]] tables, or .csv with a 'take' column; per-take name, characters, options)")
@@ -30,6 +32,9 @@ def register(sub) -> None:
                    help="LocalCluster dashboard address (default 127.0.0.1:8787, another port when taken)")
     g.add_argument("--no-dashboard", action="store_true", help="no LocalCluster dashboard")
     g.add_argument("--redo", action="store_true", help="run every task again, complete or not")
+    g.add_argument("--strict", action="store_true",
+                   help="fail a task whose take the character's map cannot cover (default: leave that pair out, "
+                        "one line in the summary)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     from ._common import add_solve_options
 
@@ -81,14 +86,17 @@ def run(args: argparse.Namespace) -> int:
                     obj=obj, arkit=args.arkit, head_node=args.head_node, interchange=interchange,
                     workers=args.workers,
                     scheduler=args.scheduler, dashboard=dashboard,
-                    redo=args.redo, progress=not args.no_progress, log=lambda m: print(m, flush=True))
+                    redo=args.redo, strict=args.strict, progress=not args.no_progress,
+                    log=lambda m: print(m, flush=True))
     ran = len(res.ran)
-    counts = f"({res.count('done')} done, {res.count('failed')} failed, {res.count('skipped')} skipped)"
+    uncovered = f", {res.count('uncovered')} not covered" if res.count("uncovered") else ""
+    counts = f"({res.count('done')} done, {res.count('failed')} failed, {res.count('skipped')} skipped{uncovered})"
     if ran:
         print(f"ran {_count(ran, 'task')} on {_count(res.workers, 'worker')} in {res.seconds:.1f} s "
               f"{counts}")
     else:
-        print(f"nothing to run: every task is complete and unchanged {counts}; --redo runs them again")
+        known = " or known not covered" if res.count("uncovered") else ""
+        print(f"nothing to run: every task is complete and unchanged{known} {counts}; --redo runs them again")
     print(batch.format_summary(res.summary))
     print(f"outputs: {res.out}/<character>/<take>/")
     print(f"manifest: {res.state_file}")
