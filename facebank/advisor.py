@@ -13,14 +13,21 @@ the first picks are defined):
   best few dozen candidates are shortlisted each step and the exact smallest eigenvalue decides.
 
 Candidates are the vertices that move (peak displacement over the bank above ``move_tol`` of the
-largest), minus forbidden ones, optionally thinned to a minimum spacing between chosen markers.
+largest), minus forbidden ones, optionally thinned to a minimum spacing between chosen markers, and
+inside the face region where the bank, the character or the map defines one (``face_region``: a bank's
+own face vertices, sub-bank regions, the skin around a map's markers, less rigid items' vertices), so
+that neither ``advise`` nor ``facebank check``'s suggestions put a marker on the back of the head, the
+teeth or an eyeball.
 ``evaluate`` compares two maps on the condition number and on synthetic recovery error. Pure
 computation; float64 throughout.
 """
 
 from __future__ import annotations
 
+import json
+import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal, Sequence
 
 import numpy as np
@@ -29,7 +36,8 @@ from .bank import Bank
 from .binding import Binding, MarkerEntry, MarkerMap
 from .errors import FacebankError
 
-__all__ = ["Advice", "advise", "candidate_vertices", "region_names", "Evaluation", "evaluate"]
+__all__ = ["Advice", "advise", "candidate_vertices", "region_names", "FaceRegion", "face_region",
+           "character_face_region", "bank_face_vertices", "Evaluation", "evaluate"]
 
 Criterion = Literal["D", "E"]
 
@@ -117,6 +125,126 @@ def region_names(bank: Bank, vertices: Sequence[int]) -> tuple[str, ...]:
         count[key] = count.get(key, 0) + 1
         out[j] = f"{key}{count[key]}"
     return tuple(out)
+
+
+#: the bank folder's vertex table (ICT-FaceKit's ``vertex_indices.json``) and its list of face vertices
+FACE_FILE, FACE_KEY = "vertex_indices.json", "idx_to_fitting_verts"
+
+
+@dataclass(frozen=True, eq=False)
+class FaceRegion:
+    """Where a marker may go (``face_region``).
+
+    Attributes
+    ----------
+    vertices : ndarray of shape (R,), int32, sorted
+    sources : tuple of str
+        What defined it, each narrowing the last ("the bank's face vertices (vertex_indices.json)", ...).
+    """
+
+    vertices: np.ndarray
+    sources: tuple[str, ...]
+
+    def describe(self, n_vertices: int) -> str:
+        return f"{len(self.vertices)} of {n_vertices} vertices: " + "; ".join(self.sources)
+
+
+def bank_face_vertices(folder: str | os.PathLike | None, n_vertices: int) -> np.ndarray | None:
+    """The face vertices a bank folder names: ``idx_to_fitting_verts`` of its ``vertex_indices.json``
+    (ICT-FaceKit's table: the face skin, without scalp, neck, sockets, teeth or eyes), or None when the
+    folder has no such table. Raises FacebankError for a table that is not a list of vertex indices."""
+    if folder is None or not (Path(folder) / FACE_FILE).is_file():
+        return None
+    path = Path(folder) / FACE_FILE
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise FacebankError(f"{path}: cannot read it as JSON ({exc})") from None
+    if not isinstance(data, dict) or FACE_KEY not in data:
+        return None
+    idx = data[FACE_KEY]
+    if not (isinstance(idx, list) and idx and all(isinstance(i, int) and 0 <= i < n_vertices for i in idx)):
+        raise FacebankError(f"{path}: {FACE_KEY}: expected a list of vertex indices in 0..{n_vertices - 1}")
+    return np.unique(np.asarray(idx, dtype=np.int32))
+
+
+def _mesh_parts(bank: Bank) -> np.ndarray:
+    """The connected part of the mesh each vertex belongs to, (V,) int (the face, each eyeball, the teeth...)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    sizes = np.asarray(bank.face_sizes, dtype=np.int64)
+    verts = np.asarray(bank.face_vertices, dtype=np.int64)
+    start = np.repeat(np.concatenate([[0], np.cumsum(sizes)[:-1]]), sizes)
+    nxt = np.arange(len(verts)) + 1
+    nxt[np.cumsum(sizes) - 1] = start[np.cumsum(sizes) - 1]  # each polygon's last corner closes on its first
+    v = bank.n_vertices
+    graph = coo_matrix((np.ones(len(verts)), (verts, verts[nxt])), shape=(v, v))
+    return connected_components(graph, directed=False)[1]
+
+
+def face_region(bank: Bank, *, binding: Binding | None = None, reach: float | None = 2.0,
+                face_vertices: np.ndarray | None = None, regions: Sequence = (),
+                exclude: np.ndarray | None = None) -> FaceRegion | None:
+    """The vertices a marker may go on, as far as the bank, the character and the map say; each source
+    given narrows it:
+
+    * ``face_vertices``: the bank's own face vertices (``bank_face_vertices``);
+    * ``regions``: a character's sub-bank regions (``rig.subbank.Region``): the vertices one weighs;
+    * ``binding``: the mesh parts the map's markers lie on (not an eyeball or the teeth, which are parts
+      of their own), and with ``reach`` the skin within ``reach`` times the markers' typical spacing (the
+      median distance from a marker to its nearest neighbour, on the neutral) of a marker: around and
+      between the markers, never the back of the head;
+    * ``exclude``: vertices no marker may go on (the bank's own vertices of a rigid item: eyeballs).
+
+    Returns None when no source is given. Limit: a mouth or eye socket joined to the skin in one mesh
+    part stays a candidate unless ``face_vertices`` or ``regions`` leave it out.
+    """
+    ok = np.ones(bank.n_vertices, bool)
+    sources: list[str] = []
+    if face_vertices is not None:
+        ok[:] = False
+        ok[_check_vertices(face_vertices, bank.n_vertices, "face")] = True
+        sources.append(f"the bank's face vertices ({FACE_FILE}, {len(face_vertices)})")
+    if len(regions):
+        from .rig.subbank import region_weights
+
+        inside = np.zeros(bank.n_vertices, bool)
+        for r in regions:
+            inside |= region_weights(bank.neutral, r) > 0
+        ok &= inside
+        sources.append(f"the sub-bank regions ({', '.join(r.name for r in regions)})")
+    if binding is not None and binding.n_markers:
+        parts = _mesh_parts(bank)
+        ok &= np.isin(parts, np.unique(parts[np.asarray(binding.triangles).ravel()]))
+        where = "the mesh parts the map's markers lie on"
+        if reach is not None:
+            from scipy.spatial import cKDTree
+
+            pts = binding.points(bank.neutral)
+            tree = cKDTree(pts)
+            spacing = float(np.median(tree.query(pts, k=2)[0][:, 1])) if len(pts) > 1 else 0.0
+            if spacing > 0:
+                ok &= tree.query(bank.neutral.astype(np.float64))[0] <= reach * spacing
+                where = (f"within {reach * spacing:.3g} model units ({reach:g} x their median spacing) of the "
+                         f"map's {binding.n_markers} markers, on the mesh parts they lie on")
+        sources.append(where)
+    if exclude is not None and len(exclude):
+        ok[_check_vertices(exclude, bank.n_vertices, "excluded")] = False
+        sources.append(f"less {len(np.unique(exclude))} vertices of rigid items")
+    if not sources:
+        return None
+    return FaceRegion(vertices=np.nonzero(ok)[0].astype(np.int32), sources=tuple(sources))
+
+
+def character_face_region(character, *, binding: Binding | None = None, reach: float | None = 2.0) -> FaceRegion | None:
+    """``face_region`` of a character's solve bank: its bank folder's face vertices, its sub-bank regions,
+    less its rigid items' own vertices, and ``binding``'s markers when given."""
+    bank = character.solve_bank()
+    own = [np.asarray(r.vertices) for r in character.rigid if getattr(r, "vertices", None) is not None]
+    return face_region(bank, binding=binding, reach=reach,
+                       face_vertices=bank_face_vertices(character.bank_source.path, bank.n_vertices),
+                       regions=character.subbanks, exclude=np.concatenate(own) if own else None)
 
 
 def candidate_vertices(bank: Bank, *, move_tol: float = 0.01, allowed: Sequence[int] | np.ndarray | None = None,

@@ -153,3 +153,116 @@ def test_region_names_follow_the_expressions_and_the_side():
     bank = Bank(names=("browInnerUp", "jawOpen", "custom"), neutral=x, deltas=d,
                 face_sizes=np.array([3]), face_vertices=np.array([0, 1, 2]))
     assert region_names(bank, [0, 1, 2, 3, 4]) == ("Brow_L1", "Brow_R1", "Jaw_M1", "Jaw_L1", "Face_M1")
+
+
+def head_bank() -> tuple[Bank, Binding]:
+    """A face (a 9 x 9 grid at z = 1, 0.25 apart), joined by a strip of quads to the back of the head (the
+    same grid at z = -3), and an eyeball (one triangle of its own, just behind the face). Two expressions
+    move the face alike, a little apart at the cheek (vertex 20), and far apart at the back and on the
+    eyeball; 16 markers sit on the face."""
+    g = np.linspace(-1, 1, 9)
+    xy = np.array([(x, y) for y in g for x in g])
+    front = np.c_[xy, np.ones(81)]
+    back = np.c_[xy, np.full(81, -3.0)]
+    eye = np.array([[0.0, 0.0, 0.8], [0.1, 0.0, 0.8], [0.0, 0.1, 0.8]])
+    neutral = np.concatenate([front, back, eye])
+    quads = [[r * 9 + c, r * 9 + c + 1, (r + 1) * 9 + c + 1, (r + 1) * 9 + c] for r in range(8) for c in range(8)]
+    faces = quads + [[q + 81 for q in f] for f in quads] + [[8 - k, 89 - k, 89 - k - 1, 8 - k - 1] for k in range(8)]
+    sizes = [4] * len(faces) + [3]
+    verts = np.concatenate([np.ravel(faces), [162, 163, 164]])
+    bump = np.exp(-(xy ** 2).sum(axis=1) / 0.5)
+    a = np.zeros((165, 3))
+    a[:81, 2] = bump
+    b = a.copy()
+    b[20, 2] += 0.05
+    b[81:162, 0] = 0.6
+    b[162:, 1] = 0.9
+    bank = Bank(names=("puff", "squint"), neutral=neutral, deltas=np.stack([a, b]), face_sizes=np.array(sizes),
+                face_vertices=verts, source="head")
+    return bank, Binding.from_vertices([r * 9 + c for r in (1, 3, 5, 7) for c in (1, 3, 5, 7)])
+
+
+def test_face_region_is_what_the_bank_character_and_map_define(tmp_path):
+    from facebank.advisor import bank_face_vertices, face_region
+    from facebank.rig.subbank import Region
+
+    bank, binding = head_bank()
+    assert face_region(bank) is None  # nothing defines one: every vertex stays a candidate
+    near = face_region(bank, binding=binding)  # 2 x the markers' spacing of 0.5: the face, not the back
+    assert set(near.vertices) == set(range(81)) and "of the map's 16 markers" in near.sources[0]
+    parts = face_region(bank, binding=binding, reach=None)  # the markers' mesh part: not the eyeball
+    assert set(parts.vertices) == set(range(162))
+    assert set(face_region(bank, binding=binding, reach=0.5).vertices) < set(range(81))
+    sub = Region(name="cheek", markers=(), expressions=("puff",), vertices=np.array([0, 1, 2]), border=0.3)
+    got = face_region(bank, binding=binding, regions=[sub], exclude=np.array([1]))
+    assert set(got.vertices) == {0, 2, 3, 9, 10, 11} and len(got.sources) == 3  # 0.25 from a core vertex
+    assert "sub-bank regions (cheek)" in got.sources[0] and "less 1 vertices of rigid items" in got.sources[2]
+    (tmp_path / "vertex_indices.json").write_text('{"idx_to_fitting_verts": [40, 41, 200]}')
+    with pytest.raises(FacebankError, match=r"vertex_indices\.json: idx_to_fitting_verts: expected a list of "
+                                            r"vertex indices in 0\.\.164"):
+        bank_face_vertices(tmp_path, bank.n_vertices)
+    (tmp_path / "vertex_indices.json").write_text('{"idx_to_fitting_verts": [40, 41, 120]}')
+    face = bank_face_vertices(tmp_path, bank.n_vertices)
+    assert face.tolist() == [40, 41, 120]
+    assert face_region(bank, binding=binding, face_vertices=face).vertices.tolist() == [40, 41]
+    (tmp_path / "vertex_indices.json").write_text('{"idx_to_landmark_verts": [1, 2]}')
+    assert bank_face_vertices(tmp_path, bank.n_vertices) is None and bank_face_vertices(None, 10) is None
+
+
+def test_check_suggests_markers_on_the_face_not_the_back_of_the_head(tmp_path, capsys):
+    """``facebank check BANK --map MAP``: the pair that looks alike at the markers differs most on the
+    back of the head and the eyeball, where no marker can go; the suggestion stays on the face."""
+    import re
+
+    bank, binding = head_bank()
+    folder = tmp_path / "bank"
+    folder.mkdir()
+    write_obj(folder / "neutral.obj", bank.neutral, bank.face_sizes, bank.face_vertices)
+    for i, n in enumerate(bank.names):
+        write_obj(folder / f"{n}.obj", bank.neutral + bank.deltas[i], bank.face_sizes, bank.face_vertices)
+    from facebank.binding import MarkerEntry, MarkerMap
+
+    mmap = MarkerMap(markers=tuple(MarkerEntry(name=f"m{v}", vertex=int(v)) for v in binding.triangles[:, 0]),
+                     units="cm")
+    write_map(tmp_path / "map.toml", mmap)
+    assert main(["check", str(folder), "--map", str(tmp_path / "map.toml")]) == 0
+    text = capsys.readouterr().out
+    assert "suggestions inside the face region: 81 of 165 vertices: within 1 model units" in text
+    hit = re.findall(r"puff and squint look alike at the markers .*?add a marker near vertex (\d+) \(", text)
+    assert hit == ["20"], text  # the cheek, where they differ on the face (vertex 82+ is the back, 162+ the eye)
+
+
+def test_check_keeps_the_ict_character_s_suggestions_on_its_face(ict_dir, capsys):
+    """The shipped character: every vertex a suggestion names is one of ICT-FaceKit's face vertices, near
+    the markers (before, cheekRaiser/cheekSquint pointed at vertex 10265 on the back of the head, z = -3.5)."""
+    import json
+    import re
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    assert main(["check", str(repo / "examples" / "animface-ict-character.toml")]) == 0
+    text = capsys.readouterr().out
+    face = set(json.loads((ict_dir / "vertex_indices.json").read_text())["idx_to_fitting_verts"])
+    named = [(int(v), float(z)) for v, z in re.findall(r"near vertex (\d+) \([^)]*at [-\d.]+, [-\d.]+, ([-\d.]+)\)", text)]
+    assert len(named) >= 8, text
+    assert all(v in face and z > 4.0 for v, z in named), named
+    assert "suggestions inside the face region: 5877 of 26719 vertices" in text
+
+
+def test_advise_keeps_markers_off_the_back_and_the_eyeball(tmp_path, capsys):
+    """``facebank advise`` on a bank folder whose vertex_indices.json names the face: every pick is a face
+    vertex (without one, the D-optimal picks go where the two shapes differ most: the back, the eyeball)."""
+    bank, _ = head_bank()
+    free = advise(bank, 4)
+    assert any(v >= 81 for v in free.vertices)  # what it does when nothing says where the face is
+    folder = tmp_path / "bank"
+    folder.mkdir()
+    write_obj(folder / "neutral.obj", bank.neutral, bank.face_sizes, bank.face_vertices)
+    for i, n in enumerate(bank.names):
+        write_obj(folder / f"{n}.obj", bank.neutral + bank.deltas[i], bank.face_sizes, bank.face_vertices)
+    (folder / "vertex_indices.json").write_text('{"idx_to_fitting_verts": %s}' % list(range(81)))
+    out = tmp_path / "map.toml"
+    assert main(["advise", str(folder), "-k", "4", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "markers inside the face region: 81 of 165 vertices: the bank's face vertices" in text
+    assert all(m.vertex < 81 for m in read_map(out).markers)

@@ -45,8 +45,10 @@ def register(sub) -> None:
                    help="D-optimal (log det) or E-optimal (min eigenvalue)")
     p.add_argument("--dims", type=int, choices=[2, 3], default=3)
     p.add_argument("--candidates", metavar="LIST",
-                   help="vertices markers may go on, e.g. 0:9409 (ICT's face) or a file of indices; "
-                        "default all that move")
+                   help="vertices markers may go on, e.g. 0:9409 (ICT's face) or a file of indices; default "
+                        "all that move inside the face region the bank or character defines (a bank folder's "
+                        "vertex_indices.json face vertices, sub-bank regions, the mesh parts of its map's "
+                        "markers, less rigid items)")
     p.add_argument("--forbid", metavar="LIST", help="vertices where no marker may go (same syntax)")
     p.add_argument("--min-spacing", type=float, default=0.0, metavar="DIST",
                    help="minimum distance between markers on the neutral, model units (default 0)")
@@ -57,7 +59,7 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..advisor import advise, candidate_vertices, evaluate
+    from ..advisor import advise, bank_face_vertices, candidate_vertices, character_face_region, evaluate, face_region
     from ..formats.maptoml import read_map, write_map
     from ._common import check_output_file, load_bank_any
 
@@ -72,12 +74,17 @@ def run(args: argparse.Namespace) -> int:
         bank = ch.solve_bank()
         units = ch.marker_map.units
         compare = compare or ch.marker_map
+        region = character_face_region(ch, binding=ch.binding(), reach=None)
     else:
         bank = load_bank_any(path, args.neutral, args.mesh)
+        region = face_region(bank, face_vertices=bank_face_vertices(path if path.is_dir() else None, bank.n_vertices))
     if args.k < 1:
         raise FacebankError(f"advise: -k must be >= 1, got {args.k}")
-    cand = candidate_vertices(bank, allowed=_vertex_list(args.candidates, "candidates"),
-                              forbidden=_vertex_list(args.forbid, "forbid"))
+    allowed = _vertex_list(args.candidates, "candidates")
+    if allowed is None and region is not None:
+        allowed = region.vertices
+        print(f"markers inside the face region: {region.describe(bank.n_vertices)}")
+    cand = candidate_vertices(bank, allowed=allowed, forbidden=_vertex_list(args.forbid, "forbid"))
     print(f"advising {args.k} markers on {bank.n_expressions} expressions from {len(cand)} candidate vertices "
           f"({args.criterion}-optimal)")
     adv = advise(bank, args.k, criterion=args.criterion, dims=args.dims, candidates=cand,

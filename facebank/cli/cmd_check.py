@@ -26,6 +26,7 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..advisor import bank_face_vertices, character_face_region, face_region
     from ..diagnostics import diagnose
 
     path = Path(args.character)
@@ -58,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
         if extras:
             head += "\n  " + "; ".join(extras)
         ch.rig()  # builds the accessory graph and eyelids: a bad set-up fails here, not in a session
+        region = character_face_region(ch, binding=binding)
     else:
         from ._common import load_bank_any
 
@@ -69,7 +71,12 @@ def run(args: argparse.Namespace) -> int:
         binding = read_map(args.map).bind(bank)
         dims = args.dims or 3
         head = f"bank {path}: {bank.n_expressions} expressions, map {args.map}: {binding.n_markers} markers"
-    diag = diagnose(bank, binding, dims=dims, threshold=args.threshold)
+        region = face_region(bank, binding=binding,
+                             face_vertices=bank_face_vertices(path if path.is_dir() else None, bank.n_vertices))
+    if region is not None:
+        head += f"\n  suggestions inside the face region: {region.describe(bank.n_vertices)}"
+    diag = diagnose(bank, binding, dims=dims, threshold=args.threshold,
+                    candidates=None if region is None else region.vertices)
     report = head + "\n" + diag.text()
     print(report)
     if args.out:
