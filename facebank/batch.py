@@ -630,7 +630,7 @@ class _Task:
     character_digest: str
     options: Mapping[str, Any]
     outputs: Mapping[str, Any]
-    out_dir: str
+    out_dir: str  # absolute: a worker may run in another folder (a `dask worker` started elsewhere)
     digest: str
     version: str = __version__
     strict: bool = False
@@ -1198,7 +1198,8 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
                 continue
             todo.append(_Task(key=key, take_path=str(t.path), take_name=t.name, take_digest=take_digest[t.name],
                               character_path=str(ch.path), character_name=ch.name, character_digest=ch.digest,
-                              options=opts, outputs=outputs, out_dir=str(folder), digest=digest, strict=strict))
+                              options=opts, outputs=outputs, out_dir=str(folder.absolute()), digest=digest,
+                              strict=strict))
     if not order:
         raise FacebankError("batch: no task: no take goes through any of the characters (check 'characters')")
     for ch in chars:

@@ -302,6 +302,16 @@ def test_strict_fails_a_take_the_map_cannot_cover(archive, cluster, tmp_path, ca
     assert "failed: demo/stranger: " in text and "not covered, left out" not in text
 
 
+def test_a_relative_out_is_the_driver_s_folder_on_every_worker(archive, cluster, tmp_path, monkeypatch):
+    """The cluster's workers run in the folder they were started in, not the driver's: a relative -o
+    (and its staging folders, FBX or not) is the driver's folder on every one of them."""
+    monkeypatch.chdir(tmp_path)
+    res = batch.run([archive["takes"] / "take0.trc"], archive["chars"], "rel/out", scheduler=cluster.scheduler_address)
+    assert [r.status for r in res.records] == ["done", "done"]
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.glob("rel/out/*/*/weights.csv")) == [
+        "rel/out/demo/take0/weights.csv", "rel/out/sparse/take0/weights.csv"]
+
+
 def test_a_run_removes_staging_folders_whose_writer_is_gone(archive, cluster, tmp_path):
     """Staging folders are named after their writer (host, pid). At the start of a run those of a process
     gone from this host are removed (and those of an older facebank, without a writer in the name); a live
