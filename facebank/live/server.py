@@ -1,9 +1,14 @@
 """The live session: UDP packets in -> causal filter -> solve -> rig -> OSC/VMC, WebSocket, recording.
 
-One thread owns the path of a frame. It drains the socket (every datagram is decoded, so drops are
-counted), keeps only the newest frame -- late frames are never waited for, a frame older than the last
-one solved is dropped -- and gives it to the pipeline's ``FrameStream`` (``facebank.pipeline``), which
-does the per-frame work once for every face of facebank:
+One thread owns the path of a frame. It reads every waiting datagram (every one is decoded, so drops
+are counted) into a queue of frames in order (the decoder's window: late frames are never waited for, a
+lone packet far ahead or behind is dropped, a new timeline is followed after a few frames), then solves
+the queued frames in turn while the next datagrams wait in the kernel's buffer (``RCVBUF``). A frame
+that has waited longer than ``MAX_LAG`` since it arrived (in the kernel's buffer too, where the kernel
+stamps arrivals) is skipped for a newer one (``superseded``): a burst is caught up on, a sender faster
+than the solve is followed at a bounded delay, and a flood of bad packets costs their decoding only.
+Each frame goes to the pipeline's ``FrameStream`` (``facebank.pipeline``), which does the per-frame
+work once for every face of facebank:
 
     packet -> decoder (protocol) -> units -> FrameStream.step: neutral (median of the first complete
     frames) -> causal filter with prediction -> head stabilisation -> displacements -> solve -> rig
@@ -21,8 +26,10 @@ from __future__ import annotations
 import collections
 import math
 import os
+import platform
 import select
 import socket
+import struct
 import sys
 import threading
 import time
@@ -42,8 +49,21 @@ from .protocol import DROP_REASONS, MAX_PACKET, Control, MarkerFrame, WeightFram
 __all__ = ["LiveServer", "LiveStats", "arkit_mapping", "read_arkit_mapping"]
 
 Input = Literal["facebank", "livelink", "facecap"]
-#: datagrams drained per loop turn at most (then the newest frame among them is solved)
+#: datagrams read per loop turn at most, and for READ_SLICE seconds at most (then the queued frames are solved)
 MAX_DRAIN = 4096
+READ_SLICE = 0.01
+#: seconds a frame may wait for its solve since it arrived; an older one is skipped when a newer one waits
+MAX_LAG = 0.1
+#: frames queued at most (the oldest is skipped beyond)
+MAX_QUEUE = 4096
+#: the socket's receive buffer asked for, bytes (the system caps it: net.core.rmem_max on Linux)
+RCVBUF = 1 << 23
+#: Linux's SO_TIMESTAMPNS (the generic ABI's number; Python's socket module does not name it; sparc and
+#: parisc number it otherwise): the kernel stamps each datagram as it arrives, so the time a frame waited
+#: in the buffer counts towards MAX_LAG and the latency. Elsewhere the time read stands for it.
+_SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") and not platform.machine().startswith(("sparc", "parisc")) \
+    else None
+_STAMP = struct.Struct("qq")  # struct timespec: seconds, nanoseconds (CLOCK_REALTIME)
 #: samples kept for the solve-time and latency percentiles (a ring: memory does not grow)
 RING = 4096
 
@@ -56,16 +76,18 @@ class LiveStats:
     ----------
     packets : int, datagrams received
     frames : int, frames accepted by the decoder (valid, in order)
-    solved : int, frames solved and published (a frame superseded by a newer one in the same drain
-        is not solved: ``frames - solved`` of them, ``superseded``)
+    solved : int, frames solved and published
+    superseded : int, frames skipped because they waited longer than ``MAX_LAG`` since they arrived
+        while a newer one waited (the server was behind)
     dropped : dict of reason -> count (see ``protocol.DROP_REASONS``; "no_neutral": frames before the
         neutral face was captured; "bad_frame": a frame the filter or solver refused)
     input_hz : float, accepted frames per second over the last status interval
     solve_us : (p50, p99) of the solve time, microseconds
-    latency_us : (p50, p99, max) packet received -> weights sent, microseconds
+    latency_us : (p50, p99, max) packet arrived (the kernel's stamp, on Linux) -> weights sent, microseconds
     missing : int, markers missing in the last frame as received
     left_out : int, markers left out of the last solve (missing longer than the filter bridges)
     status : int, the last solve's status
+    resyncs : int, new timelines the input was followed onto (a sender restarted, its clock jumped)
     """
 
     packets: int
@@ -79,6 +101,7 @@ class LiveStats:
     missing: int
     left_out: int
     status: int
+    resyncs: int = 0
 
     def line(self) -> str:
         """The terminal status line."""
@@ -88,8 +111,10 @@ class LiveStats:
         solve = ("solve     -    " if math.isnan(self.solve_us[0])
                  else f"solve {self.solve_us[0]:6.1f} us (p99 {self.solve_us[1]:.0f})")
         lat = "-" if math.isnan(self.latency_us[1]) else f"{self.latency_us[1] / 1000:.2f} ms"
-        return (f"in {self.input_hz:6.1f} Hz | {solve} | latency p99 {lat} | frames {self.solved} | "
-                f"dropped {d}{detail} | missing {self.missing} (left out {self.left_out})")
+        skipped = f" (superseded {self.superseded})" if self.superseded else ""
+        resyncs = f" | resyncs {self.resyncs}" if self.resyncs else ""
+        return (f"in {self.input_hz:6.1f} Hz | {solve} | latency p99 {lat} | frames {self.solved}{skipped} | "
+                f"dropped {d}{detail}{resyncs} | missing {self.missing} (left out {self.left_out})")
 
 
 def arkit_mapping(bank_names: Sequence[str], src_names: Sequence[str] | None = None) -> np.ndarray:
@@ -282,10 +307,11 @@ class LiveServer:
 
         # ---- socket and outputs
         self.decoder = make_decoder(input, self.marker_names, dims, max_packet=max_packet)
-        self._sock = _bind(listen)
+        self._sock, self._stamped = _bind(listen)
         self.address = self._sock.getsockname()[:2]
         self._buf = bytearray(65536)
         self._mv = memoryview(self._buf)
+        self._bufs = [self._buf]
         self.vmc_names = tuple(vmc_names) if vmc_names is not None else self.out_names
         self.vmc = VmcOutput(self.vmc_names, *vmc) if vmc else None
         gaze = Gaze(self.out_names)
@@ -315,7 +341,9 @@ class LiveServer:
         self._latency_us = _Ring()
         self._rate_mark = (clock(), 0)
         self._input_hz = 0.0
-        self._restarts_seen = 0
+        self._resyncs_seen = 0
+        #: frames read and not yet solved: (frame, arrival in ns (``perf_counter_ns``), the decoder's resyncs)
+        self._queue: collections.deque = collections.deque()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._pending_controls: collections.deque = collections.deque(maxlen=64)
@@ -397,7 +425,7 @@ class LiveServer:
         return LiveStats(packets=d.packets, frames=d.frames, solved=self.solved, superseded=self.superseded,
                          dropped=dropped, input_hz=self._input_hz, solve_us=self._solve_us.pct(50, 99),
                          latency_us=(p50, p99, mx), missing=self.missing, left_out=self.left_out,
-                         status=self.last_status)
+                         status=self.last_status, resyncs=d.resyncs)
 
     def reset_latency(self) -> None:
         """Forget the latency and solve-time samples (after a warm-up or a flood)."""
@@ -464,7 +492,9 @@ class LiveServer:
             except (OSError, ValueError):
                 break
             if ready:
-                self._drain()
+                self._read()
+            while self._queue:  # what waits in the kernel meanwhile is read next turn (its buffer is large)
+                self._solve_next()
         if self.status:
             self._tick(self.clock(), final=True)
 
@@ -492,44 +522,64 @@ class LiveServer:
             except (OSError, ValueError):
                 pass
 
-    def _drain(self) -> None:
-        """Read every waiting datagram; solve the newest frame."""
-        sock, buf, mv, dec = self._sock, self._buf, self._mv, self.decoder
-        newest = None
-        t_in = 0
+    def _read(self) -> None:
+        """Read the waiting datagrams (for ``READ_SLICE`` at most); queue their frames (controls are applied
+        at once)."""
+        sock, buf, mv, dec, q = self._sock, self._buf, self._mv, self.decoder, self._queue
+        deadline = time.perf_counter_ns() + int(READ_SLICE * 1e9)
+        anc = socket.CMSG_SPACE(_STAMP.size)
         for _ in range(MAX_DRAIN):
             try:
-                n = sock.recv_into(buf)
+                if self._stamped:
+                    n, stamp, _, _ = sock.recvmsg_into(self._bufs, anc)
+                else:
+                    n, stamp = sock.recv_into(buf), ()
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 break
-            t = time.perf_counter_ns()
-            for item in dec.decode(bytes(mv[:n]), self.clock()):
+            t, now = time.perf_counter_ns(), self.clock()
+            for level, kind, data in stamp:  # the kernel's arrival time: the wait in its buffer
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _STAMP.size:
+                    sec, ns = _STAMP.unpack_from(data)
+                    waited = max(0, time.time_ns() - (sec * 1_000_000_000 + ns))
+                    t, now = t - waited, now - waited * 1e-9
+            for item in dec.decode(bytes(mv[:n]), now):
                 if isinstance(item, Control):
                     self._pending_controls.append(item.name)
                     continue
-                if newest is not None:
+                if len(q) >= MAX_QUEUE:
+                    q.popleft()
                     self.superseded += 1
-                newest, t_in = item, t
+                q.append((item, t, dec.resyncs))
+            if t > deadline:  # a flood is read on next turn: what was queued is solved first
+                break
         while self._pending_controls:
             if self._pending_controls.popleft() == "neutral" and self.stream is not None:
                 self.stream.request_neutral()
-        if dec.restarts != self._restarts_seen:  # the sender restarted: its clock did too
-            self._restarts_seen = dec.restarts
-            if self.stream is not None:
-                self.stream.reset_filter()
         if dec.first_malformed is not None and not self._told_malformed:
             self._told_malformed = True
             self._say(f"warning: live: dropping malformed packets ({dec.first_malformed}); the status line "
                       "counts them as malformed")
-        if newest is None:
-            return
+
+    def _solve_next(self) -> None:
+        """Solve and publish the oldest queued frame that has not waited longer than ``MAX_LAG`` since it
+        arrived (the last one queued always is)."""
+        q = self._queue
+        stale = time.perf_counter_ns() - int(MAX_LAG * 1e9)
+        while len(q) > 1 and q[0][1] < stale:
+            q.popleft()
+            self.superseded += 1
+        item, t_in, resyncs = q.popleft()
+        if resyncs != self._resyncs_seen:  # a new timeline (a restart, a clock jump): the filter's clock is gone
+            self._resyncs_seen = resyncs
+            if self.stream is not None:
+                self.stream.reset_filter()
         try:
-            if isinstance(newest, MarkerFrame):
-                ok = self._process_markers(newest)
+            if isinstance(item, MarkerFrame):
+                ok = self._process_markers(item)
             else:
-                ok = self._process_weights(newest)
+                ok = self._process_weights(item)
         except FacebankError:
             self._extra_drops["bad_frame"] += 1
             return
@@ -663,14 +713,22 @@ def _options(options, character, filter, max_gap, filter_options, smoothness):
     return options.override(**changes)
 
 
-def _bind(listen: tuple[str, int]) -> socket.socket:
+def _bind(listen: tuple[str, int]) -> tuple[socket.socket, bool]:
+    """The bound, non-blocking socket, and whether the kernel stamps its datagrams' arrival."""
     host, port = listen
     try:
         info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
         sock = socket.socket(info[0], socket.SOCK_DGRAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
         sock.bind(info[4])
     except OSError as exc:
         raise FacebankError(f"--listen {host}:{port}: cannot bind ({exc.strerror or exc})") from None
     sock.setblocking(False)
-    return sock
+    stamped = False
+    if _SO_TIMESTAMPNS is not None:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            stamped = True
+        except OSError:
+            pass
+    return sock, stamped
