@@ -139,7 +139,7 @@ class FaceRegion:
     ----------
     vertices : ndarray of shape (R,), int32, sorted
     sources : tuple of str
-        What defined it, each narrowing the last ("the bank's face vertices (vertex_indices.json)", ...).
+        What defined it, each narrowing the last ("the 7801 face vertices of the bank's vertex_indices.json", ...).
     """
 
     vertices: np.ndarray
@@ -205,7 +205,7 @@ def face_region(bank: Bank, *, binding: Binding | None = None, reach: float | No
     if face_vertices is not None:
         ok[:] = False
         ok[_check_vertices(face_vertices, bank.n_vertices, "face")] = True
-        sources.append(f"the bank's face vertices ({FACE_FILE}, {len(face_vertices)})")
+        sources.append(f"the {len(np.unique(face_vertices))} face vertices of the bank's {FACE_FILE}")
     if len(regions):
         from .rig.subbank import region_weights
 
@@ -231,7 +231,7 @@ def face_region(bank: Bank, *, binding: Binding | None = None, reach: float | No
         sources.append(where)
     if exclude is not None and len(exclude):
         ok[_check_vertices(exclude, bank.n_vertices, "excluded")] = False
-        sources.append(f"less {len(np.unique(exclude))} vertices of rigid items")
+        sources.append(f"less the rigid items' own vertices ({len(np.unique(exclude))})")
     if not sources:
         return None
     return FaceRegion(vertices=np.nonzero(ok)[0].astype(np.int32), sources=tuple(sources))

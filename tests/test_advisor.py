@@ -196,7 +196,7 @@ def test_face_region_is_what_the_bank_character_and_map_define(tmp_path):
     sub = Region(name="cheek", markers=(), expressions=("puff",), vertices=np.array([0, 1, 2]), border=0.3)
     got = face_region(bank, binding=binding, regions=[sub], exclude=np.array([1]))
     assert set(got.vertices) == {0, 2, 3, 9, 10, 11} and len(got.sources) == 3  # 0.25 from a core vertex
-    assert "sub-bank regions (cheek)" in got.sources[0] and "less 1 vertices of rigid items" in got.sources[2]
+    assert "sub-bank regions (cheek)" in got.sources[0] and got.sources[2] == "less the rigid items' own vertices (1)"
     (tmp_path / "vertex_indices.json").write_text('{"idx_to_fitting_verts": [40, 41, 200]}')
     with pytest.raises(FacebankError, match=r"vertex_indices\.json: idx_to_fitting_verts: expected a list of "
                                             r"vertex indices in 0\.\.164"):
@@ -243,7 +243,8 @@ def test_check_keeps_the_ict_character_s_suggestions_on_its_face(ict_dir, capsys
     assert main(["check", str(repo / "examples" / "animface-ict-character.toml")]) == 0
     text = capsys.readouterr().out
     face = set(json.loads((ict_dir / "vertex_indices.json").read_text())["idx_to_fitting_verts"])
-    named = [(int(v), float(z)) for v, z in re.findall(r"near vertex (\d+) \([^)]*at [-\d.]+, [-\d.]+, ([-\d.]+)\)", text)]
+    at = r"near vertex (\d+) \([^)]*at [-\d.]+, [-\d.]+, ([-\d.]+)\)"
+    named = [(int(v), float(z)) for v, z in re.findall(at, text)]
     assert len(named) >= 8, text
     assert all(v in face and z > 4.0 for v, z in named), named
     assert "suggestions inside the face region: 5877 of 26719 vertices" in text
@@ -264,5 +265,5 @@ def test_advise_keeps_markers_off_the_back_and_the_eyeball(tmp_path, capsys):
     out = tmp_path / "map.toml"
     assert main(["advise", str(folder), "-k", "4", "-o", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "markers inside the face region: 81 of 165 vertices: the bank's face vertices" in text
+    assert "markers inside the face region: 81 of 165 vertices: the 81 face vertices of the bank's vertex_indices.json" in text
     assert all(m.vertex < 81 for m in read_map(out).markers)

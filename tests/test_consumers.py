@@ -356,7 +356,8 @@ def test_a_failed_fbx_says_blender_s_own_error(tmp_path, monkeypatch):
         write_fbx("rel/face.fbx", bank, np.zeros((3, bank.n_expressions)), np.arange(3) / 30)
     msg = str(err.value)
     assert msg.startswith("rel/face.fbx: Blender (") and "could not write the FBX (exit 1): " in msg, msg
-    assert msg.endswith(f"IsADirectoryError: [Errno 21] Is a directory: '{tmp_path / 'rel'}/.face.partial-{os.getpid()}.fbx'"), msg
+    partial = tmp_path / "rel" / f".face.partial-{os.getpid()}.fbx"
+    assert msg.endswith(f"IsADirectoryError: [Errno 21] Is a directory: '{partial}'"), msg
     assert "\n" not in msg and "Traceback" not in msg
 
 
@@ -381,7 +382,8 @@ Error: Python: Traceback (most recent call last):
 """
     assert _blender_error(stderr, stdout) == ("FileNotFoundError: [Errno 2] No such file or directory: "
                                               "'/tmp/facebank-fbx-x/out/.c.partial-1.fbx'")
-    assert _blender_error("ModuleNotFoundError: No module named 'bpy'\n") == "ModuleNotFoundError: No module named 'bpy'"
+    missing = "ModuleNotFoundError: No module named 'bpy'"
+    assert _blender_error(f"Traceback (most recent call last):\n  File \"x.py\", line 1\n{missing}\n") == missing
     assert _blender_error("", "Read prefs\nError: Not freed memory blocks: 2\nSegmentation fault\n") == \
         "Error: Not freed memory blocks: 2"
     assert _blender_error("", "") == "no output"
