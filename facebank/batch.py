@@ -52,6 +52,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 from . import __version__
 from .errors import FacebankError, did_you_mean
 from .formats import TAKE_FORMATS
+from .formats._paths import kind as path_kind
 
 __all__ = ["run", "BatchResult", "TaskRecord", "TakeInput", "CharacterInput", "SummaryRow", "collect_takes",
            "read_manifest", "parse_options", "load_characters", "character_digest", "file_digest",
@@ -214,7 +215,7 @@ def parse_options(values: Mapping[str, Any], where: str, *, base: str | os.PathL
             raise FacebankError(f"{where}: neutral_take and neutral_frame: give one neutral, not both")
         p = Path(out["neutral_take"])
         p = p if p.is_absolute() else Path(base) / p
-        if not p.is_file():
+        if path_kind(p, f"{where}: neutral_take") != "file":
             raise FacebankError(f"{where}: neutral_take: {p}: no such file")
         out["neutral_take"] = str(p.resolve())
     _solve_overrides(out, where)  # what SolveOptions itself refuses, refused before anything runs
@@ -312,7 +313,7 @@ def _take_entry(row: Mapping[str, Any], where: str, base: Path, defaults: Mappin
     if p.suffix.lower() not in TAKE_FORMATS:
         raise FacebankError(f"{where}: take {path!r}: unknown take format {p.suffix!r}, expected one of "
                             f"{', '.join(TAKE_FORMATS)}")
-    if not p.is_file():
+    if path_kind(p, f"{where}: take") != "file":
         raise FacebankError(f"{where}: take {path!r}: no such file ({p})")
     name = row.pop("name", None)
     name = _check_name(name, where) if name not in (None, "") else p.stem
@@ -369,7 +370,7 @@ def read_manifest(path: str | os.PathLike) -> list[TakeInput]:
                 raise FacebankError(f"{where}: path: missing, expected the take file")
             out.append(_take_entry({("take" if k == "path" else k): v for k, v in row.items()}, where, base,
                                    defaults))
-        return out
+        return _named_apart(out)
     if p.suffix.lower() == ".csv":
         from .formats._text import decode_text
 
@@ -398,8 +399,21 @@ def read_manifest(path: str | os.PathLike) -> list[TakeInput]:
             out.append(_take_entry(row, where, base, {}))
         if not out:
             raise FacebankError(f"{p}: the manifest lists no take")
-        return out
+        return _named_apart(out)
     raise FacebankError(f"{p}: expected a manifest .toml or .csv")
+
+
+def _named_apart(takes: list[TakeInput]) -> list[TakeInput]:
+    """A manifest's takes, each with its own output name: two that share one (names that differ only in
+    case too, one folder on macOS and Windows) would write OUT/<character>/<name>/ over each other."""
+    seen: dict[str, TakeInput] = {}
+    for t in takes:
+        other = seen.get(t.name.casefold())
+        if other is not None:
+            raise FacebankError(f"{t.source}: name {t.name!r}: {other.source} already writes "
+                                f"OUT/<character>/{other.name}/, expected a name of its own (name = ...)")
+        seen[t.name.casefold()] = t
+    return takes
 
 
 def _count(n: int, noun: str) -> str:
@@ -445,7 +459,7 @@ def collect_takes(inputs: Sequence[str | os.PathLike | TakeInput], *,
             takes.append(item)
             continue
         p = Path(item)
-        if not p.exists():
+        if path_kind(p, "batch input") is None:
             raise FacebankError(f"{p}: no such file or folder")
         if p.is_dir():
             found = []

@@ -200,6 +200,15 @@ def parse_registration(t: Any, where: str) -> Registration:
                         motion_pitch_deg=float(pitch), fields=rest)
 
 
+def check_barycentric(b, where: str) -> None:
+    """Barycentric coordinates: 3 finite numbers >= 0 summing to 1 (a NaN compares false to every bound,
+    so each test is written to fail on it)."""
+    b = np.asarray(b, dtype=np.float64)
+    if b.shape != (3,) or not (np.isfinite(b).all() and (b >= -1e-9).all() and abs(b.sum() - 1.0) <= 1e-6):
+        raise FacebankError(f"{where}: barycentric {b.tolist()} must be non-negative and sum to 1: 3 finite "
+                            f"numbers (sums to {b.sum():.6g})")
+
+
 def parse_stabilise(t: Any, where: str) -> tuple[str, ...]:
     """Check a ``[stabilise]`` table: ``markers`` = at least 3 distinct names."""
     if not isinstance(t, Mapping):
@@ -361,9 +370,7 @@ class MarkerMap:
                     if t is None or any(not 0 <= x < v for x in t):
                         raise FacebankError(f"{where}: triangle {t} has a vertex out of range 0..{v - 1}")
                 b = m.barycentric if m.barycentric is not None else (1 / 3, 1 / 3, 1 / 3)
-                if abs(sum(b) - 1.0) > 1e-6 or min(b) < -1e-9:
-                    raise FacebankError(
-                        f"{where}: barycentric {list(b)} must be non-negative and sum to 1 (sums to {sum(b):.6g})")
+                check_barycentric(b, where)
             if not (np.isfinite(m.weight) and m.weight >= 0):
                 raise FacebankError(f"{where}: weight must be a finite number >= 0, got {m.weight}")
             if len(m.gain) != 3 or not np.all(np.isfinite(m.gain)):

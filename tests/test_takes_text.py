@@ -101,12 +101,12 @@ def test_take_validation():
         Take(names=("a", "a"), positions=np.zeros((2, 2, 3)), rate=60)
 
 
-TRC_OK = "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.1\t7\t8\t9\t10\t11\t12\n"
+TRC_OK = "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.016667\t7\t8\t9\t10\t11\t12\n"
 
 
 def test_trc_never_valid_marker_is_a_gap_with_a_warning(tmp_path):
     p = tmp_path / "x.trc"
-    p.write_text(HEADER.format(units="mm") + "1\t0\t1\t2\t3\t\t\t\n2\t0.1\t1\t2\t3\t\t\t\n")
+    p.write_text(HEADER.format(units="mm") + "1\t0\t1\t2\t3\t\t\t\n2\t0.016667\t1\t2\t3\t\t\t\n")
     with pytest.warns(UserWarning, match=r"x\.trc: 1 marker\(s\) have no valid sample in any frame \(first: B\)"):
         take = read_trc(p)
     assert np.isnan(take.positions[:, 1]).all() and np.isfinite(take.positions[:, 0]).all()
@@ -114,7 +114,7 @@ def test_trc_never_valid_marker_is_a_gap_with_a_warning(tmp_path):
 
 def test_trc_rows_cut_by_whole_markers_read_as_gaps_with_a_warning(tmp_path):
     p = tmp_path / "x.trc"
-    p.write_text(HEADER.format(units="mm") + "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.1\t7\t8\t9\n")
+    p.write_text(HEADER.format(units="mm") + "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.016667\t7\t8\t9\n")
     with pytest.warns(UserWarning, match=r"x\.trc: 1 row\(s\) stop before the last marker \(first: line 8\)"):
         take = read_trc(p)
     assert np.isnan(take.positions[1, 1]).all()
@@ -122,7 +122,7 @@ def test_trc_rows_cut_by_whole_markers_read_as_gaps_with_a_warning(tmp_path):
 
 def test_trc_more_rows_than_numframes_warns(tmp_path):
     p = tmp_path / "x.trc"
-    p.write_text(HEADER.format(units="mm") + TRC_OK + "3\t0.2\t1\t2\t3\t4\t5\t6\n")
+    p.write_text(HEADER.format(units="mm") + TRC_OK + "3\t0.033333\t1\t2\t3\t4\t5\t6\n")
     with pytest.warns(UserWarning, match=r"NumFrames declares 2 frames, the file has 3 rows"):
         assert read_trc(p).n_frames == 3
 
@@ -130,7 +130,7 @@ def test_trc_more_rows_than_numframes_warns(tmp_path):
 def _expected_ok(take):
     np.testing.assert_array_equal(take.positions.reshape(2, 6), [[1, 2, 3, 4, 5, 6], [7, 8, 9, 10, 11, 12]])
     assert take.names == ("A", "B") and take.rate == 60.0 and take.units == "mm"
-    np.testing.assert_allclose(take.times, [0, 0.1])
+    np.testing.assert_allclose(take.times, [0, 1 / 60], atol=1e-6)
 
 
 def test_trc_tab_padded_header_values(tmp_path):

@@ -247,8 +247,10 @@ def load_character(path: str | os.PathLike, *, bank: Bank | None = None,
     path = Path(path)
     data = read_toml(path)
     if marker_map is not None:
+        from ..formats._paths import kind
+
         m = Path(marker_map)
-        if not m.is_file():
+        if kind(m, "marker map") != "file":
             raise FacebankError(f"{m}: no such map file")
         data = {**data, "map": str(m.resolve())}
     return parse_character(data, source=str(path), base=path.parent, bank=bank, path=path)

@@ -257,9 +257,16 @@ class Ctx:
             self.fail(where, f'unknown {what} "{name}"{did_you_mean(name, pool)}')
         return name
 
-    def path(self, p: str) -> Path:
+    def path(self, p: str, where: str) -> Path:
+        """``p`` resolved against the file's folder; one too long for the system is refused here."""
+        from ..formats._paths import too_long
+
         q = Path(os.path.expanduser(p))
-        return q if q.is_absolute() else self.base / q
+        q = q if q.is_absolute() else self.base / q
+        why = too_long(q)
+        if why:
+            self.fail(where, f"{p[:60]}...: {why}")
+        return q
 
 
 def load_source(src: BankSource, units: str, where: str, ctx: Ctx | None = None) -> Bank:
@@ -297,7 +304,7 @@ def _bank_source(t: Mapping, where: str, ctx: Ctx) -> BankSource:
         mesh = [mesh]
     if not isinstance(mesh, list) or not all(isinstance(m, (str, int)) and not isinstance(m, bool) for m in mesh):
         ctx.fail(f"{where}.mesh", f"expected a mesh name or index, or a list of them, got {mesh!r}")
-    return BankSource(path=ctx.path(ctx.str_(t["source"], f"{where}.source")),
+    return BankSource(path=ctx.path(ctx.str_(t["source"], f"{where}.source"), f"{where}.source"),
                       neutral=ctx.str_(t.get("neutral", "neutral"), f"{where}.neutral"), mesh=tuple(mesh))
 
 
@@ -307,7 +314,7 @@ def _map(data: Mapping, ctx: Ctx) -> MarkerMap:
     if "map" in data and "markers" in data:
         ctx.fail("map", "give either map = FILE or inline [markers.NAME] tables, not both")
     if "map" in data:
-        mpath = ctx.path(ctx.str_(data["map"], "map"))
+        mpath = ctx.path(ctx.str_(data["map"], "map"), "map")
         if not mpath.is_file():
             ctx.fail("map", f"{mpath} does not exist")
         mmap = read_map(mpath)
@@ -582,7 +589,7 @@ def _subbanks(t: Any, markers: Sequence[str], solve_names: Sequence[str], bank: 
         if "paint" in rt:
             if any(k in rt for k in ("vertices", "ranges", "spheres")):
                 ctx.fail(f"{w}.paint", "give painted weights or a vertex selection, not both")
-            paint = _read_paint(ctx.path(ctx.str_(rt["paint"], f"{w}.paint")), v_count, ctx, f"{w}.paint")
+            paint = _read_paint(ctx.path(ctx.str_(rt["paint"], f"{w}.paint"), f"{w}.paint"), v_count, ctx, f"{w}.paint")
         else:
             core += ctx.ints(rt.get("vertices", []), f"{w}.vertices", v_count).tolist()
             core += ctx.ranges(rt.get("ranges", []), f"{w}.ranges", v_count)
@@ -639,7 +646,7 @@ def _rigid(a: Mapping, w: str, name: str, bank: Bank, ctx: Ctx):
         return RigidItem(name=name, anchors=anchors, rest=bank.neutral[vs_arr].astype(np.float64), vertices=vs_arr)
     from ..formats.obj import read_obj
 
-    mp = ctx.path(ctx.str_(a["mesh"], f"{w}.mesh"))
+    mp = ctx.path(ctx.str_(a["mesh"], f"{w}.mesh"), f"{w}.mesh")
     if not mp.is_file():
         ctx.fail(f"{w}.mesh", f"{mp} does not exist")
     mesh = read_obj(mp)

@@ -1,9 +1,24 @@
-"""Text decoding shared by the text readers (TRC, CSV takes)."""
+"""What the text readers (TRC, CSV takes, weights CSV) share: decoding, and the checks of a table's rows
+against each other: a last line cut off while writing, the frame column, a declared rate against the
+times."""
 
 from __future__ import annotations
 
+import re
 import warnings
 from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import FacebankError
+
+#: a declared rate and the Time column's agree to within this share (printed times round the step)
+RATE_TOLERANCE = 0.01
+#: frame rates (Hz) taken as real
+RATE_MIN, RATE_MAX = 0.01, 1e6
+
+_DIGITS = re.compile(r"^[+-]?(\d*)(?:\.(\d*))?(?:[eE][+-]?\d+)?$")
 
 
 def decode_text(raw: bytes, path: Path) -> str:
@@ -12,5 +27,95 @@ def decode_text(raw: bytes, path: Path) -> str:
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        warnings.warn(f"{path}: byte {exc.start} is not UTF-8; the file is read as Latin-1", stacklevel=4)
+        warnings.warn(f"{path}: byte {exc.start} is not UTF-8; the file is read as Latin-1", stacklevel=3)
         return raw.decode("latin-1")
+
+
+def _shape(cell: str) -> tuple[int, int] | None:
+    """(significant digits, digits after the point) of a number as written, None for anything else."""
+    m = _DIGITS.match(cell.strip())
+    if m is None or not (m.group(1) or m.group(2)):
+        return None
+    whole, frac = m.group(1) or "", m.group(2) or ""
+    return len((whole + frac).lstrip("0")) or 1, len(frac)
+
+
+def cut_reason(raw: bytes, last: Sequence[str], others: Sequence[Sequence[str]]) -> str | None:
+    """Why the last data row looks cut off by a write that stopped, or None.
+
+    Only a file that does not end with a line end is suspect (every writer ends its rows with one). Its
+    last row is cut when it has fewer cells than the rows before it, or ends in an empty cell (a write
+    stopped after a separator), or its last number has fewer digits (significant, or after the point) than
+    that column has in every other row. With no other row there is nothing to compare: it is read."""
+    if not raw or raw.endswith((b"\n", b"\r")) or not others:
+        return None
+    width = max(len(r) for r in others)
+    if len(last) < width:
+        return f"it has {len(last)} of the {width} columns of the rows before it"
+    j = len(last) - 1
+    cell = last[j].strip()
+    if not cell:
+        return "it ends in an empty cell"
+    got = _shape(cell)
+    seen = [s for s in (_shape(r[j]) for r in others if len(r) > j and r[j].strip()) if s is not None]
+    if got is None or not seen:
+        return None
+    sig, dec = min(s[0] for s in seen), min(s[1] for s in seen)
+    if got[1] < dec:
+        return f"its last number {cell!r} has {got[1]} digits after the point, that column's other rows {dec}"
+    if got[0] < sig:
+        return f"its last number {cell!r} has {got[0]} significant digits, that column's other rows {sig}"
+    return None
+
+
+def warn_cut(path: Path, lineno: int, reason: str) -> None:
+    warnings.warn(f"{path}: line {lineno} (the last) is cut off: the file ends without a line end and "
+                  f"{reason}; the line is dropped", stacklevel=3)
+
+
+def check_frames(path: Path, cells: Sequence[str], linenos: Sequence[int], column: str = "frame") -> np.ndarray:
+    """The frame column (T,) as whole numbers, each above the one before; a jump (rows missing between
+    two frames) is a warning. Raises FacebankError naming the line for anything else."""
+    frames = np.empty(len(cells), np.int64)
+    for i, (c, lineno) in enumerate(zip(cells, linenos)):
+        c = c.strip()
+        try:
+            v = float(c)
+        except ValueError:
+            v = np.nan
+        if not (np.isfinite(v) and v == int(v) and abs(v) < 2 ** 53):
+            raise FacebankError(f"{path}: line {lineno}, column {column!r}: {c!r}, expected a whole frame number")
+        frames[i] = int(v)
+        if i and frames[i] <= frames[i - 1]:
+            raise FacebankError(f"{path}: line {lineno}, column {column!r}: frame {frames[i]} does not follow "
+                                f"frame {frames[i - 1]}, expected increasing frame numbers")
+    step = np.diff(frames)
+    jumps = np.nonzero(step > 1)[0]
+    if len(jumps):
+        i = int(jumps[0])
+        warnings.warn(f"{path}: column {column!r}: the frame numbers skip {int((step[jumps] - 1).sum())} "
+                      f"frame(s) in {len(jumps)} place(s) (first: line {linenos[i + 1]}, frame {frames[i + 1]} "
+                      f"after frame {frames[i]}): rows missing?", stacklevel=3)
+    return frames
+
+
+def rate_of_times(path: Path, field: str, declared: float, times: np.ndarray, frames: np.ndarray | None = None) -> float:
+    """The frame rate: ``declared`` when the Time column steps at it (within ``RATE_TOLERANCE``), else the
+    Time column's own rate (its median step per frame number), with a warning naming ``field``."""
+    if len(times) < 2:
+        return declared
+    step = np.diff(times)
+    if frames is not None:
+        step = step / np.diff(frames)
+    dt = float(np.median(step))
+    measured = 1.0 / dt
+    if abs(measured - declared) <= RATE_TOLERANCE * declared:
+        return declared
+    if not RATE_MIN <= measured <= RATE_MAX:
+        raise FacebankError(f"{path}: {field} declares {declared:g} Hz, the Time column steps at {measured:.6g} Hz "
+                            f"(median step {dt:.6g} s), expected a frame rate between {RATE_MIN:g} and "
+                            f"{RATE_MAX:g} Hz")
+    warnings.warn(f"{path}: {field} declares {declared:g} Hz, the Time column steps at {measured:.6g} Hz "
+                  f"(median step {dt:.6g} s); the take is read at the Time column's {measured:.6g} Hz",
+                  stacklevel=3)
+    return measured

@@ -311,20 +311,23 @@ def _frame_count(r: _Reader, data_off: int, frame_bytes: int, read_bytes) -> int
     if n_long is None and lf is not None and lf > 0:
         n_long, field_name = int(lf), "POINT:LONG_FRAMES"
 
-    def _truncated(n_decl: int) -> FacebankError:
-        return FacebankError(f"{r.src}: {field_name}: declares {n_decl} frames of {frame_bytes} bytes, "
-                             f"the file holds only {n_file} complete frames (truncated?)")
+    def _short(n_decl: int) -> int:
+        """The frames present when fewer than declared: all but an incomplete last one (the ``c3d``
+        package reads such a file so), with a warning; any more missing is a truncated file."""
+        if n_file == n_decl - 1 and tail_partial:
+            warnings.warn(f"{r.src}: {field_name}: declares {n_decl} frames of {frame_bytes} bytes, the last "
+                          f"one is incomplete ({tail_partial} bytes); the {n_file} complete frames are read",
+                          stacklevel=4)
+            return n_file
+        raise FacebankError(f"{r.src}: {field_name}: declares {n_decl} frames of {frame_bytes} bytes, "
+                            f"the file holds only {n_file} complete frames (truncated?)")
 
     if n_long is not None and n_long >= n16:
-        if n_file < n_long:
-            raise _truncated(n_long)
-        return n_long
+        return n_long if n_file >= n_long else _short(n_long)
 
     saturated = n16 == _U16_MAX
     if n_file <= n16:
-        if n_file < n16:
-            raise _truncated(n16)
-        return n16
+        return n16 if n_file == n16 else _short(n16)
     # The file holds more frames than the 16-bit count says. Trailing zero bytes inside the last
     # 512 bytes are block padding, not frames (ezc3d pads a whole block even when aligned).
     pad_frames = 0
@@ -352,11 +355,26 @@ def _frame_count(r: _Reader, data_off: int, frame_bytes: int, read_bytes) -> int
     return n16
 
 
+def _header_frames(r: _Reader) -> int:
+    """The frame count of header words 4 (first frame) and 5 (last frame), modulo 2**16."""
+    first, last = r.header_u16(4), r.header_u16(5)
+    return (last - first + 1) % 65536 if first else last
+
+
+def _check_header_frames(r: _Reader, t: int) -> None:
+    """Header words 4-5 against the T frames read (from POINT:FRAMES and the data): a warning where they
+    disagree, as the 16-bit words may only differ by wrapping or saturating past 65535 frames."""
+    n = _header_frames(r)
+    if n == t % 65536 or (t >= _U16_MAX and n in (_U16_MAX, 0)):
+        return
+    warnings.warn(f"{r.src}: header words 4-5 (first frame {r.header_u16(4)}, last frame {r.header_u16(5)}) "
+                  f"declare {n} frames, POINT:FRAMES and the data hold {t}; the {t} frames are read",
+                  stacklevel=3)
+
+
 def _declared_frames(r: _Reader) -> int:
     """The frame count of POINT:FRAMES (16 bits, or a float count), else header words 4-5."""
-    first = r.header_u16(4)
-    last = r.header_u16(5)
-    n_header = (last - first + 1) % 65536 if first else last
+    n_header = _header_frames(r)
     if r.get("POINT", "FRAMES") is None:
         return int(n_header)
     n = r.count("POINT", "FRAMES")
@@ -374,6 +392,9 @@ def _rate(r: _Reader) -> float:
     sane = lambda x: x is not None and np.isfinite(x) and _RATE_MIN <= x <= _RATE_MAX  # noqa: E731
     param = r.scalar("POINT", "RATE") if r.get("POINT", "RATE") is not None else None
     if sane(param):
+        if sane(header) and abs(header - param) > 1e-4 * param:  # type: ignore[operator]
+            warnings.warn(f"{r.src}: POINT:RATE is {param:g} Hz, header word 11 {header:g} Hz; the take is "
+                          f"read at POINT:RATE's {param:g} Hz", stacklevel=3)
         return float(param)  # type: ignore[arg-type]
     if sane(header):
         if param is not None and param != 0:
@@ -441,6 +462,30 @@ def _layout(r: _Reader, rate: float, data_off: int, word: int) -> tuple[int, int
     return k, aw
 
 
+#: units spelt out; a writer that stores POINT:UNITS in 4 characters leaves the first four ("mete")
+_UNIT_WORDS = {"millimeters": "mm", "millimetres": "mm", "centimeters": "cm", "centimetres": "cm",
+               "decimeters": "dm", "decimetres": "dm", "meters": "m", "metres": "m", "inches": "in",
+               "feet": "ft"}
+
+
+def _units(r: _Reader, spelling: str) -> str:
+    """POINT:UNITS as one of ``UNITS``: a unit symbol, a unit spelt out, or its first 4 or more letters
+    (read as ezc3d and the ``c3d`` package keep them) with a warning."""
+    if spelling in UNITS:
+        return spelling
+    low = spelling.lower()
+    if low in UNITS or low in _UNIT_WORDS:
+        return _UNIT_WORDS.get(low, low)
+    cut = {u for word, u in _UNIT_WORDS.items() if len(low) >= 4 and word.startswith(low)}
+    if len(cut) == 1:
+        unit = cut.pop()
+        warnings.warn(f"{r.src}: POINT:UNITS is {spelling!r}, read as {unit!r} (the start of a unit's name)",
+                      stacklevel=3)
+        return unit
+    raise FacebankError(f"{r.src}: POINT:UNITS: unknown units {spelling!r}, expected one of {', '.join(UNITS)} "
+                        "or a unit's name")
+
+
 def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
     """Read the 3D points of a C3D file.
 
@@ -490,10 +535,7 @@ def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
         raise FacebankError(f"{src}: POINT:USED: the file has no 3D points, expected at least 1 marker")
 
     unit_s = r.strings("POINT", "UNITS")
-    file_units = (unit_s[0].strip() if unit_s and unit_s[0].strip() else "mm")
-    if file_units not in UNITS:
-        raise FacebankError(f"{src}: POINT:UNITS: unknown units {file_units!r}, "
-                            f"expected one of {', '.join(UNITS)}")
+    file_units = _units(r, unit_s[0].strip() if unit_s and unit_s[0].strip() else "mm")
 
     names = _labels(r, k)
     frame_words = 4 * k + analog_words
@@ -507,6 +549,7 @@ def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
     t = _frame_count(r, data_off, frame_bytes, read_bytes)
     if t == 0:
         raise FacebankError(f"{src}: POINT:FRAMES: the file has no frames, expected at least 1")
+    _check_header_frames(r, t)
 
     with open(path, "rb") as fh:
         fh.seek(data_off)

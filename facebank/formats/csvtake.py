@@ -21,12 +21,11 @@ import numpy as np
 
 from ..errors import FacebankError
 from ..take import UNITS, Take
-from ._text import decode_text
+from ._text import RATE_MAX as _RATE_MAX, RATE_MIN as _RATE_MIN, check_frames, cut_reason, decode_text, rate_of_times, warn_cut
 
 __all__ = ["read_csv_take", "write_csv_take"]
 
 _UNITS_LINE = re.compile(r"^#.*?units\s*=\s*(\w+)(?:.*?rate\s*=\s*(\S+))?")
-_RATE_MIN, _RATE_MAX = 0.01, 1e6
 
 
 def _rate_value(text: str, path: Path) -> float:
@@ -91,9 +90,15 @@ def read_csv_take(path: str | os.PathLike, *, units: str | None = None, rate: fl
         dup = next(n for n in names if names.count(n) > 1)
         raise FacebankError(f"{path}: header: marker {dup!r} appears twice, expected unique names")
     ncol = len(header)
-    data = np.empty((len(rows) - 1, ncol - 1))
-    for r, row in enumerate(rows[1:]):
-        lineno = r + 2 + skipped
+    body = [(r + 2 + skipped, row) for r, row in enumerate(rows[1:])]
+    cut = cut_reason(raw, body[-1][1], [row for _, row in body[-6:-1]])
+    if cut:
+        warn_cut(path, body[-1][0], cut)
+        body.pop()
+        if not body:
+            raise FacebankError(f"{path}: no frames after the header (the only row is cut off)")
+    data = np.empty((len(body), ncol - 1))
+    for r, (lineno, row) in enumerate(body):
         if len(row) != ncol:
             raise FacebankError(f"{path}: line {lineno} has {len(row)} columns, the header has {ncol}")
         for j, cell in enumerate(row[1:]):
@@ -105,13 +110,14 @@ def read_csv_take(path: str | os.PathLike, *, units: str | None = None, rate: fl
             if np.isinf(data[r, j]) or (j == 0 and np.isnan(data[r, j])):
                 raise FacebankError(f"{path}: line {lineno}, column {header[j + 1]!r}: {c!r}, expected a "
                                     f"finite number{'' if j == 0 else ' or an empty cell (a gap)'}")
+    frames = check_frames(path, [row[0] for _, row in body], [n for n, _ in body])
     times = data[:, 0]
     if len(times) > 1 and not (np.diff(times) > 0).all():
         i = int(np.argmax(~(np.diff(times) > 0))) + 1
-        raise FacebankError(f"{path}: line {i + 2 + skipped}, column 'time': {times[i]:g} s does not follow "
+        raise FacebankError(f"{path}: line {body[i][0]}, column 'time': {times[i]:g} s does not follow "
                             f"{times[i - 1]:g} s, expected increasing times")
-    if rate is None:
-        rate = meta_rate
+    if rate is None and meta_rate is not None:
+        rate = rate_of_times(path, "line 1: rate=", meta_rate, times, frames)
     if rate is None:
         dt = np.diff(times)
         if len(dt) == 0:

@@ -90,6 +90,10 @@ class Recording:
     damage : tuple of (offset, bytes, frames), one per skipped stretch
         Corrupt chunks skipped before the last good one: where, how many bytes, and how many frames they
         held (counted from the chunk's own header when it is legible, else estimated from its size).
+    gaps : tuple of (index, frames), one per jump in the frame numbers that no skipped chunk accounts for
+        The frame numbers skip ``frames`` numbers before ``frames[index]``: a whole frames chunk gone (its
+        header and CRC with it, so nothing is left to skip), or frames the sender numbered that were
+        never recorded.
     """
 
     path: Path
@@ -105,11 +109,13 @@ class Recording:
     end: dict | None = None
     torn_bytes: int = 0
     damage: tuple = ()
+    gaps: tuple = ()
 
     @property
     def frames_lost(self) -> int:
-        """Frames in the corrupt chunks that were skipped (0 for an undamaged file)."""
-        return int(sum(d[2] for d in self.damage))
+        """Frames in the corrupt chunks that were skipped and frame numbers skipped besides (``gaps``);
+        0 for an undamaged file of consecutive frames."""
+        return int(sum(d[2] for d in self.damage) + sum(g[1] for g in self.gaps))
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -490,6 +496,7 @@ def read_recording(path: str | os.PathLike) -> Recording:
     frame_bytes = 8 + 8 + 8 + 4 * k * d + 4 * n + 64
     blocks, audio, meta, end = [], [], [], None
     damage: list[tuple[int, int, int]] = []
+    skipped_before: list[int] = []  # per block, the frames of the damaged chunks skipped since the last block
     bad_audio = 0
 
     def lost_frames(at: int, upto: int) -> int:
@@ -517,6 +524,7 @@ def read_recording(path: str | os.PathLike) -> Recording:
             if chunk is None:
                 damage.append((pos, stop - pos, lost_frames(pos, stop)))
             else:
+                skipped_before.append(sum(x[2] for x in damage) - sum(skipped_before))
                 blocks.append(chunk)
         elif tag == b"AUDI":
             block = _audio_chunk(payload)
@@ -547,6 +555,14 @@ def read_recording(path: str | os.PathLike) -> Recording:
                       stacklevel=2)
     cat = (lambda key, shape, dt: np.concatenate([b[key] for b in blocks]) if blocks
            else np.zeros((0,) + shape, dt))
+    frames = cat("frame", (), np.int64)
+    gaps = _gaps(frames, [len(b["frame"]) for b in blocks], skipped_before)
+    if gaps:
+        first = gaps[0][0]
+        warnings.warn(f"{path}: the frame numbers skip {sum(g[1] for g in gaps)} frame(s) in {len(gaps)} place(s) "
+                      f"that no damaged chunk accounts for (first: frame {frames[first]} after frame "
+                      f"{frames[first - 1]}): frames lost (a frames chunk missing, or frames the sender numbered "
+                      "that were not recorded)", stacklevel=2)
     times = cat("time", (), np.float64)
     head = cat("head", (16,), np.float32).astype(np.float64).reshape(-1, 4, 4)
     has_head = np.isfinite(head).all(axis=(1, 2))
@@ -555,10 +571,25 @@ def read_recording(path: str | os.PathLike) -> Recording:
     else:
         head = None
     span = float(np.nanmax(times)) if len(times) and np.isfinite(times).any() else None
-    return Recording(path=path, header=header, frames=cat("frame", (), np.int64), times=times,
+    return Recording(path=path, header=header, frames=frames, times=times,
                      sender_times=cat("sender", (), np.float64), markers=cat("markers", (k, d), np.float32),
                      weights=cat("weights", (n,), np.float32), head_pose=head, audio=_join_audio(audio, span),
-                     meta=meta, end=end, torn_bytes=torn, damage=tuple(damage))
+                     meta=meta, end=end, torn_bytes=torn, damage=tuple(damage), gaps=gaps)
+
+
+def _gaps(frames: np.ndarray, sizes: list[int], skipped: list[int]) -> tuple:
+    """Jumps in the frame numbers (index, numbers skipped), less what the damaged chunks skipped just before
+    each block held. A number that goes back (a sender that restarted) is no gap."""
+    jump = np.diff(frames) - 1
+    out = []
+    starts = set(np.cumsum(sizes)[:-1].tolist()) if sizes else set()
+    budget = dict(zip(np.cumsum([0] + sizes[:-1]).tolist(), skipped))
+    for i in np.nonzero(jump > 0)[0]:
+        at = int(i) + 1
+        missing = int(jump[i]) - (budget.get(at, 0) if at in starts else 0)
+        if missing > 0:
+            out.append((at, missing))
+    return tuple(out)
 
 
 def _frames_chunk(p: bytes, k: int, d: int, n: int) -> dict | None:

@@ -31,7 +31,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..binding import MarkerEntry, MarkerMap
+from ..binding import MarkerEntry, MarkerMap, check_barycentric
 from ..errors import FacebankError
 from ..take import UNITS
 
@@ -113,14 +113,23 @@ def parse_map(data: Mapping[str, Any], *, source: str = "<map>", base: str = "ma
             if isinstance(f, bool) or not isinstance(f, int):
                 raise FacebankError(f"{where}: face must be an integer index, got {f!r}")
             face = f
+        for what, idx in (("vertex", [vertex]), ("triangle", triangle or ()), ("face", [face])):
+            if any(i is not None and i < 0 for i in idx):
+                raise FacebankError(f"{where}: {what} {idx if what == 'triangle' else idx[0]}: expected "
+                                    "indices >= 0")
         if "barycentric" in spec:
             if vertex is not None:
                 raise FacebankError(f"{where}: barycentric goes with triangle or face, not vertex")
             bary = _vec(spec["barycentric"], 3, where, "barycentric")
+            check_barycentric(bary, where)
         elif triangle is not None:
             raise FacebankError(f"{where}: triangle needs barycentric = [u, v, w]")
         weight = _num(spec.get("weight", 1.0), where, "weight")
+        if not (np.isfinite(weight) and weight >= 0):
+            raise FacebankError(f"{where}: weight must be a finite number >= 0, got {weight}")
         gain = _vec(spec.get("gain", [1.0, 1.0, 1.0]), 3, where, "gain")
+        if not np.isfinite(gain).all():
+            raise FacebankError(f"{where}: gain must be 3 finite numbers, got {list(gain)}")
         minus = None
         if "minus" in spec:
             mv = spec["minus"]

@@ -208,7 +208,12 @@ def default_cache_dir() -> Path:
 def _bank_files(folder: Path, neutral: str) -> tuple[Path, list[Path]]:
     if not folder.is_dir():
         raise FacebankError(f"{folder}: not a folder of OBJ files")
-    objs = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".obj" and p.is_file())
+    named = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".obj")
+    odd = next((p for p in named if not p.is_file()), None)
+    if odd is not None:  # skipped, the bank would silently lack that expression
+        raise FacebankError(f"{odd}: named like an expression but {'a folder' if odd.is_dir() else 'not a file'}, "
+                            f"expected an OBJ file (rename or move it out of {folder})")
+    objs = named
     if not objs:
         raise FacebankError(f"{folder}: no .obj files found")
     neutral_path = next((p for p in objs if p.stem == neutral), None)

@@ -22,27 +22,36 @@ import numpy as np
 
 from ..errors import FacebankError
 from ..take import UNITS, Take
-from ._text import decode_text
+from ._text import RATE_MAX as _RATE_MAX, RATE_MIN as _RATE_MIN, check_frames, cut_reason, decode_text, rate_of_times, warn_cut
 
 __all__ = ["read_trc", "write_trc"]
 
 _UNIT_ALIASES = {"millimeters": "mm", "millimetres": "mm", "centimeters": "cm", "centimetres": "cm",
                  "meters": "m", "metres": "m", "inches": "in", "feet": "ft"}
-_RATE_MIN, _RATE_MAX = 0.01, 1e6
 
 
-def _cells(line: str) -> list[str]:
-    """Header cells split on tabs or commas (on spaces when there are neither), padding dropped."""
+def _split(line: str) -> list[str]:
+    """Header cells split on tabs or commas (on spaces when there are neither), stripped, empty ones kept."""
     parts = re.split(r"[\t,]", line) if re.search(r"[\t,]", line) else line.split()
-    return [c.strip() for c in parts if c.strip()]
+    return [c.strip() for c in parts]
 
 
 def _header(path: Path, keys_line: str, vals_line: str) -> dict[str, str]:
-    """Header keys (line 2) -> values (line 3)."""
-    keys, vals = _cells(keys_line), _cells(vals_line)
-    if len(keys) != len(vals):
-        raise FacebankError(f"{path}: header line 2 has {len(keys)} keys, line 3 has {len(vals)} values, "
-                            "expected one value a key")
+    """Header keys (line 2) -> values (line 3).
+
+    Cells are matched by position, so that an empty value stays that key's (empty) value; only when the
+    two lines have other numbers of cells are the empty cells taken as padding (files that pad the
+    values with extra tabs) and the non-empty ones matched in order."""
+    keys, vals = _split(keys_line), _split(vals_line)
+    while keys and not keys[-1]:
+        keys.pop()
+    while vals and not vals[-1]:
+        vals.pop()
+    if len(keys) != len(vals) or not all(keys):
+        keys, vals = [k for k in keys if k], [v for v in vals if v]
+        if len(keys) != len(vals):
+            raise FacebankError(f"{path}: header line 2 has {len(keys)} keys, line 3 has {len(vals)} values, "
+                                "expected one value a key")
     return dict(zip(keys, vals))
 
 
@@ -64,6 +73,8 @@ def read_trc(path: str | os.PathLike) -> Take:
     for key in ("DataRate", "NumMarkers", "Units"):
         if key not in header:
             raise FacebankError(f"{path}: header line 2 lacks {key}")
+        if not header[key]:
+            raise FacebankError(f"{path}: header {key} is empty (line 3, below {key}), expected a value")
     try:
         rate = float(header["DataRate"])
         n_markers = int(header["NumMarkers"])
@@ -96,13 +107,17 @@ def read_trc(path: str | os.PathLike) -> Take:
         dup = next(n for n in names if names.count(n) > 1)
         raise FacebankError(f"{path}: line 4: marker name {dup!r} appears twice, expected unique names")
     ncol = 2 + 3 * n_markers
+    data_lines = [(i + 1, (lines[i].split(delim) if delim else lines[i].split()))
+                  for i in range(5, len(lines)) if lines[i].strip()]
+    if data_lines:
+        cut = cut_reason(raw, data_lines[-1][1], [c for _, c in data_lines[-6:-1]])
+        if cut:
+            warn_cut(path, data_lines[-1][0], cut)
+            data_lines.pop()
     rows: list[list[float]] = []
     short: list[int] = []
-    for lineno in range(5, len(lines)):
-        line = lines[lineno]
-        if not line.strip():
-            continue
-        cells = line.split(delim) if delim else line.split()
+    for lineno, cells in data_lines:
+        lineno -= 1
         if len(cells) > ncol and any(c.strip() for c in cells[ncol:]):
             raise FacebankError(f"{path}: line {lineno + 1} has {(len(cells) - 2) / 3:.4g} markers' columns, "
                                 f"the header declares {n_markers}")
@@ -133,10 +148,11 @@ def read_trc(path: str | os.PathLike) -> Take:
     if short:
         warnings.warn(f"{path}: {len(short)} row(s) stop before the last marker (first: line {short[0]}); "
                       "the missing markers read as gaps", stacklevel=2)
+    frames = check_frames(path, [c[0] for _, c in data_lines], [n for n, _ in data_lines], "Frame#")
     data = np.asarray(rows, dtype=np.float64)
     times = data[:, 0]
     if np.isnan(times).all():
-        times = np.arange(len(rows)) / rate
+        times = (frames - frames[0]) / rate
     elif not np.isfinite(times).all():
         i = int(np.argmax(~np.isfinite(times)))
         raise FacebankError(f"{path}: row {i + 1} (Time): {times[i]}, expected a finite time")
@@ -144,6 +160,8 @@ def read_trc(path: str | os.PathLike) -> Take:
         i = int(np.argmax(~(np.diff(times) > 0))) + 1
         raise FacebankError(f"{path}: row {i + 1} (Time): {times[i]:g} s does not follow {times[i - 1]:g} s, "
                             "expected increasing times")
+    else:
+        rate = rate_of_times(path, "header DataRate", rate, times, frames)
     pos = data[:, 1:].reshape(len(rows), n_markers, 3)
     if np.isinf(pos).any():
         f, m = (int(x[0]) for x in np.nonzero(np.isinf(pos).any(axis=2)))

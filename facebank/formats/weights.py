@@ -21,6 +21,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import FacebankError
+from ._text import check_frames, cut_reason, warn_cut
 
 __all__ = ["write_weights_csv", "read_weights_csv", "write_weights_json", "read_weights_json",
            "read_weights", "arkit_weights"]
@@ -55,18 +56,22 @@ def write_weights_csv(path: str | os.PathLike, names: Sequence[str], times: np.n
 def read_weights_csv(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
     """Read a weights CSV: returns (names, times (T,), weights (T, N))."""
     path = Path(path)
-    lines = _text(path).splitlines()
+    raw = _raw(path)
+    lines = _decode(path, raw).splitlines()
     if not lines:
         raise FacebankError(f"{path}: empty file, expected a 'frame,time,<names>' header")
     header = lines[0].split(",")
     if header[:2] != ["frame", "time"] or len(header) < 3:
         raise FacebankError(f"{path}: header must be 'frame,time,<expression names>', got {lines[0][:60]!r}")
     names = tuple(h.strip() for h in header[2:])
+    body = [(i, line.split(",")) for i, line in enumerate(lines[1:], start=2) if line.strip()]
+    if body:
+        cut = cut_reason(raw, body[-1][1], [c for _, c in body[-6:-1]])
+        if cut:
+            warn_cut(path, body[-1][0], cut)
+            body.pop()
     rows = []
-    for i, line in enumerate(lines[1:], start=2):
-        if not line.strip():
-            continue
-        cells = line.split(",")
+    for i, cells in body:
         if len(cells) != len(header):
             raise FacebankError(f"{path}: line {i} has {len(cells)} columns, the header has {len(header)}")
         try:
@@ -77,6 +82,7 @@ def read_weights_csv(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarr
                                 "not a number") from None
     if not rows:
         raise FacebankError(f"{path}: no frames after the header")
+    check_frames(path, [c[0] for _, c in body], [i for i, _ in body])
     data = np.asarray(rows)
     _check_values(path, names, data[:, 0], data[:, 1:])
     return names, data[:, 0], data[:, 1:]
@@ -90,11 +96,14 @@ def _is_number(c: str) -> bool:
     return True
 
 
-def _text(path: Path) -> str:
+def _raw(path: Path) -> bytes:
     try:
-        raw = path.read_bytes()
+        return path.read_bytes()
     except OSError as exc:
         raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+
+
+def _decode(path: Path, raw: bytes) -> str:
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -151,7 +160,7 @@ def read_weights_json(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndar
 
     path = Path(path)
     try:
-        doc = json.loads(_text(path))
+        doc = json.loads(_decode(path, _raw(path)))
     except json.JSONDecodeError as exc:
         raise FacebankError(f"{path}: not JSON (line {exc.lineno}: {exc.msg})") from None
     except RecursionError:
