@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import warnings
 
 import numpy as np
 import pytest
@@ -368,4 +369,45 @@ def test_nan_frame_count_parameter_is_a_clean_error(tmp_path):
     struct.pack_into("<f", raw, fr.offset, float("nan"))
     path.write_bytes(bytes(raw))
     with pytest.raises(FacebankError, match=r"frames\.c3d: POINT:FRAMES: nan, expected a whole number >= 0"):
+        read_c3d(path)
+
+
+def test_four_letter_unit_spelling_reads_with_a_warning(tmp_path):
+    """Two public samples store POINT:UNITS as 'mete' (4 characters); ezc3d reads them, facebank refused them."""
+    path = _ezc3d_file(tmp_path / "mete.c3d", ["a", "b"])
+    c = ezc3d.c3d(str(path))
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mete"]
+    c.write(str(path))
+    want = _ezc3d_points(path).astype(np.float32)
+    with pytest.warns(UserWarning, match=r"mete\.c3d: POINT:UNITS is 'mete', read as 'm' \(the start of a unit's name\)"):
+        got = read_c3d(path)
+    assert got.units == "m"
+    np.testing.assert_array_equal(got.positions, want)
+    for spelling, unit in (("millimeters", "mm"), ("MM", "mm"), ("cent", "cm")):
+        c["parameters"]["POINT"]["UNITS"]["value"] = [spelling]
+        c.write(str(path))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert read_c3d(path).units == unit
+        assert bool(caught) == (spelling == "cent")
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["me"]  # too short to tell metres from millimetres
+    c.write(str(path))
+    with pytest.raises(FacebankError, match=r"mete\.c3d: POINT:UNITS: unknown units 'me'"):
+        read_c3d(path)
+
+
+@pytest.mark.parametrize("keep", [1, 8, 15])
+def test_incomplete_last_frame_reads_the_complete_frames_with_a_warning(tmp_path, keep):
+    """Two public samples end partway through their last frame; the c3d package reads the complete ones."""
+    take = _random_take(t=30, k=4, gaps=False)
+    path = write_c3d(tmp_path / "tail.c3d", take)
+    raw = path.read_bytes()
+    frame = 4 * 4 * 4  # 4 points of 4 float32 words
+    path.write_bytes(raw[:_data_offset(raw) + 29 * frame + keep])
+    with pytest.warns(UserWarning, match=rf"tail\.c3d: POINT:FRAMES: declares 30 frames of 64 bytes, the last one is "
+                                         rf"incomplete \({keep} bytes\); the 29 complete frames are read"):
+        got = read_c3d(path)
+    np.testing.assert_array_equal(got.positions, take.positions[:29])
+    path.write_bytes(raw[:_data_offset(raw) + 28 * frame + keep])  # two frames short: truncated
+    with pytest.raises(FacebankError, match=r"tail\.c3d: POINT:FRAMES: declares 30 frames.*only 28 complete"):
         read_c3d(path)

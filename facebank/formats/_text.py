@@ -18,8 +18,7 @@ RATE_TOLERANCE = 0.01
 #: frame rates (Hz) taken as real
 RATE_MIN, RATE_MAX = 0.01, 1e6
 
-_DIGITS = re.compile(r"^[+-]?(\d*)(?:\.(\d*))?(?:[eE][+-]?\d+)?$")
-
+_NUMBER = re.compile(r"^[+-]?(\d*)(?:\.(\d*))?(?:[eE][+-]?(\d+))?$")
 
 def decode_text(raw: bytes, path: Path) -> str:
     """UTF-8 text; other bytes (an exporter's Latin-1 or cp1252 marker names) read as Latin-1, with a
@@ -31,22 +30,24 @@ def decode_text(raw: bytes, path: Path) -> str:
         return raw.decode("latin-1")
 
 
-def _shape(cell: str) -> tuple[int, int] | None:
-    """(significant digits, digits after the point) of a number as written, None for anything else."""
-    m = _DIGITS.match(cell.strip())
+def _shape(cell: str) -> tuple[int, int, int | None] | None:
+    """(significant digits, digits after the point, exponent digits or None) of a number as written, None
+    for anything else."""
+    m = _NUMBER.match(cell.strip())
     if m is None or not (m.group(1) or m.group(2)):
         return None
     whole, frac = m.group(1) or "", m.group(2) or ""
-    return len((whole + frac).lstrip("0")) or 1, len(frac)
+    return len((whole + frac).lstrip("0")) or 1, len(frac), None if m.group(3) is None else len(m.group(3))
 
 
 def cut_reason(raw: bytes, last: Sequence[str], others: Sequence[Sequence[str]]) -> str | None:
-    """Why the last data row looks cut off by a write that stopped, or None.
+    """Why the last data row may be cut off by a write that stopped, or None when it is whole.
 
     Only a file that does not end with a line end is suspect (every writer ends its rows with one). Its
-    last row is cut when it has fewer cells than the rows before it, or ends in an empty cell (a write
-    stopped after a separator), or its last number has fewer digits (significant, or after the point) than
-    that column has in every other row. With no other row there is nothing to compare: it is read."""
+    last row is whole when it has the columns of the rows before it and its last number as many digits
+    as that column's other rows: as many after the point when they all have the same (``%.5f``), else as
+    many significant digits as the most they have (``%.6g`` drops trailing zeros); a cut only ever
+    shortens a number. With no other row to compare, the row is read."""
     if not raw or raw.endswith((b"\n", b"\r")) or not others:
         return None
     width = max(len(r) for r in others)
@@ -59,12 +60,18 @@ def cut_reason(raw: bytes, last: Sequence[str], others: Sequence[Sequence[str]])
     got = _shape(cell)
     seen = [s for s in (_shape(r[j]) for r in others if len(r) > j and r[j].strip()) if s is not None]
     if got is None or not seen:
+        return None  # not a number: the row's own check refuses it
+    if got[2] is not None and got[2] < 2:
+        return f"its last number {cell!r} ends in a one-digit exponent"
+    decimals = {s[1] for s in seen}
+    if len(decimals) == 1 and min(decimals) > 0:
+        dec = decimals.pop()
+        if got[1] < dec:
+            return f"its last number {cell!r} has {got[1]} digits after the point, that column's other rows {dec}"
         return None
-    sig, dec = min(s[0] for s in seen), min(s[1] for s in seen)
-    if got[1] < dec:
-        return f"its last number {cell!r} has {got[1]} digits after the point, that column's other rows {dec}"
+    sig = max(s[0] for s in seen)
     if got[0] < sig:
-        return f"its last number {cell!r} has {got[0]} significant digits, that column's other rows {sig}"
+        return f"its last number {cell!r} has {got[0]} significant digits, that column's other rows up to {sig}"
     return None
 
 
@@ -111,11 +118,15 @@ def rate_of_times(path: Path, field: str, declared: float, times: np.ndarray, fr
     measured = 1.0 / dt
     if abs(measured - declared) <= RATE_TOLERANCE * declared:
         return declared
+    n = (frames[-1] - frames[0]) if frames is not None else len(times) - 1
+    span = n / float(times[-1] - times[0])  # over the whole take: finer than one printed step
+    if abs(span - measured) <= RATE_TOLERANCE * measured:
+        measured = span
     if not RATE_MIN <= measured <= RATE_MAX:
-        raise FacebankError(f"{path}: {field} declares {declared:g} Hz, the Time column steps at {measured:.6g} Hz "
+        raise FacebankError(f"{path}: {field} declares {declared:g} Hz, the Time column steps at {measured:.4g} Hz "
                             f"(median step {dt:.6g} s), expected a frame rate between {RATE_MIN:g} and "
                             f"{RATE_MAX:g} Hz")
-    warnings.warn(f"{path}: {field} declares {declared:g} Hz, the Time column steps at {measured:.6g} Hz "
-                  f"(median step {dt:.6g} s); the take is read at the Time column's {measured:.6g} Hz",
+    warnings.warn(f"{path}: {field} declares {declared:g} Hz, the Time column steps at {measured:.4g} Hz "
+                  f"(median step {dt:.6g} s); the take is read at the Time column's {measured:.4g} Hz",
                   stacklevel=3)
     return measured

@@ -361,11 +361,12 @@ def _header_frames(r: _Reader) -> int:
     return (last - first + 1) % 65536 if first else last
 
 
-def _check_header_frames(r: _Reader, t: int) -> None:
+def _check_header_frames(r: _Reader, t: int, tail: int) -> None:
     """Header words 4-5 against the T frames read (from POINT:FRAMES and the data): a warning where they
-    disagree, as the 16-bit words may only differ by wrapping or saturating past 65535 frames."""
+    disagree, as the 16-bit words may only differ by wrapping or saturating past 65535 frames, or count
+    an incomplete last frame (``tail`` bytes of data after the T frames, already warned of)."""
     n = _header_frames(r)
-    if n == t % 65536 or (t >= _U16_MAX and n in (_U16_MAX, 0)):
+    if n == t % 65536 or (t >= _U16_MAX and n in (_U16_MAX, 0)) or (tail and n == (t + 1) % 65536):
         return
     warnings.warn(f"{r.src}: header words 4-5 (first frame {r.header_u16(4)}, last frame {r.header_u16(5)}) "
                   f"declare {n} frames, POINT:FRAMES and the data hold {t}; the {t} frames are read",
@@ -549,7 +550,7 @@ def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
     t = _frame_count(r, data_off, frame_bytes, read_bytes)
     if t == 0:
         raise FacebankError(f"{src}: POINT:FRAMES: the file has no frames, expected at least 1")
-    _check_header_frames(r, t)
+    _check_header_frames(r, t, 0 < r.size - data_off - t * frame_bytes < frame_bytes)
 
     with open(path, "rb") as fh:
         fh.seek(data_off)

@@ -91,7 +91,7 @@ def read_csv_take(path: str | os.PathLike, *, units: str | None = None, rate: fl
         raise FacebankError(f"{path}: header: marker {dup!r} appears twice, expected unique names")
     ncol = len(header)
     body = [(r + 2 + skipped, row) for r, row in enumerate(rows[1:])]
-    cut = cut_reason(raw, body[-1][1], [row for _, row in body[-6:-1]])
+    cut = cut_reason(raw, body[-1][1], [row for _, row in body[-50:-1]])
     if cut:
         warn_cut(path, body[-1][0], cut)
         body.pop()

@@ -39,19 +39,18 @@ def _split(line: str) -> list[str]:
 def _header(path: Path, keys_line: str, vals_line: str) -> dict[str, str]:
     """Header keys (line 2) -> values (line 3).
 
-    Cells are matched by position, so that an empty value stays that key's (empty) value; only when the
-    two lines have other numbers of cells are the empty cells taken as padding (files that pad the
-    values with extra tabs) and the non-empty ones matched in order."""
+    Cells are matched by position when the values line has a cell for every key (and only empty ones
+    after them), so that an empty value stays that key's; otherwise the empty cells are taken as padding
+    (files that pad the values with extra tabs) and the non-empty ones matched in order."""
     keys, vals = _split(keys_line), _split(vals_line)
     while keys and not keys[-1]:
         keys.pop()
-    while vals and not vals[-1]:
-        vals.pop()
-    if len(keys) != len(vals) or not all(keys):
-        keys, vals = [k for k in keys if k], [v for v in vals if v]
-        if len(keys) != len(vals):
-            raise FacebankError(f"{path}: header line 2 has {len(keys)} keys, line 3 has {len(vals)} values, "
-                                "expected one value a key")
+    if all(keys) and len(vals) >= len(keys) and not any(vals[len(keys):]):
+        return dict(zip(keys, vals))
+    keys, vals = [k for k in keys if k], [v for v in vals if v]
+    if len(keys) != len(vals):
+        raise FacebankError(f"{path}: header line 2 has {len(keys)} keys, line 3 has {len(vals)} values, "
+                            "expected one value a key")
     return dict(zip(keys, vals))
 
 
@@ -110,7 +109,7 @@ def read_trc(path: str | os.PathLike) -> Take:
     data_lines = [(i + 1, (lines[i].split(delim) if delim else lines[i].split()))
                   for i in range(5, len(lines)) if lines[i].strip()]
     if data_lines:
-        cut = cut_reason(raw, data_lines[-1][1], [c for _, c in data_lines[-6:-1]])
+        cut = cut_reason(raw, data_lines[-1][1], [c for _, c in data_lines[-50:-1]])
         if cut:
             warn_cut(path, data_lines[-1][0], cut)
             data_lines.pop()

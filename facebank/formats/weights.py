@@ -66,7 +66,7 @@ def read_weights_csv(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarr
     names = tuple(h.strip() for h in header[2:])
     body = [(i, line.split(",")) for i, line in enumerate(lines[1:], start=2) if line.strip()]
     if body:
-        cut = cut_reason(raw, body[-1][1], [c for _, c in body[-6:-1]])
+        cut = cut_reason(raw, body[-1][1], [c for _, c in body[-50:-1]])
         if cut:
             warn_cut(path, body[-1][0], cut)
             body.pop()
