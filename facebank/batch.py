@@ -165,7 +165,7 @@ def _opt_path(v, where):
 
 #: per-take options in file form (the CLI's flag names): name -> parser of a TOML or CSV value
 OPTIONS: dict[str, Callable[[Any, str], Any]] = {
-    "neutral_frame": _as_int,
+    "neutral_frame": lambda v, w: _index(_as_int(v, w), w),
     "neutral_take": _opt_path,
     "neutral_method": _opt_choice("frame", "density"),
     "stabilise": _opt_stabilise,
@@ -181,6 +181,12 @@ OPTIONS: dict[str, Callable[[Any, str], Any]] = {
     "allow_partial": _as_bool,
     "units": _opt_choice("m", "dm", "cm", "mm", "in", "ft", "px"),
 }
+
+
+def _index(x: int, where: str) -> int:
+    if x < 0:
+        raise FacebankError(f"{where}: expected a frame index >= 0, got {x}")
+    return x
 
 
 def _positive(x: float, where: str) -> float:
@@ -375,10 +381,14 @@ def read_manifest(path: str | os.PathLike) -> list[TakeInput]:
         from .formats._text import decode_text
 
         try:
-            text = decode_text(p.read_bytes(), p)
+            raw = p.read_bytes()
         except OSError as exc:
             raise FacebankError(f"{p}: cannot read ({exc.strerror})") from None
+        text = decode_text(raw, p)
         lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
+        if lines and not raw.endswith((b"\n", b"\r")):  # a cut name or path still reads as one
+            warnings.warn(f"{p}: line {lines[-1][0]} (the last) ends without a line end: cut off while writing? "
+                          "It is read as it stands", stacklevel=2)
         if not lines:
             raise FacebankError(f"{p}: empty manifest, expected a header starting with 'take'")
         rows = list(csv.reader([ln for _, ln in lines]))

@@ -216,9 +216,14 @@ def parse_stabilise(t: Any, where: str) -> tuple[str, ...]:
     unknown = [k for k in t if k != "markers"]
     if unknown:
         raise FacebankError(f"{where}.{unknown[0]}: unknown key{did_you_mean(unknown[0], ['markers'])}; expected markers")
-    m = t.get("markers", [])
+    if "markers" not in t:
+        raise FacebankError(f"{where}.markers: missing, expected a list of at least 3 rigid markers")
+    m = t["markers"]
     if not isinstance(m, list) or not all(isinstance(x, str) for x in m):
         raise FacebankError(f"{where}.markers: expected a list of marker names, got {m!r}")
+    dup = next((x for x in m if m.count(x) > 1), None)
+    if dup is not None:
+        raise FacebankError(f"{where}.markers: {dup!r} appears twice, expected each rigid marker once")
     if m and len(set(m)) < 3:
         raise FacebankError(f"{where}.markers: need at least 3 distinct rigid markers for a head pose, got {m}")
     return tuple(m)

@@ -19,11 +19,14 @@ TAKE_FORMATS = (".trc", ".c3d", ".csv", ".fbrec")
 
 def read_take(path: str | os.PathLike, **options) -> Take:
     """Read a take from a TRC, C3D, CSV or recorded-session file (chosen by extension)."""
+    from ._paths import kind
+
     path = Path(path)
     ext = path.suffix.lower()
-    if not path.exists():
+    found = kind(path, "take")
+    if found is None:
         raise FacebankError(f"{path}: no such file")
-    if not path.is_file():
+    if found != "file":
         raise FacebankError(f"{path}: not a regular file (a folder or a device), expected a take file")
     if ext == ".trc":
         from .trc import read_trc

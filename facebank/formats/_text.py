@@ -47,10 +47,10 @@ def cut_reason(raw: bytes, last: Sequence[str], others: Sequence[Sequence[str]])
     last row is whole when it has the columns of the rows before it and its last number as many digits
     as that column's other rows: as many after the point when they all have the same (``%.5f``), else as
     many significant digits as the most they have (``%.6g`` drops trailing zeros); a cut only ever
-    shortens a number. With no other row to compare, the row is read."""
-    if not raw or raw.endswith((b"\n", b"\r")) or not others:
+    shortens a number. With no other row, the row's own numbers (but the frame's) stand for the column."""
+    if not raw or raw.endswith((b"\n", b"\r")):
         return None
-    width = max(len(r) for r in others)
+    width = max((len(r) for r in others), default=len(last))
     if len(last) < width:
         return f"it has {len(last)} of the {width} columns of the rows before it"
     j = len(last) - 1
@@ -58,7 +58,8 @@ def cut_reason(raw: bytes, last: Sequence[str], others: Sequence[Sequence[str]])
     if not cell:
         return "it ends in an empty cell"
     got = _shape(cell)
-    seen = [s for s in (_shape(r[j]) for r in others if len(r) > j and r[j].strip()) if s is not None]
+    column = [r[j] for r in others if len(r) > j] if others else list(last[1:j])
+    seen = [s for s in (_shape(c) for c in column if c.strip()) if s is not None]
     if got is None or not seen:
         return None  # not a number: the row's own check refuses it
     if got[2] is not None and got[2] < 2:

@@ -563,7 +563,12 @@ def read_c3d(path: str | os.PathLike, *, units: str | None = None) -> Take:
         raise FacebankError(f"{src}: data: expected {t} frames, the file ends early")
     if r.proc == _DEC and is_float:
         raw = _dec_to_ieee(raw)
-    block = raw.reshape(t, frame_words)[:, :4 * k].reshape(t, k, 4)
+    frames = raw.reshape(t, frame_words)
+    empty = np.flatnonzero(~frames.any(axis=1))
+    if len(empty):  # every word 0, residuals too: block padding where a frame should be, not a measurement
+        warnings.warn(f"{src}: data: {len(empty)} of the {t} frames are all zero bytes (first: frame {empty[0] + 1}), "
+                      "expected points or negative residuals: data missing before the padding?", stacklevel=2)
+    block = frames[:, :4 * k].reshape(t, k, 4)
     if is_float:
         pos = block[:, :, :3].astype(np.float32)
         resid = block[:, :, 3]

@@ -345,7 +345,9 @@ class Recorder:
         with self._wlock:
             with self._lock:
                 self._swap_locked()
-                self._pending.append(_chunk(b"ENDS", json.dumps(stats or {}, default=str).encode()))
+                # the frame count lets a reader tell a frames chunk gone from a session that ended
+                ends = {**(stats or {}), _RECORDED: self.frames_appended}
+                self._pending.append(_chunk(b"ENDS", json.dumps(ends, default=str).encode()))
                 chunks, self._pending = self._pending, []
             self._f.write(b"".join(chunks))
             os.fsync(self._f.fileno())
@@ -411,6 +413,8 @@ def write_wav(path: str | os.PathLike, samples: np.ndarray, rate: int) -> Path:
 # ---------------------------------------------------------------------------------------------------
 
 _TAGS = (b"FRMS", b"AUDI", b"META", b"ENDS")
+#: the ENDS key holding the number of frames the recorder appended (not part of ``Recording.end``)
+_RECORDED = "frames_recorded"
 
 
 def _header(path: Path, js: bytes) -> dict:
@@ -563,6 +567,13 @@ def read_recording(path: str | os.PathLike) -> Recording:
                       f"that no damaged chunk accounts for (first: frame {frames[first]} after frame "
                       f"{frames[first - 1]}): frames lost (a frames chunk missing, or frames the sender numbered "
                       "that were not recorded)", stacklevel=2)
+    recorded = end.pop(_RECORDED, None) if end is not None else None
+    accounted = len(frames) + sum(x[2] for x in damage) + sum(g[1] for g in gaps)
+    if isinstance(recorded, int) and not isinstance(recorded, bool) and recorded > accounted:
+        warnings.warn(f"{path}: the closing chunk counts {recorded} frames recorded, the file holds {len(frames)}"
+                      f"{f' and reports {accounted - len(frames)} lost' if accounted > len(frames) else ''}: "
+                      f"{recorded - accounted} more frame(s) lost (a frames chunk missing)", stacklevel=2)
+        gaps += ((len(frames), recorded - accounted),)
     times = cat("time", (), np.float64)
     head = cat("head", (16,), np.float32).astype(np.float64).reshape(-1, 4, 4)
     has_head = np.isfinite(head).all(axis=(1, 2))

@@ -19,6 +19,7 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import math
 import os
 import struct
 import warnings
@@ -576,6 +577,22 @@ class _Doc:
         base = np.frombuffer(raw, np.uint8, count=need - offset, offset=start + offset)
         return np.lib.stride_tricks.as_strided(base, (count, elem), (stride, 1)).copy()
 
+    def _check_bounds(self, acc: dict, out: np.ndarray, w: str, where: str) -> None:
+        """The accessor's ``min``/``max`` (written for every POSITION) against its values: a buffer view or
+        offset moved onto other bytes reads numbers of the right kind, but not these bounds."""
+        lo, hi = acc.get("min"), acc.get("max")
+        width = out.shape[1]
+        ok = lambda b: isinstance(b, list) and len(b) == width and all(  # noqa: E731
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in b)
+        if not (ok(lo) and ok(hi)):
+            return
+        got_lo, got_hi = out.min(axis=0).astype(np.float64), out.max(axis=0).astype(np.float64)
+        tol = 1e-5 * max(1.0, float(np.abs(out).max())) + 1e-7
+        if np.abs(got_lo - lo).max() > tol or np.abs(got_hi - hi).max() > tol:
+            warnings.warn(f"{self.path}: {w} ({where}): the values span min {np.round(got_lo, 6).tolist()} max "
+                          f"{np.round(got_hi, 6).tolist()}, the accessor declares min {lo} max {hi}: its buffer "
+                          "view or offset points at other bytes?", stacklevel=5)
+
     def accessor(self, i: int, where: str, *, types: tuple[str, ...], expect_count: int | None = None,
                  need_view: bool = False) -> np.ndarray:
         """Accessor ``i`` as a (count, width) array: float32 for float or normalized data, else as stored."""
@@ -627,6 +644,7 @@ class _Doc:
             out = arr.astype(np.float32)
             if not np.isfinite(out).all():
                 raise _fail(self.path, w, f"holds non-finite values ({where})")
+            self._check_bounds(acc, out, w, where)
             return out
         if normalized:
             info = np.iinfo(dtype)
@@ -1019,8 +1037,10 @@ def read_bank_gltf(path: str | os.PathLike, *, units: str = "cm",
     Raises FacebankError naming the file and the JSON field for any damaged or unsupported file, and
     when the selection carries no morph targets (a bank needs at least one expression).
     """
+    from ._paths import kind
+
     path = Path(path)
-    if not path.exists():
+    if kind(path, "glTF file") is None:
         raise FacebankError(f"{path}: file not found")
     scale = unit_scale("m", units, where=f"{path}: units")
     doc = _Doc(path)

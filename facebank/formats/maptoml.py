@@ -25,7 +25,9 @@ Tables other than ``markers`` are kept in ``MarkerMap.extra`` for the stages tha
 from __future__ import annotations
 
 import os
+import re
 import tomllib
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -51,6 +53,11 @@ def read_toml(path: str | os.PathLike) -> dict:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise FacebankError(f"{path}: byte {exc.start} is not UTF-8, expected a UTF-8 TOML file") from None
+    last = text.rstrip(" \t").rsplit("\n", 1)[-1]
+    if text and not text.endswith(("\n", "\r")) and re.search(r"=\s*[-+]?[\d_.]+([eE][-+]?\d*)?$", last):
+        # a number is the one TOML value a cut leaves readable: 1234 -> 12, 0.03 -> 0.0
+        warnings.warn(f"{path}: the file ends without a line end, in a number ({last.strip()[:40]!r}): "
+                      "cut off while writing? It is read as it stands", stacklevel=3)
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -149,9 +149,11 @@ def _split(data: bytes) -> tuple[list[bytes], list[bytes], list[bytes]]:
     if b"\t" in data:  # keywords followed by a tab (rare): one spelling for the comparisons below
         lines = [l[:1] + b" " + l[2:] if l[1:2] == b"\t" else
                  (l[:2] + b" " + l[3:] if l[:3] == b"vt\t" else l) for l in lines]
-    v = [l[2:] for l in lines if l[:2] == b"v "]
-    f = [l[2:] for l in lines if l[:2] == b"f "]
-    vt = [l[3:] for l in lines if l[:3] == b"vt "]
+    # a keyword alone ("f" at the end of a cut file) is a record with nothing in it: kept, so that its
+    # count of numbers is checked, not skipped as an unknown line
+    v = [l[2:] for l in lines if l[:2] == b"v " or l.rstrip() == b"v"]
+    f = [l[2:] for l in lines if l[:2] == b"f " or l.rstrip() == b"f"]
+    vt = [l[3:] for l in lines if l[:3] == b"vt " or l.rstrip() == b"vt"]
     return v, f, vt
 
 
