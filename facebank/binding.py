@@ -221,11 +221,11 @@ def parse_stabilise(t: Any, where: str) -> tuple[str, ...]:
     m = t["markers"]
     if not isinstance(m, list) or not all(isinstance(x, str) for x in m):
         raise FacebankError(f"{where}.markers: expected a list of marker names, got {m!r}")
+    if m and len(set(m)) < 3:
+        raise FacebankError(f"{where}.markers: need at least 3 distinct rigid markers for a head pose, got {m}")
     dup = next((x for x in m if m.count(x) > 1), None)
     if dup is not None:
         raise FacebankError(f"{where}.markers: {dup!r} appears twice, expected each rigid marker once")
-    if m and len(set(m)) < 3:
-        raise FacebankError(f"{where}.markers: need at least 3 distinct rigid markers for a head pose, got {m}")
     return tuple(m)
 
 
