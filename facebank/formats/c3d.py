@@ -14,7 +14,11 @@ writers declare fewer blocks than they fill), duplicate labels are made unique (
 and empty labels named by their index (``point7``), with a warning; a marker that is never valid stays
 in the take as a gap, with a warning. Fields that contradict each other (POINT:USED against header word
 2, the analog words of header word 3 against ANALOG:USED and ANALOG:RATE) are resolved by the size of
-the data actually present, with a warning, or refused when no reading fits it.
+the data actually present, with a warning, or refused when no reading fits it; so are POINT:RATE against
+header word 11 (POINT:RATE is used) and header words 4-5 against POINT:FRAMES and the data. As the
+reference readers do: POINT:UNITS spelt out or cut to its first four letters (``mete``) is read, the
+latter with a warning; a last frame the data stops inside is left out, with a warning (the ``c3d``
+package reads the complete frames); frames of all zero bytes (padding where data should be) are warned.
 """
 
 from __future__ import annotations

@@ -5,8 +5,11 @@
 frame,time,Chin_x,Chin_y,Chin_z,Brow_L_x,Brow_L_y,Brow_L_z
 0,0.0,1.2,3.4,5.6,...
 ```
-The first line (a comment) declares the units and, optionally, the rate (else taken from the times).
-Columns end in ``_x``, ``_y`` (and ``_z`` for 3D). Empty or ``nan`` cells are gaps.
+The first line (a comment) declares the units and, optionally, the rate (else taken from the times; a
+declared rate the times do not step at is a warning, and the times' rate is used). Columns end in ``_x``,
+``_y`` (and ``_z`` for 3D). Empty or ``nan`` cells are gaps. The frame column holds whole numbers, each
+above the last (a jump is a warning: rows missing); a last line cut off by a write that stopped is dropped
+with a warning.
 """
 
 from __future__ import annotations

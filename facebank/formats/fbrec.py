@@ -19,14 +19,16 @@ Chunks are only appended, and the writer flushes and fsyncs at least every ``flu
 interval. The reader skips a corrupt chunk (a CRC mismatch, a length that runs off the file, a body that
 does not match its own counts) by scanning for the next good one, and reports what it lost
 (``Recording.damage``, ``frames_lost`` and a warning); an incomplete last chunk (a torn tail) is ignored and
-counted in ``torn_bytes``. Tags:
+counted in ``torn_bytes``. A whole chunk gone leaves nothing to skip: jumps in the frame numbers that no
+skipped chunk accounts for, and frames the ``ENDS`` chunk counts (``frames_recorded``) beyond those read,
+are reported as frames lost too (``Recording.gaps``, a warning). Tags:
 
 ``FRMS``  F frames: u32 F, then int64 frame (F), float64 time (F, session clock), float64 sender time
           (F), float32 markers (F, K, D), float32 weights (F, N), float32 head (F, 16) row-major 4x4
           (NaN when there was none)
 ``AUDI``  float64 start (session clock), u32 rate, u16 channels, int16 samples (S, channels)
 ``META``  JSON: events (``{"neutral": [[x, y, z], ...]}`` when the neutral face was captured, ...)
-``ENDS``  JSON: the closing statistics of a clean stop
+``ENDS``  JSON: the closing statistics of a clean stop, and ``frames_recorded`` (the frames appended)
 
 Numbers are stored float32 (markers, weights, head) and float64 (times).
 """

@@ -4,7 +4,8 @@ The reader is vectorised (line filtering in Python, number parsing in NumPy) bec
 ICT-FaceKit is 58 files and 148 MB of text; ``load_bank`` also keeps a binary cache keyed by the
 source files' names and contents (a CRC-32 of each file, ~50 ms for ICT-FaceKit: a copy that keeps the
 modification time, ``cp -p``, cannot serve old geometry), so a second load reads one ``.npz``. A cache
-that does not load back is rebuilt. ``load_bank`` also reads a ``.glb``/``.gltf``/``.vrm`` file.
+that does not load back is rebuilt. ``load_bank`` also reads a ``.glb``/``.gltf``/``.vrm`` file. Anything
+in the folder named like an expression (``x.obj``) that is not a file is refused, not skipped.
 """
 
 from __future__ import annotations

@@ -7,8 +7,11 @@ units), a line of marker names (each over three columns), a line of X1 Y1 Z1 ...
 Dialects read: header values padded with extra tabs or spaces, comma-separated files, a blank line or
 none between the axis line and the data, units spelt out (``millimeters``). Damage is refused, never
 absorbed: a row with a broken marker triple, fewer rows than ``NumFrames``, times that are not finite
-and increasing. A row that stops early by whole markers (writers that trim trailing gaps) reads those
-markers as gaps, with a warning; a marker never valid stays a gap, with a warning.
+and increasing, a frame column that is not whole numbers each above the last. A row that stops early by
+whole markers (writers that trim trailing gaps) reads those markers as gaps, with a warning; a marker
+never valid stays a gap, with a warning. Warned: a last line cut off by a write that stopped (dropped),
+frame numbers that skip rows, a ``DataRate`` the Time column does not step at (the Time column's rate is
+used). Header values are matched to their keys by position, so an empty value never shifts the others.
 """
 
 from __future__ import annotations

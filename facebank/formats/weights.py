@@ -1,5 +1,8 @@
 """Expression weights on disk: CSV ``frame,time,<expression names>``, one row a frame, and JSON.
 
+The CSV's frame column holds whole numbers, each above the last (a jump is a warning: rows missing); a
+last line cut off by a write that stopped is dropped with a warning.
+
 JSON layout (``write_weights_json``)::
 
     {"format": "facebank.weights", "version": 1,
