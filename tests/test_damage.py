@@ -376,3 +376,132 @@ def test_a_long_path_in_a_character_is_a_clean_error(tmp_path, body, field):
     p.write_text(body.format(x="x" * 300, y="/".join(["d" * 200] * 25)))
     with pytest.raises(FacebankError, match=rf"c\.toml: {field}: .*(a name in it is 30\d bytes|the path is \d+ bytes)"):
         load_character(p)
+
+
+# ---------------------------------------------------------------------------------------------------
+# found by the structure-aware fuzz loop (tests/test_fuzz_readers.py: structured)
+
+def test_c3d_frame_removed_before_the_padding_is_warned(tmp_path):
+    """A frame's bytes gone from the middle: the block padding became the last frame (all zero: points at
+    the origin with residual 0, read as measured)."""
+    pytest.importorskip("ezc3d")
+    from facebank.formats.c3d import write_c3d
+
+    take = _take(t=6)
+    p = write_c3d(tmp_path / "z.c3d", take)
+    raw = p.read_bytes()
+    at = (struct.unpack_from("<H", raw, 16)[0] - 1) * 512 + 2 * 48
+    p.write_bytes(raw[:at] + raw[at + 48:])
+    with pytest.warns(UserWarning, match=r"z\.c3d: data: 1 of the 6 frames are all zero bytes \(first: frame 6\)"):
+        _read_take(p)
+
+
+def test_fbrec_last_frames_chunk_removed_is_counted_by_the_closing_chunk(tmp_path):
+    from facebank.formats.fbrec import Recorder, read_recording
+
+    path = tmp_path / "s.fbrec"
+    with Recorder(path, markers=["a"], dims=3, names=["x"], rate=60.0) as rec:
+        for i in range(20):
+            rec.append_frame(i, i / 60, i / 60, np.zeros((1, 3)), np.zeros(1))
+            if i == 9:
+                rec.flush()
+    data = path.read_bytes()
+    hlen = struct.unpack_from("<I", data, 8)[0]
+    pos, frms = 12 + hlen + 4, []
+    while pos < len(data):
+        tag, length, _ = struct.unpack_from("<4sII", data, pos)
+        if tag == b"FRMS":
+            frms.append((pos, pos + 12 + length))
+        pos += 12 + length
+    a, b = frms[-1]
+    (tmp_path / "cut.fbrec").write_bytes(data[:a] + data[b:])
+    with pytest.warns(UserWarning, match=r"cut\.fbrec: the closing chunk counts 20 frames recorded, the file holds 10: "
+                                         r"10 more frame\(s\) lost"):
+        r = read_recording(tmp_path / "cut.fbrec")
+    assert r.frames_lost == 10 and r.end == {}
+
+
+def test_obj_keyword_alone_at_the_end_is_refused(tmp_path):
+    from facebank.formats.obj import read_obj
+
+    p = tmp_path / "m.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf")
+    with pytest.raises(FacebankError, match=r"m\.obj: face 2 has 0 corners, expected at least 3"):
+        read_obj(p)
+
+
+def test_gltf_buffer_view_moved_onto_other_bytes_is_warned(tmp_path):
+    import json
+
+    from facebank.formats.gltf import read_bank_gltf, write_gltf
+
+    bank = _grid_bank()
+    p = write_gltf(tmp_path / "f.glb", bank)
+    data = p.read_bytes()
+    jlen = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + jlen])
+    doc["bufferViews"][0]["byteOffset"] += 4  # the neutral's positions, read one float late
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js + data[20 + jlen:]
+    p.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+    with pytest.warns(UserWarning, match=r"f\.glb: accessors\[0\] .*: the values span min .* the accessor declares "
+                                         r"min .*: its buffer view or offset points at other bytes"):
+        read_bank_gltf(p)
+
+
+def _grid_bank():
+    from facebank.bank import Bank
+
+    ys, xs = np.mgrid[0:3, 0:3]
+    neutral = np.stack([xs.ravel(), ys.ravel(), np.zeros(9)], 1).astype(np.float32)
+    polys = [[j * 3 + i, j * 3 + i + 1, (j + 1) * 3 + i + 1, (j + 1) * 3 + i] for j in range(2) for i in range(2)]
+    deltas = np.zeros((1, 9, 3), np.float32)
+    deltas[0, 4, 2] = 1.0
+    return Bank(names=("smile",), neutral=neutral, deltas=deltas, face_sizes=[4] * 4, face_vertices=np.ravel(polys))
+
+
+def test_a_toml_cut_inside_a_number_is_warned(tmp_path):
+    from facebank.formats.maptoml import read_map
+
+    p = tmp_path / "m.toml"
+    p.write_text("[markers.A]\nvertex = 1234\n[markers.B]\nvertex = 12")  # 1234 cut to 12
+    with pytest.warns(UserWarning, match=r"m\.toml: the file ends without a line end, in a number \('vertex = 12'\)"):
+        read_map(p)
+
+
+def test_a_csv_manifest_cut_in_its_last_row_is_warned(tmp_path):
+    from facebank.batch import read_manifest
+
+    p = _manifest(tmp_path, "take,name\na.trc,first\nb.trc,seco", ".csv")
+    with pytest.warns(UserWarning, match=r"m\.csv: line 3 \(the last\) ends without a line end"):
+        read_manifest(p)
+
+
+@pytest.mark.parametrize("table, message", [("[stabilise]\n", r"missing"),
+                                            ('[stabilise]\nmarkers = ["A", "B", "C", "C"]\n', r"'C' appears twice")])
+def test_stabilise_markers_missing_or_repeated_are_refused(tmp_path, table, message):
+    from facebank.formats.maptoml import read_map
+
+    p = tmp_path / "m.toml"
+    p.write_text(table + "[markers.A]\nvertex = 1\n")
+    with pytest.raises(FacebankError, match=rf"m\.toml: stabilise\.markers: {message}"):
+        read_map(p)
+
+
+def test_a_negative_neutral_frame_in_a_manifest_is_refused(tmp_path):
+    from facebank.batch import read_manifest
+
+    p = _manifest(tmp_path, '[[take]]\npath = "a.trc"\nneutral_frame = -1\n')
+    with pytest.raises(FacebankError, match=r"m\.toml: take\[0\]: neutral_frame: expected a frame index >= 0, got -1"):
+        read_manifest(p)
+
+
+@pytest.mark.parametrize("reader", ["read_take", "read_bank_gltf"])
+def test_a_long_file_name_is_a_clean_error_in_every_reader(tmp_path, reader):
+    from facebank.formats import read_take
+    from facebank.formats.gltf import read_bank_gltf
+
+    read = {"read_take": read_take, "read_bank_gltf": read_bank_gltf}[reader]
+    with pytest.raises(FacebankError, match=r"a name in it is 30\d bytes"):
+        read(tmp_path / ("x" * 300 + (".trc" if reader == "read_take" else ".glb")))

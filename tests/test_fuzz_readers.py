@@ -1196,7 +1196,7 @@ def structured(name: str, workdir: Path, seed: int = 0, limit: int | None = None
     rng = random.Random(f"structured:{name}:{seed}")
     if name == "manifest":
         (workdir / "sub.trc").mkdir(exist_ok=True)  # a take path that is a folder
-    out = {"cases": 0, "accepted": 0, "warned": 0, "clean_errors": 0, "other": 0, "silent": 0,
+    out = {"cases": 0, "accepted": 0, "warned": 0, "allowed": 0, "clean_errors": 0, "other": 0, "silent": 0,
            "classes": {}, "examples": [], "escapes": []}
     for src in seeds:
         with warnings.catch_warnings():
@@ -1205,7 +1205,7 @@ def structured(name: str, workdir: Path, seed: int = 0, limit: int | None = None
         cases = _sample(cases_of(src, rng), limit) + _path_cases(src, rng)
         for i, case in enumerate(cases):
             out["cases"] += 1
-            cls = out["classes"].setdefault(case.cls, {"cases": 0, "silent": 0, "other": 0})
+            cls = out["classes"].setdefault(case.cls, {"cases": 0, "allowed": 0, "silent": 0, "other": 0})
             cls["cases"] += 1
             if case.make is None:
                 path = workdir / f"case{src.suffix}"
@@ -1234,7 +1234,9 @@ def structured(name: str, workdir: Path, seed: int = 0, limit: int | None = None
             if caught:
                 out["warned"] += 1
                 continue
-            if case.expect == "benign" or case.make is not None and case.cls == "odd path" and _same(_canon(got), want):
+            if case.expect == "benign":  # a value the format allows, or a change nothing in it can tell
+                out["allowed"] += 1
+                cls["allowed"] += 1
                 continue
             if not _same(_canon(got), want, prefix=case.expect == "prefix"):
                 out["silent"] += 1

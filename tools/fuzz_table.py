@@ -5,7 +5,9 @@ Runs the three loops of ``tests/test_fuzz_readers.py`` on each reader: random by
 of ``structured`` (counts, rates, frame columns, cuts at every record boundary and inside records, removed
 chunks, non-finite and negative numbers, long and odd paths, folders); the last two are judged on the value
 read too: a read that neither raises nor warns must give the seed's values (or, for a cut at a record end in
-a format that counts nothing, its first frames). "silent damage" counts the reads that did not.
+a format that counts nothing, its first frames). "silent damage" counts the reads that did not; "allowed"
+counts the quiet reads of a case that changed only what the format allows (a negative coordinate, a NaN
+gap, a map cut at a line end: TOML counts nothing), not judged.
 
     python tools/fuzz_table.py [RANDOM_CASES] [--classes] [reader ...]
 """
@@ -69,10 +71,11 @@ def main(argv: list[str]) -> int:
     print(f"\n{count} random mutations a reader, {max(count // 10, 20)} known-damage cases a reader that has them, "
           "and every structure-aware case")
     if classes:
-        print(f"\n{'reader':9s} {'class':36s} {'cases':>6s} {'other':>6s} {'silent':>7s}")
+        print(f"\n{'reader':9s} {'structure-aware class':36s} {'cases':>6s} {'allowed':>8s} {'other':>6s} "
+              f"{'silent':>7s}")
         for name, r in details:
             for cls, c in sorted(r["classes"].items()):
-                print(f"{name:9s} {cls:36s} {c['cases']:6d} {c['other']:6d} {c['silent']:7d}")
+                print(f"{name:9s} {cls:36s} {c['cases']:6d} {c['allowed']:8d} {c['other']:6d} {c['silent']:7d}")
     for name, r in details:
         for cls, where in r["examples"][:3]:
             print(f"silent: {name} {cls}: {where}")
