@@ -7,6 +7,12 @@ non-UTF-8 bytes; for glTF, JSON values swapped for other types, huge or negative
 A case passes when the reader returns or raises FacebankError; any other exception fails the test with
 the case that caused it. The loops are bounded (``FUZZ_CASES`` per reader, about a second each);
 ``python tests/test_fuzz_readers.py 10000`` runs more and prints the counts per reader.
+
+Two loops also judge what a read gave: ``damage`` (known damage per reader) and ``structured`` (mutations
+that know the format: counts, rates, frame columns, cuts at every record boundary and inside records,
+removed chunks, non-finite and negative numbers in every numeric field, long and odd paths, folders where
+files belong). A case that neither raises nor warns must read as its seed did; anything else is silent
+damage. ``python tools/fuzz_table.py`` prints the table of all three loops.
 """
 
 from __future__ import annotations

@@ -29,11 +29,11 @@ def main(argv: list[str]) -> int:
     args = [a for a in argv if a != "--classes"]
     count = int(args[0]) if args and args[0].isdigit() else 1000
     names = [a for a in args if not a.isdigit()] or sorted(set(fz.READERS) | set(fz.STRUCTURED))
-    head = (f"{'reader':9s} {'cases':>7s} {'accepted':>9s} {'(warned)':>9s} {'clean errors':>13s} "
+    head = (f"{'reader':9s} {'cases':>7s} {'accepted':>9s} {'(warned)':>9s} {'(allowed)':>10s} {'clean errors':>13s} "
             f"{'other exceptions':>17s} {'silent damage':>14s} {'seconds':>8s}")
     print(head)
     print("-" * len(head))
-    total = dict.fromkeys(("cases", "accepted", "warned", "clean", "other", "silent"), 0)
+    total = dict.fromkeys(("cases", "accepted", "warned", "allowed", "clean", "other", "silent"), 0)
     details = []
     for name in names:
         t0 = time.perf_counter()
@@ -57,17 +57,17 @@ def main(argv: list[str]) -> int:
         if name in fz.STRUCTURED:
             with tempfile.TemporaryDirectory() as tmp:
                 r = fz.structured(name, Path(tmp))
-                for k, src in (("cases", "cases"), ("accepted", "accepted"), ("warned", "warned"),
+                for k, src in (("cases", "cases"), ("accepted", "accepted"), ("warned", "warned"), ("allowed", "allowed"),
                                ("clean", "clean_errors"), ("other", "other"), ("silent", "silent")):
                     row[k] += r[src]
                 details.append((name, r))
         for k in total:
             total[k] += row[k]
-        print(f"{name:9s} {row['cases']:7d} {row['accepted']:9d} {row['warned']:9d} {row['clean']:13d} "
-              f"{row['other']:17d} {row['silent']:14d} {time.perf_counter() - t0:8.1f}")
+        print(f"{name:9s} {row['cases']:7d} {row['accepted']:9d} {row['warned']:9d} {row['allowed']:10d} "
+              f"{row['clean']:13d} {row['other']:17d} {row['silent']:14d} {time.perf_counter() - t0:8.1f}")
     print("-" * len(head))
-    print(f"{'all':9s} {total['cases']:7d} {total['accepted']:9d} {total['warned']:9d} {total['clean']:13d} "
-          f"{total['other']:17d} {total['silent']:14d}")
+    print(f"{'all':9s} {total['cases']:7d} {total['accepted']:9d} {total['warned']:9d} {total['allowed']:10d} "
+          f"{total['clean']:13d} {total['other']:17d} {total['silent']:14d}")
     print(f"\n{count} random mutations a reader, {max(count // 10, 20)} known-damage cases a reader that has them, "
           "and every structure-aware case")
     if classes:
