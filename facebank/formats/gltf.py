@@ -1037,10 +1037,10 @@ def read_bank_gltf(path: str | os.PathLike, *, units: str = "cm",
     Raises FacebankError naming the file and the JSON field for any damaged or unsupported file, and
     when the selection carries no morph targets (a bank needs at least one expression).
     """
-    from ._paths import kind
+    from ._paths import kind as path_kind
 
     path = Path(path)
-    if kind(path, "glTF file") is None:
+    if path_kind(path, "glTF file") is None:
         raise FacebankError(f"{path}: file not found")
     scale = unit_scale("m", units, where=f"{path}: units")
     doc = _Doc(path)
