@@ -24,6 +24,7 @@ and the flags of every inline ``facebank COMMAND ...`` and ``python benchmarks/X
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import shlex
@@ -263,9 +264,7 @@ def _needs(block: Block, commands: list[list[str]], work: Path) -> str | None:
             if tracker_python() is None and not (work / ".venv-track" / "bin" / "python").exists():
                 return "the tracker's environment is not set up (facebank track --setup prints the lines)"
         if words[:2] == ["facebank", "batch"]:
-            try:
-                import distributed  # noqa: F401
-            except ImportError:
+            if importlib.util.find_spec("distributed") is None:
                 return "Dask is not installed (pip install -e '.[batch]')"
         if words[:2] in (["facebank", "live"], ["facebank", "view"]):
             port = _server_port(words)
