@@ -257,6 +257,11 @@ def _needs(block: Block, commands: list[list[str]], work: Path) -> str | None:
     for rel in sorted(set(re.findall(r"\.\./shared/data/[\w./-]+", block.text))):
         if not (work / rel).exists():
             return f"real data not found at {rel} (set FACEBANK_SHARED to the folder holding data/)"
+    for rel in sorted(set(re.findall(r"[\w./-]+\.toml", block.text))):
+        source = _bank_source(work / rel)
+        if source is not None and not source.exists():
+            return (f"real data not found at {os.path.relpath(source, work)} (the bank of {rel}; set "
+                    "FACEBANK_SHARED to the folder holding data/)")
     for words in commands:
         if words[:2] == ["facebank", "track"] and "--setup" not in words:
             from facebank.track import tracker_python
@@ -271,6 +276,17 @@ def _needs(block: Block, commands: list[list[str]], work: Path) -> str | None:
             if port is not None and not _port_free(*port):
                 return f"{port[0]} port {port[1]} is in use by another program"
     return None
+
+
+def _bank_source(path: Path) -> Path | None:
+    """A character file's ``[bank] source`` as the block's working folder sees it, or None."""
+    if not path.is_file():
+        return None
+    try:
+        source = tomllib.loads(path.read_text(encoding="utf-8")).get("bank", {}).get("source")
+    except tomllib.TOMLDecodeError:
+        return None
+    return Path(os.path.normpath(path.parent / source)) if isinstance(source, str) else None
 
 
 def _server_port(words: list[str]) -> tuple[str, int] | None:
