@@ -16,7 +16,7 @@ import numpy as np
 from .errors import FacebankError
 from .take import Take, unit_scale
 
-__all__ = ["NeutralMethod", "estimate_neutral", "carry_neutral", "DEFAULT_BANDWIDTH_MM"]
+__all__ = ["NeutralMethod", "estimate_neutral", "densest_samples", "carry_neutral", "DEFAULT_BANDWIDTH_MM"]
 
 NeutralMethod = Literal["density", "frame"]
 _METHODS = get_args(NeutralMethod)
@@ -29,7 +29,7 @@ DEFAULT_BANDWIDTH_MM = 3.0
 
 def estimate_neutral(take: Take, *, method: NeutralMethod = "density", bandwidth: float = DEFAULT_BANDWIDTH_MM,
                      bandwidth_units: str = "mm", frame: int = 0, refine: bool = False, tol: float = 1e-6,
-                     max_iter: int = 500, start: np.ndarray | None = None) -> np.ndarray:
+                     max_iter: int = 500, start: np.ndarray | None = None, search: bool = True) -> np.ndarray:
     """Neutral position of every marker of ``take``: positions (K, D), float64, in the take's units.
 
     ``method="density"`` (mean shift). For marker k with trajectory p_k(t) (valid frames only), the
@@ -40,7 +40,12 @@ def estimate_neutral(take: Take, *, method: NeutralMethod = "density", bandwidth
     and the neutral is the local maximum of f_k reached by mean shift (a fixed-point gradient ascent of
     f_k) started from p_k(frame): the densest place the marker visits that is connected to where it
     starts. A marker that rests most of the take but starts mid-gesture ends at its rest position; one
-    whose frame 0 is already at rest stays there (to within h). Each marker is estimated on its own.
+    whose frame 0 is already at rest stays there (to within h). Without ``start`` (and with ``search``,
+    the default; a caller that names its start frame turns it off) a second climb starts
+    at the marker's densest sample (``densest_samples``) and the denser of the two peaks is kept: a take
+    that begins inside a gesture held further than h from the rest (its own dense mode) would otherwise
+    keep the gesture as the neutral (3 of 8 synthetic takes that begin mid-gesture, weight RMSE 0.14-0.23
+    against 0.03-0.06 with the second climb). Each marker is estimated on its own.
     The 3 mm kernel's peak is pulled toward the gestures' flanks (about 0.5 mm when the face rests 70%
     of the time). With ``refine`` the climb goes on with h/2 and then h/4, each from the previous peak,
     which removes that pull. Off by default: on the AnimFace takes the refined peaks (a rest face is not
@@ -63,7 +68,10 @@ def estimate_neutral(take: Take, *, method: NeutralMethod = "density", bandwidth
     frame : int
         Start frame of the mean shift, or the neutral frame for ``method="frame"``.
     start : ndarray of shape (K, D), optional
-        Start positions of the mean shift instead (NaN rows: that marker starts at ``frame``).
+        Start positions of the mean shift instead (NaN rows: that marker starts at ``frame``), trusted: no
+        second climb.
+    search : bool
+        Without ``start``, also climb from each marker's densest sample and keep the denser peak.
     refine : bool
         Continue with h/2 and h/4 (see above).
     tol : float
@@ -108,10 +116,43 @@ def estimate_neutral(take: Take, *, method: NeutralMethod = "density", bandwidth
     if not (np.isfinite(h) and h > 0):
         raise FacebankError(f"estimate_neutral: bandwidth must be a finite length > 0, got {bandwidth}")
     P = np.where(valid[..., None], pos, 0.0)
+    wv = valid.astype(np.float64)
+    scales = (h, h / 2, h / 4) if refine else (h,)
     x = start
-    for hs in ((h, h / 2, h / 4) if refine else (h,)):
-        x = _mean_shift(P, valid.astype(np.float64), x, hs, tol, int(max_iter))
+    for hs in scales:
+        x = _mean_shift(P, wv, x, hs, tol, int(max_iter))
+    if given is None and search:
+        # no trusted start (a registered rest face): a take that begins inside a held gesture further than
+        # h from the rest climbs to the gesture's mode; each marker keeps the denser of that mode and the
+        # one climbed from its densest sample
+        y = densest_samples(pos, h, fallback=x)
+        for hs in scales:
+            y = _mean_shift(P, wv, y, hs, tol, int(max_iter))
+        x = np.where((_density(P, wv, y, h) > _density(P, wv, x, h) * (1 + 1e-9))[:, None], y, x)
     return x
+
+
+def _density(P: np.ndarray, w_valid: np.ndarray, x: np.ndarray, h: float) -> np.ndarray:
+    """The kernel density f_k(x_k) of each marker (K,) over its samples P (T, K, D)."""
+    d2 = ((P - x[None]) ** 2).sum(axis=2)
+    return (np.exp(-0.5 * d2 / (h * h)) * w_valid).sum(axis=0)
+
+
+def densest_samples(positions: np.ndarray, h: float, fallback: np.ndarray, n: int = 64) -> np.ndarray:
+    """(K, D) per marker, the sample of ``positions`` (T, K, D) with the highest Gaussian kernel density
+    (width ``h``) among ``n`` evenly spread samples: where a climb starts that should reach the mode the
+    take holds longest, not the one nearest its first frames (the live neutral's, and the offline one's
+    second climb). ``fallback`` for
+    markers never seen."""
+    p = np.asarray(positions, dtype=np.float64)[np.linspace(0, len(positions) - 1, min(n, len(positions))).astype(int)]
+    d2 = ((p[:, None] - p[None]) ** 2).sum(axis=-1)                 # (S, S, K)
+    dens = np.nansum(np.exp(-0.5 * d2 / (h * h)), axis=1)           # (S, K), NaN samples count 0
+    dens[~np.isfinite(p).all(axis=-1)] = -1.0
+    best = np.argmax(dens, axis=0)                                   # (K,)
+    out = p[best, np.arange(p.shape[1])]
+    bad = ~np.isfinite(out).all(axis=1)
+    out[bad] = np.asarray(fallback, dtype=np.float64)[bad]
+    return out
 
 
 def _mean_shift(P: np.ndarray, w_valid: np.ndarray, x: np.ndarray, h: float, tol: float, max_iter: int) -> np.ndarray:

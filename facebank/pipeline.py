@@ -838,7 +838,8 @@ class FramePipeline:
 
             start = self._registered_rest(solved, stable) if opts.neutral is None else None
             n = estimate_neutral(solved, method="density", frame=frame, bandwidth=opts.neutral_bandwidth,
-                                 bandwidth_units="px" if solved.units == "px" else "mm", start=start)
+                                 bandwidth_units="px" if solved.units == "px" else "mm", start=start,
+                                 search=opts.neutral is None)  # a frame the user named is trusted
             return self._open_spans(solved, n)
         return neutral_pose(solved, frame, allow_missing=True)
 
@@ -924,22 +925,6 @@ class FramePipeline:
                options: SolveOptions | None = None) -> "FrameStream":
         """A causal, frame-by-frame session on this pipeline (see ``FrameStream``)."""
         return FrameStream(self, neutral=neutral, neutral_frames=neutral_frames, options=options)
-
-
-def _densest_samples(positions: np.ndarray, h: float, fallback: np.ndarray, n: int = 64) -> np.ndarray:
-    """(K, D) per marker, the sample of ``positions`` (T, K, D) with the highest Gaussian kernel density
-    (width ``h``) among ``n`` evenly spread samples: where a live density neutral starts its climb, so it
-    reaches the mode the stream holds longest, not the one nearest its first frames. ``fallback`` for
-    markers never seen."""
-    p = np.asarray(positions, dtype=np.float64)[np.linspace(0, len(positions) - 1, min(n, len(positions))).astype(int)]
-    d2 = ((p[:, None] - p[None]) ** 2).sum(axis=-1)                 # (S, S, K)
-    dens = np.nansum(np.exp(-0.5 * d2 / (h * h)), axis=1)           # (S, K), NaN samples count 0
-    dens[~np.isfinite(p).all(axis=-1)] = -1.0
-    best = np.argmax(dens, axis=0)                                   # (K,)
-    out = p[best, np.arange(p.shape[1])]
-    bad = ~np.isfinite(out).all(axis=1)
-    out[bad] = np.asarray(fallback, dtype=np.float64)[bad]
-    return out
 
 
 def _span_closures(bank: Bank, binding: Binding):
@@ -1173,7 +1158,7 @@ class FrameStream:
         self._n_since = n + 1
         if self._n_since not in DENSITY_REFINE:
             return
-        from .neutral import estimate_neutral
+        from .neutral import densest_samples, estimate_neutral
 
         kept = self._hist[: min(self._n_since, DENSITY_FRAMES)]
         p = self.pipeline
@@ -1183,7 +1168,7 @@ class FrameStream:
             warnings.simplefilter("ignore", RuntimeWarning)
             n_new = estimate_neutral(take, method="density", bandwidth=self.options.neutral_bandwidth,
                                      bandwidth_units="px" if p.units == "px" else "mm",
-                                     start=_densest_samples(kept, h, fallback=self.neutral))
+                                     start=densest_samples(kept, h, fallback=self.neutral))
         n_new = p._open_spans(take, n_new)
         keep = np.isfinite(n_new).all(axis=1)
         n_new[~keep] = self.neutral[~keep]

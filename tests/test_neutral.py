@@ -59,16 +59,19 @@ def test_a_bandwidth_wider_than_the_gestures_drifts_toward_the_mean():
     assert np.linalg.norm(wide[0] - mean[0]) < np.linalg.norm(wide[0] - rest[0])  # the peak is lost
 
 
-def test_a_start_in_a_separate_mode_stays_in_it():
-    """Mean shift climbs the peak connected to its start: started inside a long-held pose 10 mm away
-    (a separate density peak), it stays there; started at rest, it finds the rest."""
+def test_a_take_that_begins_in_a_held_pose_still_finds_the_rest():
+    """A take that begins inside a pose held for a third of it, 10 mm from the rest (a separate density
+    peak: mean shift from frame 0 alone climbs the pose's), finds the rest: the denser of the peak climbed
+    from frame 0 and the one climbed from the densest sample. A start given by the caller (a registered rest
+    face) is trusted: started inside the pose, the climb stays there."""
     rng = np.random.default_rng(3)
     pos = np.zeros((300, 1, 3))
-    pos[200:, 0, 2] = 10.0
+    pos[:100, 0, 2] = 10.0
     pos += rng.normal(0, 0.2, pos.shape)
     take = Take(names=("m",), positions=pos, rate=60.0, units="mm")
-    np.testing.assert_allclose(estimate_neutral(take, frame=250), [[0, 0, 10.0]], atol=0.1)
-    np.testing.assert_allclose(estimate_neutral(take, frame=0), [[0, 0, 0.0]], atol=0.1)
+    np.testing.assert_allclose(estimate_neutral(take), [[0, 0, 0.0]], atol=0.1)
+    np.testing.assert_allclose(estimate_neutral(take, frame=250), [[0, 0, 0.0]], atol=0.1)
+    np.testing.assert_allclose(estimate_neutral(take, start=np.array([[0, 0, 9.5]])), [[0, 0, 10.0]], atol=0.1)
 
 
 def test_gaps_are_skipped_and_a_missing_start_takes_the_nearest_sample():

@@ -481,8 +481,8 @@ def test_live_stream_turns_a_given_head_rotation_into_the_head_pose(demo):
 
 
 def test_density_neutral_starts_from_the_registered_rest(demo):
-    """A take that begins mid-gesture: the density neutral climbs from frame 0 to the gesture it starts in;
-    on a registered map it starts from the performer's registered rest face (carried onto the take's head
+    """A take that begins mid-gesture: the density neutral climbed from a named frame 0 stays in the gesture
+    it starts in; on a registered map it starts from the performer's registered rest face (carried onto the take's head
     frame) and finds the rest. On the shared AnimFace takes cut in halves this took the residual from 1.87 to
     1.66 mm (Cheeks) and 1.70 to 1.11 mm (Eyebrows) (benchmarks/quality.py --halves)."""
     from scipy.spatial.transform import Rotation
@@ -513,10 +513,11 @@ def test_density_neutral_starts_from_the_registered_rest(demo):
     assert np.linalg.norm(got - want, axis=1).max() < 0.03  # within 0.3 mm
     from_frame0 = FramePipeline.from_map(demo.bank, mmap, options=opts.override(neutral=0)).prepare(take).neutral
     assert np.linalg.norm(from_frame0 - want, axis=1)[moving].min() > 0.4  # stuck in the gesture
-    # without a registration the default is the frame-0 start
+    # without a registration the denser of the peaks climbed from frame 0 and from the densest sample:
+    # the rest as well (a neutral frame the user names is trusted, as above)
     plain = FramePipeline.from_map(demo.bank, demo.marker_map,
                                    options=opts.override(stabilise=tuple(stable))).prepare(take).neutral
-    np.testing.assert_allclose(plain, from_frame0, atol=1e-9)
+    assert np.linalg.norm(plain - want, axis=1).max() < 0.03
 
 
 def test_solve_exports_a_given_head_motion(scene, demo, tmp_path, capsys):
