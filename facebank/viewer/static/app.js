@@ -67,6 +67,9 @@ function onMessage(m) {
     case 'keys': showKeys(m.keys); break;
     case 'drag_strength': showStrength(m.value); break;
     case 'saved': $('saved').textContent = `${m.what} saved: ${m.path}`; break;
+    case 'poses':
+      $('saved').textContent = m.path ? `poses saved: ${m.path}` : '';
+      reloadTimeline(); break;
     case 'state': break;
     case 'error': $('saved').textContent = `error: ${m.message}`; console.warn(m.message); break;
   }
@@ -508,11 +511,42 @@ function showKeys(keys) {
 // ---------------------------------------------------------------- timeline
 const palette = (j, n) => `hsl(${(j * 360 / Math.max(1, n)) | 0}, 70%, 60%)`;
 
+async function fetchTimeline() {
+  const tl = await (await fetch(S.hello.timeline.url || '/api/timeline')).json();
+  return tl.type === 'timeline' ? tl : null;
+}
+
+function showPoses(tl) {
+  // the posed frames (click: go there; right-click: delete) and the frames the tool suggests posing
+  $('posing').hidden = !tl.poses;
+  const frameButton = (f, cls, title) => {
+    const el = document.createElement('span'); el.className = cls; el.textContent = `${f}`; el.title = title;
+    el.onclick = () => setTimelineFrame(f, true);
+    return el;
+  };
+  const box = $('poses'); box.textContent = '';
+  for (const p of tl.poses || []) {
+    const el = frameButton(p.frame, 'key pose', `pose on frame ${p.frame}: ${Object.keys(p.weights).join(', ')}`);
+    el.oncontextmenu = (ev) => { ev.preventDefault(); send({ type: 'delete_pose', frame: p.frame }); };
+    box.appendChild(el);
+  }
+  const sug = $('topose'); sug.textContent = '';
+  for (const f of tl.to_pose || []) sug.appendChild(frameButton(f, 'key', `frame ${f}: go there`));
+}
+
+async function reloadTimeline() {
+  if (!S.hello.timeline) return;
+  const tl = await fetchTimeline(); if (!tl) return;
+  S.timeline = tl; showPoses(tl); setTimelineFrame(S.frame, false);
+}
+
 async function setupTimeline() {
   if (!S.hello.timeline) return;
-  const tl = await (await fetch(S.hello.timeline.url || '/api/timeline')).json();
-  if (tl.type !== 'timeline') return;
+  const tl = await fetchTimeline();
+  if (!tl) return;
   S.timeline = tl;
+  showPoses(tl);
+  $('savepose').onclick = () => send({ type: 'save_pose', frame: S.frame });
   $('timeline').hidden = false;
   const scrub = $('scrub'); scrub.max = tl.times.length - 1;
   scrub.addEventListener('input', () => setTimelineFrame(parseInt(scrub.value, 10), true));
@@ -540,6 +574,17 @@ function drawCurves() {
   const y = (v) => h - 4 - (v - lo) / (hi - lo) * (h - 8), x = (t) => (T > 1 ? t / (T - 1) : 0) * w;
   g.strokeStyle = '#2a2e38'; g.beginPath(); g.moveTo(0, y(0)); g.lineTo(w, y(0)); g.moveTo(0, y(1)); g.lineTo(w, y(1)); g.stroke();
   const step = Math.max(1, Math.floor(T / (2 * w)));
+  if (tl.before) {  // the curves before the last pose, where it changed them: dashed, under the new ones
+    g.setLineDash([3, 3]); g.lineWidth = 1;
+    for (let j = 0; j < n; j++) {
+      let moved = 0; for (let t = 0; t < T; t++) moved = Math.max(moved, Math.abs(tl.before[t][j] - tl.weights[t][j]));
+      if (moved < 0.01) continue;
+      g.strokeStyle = '#8a8f99'; g.beginPath();
+      for (let t = 0; t < T; t += step) { const X = x(t), Y = y(tl.before[t][j]); if (t === 0) g.moveTo(X, Y); else g.lineTo(X, Y); }
+      g.stroke();
+    }
+    g.setLineDash([]);
+  }
   for (let j = 0; j < n; j++) {
     let peak = 0; for (let t = 0; t < T; t++) peak = Math.max(peak, Math.abs(tl.weights[t][j]));
     if (peak < 0.02) continue;
@@ -547,6 +592,8 @@ function drawCurves() {
     for (let t = 0; t < T; t += step) { const X = x(t), Y = y(tl.weights[t][j]); if (t === 0) g.moveTo(X, Y); else g.lineTo(X, Y); }
     g.stroke();
   }
+  g.fillStyle = '#7fd1ff';
+  for (const p of tl.poses || []) g.fillRect(x(p.frame) - 2, 0, 4, 6);  // posed frames
   g.strokeStyle = '#ffb347'; g.lineWidth = 1.5; g.beginPath(); g.moveTo(x(S.frame), 0); g.lineTo(x(S.frame), h); g.stroke();
 }
 
