@@ -154,12 +154,13 @@ def pose_targets(poses: Sequence[Pose], names: Sequence[str], n_frames: int, *, 
 
 
 def suggest_frames(weights: np.ndarray, residual: np.ndarray, lo: np.ndarray, hi: np.ndarray, n: int, *,
-                   min_gap: int = 15, exclude: Sequence[int] = ()) -> list[int]:
+                   min_gap: int | None = None, exclude: Sequence[int] = ()) -> list[int]:
     """The ``n`` frames of a solved take that most need a pose, in the order to pose them.
 
     Each frame scores its residual (relative to the take's median) plus the number of its weights at a
     bound: where the markers and the bank disagree most. Frames are taken greedily by score, each at
-    least ``min_gap`` frames from those taken (and from ``exclude``, frames posed already), and each
+    least ``min_gap`` frames (default 15, fewer on a take too short for n such gaps) from those taken
+    (and from ``exclude``, frames posed already), and each
     scored down by its nearness in weights to the frames taken, so the list covers different poses
     rather than one long gesture.
 
@@ -176,6 +177,8 @@ def suggest_frames(weights: np.ndarray, residual: np.ndarray, lo: np.ndarray, hi
     ok = np.isfinite(r) & np.isfinite(W).all(axis=1)
     if not ok.any() or n <= 0:
         return []
+    if min_gap is None:
+        min_gap = max(1, min(15, T // (2 * int(n))))
     med = float(np.median(r[ok])) or 1.0
     at = ((W >= np.asarray(hi) - 1e-3) | ((np.asarray(lo) < 0) & (W <= np.asarray(lo) + 1e-3))).sum(axis=1)
     score = np.where(ok, r / med + at, -np.inf)

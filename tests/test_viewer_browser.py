@@ -303,3 +303,43 @@ def test_parts_drawn_apart_and_eyes_turn_with_the_gaze(eyed_viewer, browser):
         assert pg.errors == []
     finally:
         pg.close()
+
+
+def test_a_frame_posed_in_the_page_is_saved_and_the_take_solved_again(browser, tmp_path):
+    """On a frame of the timeline, a slider poses jawOpen and "Save pose on this frame" writes the poses file;
+    the server solves the take again (that frame shows the pose, its neighbours follow) and the page shows the
+    posed frame, the frames to pose first and the curves from before."""
+    from facebank.demo import build_demo
+    from facebank.poses import read_poses
+    from facebank.viewer import start_viewer
+
+    demo = build_demo(frames=120)
+    path = tmp_path / "poses.toml"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        v = start_viewer(demo.bank, demo.binding, port=0, marker_map=demo.marker_map, take=demo.take,
+                         poses_path=path)
+    try:
+        pg = _open(browser, v.url)
+        assert pg.locator("#posing").is_visible() and pg.locator("#topose .key").count() == 8
+        plain = v.session.timeline.weights.copy()
+        j = demo.bank.index("jawOpen")
+        pg.locator("#scrub").fill("50")
+        assert _wait(lambda: _state(v)["frame"] == 50), "scrubbing did not seek the server"
+        bar = pg.locator('.expr[data-name="jawOpen"] .bar').bounding_box()
+        pg.mouse.click(bar["x"] + bar["width"] * 0.9, bar["y"] + bar["height"] / 2)
+        assert _wait(lambda: _state(v)["weights"][j] > 0.8), "the slider did not pose the face"
+        pg.click("#savepose")
+        assert _wait(lambda: path.exists() and v.session.timeline.before is not None), "no pose saved"
+        poses = read_poses(path)
+        assert [p.frame for p in poses] == [50] and list(poses[0].weights) == ["jawOpen"]
+        want = poses[0].weights["jawOpen"]
+        assert want == pytest.approx(0.9, abs=0.03)
+        w = v.session.timeline.weights
+        assert abs(w[50, j] - want) < 0.01 and abs(w[45, j] - plain[45, j]) > 0.05
+        assert _wait(lambda: pg.locator("#poses .key.pose").count() == 1), "the page does not show the pose"
+        assert pg.evaluate("window.facebank.state.timeline.before !== null")
+        assert pg.errors == []
+        pg.close()
+    finally:
+        v.stop()

@@ -726,3 +726,47 @@ def test_mixed_keys_blend_weights_where_a_weights_key_is_involved(demo):
     late = np.argmin(np.abs(t - 1.5))
     mid_mask = 0.5 * (s.keys[1].mask + s.keys[2].mask)
     np.testing.assert_allclose(w[late], s.masker.positions(mid_mask[None], s.lo, s.hi)[0], atol=1e-12)
+
+
+def test_a_pose_saved_on_a_frame_teaches_the_timeline(demo, tmp_path):
+    """The face posed on a frame of the take (a slider) and saved: the poses file holds the changed shape, the
+    take is solved again so that the frame shows the pose and its neighbours follow, the curves before are
+    kept, a second viewer reads the file back, and deleting the pose restores the solve."""
+    from facebank.poses import read_poses
+
+    path = tmp_path / "poses.toml"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = ViewerSession(demo.bank, demo.binding, marker_map=demo.marker_map, take=demo.take, poses_path=path)
+    j = demo.bank.index("jawOpen")
+    plain = s.timeline.weights.copy()
+    assert len(s.timeline.to_pose) == 8
+    with pytest.raises(FacebankError, match="nothing changed on frame 40"):
+        s.seek(40) and s.save_pose()
+    s.seek(40)
+    want = float(np.clip(plain[40, j] + 0.4, 0, 1))
+    s.set_weights({"jawOpen": want})
+    reply = s.handle({"type": "save_pose", "frame": 40})
+    assert reply["type"] == "poses" and reply["path"] == str(path)
+    assert [(p.frame, dict(p.weights)) for p in read_poses(path)] == [(40, {"jawOpen": round(want, 6)})]
+    w = s.timeline.weights
+    assert abs(w[40, j] - want) < 0.01 and abs(s.weights[j] - want) < 0.01
+    assert abs(w[36, j] - plain[36, j]) > 0.05                          # the neighbours follow
+    np.testing.assert_allclose(s.timeline.before, plain)                 # the curves from before
+    others = [i for i in range(demo.bank.n_expressions) if i != j]
+    np.testing.assert_allclose(w[:, others], plain[:, others], atol=1e-9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        again = ViewerSession(demo.bank, demo.binding, marker_map=demo.marker_map, take=demo.take, poses_path=path)
+    np.testing.assert_allclose(again.timeline.weights, w, atol=1e-9)
+    assert s.handle({"type": "delete_pose", "frame": 40})["poses"] == []
+    np.testing.assert_allclose(s.timeline.weights, plain, atol=1e-9)
+    assert s.handle({"type": "delete_pose", "frame": 40}) == {"type": "error", "message": "pose: frame 40 has no pose"}
+    no_take = ViewerSession(demo.bank, demo.binding, marker_map=demo.marker_map)
+    assert "start the viewer with --take" in no_take.handle({"type": "save_pose"})["message"]
+
+
+def test_the_timeline_route_carries_poses_and_frames_to_pose(viewer):
+    _, _, body = _get(viewer.url + "api/timeline")
+    tl = json.loads(body)
+    assert tl["poses"] == [] and len(tl["to_pose"]) == 8 and tl["before"] is None

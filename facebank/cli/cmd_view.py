@@ -20,6 +20,9 @@ def register(sub) -> None:
     src.add_argument("--take", metavar="FILE", help="a take of markers (.trc, .c3d, .csv, .fbrec) solved for the timeline")
     src.add_argument("--session", metavar="FILE.fbrec", help="a recorded live session for the timeline")
     src.add_argument("--weights", metavar="FILE.csv", help="a weights CSV (frame,time,<names>) for the timeline")
+    p.add_argument("--poses", metavar="POSES.toml",
+                   help="the poses file of --take: read when it exists; 'Save pose' writes it "
+                        "(default facebank-out/view/poses.toml)")
     p.add_argument("--port", type=int, default=8080, help="HTTP port of the page (default 8080; 0 = any free port)")
     p.add_argument("--ws-port", type=int, default=0, help="WebSocket port (default: any free port)")
     p.add_argument("--no-browser", action="store_true", help="print the URL only; do not open a browser")
@@ -46,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         binding = mmap.bind(bank)
+    if args.poses and take is None and not args.take:
+        raise FacebankError("--poses: poses are frames of a take; give --take TAKE too")
     if args.take:
         from ..formats import read_take
 
@@ -57,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     char_path = args.bank if character is not None else None
     viewer = start_viewer(bank, binding, port=args.port, ws_port=args.ws_port, character=character,
                           character_path=char_path, marker_map=mmap, timeline=timeline, take=take,
-                          open_browser=not args.no_browser)
+                          open_browser=not args.no_browser, poses_path=args.poses)
     viewer.session.on_saved(lambda what, paths: print(f"{what}: {', '.join(map(str, paths))}", flush=True))
     tl = viewer.session.timeline
     print(f"viewer: {bank.n_vertices} vertices, {bank.n_expressions} expressions, {binding.n_markers} markers"

@@ -47,7 +47,7 @@ STATIC = Path(__file__).resolve().parent / "static"
 Interpolation = Literal["linear", "smooth"]
 #: client -> server message types the viewer session answers (see ``ViewerSession.handle``)
 MESSAGE_TYPES = frozenset({"mask", "weights", "bounds", "gain", "key", "delete_key", "export", "save", "seek",
-                           "state", "drag_strength"})
+                           "state", "drag_strength", "save_pose", "delete_pose"})
 KeyKind = Literal["weights", "mask"]
 
 
@@ -104,12 +104,18 @@ class Timeline:
         Marker positions in model space (neutral bound point + displacement), model units, NaN where
         missing; present when the timeline was solved from markers.
     source : str
+    to_pose : tuple of int
+        The frames an animator's pose would teach the solve most (``poses.suggest_frames``), for a solved take.
+    before : ndarray of shape (T, N) or None
+        The weights before the last pose was saved or deleted (the page draws them dashed).
     """
 
     times: np.ndarray
     weights: np.ndarray
     markers: np.ndarray | None = None
     source: str = "<memory>"
+    to_pose: tuple = ()
+    before: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -181,9 +187,9 @@ def load_timeline(path: str | os.PathLike, bank: Bank, marker_map: MarkerMap | B
 
 
 def solve_timeline(bank: Bank, marker_map: MarkerMap | Binding, take, *, gains: np.ndarray | None = None,
-                   ) -> Timeline:
+                   poses=()) -> Timeline:
     """Solve ``take`` on ``bank`` (its bounds) through the pipeline into a Timeline; ``gains`` (K, 3)
-    override the map's."""
+    override the map's; ``poses`` (``poses.Pose``) edit it as ``facebank solve --poses`` does."""
     import warnings
 
     from ..options import SolveOptions
@@ -195,13 +201,19 @@ def solve_timeline(bank: Bank, marker_map: MarkerMap | Binding, take, *, gains: 
                                       options=SolveOptions(allow_partial=True))
         if gains is not None:
             pipe = pipe.with_gains(gains)
-        res = pipe.take(take)
+        res = pipe.take(take, poses=poses)
     p0 = pipe.bound_points[:, : res.displacements.shape[2]]
     markers = None
     if res.displacements.shape[2] == 3:
         g = pipe.binding.gains
         markers = p0[None] + res.displacements / np.where(g == 0, 1.0, g)[None]
-    return Timeline(np.asarray(res.times, dtype=np.float64), res.weights, markers, take.source)
+    from ..poses import suggest_frames
+
+    face = pipe.face_bank
+    to_pose = suggest_frames(res.weights, res.confidence.residual, face.lo, face.hi, 8,
+                             exclude=[p.frame for p in poses])
+    return Timeline(np.asarray(res.times, dtype=np.float64), res.weights, markers, take.source,
+                    to_pose=tuple(to_pose))
 
 
 # ---------------------------------------------------------------------------------------------- keys
@@ -286,7 +298,10 @@ class ViewerSession:
         The map, for re-solving a take of markers when gains or bounds change, and for saving gains.
     timeline : Timeline, optional
     take : Take, optional
-        When given, the timeline is solved from it and re-solved on every bound or gain change.
+        When given, the timeline is solved from it and re-solved on every bound, gain or pose change.
+    poses_path : path, optional
+        The poses file of the take (``facebank.poses``): read when it exists, written by ``save_pose``
+        (default ``facebank-out/view/poses.toml``).
     units : str
         Model units of the bank.
     drag_weight : float
@@ -307,7 +322,7 @@ class ViewerSession:
                  marker_map: MarkerMap | None = None, timeline: Timeline | None = None, take=None,
                  units: str = "cm", drag_weight: float = 10.0, rate: float = 30.0,
                  mask_options: MaskOptions | None = None,
-                 publish: Callable[[dict], None] | None = None) -> None:
+                 publish: Callable[[dict], None] | None = None, poses_path=None) -> None:
         if binding.n_markers == 0:
             raise FacebankError(f"{binding.source}: the viewer needs at least one marker for the mask")
         if not (np.isfinite(drag_weight) and drag_weight > 0):
@@ -338,7 +353,17 @@ class ViewerSession:
         self.frame = 0
         self.take = take
         self.timeline = timeline
-        if take is not None and timeline is None and marker_map is not None:
+        # an animator's poses on frames of the take (facebank.poses), kept in ``poses_path``
+        self.poses_path = Path(poses_path) if poses_path else Path("facebank-out/view/poses.toml")
+        self.poses: dict[int, dict[str, float]] = {}
+        if take is not None and poses_path and Path(poses_path).exists():
+            from ..poses import read_poses
+
+            self.poses = {p.frame: dict(p.weights) for p in read_poses(poses_path, rate=take.rate,
+                                                                        n_frames=take.n_frames)}
+        if take is not None and timeline is None and marker_map is not None and self.poses:
+            self.timeline = solve_timeline(bank, marker_map, take, poses=self._pose_list())
+        if take is not None and self.timeline is None and marker_map is not None:
             self.timeline = solve_timeline(bank, marker_map, take)
         self.last: dict = {}
         self._last_status = (0, "", "")
@@ -581,6 +606,54 @@ class ViewerSession:
         return (_write_bounds_toml(target, self.bank.names, lo, hi, self.binding, gains,
                                    self.marker_map, self.units),)
 
+    # ---- poses
+    def _pose_list(self):
+        from ..poses import Pose
+
+        return [Pose(f, w) for f, w in sorted(self.poses.items())]
+
+    def save_pose(self, frame: int | None = None) -> dict:
+        """The shapes changed on a frame of the take (the face posed with the mask or the sliders, against
+        the timeline's solve there) become a pose of that frame (``facebank.poses``): written to
+        ``poses_path``, and the take is solved again with every pose, the frames around each moving toward
+        it (``FramePipeline.take(poses=)``); the timeline keeps the curves from before (``before``)."""
+        with self._lock:
+            if self.take is None or self.timeline is None or self.marker_map is None:
+                raise FacebankError("pose: poses are frames of a take solved here: start the viewer with --take")
+            f = self.frame if frame is None else int(frame)
+            if not 0 <= f < self.timeline.n_frames:
+                raise FacebankError(f"pose: frame {f} is outside 0..{self.timeline.n_frames - 1}")
+            if f != self.frame:
+                raise FacebankError(f"pose: the face shows frame {self.frame}, not {f}; go to the frame first")
+            changed = np.abs(self.weights - self.timeline.weights[f]) > 1e-3
+            if not changed.any():
+                raise FacebankError(f"pose: nothing changed on frame {f}; pose the face first (the mask or the sliders)")
+            pose = {**self.poses.get(f, {}),
+                    **{self.bank.names[j]: round(float(self.weights[j]), 6) for j in np.flatnonzero(changed)}}
+            return self._set_poses({**self.poses, f: pose}, f)
+
+    def delete_pose(self, frame: int) -> dict:
+        with self._lock:
+            f = int(frame)
+            if f not in self.poses:
+                raise FacebankError(f"pose: frame {f} has no pose")
+            return self._set_poses({k: v for k, v in self.poses.items() if k != f}, f)
+
+    def _set_poses(self, poses: dict, frame: int) -> dict:
+        from ..poses import write_poses
+
+        before = self.timeline.weights.copy()
+        self.poses = poses
+        self.poses_path.parent.mkdir(parents=True, exist_ok=True)
+        write_poses(self.poses_path, self._pose_list(), header=f"poses of {self.take.source}, saved by facebank view")
+        self._resolve_timeline()
+        self.timeline = dataclasses.replace(self.timeline, before=before)
+        self._emit("saved", "poses", (self.poses_path,))
+        out = self.seek(frame)
+        self._publish(out)
+        return {"type": "poses", "path": str(self.poses_path), "frame": frame,
+                "poses": [{"frame": k, "weights": v} for k, v in sorted(self.poses.items())]}
+
     # ---- wire
     def hello(self, **extra) -> dict:
         """The hello message: names, bounds, markers, the mask, the bank's deltas at the bound points."""
@@ -624,6 +697,7 @@ class ViewerSession:
             {"type": "key", "time": t | null, "kind": "weights" | "mask"}  {"type": "delete_key", "index": i}
             {"type": "export", "path": "keys.csv", "rate": 30, "interpolation": "smooth"}
             {"type": "save", "path": null}     {"type": "seek", "frame": f}    {"type": "state"}
+            {"type": "save_pose", "frame": f | null}  {"type": "delete_pose", "frame": f}  # poses of the take
         """
         kind = msg.get("type")
         try:
@@ -659,6 +733,10 @@ class ViewerSession:
                 return {"type": "saved", "what": "bounds and gains", "path": ", ".join(map(str, paths))}
             elif kind == "seek":
                 out = self.seek(msg["frame"])
+            elif kind == "save_pose":
+                return self.save_pose(msg.get("frame"))
+            elif kind == "delete_pose":
+                return self.delete_pose(msg["frame"])
             elif kind == "state":
                 return self.state()
             else:
@@ -698,7 +776,7 @@ class ViewerSession:
         if self.take is None or self.marker_map is None:
             return
         self.timeline = solve_timeline(self.bank.with_bounds(self.lo, self.hi), self.marker_map, self.take,
-                                       gains=self.gains)
+                                       gains=self.gains, poses=self._pose_list())
 
     def _expr_index(self, index: int | str) -> int:
         if isinstance(index, str):
@@ -898,8 +976,13 @@ class _Handler(http.server.BaseHTTPRequestHandler):
                     self._json({"type": "error", "message": "no timeline loaded"}, 404)
                 else:
                     small = tl.markers is not None and tl.markers.size <= 600_000
+                    s = v.session
+                    posing = s.take is not None and s.marker_map is not None
                     self._json({"type": "timeline", "times": tl.times, "weights": tl.weights,
-                                "markers": tl.markers if small else None, "source": tl.source})
+                                "markers": tl.markers if small else None, "source": tl.source,
+                                "to_pose": list(tl.to_pose), "before": tl.before,
+                                "poses": [{"frame": f, "weights": w} for f, w in sorted(s.poses.items())]
+                                if posing else None})
             elif route == "/api/keys.csv":
                 with tempfile.TemporaryDirectory() as d:
                     p = v.session.export_keys(Path(d) / "keys.csv")
@@ -1090,7 +1173,7 @@ def start_viewer(bank: Bank, binding: Binding, feed=None, *, port: int = 8080, w
                  marker_map: MarkerMap | None = None, timeline: Timeline | None = None, take=None,
                  units: str | None = None, rate: float = 30.0, open_browser: bool = False,
                  on_message: Callable[[dict], dict | None] | None = None,
-                 prebuild_glb: bool = True) -> ViewerServer:
+                 prebuild_glb: bool = True, poses_path=None) -> ViewerServer:
     """Serve the viewer for ``bank`` + ``binding`` and return the running ``ViewerServer``.
 
     Parameters
@@ -1106,7 +1189,7 @@ def start_viewer(bank: Bank, binding: Binding, feed=None, *, port: int = 8080, w
         for ``{"type": "neutral"}``); see ``ViewerSession.handler``.
     port : int
         HTTP port of the page (0 = any free port; read ``.port``/``.url``).
-    character, character_path, marker_map, timeline, take, rate :
+    character, character_path, marker_map, timeline, take, rate, poses_path :
         See ``ViewerSession``.
     units : str, optional
         Model units (default the map's units, else "cm").
@@ -1126,7 +1209,8 @@ def start_viewer(bank: Bank, binding: Binding, feed=None, *, port: int = 8080, w
     if units is None:
         units = marker_map.units if marker_map is not None else "cm"
     session = ViewerSession(bank, binding, character=character, character_path=character_path,
-                            marker_map=marker_map, timeline=timeline, take=take, units=units, rate=rate)
+                            marker_map=marker_map, timeline=timeline, take=take, units=units, rate=rate,
+                            poses_path=poses_path)
     own = feed is None
     if own:
         from ..live.wsfeed import WeightFeed
