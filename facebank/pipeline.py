@@ -844,8 +844,9 @@ class FramePipeline:
         return neutral_pose(solved, frame, allow_missing=True)
 
     def _open_spans(self, solved: Take, neutral: np.ndarray) -> np.ndarray:
-        """The density neutral with each spanning marker (an eyelid's opening) at its open rest: its
-        direction kept, its length the ``SPAN_OPEN`` quantile of its length over the take. An eye's rest is
+        """The density neutral with each spanning marker (an eyelid's opening) at its open rest: the mean
+        direction of its openings at least the ``SPAN_OPEN`` quantile of its length over the take long,
+        that quantile its length. An eye's rest is
         open; the density peak is the opening the take holds longest, which a take with long squints,
         frowns or looks down (a third of a clip, on the shared ones) pulls half shut, and every open
         frame then reads as a wide eye."""
@@ -853,11 +854,16 @@ class FramePipeline:
             return neutral
         out = np.array(neutral, dtype=np.float64)
         for k in self._span_close[0]:
-            length = np.linalg.norm(solved.positions[:, k].astype(np.float64), axis=-1)
-            length = length[np.isfinite(length)]
-            n = np.linalg.norm(out[k])
-            if len(length) and np.isfinite(n) and n > 0:
-                out[k] *= float(np.quantile(length, SPAN_OPEN)) / n
+            v = solved.positions[:, k].astype(np.float64)
+            v = v[np.isfinite(v).all(axis=1)]
+            if not len(v):
+                continue
+            length = np.linalg.norm(v, axis=-1)
+            rest = float(np.quantile(length, SPAN_OPEN))
+            d = v[length >= rest].mean(axis=0)  # the direction of the open frames' openings
+            n = np.linalg.norm(d)
+            if np.isfinite(n) and n > 0:
+                out[k] = d * (rest / n)
         return out
 
     def _registered_rest(self, solved: Take, stable: Sequence[str] | None) -> np.ndarray | None:
