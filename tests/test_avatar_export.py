@@ -181,6 +181,9 @@ def test_avatar_out_is_the_avatar_plus_the_take(tmp_path, kind):
     np.testing.assert_array_equal(again.deltas, bank.deltas)
     # 2. one animation: a weights channel per node whose mesh carries solved targets, by name
     names, t_csv, w_csv = _csv(paths["csv"])
+    # the CSV is the take as given (so the comparisons below are against the take, frame by frame)
+    np.testing.assert_allclose(t_csv, times, atol=1e-6)
+    np.testing.assert_allclose(w_csv[:, [names.index(n) for n in bank.names]], w, atol=1e-6)
     (anim,) = doc["animations"]
     assert anim["extras"]["facebank"] == {"frames": len(times), "fps": pytest.approx(60.0)}
     by_node = {}

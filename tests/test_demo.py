@@ -194,7 +194,8 @@ def test_noise_free_take_is_exact(bank, marker_map):
     binding = marker_map.bind(bank)
     for f in (0, 60, 123, 239):  # through a full rebuild, not the take's own path
         mesh = bank.neutral.astype(np.float64) + np.tensordot(w[f], bank.deltas.astype(np.float64), axes=1)
-        np.testing.assert_allclose(take.positions[f] / 10.0, binding.points(mesh), atol=1e-4)
+        # float32 millimetres: about 6e-7 cm at this head's size (measured 7.6e-7)
+        np.testing.assert_allclose(take.positions[f] / 10.0, binding.points(mesh), atol=5e-6)
 
 
 def test_head_motion():
@@ -239,7 +240,8 @@ def test_noise_free_take_solves_to_true_weights(demo):
     solver = solve.Solver.from_binding(d.bank, d.binding)
     result = solver.solve_take(_displacements(d.take))
     assert result.success, result.message
-    assert np.abs(result.weights - d.true_weights).max() < 0.05
+    # only the float32 storage of the take's positions stands between them (measured 8.0e-6)
+    assert np.abs(result.weights - d.true_weights).max() < 1e-4
 
 
 def test_noisy_take_solves_close(demo):
@@ -248,4 +250,4 @@ def test_noisy_take_solves_close(demo):
     result = solver.solve_take(_displacements(demo.take))
     assert result.success, result.message
     rms = np.sqrt(np.mean((result.weights - demo.true_weights) ** 2))
-    assert rms < 0.07  # 0.3 mm noise, frame 0 (itself noisy) as the neutral; about 0.045 at seed 0
+    assert rms < 0.05  # 0.3 mm noise, frame 0 (itself noisy) as the neutral; 0.0445 at seed 0

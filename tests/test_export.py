@@ -104,10 +104,39 @@ def test_export_take_all_formats(tmp_path):
     names, t2, w2 = read_weights_csv(paths["csv"])
     assert names == NAMES
     np.testing.assert_allclose(w2, w, atol=1e-6)
-    names, _, w3 = read_weights_json(paths["json"])
+    np.testing.assert_allclose(t2, times, atol=1e-6)
+    # frame by frame, as written: row f is "f,time_f,w_f..."
+    rows = [ln.split(",") for ln in paths["csv"].read_text().splitlines()[1:]]
+    assert [int(r[0]) for r in rows] == list(range(len(times)))
+    for f, r in enumerate(rows):
+        assert float(r[1]) == pytest.approx(times[f], abs=1e-6)
+        np.testing.assert_allclose([float(x) for x in r[2:]], w[f], atol=1e-6, err_msg=f"row {f}")
+    names, t3, w3 = read_weights_json(paths["json"])
     np.testing.assert_allclose(w3, w, atol=1e-6)
+    np.testing.assert_allclose(t3, times, atol=1e-6)
     assert read_bank_gltf(paths["glb"]).names == NAMES
+    # the GLB's keys: times as given, frame f's weights and head pose at key f
+    from pygltflib import GLTF2
+
+    doc = GLTF2().load(str(paths["glb"]))
+    blob = doc.binary_blob()
+    (anim,) = doc.animations
+    track = {ch.target.path: (_accessor(doc, blob, anim.samplers[ch.sampler].input),
+                              _accessor(doc, blob, anim.samplers[ch.sampler].output)) for ch in anim.channels}
+    assert set(track) == {"weights", "rotation", "translation"}
+    for kt, _ in track.values():
+        np.testing.assert_array_equal(kt, times.astype(np.float32))
+    np.testing.assert_allclose(track["weights"][1].reshape(len(times), -1), w, atol=1e-6)
+    np.testing.assert_allclose(track["translation"][1] * 100.0, pose[:, :3, 3], atol=1e-6)  # m -> cm
+    from facebank.formats.headpose import read_head_csv
+
+    th, ph = read_head_csv(paths["head"])
+    np.testing.assert_allclose(th, times, atol=1e-6)
+    np.testing.assert_allclose(ph, pose, atol=1e-6)
     assert sorted(p.name for p in paths["obj"].iterdir()) == ["frame_0000.obj", "frame_0004.obj"]
+    for f in (0, 4):  # the OBJ named frame f is frame f's face
+        np.testing.assert_allclose(read_obj(paths["obj"] / f"frame_{f:04d}.obj").vertices, rebuild(bank, w[f]),
+                                   atol=1e-5)
 
 
 def test_export_take_arkit(tmp_path):
@@ -331,6 +360,9 @@ def test_fbx_gets_the_eyeball_as_an_animated_child(tmp_path, monkeypatch):
     assert a["o0_sizes"].tolist() == [4] and not np.isin(a["o0_verts"], vs).any()
     assert a["o1_sizes"].tolist() == [3] * 8
     transforms = rig.drive(w).transforms["eyeL"]
+    meta = caught["meta"]
+    assert (meta["fps"], meta["frame_start"], meta["frame_end"]) == (30, 0, 2)  # keyed on frames 0, 1, 2
+    np.testing.assert_allclose(a["o0_weights"], w, atol=1e-12)  # row f keyed on frame f
     for f in range(len(times)):
         # Blender's pose maps Blender points: M_b = B M B^T, so M_b (B p) = B (M p)
         want = (bank.neutral[vs] @ transforms[f][:3, :3].T + transforms[f][:3, 3]) @ _TO_BLENDER.T

@@ -615,3 +615,85 @@ def test_ict_cheeks_sizes_and_times(tmp_path, ict_dir, animface_dir, blender_env
     u = usd_read(tmp_path / "character.usdc", posed=False)
     assert u["order"] == names and u["tcps"] == pytest.approx(60.0)
     np.testing.assert_allclose(u["weights"], wc, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------------
+# timing, frame by frame: every writer keys frame f with frame f's values (a one-frame shift fails here)
+
+def _glb_tracks(path: Path) -> dict:
+    """(node name, path) -> (key times (T,), values (T, ...)) of the GLB's one animation, decoded here."""
+    from test_gltf import accessor, read_glb
+
+    doc, blob = read_glb(path)
+    (anim,) = doc["animations"]
+    out = {}
+    for ch in anim["channels"]:
+        s = anim["samplers"][ch["sampler"]]
+        assert s["interpolation"] == "LINEAR"
+        out[(doc["nodes"][ch["target"]["node"]]["name"], ch["target"]["path"])] = (
+            accessor(doc, blob, s["input"])[:, 0], accessor(doc, blob, s["output"]))
+    return out
+
+
+def test_every_writer_keys_frame_f_with_frame_fs_values(tmp_path, monkeypatch):
+    """A take of 9 frames starting at 2.5 s (frame 150 at 60 fps), every frame's values distinct: the GLB's
+    key times are the take's times and key f holds frame f; the FBX handed to Blender keys frames
+    150..158 with frame f's weights and poses; the USD's time codes are 150..158 with frame f's weights
+    and joint transforms. Face, accessory (teeth) and rigid item (glasses) alike."""
+    import facebank.formats.fbx as fbx
+    from facebank.formats.gltf import write_gltf
+    from facebank.formats.usd import write_usd
+
+    bank = grid_bank()
+    t_n = 9
+    times, w, pose = _take(bank, t=t_n, seed=9)
+    times = times + 2.5
+    acc, rigid = _parts(t_n)
+    tw, gx = acc[0][2], rigid[0][2]
+    assert np.abs(np.diff(w, axis=0)).min() > 1e-3 and np.abs(np.diff(tw, axis=0)).min() > 1e-3
+
+    # GLB (metres)
+    tracks = _glb_tracks(write_gltf(tmp_path / "t.glb", bank, weights=w, times=times, head_pose=pose,
+                                    accessories=acc, rigid=rigid, units="cm"))
+    assert set(tracks) == {("face", "weights"), ("face", "rotation"), ("face", "translation"),
+                           ("teeth", "weights"), ("glasses", "rotation"), ("glasses", "translation")}
+    for key, (kt, _) in tracks.items():
+        np.testing.assert_array_equal(kt, times.astype(np.float32), err_msg=str(key))
+    for f in range(t_n):
+        np.testing.assert_allclose(tracks[("face", "weights")][1].reshape(t_n, -1)[f], w[f], atol=1e-6)
+        np.testing.assert_allclose(tracks[("teeth", "weights")][1].reshape(t_n, -1)[f], tw[f], atol=1e-6)
+        for node, m in (("face", pose[f]), ("glasses", gx[f])):
+            q = tracks[(node, "rotation")][1][f]
+            np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), m[:3, :3], atol=1e-6)
+            np.testing.assert_allclose(tracks[(node, "translation")][1][f] * 100.0, m[:3, 3], atol=1e-5)
+
+    # FBX: what Blender is handed (no Blender needed)
+    caught = {}
+
+    def catch(path, meta, arrays, timeout):
+        caught.update(meta=meta, arrays=arrays)
+        return path
+
+    monkeypatch.setattr(fbx, "blender_command", lambda: ["blender"])
+    monkeypatch.setattr(fbx, "_run_blender", catch)
+    fbx.write_fbx(tmp_path / "t.fbx", bank, w, times, head_pose=pose, accessories=acc, rigid=rigid, units="cm")
+    meta, a = caught["meta"], caught["arrays"]
+    assert (meta["fps"], meta["fps_base"], meta["frame_start"], meta["frame_end"]) == (60, 1.0, 150, 158)
+    assert [o["name"] for o in meta["objects"]] == ["face", "teeth", "glasses"]
+    for f in range(t_n):
+        np.testing.assert_allclose(a["o0_weights"][f], w[f], atol=1e-12)
+        np.testing.assert_allclose(a["o1_weights"][f], tw[f], atol=1e-12)
+        for i, m in ((0, pose[f]), (2, gx[f])):
+            np.testing.assert_allclose(a[f"o{i}_pose"][f][:3, :3], TO_BLENDER @ m[:3, :3] @ TO_BLENDER.T, atol=1e-9)
+            np.testing.assert_allclose(a[f"o{i}_pose"][f][:3, 3], TO_BLENDER @ m[:3, 3], atol=1e-9)  # cm
+
+    # USD
+    pytest.importorskip("pxr", reason="usd-core is not installed: pip install 'facebank[usd]'")
+    u = usd_read(write_usd(tmp_path / "t.usda", bank, w, times, head_pose=pose, accessories=acc, rigid=rigid),
+                 posed=False)
+    assert u["codes"] == list(range(150, 159)) and u["range"] == [150, 158] and u["tcps"] == pytest.approx(60.0)
+    assert u["joints"] == ["head", "head/glasses"]
+    for f in range(t_n):
+        np.testing.assert_allclose(u["weights"][f], np.r_[w[f], tw[f]], atol=1e-6)
+        np.testing.assert_allclose(u["local"][f, 0], pose[f], atol=1e-6)
+        np.testing.assert_allclose(u["local"][f, 1], gx[f], atol=1e-6)

@@ -7,6 +7,7 @@ the setup lines, when that interpreter is absent. Map and geometry tests run eve
 from __future__ import annotations
 
 import ast
+import os
 import re
 import socket
 import subprocess
@@ -20,7 +21,24 @@ from facebank.formats.maptoml import read_map
 from facebank.track import MAPS, SETUP, TRACKER, landmarks, resolve_map, tracker_python
 
 PY = tracker_python()
-needs_tracker = pytest.mark.skipif(PY is None, reason=f"no .venv-track with mediapipe; set it up with: {SETUP}")
+# CI sets FACEBANK_REQUIRE_TRACKER=1 where it installed .venv-track: a missing tracker then fails, not skips
+_REQUIRED = bool(os.environ.get("FACEBANK_REQUIRE_TRACKER"))
+
+
+def _no_tracker() -> None:
+    why = f"no .venv-track with mediapipe; set it up with: {SETUP}"
+    if _REQUIRED:
+        pytest.fail(f"FACEBANK_REQUIRE_TRACKER is set but there is {why}")
+    pytest.skip(why)
+
+
+@pytest.fixture
+def _tracker():
+    if PY is None:
+        _no_tracker()
+
+
+needs_tracker = pytest.mark.usefixtures("_tracker")
 
 
 def _tracker_module():
@@ -357,7 +375,7 @@ out.release()
 @pytest.fixture(scope="module")
 def video(tmp_path_factory):
     if PY is None:
-        pytest.skip(f"no .venv-track with mediapipe; set it up with: {SETUP}")
+        _no_tracker()
     path = tmp_path_factory.mktemp("video") / "astronaut.avi"
     subprocess.run([str(PY), "-c", MAKE_VIDEO, str(path), "30"], check=True, timeout=60)
     return path
