@@ -298,8 +298,17 @@ def test_parameter_section_longer_than_its_block_count(tmp_path):
 
 
 def test_analog_channels_between_the_points(tmp_path):
+    """3 analog channels at 4 samples a frame (240 Hz against 60 Hz): 12 analog words a frame, which the
+    header and ANALOG:USED x ANALOG:RATE / POINT:RATE agree on, so the file reads without a warning (a
+    reader that ignored the rate ratio would find 3 and fall back to guessing from the data's size)."""
+    import warnings
+
     path = _ezc3d_file(tmp_path / "analog.c3d", ["a", "b", "c"], analog_channels=3)
-    np.testing.assert_array_equal(read_c3d(path).positions, _ezc3d_points(path).astype(np.float32))
+    assert struct.unpack_from("<H", path.read_bytes(), 4)[0] == 12  # header word 3: analog words a frame
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = read_c3d(path)
+    np.testing.assert_array_equal(got.positions, _ezc3d_points(path).astype(np.float32))
 
 
 def _patch_param(path, group, name, fmt, value):
