@@ -75,7 +75,7 @@ def test_character_solve_applies_every_option(scene, tmp_path):
         assert np.abs(_weights(out) - plain).max() > 1e-3, flags
     # the lsq path is the same optimum by another route: equal within its tolerance, and it is the path used
     assert main(["solve", str(char), str(take), "-o", str(tmp_path / "lsq"), "--method", "lsq"]) == 0
-    np.testing.assert_allclose(_weights(tmp_path / "lsq"), plain, atol=2e-4)
+    np.testing.assert_allclose(_weights(tmp_path / "lsq"), plain, atol=2e-6)  # the CSV's 6 decimals (measured 0)
 
 
 def test_bad_options_are_refused_not_ignored(scene, tmp_path, capsys):
