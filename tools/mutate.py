@@ -134,7 +134,8 @@ MUTATIONS = (
              'out += [f"{i},{t[i]:.6f}," + ",".join(cells[i - 1]) for i in range(len(w))]',
              ("tests/test_export.py", "tests/test_weights_files.py")),
     Mutation("export_take: every format one frame late", "facebank/export.py",
-             "w = _weights(bank, weights)", "w = np.roll(_weights(bank, weights), 1, axis=0)",
+             "w = _weights(bank, weights)\n    t = np.asarray(times, dtype=np.float64).reshape(-1)",
+             "w = np.roll(_weights(bank, weights), 1, axis=0)\n    t = np.asarray(times, dtype=np.float64).reshape(-1)",
              ("tests/test_export.py",)),
     # transfer
     Mutation("transfer: a rigid part (a tooth) never moves", "facebank/transfer/deformation.py",
