@@ -190,8 +190,8 @@ def test_temporal_solve_against_the_stacked_system(first, second, beta, rigid):
 
 def test_the_pipelines_temporal_solve_against_the_stacked_system():
     """A whole take through ``FramePipeline`` with ``temporal``: the same oracle on the design and the
-    displacements written out from the bank, the map's ratios, gains, pitch and weights."""
-    from test_stages_matter import K, N, PITCH_DEG, _pitch, _scene
+    displacements written out from the bank, the map's ratios, gains, registration, pitch and weights."""
+    from test_stages_matter import LINEAR, K, N, PITCH_DEG, _pitch, _scene
 
     from facebank.pipeline import FramePipeline
 
@@ -204,7 +204,7 @@ def test_the_pipelines_temporal_solve_against_the_stacked_system():
     for k in range(K):
         for d in range(3):
             a[3 * k + d] = parts["ratios"][k] * parts["deltas"][:, k, d]
-        e[:, 3 * k:3 * k + 3] = (pos[:, k] - pos[0, k]) @ _pitch(PITCH_DEG).T * parts["gains"][k]
+        e[:, 3 * k:3 * k + 3] = (pos[:, k] - pos[0, k]) @ (_pitch(PITCH_DEG) @ LINEAR).T * parts["gains"][k]
     rw = np.array([parts["weights"][k] * parts["axis"][d] for k in range(K) for d in range(3)])
     want, _ = _temporal_oracle(a, e, rw, bank.lo, bank.hi, 0.8, 1.5)
     np.testing.assert_allclose(got, want, atol=1e-6)

@@ -1,5 +1,5 @@
-"""Every factor of the solve changes the answer: calibration ratios, gains, the motion pitch, marker and
-axis weights (issue 24).
+"""Every factor of the solve changes the answer: calibration ratios, gains, the motion pitch, the
+registration's linear map, marker and axis weights (issue 24).
 
 The data are noisy (no weights reproduce the markers exactly), so each factor moves the optimum; the
 expected weights are an oracle written here from the objective's definition and solved by scipy's
@@ -22,6 +22,8 @@ from facebank.take import Take
 
 K, N, T = 10, 4, 40
 PITCH_DEG = 14.0
+#: the registration's take -> model map: a scale and a turn (a performer larger than the character)
+LINEAR = 0.85 * np.array([[0.96, -0.28, 0.0], [0.28, 0.96, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _pitch(deg: float) -> np.ndarray:
@@ -50,25 +52,26 @@ def _scene(seed: int = 0):
                       for k, n in enumerate(names)),
         units="cm", axis_weights=axis,
         extra={"calibration": {"ratios": {n: float(r) for n, r in zip(names, ratios)}},
-               "registration": {"linear": np.eye(3).tolist(), "motion_pitch_deg": PITCH_DEG}})
+               "registration": {"linear": LINEAR.tolist(), "motion_pitch_deg": PITCH_DEG}})
     # the performer: a face the model explains roughly, plus noise the size of a third of the motion
     w_true = np.clip(rng.normal(0.45, 0.4, (T, N)), 0, 1)
     w_true[0] = 0.0
     motion = np.einsum("tn,nkd->tkd", w_true, deltas[:, :K]) * ratios[None, :, None]
     motion = (motion / gains[None]) @ _pitch(PITCH_DEG)  # the pitch's inverse, row vectors
+    motion = motion @ np.linalg.inv(LINEAR).T  # and the registration's
     motion += rng.normal(0, 0.25, motion.shape)
     motion[0] = 0.0
     pos = neutral[None, :K] + motion
     take = Take(names=names, positions=pos, rate=60.0, units="cm", source="stages.trc")
     parts = dict(deltas=deltas[:, :K], weights=weights, gains=gains, ratios=ratios, axis=np.asarray(axis),
-                 pitch=PITCH_DEG)
+                 pitch=PITCH_DEG, linear=LINEAR)
     return bank, mmap, take, parts
 
 
 def _oracle(pos: np.ndarray, parts: dict, *, dims: int = 3, **drop) -> np.ndarray:
     """minimize ||W (A w - e_t)||^2, 0 <= w <= 1, per frame: A[k*D + d, n] = ratio_k deltas[n, k, d],
-    e_t[k*D + d] = gain_kd (P (x_tk - x_0k))_d with P the pitch rotation, W = weight_k axis_d.
-    ``drop``: leave a factor out (ratios, gains, pitch, weights, axis = True)."""
+    e_t[k*D + d] = gain_kd (P L (x_tk - x_0k))_d with L the registration's map and P the pitch rotation,
+    W = weight_k axis_d. ``drop``: leave a factor out (ratios, gains, pitch, linear, weights, axis = True)."""
     p = {k: v for k, v in parts.items()}
     if drop.get("ratios"):
         p["ratios"] = np.ones(K)
@@ -80,12 +83,14 @@ def _oracle(pos: np.ndarray, parts: dict, *, dims: int = 3, **drop) -> np.ndarra
         p["weights"] = np.ones(K)
     if drop.get("axis"):
         p["axis"] = np.ones(3)
+    if drop.get("linear"):
+        p["linear"] = np.eye(3)
     a = np.zeros((K * dims, N))
     for k in range(K):
         for d in range(dims):
             a[k * dims + d] = p["ratios"][k] * p["deltas"][:, k, d]
     rw = np.array([p["weights"][k] * p["axis"][d] for k in range(K) for d in range(dims)])
-    rot = _pitch(p["pitch"])[:dims, :dims]
+    rot = _pitch(p["pitch"])[:dims, :dims] @ p["linear"][:dims, :dims]
     out = np.zeros((len(pos), N))
     for t in range(len(pos)):
         e = np.zeros(K * dims)
@@ -127,11 +132,11 @@ def test_a_2d_solve_applies_ratios_gains_and_weights(scene):
     want = _oracle(flat.positions.astype(np.float64), parts, dims=2)
     got = FramePipeline.from_map(bank, mmap, dims=2).take(flat).weights
     np.testing.assert_allclose(got, want, atol=1e-6)
-    for factor in ("ratios", "gains", "weights", "axis"):
+    for factor in ("ratios", "gains", "linear", "weights", "axis"):
         assert np.abs(_oracle(flat.positions.astype(np.float64), parts, dims=2, **{factor: True}) - want).max() > 0.02
 
 
-@pytest.mark.parametrize("factor", ["ratios", "gains", "pitch", "weights", "axis"])
+@pytest.mark.parametrize("factor", ["ratios", "gains", "pitch", "linear", "weights", "axis"])
 def test_each_factor_moves_the_optimum(scene, factor):
     """The check above can fail: leaving out any one factor moves the solved weights well beyond 1e-6."""
     _, _, take, parts = scene
@@ -141,7 +146,7 @@ def test_each_factor_moves_the_optimum(scene, factor):
     assert np.abs(without - full).max() > 0.02, factor
     # the data are not exactly fittable: the residual at the optimum is far from 0
     a = parts["ratios"][:, None, None] * np.moveaxis(parts["deltas"], 0, -1)  # (K, 3, N)
-    e = (pos[1:] - pos[0]) @ _pitch(PITCH_DEG).T * parts["gains"][None]
+    e = (pos[1:] - pos[0]) @ (_pitch(PITCH_DEG) @ LINEAR).T * parts["gains"][None]
     fit = np.einsum("kdn,tn->tkd", a, full[1:])
     assert np.sqrt(np.mean((fit - e) ** 2)) > 0.1
 
