@@ -121,6 +121,14 @@ def _key_times(glb: Path) -> np.ndarray:
     return accessor(doc, blob, anim["samplers"][0]["input"])[:, 0].astype(np.float64)
 
 
+def _same_as_take(csv: Path, names, times: np.ndarray, w: np.ndarray) -> None:
+    """The CSV the consumers are compared with is the take itself, frame by frame (so a shift of every
+    output alike still fails)."""
+    got_names, t, got = _csv(csv)
+    np.testing.assert_allclose(t, times, atol=1e-6)
+    np.testing.assert_allclose(got[:, [got_names.index(n) for n in names]], w, atol=1e-6)
+
+
 def _expected(csv: Path, glb: Path, at: np.ndarray) -> dict[str, np.ndarray]:
     """The CSV's weights, linearly interpolated at ``at`` between the GLB's key times."""
     names, t, w = _csv(csv)
@@ -145,6 +153,7 @@ def test_three_plays_the_bank_glb(three, tmp_path):
     bank = grid_bank()
     times, w, pose = _take(bank, t=30)
     paths = export_take(tmp_path, bank, w, times, head_pose=pose, formats=("csv", "glb"))
+    _same_as_take(paths["csv"], bank.names, times, w)
     at = _probe_times(_key_times(paths["glb"]))
     res = three(paths["glb"], at)
     assert res["clips"] == [["face_take", pytest.approx(times[-1], abs=1e-6)]]
@@ -158,6 +167,7 @@ def test_three_plays_the_avatar_glb(three, tmp_path):
     bank = _read_bank(src)
     times, w, pose = _take(bank, t=30)
     paths = export_take(tmp_path / "out", bank, w, times, head_pose=pose, formats=("csv", "glb"))
+    _same_as_take(paths["csv"], bank.names, times, w)
     at = _probe_times(_key_times(paths["glb"]))
     res = three(paths["glb"], at)
     expect = _expected(paths["csv"], paths["glb"], at)
@@ -265,6 +275,7 @@ def test_blender_imports_the_bank_glb(tmp_path):
     bank = grid_bank()
     times, w, pose = _take(bank, t=30)
     paths = export_take(tmp_path, bank, w, times, head_pose=pose, formats=("csv", "glb"))
+    _same_as_take(paths["csv"], bank.names, times, w)
     res = blender(paths["glb"])
     got = _check_blender(res, paths["glb"], paths["csv"], {"face": list(bank.names)}, ["face"])
     print(f"blender bank GLB: {got}")
@@ -281,6 +292,7 @@ def test_blender_imports_the_avatar_glb(tmp_path):
         bank = _read_bank(src)
         times, w, pose = _take(bank, t=30)
         paths = export_take(src.parent / "out", bank, w, times, head_pose=pose, formats=("csv", "glb"))
+        _same_as_take(paths["csv"], bank.names, times, w)
         res = blender(paths["glb"])
         # Blender names a skinned mesh's object after the mesh (its node becomes an empty)
         meshes = {"Head_node" if kind == "plain" else "Head": ["jawOpen", "eyeBlinkLeft", "mouthSmileLeft", "viseme_aa"],

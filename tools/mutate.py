@@ -190,7 +190,8 @@ def _run_tests(dest: Path, tests, timeout: float) -> tuple[list[str], str]:
     failed = [mm.group(1) for ln in lines if (mm := _FAILED.match(ln))]
     if proc.returncode not in (0, 1) and not failed:  # collection error, crash, usage error
         failed = [f"<pytest exit {proc.returncode}>"]
-    last = next((ln for ln in reversed(lines) if ln.strip()), proc.stderr.strip()[-200:])
+    last = next((ln for ln in reversed(lines) if re.search(r"\d+ (passed|failed|skipped|error)", ln)),
+                proc.stderr.strip()[-200:])
     return failed, last.strip("= ")
 
 
