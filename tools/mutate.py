@@ -180,7 +180,8 @@ def _run_tests(dest: Path, tests, timeout: float) -> tuple[list[str], str]:
     """Failed test ids (empty when all passed) and pytest's last line."""
     env = dict(os.environ, PYTHONPATH=str(dest), FACEBANK_SHARED=str(dest / "no-shared-data"),
                PYTHONDONTWRITEBYTECODE="1")
-    env.pop("FACEBANK_REQUIRE_BLENDER", None)
+    for k in [k for k in env if k.startswith("FACEBANK_REQUIRE_")]:
+        env.pop(k)  # the copy has none of the ignored tools (node_modules, .venv-*): those tests skip
     cmd = [sys.executable, "-m", "pytest", "-q", "-rfE", "-p", "no:cacheprovider", *tests]
     try:
         proc = subprocess.run(cmd, cwd=dest, env=env, capture_output=True, text=True, timeout=timeout)
@@ -190,9 +191,9 @@ def _run_tests(dest: Path, tests, timeout: float) -> tuple[list[str], str]:
     failed = [mm.group(1) for ln in lines if (mm := _FAILED.match(ln))]
     if proc.returncode not in (0, 1) and not failed:  # collection error, crash, usage error
         failed = [f"<pytest exit {proc.returncode}>"]
-    last = next((ln for ln in reversed(lines) if re.search(r"\d+ (passed|failed|skipped|error)", ln)),
-                proc.stderr.strip()[-200:])
-    return failed, last.strip("= ")
+    last = next((ln.strip("= ") for ln in reversed(lines) if re.search(r"\d+ (passed|failed|skipped|error)", ln)),
+                "all passed" if proc.returncode == 0 else f"pytest exit {proc.returncode}")
+    return failed, last
 
 
 def main(argv=None) -> int:
