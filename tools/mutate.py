@@ -156,12 +156,12 @@ def _files(root: Path) -> list[str]:
     return [f for f in out.split("\0") if f and (root / f).is_file()]
 
 
-def _copy(dest: Path) -> None:
+def _copy(src: Path, dest: Path) -> None:
     if dest.exists():
         shutil.rmtree(dest)
-    for f in _files(REPO):
+    for f in _files(src):
         (dest / f).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(REPO / f, dest / f)  # mtimes kept: numba's cache of the unchanged modules stays valid
+        shutil.copy2(src / f, dest / f)  # mtimes kept: numba's cache of the unchanged modules stays valid
 
 
 def _apply(dest: Path, m: Mutation) -> None:
@@ -202,6 +202,8 @@ def main(argv=None) -> int:
     ap.add_argument("--list", action="store_true", help="list the mutations and their tests")
     ap.add_argument("--no-baseline", action="store_true", help="skip the run of the unbroken copy")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per pytest run (default 900)")
+    ap.add_argument("--repo", default=str(REPO), help="the checkout to break (default this one; another "
+                                                        "branch's worktree shows what its tests catch)")
     ap.add_argument("--workdir", default=None, help="where the copy is made (default: a fixed folder in the "
                                                      "system's temporary folder, so numba's cache is reused)")
     args = ap.parse_args(argv)
@@ -213,12 +215,17 @@ def main(argv=None) -> int:
         for m in todo:
             print(f"{m.name}: {m.file}: {m.old!r} -> {m.new!r}\n    {' '.join(m.tests)}")
         return 0
-    missing = sorted({t for m in todo for t in m.tests if not (REPO / t).is_file()})
-    if missing:
+    repo = Path(args.repo).resolve()
+    missing = sorted({t for m in todo for t in m.tests if not (repo / t).is_file()})
+    if missing and repo == REPO:
         print(f"mutate: no test file {', '.join(missing)}", file=sys.stderr)
         return 2
+    if missing:  # another checkout: its own tests only
+        print(f"mutate: {repo} has no {', '.join(missing)}; running the others")
+        todo = [Mutation(m.name, m.file, m.old, m.new, tuple(t for t in m.tests if t not in missing)) for m in todo]
+        todo = [m for m in todo if m.tests]
     for m in todo:  # every triple applies before anything runs
-        text = (REPO / m.file).read_text()
+        text = (repo / m.file).read_text()
         if text.count(m.old) != 1:
             print(f"mutate: {m.name}: {m.file}: the old text occurs {text.count(m.old)} times, expected once",
                   file=sys.stderr)
@@ -229,7 +236,7 @@ def main(argv=None) -> int:
     broken_before: set[str] = set()
     if not args.no_baseline:
         union = sorted({t for m in todo for t in m.tests})
-        _copy(dest)
+        _copy(repo, dest)
         t0 = time.perf_counter()
         broken, last = _run_tests(dest, union, args.timeout)
         print(f"baseline ({len(union)} test files, {time.perf_counter() - t0:.0f} s): {last}", flush=True)
@@ -238,7 +245,7 @@ def main(argv=None) -> int:
         broken_before = set(broken)
     rows = []
     for m in todo:
-        _copy(dest)
+        _copy(repo, dest)
         _apply(dest, m)
         t0 = time.perf_counter()
         failed, last = _run_tests(dest, m.tests, args.timeout)
@@ -248,11 +255,15 @@ def main(argv=None) -> int:
               f"{time.perf_counter() - t0:.0f} s){': ' + caught[0] if caught else ': ' + last}", flush=True)
     shutil.rmtree(dest, ignore_errors=True)
     print()
-    print("| mutation | file | tests that fail | first of them |")
-    print("|---|---|---|---|")
+    print("| mutation | file | tests that fail | by test file | first of them |")
+    print("|---|---|---|---|---|")
     for m, caught, _ in rows:
+        per = {}
+        for c in caught:
+            f = Path(c.split("::")[0]).name
+            per[f] = per.get(f, 0) + 1
         print(f"| {m.name} | `{m.file}` | {len(caught) if caught else '**none: survived**'} | "
-              f"{caught[0] if caught else ''} |")
+              f"{', '.join(f'{f} {n}' for f, n in per.items())} | {caught[0].split('::', 1)[-1] if caught else ''} |")
     survived = [m.name for m, caught, _ in rows if not caught]
     print(f"\n{len(rows) - len(survived)} of {len(rows)} mutations caught"
           + (f"; survived: {', '.join(survived)}" if survived else ""))
