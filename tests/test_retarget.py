@@ -40,9 +40,9 @@ def test_recovers_weights_through_unit_conversion():
     w = np.clip(rng.normal(0.3, 0.4, size=(50, bank.n_expressions)), 0, 1)
     w[0] = 0  # neutral frame
     res = retarget(bank, mmap, _take(bank, mmap, w))
-    np.testing.assert_allclose(res.weights, w, atol=1e-4)  # float32 take storage
+    np.testing.assert_allclose(res.weights, w, atol=1e-6)  # float32 take storage (measured 1.0e-7)
     assert res.solve.path == "normal" and (res.solve.status == 0).all()
-    assert np.nanmax(res.marker_residuals(bank)) < 1e-3
+    assert np.nanmax(res.marker_residuals(bank)) < 1e-5  # measured 1.4e-6
 
 
 def test_2d_take_solves_on_x_and_y():
@@ -52,7 +52,7 @@ def test_2d_take_solves_on_x_and_y():
     w[1:, 2] = np.linspace(0, 1, 9)
     res = retarget(bank, mmap, _take(bank, mmap, w, dims=2))
     assert res.displacements.shape[2] == 2
-    np.testing.assert_allclose(res.weights, w, atol=1e-4)
+    np.testing.assert_allclose(res.weights, w, atol=1e-6)  # measured 9.5e-8
 
 
 def test_missing_markers_are_reported_and_gaps_solve():
@@ -67,7 +67,7 @@ def test_missing_markers_are_reported_and_gaps_solve():
     with pytest.warns(UserWarning, match="2 map markers are not in the take"):
         res = retarget(bank, mmap, take)
     assert res.missing == ("m23", "m24")
-    np.testing.assert_allclose(res.weights[3], w[3], atol=1e-4)
+    np.testing.assert_allclose(res.weights[3], w[3], atol=1e-6)  # measured 1.2e-7
     assert np.isnan(res.marker_residuals(bank)[3, :5]).all()
 
 
@@ -77,7 +77,7 @@ def test_neutral_frame_choice():
     w = np.zeros((6, bank.n_expressions))
     w[:, 1] = [0.5, 0.5, 0.5, 0.0, 0.5, 1.0]
     res = retarget(bank, mmap, _take(bank, mmap, w), neutral=3)
-    np.testing.assert_allclose(res.weights[:, 1], w[:, 1], atol=1e-4)
+    np.testing.assert_allclose(res.weights[:, 1], w[:, 1], atol=1e-6)  # measured 1.2e-8
 
 
 def test_no_common_markers_is_an_error():
@@ -98,7 +98,7 @@ def test_binding_input_and_weights():
     mmap = MarkerMap(markers=tuple(MarkerEntry(n, vertex=i) for i, n in enumerate(b.names)))
     take = _take(bank, mmap, w, units="cm")
     res = retarget(bank, b, take)
-    np.testing.assert_allclose(res.weights, w, atol=1e-5)
+    np.testing.assert_allclose(res.weights, w, atol=1e-6)  # measured 4.5e-8
 
 
 def test_temporal_option_smooths_and_keeps_bounds():
