@@ -139,6 +139,34 @@ def test_rigid_parts_are_found_and_moved_rigidly(demo):
     assert np.abs(res.bank.deltas[1:, ball]).max() < 1e-6  # and stays put where the template's does
 
 
+def test_rigid_parts_of_another_topology_move_rigidly(demo):
+    """The warped head and ball of the test above, its vertices in another order (another topology: the
+    landmark pairs and the non-rigid registration find the correspondence): the target's ball is found
+    as the template ball's part and turned rigidly by 20 degrees; deformation transfer alone would bend
+    it (4e-4 off a rigid motion here)."""
+    from facebank.stabilise import kabsch
+
+    bank = _with_ball(demo)
+    ball = np.arange(demo.n_vertices, bank.n_vertices)
+    x = bank.neutral.astype(np.float64)
+    y = x * [1.0, 1.15, 1.0] + 0.3 * np.sin(x / 4.0)
+    rng = np.random.default_rng(0)
+    perm = rng.permutation(bank.n_vertices)  # target vertex j is template vertex perm[j]
+    inv = np.argsort(perm)
+    land = rng.choice(demo.n_vertices, 24, replace=False)
+    res = transfer(bank, (y[perm], bank.face_sizes, inv[np.asarray(bank.face_vertices)]),
+                   pairs=np.stack([land, inv[land]], 1))
+    assert not res.correspondence.same_topology
+    tb = np.sort(inv[ball])
+    assert any(np.array_equal(np.sort(p.target), tb) for p in res.rigid)
+    d = res.bank.deltas.astype(np.float64)
+    p0 = y[perm][tb]
+    rot, tr = kabsch(p0, p0 + d[0, tb])
+    assert np.abs(p0 @ rot.T + tr - (p0 + d[0, tb])).max() < 1e-6  # rigid (measured 3.6e-8)
+    assert np.degrees(np.arccos((np.trace(rot) - 1) / 2)) == pytest.approx(20.0, abs=1e-3)
+    assert np.abs(d[1:, tb]).max() < 1e-6  # still where the template's is
+
+
 def _ict_crop(ict_bank):
     return _crop(ict_bank, np.arange(ICT_FACE))
 

@@ -146,6 +146,9 @@ MUTATIONS = (
              "d[part.target] = (ys - ct) @ rot.T + ct + (rot @ cs + tr - cs) - ys + corr.vertex_map[part.target] @ full",
              "d[part.target] = corr.vertex_map[part.target] @ xi",
              ("tests/test_transfer.py",)),
+    Mutation("transfer: another topology's rigid parts are not found", "facebank/transfer/deformation.py",
+             "out.append(RigidPart(target=tv, template=rigid_labels[best]))", "pass",
+             ("tests/test_transfer.py",)),
 )
 
 
