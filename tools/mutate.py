@@ -75,7 +75,7 @@ MUTATIONS = (
              "self.s0, self.s1, self.s2 = difference_bands(T, first, 0.0)",
              ORACLES + ("tests/test_temporal.py",)),
     Mutation("temporal: objective without the second difference", "facebank/temporal.py",
-             "val += second ** 2 * float((np.diff(weights, n=2, axis=0) ** 2).sum())", "val += 0.0",
+             "val += second ** 2 * ", "val += 0.0 * ",
              ORACLES + ("tests/test_temporal.py",)),
     Mutation("temporal: row weights not squared", "facebank/temporal.py",
              "w2 = np.where(valid, (row_weights ** 2)[None, :], 0.0)",
