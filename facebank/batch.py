@@ -20,7 +20,13 @@ written under ``OUT/<character>/<take>/``. What this module adds is the engine a
   the rest. A task that fails
   (a damaged file, a solve error) is recorded with its error and the others go on; a task whose worker
   dies is rerun on another one by the scheduler (up to ``distributed.scheduler.allowed-failures`` times,
-  then recorded as failed).
+  then recorded as failed). A staging folder is named after the worker that writes it
+  (``.<take>.partial-HOST-PID-ID``): one whose worker is gone (killed mid-write, or a run killed with its
+  workers) is removed at the start of the next run and at the end of this one, never one a live worker
+  still writes.
+* **Coverage**: a take that carries too few of a character's markers (another performer's take in a
+  shared archive) is left out for that character -- status "uncovered", one line in the summary -- not
+  failed, unless the run is ``strict``.
 * **Summary** (``summarise``): per character the takes done, failed and skipped, frames, the marker
   residual RMS and the worst takes, written to ``OUT/summary.csv``.
 
@@ -50,8 +56,9 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from . import __version__
-from .errors import FacebankError, did_you_mean
+from .errors import CoverageError, FacebankError, did_you_mean
 from .formats import TAKE_FORMATS
+from .formats._paths import kind as path_kind
 
 __all__ = ["run", "BatchResult", "TaskRecord", "TakeInput", "CharacterInput", "SummaryRow", "collect_takes",
            "read_manifest", "parse_options", "load_characters", "character_digest", "file_digest",
@@ -62,6 +69,8 @@ STATE_FILE = "batch.json"
 SUMMARY_FILE = "summary.csv"
 TASK_FILE = "task.json"
 LOCK_FILE = ".batch.lock"
+#: seconds to wait for an existing scheduler (``--scheduler``) to answer: nothing listening fails fast
+SCHEDULER_CONNECT_S = 5.0
 #: extra outputs a task may write besides the weights (``facebank solve``'s flags)
 OUTPUTS = ("glb", "report", "obj")
 #: the state file is rewritten at most this often while tasks complete (and always at the end)
@@ -132,11 +141,19 @@ def _opt_noise(v, where):
         unknown = set(v) - {"std", "seed"}
         if unknown or "std" not in v:
             raise FacebankError(f"{where}: expected {{ std = STD, seed = SEED }}, got {dict(v)!r}")
-        return [_as_float(v["std"], f"{where}.std"), _as_int(v.get("seed", 0), f"{where}.seed")]
-    parts = _as_list(v, where) if not isinstance(v, (int, float)) else [v]
-    if len(parts) not in (1, 2):
-        raise FacebankError(f"{where}: expected STD[,SEED], got {v!r}")
-    return [_as_float(parts[0], where), _as_int(parts[1], where) if len(parts) == 2 else 0]
+    else:
+        parts = _as_list(v, where) if not isinstance(v, (int, float)) else [v]
+        if len(parts) not in (1, 2):
+            raise FacebankError(f"{where}: expected STD[,SEED], got {v!r}")
+        v = {"std": parts[0], "seed": parts[1] if len(parts) == 2 else 0}
+    std, seed = _as_float(v["std"], f"{where}.std"), _as_int(v.get("seed", 0), f"{where}.seed")
+    from .options import Noise
+
+    try:  # its ranges, before any task runs
+        Noise(std=std, seed=seed)
+    except FacebankError as exc:
+        raise FacebankError(f"{where}: {exc}") from None
+    return [std, seed]
 
 
 def _opt_post(v, where):
@@ -164,7 +181,7 @@ def _opt_path(v, where):
 
 #: per-take options in file form (the CLI's flag names): name -> parser of a TOML or CSV value
 OPTIONS: dict[str, Callable[[Any, str], Any]] = {
-    "neutral_frame": _as_int,
+    "neutral_frame": lambda v, w: _index(_as_int(v, w), w),
     "neutral_take": _opt_path,
     "neutral_method": _opt_choice("frame", "density"),
     "stabilise": _opt_stabilise,
@@ -180,6 +197,12 @@ OPTIONS: dict[str, Callable[[Any, str], Any]] = {
     "allow_partial": _as_bool,
     "units": _opt_choice("m", "dm", "cm", "mm", "in", "ft", "px"),
 }
+
+
+def _index(x: int, where: str) -> int:
+    if x < 0:
+        raise FacebankError(f"{where}: expected a frame index >= 0, got {x}")
+    return x
 
 
 def _positive(x: float, where: str) -> float:
@@ -214,7 +237,7 @@ def parse_options(values: Mapping[str, Any], where: str, *, base: str | os.PathL
             raise FacebankError(f"{where}: neutral_take and neutral_frame: give one neutral, not both")
         p = Path(out["neutral_take"])
         p = p if p.is_absolute() else Path(base) / p
-        if not p.is_file():
+        if path_kind(p, f"{where}: neutral_take") != "file":
             raise FacebankError(f"{where}: neutral_take: {p}: no such file")
         out["neutral_take"] = str(p.resolve())
     _solve_overrides(out, where)  # what SolveOptions itself refuses, refused before anything runs
@@ -312,7 +335,7 @@ def _take_entry(row: Mapping[str, Any], where: str, base: Path, defaults: Mappin
     if p.suffix.lower() not in TAKE_FORMATS:
         raise FacebankError(f"{where}: take {path!r}: unknown take format {p.suffix!r}, expected one of "
                             f"{', '.join(TAKE_FORMATS)}")
-    if not p.is_file():
+    if path_kind(p, f"{where}: take") != "file":
         raise FacebankError(f"{where}: take {path!r}: no such file ({p})")
     name = row.pop("name", None)
     name = _check_name(name, where) if name not in (None, "") else p.stem
@@ -369,15 +392,19 @@ def read_manifest(path: str | os.PathLike) -> list[TakeInput]:
                 raise FacebankError(f"{where}: path: missing, expected the take file")
             out.append(_take_entry({("take" if k == "path" else k): v for k, v in row.items()}, where, base,
                                    defaults))
-        return out
+        return _named_apart(out)
     if p.suffix.lower() == ".csv":
         from .formats._text import decode_text
 
         try:
-            text = decode_text(p.read_bytes(), p)
+            raw = p.read_bytes()
         except OSError as exc:
             raise FacebankError(f"{p}: cannot read ({exc.strerror})") from None
+        text = decode_text(raw, p)
         lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
+        if lines and not raw.endswith((b"\n", b"\r")):  # a cut name or path still reads as one
+            warnings.warn(f"{p}: line {lines[-1][0]} (the last) ends without a line end: cut off while writing? "
+                          "It is read as it stands", stacklevel=2)
         if not lines:
             raise FacebankError(f"{p}: empty manifest, expected a header starting with 'take'")
         rows = list(csv.reader([ln for _, ln in lines]))
@@ -398,8 +425,21 @@ def read_manifest(path: str | os.PathLike) -> list[TakeInput]:
             out.append(_take_entry(row, where, base, {}))
         if not out:
             raise FacebankError(f"{p}: the manifest lists no take")
-        return out
+        return _named_apart(out)
     raise FacebankError(f"{p}: expected a manifest .toml or .csv")
+
+
+def _named_apart(takes: list[TakeInput]) -> list[TakeInput]:
+    """A manifest's takes, each with its own output name: two that share one (names that differ only in
+    case too, one folder on macOS and Windows) would write OUT/<character>/<name>/ over each other."""
+    seen: dict[str, TakeInput] = {}
+    for t in takes:
+        other = seen.get(t.name.casefold())
+        if other is not None:
+            raise FacebankError(f"{t.source}: name {t.name!r}: {other.source} already writes "
+                                f"OUT/<character>/{other.name}/, expected a name of its own (name = ...)")
+        seen[t.name.casefold()] = t
+    return takes
 
 
 def _count(n: int, noun: str) -> str:
@@ -445,7 +485,7 @@ def collect_takes(inputs: Sequence[str | os.PathLike | TakeInput], *,
             takes.append(item)
             continue
         p = Path(item)
-        if not p.exists():
+        if path_kind(p, "batch input") is None:
             raise FacebankError(f"{p}: no such file or folder")
         if p.is_dir():
             found = []
@@ -624,9 +664,10 @@ class _Task:
     character_digest: str
     options: Mapping[str, Any]
     outputs: Mapping[str, Any]
-    out_dir: str
+    out_dir: str  # absolute: a worker may run in another folder (a `dask worker` started elsewhere)
     digest: str
     version: str = __version__
+    strict: bool = False
 
 
 @dataclass
@@ -760,10 +801,41 @@ def _write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def _owner() -> tuple[str, int]:
+    """This process as the owner of the staging folders it writes: (host name, pid)."""
+    return socket.gethostname(), os.getpid()
+
+
+def _scratch(final: Path, kind: str) -> Path:
+    """A hidden folder beside ``final`` named after this process: ``.<name>.<kind>-HOST-PID-ID``."""
+    host, pid = _owner()
+    return final.with_name(f".{final.name}.{kind}-{host}-{pid}-{uuid.uuid4().hex[:8]}")
+
+
+def _clear_stale(out: Path, live: set[tuple[str, int]] | None = None) -> list[Path]:
+    """Remove the staging and replaced folders under ``OUT/<character>/`` whose writer is gone: on this host
+    a process that no longer runs, on another host one not among ``live`` (the cluster's workers; None:
+    unknown, kept). A folder without an owner in its name (an older facebank's) counts as gone. The caller
+    holds the output folder's lock, so no other run writes here. Returns the folders removed."""
+    here = socket.gethostname()
+    gone = []
+    for d in [out, *(p for p in out.iterdir() if p.is_dir() and not p.name.startswith("."))]:
+        for junk in [*d.glob(".*.partial-*"), *d.glob(".*.old-*")]:
+            kind = ".partial-" if ".partial-" in junk.name else ".old-"
+            owner = junk.name.rsplit(kind, 1)[1].rsplit("-", 2)
+            if len(owner) == 3 and owner[1].isdigit():
+                host, pid = owner[0], int(owner[1])
+                if (_alive(pid) if host == here else live is None or (host, pid) in live):
+                    continue
+            shutil.rmtree(junk, ignore_errors=True)
+            gone.append(junk)
+    return gone
+
+
 def _move_into_place(stage: Path, final: Path) -> None:
     """Rename a complete staging folder to ``final``, replacing an old one; never a half-written final."""
     if final.exists():
-        old = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
+        old = _scratch(final, "old")
         os.replace(final, old)
         os.replace(stage, final)
         shutil.rmtree(old, ignore_errors=True)
@@ -783,7 +855,7 @@ def _run_task(task: _Task) -> dict:
                             "options": dict(task.options), "outputs": dict(task.outputs)},
                  "worker": f"{socket.gethostname()}:{os.getpid()}", "facebank": __version__}
     final = Path(task.out_dir)
-    stage = final.with_name(f".{final.name}.partial-{uuid.uuid4().hex[:8]}")
+    stage = _scratch(final, "partial")
     _one_thread()
     try:
         if task.version != __version__:
@@ -848,8 +920,9 @@ def _run_task(task: _Task) -> dict:
         else:
             msg = f"{type(exc).__name__}: {exc}"
             rec["traceback"] = traceback.format_exc(limit=6)[-2000:]
-        rec.update(status="failed", error=msg.splitlines()[0] if msg else type(exc).__name__,
-                   seconds=time.perf_counter() - t0,
+        uncovered = isinstance(exc, CoverageError) and not task.strict
+        rec.update(status="uncovered" if uncovered else "failed",
+                   error=msg.splitlines()[0] if msg else type(exc).__name__, seconds=time.perf_counter() - t0,
                    finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
         return rec
 
@@ -862,8 +935,10 @@ def _run_task(task: _Task) -> dict:
 class TaskRecord:
     """The outcome of one (take, character) task.
 
-    ``status`` is "done" (run now), "skipped" (complete and unchanged from an earlier run) or "failed"
-    (``error`` says why). ``residual_rms`` is the marker residual RMS over the take's frames, in
+    ``status`` is "done" (run now), "skipped" (complete and unchanged from an earlier run), "uncovered"
+    (the take carries too few of the character's markers: left out, ``error`` says which) or "failed"
+    (``error`` says why). ``ran``: whether this run executed it (an unchanged uncovered pair is known
+    from ``batch.json``). ``residual_rms`` is the marker residual RMS over the take's frames, in
     ``residual_units`` (mm; px for a 2D pixel solve). ``data`` is the full record (``task.json``).
     """
 
@@ -879,11 +954,13 @@ class TaskRecord:
     error: str | None = None
     folder: Path | None = None
     data: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    ran: bool = True
 
 
 @dataclass(frozen=True)
 class SummaryRow:
-    """One character's line of the summary (``residual_rms`` frame-weighted over done and skipped takes)."""
+    """One character's line of the summary (``residual_rms`` frame-weighted over done and skipped takes;
+    ``uncovered``: (take, why) of each take the character's map cannot cover)."""
 
     character: str
     takes: int
@@ -895,6 +972,7 @@ class SummaryRow:
     worst: tuple[tuple[str, float], ...]
     failures: tuple[tuple[str, str], ...]
     residual_units: str = "mm"
+    uncovered: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -915,16 +993,17 @@ class BatchResult:
 
     @property
     def ran(self) -> tuple[TaskRecord, ...]:
-        """The tasks this run executed (done or failed)."""
-        return tuple(r for r in self.records if r.status != "skipped")
+        """The tasks this run executed (done, failed or found uncovered)."""
+        return tuple(r for r in self.records if r.ran)
 
 
-def _record(data: Mapping[str, Any], status: str | None = None, folder: Path | None = None) -> TaskRecord:
+def _record(data: Mapping[str, Any], status: str | None = None, folder: Path | None = None, *,
+            ran: bool = True) -> TaskRecord:
     return TaskRecord(key=data["key"], character=data["character"], take=data["take"],
                       status=status or data.get("status", "failed"), digest=data.get("digest", ""),
                       frames=data.get("frames"), residual_rms=data.get("residual_rms"),
                       residual_units=data.get("residual_units", "mm"), seconds=data.get("seconds"),
-                      error=data.get("error"), folder=folder, data=dict(data))
+                      error=data.get("error"), folder=folder, data=dict(data), ran=ran)
 
 
 def _complete(folder: Path, digest: str) -> dict | None:
@@ -982,6 +1061,7 @@ class _Lock:
 
 
 def _alive(pid: Any) -> bool:
+    """Whether process ``pid`` of this host runs (a zombie, killed and not yet reaped, does not)."""
     if not isinstance(pid, int) or pid <= 0:
         return False
     try:
@@ -990,7 +1070,11 @@ def _alive(pid: Any) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):  # not Linux, or gone meanwhile
+        return True
 
 
 @contextlib.contextmanager
@@ -1005,7 +1089,7 @@ def _cluster(scheduler: str | None, workers: int | None, dashboard: str | None, 
         raise FacebankError("batch needs Dask's distributed scheduler: pip install 'facebank[batch]'") from None
     if scheduler:
         try:
-            client = Client(scheduler, timeout=timeout)
+            client = Client(scheduler, timeout=min(timeout, SCHEDULER_CONNECT_S))
         except (OSError, TimeoutError) as exc:
             raise FacebankError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there ({exc})") from None
         try:
@@ -1032,8 +1116,9 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
         *, options: Mapping[str, Any] | None = None, glb: bool = False, report: bool = False,
         obj: bool | str = False, arkit: bool = False, head_node: str | None = None,
         interchange: Sequence[str] = (), workers: int | None = None, scheduler: str | None = None, dashboard: str | None = "127.0.0.1:8787",
-        redo: bool = False, progress: bool = False, log: Callable[[str], None] | None = None,
-        on_result: Callable[[TaskRecord], None] | None = None, timeout: float = 60.0) -> BatchResult:
+        redo: bool = False, strict: bool = False, progress: bool = False,
+        log: Callable[[str], None] | None = None, on_result: Callable[[TaskRecord], None] | None = None,
+        timeout: float = 60.0) -> BatchResult:
     """Run every (take, character) pair of an archive on Dask and write ``OUT/<character>/<take>/``.
 
     Parameters
@@ -1051,9 +1136,13 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
         inputs and ``out`` at the same paths (a shared filesystem) and run this facebank version
     dashboard : the LocalCluster's dashboard address (None: no dashboard)
     redo : run every task, complete or not
+    strict : a take that carries too few of a character's markers fails that task (default: the pair is
+        left out, status "uncovered", one line in the summary)
     progress : show a progress bar (tqdm, on stderr)
     log : called with one line each for the dashboard address and the plan
     on_result : called on the driver with each task's record as it completes (and for skipped ones)
+    timeout : seconds a LocalCluster may take to start; an existing scheduler must answer within
+        ``SCHEDULER_CONNECT_S`` (5 s), and a run that cannot reach it leaves nothing in ``out``
 
     Returns
     -------
@@ -1071,6 +1160,10 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
         raise FacebankError(f"--workers: expected a whole number >= 1, got {workers!r}")
     if scheduler is not None and not (isinstance(scheduler, str) and "://" in scheduler):
         raise FacebankError(f"--scheduler: expected an address like tcp://HOST:8786, got {scheduler!r}")
+    if scheduler is not None:
+        from .live.output import parse_hostport
+
+        parse_hostport(scheduler.split("://", 1)[1], what=f"--scheduler {scheduler}")
     base_opts = parse_options(options or {}, "options")
     outputs: dict[str, Any] = {"glb": bool(glb), "report": bool(report), "arkit": bool(arkit)}
     if interchange:
@@ -1100,15 +1193,22 @@ def run(inputs: Sequence[str | os.PathLike | TakeInput], characters: Sequence[st
             if c not in by_name:
                 raise FacebankError(f"{t.source}: characters: unknown character {c!r}{did_you_mean(c, list(by_name))}; "
                                     f"the run has {', '.join(by_name)}")
+    made = next((p for p in [*reversed(out.parents), out] if not p.exists()), None)
     out.mkdir(parents=True, exist_ok=True)
-    with _Lock(out):
-        return _run_locked(takes, chars, out, base_opts, outputs, workers=workers, scheduler=scheduler,
-                           dashboard=dashboard, redo=redo, progress=progress, say=say, on_result=on_result,
-                           timeout=timeout, t_start=t_start)
+    try:
+        with _Lock(out):
+            return _run_locked(takes, chars, out, base_opts, outputs, workers=workers, scheduler=scheduler,
+                               dashboard=dashboard, redo=redo, strict=strict, progress=progress, say=say,
+                               on_result=on_result, timeout=timeout, t_start=t_start)
+    except BaseException:
+        # a run that failed before writing anything (no scheduler there) leaves no folder behind
+        if made is not None and made.is_dir() and not any(p.is_file() for p in made.rglob("*")):
+            shutil.rmtree(made, ignore_errors=True)
+        raise
 
 
-def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, scheduler, dashboard, redo, progress,
-                say, on_result, timeout, t_start) -> BatchResult:
+def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, scheduler, dashboard, redo, strict,
+                progress, say, on_result, timeout, t_start) -> BatchResult:
     state_file = out / STATE_FILE
     try:
         state = json.loads(state_file.read_text()) if state_file.exists() else {}
@@ -1117,12 +1217,8 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
     if not isinstance(state.get("tasks"), dict):
         state = {"tasks": {}}
     state.update(format=1, facebank=__version__)
-    for d in [out, *(out / c.name for c in chars)]:  # what a killed run left half-written
-        if d.is_dir():
-            for junk in d.glob(".*.partial-*"):
-                shutil.rmtree(junk, ignore_errors=True)
-            for junk in d.glob(".*.old-*"):
-                shutil.rmtree(junk, ignore_errors=True)
+    _clear_stale(out)  # what a killed run or worker on this host left half-written
+
 
     take_digest = {t.name: file_digest(t.path) for t in takes}
     records: dict[str, TaskRecord] = {}
@@ -1139,19 +1235,28 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
             order.append(key)
             done = None if redo else _complete(folder, digest)
             if done is not None:
-                records[key] = _record(done, "skipped", folder)
+                records[key] = _record(done, "skipped", folder, ran=False)
                 state["tasks"][key] = {**done, "last_run": "skipped"}
+                continue
+            known = state["tasks"].get(key)
+            if not (redo or strict) and isinstance(known, dict) and known.get("status") == "uncovered" \
+                    and known.get("digest") == digest:  # the same take through the same map: still uncovered
+                records[key] = _record(known, "uncovered", ran=False)
                 continue
             todo.append(_Task(key=key, take_path=str(t.path), take_name=t.name, take_digest=take_digest[t.name],
                               character_path=str(ch.path), character_name=ch.name, character_digest=ch.digest,
-                              options=opts, outputs=outputs, out_dir=str(folder), digest=digest))
+                              options=opts, outputs=outputs, out_dir=str(folder.absolute()), digest=digest,
+                              strict=strict))
     if not order:
         raise FacebankError("batch: no task: no take goes through any of the characters (check 'characters')")
-    for ch in chars:
-        (out / ch.name).mkdir(parents=True, exist_ok=True)
-    say(f"{_count(len(order), 'task')} ({_count(len(takes), 'take')} x {_count(len(chars), 'character')}): "
-        f"{len(todo)} to run, "
-        f"{len(order) - len(todo)} complete and unchanged")
+    pairs = len(takes) * len(chars)
+    plan = f"{_count(len(takes), 'take')} x {_count(len(chars), 'character')}"
+    if len(order) < pairs:
+        plan += f" = {pairs} pairs, {pairs - len(order)} left out by the manifests' characters"
+    known = sum(r.status == "uncovered" for r in records.values())
+    say(f"{_count(len(order), 'task')} ({plan}): {len(todo)} to run, "
+        f"{len(order) - len(todo) - known} complete and unchanged"
+        + (f", {known} known not covered by the character's map" if known else ""))
     for key in order:
         if key in records and on_result is not None:
             on_result(records[key])
@@ -1166,7 +1271,13 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
                 say(f"dashboard: {dash}")
             client.register_plugin(_plugin())
             n_workers = len(client.scheduler_info().get("workers", {}))
-            _execute(client, todo, records, state, state_file, out, progress, on_result)
+            for ch in chars:  # once there is a cluster to write them
+                (out / ch.name).mkdir(parents=True, exist_ok=True)
+            _clear_stale(out, _live_workers(client))  # a dead run's workers elsewhere
+            try:
+                _execute(client, todo, records, state, state_file, out, progress, on_result)
+            finally:
+                _clear_stale(out, _live_workers(client))  # a worker killed while it wrote
     state["updated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     _write_json(state_file, state)
     recs = tuple(records[k] for k in order)
@@ -1174,6 +1285,14 @@ def _run_locked(takes, chars, out: Path, base_opts, outputs, *, workers, schedul
     summary_file = write_summary(out / SUMMARY_FILE, rows)
     return BatchResult(out=out, records=recs, summary=rows, state_file=state_file, summary_file=summary_file,
                        dashboard=dash, workers=n_workers, seconds=time.perf_counter() - t_start)
+
+
+def _live_workers(client) -> set[tuple[str, int]] | None:
+    """The (host, pid) of every worker of the cluster now; None when they cannot be asked."""
+    try:
+        return {tuple(v) for v in client.run(_owner).values()}
+    except Exception:  # noqa: BLE001 - a worker dying as it is asked: keep what other hosts left
+        return None
 
 
 def _cores() -> int:
@@ -1243,7 +1362,8 @@ def _execute(client, todo: list[_Task], records: dict, state: dict, state_file: 
 def summarise(records: Sequence[TaskRecord], characters: Sequence[str] | None = None, *,
               worst: int = 3) -> tuple[SummaryRow, ...]:
     """Per character: takes, done, skipped, failed, frames and the frame-weighted residual RMS of the done
-    and skipped takes, the ``worst`` takes by residual and each failed take with its error."""
+    and skipped takes, the ``worst`` takes by residual, each failed take with its error and each take the
+    character's map cannot cover with why."""
     names = list(characters) if characters is not None else list(dict.fromkeys(r.character for r in records))
     rows = []
     for name in names:
@@ -1260,19 +1380,20 @@ def summarise(records: Sequence[TaskRecord], characters: Sequence[str] | None = 
                                failed=sum(r.status == "failed" for r in rs), frames=frames, residual_rms=rms,
                                worst=tuple((r.take, r.residual_rms) for r in bad),
                                failures=tuple((r.take, r.error or "") for r in rs if r.status == "failed"),
-                               residual_units=units))
+                               residual_units=units,
+                               uncovered=tuple((r.take, r.error or "") for r in rs if r.status == "uncovered")))
     return tuple(rows)
 
 
-_COLUMNS = ("character", "takes", "done", "skipped", "failed", "frames", "residual_rms", "residual_units",
-            "worst_takes", "failed_takes")
+_COLUMNS = ("character", "takes", "done", "skipped", "failed", "uncovered", "frames", "residual_rms",
+            "residual_units", "worst_takes", "failed_takes", "uncovered_takes")
 
 
 def _row_cells(r: SummaryRow) -> list[str]:
-    return [r.character, str(r.takes), str(r.done), str(r.skipped), str(r.failed), str(r.frames),
-            "" if r.residual_rms is None else f"{r.residual_rms:.4f}", r.residual_units,
+    return [r.character, str(r.takes), str(r.done), str(r.skipped), str(r.failed), str(len(r.uncovered)),
+            str(r.frames), "" if r.residual_rms is None else f"{r.residual_rms:.4f}", r.residual_units,
             "; ".join(f"{t} ({v:.3f})" for t, v in r.worst),
-            " | ".join(f"{t}: {e}" for t, e in r.failures)]
+            " | ".join(f"{t}: {e}" for t, e in r.failures), " | ".join(f"{t}: {e}" for t, e in r.uncovered)]
 
 
 def write_summary(path: str | os.PathLike, rows: Sequence[SummaryRow]) -> Path:
@@ -1290,17 +1411,22 @@ def write_summary(path: str | os.PathLike, rows: Sequence[SummaryRow]) -> Path:
 
 
 def format_summary(rows: Sequence[SummaryRow]) -> str:
-    """The summary as a text table, then one line per failed task with its error."""
-    head = ["character", "takes", "done", "skipped", "failed", "frames", "residual RMS", "worst takes"]
+    """The summary as a text table, then one line per failed task with its error and one per take a
+    character's map cannot cover (left out) with why."""
+    head = ["character", "takes", "done", "skipped", "failed", "not covered", "frames", "residual RMS",
+            "worst takes"]
     body = []
     for r in rows:
         res = "-" if r.residual_rms is None else f"{r.residual_rms:.3f} {r.residual_units}"
-        body.append([r.character, str(r.takes), str(r.done), str(r.skipped), str(r.failed), f"{r.frames:,}", res,
-                     ", ".join(f"{t} ({v:.2f})" for t, v in r.worst) or "-"])
+        body.append([r.character, str(r.takes), str(r.done), str(r.skipped), str(r.failed), str(len(r.uncovered)),
+                     f"{r.frames:,}", res, ", ".join(f"{t} ({v:.2f})" for t, v in r.worst) or "-"])
     widths = [max(len(x) for x in col) for col in zip(head, *body)]
     lines = ["  ".join(c.ljust(wd) for c, wd in zip(row, widths)).rstrip() for row in [head, *body]]
     lines.insert(1, "  ".join("-" * wd for wd in widths))
     for r in rows:
         for t, e in r.failures:
             lines.append(f"failed: {r.character}/{t}: {e}")
+    for r in rows:
+        for t, e in r.uncovered:
+            lines.append(f"not covered, left out: {r.character}/{t}: {e}")
     return "\n".join(lines)

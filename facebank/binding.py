@@ -200,6 +200,15 @@ def parse_registration(t: Any, where: str) -> Registration:
                         motion_pitch_deg=float(pitch), fields=rest)
 
 
+def check_barycentric(b, where: str) -> None:
+    """Barycentric coordinates: 3 finite numbers >= 0 summing to 1 (a NaN compares false to every bound,
+    so each test is written to fail on it)."""
+    b = np.asarray(b, dtype=np.float64)
+    if b.shape != (3,) or not (np.isfinite(b).all() and (b >= -1e-9).all() and abs(b.sum() - 1.0) <= 1e-6):
+        raise FacebankError(f"{where}: barycentric {b.tolist()} must be non-negative and sum to 1: 3 finite "
+                            f"numbers (sums to {b.sum():.6g})")
+
+
 def parse_stabilise(t: Any, where: str) -> tuple[str, ...]:
     """Check a ``[stabilise]`` table: ``markers`` = at least 3 distinct names."""
     if not isinstance(t, Mapping):
@@ -207,11 +216,16 @@ def parse_stabilise(t: Any, where: str) -> tuple[str, ...]:
     unknown = [k for k in t if k != "markers"]
     if unknown:
         raise FacebankError(f"{where}.{unknown[0]}: unknown key{did_you_mean(unknown[0], ['markers'])}; expected markers")
-    m = t.get("markers", [])
+    if "markers" not in t:
+        raise FacebankError(f"{where}.markers: missing, expected a list of at least 3 rigid markers")
+    m = t["markers"]
     if not isinstance(m, list) or not all(isinstance(x, str) for x in m):
         raise FacebankError(f"{where}.markers: expected a list of marker names, got {m!r}")
     if m and len(set(m)) < 3:
         raise FacebankError(f"{where}.markers: need at least 3 distinct rigid markers for a head pose, got {m}")
+    dup = next((x for x in m if m.count(x) > 1), None)
+    if dup is not None:
+        raise FacebankError(f"{where}.markers: {dup!r} appears twice, expected each rigid marker once")
     return tuple(m)
 
 
@@ -275,6 +289,16 @@ class MarkerMap:
                                     f"{did_you_mean(k, names)}")
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise FacebankError(f"{self.source}: calibration.ratios.{k}: expected a number > 0, got {v!r}")
+        response = self.calibration.get("response", {}) if self.calibration else {}
+        if not isinstance(response, Mapping):
+            raise FacebankError(f"{self.source}: calibration.response: expected a table of shape = [gain, offset], "
+                                f"got {response!r}")
+        for k, v in response.items():
+            ok = (isinstance(v, (list, tuple)) and len(v) == 2
+                  and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v))
+            if not ok or v[0] <= 0:
+                raise FacebankError(f"{self.source}: calibration.response.{k}: expected [gain, offset] with a gain > 0, "
+                                    f"got {v!r}")
         if "track" in extra and not self.track:
             t = extra["track"]
             if not isinstance(t, Mapping) or not all(
@@ -307,6 +331,13 @@ class MarkerMap:
         """``[calibration] ratios``: marker -> performer/character motion ratio m_k (absent: 1)."""
         r = self.calibration.get("ratios", {}) if self.calibration else {}
         return {str(k): float(v) for k, v in r.items()}
+
+    @property
+    def response(self) -> dict:
+        """``[calibration] response``: expression -> (gain, offset) of the solve's output, w -> gain w + offset
+        (fitted from an animator's poses, ``calibrate.fit_poses``); absent: (1, 0)."""
+        r = self.calibration.get("response", {}) if self.calibration else {}
+        return {str(k): (float(v[0]), float(v[1])) for k, v in r.items()}
 
     def bind(self, bank: Bank, names: tuple[str, ...] | list[str] | None = None) -> "Binding":
         """Check the map against ``bank`` and build the arrays of the solve.
@@ -361,9 +392,7 @@ class MarkerMap:
                     if t is None or any(not 0 <= x < v for x in t):
                         raise FacebankError(f"{where}: triangle {t} has a vertex out of range 0..{v - 1}")
                 b = m.barycentric if m.barycentric is not None else (1 / 3, 1 / 3, 1 / 3)
-                if abs(sum(b) - 1.0) > 1e-6 or min(b) < -1e-9:
-                    raise FacebankError(
-                        f"{where}: barycentric {list(b)} must be non-negative and sum to 1 (sums to {sum(b):.6g})")
+                check_barycentric(b, where)
             if not (np.isfinite(m.weight) and m.weight >= 0):
                 raise FacebankError(f"{where}: weight must be a finite number >= 0, got {m.weight}")
             if len(m.gain) != 3 or not np.all(np.isfinite(m.gain)):

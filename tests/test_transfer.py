@@ -167,6 +167,62 @@ def test_rigid_parts_of_another_topology_move_rigidly(demo):
     assert np.abs(d[1:, tb]).max() < 1e-6  # still where the template's is
 
 
+def test_a_part_rigid_in_most_expressions_keeps_the_deformation_of_the_one_that_deforms_it(demo):
+    """A ball every expression but one moves rigidly or not at all, and one squashes (a pupil dilating):
+    it is a rigid part, and the squash comes through, exactly onto the template itself and as the
+    template's own squash onto a warped target."""
+    bank = _with_ball(demo)
+    ball = np.arange(demo.n_vertices, bank.n_vertices)
+    x = bank.neutral.astype(np.float64)
+    c = x[ball].mean(0)
+    deltas = bank.deltas.astype(np.float64)
+    deltas[1, ball] = (x[ball] - c) * [0.0, -0.3, 0.0]  # squashed to 70 % of its height
+    bank = Bank(names=bank.names, neutral=bank.neutral, deltas=deltas, face_sizes=bank.face_sizes,
+                face_vertices=bank.face_vertices)
+    own = transfer(bank, bank)
+    assert any(np.array_equal(p.target, ball) for p in own.rigid)
+    err = np.abs(own.bank.deltas.astype(np.float64) - bank.deltas).max()
+    assert err <= 1e-6, err
+    y = x * [1.0, 1.15, 1.0] + 0.3 * np.sin(x / 4.0)
+    res = transfer(bank, _mesh(bank, y))
+    assert any(np.array_equal(p.target, ball) for p in res.rigid)
+    corr = res.correspondence
+    want = corr.scale * deltas[1, ball] @ corr.rotation.T  # the template's squash, in the target's frame
+    assert np.abs(res.bank.deltas[1, ball] - want).max() < 1e-5
+    assert np.abs(res.bank.deltas[0, ball]).max() > 0.2  # the rotation still turns it
+
+
+@pytest.mark.parametrize("rigid", ["auto", "none"])
+def test_ict_onto_its_own_neutral_obj_gives_every_delta_back(ict_bank, ict_dir, rigid):
+    """`facebank transfer ICT --to generic_neutral_mesh.obj` around the left eye: PupilDilate_L, the one
+    shape that deforms the eyeball, came back 3 mm off on 613 vertices: the OBJ's rounding turned the
+    normals of the pupil triangles the shape collapses (to 1e-5 of their area) and the repair re-solved
+    them. Now the eyeball is a rigid part whose dilation is carried over, and, rigid parts or not, a
+    triangle the template collapses is not the repair's to fix."""
+    from facebank.formats.obj import read_obj
+
+    names = ["PupilDilate_L", "eyeBlink_L", "eyeLookUp_L", "eyeWide_L"]
+    sub = ict_bank.subset(names)
+    x = sub.neutral.astype(np.float64)
+    pupil = np.linalg.norm(sub.deltas[sub.index("PupilDilate_L")], axis=1) > 0.05
+    keep = np.nonzero(np.linalg.norm(x - x[pupil].mean(0), axis=1) < 3.0)[0]  # the eyeball and lids
+    template = _crop(sub, keep)
+    y = read_obj(ict_dir / "generic_neutral_mesh.obj").vertices[keep]
+    res = transfer(template, _mesh(template, y), rigid=rigid)
+    assert res.correspondence.same_topology
+    assert any(len(p.target) == 800 for p in res.rigid) == (rigid == "auto")  # the eyeball
+    # the OBJ's six significant digits put its neutral up to 1e-6 cm off the bank's float32 one
+    noise = np.abs(y - template.neutral).max()
+    assert 0 < noise < 1e-6
+    err = np.abs(res.bank.deltas.astype(np.float64) - template.deltas).max(axis=(1, 2))
+    # without rigid parts the eyeball goes through the deformation solve, whose thin pupil triangles
+    # amplify that rounding a few times (1.7e-6 cm); 3.6e-1 cm before
+    tol = 2 * noise if rigid == "auto" else 1e-5
+    assert (err <= tol).all(), dict(zip(template.names, err))
+    assert res.repair.flagged.sum() == 0
+
+
+
 def _ict_crop(ict_bank):
     return _crop(ict_bank, np.arange(ICT_FACE))
 
@@ -322,7 +378,9 @@ def ict_new(ict_bank):
 def test_new_identity_against_icts_linear_model(ict_bank, ict_new):
     """ICT's own rule for a new person: neutral_new + the template's deltas (a reference, not a truth)."""
     y, res = ict_new
-    assert len(res.rigid) == 36  # eyeballs (2), their blend shells (2), upper and lower teeth (16 + 16)
+    # upper and lower teeth (16 + 16), the eyeballs PupilDilate_L/R deform (2 x 800 vertices: rigid in the 56
+    # other shapes, their dilation carried over) and four eye parts no shape moves (2 x 770, 2 x 24)
+    assert len(res.rigid) == 38
     d = np.linalg.norm(res.bank.deltas[:, :ICT_FACE].astype(np.float64) - ict_bank.deltas[:, :ICT_FACE], axis=2) * 10
     mean, p99 = d.mean(axis=1), np.percentile(d, 99, axis=1)
     assert mean.max() < 1.0 and np.median(mean) < 0.15, (mean.max(), np.median(mean))
