@@ -275,14 +275,17 @@ def test_a_live_link_face_packet_built_from_the_protocol_is_read_by_name_and_tim
     for name in UNREAL_ORDER[:52]:
         assert fr.weights[names.index(_arkit(name))] == pytest.approx(values[name], abs=1e-7), name
     np.testing.assert_allclose(fr.head[:3, :3], np.eye(3), atol=1e-7)
-    # the next frame at 60 fps, a quarter frame in
-    (fr2,) = dec.decode(_packet(1300, 0.25, 60, 1, {"JawOpen": 0.75}), now=0.1)
-    assert fr2.time == pytest.approx(1300.25 / 60, rel=1e-12)
+    # the next frame, a quarter frame in
+    (fr2,) = dec.decode(_packet(1235, 0.25, 30000, 1001, {"JawOpen": 0.75}), now=0.1)
+    assert fr2.time == pytest.approx(1235.25 * 1001 / 30000, rel=1e-12)
     assert fr2.weights[names.index("jawOpen")] == pytest.approx(0.75) and fr2.weights.sum() == pytest.approx(0.75)
     # cut by one byte, or a count that disagrees with the bytes: malformed, never read
-    for bad in (_packet(1301, 0.0, 60, 1, values)[:-1], _packet(1302, 0.0, 60, 1, values) + b"\0\0\0\0"):
+    for bad in (_packet(1236, 0.0, 30000, 1001, values)[:-1], _packet(1237, 0.0, 30000, 1001, values) + b"\0\0\0\0"):
         assert dec.decode(bad, now=0.2) == []
     assert dec.drops["malformed"] == 2
+    # another sender at 60 fps
+    (fr3,) = LiveLinkDecoder().decode(_packet(1300, 0.25, 60, 1, {"JawOpen": 0.5}), now=0.0)
+    assert fr3.time == pytest.approx(1300.25 / 60, rel=1e-12)
 
 
 @pytest.mark.parametrize("name, axis", [("HeadYaw", "y"), ("HeadPitch", "x"), ("HeadRoll", "z")])
