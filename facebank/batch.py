@@ -178,6 +178,7 @@ OPTIONS: dict[str, Callable[[Any, str], Any]] = {
     "noise": _opt_noise,
     "hold": _opt_choice("last", "rest"),
     "allow_partial": _as_bool,
+    "plain": _as_bool,  # the character's options without the protocol (SolveOptions.plain), then the rest
     "units": _opt_choice("m", "dm", "cm", "mm", "in", "ft", "px"),
 }
 
@@ -804,7 +805,8 @@ def _run_task(task: _Task) -> dict:
         if kw and not task.take_path.lower().endswith(".csv"):
             raise FacebankError(f"units: only a CSV take may lack units; {task.take_path} declares its own")
         take = read_take(task.take_path, **kw)
-        options = pipe.options.override(**_solve_overrides(opts, task.take_name, read_neutral=True))
+        base = pipe.options.plain() if opts.get("plain") else pipe.options
+        options = base.override(**_solve_overrides(opts, task.take_name, read_neutral=True))
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             res = pipe.take(take, options)

@@ -5,6 +5,12 @@ stream is solved with one ``SolveOptions``. It is validated once, in ``SolveOpti
 ``FramePipeline`` either applies each field or refuses it with a message: no option is ever silently
 ignored. A character file's ``[solve]`` and ``[filter]`` tables give a character's defaults
 (``Character.options()``); ``SolveOptions.override`` lays a user's explicit choices over them.
+
+``protocol(units)`` is the marker protocol every face uses by default on a real take (a bank and a map,
+and the character files ``register`` and ``transfer`` write): each marker's density-peak neutral, a
+6 Hz zero-phase low-pass (a Kalman filter live), the L1 prior and the smoothness scaled to the model's
+units, six rigid nuisance columns. ``SolveOptions.plain()`` turns those back off (plain bounded least
+squares on frame 0's neutral: ``--plain``).
 """
 
 from __future__ import annotations
@@ -16,12 +22,27 @@ from typing import Any, Literal, Mapping, Sequence, get_args
 
 from .errors import FacebankError
 
-__all__ = ["SolveOptions", "WeightFilter", "Noise", "Method", "Hold"]
+__all__ = ["SolveOptions", "WeightFilter", "Noise", "Method", "Hold", "protocol", "PROTOCOL_CM", "PROTOCOL_FIELDS"]
 
 Method = Literal["auto", "normal", "lsq"]
 Hold = Literal["last", "rest"]
 CausalKind = Literal["none", "kalman", "one-euro"]
 NeutralMethod = Literal["frame", "density"]
+
+#: The marker protocol (issues 10 and 23) for a model in centimetres; ``protocol`` scales the lengths.
+#:  - l1 = 0.03 cm^2: the MAP form of a Laplace prior on each weight, beta = 2 sigma^2 / b with sigma
+#:    ~0.8 mm of per-coordinate misfit on real markers and b ~0.4 a shape's typical weight; it keeps
+#:    opposite shapes (eyeBlink/eyeWide, jawOpen/mouthShrugLower) from switching on together to cancel;
+#:  - rigid: six free rigid-motion columns absorb the head motion stabilisation leaves;
+#:  - smoothness mu = 1 cm: a weight step of d costs like a marker d cm off, so it damps only
+#:    single-frame flicker onto and off a bound;
+#:  - lowpass_hz = 6: facial motion has little energy above 5 Hz, marker noise does (live: "kalman");
+#:  - the density neutral, 3 mm kernel: frame 0 of a real take is rarely the rest face.
+PROTOCOL_CM = {"neutral_method": "density", "neutral_bandwidth": 3.0, "lowpass_hz": 6.0, "causal": "kalman",
+               "smoothness": 1.0, "l1": 0.03, "rigid": True}
+#: the fields ``SolveOptions.plain`` resets to their plain values (the protocol's, and per-shape timing)
+PROTOCOL_FIELDS = ("neutral_method", "lowpass_hz", "shape_hz", "causal", "causal_params", "smoothness", "l1",
+                   "rigid")
 
 
 @dataclass(frozen=True)
@@ -221,12 +242,28 @@ class SolveOptions:
                                 "the live filter's reference speed")
         object.__setattr__(self, "shape_hz", tuple((p, float(h)) for p, h in pairs))
 
+    def plain(self) -> "SolveOptions":
+        """A copy without the protocol (``PROTOCOL_FIELDS`` at their plain values): the neutral as given
+        (frame 0 by default), no low-pass or live filter, no smoothness, no L1 prior, no rigid columns."""
+        plain = {f.name: f.default for f in dataclasses.fields(self) if f.name in PROTOCOL_FIELDS}
+        return dataclasses.replace(self, **plain)
+
     def override(self, **changes: Any) -> "SolveOptions":
         """A copy with the given fields replaced; ``None`` values mean "not given" and keep the field."""
         unknown = [k for k in changes if k not in {f.name for f in dataclasses.fields(self)}]
         if unknown:
             raise FacebankError(f"options: unknown option {unknown[0]!r}")
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+def protocol(units: str = "cm", **overrides: Any) -> SolveOptions:
+    """The marker protocol (``PROTOCOL_CM``) for a model in ``units``: the L1 prior (length^2) and the
+    smoothness (length) scaled from centimetres; ``overrides`` replace fields (None keeps one)."""
+    from .take import unit_scale
+
+    s = unit_scale("cm", units, where="protocol: units")
+    base = {**PROTOCOL_CM, "l1": PROTOCOL_CM["l1"] * s * s, "smoothness": PROTOCOL_CM["smoothness"] * s}
+    return SolveOptions(**base).override(**overrides)
 
 
 def _finite(x: Any) -> bool:

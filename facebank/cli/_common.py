@@ -90,7 +90,11 @@ def load_face(path: str | Path, neutral: str = "neutral", mesh=None):
 
 def add_solve_options(p: argparse.ArgumentParser) -> None:
     """The flags of ``SolveOptions``: every one reaches the pipeline, with or without a character."""
-    g = p.add_argument_group("solve options (a character file's [solve]/[filter]/[neutral] give defaults)")
+    g = p.add_argument_group("solve options (default: the marker protocol, a character file's "
+                             "[solve]/[filter]/[neutral] with one)")
+    g.add_argument("--plain", action="store_true",
+                   help="plain bounded least squares: no density neutral, low-pass, smoothness, L1 prior or rigid "
+                        "columns (the flags below still apply on top)")
     g.add_argument("--neutral-frame", type=int, metavar="N", help="frame of TAKE holding the neutral face")
     g.add_argument("--neutral-take", metavar="FILE", help="a separate take of the neutral face (its first frame, or with the density "
                    "method each marker's density peak), carried into TAKE's head frame on the stable markers")
@@ -114,10 +118,13 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
 
 
 def solve_options(args: argparse.Namespace, base: SolveOptions | None = None) -> SolveOptions:
-    """The run's options: ``base`` (a character's, or the defaults) with the flags given laid over it."""
+    """The run's options: ``base`` (a character's, or the protocol) with ``--plain`` and the flags given
+    laid over it."""
     from ..formats import read_take
 
     base = base or SolveOptions()
+    if getattr(args, "plain", False):
+        base = base.plain()
     neutral = None
     if getattr(args, "neutral_take", None):
         if args.neutral_frame is not None:

@@ -55,7 +55,8 @@ def _options(args: argparse.Namespace) -> dict:
             "neutral_method": args.neutral_method, "stabilise": stab, "lowpass": args.lowpass,
             "smooth": args.smooth, "temporal": args.temporal, "method": args.method, "l1": args.l1,
             "rigid": args.rigid, "post": args.post, "noise": args.noise, "hold": args.hold,
-            "allow_partial": True if args.allow_partial else None, "units": args.units}
+            "allow_partial": True if args.allow_partial else None, "units": args.units,
+            "plain": True if args.plain else None}
 
 
 def _count(n: int, noun: str) -> str:

@@ -61,6 +61,9 @@ def register(sub) -> None:
     p.add_argument("--rigid", action=argparse.BooleanOptionalAction, default=None,
                    help="free rigid-motion columns absorb head motion stabilisation left")
     p.add_argument("--hold", choices=["last", "rest"], help="a frame with no marker: hold the last pose or rest")
+    p.add_argument("--plain", action="store_true",
+                   help="plain bounded least squares: no density neutral, filter, smoothness, L1 prior or rigid "
+                        "columns (default: the marker protocol, or the character's [solve]/[filter]/[neutral])")
     p.add_argument("--arkit-map", metavar="FILE", help="phone inputs: TOML/JSON mapping {bank_expr = {arkitName = c}}")
     p.add_argument("--rate", type=float, default=0.0, metavar="HZ", help="nominal input rate (recorded)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -144,10 +147,10 @@ def run(args: argparse.Namespace) -> int:
                               character_path=args.bank if character is not None else None,
                               on_message=lambda msg: box[0].on_feed_message(msg) if box else None)
         feed = viewer
-    from ..options import SolveOptions
+    from ..options import protocol
 
-    base = character.options() if character is not None else SolveOptions(causal="kalman")
-    options = base.override(l1=args.l1, rigid=args.rigid, hold=args.hold)
+    base = character.options() if character is not None else protocol(mmap.units if mmap is not None else "cm")
+    options = (base.plain() if args.plain else base).override(l1=args.l1, rigid=args.rigid, hold=args.hold)
     outputs = []
     if args.livelink_out:
         from ..live.output import LiveLinkOutput

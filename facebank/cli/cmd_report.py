@@ -78,8 +78,11 @@ def run(args: argparse.Namespace) -> int:
             else:
                 from ..formats.maptoml import read_map
 
-                pipe = FramePipeline.from_map(load_bank_any(args.bank, args.neutral, args.mesh), read_map(args.map),
-                                              dims=min(take.dims, 3))
+                from ..options import protocol
+
+                mmap = read_map(args.map)
+                pipe = FramePipeline.from_map(load_bank_any(args.bank, args.neutral, args.mesh), mmap,
+                                              dims=min(take.dims, 3), options=protocol(mmap.units))
             opts = pipe.options.override(
                 neutral=args.neutral_frame, lowpass_hz=args.lowpass,
                 stabilise=tuple(args.stabilise.split(",")) if args.stabilise else None)

@@ -61,7 +61,9 @@ def run(args: argparse.Namespace) -> int:
     if character is not None:
         pipe = FramePipeline.from_character(character)
     else:
-        pipe = FramePipeline.from_map(bank, mmap, dims=min(take.dims, 3))
+        from ..options import protocol
+
+        pipe = FramePipeline.from_map(bank, mmap, dims=min(take.dims, 3), options=protocol(mmap.units))
     opts = solve_options(args, pipe.options)
     note_first_compile()
     res = pipe.take(take, opts, progress=take.n_frames >= 2000)

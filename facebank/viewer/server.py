@@ -181,27 +181,45 @@ def load_timeline(path: str | os.PathLike, bank: Bank, marker_map: MarkerMap | B
 
 
 def solve_timeline(bank: Bank, marker_map: MarkerMap | Binding, take, *, gains: np.ndarray | None = None,
-                   ) -> Timeline:
-    """Solve ``take`` on ``bank`` (its bounds) through the pipeline into a Timeline; ``gains`` (K, 3)
-    override the map's."""
+                   character=None) -> Timeline:
+    """Solve ``take`` on ``bank`` (its bounds) through the pipeline into a Timeline, as ``facebank solve``
+    does: a character's own pipeline and options (``bank`` its solve bank, ``marker_map`` its map), else
+    the marker protocol for the map's units (``options.protocol``); ``gains`` (K, 3) override the map's."""
     import warnings
 
-    from ..options import SolveOptions
+    from ..options import protocol
     from ..pipeline import FramePipeline
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        pipe = FramePipeline.from_map(bank, marker_map, dims=min(take.dims, 3),
-                                      options=SolveOptions(allow_partial=True))
+        if character is not None:
+            pipe = FramePipeline.from_character(character).with_bounds(bank.lo, bank.hi)
+        else:
+            units = marker_map.units if isinstance(marker_map, MarkerMap) else "cm"
+            pipe = FramePipeline.from_map(bank, marker_map, dims=min(take.dims, 3), options=protocol(units))
         if gains is not None:
             pipe = pipe.with_gains(gains)
-        res = pipe.take(take)
+        res = pipe.take(take, pipe.options.override(allow_partial=True))
     p0 = pipe.bound_points[:, : res.displacements.shape[2]]
     markers = None
     if res.displacements.shape[2] == 3:
         g = pipe.binding.gains
         markers = p0[None] + res.displacements / np.where(g == 0, 1.0, g)[None]
-    return Timeline(np.asarray(res.times, dtype=np.float64), res.weights, markers, take.source)
+    weights = res.weights if tuple(res.names) == tuple(bank.names) else _align_weights(
+        bank, _plain_names(res.names), res.weights, take.source)
+    return Timeline(np.asarray(res.times, dtype=np.float64), weights, markers, take.source)
+
+
+def _plain_names(names: Sequence[str]) -> list[str]:
+    """A character's face names in the viewer bank's terms: a sub-bank's ``<region>.<expression>`` is its
+    plain expression (the first region that solves it wins, as accessory drivers read them)."""
+    seen: set[str] = set()
+    out = []
+    for n in names:
+        plain = n.split(".", 1)[1] if "." in n else n
+        out.append(plain if plain not in seen else n)
+        seen.add(plain)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- keys
@@ -339,7 +357,7 @@ class ViewerSession:
         self.take = take
         self.timeline = timeline
         if take is not None and timeline is None and marker_map is not None:
-            self.timeline = solve_timeline(bank, marker_map, take)
+            self.timeline = solve_timeline(bank, marker_map, take, character=character)
         self.last: dict = {}
         self._last_status = (0, "", "")
         self._solve_us = 0.0
@@ -698,7 +716,7 @@ class ViewerSession:
         if self.take is None or self.marker_map is None:
             return
         self.timeline = solve_timeline(self.bank.with_bounds(self.lo, self.hi), self.marker_map, self.take,
-                                       gains=self.gains)
+                                       gains=self.gains, character=self.character)
 
     def _expr_index(self, index: int | str) -> int:
         if isinstance(index, str):
