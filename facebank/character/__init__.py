@@ -131,13 +131,15 @@ and an eyelid overrides its expressions in every region that solves them.
 Stabilisation markers given here win over the map file's ``[stabilise]`` table, which is used otherwise.
 
 Modules: ``schema`` (TOML -> typed specs, one parser per table), ``model`` (specs -> the built
-``Character``).
+``Character``), ``write`` (the file ``register`` and ``transfer`` write: bank, map, the solve's tables).
 """
 
 from .model import Character, apply_bounds, build_character, load_character, parse_character
 from .schema import (BankSource, CharacterSpec, EyelidSpec, FilterSpec, NeutralSpec, SolveSpec, SplitSpec,
                      SubBankSpec, VirtualSpec, load_source, parse_spec)
+from .write import CARRIED_TABLES, protocol_tables, template_tables, write_character
 
 __all__ = ["Character", "CharacterSpec", "load_character", "parse_character", "parse_spec", "build_character",
            "apply_bounds", "load_source", "BankSource", "SplitSpec", "SubBankSpec", "VirtualSpec", "FilterSpec",
-           "SolveSpec", "NeutralSpec", "EyelidSpec"]
+           "SolveSpec", "NeutralSpec", "EyelidSpec", "write_character", "protocol_tables",
+           "template_tables", "CARRIED_TABLES"]

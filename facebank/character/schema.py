@@ -277,7 +277,8 @@ def load_source(src: BankSource, units: str, where: str, ctx: Ctx | None = None)
 
         return read_bank_gltf(path, units=units, mesh=list(src.mesh) or None)
     if not path.exists():
-        fail(f"{path} does not exist (expected a folder of OBJs or a .glb/.gltf file)")
+        rel = f"; a relative source is read from the character file's folder, {ctx.base}" if ctx is not None else ""
+        fail(f"{path} does not exist (expected a folder of OBJs or a .glb/.gltf file{rel})")
     fail(f"{path}: expected a folder of OBJs or a .glb/.gltf file")
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from ..errors import FacebankError
 
@@ -38,7 +39,9 @@ def register(sub) -> None:
     p.add_argument("--pitch", action="store_true",
                    help="also fit the rotation of the performer's motion about the left-right axis "
                         "([registration] motion_pitch_deg): a closer fit, more weights at their bounds")
-    p.add_argument("-o", "--out", required=True, metavar="MAP.toml")
+    p.add_argument("-o", "--out", required=True, metavar="MAP.toml",
+                   help="the calibrated map; may be MAP itself (updated in place: calibrating again refits the "
+                        "ratios, it does not compound them)")
     p.set_defaults(func=run)
 
 
@@ -122,5 +125,7 @@ def run(args: argparse.Namespace) -> int:
     out = write_map(args.out, fit.marker_map, header=(
         f"made by: facebank calibrate {args.map} {' '.join(args.takes)}\n"
         "([calibration] ratios scale the character's deltas per marker: A -> diag(m) A)"))
-    print(f"wrote the map to {out}")
+    same = Path(args.map).resolve() == out.resolve()
+    print(f"wrote the map to {out}" + (" (in place of the input map: its [calibration] replaced, the ratios "
+                                       "refitted from the bank's own motion)" if same else ""))
     return 0

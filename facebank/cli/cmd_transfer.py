@@ -14,8 +14,9 @@ def register(sub) -> None:
     p = sub.add_parser("transfer", help="carry a template bank's expressions onto a new head mesh",
                        description="Carry every expression of TEMPLATE onto the neutral mesh --to TARGET by "
                                    "deformation transfer, and write the new bank as a folder of OBJs, a "
-                                   "character file (with the template's marker map carried over) and "
-                                   "optionally a GLB.")
+                                   "character file (the template's marker map carried over; a template "
+                                   "character's [bounds], [filter], [solve] and [neutral] too, else the marker "
+                                   "protocol) and optionally a GLB.")
     p.add_argument("template", metavar="TEMPLATE",
                    help="template bank: folder of OBJs, .glb/.gltf, or a character .toml (brings its map)")
     p.add_argument("--neutral", default="neutral", metavar="NAME",
@@ -59,12 +60,13 @@ def _load_template(args):
         if not path.is_file():
             raise FacebankError(f"{path}: no such character file")
         from ..character import load_character
+        from ..character.write import template_tables
 
         ch = load_character(path)
-        return ch.bank, ch.marker_map, tuple(ch.leave_out), path
+        return ch.bank, ch.marker_map, tuple(ch.leave_out), path, template_tables(path)
     from ._common import load_bank_any
 
-    return load_bank_any(path, args.neutral), None, (), path
+    return load_bank_any(path, args.neutral), None, (), path, None
 
 
 def _load_target(path: Path):
@@ -87,9 +89,13 @@ def run(args: argparse.Namespace) -> int:
     from ..formats.maptoml import read_map, read_toml
     from ..transfer import ict_landmarks, read_pairs, transfer, transfer_map, triangle_quality, write_transfer
 
-    template, mmap, leave_out, tpath = _load_template(args)
+    template, mmap, leave_out, tpath, tables = _load_template(args)
     if args.map:
         mmap = read_map(args.map)
+    if tables is None:  # a bank template: the new character is solved with the protocol
+        from ..character.write import protocol_tables
+
+        tables = protocol_tables(mmap.units if mmap else "cm")
     target = _load_target(Path(args.target))
     pairs = None
     if args.pairs:
@@ -115,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
     new_map = transfer_map(mmap, template, result) if mmap is not None else None
     name = args.name or Path(args.out).name
     paths = write_transfer(result, args.out, marker_map=new_map, glb=args.glb, name=name,
-                           units=mmap.units if mmap else "cm", leave_out=leave_out, template=str(tpath))
+                           units=mmap.units if mmap else "cm", leave_out=leave_out, template=str(tpath),
+                           tables=tables)
     corr = result.correspondence
     t = result.timing
     if corr.same_topology:
@@ -137,6 +144,8 @@ def run(args: argparse.Namespace) -> int:
           + qual)
     print(f"wrote the bank (neutral + {result.bank.n_expressions} OBJs) to {paths['bank']}")
     print(f"wrote the character file to {paths['character']}"
+          + (f" (with {tpath}'s {', '.join(f'[{t}]' for t in tables)})" if tpath.suffix.lower() == ".toml"
+             else " (with the marker protocol's [filter], [solve], [neutral])")
           + ("" if new_map is not None else " (no marker map: give --map or a character template to bind one)"))
     if "map" in paths:
         print(f"wrote the carried marker map to {paths['map']}")

@@ -19,7 +19,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -342,11 +342,13 @@ def transfer_map(marker_map: MarkerMap, template: Bank, result: TransferResult) 
 
 def write_transfer(result: TransferResult, out: str | os.PathLike, *, marker_map: MarkerMap | None = None,
                    neutral: str = "neutral", glb: bool = False, name: str | None = None,
-                   units: str = "cm", leave_out: Sequence[str] = (), template: str | None = None
-                   ) -> dict[str, Path]:
+                   units: str = "cm", leave_out: Sequence[str] = (), template: str | None = None,
+                   tables: Mapping[str, Mapping] | None = None) -> dict[str, Path]:
     """Write the new bank as a folder of OBJs (``<neutral>.obj`` + one per expression), a character
-    file ``<name>.toml`` binding ``marker_map`` (when given) onto it, and optionally ``<name>.glb``.
-    Returns the written paths by kind."""
+    file ``<name>.toml`` binding ``marker_map`` (when given) onto it with ``tables`` (a template
+    character's ``[bounds]``/``[filter]``/``[solve]``/``[neutral]``, ``character.template_tables``), and
+    optionally ``<name>.glb``. Returns the written paths by kind."""
+    from ..character.write import table_lines
     from ..formats.obj import write_obj
     from ..formats.maptoml import _fmt, _key, map_to_dict
 
@@ -369,6 +371,7 @@ def write_transfer(result: TransferResult, out: str | os.PathLike, *, marker_map
     lines += ["", "[bank]", 'source = "."', f"neutral = {_fmt(neutral)}"]
     if leave_out:
         lines.append(f"leave_out = {_fmt(list(leave_out))}")
+    lines += table_lines(tables, str(out / f"{name}.toml"))
     if marker_map is not None and not marker_map.extra:
         for mname, body in map_to_dict(marker_map)["markers"].items():
             lines.append(f"\n[markers.{_key(mname)}]")
