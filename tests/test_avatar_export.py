@@ -329,7 +329,7 @@ def test_cli_solve_onto_the_avatar(tmp_path, capsys):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert main(["solve", str(src), str(tmp_path / "take.trc"), "--map", str(tmp_path / "map.toml"),
-                     "-o", str(tmp_path / "out"), "--glb", "--neutral-frame", "0", "--stabilise", "none"]) == 0
+                     "-o", str(tmp_path / "out"), "--glb", "--plain", "--neutral-frame", "0", "--stabilise", "none"]) == 0
     glb = next((tmp_path / "out").glob("*.glb"))
     doc, blob = read_glb(glb)
     assert doc["skins"] == read_glb(src)[0]["skins"] and doc["images"] == read_glb(src)[0]["images"]

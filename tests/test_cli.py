@@ -24,9 +24,11 @@ def test_demo_writes_outputs_and_reports_error(tmp_path, capsys):
         assert (out / name).exists(), name
         assert str(out / name.split("/")[0]) in text
     assert len(list((out / "obj").glob("*.obj"))) >= 2
-    # the same job from the files the demo wrote
+    # the same job from the files the demo wrote (a synthetic take at rest on frame 0: the demo solves it
+    # plainly, without the protocol a real take gets by default)
     assert main(["solve", str(out / "inputs" / "bank"), str(out / "inputs" / "take.trc"),
-                 "--map", str(out / "inputs" / "map.toml"), "-o", str(out / "solve"), "--obj-frames", "0,10", "--lowpass", "6"]) == 0
+                 "--map", str(out / "inputs" / "map.toml"), "-o", str(out / "solve"), "--obj-frames", "0,10",
+                 "--plain", "--lowpass", "6"]) == 0
     text = capsys.readouterr().out
     assert f"weights: {out / 'solve' / 'weights.csv'}" in text
     from facebank import read_weights_csv

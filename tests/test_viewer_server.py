@@ -287,11 +287,12 @@ def test_timeline_from_weights_csv_and_take(demo, tmp_path):
         load_timeline(trc, demo.bank)
     tl = load_timeline(trc, demo.bank, demo.marker_map)
     assert tl.n_frames == 30 and tl.markers.shape == (30, demo.binding.n_markers, 3)
+    from facebank.options import protocol
     from facebank.retarget import retarget
 
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ref = retarget(demo.bank, demo.marker_map, demo.take.frames(0, 30))
+        warnings.simplefilter("ignore")  # the timeline is solved as `facebank solve` solves: the protocol
+        ref = retarget(demo.bank, demo.marker_map, demo.take.frames(0, 30), options=protocol("cm"))
     np.testing.assert_allclose(tl.weights, ref.weights, atol=1e-4)  # the TRC text rounds positions
 
 
