@@ -23,7 +23,13 @@ Two measurements, each run through the commands a user types (``facebank.cli.mai
    a weight at a bound, the eye/brow mass on Cheeks and the jaw mass on Eyebrows (the measures of
    ``benchmarks/quality.py``; mass = mean per frame of sum |w| over those shapes).
 
+3. ``transfer``: the example character carried onto another head (``transfer CHARACTER --to
+   identity00N.obj``), Cheeks solved on the new character file as written (the template's [bounds],
+   [filter], [solve], [neutral] carried) and with ``--plain`` (what the tables' absence gave), against the
+   template character on its own head: the marker residual RMS (mm) of ``solve --report``.
+
     python benchmarks/defaults.py [--shared ../shared/data] [--identity 3] [--seconds 20] [--keep DIR]
+                                  [--commands] [--skip-animface] [--skip-transfer]
 """
 
 from __future__ import annotations
@@ -194,6 +200,26 @@ def animface(shared: Path) -> dict:
     return out
 
 
+def transferred(shared: Path, work: Path, *, identity: int, log: list[str]) -> dict:
+    """Cheeks on the example character, and on it transferred onto ``identity00N`` by default and ``--plain``:
+    (marker residual RMS mm, seconds) of each solve."""
+    import json
+
+    take = shared / "animface" / "CheeksMoCap.c3d"
+    head = shared / "ict-identities" / f"identity{identity:03d}.obj"
+    cli(["transfer", str(CHARACTER), "--to", str(head), "-o", str(work / "newhead")], log)
+    runs = {"template character on its own head": [str(CHARACTER)],
+            "transferred character (tables carried)": [str(work / "newhead" / "newhead.toml")],
+            "transferred character --plain (no tables)": [str(work / "newhead" / "newhead.toml"), "--plain"]}
+    out = {}
+    for i, (label, argv) in enumerate(runs.items()):
+        t0 = time.perf_counter()
+        cli(["solve", argv[0], str(take), *argv[1:], "--report", "-o", str(work / f"cheeks{i}")], log)
+        summary = json.loads((work / f"cheeks{i}" / "report" / "summary.json").read_text())
+        out[label] = (summary["residual_rms_mm"], time.perf_counter() - t0)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shared", type=Path, default=REPO.parent / "shared" / "data")
@@ -202,6 +228,7 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, help="keep the synthetic performer's files here")
     ap.add_argument("--commands", action="store_true", help="print every command and its output")
     ap.add_argument("--skip-animface", action="store_true")
+    ap.add_argument("--skip-transfer", action="store_true")
     args = ap.parse_args()
     if not (args.shared / "ict-identities").is_dir() or not (args.shared / "animface").is_dir():
         raise SystemExit(f"{args.shared}: needs ict-identities/, ict-facekit/ and animface/ (the shared data)")
@@ -210,6 +237,7 @@ def main() -> None:
         work = args.keep or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         syn = synthetic(args.shared, work, identity=args.identity, seconds=args.seconds, log=log)
+        tr = None if args.skip_transfer else transferred(args.shared, work, identity=args.identity, log=log)
     if args.commands:
         print("\n".join(log))
     print(f"synthetic performer: ICT identity{args.identity:03d}, known weights, {args.seconds:g} s takes at 60 Hz, "
@@ -220,6 +248,10 @@ def main() -> None:
     best = syn["best flags (" + " ".join(BEST) + ")"][0]
     for label in ("default (register's character file)", "default (bank + calibrated map)"):
         print(f"  {label}: {syn[label][0] - best:+.3f} RMSE against the best flags")
+    if tr is not None:
+        print(f"transfer: examples/animface-ict-character.toml onto identity{args.identity:03d}, CheeksMoCap solved")
+        for label, (mm, sec) in tr.items():
+            print(f"  {label:<44} residual {mm:.3f} mm {sec:>6.1f}s")
     if args.skip_animface:
         return
     af = animface(args.shared)

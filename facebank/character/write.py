@@ -54,13 +54,16 @@ def table_lines(tables: Mapping[str, Mapping[str, Any]] | None, where: str = "ch
 
 
 def relative_path(target: str | os.PathLike, folder: str | os.PathLike) -> str:
-    """``target`` as a path relative to ``folder`` (posix separators), absolute when no relative path
-    exists (another drive)."""
-    t, f = Path(os.path.abspath(target)), Path(os.path.abspath(folder))
+    """``target`` as a path relative to ``folder`` (posix separators) when the two share a folder below
+    the root, else absolute (a relative path up to ``/`` and down again says nothing a reader can use)."""
+    t, f = os.path.abspath(target), os.path.abspath(folder)
     try:
-        return Path(os.path.relpath(t, f)).as_posix()
-    except ValueError:
-        return t.as_posix()
+        common = os.path.commonpath([t, f])
+    except ValueError:  # another drive
+        return Path(t).as_posix()
+    if common == os.path.dirname(common):  # the root
+        return Path(t).as_posix()
+    return Path(os.path.relpath(t, f)).as_posix()
 
 
 def write_character(path: str | os.PathLike, *, bank: str | os.PathLike, map: str | os.PathLike,

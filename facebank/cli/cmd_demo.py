@@ -113,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
           f"full-face vertex RMSE {vrmse_mm:.3f} mm")
     for label, p in paths.items():
         print(f"{label}: {p}")
-    print(f"re-run from files: facebank solve {inputs / 'bank'} {inputs / 'take.trc'} --map {inputs / 'map.toml'} -o {out / 'solve'}")
+    plain = "--plain" + (f" --lowpass {args.lowpass:g}" if args.lowpass else "")  # the demo's own solve
+    print(f"re-run from files: facebank solve {inputs / 'bank'} {inputs / 'take.trc'} --map {inputs / 'map.toml'} "
+          f"{plain} -o {out / 'solve'}")
     print(f"           or with the character file: facebank solve {inputs / 'character.toml'} {inputs / 'take.trc'} -o {out / 'solve'}")
     return 0

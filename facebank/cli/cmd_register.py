@@ -64,10 +64,13 @@ def run(args: argparse.Namespace) -> int:
     from ..formats.maptoml import write_map
     from ..character.write import write_character
     from ..register import read_pairs, register_take
+    from ._common import check_output_file
 
+    check_output_file(args.out)
     bank, bank_path, neutral, mesh, leave_out, tables, units = _bank(args)
     args.units = units
-    char_path = Path(args.character) if args.character else Path(args.out).with_name(Path(args.out).stem + "-character.toml")
+    char_path = check_output_file(args.character or Path(args.out).with_name(Path(args.out).stem + "-character.toml"),
+                                  "--character")
     pairs = read_pairs(args.pairs, bank_path=bank_path if bank_path.is_dir() else None)
     take = read_take(args.take)
     reg = register_take(bank, take, pairs, units=args.units, lowpass_hz=args.lowpass or None,
@@ -87,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"similarity: scale {reg.scale:.4f} (character size / performer size), pair RMS "
               f"{reg.correspondence_rms:.3f} {args.units}; {k} markers bound, distance to the surface RMS "
               f"{reg.rms:.3f}, max {reg.distance.max():.3f} {args.units} ({worst})")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     out = write_map(args.out, reg.marker_map, header=(
         f"made by: facebank register {args.take} --bank {args.bank} --pairs {args.pairs}\n" +
         ("(2D similarity from the pairs onto the front view, each marker bound to the face surface under it "
