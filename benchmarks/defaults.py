@@ -9,8 +9,9 @@ Two measurements, each run through the commands a user types (``facebank.cli.mai
    exactly as the README's new performer (``register`` -> ``calibrate --character`` on the file register
    wrote); a test take, starting mid-gesture, is then solved
 
-   - by default, on the character file ``register`` wrote (the example character as template);
-   - by default, on the bank and the calibrated map (``solve BANK TAKE --map MAP``);
+   - by default, on the character file ``register`` wrote (the example character as template), and
+     with ``--plain`` and the best flags below on that file;
+   - by default, on the bank and the calibrated map (``solve BANK TAKE --map MAP``: all 57 shapes);
    - with ``--plain`` (the plain bounded least squares that was the default before);
    - with the best flags of the issue on the plain solve (``--plain --l1 0.03 --rigid --neutral-method
      density``).
@@ -153,6 +154,8 @@ def synthetic(shared: Path, work: Path, *, identity: int, seconds: float, log: l
     cli(["calibrate", str(m), str(train), "--character", str(c), "-o", str(m)], log)
     runs = {
         "default (register's character file)": [str(c), str(test)],
+        "--plain (character file)": [str(c), str(test), "--plain"],
+        "best flags (character file)": [str(c), str(test), *BEST],
         "default (bank + calibrated map)": [str(ict), str(test), "--neutral", "generic_neutral_mesh", "--map", str(m)],
         "--plain (bank + map)": [str(ict), str(test), "--neutral", "generic_neutral_mesh", "--map", str(m), "--plain"],
         "best flags (" + " ".join(BEST) + ")": [str(ict), str(test), "--neutral", "generic_neutral_mesh", "--map",
@@ -245,9 +248,9 @@ def main() -> None:
     print(f"  {'solve':<66} {'weight RMSE':>11} {'right top shape':>16} {'time':>7}")
     for label, (rmse, right, sec) in syn.items():
         print(f"  {label:<66} {rmse:>11.3f} {right:>15.0%} {sec:>6.1f}s")
-    best = syn["best flags (" + " ".join(BEST) + ")"][0]
-    for label in ("default (register's character file)", "default (bank + calibrated map)"):
-        print(f"  {label}: {syn[label][0] - best:+.3f} RMSE against the best flags")
+    for label, best in (("default (register's character file)", "best flags (character file)"),
+                        ("default (bank + calibrated map)", "best flags (" + " ".join(BEST) + ")")):
+        print(f"  {label}: {syn[label][0] - syn[best][0]:+.3f} RMSE against the best flags")
     if tr is not None:
         print(f"transfer: examples/animface-ict-character.toml onto identity{args.identity:03d}, CheeksMoCap solved")
         for label, (mm, sec) in tr.items():

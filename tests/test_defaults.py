@@ -133,28 +133,25 @@ def test_plain_reaches_a_character_solve_and_batch_accepts_it(demo_files, tmp_pa
 
 # ---------------------------------------------------------------------------------------------- register
 
-def test_register_writes_a_character_file_that_calibrate_and_solve_use(ict_dir, animface_dir, tmp_path,
-                                                                       monkeypatch, capsys):
-    """The README's new performer, from another working folder with relative paths: register writes the
-    map and a character file beside it (bank, map and the protocol, paths relative to the file);
-    calibrate --character on that file refits the map in place and says so; solve takes the file."""
+def test_register_writes_a_character_file_beside_the_map(ict_dir, animface_dir, tmp_path, monkeypatch, capsys):
+    """From another working folder with relative paths: register writes the map and a character file beside
+    it (bank, map and the protocol), its paths relative to the file, so it loads from anywhere."""
+    import tomllib
+
     from facebank.character import load_character
     from facebank.formats.c3d import read_c3d
     from facebank.formats.trc import write_trc
 
-    cheeks = read_c3d(animface_dir / "CheeksMoCap.c3d")
     work = tmp_path / "work"
     work.mkdir()
-    write_trc(work / "rom.trc", cheeks.frames(0, 900))
+    write_trc(work / "rom.trc", read_c3d(animface_dir / "CheeksMoCap.c3d").frames(0, 300))
     monkeypatch.chdir(work)
-    bank = os.path.relpath(ict_dir, work)
-    assert main(["register", "rom.trc", "--bank", bank, "--neutral", "generic_neutral_mesh", "--pairs",
-                 str(PAIRS), "-o", "maps/me.toml"]) == 0
+    assert main(["register", "rom.trc", "--bank", os.path.relpath(ict_dir, work), "--neutral",
+                 "generic_neutral_mesh", "--pairs", str(PAIRS), "-o", "maps/me.toml"]) == 0
     out = capsys.readouterr().out
     path = work / "maps" / "me-character.toml"
     assert "wrote the character file to maps/me-character.toml (solve: the marker protocol)" in out
-    import tomllib
-
+    assert "next: facebank calibrate maps/me.toml TAKE... --character maps/me-character.toml -o maps/me.toml" in out
     data = tomllib.loads(path.read_text())
     assert data["map"] == "me.toml"  # beside it: relative to the character file, not the working folder
     assert (path.parent / data["bank"]["source"]).resolve() == Path(ict_dir).resolve()
@@ -162,33 +159,36 @@ def test_register_writes_a_character_file_that_calibrate_and_solve_use(ict_dir, 
     monkeypatch.chdir(tmp_path)  # read from elsewhere: the paths are the file's own
     ch = load_character(path)
     assert Path(ch.bank_source.path).resolve() == Path(ict_dir).resolve()
-    assert ch.marker_map.source.endswith("me.toml") and len(ch.marker_map.names) == 41
+    assert len(ch.marker_map.names) == 41 and ch.marker_map.registration is not None
     assert ch.options() == protocol("cm")
-    monkeypatch.chdir(work)
-    assert main(["calibrate", "maps/me.toml", "rom.trc", "--character", "maps/me-character.toml",
-                 "-o", "maps/me.toml"]) == 0
-    out = capsys.readouterr().out
-    assert "fitted under l1 0.03, rigid columns, low-pass 6 Hz, neutral bandwidth 3 mm" in out
-    assert "wrote the map to maps/me.toml (in place of the input map" in out
-    assert load_character(path).marker_map.calibration["ratios"]
-    assert main(["solve", "maps/me-character.toml", "rom.trc", "-o", "out"]) == 0
-    assert (work / "out" / "weights.csv").is_file()
 
 
-def test_register_with_a_template_character_carries_its_tables(ict_dir, animface_dir, tmp_path, capsys):
+def test_the_new_performer_runs_register_calibrate_solve_as_written(ict_dir, animface_dir, tmp_path, monkeypatch,
+                                                                     capsys):
+    """The README's new performer with the example character as template: register carries its tables,
+    calibrate --character on register's file refits the map in place and says so, solve takes the file."""
     from facebank.character import load_character
     from facebank.formats.c3d import read_c3d
     from facebank.formats.trc import write_trc
 
-    rom = write_trc(tmp_path / "rom.trc", read_c3d(animface_dir / "CheeksMoCap.c3d").frames(0, 600))
-    assert main(["register", str(rom), "--bank", str(CHARACTER), "--pairs", str(PAIRS), "-o",
-                 str(tmp_path / "me.toml"), "--character", str(tmp_path / "hero.toml")]) == 0
-    assert f"the tables of {CHARACTER}" in capsys.readouterr().out
-    new, template = load_character(tmp_path / "hero.toml"), load_character(CHARACTER)
+    write_trc(tmp_path / "rom.trc", read_c3d(animface_dir / "CheeksMoCap.c3d").frames(0, 300))
+    monkeypatch.chdir(tmp_path)
+    assert main(["register", "rom.trc", "--bank", str(CHARACTER), "--pairs", str(PAIRS), "-o", "me.toml",
+                 "--character", "hero.toml"]) == 0
+    assert f"(solve: the tables of {CHARACTER})" in capsys.readouterr().out
+    new, template = load_character("hero.toml"), load_character(CHARACTER)
     assert new.name == "hero" and new.leave_out == template.leave_out and new.bounds == template.bounds
     assert new.options() == template.options()
-    assert main(["register", str(rom), "--bank", str(CHARACTER), "--pairs", str(PAIRS), "--units", "mm",
-                 "-o", str(tmp_path / "x.toml")]) == 2
+    assert "calibration" not in new.marker_map.extra
+    assert main(["calibrate", "me.toml", "rom.trc", "--character", "hero.toml", "-o", "me.toml"]) == 0
+    out = capsys.readouterr().out
+    assert "fitted under l1 0.03, rigid columns, low-pass 6.0 Hz, neutral bandwidth 3 mm" in out
+    assert "wrote the map to me.toml (in place of the input map: its [calibration] replaced" in out
+    assert len(set(load_character("hero.toml").marker_map.calibration["ratios"].values())) > 5
+    assert main(["solve", "hero.toml", "rom.trc", "-o", "out"]) == 0
+    assert (tmp_path / "out" / "weights.csv").is_file()
+    assert main(["register", "rom.trc", "--bank", str(CHARACTER), "--pairs", str(PAIRS), "--units", "mm",
+                 "-o", "x.toml"]) == 2
     assert "--units mm: the template" in capsys.readouterr().err
 
 
