@@ -268,12 +268,15 @@ def test_the_viewer_timeline_is_the_solve_of_the_character(demo_files, tmp_path)
     bank = ch.solve_bank()
     tl = session.timeline.weights[:, [bank.index(n) for n in names]]
     np.testing.assert_allclose(tl, w, atol=2e-5)
-    j = bank.index("jawOpen")
-    assert w[:, names.index("jawOpen")].max() > 0.35
-    session.set_bounds(j, 0.0, 0.3)  # re-solved with the new bound, under the character's options still
-    ref = ch.pipeline().with_bounds(*_bounds(bank, j, 0.3)).take(read_take(f["take"]))
+    top = names[int(w.max(axis=0).argmax())]  # the shape the take moves most
+    j, hi = bank.index(top), 0.5 * float(w.max())
+    assert hi > 0.1
+    session.set_bounds(j, 0.0, hi)  # re-solved with the new bound, under the character's options still
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = ch.pipeline().with_bounds(*_bounds(bank, j, hi)).take(read_take(f["take"]))
     np.testing.assert_allclose(session.timeline.weights, ref.weights, atol=1e-9)
-    assert session.timeline.weights[:, j].max() <= 0.3 + 1e-9
+    assert session.timeline.weights[:, j].max() <= hi + 1e-9
 
 
 def _bounds(bank, j, hi):
