@@ -29,6 +29,7 @@ Solve in float64; results are float64 (stream and store them as float32).
 from __future__ import annotations
 
 import dataclasses
+import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -37,7 +38,7 @@ import numpy as np
 
 from .bank import Bank
 from .binding import Binding, MarkerMap
-from .errors import FacebankError
+from .errors import CoverageError, FacebankError, did_you_mean
 from .options import SolveOptions
 from .take import Take, unit_scale
 
@@ -70,9 +71,10 @@ class Confidence:
     Attributes
     ----------
     seen : ndarray of shape (T,), float64
-        Share of the map's real markers present in the frame (after the filter's bridging).
+        Share of the map's real markers measured in the frame (a marker a live filter bridges is
+        predicted, not seen: live and offline agree).
     residual : ndarray of shape (T,), float64
-        RMS distance |A_k w - e_k| over the present real markers, map units; NaN with none present.
+        RMS distance |A_k w - e_k| over the measured real markers, map units; NaN with none measured.
     held : ndarray of shape (T, N_solve), bool
         Expressions whose markers are (almost) all gone in that frame: the present ones see less than
         ``VISIBLE`` of their motion at the markers. With none left the solver holds the last value; with a
@@ -172,6 +174,15 @@ class TakeResult:
         fit = np.einsum("tn,nkd->tkd", self.weights, a)
         return np.linalg.norm(fit - self.face_displacements, axis=2)
 
+    def status_message(self, status: int) -> str:
+        """What a frame of this status got: the solver's message, except that a frame without data holds
+        the last solved pose under ``hold = "last"`` (rest values only before the first solved frame)."""
+        from .solve import MESSAGES
+
+        if status == 2 and self.options.hold == "last":
+            return "no usable data in this frame; the last solved pose is held (rest before the first)"
+        return MESSAGES[status]
+
 
 @dataclass(frozen=True, eq=False)
 class Prepared:
@@ -203,9 +214,9 @@ class FrameResult:
     rig : RigOutput or None
     head : ndarray of shape (4, 4) or None — the head pose removed (map units)
     displacements : ndarray of shape (K, D) — the real markers' displacements (NaN where left out)
-    seen : float — share of real markers present after bridging
-    residual : float — RMS marker residual over the present markers, map units
-    held : tuple of str — expressions whose markers are (almost) all gone (``Confidence.held``)
+    seen : float — share of real markers measured in this frame (bridged ones are predicted, not seen)
+    residual : float — RMS marker residual over the measured markers, map units; NaN with none
+    held : tuple of str — expressions whose measured markers see (almost) none of them (``Confidence.held``)
     """
 
     weights: np.ndarray
@@ -368,6 +379,56 @@ class _SolveStage:
             nus.append(res.rigid)
         return out, self._rigid_fit(nus, len(E))
 
+    def edit(self, E: np.ndarray, w: np.ndarray, rfit: np.ndarray | None, targets: np.ndarray,
+             spread: float) -> np.ndarray:
+        """The take's weights w (T, N_solve) edited toward soft ``targets`` (T, N_solve; NaN: free), each
+        edit spreading ``spread`` frames either side; E (T, M) the solve rows, rfit the rigid columns'
+        fit (T, M) or None.
+
+        The shapes an animator posed are solved again, per region, on the frames within 3 ``spread`` of
+        their edits, against the markers with the other shapes and the head motion held as solved (their
+        fit removed from e_t), with the poses as soft constraints and second differences on the change:
+
+            sum_t ||W (A_p w'_t - (e_t - A_o w_o,t - R nu_t))||^2 + mu^2 ||D2 (w' - w_p)||^2
+                + kappa sum_posed (w' - p)^2 + eps ||w' - w_p||^2,   lo <= w' <= hi
+
+        so the posed frame reaches its pose (kappa = 1e4 g, g the posed shapes' mean data curvature), the
+        frames around it move toward it smoothly and the change fades over ``spread`` frames (mu^2 =
+        g (spread / 3)^4: the change's decay length against the markers' pull), the motion underneath is
+        kept and the shapes the animator did not touch stay as they were (the markers would have them
+        cancel the edit). No L1 prior: the change is measured from the solve, which had it."""
+        from .temporal import temporal_solve
+
+        out = np.array(w, dtype=np.float64)
+        T = len(out)
+        for s, r, c in zip(self.solvers, self.rows, self.cols):
+            P = targets[:, c]
+            cols = np.flatnonzero(np.isfinite(P).any(axis=0))
+            if not len(cols):
+                continue
+            A, rw = s._A, s._rw
+            Ap = A[:, cols]
+            g = float(((Ap * rw[:, None]) ** 2).sum(axis=0).mean()) or 1.0
+            reach = int(math.ceil(3 * spread)) + 2
+            frames = np.zeros(T, bool)
+            for f in np.flatnonzero(np.isfinite(P).any(axis=1)):
+                frames[max(0, f - reach): f + reach + 1] = True
+            edges = np.flatnonzero(np.diff(np.r_[0, frames.astype(np.int8), 0]))
+            for a, b in zip(edges[::2], edges[1::2]):  # each stretch of edited frames on its own
+                wc = np.clip(out[a:b][:, c], s.lo, s.hi)
+                anchor = wc[:, cols]
+                rest = E[a:b][:, r] - np.delete(wc, cols, axis=1) @ np.delete(A, cols, axis=1).T
+                if rfit is not None:
+                    rest = rest - rfit[a:b][:, r]
+                pp = P[a:b][:, cols]
+                res = temporal_solve(Ap, rest, row_weights=rw, lo=s.lo[cols], hi=s.hi[cols], rest=s.rest[cols],
+                                     second=math.sqrt(g) * (max(spread, 0.5) / 3) ** 2, x0=anchor,
+                                     targets=np.where(np.isfinite(pp), pp, anchor),
+                                     target_weight=np.where(np.isfinite(pp), 1e4 * g, 1e-3 * g), anchor=anchor)
+                wc[:, cols] = res.weights
+                out[a:b, c] = wc
+        return out
+
     def held(self, E: np.ndarray) -> np.ndarray:
         """(T, N_solve) bool: expressions the present rows of each frame see less than ``VISIBLE`` of."""
         present = np.isfinite(E).astype(np.float64)
@@ -409,7 +470,8 @@ class FramePipeline:
 
     def __init__(self, bank: Bank, binding: Binding, *, dims: int = 3, units: str = "cm",
                  linear: np.ndarray | None = None, registration=None, stable: Sequence[str] = (), virtual=None,
-                 regions=None, rig=None, options: SolveOptions | None = None, name: str = "character") -> None:
+                 regions=None, rig=None, options: SolveOptions | None = None, name: str = "character",
+                 response=None) -> None:
         if dims not in (2, 3):
             raise FacebankError(f"pipeline: dims must be 2 or 3, got {dims}")
         if binding.n_markers == 0:
@@ -430,9 +492,11 @@ class FramePipeline:
         self.rig = rig
         self.options = options or SolveOptions()
         self.name = name
+        self.response = dict(response or {})  # expression -> (gain, offset) of the solve's output
         self.solve_binding = binding if virtual is None else virtual.extend(binding)
         self._stages: dict = {}
         self._timings: dict = {}
+        self._responses: dict = {}
         face = self.face_bank
         self.accessories = [] if rig is None else [(a.name, a.bank) for a in rig.graph.accessories]
         self.out_names = face.names + tuple(f"{a}.{n}" for a, b in self.accessories for n in b.names)
@@ -451,7 +515,7 @@ class FramePipeline:
         if isinstance(marker_map, MarkerMap):
             binding = marker_map.bind(bank)
             return cls(bank, binding, dims=dims, units=marker_map.units, registration=marker_map.registration,
-                       stable=marker_map.stabilise, options=options, name=bank.source)
+                       stable=marker_map.stabilise, options=options, name=bank.source, response=marker_map.response)
         return cls(bank, marker_map, dims=dims, units="cm", options=options, name=bank.source)
 
     @classmethod
@@ -464,7 +528,7 @@ class FramePipeline:
         return cls(character.solve_bank(), character.binding(), dims=int(character.solve.dims if dims is None else dims),
                    units=mmap.units, registration=mmap.registration, stable=character.stabilise,
                    virtual=character.virtual_markers(), regions=character.sub_banks(), rig=character.rig(),
-                   options=options or character.options(), name=character.name)
+                   options=options or character.options(), name=character.name, response=mmap.response)
 
     def with_bounds(self, lo, hi) -> "FramePipeline":
         """The same pipeline with other bounds on the solved expressions (the viewer's sliders)."""
@@ -663,8 +727,13 @@ class FramePipeline:
         return Prepared(take=solved, raw_take=raw_take, neutral=neutral, linear=linear, displacements=e,
                         head_pose=head, missing=missing, unused=tuple(n for n in take.names if n not in names))
 
-    def take(self, take: Take, options: SolveOptions | None = None, *, progress: bool = False) -> TakeResult:
-        """Solve a whole take (see the module docstring for the stages); ``options`` default to the pipeline's."""
+    def take(self, take: Take, options: SolveOptions | None = None, *, progress: bool = False,
+             poses: Sequence = (), spread: float | None = None) -> TakeResult:
+        """Solve a whole take (see the module docstring for the stages); ``options`` default to the pipeline's.
+
+        ``poses`` (``facebank.poses.Pose``: a frame and the weights an animator wants there) edit the
+        solved take last: each posed frame reaches its pose and the frames within ``spread`` seconds
+        (default ``poses.DEFAULT_SPREAD_S``) move toward it smoothly (``_SolveStage.edit``)."""
         from .filter import add_noise, smooth_weights
 
         opts = options or self.options
@@ -679,6 +748,7 @@ class FramePipeline:
         w = res.weights
         if opts.temporal is not None:
             w, rfit = stage.temporal(E, opts.temporal[0], opts.temporal[1], w, src)
+        w = self._respond(w, stage)
         rigid_motion = None
         if rfit is not None:  # the head motion the rigid columns took: not the face's
             rigid_motion = rfit[:, : e.shape[1] * e.shape[2]].reshape(e.shape)
@@ -702,6 +772,14 @@ class FramePipeline:
             cols = [stage.names.index(s) for s in nz.shapes] or None
             w = add_noise(w, shapes=cols, amplitude=nz.std, cutoff=nz.cutoff_hz, rate=take.rate, seed=nz.seed,
                           lo=stage.lo, hi=stage.hi)
+        if len(poses):
+            from .poses import DEFAULT_SPREAD_S, pose_targets
+
+            spread_s = DEFAULT_SPREAD_S if spread is None else float(spread)
+            if not (math.isfinite(spread_s) and spread_s >= 0):
+                raise FacebankError(f"{src}: the poses' spread must be a number of seconds >= 0, got {spread}")
+            targets = pose_targets(poses, stage.names, len(w), lo=stage.lo, hi=stage.hi, where=f"{src}: poses")
+            w = stage.edit(E, w, rfit, targets, spread_s * take.rate)
         rig_out, face = self._rig(w, e)
         rms, seen = self._residual(w, e if rigid_motion is None else e - rigid_motion)
         conf = Confidence(seen=seen, residual=rms, held=held, names=stage.names)
@@ -711,10 +789,30 @@ class FramePipeline:
                           rig=rig_out, confidence=conf,
                           neutral=neutral, options=opts, rigid_motion=rigid_motion, fit_bank=self.face_bank)
 
+    def _respond(self, w: np.ndarray, stage: "_SolveStage") -> np.ndarray:
+        """The calibrated response of the solve's output (``MarkerMap.response``): w_i -> gain_i w_i +
+        offset_i within the bounds, for the expressions it names; w (..., N_solve)."""
+        if not self.response:
+            return w
+        key = stage.names
+        if key not in self._responses:
+            unknown = [n for n in self.response if n not in stage.names]
+            if unknown:
+                raise FacebankError(f"{self.binding.source}: calibration.response.{unknown[0]}: not an expression "
+                                    f"of the solve{did_you_mean(unknown[0], stage.names)}")
+            cols = np.array([stage.names.index(n) for n in self.response], dtype=np.int64)
+            g = np.array([v[0] for v in self.response.values()])
+            o = np.array([v[1] for v in self.response.values()])
+            self._responses[key] = (cols, g, o)
+        cols, g, o = self._responses[key]
+        out = np.array(w, dtype=np.float64)
+        out[..., cols] = np.clip(g * out[..., cols] + o, stage.lo[cols], stage.hi[cols])
+        return out
+
     def _check_coverage(self, src: str, take: Take, present: list, missing: tuple, opts: SolveOptions) -> None:
         k = self.binding.n_markers
         if not present:
-            raise FacebankError(f"{src}: none of the map's markers are in the take (the map has {k}: "
+            raise CoverageError(f"{src}: none of the map's markers are in the take (the map has {k}: "
                                 f"{', '.join(self.binding.names[:5])}...; take has {', '.join(take.names[:5])}...)")
         if not missing:
             return
@@ -726,7 +824,7 @@ class FramePipeline:
         why = (f"carries {len(present)} of the map's {k} markers" if few else
                f"carries {len(present)} markers ({len(present) * self.dims} rows) for {need} identifiable expressions")
         if (few or under) and not opts.allow_partial:
-            raise FacebankError(f"{src}: the take {why}; missing: {listed} "
+            raise CoverageError(f"{src}: the take {why}; missing: {listed} "
                                 "(check the map matches the take, or go on anyway with --allow-partial)")
         warnings.warn(f"{src}: {len(missing)} map markers are not in the take and are left out: {listed}",
                       UserWarning, stacklevel=3)
@@ -740,7 +838,8 @@ class FramePipeline:
 
             start = self._registered_rest(solved, stable) if opts.neutral is None else None
             n = estimate_neutral(solved, method="density", frame=frame, bandwidth=opts.neutral_bandwidth,
-                                 bandwidth_units="px" if solved.units == "px" else "mm", start=start)
+                                 bandwidth_units="px" if solved.units == "px" else "mm", start=start,
+                                 search=opts.neutral is None)  # a frame the user named is trusted
             return self._open_spans(solved, n)
         return neutral_pose(solved, frame, allow_missing=True)
 
@@ -826,22 +925,6 @@ class FramePipeline:
                options: SolveOptions | None = None) -> "FrameStream":
         """A causal, frame-by-frame session on this pipeline (see ``FrameStream``)."""
         return FrameStream(self, neutral=neutral, neutral_frames=neutral_frames, options=options)
-
-
-def _densest_samples(positions: np.ndarray, h: float, fallback: np.ndarray, n: int = 64) -> np.ndarray:
-    """(K, D) per marker, the sample of ``positions`` (T, K, D) with the highest Gaussian kernel density
-    (width ``h``) among ``n`` evenly spread samples: where a live density neutral starts its climb, so it
-    reaches the mode the stream holds longest, not the one nearest its first frames. ``fallback`` for
-    markers never seen."""
-    p = np.asarray(positions, dtype=np.float64)[np.linspace(0, len(positions) - 1, min(n, len(positions))).astype(int)]
-    d2 = ((p[:, None] - p[None]) ** 2).sum(axis=-1)                 # (S, S, K)
-    dens = np.nansum(np.exp(-0.5 * d2 / (h * h)), axis=1)           # (S, K), NaN samples count 0
-    dens[~np.isfinite(p).all(axis=-1)] = -1.0
-    best = np.argmax(dens, axis=0)                                   # (K,)
-    out = p[best, np.arange(p.shape[1])]
-    bad = ~np.isfinite(out).all(axis=1)
-    out[bad] = np.asarray(fallback, dtype=np.float64)[bad]
-    return out
 
 
 def _span_closures(bank: Bank, binding: Binding):
@@ -1075,7 +1158,7 @@ class FrameStream:
         self._n_since = n + 1
         if self._n_since not in DENSITY_REFINE:
             return
-        from .neutral import estimate_neutral
+        from .neutral import densest_samples, estimate_neutral
 
         kept = self._hist[: min(self._n_since, DENSITY_FRAMES)]
         p = self.pipeline
@@ -1085,7 +1168,7 @@ class FrameStream:
             warnings.simplefilter("ignore", RuntimeWarning)
             n_new = estimate_neutral(take, method="density", bandwidth=self.options.neutral_bandwidth,
                                      bandwidth_units="px" if p.units == "px" else "mm",
-                                     start=_densest_samples(kept, h, fallback=self.neutral))
+                                     start=densest_samples(kept, h, fallback=self.neutral))
         n_new = p._open_spans(take, n_new)
         keep = np.isfinite(n_new).all(axis=1)
         n_new[~keep] = self.neutral[~keep]
@@ -1141,6 +1224,7 @@ class FrameStream:
         p = self.pipeline
         e = p.displacements(xf, self.neutral, self.gains, self.linear, self._span)
         w, status, rfit = self.stage.frame(p.solve_rows(e))
+        w = p._respond(w, self.stage)
         if status == 2 and self.options.hold == "last":
             w = self._last.copy()
         self._last = w
@@ -1153,12 +1237,13 @@ class FrameStream:
             outputs = np.concatenate([face] + [rig_out.accessories[a] for a, _ in p.accessories])
         else:
             outputs = face
-        # the residual of the present markers, lean: this runs every frame
+        # confidence from what was measured: a marker the filter bridged is a prediction, not seen (as
+        # offline, where it is missing); the residual of the measured markers, lean: this runs every frame
         d = (p._fit_A @ w).reshape(e.shape) - e
         if rfit is not None:
             d += rfit[: e.size].reshape(e.shape)
         r2 = (d * d).sum(axis=1)
-        ok = ~np.isnan(r2)
+        ok = ~np.isnan(r2) & ~np.isnan(x).any(axis=1)
         n_ok = int(ok.sum())
         rms = float(np.sqrt(r2[ok].sum() / n_ok)) if n_ok else float("nan")
         share = n_ok / len(ok)
@@ -1166,7 +1251,7 @@ class FrameStream:
         if n_ok < len(ok):
             rows = np.repeat(ok, p.dims)
             if p.virtual is not None:
-                rows = np.isfinite(p.solve_rows(e))
+                rows = np.isfinite(p.solve_rows(np.where(ok[:, None], e, np.nan)))
             h = (rows.astype(np.float64) @ self.stage.support[: len(rows)]) < VISIBLE
             held = tuple(n for n, f in zip(self.stage.names, h) if f)
         # a frozen dataclass's __init__ costs microseconds through object.__setattr__: this is the hot path

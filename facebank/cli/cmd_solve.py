@@ -32,6 +32,11 @@ def register(sub) -> None:
     p.add_argument("--arkit", action="store_true", help="write ARKit-52 names in the weights files")
     p.add_argument("--report", action="store_true", help="also write plots and a summary of the solve")
     p.add_argument("--units", help="units of a CSV take that does not declare them")
+    p.add_argument("--poses", metavar="POSES.toml",
+                   help="an animator's poses on frames of TAKE ([[pose]] frame or time, [pose.weights]): each posed "
+                        "frame reaches its pose and the frames around it follow smoothly")
+    p.add_argument("--spread", type=float, metavar="SECONDS",
+                   help="how far a pose reaches either side of its frame (default 0.25 s)")
     p.set_defaults(func=run)
 
 
@@ -65,8 +70,20 @@ def run(args: argparse.Namespace) -> int:
 
         pipe = FramePipeline.from_map(bank, mmap, dims=min(take.dims, 3), options=protocol(mmap.units))
     opts = solve_options(args, pipe.options)
+    poses = ()
+    if args.poses:
+        from ..poses import read_poses
+
+        poses = read_poses(args.poses, rate=take.rate, n_frames=take.n_frames)
+    elif args.spread is not None:
+        raise FacebankError("--spread: it sets how far --poses reach; give --poses POSES.toml too")
     note_first_compile()
-    res = pipe.take(take, opts, progress=take.n_frames >= 2000)
+    res = pipe.take(take, opts, progress=take.n_frames >= 2000, poses=poses, spread=args.spread)
+    if poses:
+        from ..poses import DEFAULT_SPREAD_S
+
+        print(f"poses: {len(poses)} frames of {args.poses} posed, spread "
+              f"{DEFAULT_SPREAD_S if args.spread is None else args.spread:g} s either side")
 
     status = np.asarray(res.solve.status)
     ok = int((status == 0).sum())
@@ -75,13 +92,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"solved {take.n_frames} frames x {len(res.names)} expressions with {used} markers{virtual} "
           f"({res.solve.path} path): {ok} optimal")
     if ok < take.n_frames:
-        from ..solve import MESSAGES
-
         bad = np.nonzero(status != 0)[0]
         for code in sorted(set(status[bad].tolist())):
             fr = bad[status[bad] == code]
             print(f"warning: {len(fr)} frames ({', '.join(map(str, fr[:5]))}{', ...' if len(fr) > 5 else ''})"
-                  f": {MESSAGES[code]}")
+                  f": {res.status_message(code)}")
     held = res.confidence.held.any(axis=1)
     if held.any():
         print(f"note: {int(held.sum())} frames hold expressions no present marker sees (confidence.csv)")

@@ -4,7 +4,8 @@ The reader is vectorised (line filtering in Python, number parsing in NumPy) bec
 ICT-FaceKit is 58 files and 148 MB of text; ``load_bank`` also keeps a binary cache keyed by the
 source files' names and contents (a CRC-32 of each file, ~50 ms for ICT-FaceKit: a copy that keeps the
 modification time, ``cp -p``, cannot serve old geometry), so a second load reads one ``.npz``. A cache
-that does not load back is rebuilt. ``load_bank`` also reads a ``.glb``/``.gltf``/``.vrm`` file.
+that does not load back is rebuilt. ``load_bank`` also reads a ``.glb``/``.gltf``/``.vrm`` file. Anything
+in the folder named like an expression (``x.obj``) that is not a file is refused, not skipped.
 """
 
 from __future__ import annotations
@@ -149,9 +150,11 @@ def _split(data: bytes) -> tuple[list[bytes], list[bytes], list[bytes]]:
     if b"\t" in data:  # keywords followed by a tab (rare): one spelling for the comparisons below
         lines = [l[:1] + b" " + l[2:] if l[1:2] == b"\t" else
                  (l[:2] + b" " + l[3:] if l[:3] == b"vt\t" else l) for l in lines]
-    v = [l[2:] for l in lines if l[:2] == b"v "]
-    f = [l[2:] for l in lines if l[:2] == b"f "]
-    vt = [l[3:] for l in lines if l[:3] == b"vt "]
+    # a keyword alone ("f" at the end of a cut file) is a record with nothing in it: kept, so that its
+    # count of numbers is checked, not skipped as an unknown line
+    v = [l[2:] for l in lines if l[:2] == b"v " or l.rstrip() == b"v"]
+    f = [l[2:] for l in lines if l[:2] == b"f " or l.rstrip() == b"f"]
+    vt = [l[3:] for l in lines if l[:3] == b"vt " or l.rstrip() == b"vt"]
     return v, f, vt
 
 
@@ -208,7 +211,12 @@ def default_cache_dir() -> Path:
 def _bank_files(folder: Path, neutral: str) -> tuple[Path, list[Path]]:
     if not folder.is_dir():
         raise FacebankError(f"{folder}: not a folder of OBJ files")
-    objs = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".obj" and p.is_file())
+    named = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".obj")
+    odd = next((p for p in named if not p.is_file()), None)
+    if odd is not None:  # skipped, the bank would silently lack that expression
+        raise FacebankError(f"{odd}: named like an expression but {'a folder' if odd.is_dir() else 'not a file'}, "
+                            f"expected an OBJ file (rename or move it out of {folder})")
+    objs = named
     if not objs:
         raise FacebankError(f"{folder}: no .obj files found")
     neutral_path = next((p for p in objs if p.stem == neutral), None)
@@ -335,3 +343,37 @@ def _check_same_faces(p: Path, flines: list[bytes], v: int, base: ObjMesh, neutr
         face = int(np.searchsorted(ends, first, side="right")) if np.array_equal(sizes, base.face_sizes) else first
         raise FacebankError(f"{p}: face {face + 1} differs from the neutral {neutral_path.name} "
                             f"(expected the same topology)")
+
+
+def read_obj_materials(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray]:
+    """The material of each polygon of an OBJ (its ``usemtl`` groups), in the file's face order.
+
+    Returns ``names`` (M,), the materials in order of first use ("" for faces before any ``usemtl``),
+    and ``face_material`` (F,) int32 indexing them. A file without ``usemtl`` gives one name, "".
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FacebankError(f"{path}: cannot read ({exc.strerror})") from None
+    names: dict[str, int] = {}
+    current = -1
+    counts: list[tuple[int, int]] = []  # runs of (material, faces)
+    n = 0
+    for line in data.replace(b"\r", b"").split(b"\n"):
+        line = line.lstrip(b" \t")
+        if line[:2] in (b"f ", b"f\t"):
+            n += 1
+        elif line[:7] in (b"usemtl ", b"usemtl\t"):
+            counts.append((current, n))
+            name = line[7:].strip().decode(errors="replace")
+            current = names.setdefault(name, len(names))
+            n = 0
+    counts.append((current, n))
+    if any(m < 0 and c for m, c in counts):
+        names = {"": -1, **names}
+    order = {m: i for i, m in enumerate(names.values())}
+    runs = [(order[m], c) for m, c in counts if c]
+    face_material = np.repeat(np.array([m for m, _ in runs], np.int32), [c for _, c in runs]) if runs \
+        else np.zeros(0, np.int32)
+    return tuple(names) if names else ("",), face_material
