@@ -25,8 +25,8 @@ def register(sub) -> None:
     p.add_argument("--bound", action="append", default=[], metavar="NAME=LO:HI",
                    help="a weight's bounds (with --bank), e.g. jawForward=-0.5:1; repeatable")
     p.add_argument("--l1", type=float, default=None, metavar="BETA",
-                   help="L1 prior beta, model units squared (default: the character's [solve] l1, else 0.03: "
-                        "3 mm^2 for a bank in cm)")
+                   help="L1 prior beta, model units squared (default: the character's [solve] l1, else the "
+                        "protocol's 3 mm^2 in the map's units: 0.03 for a map in cm)")
     p.add_argument("--no-rigid", action="store_true", help="no rigid-motion nuisance columns")
     p.add_argument("--lowpass", type=float, default=None, metavar="HZ",
                    help="zero-phase low-pass (default: the character's [filter] lowpass_hz, else 6; 0 = none)")
@@ -50,20 +50,23 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _defaults(args) -> None:
+def _defaults(args, units: str) -> None:
     """The solve the ratios are fitted under: the flags, else the character's own options (so a video
-    character's prior, 0.3, is what its map is calibrated with), else the marker protocol's."""
+    character's prior, 0.3, is what its map is calibrated with), else the marker protocol's for the map's
+    ``units`` (``options.protocol``)."""
+    from ..options import protocol
+
     opts = None
     if args.character:
         from ..character import load_character
 
         opts = load_character(args.character).options()
     if args.l1 is None:
-        args.l1 = opts.l1 if opts is not None and opts.l1 else 0.03
+        args.l1 = opts.l1 if opts is not None and opts.l1 else protocol(units).l1
     if args.lowpass is None:
-        args.lowpass = opts.lowpass_hz or 0 if opts is not None else 6.0
+        args.lowpass = opts.lowpass_hz or 0 if opts is not None else protocol(units).lowpass_hz
     if args.bandwidth is None:
-        args.bandwidth = opts.neutral_bandwidth if opts is not None else 3.0
+        args.bandwidth = opts.neutral_bandwidth if opts is not None else protocol(units).neutral_bandwidth
     if opts is not None and not opts.rigid:
         args.no_rigid = True
 
@@ -110,9 +113,9 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError
     except ValueError:
         raise FacebankError(f"--ratio-bounds: expected LO,HI, got {args.ratio_bounds!r}") from None
-    _defaults(args)
-    bank = _bank(args)
     mmap = read_map(args.map)
+    _defaults(args, mmap.units)
+    bank = _bank(args)
     takes = [read_take(t) for t in args.takes]
     if args.poses:
         return _run_poses(args, bank, mmap, takes, rb)
