@@ -317,3 +317,17 @@ def test_written_paths_are_relative_to_the_character_file_when_they_share_a_fold
     assert relative_path("/usr/share", "/tmp/x") == "/usr/share"  # only the root in common: absolute
     with pytest.raises(FacebankError, match=r"hero.toml: cannot write table \[markers\]"):
         write_character("hero.toml", bank="a/bank", map="m.toml", tables={"markers": {}})
+
+
+def test_calibrate_without_a_character_fits_under_the_protocol_for_the_maps_units():
+    import argparse
+
+    from facebank.cli.cmd_calibrate import _defaults
+
+    for units, l1 in (("cm", 0.03), ("mm", 3.0), ("m", 3e-6)):
+        args = argparse.Namespace(character=None, l1=None, lowpass=None, bandwidth=None, no_rigid=False)
+        _defaults(args, units)
+        assert (args.l1, args.lowpass, args.bandwidth, args.no_rigid) == (pytest.approx(l1), 6.0, 3.0, False)
+    args = argparse.Namespace(character=None, l1=0.5, lowpass=0.0, bandwidth=2.0, no_rigid=True)
+    _defaults(args, "mm")  # the flags win
+    assert (args.l1, args.lowpass, args.bandwidth, args.no_rigid) == (0.5, 0.0, 2.0, True)
