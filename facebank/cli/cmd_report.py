@@ -77,7 +77,6 @@ def run(args: argparse.Namespace) -> int:
                 pipe = FramePipeline.from_character(ch)
             else:
                 from ..formats.maptoml import read_map
-
                 from ..options import protocol
 
                 mmap = read_map(args.map)
