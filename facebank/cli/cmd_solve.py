@@ -66,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
     if character is not None:
         pipe = FramePipeline.from_character(character)
     else:
-        pipe = FramePipeline.from_map(bank, mmap, dims=min(take.dims, 3))
+        from ..options import protocol
+
+        pipe = FramePipeline.from_map(bank, mmap, dims=min(take.dims, 3), options=protocol(mmap.units))
     opts = solve_options(args, pipe.options)
     poses = ()
     if args.poses:
