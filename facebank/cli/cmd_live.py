@@ -233,7 +233,9 @@ def run(args: argparse.Namespace) -> int:
         elif feed is not None:
             feed.stop()
     drops = {k: v for k, v in stats.dropped.items() if v}
-    print(f"frames: {stats.solved} solved of {stats.frames} received ({stats.packets} packets); dropped: "
+    print(f"frames: {stats.solved} solved of {stats.frames} received ({stats.packets} packets"
+          + (f", {stats.superseded} superseded by newer ones" if stats.superseded else "")
+          + (f", {stats.resyncs} resyncs" if stats.resyncs else "") + "); dropped: "
           + (", ".join(f"{k} {v}" for k, v in drops.items()) or "none"))
     if recorder is not None:
         print(f"recording: {recorder.path} ({recorder.frames_written} frames)")
