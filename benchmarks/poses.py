@@ -74,7 +74,7 @@ def tissue(points: np.ndarray) -> np.ndarray:
 
 
 def performer_take(bank, identity, binding, W, rate, rng, source):
-    from scipy.spatial.transform import Rotation
+    from defaults import head_motion  # the known-weights performer's head motion (benchmarks/defaults.py)
 
     from facebank.take import Take
 
@@ -82,10 +82,7 @@ def performer_take(bank, identity, binding, W, rate, rng, source):
     d = binding.points(bank.neutral[None] + bank.deltas) - binding.points(bank.neutral[None])  # (N, K, 3)
     d = d * tissue(p0)[None, :, None]
     pos = (p0[None] + np.einsum("tn,nkd->tkd", W, d)) * 10.0  # mm
-    t = np.arange(len(W)) / rate
-    f, ph = rng.uniform(0.05, 0.25, (2, 3)), rng.uniform(0, 2 * np.pi, (2, 3))
-    R = Rotation.from_euler("xyz", 4.0 * np.sin(2 * np.pi * f[0] * t[:, None] + ph[0]), degrees=True).as_matrix()
-    shift = 8.0 * np.sin(2 * np.pi * f[1] * t[:, None] + ph[1])
+    R, shift = head_motion(len(W), rate, rng)
     c = pos[0].mean(axis=0)
     pos = np.einsum("tij,tkj->tki", R, pos - c) + c + shift[:, None]
     pos += rng.normal(0.0, 0.3, pos.shape)
